@@ -1,0 +1,88 @@
+"""Data-collection policies for PushT: they act on the simulator state (env_state, see pusht_sim).
+
+Offline world-model data must show the agent touching the block often; uniform random
+targets almost never do. Every policy returns an absolute target in [0, 512]^2 (gym_pusht's
+action) and is moved at most `max_step` px per control step so motions look like a pusher,
+not teleports.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from hclsm.envs.pusht_sim import GOAL_POSE, _tee_polygons
+
+POLICIES = ("explore", "pusher", "random")
+
+
+def tee_keypoints(pose) -> np.ndarray:
+    """(8, 2) corner keypoints of the T at pose (x, y, angle), gym_pusht's keypoint order."""
+    return np.concatenate(_tee_polygons(pose), axis=0)
+
+
+@dataclass
+class Policy:
+    """One episode's policy: kind in POLICIES, noise std (px), own RNG."""
+
+    kind: str
+    noise: float
+    rng: np.random.Generator
+    max_step: float = 40.0
+    target_pose: np.ndarray | None = None
+    _waypoint: np.ndarray | None = None
+    _hold: int = 0
+
+    def __post_init__(self):
+        if self.kind not in POLICIES:
+            raise ValueError(f"unknown policy {self.kind!r}; choose from {POLICIES}")
+        if self.target_pose is None:
+            # Mostly the task's goal, sometimes another pose so the data covers more of the table.
+            if self.rng.random() < 0.6:
+                self.target_pose = GOAL_POSE.copy()
+            else:
+                self.target_pose = np.array([*self.rng.uniform(120, 392, 2), self.rng.uniform(-np.pi, np.pi)])
+
+    def __call__(self, env_state: np.ndarray) -> np.ndarray:
+        """env_state (10,) as in hclsm.envs.pusht_sim -> action (2,) float32 in [0, 512]."""
+        block, agent_pos = env_state[:3], env_state[6:8]
+        if self.kind == "random":
+            desired = self._random_waypoint(agent_pos, spread=None)
+        elif self.kind == "explore":
+            desired = self._random_waypoint(agent_pos, spread=block[:2])
+        else:
+            desired = self._push(agent_pos, block)
+        desired = desired + self.rng.normal(0.0, self.noise, 2)
+        step = desired - agent_pos
+        n = np.linalg.norm(step)
+        if n > self.max_step:
+            step *= self.max_step / n
+        return np.clip(agent_pos + step, 0.0, 512.0).astype(np.float32)
+
+    def _random_waypoint(self, agent_pos, spread) -> np.ndarray:
+        """Hold a waypoint for a few steps; around the block when `spread` is its centre."""
+        if self._waypoint is None or self._hold <= 0 or np.linalg.norm(self._waypoint - agent_pos) < 8:
+            if spread is None:
+                self._waypoint = self.rng.uniform(20, 492, 2)
+            else:
+                ang = self.rng.uniform(-np.pi, np.pi)
+                r = self.rng.uniform(0.0, 90.0)
+                self._waypoint = np.clip(spread + r * np.array([np.cos(ang), np.sin(ang)]), 20, 492)
+            self._hold = int(self.rng.integers(3, 12))
+        self._hold -= 1
+        return self._waypoint
+
+    def _push(self, agent_pos, block) -> np.ndarray:
+        """Push the keypoint that is furthest from its target, approaching from behind it."""
+        now, goal = tee_keypoints(block), tee_keypoints(self.target_pose)
+        d = goal - now
+        i = int(np.argmax(np.linalg.norm(d, axis=1)))
+        dist = np.linalg.norm(d[i])
+        if dist < 5:
+            return self._random_waypoint(agent_pos, spread=block[:2])
+        u = d[i] / dist
+        approach = now[i] - 22.0 * u
+        if np.linalg.norm(approach - agent_pos) > 12:
+            return approach
+        return now[i] + min(dist, 30.0) * u

@@ -1,0 +1,197 @@
+"""Generator -> LeRobotDataset -> clip loader, normalisation, and every bad input of the data layer."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from hclsm.data import generate as gen
+from hclsm.data.clips import DatasetError, PushTClips, open_lerobot
+from hclsm.data.features import ENV_STATE_KEY, PUSHT_FEATURES
+from hclsm.data.normalize import ActionNormalizer
+from hclsm.envs import pusht_sim as ps
+
+from .conftest import TINY_EPISODES, TINY_LEN, TINY_SEED
+
+
+def test_writer_loader_round_trip(tiny_dataset):
+    root, report = tiny_dataset
+    ds = open_lerobot(root)
+    assert ds.meta.total_episodes == TINY_EPISODES == report["episodes"]
+    assert ds.meta.fps == 10
+    assert set(PUSHT_FEATURES) <= set(ds.meta.features)
+    assert ds.meta.features[ENV_STATE_KEY]["dtype"] == "float64"
+    clips = PushTClips.open(root, clip_len=8)
+    # The same episode rolled again in memory (same seed stream) equals what was written.
+    seqs = np.random.SeedSequence(TINY_SEED).spawn(TINY_EPISODES)
+    mix = gen.parse_mix("explore=0.4,pusher=0.45,random=0.15")
+    for e in (0, TINY_EPISODES - 1):
+        ep = gen.rollout((e, seqs[e], TINY_LEN, mix))
+        got = clips.episode(e)
+        np.testing.assert_array_equal(got["action"], ep["action"])
+        np.testing.assert_array_equal(got["env_state"], ep["observation.environment_state"])
+        np.testing.assert_array_equal(got["state"], ep["observation.state"])
+        # video is lossy (AV1): decoded frames are close to the rendered ones, not equal
+        diff = np.abs(got["frames"].astype(int) - ep["observation.image"].astype(int))
+        assert diff.mean() < 3.0, diff.mean()
+    assert 0.0 < report["contact_fraction"] <= 1.0
+    assert json.loads((root / "meta" / "generation.json").read_text())["frames"] == ds.meta.total_frames
+
+
+def test_generator_is_deterministic_and_seed_dependent(tmp_path):
+    a = gen.generate(tmp_path / "a", episodes=2, seed=1, episode_len=15, progress=False)
+    b = gen.generate(tmp_path / "b", episodes=2, seed=1, episode_len=15, progress=False)
+    c = gen.generate(tmp_path / "c", episodes=2, seed=2, episode_len=15, progress=False)
+    assert a["frames"] == b["frames"]
+    ca, cb, cc = (PushTClips.open(tmp_path / n, clip_len=4) for n in "abc")
+    np.testing.assert_array_equal(ca.arrays["action"], cb.arrays["action"])
+    np.testing.assert_array_equal(ca.arrays["env_state"], cb.arrays["env_state"])
+    assert not np.array_equal(ca.arrays["env_state"][:1], cc.arrays["env_state"][:1])
+
+
+def test_recorded_episode_replays_exactly_in_the_simulator(tiny_dataset):
+    root, _ = tiny_dataset
+    clips = PushTClips.open(root)
+    env = ps.make_env(max_episode_steps=None)
+    env.reset(seed=0)
+    for e in range(TINY_EPISODES):
+        ep = clips.episode(e)
+        ps.restore(env, ep["env_state"][0])
+        for t in range(len(ep["action"]) - 1):
+            env.step(ep["action"][t])
+            err = np.abs(ps.get_state(env)[:3] - ep["env_state"][t + 1][:3]).max()
+            assert err < 1e-6, (e, t, err)
+
+
+def test_clips_split_padding_and_normalisation(tiny_dataset):
+    root, _ = tiny_dataset
+    clips = PushTClips.open(root, clip_len=16)
+    train, val = clips.split(val_fraction=0.34, seed=0)
+    assert set(train.episodes).isdisjoint(val.episodes)
+    assert len(val.episodes) == 2 and len(train.episodes) == 4
+    item = train[0]
+    assert item["frames"].shape == (16, 3, 96, 96) and item["frames"].dtype == torch.uint8
+    assert item["actions"].shape == (16, 2) and item["mask"].all()
+    assert item["actions"].abs().max() <= 1.0 + 1e-6
+    batch = train.get_batch([0, 1, 2])
+    assert batch["frames"].shape == (3, 16, 3, 96, 96)
+    assert torch.equal(batch["actions"][1], train[1]["actions"])
+    # clips longer than an episode are padded and masked
+    long = clips.subset(clips.episodes, clip_len=TINY_LEN + 10)
+    it = long[0]
+    n = int(clips.ep_len[0])
+    assert it["mask"].sum() == n and not it["mask"][n:].any()
+    assert (it["actions"][n:] == 0).all()
+    # normalised actions map back to the dataset's
+    world = clips.normalizer.unnormalize(it["actions"][:n].double()).numpy()
+    np.testing.assert_allclose(world, clips.episode(0)["action"], atol=1e-3)
+
+
+def test_action_normaliser_round_trip_numpy_and_torch():
+    n = ActionNormalizer((10.0, 0.0), (500.0, 512.0))
+    x = np.random.default_rng(0).uniform(0, 512, (100, 2))
+    np.testing.assert_allclose(n.unnormalize(n.normalize(x)), x, atol=1e-3)
+    np.testing.assert_allclose(n.normalize(np.array([[10.0, 0.0], [500.0, 512.0]])), [[-1, -1], [1, 1]])
+    t = torch.tensor(x)
+    assert torch.allclose(n.unnormalize(n.normalize(t)), t)
+    assert ActionNormalizer.from_dict(n.to_dict()) == n
+    with pytest.raises(ValueError, match="empty"):
+        ActionNormalizer((5.0, 5.0), (5.0, 9.0))
+
+
+def test_frame_cache_is_reused_and_corruption_is_reported(tiny_dataset, tmp_path):
+    root, _ = tiny_dataset
+    cache = tmp_path / "cache"
+    a = PushTClips.open(root, cache_dir=cache)
+    b = PushTClips.open(root, cache_dir=cache)  # reused
+    np.testing.assert_array_equal(np.asarray(a.frames[:5]), np.asarray(b.frames[:5]))
+    data = cache / "frames.u8"
+    with open(data, "r+b") as f:
+        f.truncate(data.stat().st_size // 2)
+    with pytest.raises(DatasetError, match="corrupt.*delete"):
+        PushTClips.open(root, cache_dir=cache)
+    (cache / "cache.json").write_text("{not json")
+    with pytest.raises(DatasetError, match="delete"):
+        PushTClips.open(root, cache_dir=cache)
+
+
+def test_missing_path_and_offline_hub_give_clear_errors(tmp_path):
+    with pytest.raises(DatasetError, match="does not exist.*hclsm.data.generate"):
+        PushTClips.open(tmp_path / "nope")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(DatasetError, match="not a LeRobot dataset"):
+        PushTClips.open(tmp_path / "empty")
+    with pytest.raises(DatasetError, match="local dataset"):
+        PushTClips.open("lerobot/pusht")  # HF_HUB_OFFLINE=1: never reaches the hub
+
+
+def _write_dataset(root, fps=10, features=None, shape=(96, 96, 3)):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    feats = features or {k: dict(v) for k, v in PUSHT_FEATURES.items()}
+    feats["observation.image"] = dict(feats.get("observation.image", PUSHT_FEATURES["observation.image"]),
+                                      shape=shape)
+    ds = LeRobotDataset.create("local/bad", fps=fps, features=feats, root=root, use_videos=True,
+                               video_backend="pyav")
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        frame = {}
+        for k, v in feats.items():
+            dtype = np.uint8 if v["dtype"] == "video" else v["dtype"]
+            frame[k] = (rng.uniform(0, 255, v["shape"])).astype(dtype)
+        ds.add_frame(frame | {"task": "t"})
+    ds.save_episode()
+    ds.finalize()
+
+
+def test_datasets_with_other_fps_shape_or_names_are_rejected(tmp_path):
+    _write_dataset(tmp_path / "fps", fps=20)
+    with pytest.raises(DatasetError, match="fps is 20"):
+        PushTClips.open(tmp_path / "fps")
+    _write_dataset(tmp_path / "shape", shape=(64, 64, 3))
+    with pytest.raises(DatasetError, match=r"\(64, 64, 3\)"):
+        PushTClips.open(tmp_path / "shape")
+    feats = {k: dict(v) for k, v in PUSHT_FEATURES.items() if k != "action"}
+    feats["actions"] = dict(PUSHT_FEATURES["action"])
+    _write_dataset(tmp_path / "names", features=feats)
+    with pytest.raises(DatasetError, match="lacks features.*action"):
+        PushTClips.open(tmp_path / "names")
+
+
+def test_dataset_without_environment_state_still_loads(tmp_path):
+    feats = {k: dict(v) for k, v in PUSHT_FEATURES.items() if k != ENV_STATE_KEY}
+    _write_dataset(tmp_path / "nostate", features=feats)
+    clips = PushTClips.open(tmp_path / "nostate", clip_len=2)
+    assert not clips.has_env_state and "env_state" not in clips[0]
+
+
+def test_unwritable_or_existing_output_fails_before_work(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    with pytest.raises(SystemExit, match="cannot create"):
+        gen.generate(blocker / "sub" / "ds", episodes=1, progress=False)
+    (tmp_path / "exists").mkdir()
+    with pytest.raises(SystemExit, match="--overwrite"):
+        gen.generate(tmp_path / "exists", episodes=1, progress=False)
+    with pytest.raises(ValueError, match="unknown policy"):
+        gen.parse_mix("pusher=1,teleport=2")
+
+
+def test_interrupted_generation_leaves_nothing_that_loads(tmp_path, monkeypatch):
+    calls = {"n": 0}
+    real = gen.rollout
+
+    def flaky(task):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return real(task)
+
+    monkeypatch.setattr(gen, "rollout", flaky)
+    with pytest.raises(KeyboardInterrupt):
+        gen.generate(tmp_path / "ds", episodes=3, episode_len=10, progress=False)
+    assert not (tmp_path / "ds").exists()
+    assert not (tmp_path / "ds.partial").exists()
+    with pytest.raises(DatasetError):
+        PushTClips.open(tmp_path / "ds")

@@ -1,0 +1,20 @@
+"""HCLSM: Hierarchical Causal Latent State Machine world model for PushT."""
+
+from hclsm.config import HCLSMConfig
+
+__version__ = "0.1.0"
+
+
+def __getattr__(name):  # lazy: `import hclsm` stays light; torch-heavy pieces load on first use
+    if name == "HCLSM":
+        from hclsm.world_model.model import HCLSM
+
+        return HCLSM
+    if name == "load_pretrained":
+        from hclsm.training.checkpoint import load_model
+
+        return load_model
+    raise AttributeError(name)
+
+
+__all__ = ["HCLSM", "HCLSMConfig", "load_pretrained"]

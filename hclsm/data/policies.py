@@ -12,14 +12,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hclsm.envs.pusht_sim import GOAL_POSE, _tee_polygons
+from hclsm.geometry import GOAL_POSE, tee_keypoints
 
 POLICIES = ("explore", "pusher", "random")
-
-
-def tee_keypoints(pose) -> np.ndarray:
-    """(8, 2) corner keypoints of the T at pose (x, y, angle), gym_pusht's keypoint order."""
-    return np.concatenate(_tee_polygons(pose), axis=0)
 
 
 @dataclass

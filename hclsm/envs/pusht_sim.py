@@ -26,10 +26,11 @@ import gymnasium as gym  # noqa: E402
 import gym_pusht  # noqa: E402,F401  (registers gym_pusht/PushT-v0)
 import numpy as np  # noqa: E402
 
+from hclsm.geometry import GOAL_POSE, tee_polygons  # noqa: E402,F401
+
 ENV_ID = "gym_pusht/PushT-v0"
 ENV_STATE_DIM = 10
 WORLD_SIZE = 512.0
-GOAL_POSE = np.array([256.0, 256.0, np.pi / 4])
 SUCCESS_COVERAGE = 0.95
 
 # Label ids of `object_masks`.
@@ -125,19 +126,6 @@ def render_goal_image(env: gym.Env, env_state) -> np.ndarray:
     return img
 
 
-def _tee_polygons(block_xy_angle) -> list[np.ndarray]:
-    """World-frame vertices (4, 2) of the two rectangles of the T at pose (x, y, angle)."""
-    x, y, a = block_xy_angle
-    scale, length = 30.0, 4.0
-    rects = [
-        [(-length * scale / 2, scale), (length * scale / 2, scale), (length * scale / 2, 0), (-length * scale / 2, 0)],
-        [(-scale / 2, scale), (-scale / 2, length * scale), (scale / 2, length * scale), (scale / 2, scale)],
-    ]
-    c, s = np.cos(a), np.sin(a)
-    rot = np.array([[c, -s], [s, c]])
-    return [np.asarray(r) @ rot.T + np.array([x, y]) for r in rects]
-
-
 def object_masks(env_state, size: int = 96, goal_pose=GOAL_POSE, supersample: int = 4) -> np.ndarray:
     """Ground-truth label map (size, size) int64 of {background, goal, block, agent}.
 
@@ -161,7 +149,7 @@ def object_masks(env_state, size: int = 96, goal_pose=GOAL_POSE, supersample: in
     def polys(pose, outline: bool):
         # gym_pusht draws each block polygon with a 2 px fat outline (512-px frame); the goal has none.
         def draw(img):
-            for p in _tee_polygons(pose):
+            for p in tee_polygons(pose):
                 pts = np.round(p * k * 16).astype(np.int32)
                 cv2.fillPoly(img, [pts], 1, cv2.LINE_8, 4)
                 if outline:

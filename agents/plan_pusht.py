@@ -1,0 +1,268 @@
+"""Closed-loop MPC in gym_pusht/PushT-v0 with the shipped HCLSM checkpoint (the main job).
+
+    python agents/plan_pusht.py                                   # P2, 3 episodes, CEM, shipped model
+    python agents/plan_pusht.py --protocol p1 --episodes 50       # P1 (25-step goals, 50-step budget)
+    python agents/plan_pusht.py --agent oracle-cem --protocol p1  # the planner with a perfect model
+    python agents/plan_pusht.py --agent random
+
+Prints a results table and writes, under --out: results.json (rewritten after every episode,
+so an interrupted run keeps what finished), one GIF per episode (real frame | the model's
+decoding of its current state | its imagined state at the end of the plan), and coverage.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from hclsm.eval import protocols  # noqa: E402
+from hclsm.planners import CEM, MPPI, PlannerConfig  # noqa: E402
+from hclsm.planners.costs import GoalCost, TaskCost, pose_to_world  # noqa: E402
+from hclsm.planners.mpc import WorldModelMPC  # noqa: E402
+
+P2_SIZES = dict(samples=128, iterations=4, elites=16, horizon=8, frameskip=5)  # 40-step look-ahead
+P1_SIZES = dict(samples=300, iterations=30, elites=30, horizon=5, frameskip=5)  # DINO-WM / LeWM protocol
+
+
+class RandomAgent:
+    def __init__(self, seed: int = 0):
+        self.rng = np.random.default_rng(seed)
+        self.latencies: list[float] = []
+
+    def reset(self, **_):
+        pass
+
+    def act(self, obs, env):
+        return self.rng.uniform(0, 512, 2).astype(np.float32)
+
+
+class ModelAgent:
+    """WorldModelMPC with the protocol's cost: GoalCost from the goal image (P1) or TaskCost (P2)."""
+
+    def __init__(self, model, planner, protocol: str, device):
+        self.model, self.protocol, self.device = model, protocol, device
+        self.goal_cost_args = None
+        self.mpc = WorldModelMPC(model, planner, self._make_cost, device=device)
+        self.latencies = self.mpc.latencies
+
+    def _make_cost(self, state):
+        if self.protocol == "p2":
+            return TaskCost(self.model)
+        return GoalCost(self.model, **self.goal_cost_args)
+
+    @torch.no_grad()
+    def reset(self, goal_image=None, **_):
+        self.mpc.reset()
+        self.latencies = self.mpc.latencies
+        if goal_image is not None:
+            f = torch.from_numpy(goal_image).permute(2, 0, 1)[None, None].to(self.device)
+            g = self.model.observe(f)
+            self.goal_cost_args = dict(goal_slots=g.slots[0], goal_alive=g.alive[0],
+                                       goal_agent=self.model.agent_position(g)[0],
+                                       goal_pose=pose_to_world(self.model.block_pose(g)[0]))
+
+    def act(self, obs, env):
+        return self.mpc.act(obs)
+
+    @torch.no_grad()
+    def views(self):
+        """(decoded current state, decoded end of plan) as uint8 images, or None before the first plan."""
+        st, plan = self.mpc.last_state, self.mpc.last_plan
+        if st is None:
+            return None
+        fs = self.mpc.planner.cfg.frameskip
+        end = self.model.imagine(st, plan.repeat_interleave(fs, 0)[None]).last
+        imgs = [self.model.render(s)[0].permute(1, 2, 0).clamp(0, 1).cpu().numpy() for s in (st, end)]
+        return [(i * 255).astype(np.uint8) for i in imgs]
+
+
+class OracleAgent:
+    def __init__(self, planner, protocol):
+        from hclsm.envs.oracle import OracleMPC
+
+        self.inner = OracleMPC(planner, mode="task" if protocol == "p2" else "goal")
+        self.latencies = self.inner.latencies
+
+    def reset(self, goal_state=None, **_):
+        self.inner.reset(goal_state)
+        self.latencies = self.inner.latencies
+
+    def act(self, obs, env):
+        return self.inner.act(obs, env)
+
+
+def build_agent(args, device):
+    sizes = dict(P1_SIZES if args.protocol == "p1" else P2_SIZES)
+    for k in sizes:
+        v = getattr(args, k)
+        if v is not None:
+            sizes[k] = v
+    pcfg = PlannerConfig(**sizes, seed=args.seed)
+    planner = (MPPI if args.planner == "mppi" else CEM)(pcfg, device=device)
+    if args.agent == "random":
+        return RandomAgent(args.seed), None
+    if args.agent == "oracle-cem":
+        return OracleAgent(CEM(pcfg), args.protocol), None
+    if args.agent.startswith("sb3:"):
+        from agents.sb3_agent import SB3Agent  # noqa: PLC0415
+
+        return SB3Agent(args.agent[4:]), None
+    if args.agent != "hclsm":
+        raise SystemExit(f"error: unknown --agent {args.agent!r}; use hclsm, random, oracle-cem or sb3:PATH")
+    from hclsm.training.checkpoint import CheckpointError, load_model
+
+    try:
+        model = load_model(args.checkpoint, device=device)
+    except CheckpointError as e:
+        raise SystemExit(f"error: {e}") from None
+    return ModelAgent(model, planner, args.protocol, device), model
+
+
+def save_gif(path: Path, frames: list[np.ndarray]) -> None:
+    from PIL import Image
+
+    if frames:
+        ims = [Image.fromarray(f).resize((f.shape[1] * 3, f.shape[0] * 3), Image.NEAREST) for f in frames]
+        ims[0].save(path, save_all=True, append_images=ims[1:], duration=100, loop=0)
+
+
+def plot_coverage(path: Path, results, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    for r in results:
+        ax.plot(r.coverage, lw=1, label=f"ep {r.index}{' (success)' if r.success else ''}")
+    ax.axhline(0.95, color="k", ls="--", lw=0.8, label="success (0.95)")
+    ax.set_xlabel("env step")
+    ax.set_ylabel("coverage")
+    ax.set_ylim(0, 1)
+    ax.set_title(title)
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--protocol", choices=("p1", "p2"), default="p2")
+    p.add_argument("--agent", default="hclsm", help="hclsm | random | oracle-cem | sb3:PATH")
+    p.add_argument("--planner", choices=("cem", "mppi"), default="cem")
+    p.add_argument("--episodes", type=int, default=None, help="default: 3 (p2), 10 (p1)")
+    p.add_argument("--seeds", type=int, default=None, help="first reset seed (p2, default 1000) / pair seed (p1, 0)")
+    p.add_argument("--checkpoint", default=None, help="default: the shipped checkpoints/hclsm_default.pt")
+    p.add_argument("--data", default=None, help="p1: dataset with environment_state (default: generate 20 episodes)")
+    p.add_argument("--samples", type=int)
+    p.add_argument("--iterations", type=int)
+    p.add_argument("--elites", type=int)
+    p.add_argument("--horizon", type=int)
+    p.add_argument("--frameskip", type=int)
+    p.add_argument("--max-steps", type=int, default=300, help="p2 episode length")
+    p.add_argument("--seed", type=int, default=0, help="planner RNG seed")
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--out", default="out/plan_pusht")
+    p.add_argument("--no-video", action="store_true")
+    args = p.parse_args(argv)
+    device = torch.device(args.device)
+    out = Path(args.out) / f"{args.protocol}_{args.agent.replace(':', '_').replace('/', '_')}_{args.planner}"
+    out.mkdir(parents=True, exist_ok=True)
+    agent, model = build_agent(args, device)
+
+    from tqdm import tqdm
+
+    n = args.episodes or (3 if args.protocol == "p2" else 10)
+    if args.protocol == "p2":
+        seeds = list(range(args.seeds if args.seeds is not None else 1000, (args.seeds or 1000) + n))
+        total, items = n, seeds
+    else:
+        from hclsm.data.clips import PushTClips
+
+        data = args.data
+        if data is None:
+            data = Path(args.out) / "p1_val_data"
+            if not (data / "meta" / "info.json").exists():
+                from hclsm.data.generate import generate
+
+                print(f"no --data given: generating 20 held-out episodes into {data}")
+                generate(data, episodes=20, seed=424242, workers=1, episode_len=120, overwrite=True)
+        items = protocols.p1_pairs(PushTClips.open(data), n=n, seed=args.seeds or 0)
+        total = len(items)
+
+    results, videos, view_cache = [], {}, {}
+    bar = tqdm(total=total, desc=f"{args.protocol} {args.agent}", unit="ep")
+    step_bar = tqdm(total=args.max_steps if args.protocol == "p2" else protocols.P1_BUDGET, desc="  steps",
+                    leave=False)
+    summary: dict = {}
+    t_start = time.perf_counter()
+
+    def frame_hook(k, obs, ag):
+        step_bar.update(1)
+        if args.no_video:
+            return
+        row = [obs["pixels"]]
+        if hasattr(ag, "views"):
+            if len(ag.latencies) != view_cache.get("plans"):  # decode only when a new plan was made
+                view_cache.update(plans=len(ag.latencies), views=ag.views())
+            if view_cache.get("views") is not None:
+                row += view_cache["views"]
+        videos.setdefault(k, []).append(np.concatenate(row, 1))
+
+    def on_episode(res):
+        nonlocal summary
+        results.append(res)
+        summary = protocols.summarize(results, args.protocol) | {
+            "agent": args.agent, "planner": args.planner, "device": str(device),
+            "device_name": torch.cuda.get_device_name(0) if device.type == "cuda" else "cpu",
+            "planner_sizes": vars(agent.mpc.planner.cfg) if hasattr(agent, "mpc") else None,
+            "checkpoint": args.checkpoint or "shipped", "wall_s": time.perf_counter() - t_start,
+            "date": time.strftime("%Y-%m-%d")}
+        (out / "results.json").write_text(json.dumps(
+            {"summary": summary, "episodes": [vars(r) for r in results]}, indent=1, default=float))
+        if res.index in videos:
+            save_gif(out / f"episode_{res.index:03d}.gif", videos.pop(res.index))
+        step_bar.reset()
+        bar.update(1)
+        bar.set_postfix(success=f"{summary['success_rate']:.2f}", max_r=f"{summary['avg_max_reward']:.2f}")
+
+    try:
+        if args.protocol == "p2":
+            protocols.run_p2(agent, items, args.max_steps, on_episode, frame_hook)
+        else:
+            protocols.run_p1(agent, items, on_episode, frame_hook)
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: {len(results)} finished episodes kept in {out / 'results.json'}", file=sys.stderr)
+    finally:
+        bar.close()
+        step_bar.close()
+    if results:
+        plot_coverage(out / "coverage.png", results, f"{args.protocol.upper()} {args.agent} ({args.planner})")
+        lat = summary["latency_mean_s"]
+        lat95 = summary["latency_p95_s"]
+        lo, hi = summary["success_ci95"]
+        print(f"\n| protocol | agent | planner | episodes | success (95% CI) | avg max reward | avg sum reward | "
+              f"replan mean / p95 | device |\n|---|---|---|---|---|---|---|---|---|\n"
+              f"| {args.protocol} | {args.agent} | {args.planner} | {summary['episodes']} | "
+              f"{summary['success_rate']:.2f} ({lo:.2f}-{hi:.2f}) | {summary['avg_max_reward']:.3f} | "
+              f"{summary['avg_sum_reward']:.2f} | "
+              f"{'-' if lat is None else f'{lat * 1000:.0f} / {lat95 * 1000:.0f} ms'} | {summary['device_name']} |")
+        print(f"wrote {out}/results.json, coverage.png{'' if args.no_video else ', episode GIFs'}")
+    return summary
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    main()

@@ -1,0 +1,97 @@
+"""HCLSM configuration: one dataclass, three presets (tiny: CPU tests; small: shipped default; base)."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+
+@dataclass
+class HCLSMConfig:
+    preset: str = "small"
+    # perception (ViT over 96x96, patch 8 -> 144 tokens)
+    image_size: int = 96
+    patch: int = 8
+    d_model: int = 192
+    vit_depth: int = 4
+    n_heads: int = 4
+    # slots
+    n_slots: int = 6
+    d_slot: int = 128
+    slot_iters: int = 3  # first frame; later frames start from the dynamics' prediction
+    slot_iters_tracking: int = 1
+    birth_threshold: float = 0.5  # residual attention a token must exceed for a dead slot to be born there
+    alive_threshold: float = 0.5
+    # decoder (spatial broadcast at 12x12, upsampled x8)
+    dec_channels: int = 48
+    # dynamics
+    d_action: int = 2
+    ssm_state: int = 16
+    ssm_expand: int = 2
+    event_layers: int = 1
+    goal_queries: int = 2
+    goal_layers: int = 1
+    history: int = 32  # steps of L1/L2 context kept in imagination
+    use_reference_ssm: bool = False  # plain PyTorch loop instead of hclsm.kernels fast paths (debugging)
+    use_memory: bool = False  # Hopfield memory hook (hclsm.world_model.memory)
+    gnn_chunk: int = 32  # all-pairs edges computed in chunks of source nodes above this many slots
+    # loss weights
+    w_recon_stage1: float = 5.0
+    w_diversity: float = 0.1
+    w_existence: float = 0.1
+    w_jepa: float = 1.0
+    w_pred_recon: float = 1.0
+    w_reward: float = 1.0
+    w_agent: float = 1.0
+    w_pose: float = 1.0
+    w_event: float = 0.1
+    w_causal_l1: float = 1e-3
+    gumbel_tau: float = 0.5
+    # training
+    lr: float = 4e-4
+    weight_decay: float = 0.05
+    warmup: int = 200
+    batch_size: int = 32
+    clip_len: int = 8
+    stage1_fraction: float = 0.3
+    ema: float = 0.995
+    grad_clip: float = 1.0
+    rollout_steps: int = 3  # open-loop imagination steps trained in stage 2
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def n_tokens(self) -> int:
+        return (self.image_size // self.patch) ** 2
+
+    @classmethod
+    def preset_names(cls) -> tuple[str, ...]:
+        return tuple(_PRESETS)
+
+    @classmethod
+    def preset(cls, name: str, **overrides) -> HCLSMConfig:
+        if name not in _PRESETS:
+            raise ValueError(f"unknown preset {name!r}; choose from {tuple(_PRESETS)}")
+        cfg = cls(preset=name, **_PRESETS[name])
+        return cfg.replace(**overrides) if overrides else cfg
+
+    def replace(self, **kw) -> HCLSMConfig:
+        bad = set(kw) - {f.name for f in dataclasses.fields(self)}
+        if bad:
+            raise ValueError(f"unknown config fields {sorted(bad)}")
+        return dataclasses.replace(self, **kw)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> HCLSMConfig:
+        return cls(**d)
+
+
+_PRESETS: dict[str, dict] = {
+    "tiny": dict(d_model=48, vit_depth=1, n_heads=2, n_slots=4, d_slot=32, slot_iters=2, dec_channels=16,
+                 ssm_state=8, ssm_expand=1, history=8, batch_size=8, clip_len=6, warmup=20, lr=2e-3),
+    "small": dict(),
+    "base": dict(d_model=384, vit_depth=8, n_heads=6, n_slots=8, d_slot=256, dec_channels=64, ssm_state=32,
+                 event_layers=2, goal_layers=2, batch_size=32, clip_len=16),
+}

@@ -1,0 +1,3 @@
+from hclsm.kernels.ssm_scan import selective_scan, selective_scan_ref, selective_state_update
+
+__all__ = ["selective_scan", "selective_scan_ref", "selective_state_update"]

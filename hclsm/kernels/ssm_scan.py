@@ -1,0 +1,97 @@
+"""Selective SSM scan (Mamba-style, diagonal A), a plain reference and a fast path with the same signature.
+
+Per track (tracks = batch x objects), with x_t, dt_t in R^D, B_t, C_t in R^S, A in R^{D x S} (< 0):
+
+    h_t = exp(dt_t[:, None] * A) * h_{t-1} + (dt_t[:, None] * B_t[None, :]) * x_t[:, None]     (D, S)
+    y_t = h_t @ C_t + D * x_t                                                                   (D,)
+
+`selective_scan_ref` is the sequential loop the tests compare against. `selective_scan` is
+the one the model calls: a log2(T)-step associative (Hillis-Steele) scan in PyTorch, exact
+(no division by cumulative products, so no underflow), fp32 state, differentiable by autograd;
+it runs on CPU and GPU. `selective_state_update` is one recurrent step (imagination).
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+def _check(x, dt, A, B, C, D, h0):
+    if x.dim() != 3 or dt.shape != x.shape:
+        raise ValueError(f"x and dt must both be (tracks, T, D); got x {tuple(x.shape)}, dt {tuple(dt.shape)}")
+    n, T, d = x.shape
+    if A.dim() != 2 or A.shape[0] != d:
+        raise ValueError(f"A must be (D, S) with D={d}; got {tuple(A.shape)}")
+    s = A.shape[1]
+    for name, t in (("B", B), ("C", C)):
+        if t.shape != (n, T, s):
+            raise ValueError(f"{name} must be (tracks, T, S) = {(n, T, s)}; got {tuple(t.shape)}")
+    if D is not None and D.shape != (d,):
+        raise ValueError(f"D must be (D,) = ({d},); got {tuple(D.shape)}")
+    if h0 is not None and h0.shape != (n, d, s):
+        raise ValueError(f"h0 must be (tracks, D, S) = {(n, d, s)}; got {tuple(h0.shape)}")
+    if not torch.isfinite(dt).all():
+        raise ValueError("dt contains NaN or inf: the step sizes must be finite (softplus of a finite input)")
+
+
+def selective_scan_ref(x, dt, A, B, C, D=None, h0=None, return_last_state=False):
+    """Sequential reference: x, dt (tracks,T,D); A (D,S); B, C (tracks,T,S); D (D,); h0 (tracks,D,S) -> y (tracks,T,D)."""
+    _check(x, dt, A, B, C, D, h0)
+    n, T, d = x.shape
+    dtype = x.dtype
+    x, dt, A, B, C = x.float(), dt.float(), A.float(), B.float(), C.float()
+    h = torch.zeros(n, d, A.shape[1], device=x.device) if h0 is None else h0.float()
+    ys = []
+    for t in range(T):
+        dA = torch.exp(dt[:, t, :, None] * A)
+        h = dA * h + (dt[:, t, :, None] * B[:, t, None, :]) * x[:, t, :, None]
+        ys.append(torch.einsum("nds,ns->nd", h, C[:, t]))
+    y = torch.stack(ys, dim=1)
+    if D is not None:
+        y = y + D.float() * x
+    y = y.to(dtype)
+    return (y, h) if return_last_state else y
+
+
+def _associative_scan(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """h_t = a_t * h_{t-1} + b_t with h_{-1} = 0, along dim 1, in ceil(log2 T) vectorised steps."""
+    T = a.shape[1]
+    offset = 1
+    while offset < T:
+        b = torch.cat([b[:, :offset], b[:, offset:] + a[:, offset:] * b[:, :-offset]], dim=1)
+        a = torch.cat([a[:, :offset], a[:, offset:] * a[:, :-offset]], dim=1)
+        offset *= 2
+    return b
+
+
+def selective_scan(x, dt, A, B, C, D=None, h0=None, return_last_state=False):
+    """Same signature and result as `selective_scan_ref`; parallel over T (log2 T steps), fp32 state."""
+    _check(x, dt, A, B, C, D, h0)
+    dtype = x.dtype
+    xf, dtf = x.float(), dt.float()
+    a = torch.exp(dtf[..., None] * A.float())  # (n, T, D, S)
+    b = (dtf[..., None] * B.float()[:, :, None, :]) * xf[..., None]
+    if h0 is not None:  # fold the initial state into the first input
+        b = torch.cat([b[:, :1] + a[:, :1] * h0.float()[:, None], b[:, 1:]], dim=1)
+    h = _associative_scan(a, b)
+    y = torch.einsum("ntds,nts->ntd", h, C.float())
+    if D is not None:
+        y = y + D.float() * xf
+    y = y.to(dtype)
+    return (y, h[:, -1]) if return_last_state else y
+
+
+def selective_state_update(h, x, dt, A, B, C, D=None):
+    """One recurrent step: h (tracks,D,S), x, dt (tracks,D), B, C (tracks,S) -> (y (tracks,D), h_next)."""
+    if x.dim() != 2 or dt.shape != x.shape or h.shape != (x.shape[0], x.shape[1], A.shape[1]):
+        raise ValueError(f"state update expects h (tracks,D,S), x/dt (tracks,D); got h {tuple(h.shape)}, "
+                         f"x {tuple(x.shape)}, dt {tuple(dt.shape)}")
+    if not torch.isfinite(dt).all():
+        raise ValueError("dt contains NaN or inf")
+    dtype = x.dtype
+    xf, dtf = x.float(), dt.float()
+    h = torch.exp(dtf[..., None] * A.float()) * h.float() + (dtf[..., None] * B.float()[:, None, :]) * xf[..., None]
+    y = torch.einsum("nds,ns->nd", h, C.float())
+    if D is not None:
+        y = y + D.float() * xf
+    return y.to(dtype), h

@@ -1,0 +1,89 @@
+"""Cross-entropy method over action blocks in normalised action space [-1, 1]^2.
+
+The planner knows nothing of models: it calls `cost(actions)` with (K, H * frameskip, 2)
+candidate sequences (each of the H blocks repeated `frameskip` times) and gets (K,) costs
+back, so one call evaluates every candidate of an iteration in one batch.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+
+Cost = Callable[[torch.Tensor], torch.Tensor]
+
+
+@dataclass
+class PlannerConfig:
+    samples: int = 300
+    iterations: int = 30
+    elites: int = 30
+    horizon: int = 5  # action blocks
+    frameskip: int = 5  # env steps per block
+    init_std: float = 0.5
+    min_std: float = 0.02
+    temperature: float = 0.1  # MPPI only
+    seed: int = 0
+
+    def __post_init__(self):
+        for k in ("samples", "iterations", "horizon", "frameskip"):
+            if getattr(self, k) < 1:
+                raise ValueError(f"planner {k} must be >= 1, got {getattr(self, k)}")
+        if not 1 <= self.elites <= self.samples:
+            raise ValueError(f"elites must be in [1, samples={self.samples}], got {self.elites}")
+
+
+def expand_blocks(blocks: torch.Tensor, frameskip: int) -> torch.Tensor:
+    """(K, H, 2) blocks -> (K, H * frameskip, 2) per-step actions."""
+    return blocks.repeat_interleave(frameskip, dim=1)
+
+
+class CEM:
+    """plan(cost, mean) -> (H, 2) best block sequence; keeps its last mean for warm starts."""
+
+    def __init__(self, cfg: PlannerConfig | None = None, device: str | torch.device = "cpu"):
+        self.cfg = cfg or PlannerConfig()
+        self.device = torch.device(device)
+        self.gen = torch.Generator(device=self.device).manual_seed(self.cfg.seed)
+        self.mean: torch.Tensor | None = None
+
+    def reset(self) -> None:
+        self.mean = None
+
+    def warm_start(self, executed_blocks: int = 1) -> torch.Tensor:
+        """Previous mean shifted by the executed blocks, the tail repeated (TD-MPC2 style)."""
+        H = self.cfg.horizon
+        if self.mean is None:
+            return torch.zeros(H, 2, device=self.device)
+        m = self.mean[executed_blocks:]
+        return torch.cat([m, m[-1:].expand(H - m.shape[0], 2)]) if m.shape[0] else torch.zeros(H, 2, device=self.device)
+
+    def _sample(self, mean: torch.Tensor, std: torch.Tensor, K: int) -> torch.Tensor:
+        noise = torch.randn(K, *mean.shape, generator=self.gen, device=self.device)
+        a = (mean + std * noise).clamp(-1.0, 1.0)
+        a[0] = mean.clamp(-1.0, 1.0)  # the current mean is always a candidate
+        return a
+
+    def _update(self, a: torch.Tensor, costs: torch.Tensor, mean: torch.Tensor, std: torch.Tensor):
+        elite = a[costs.topk(self.cfg.elites, largest=False).indices]
+        return elite.mean(0), elite.std(0, unbiased=False).clamp_min(self.cfg.min_std)
+
+    @torch.no_grad()
+    def plan(self, cost: Cost, mean: torch.Tensor | None = None) -> torch.Tensor:
+        cfg = self.cfg
+        mean = self.warm_start() if mean is None else mean.to(self.device)
+        std = torch.full_like(mean, cfg.init_std)
+        best, best_cost = mean.clone(), float("inf")
+        for _ in range(cfg.iterations):
+            a = self._sample(mean, std, cfg.samples)
+            c = cost(expand_blocks(a, cfg.frameskip)).float()
+            c = torch.where(torch.isfinite(c), c, torch.full_like(c, float("inf")))
+            i = int(c.argmin())
+            if float(c[i]) < best_cost:
+                best, best_cost = a[i].clone(), float(c[i])
+            mean, std = self._update(a, c, mean, std)
+        self.mean = mean
+        self.last_cost = best_cost
+        return best

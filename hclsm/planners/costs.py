@@ -1,0 +1,103 @@
+"""Planning costs over imagined trajectories. Each takes the model's outputs, never the simulator.
+
+- `slot_set_distance`: goal distance between slot sets, invariant to slot order (exact minimum over
+  permutations for N <= 7 slots, else a Sinkhorn soft matching), weighted by the goal's alive slots.
+- `pose_distance`: mean T-keypoint distance (px) between predicted and goal block poses.
+- `GoalCost`: P1 (reach a goal image): slot-set + agent position + block keypoint terms at the final state.
+- `TaskCost`: P2 (push the T onto its target): keypoint distance to the fixed goal pose along the
+  horizon, minus predicted reward, plus an approach term (reach the block before pushing it).
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from hclsm.geometry import GOAL_POSE, tee_keypoints
+
+_PERMS: dict[int, torch.Tensor] = {}
+
+
+def _perms(n: int, device) -> torch.Tensor:
+    if n not in _PERMS:
+        _PERMS[n] = torch.tensor(list(itertools.permutations(range(n))))
+    return _PERMS[n].to(device)
+
+
+def slot_set_distance(slots: torch.Tensor, goal: torch.Tensor, goal_alive: torch.Tensor) -> torch.Tensor:
+    """slots (K, N, d), goal (N, d), goal_alive (N,) -> (K,) min over matchings of weighted mean sq. distance."""
+    z, g = F.layer_norm(slots.float(), slots.shape[-1:]), F.layer_norm(goal.float(), goal.shape[-1:])
+    cost = torch.cdist(z, g[None].expand(z.shape[0], -1, -1)) ** 2 / z.shape[-1]  # (K, N_cand, N_goal)
+    w = goal_alive.float() / (goal_alive.float().sum() + 1e-6)
+    N = slots.shape[1]
+    if N <= 7:
+        P = _perms(N, slots.device)  # (P, N): goal slot j is matched to candidate slot P[:, j]
+        c = cost[:, P, torch.arange(N, device=slots.device)]  # (K, P, N)
+        return (c * w).sum(-1).min(-1).values
+    # Sinkhorn for larger sets: soft assignment, then the expected cost
+    logk = -cost / 0.05
+    for _ in range(20):
+        logk = logk - logk.logsumexp(1, keepdim=True)
+        logk = logk - logk.logsumexp(2, keepdim=True)
+    return ((logk.exp() * cost).sum(1) * w).sum(-1)
+
+
+def pose_to_world(pose4: torch.Tensor) -> torch.Tensor:
+    """Model pose (..., 4) = (x/256-1, y/256-1, cos, sin) -> (..., 3) = (x, y, angle) in px."""
+    xy = (pose4[..., :2] + 1.0) * 256.0
+    return torch.cat([xy, torch.atan2(pose4[..., 3], pose4[..., 2])[..., None]], -1)
+
+
+def pose_distance(pose: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+    """Mean keypoint distance (px): pose (..., 3), goal (3,) or broadcastable -> (...)."""
+    return (tee_keypoints(pose) - tee_keypoints(goal)).norm(dim=-1).mean(-1)
+
+
+@dataclass
+class GoalCost:
+    """P1 cost: reach the state shown in a goal image (encoded once with model.observe)."""
+
+    model: object
+    goal_slots: torch.Tensor  # (N, d)
+    goal_alive: torch.Tensor  # (N,)
+    goal_agent: torch.Tensor  # (2,) normalised
+    goal_pose: torch.Tensor  # (3,) px, predicted from the goal image
+    w_slots: float = 1.0
+    w_agent: float = 1.0
+    w_pose: float = 0.02  # per px of keypoint distance
+
+    def __call__(self, traj) -> torch.Tensor:
+        last = traj.slots[:, -1], traj.alive[:, -1]
+        c = self.w_slots * slot_set_distance(last[0], self.goal_slots, self.goal_alive)
+        agent = self.model.agent_position(traj)[:, -1]
+        c = c + self.w_agent * ((agent - self.goal_agent) ** 2).sum(-1)
+        pose = pose_to_world(self.model.block_pose(traj)[:, -1])
+        return c + self.w_pose * pose_distance(pose, self.goal_pose)
+
+
+@dataclass
+class TaskCost:
+    """P2 cost: T keypoints onto the fixed target, predicted reward, and an approach term."""
+
+    model: object
+    goal_pose: torch.Tensor = None  # (3,) px
+    w_pose: float = 0.02
+    w_reward: float = 1.0
+    w_approach: float = 0.5
+
+    def __post_init__(self):
+        if self.goal_pose is None:
+            self.goal_pose = torch.tensor(GOAL_POSE, dtype=torch.float32)
+
+    def __call__(self, traj) -> torch.Tensor:
+        pose = pose_to_world(self.model.block_pose(traj))  # (K, H, 3)
+        dist = pose_distance(pose, self.goal_pose.to(pose.device))  # (K, H)
+        reward = self.model.reward(traj)  # (K, H)
+        agent = self.model.normalizer.unnormalize(self.model.agent_position(traj)[:, -1])  # px
+        approach = (agent - pose[:, -1, :2]).norm(dim=-1) / 256.0
+        H = dist.shape[1]
+        w = torch.linspace(0.5, 1.0, H, device=dist.device)  # later steps matter more
+        return (self.w_pose * dist * w).mean(-1) - self.w_reward * (reward * w).mean(-1) + self.w_approach * approach

@@ -1,0 +1,68 @@
+"""Receding-horizon agents with `act(obs) -> action` (gym_pusht units, [0, 512]^2).
+
+`WorldModelMPC` keeps the last few real frames + actions, re-encodes them with
+`model.observe` at each replan, and plans with CEM/MPPI on `model.imagine`; it executes
+`execute_blocks` blocks of the plan (frameskip env steps each) before replanning.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from collections.abc import Callable
+
+import numpy as np
+import torch
+
+from hclsm.planners.cem import CEM
+
+
+class WorldModelMPC:
+    def __init__(self, model, planner: CEM, make_cost: Callable, context: int = 3, execute_blocks: int = 1,
+                 device: str | torch.device = "cpu"):
+        self.model, self.planner, self.make_cost = model, planner, make_cost
+        self.context, self.execute_blocks, self.device = context, execute_blocks, torch.device(device)
+        self.reset()
+
+    def reset(self) -> None:
+        self.frames: deque = deque(maxlen=self.context)
+        self.actions: deque = deque(maxlen=self.context)
+        self.queue: list[np.ndarray] = []
+        self.planner.reset()
+        self.latencies: list[float] = []
+        self.last_plan: torch.Tensor | None = None
+        self.last_state = None
+
+    def _state(self):
+        f = torch.from_numpy(np.stack(self.frames)).permute(0, 3, 1, 2)[None].to(self.device)
+        acts = list(self.actions)[-(len(self.frames) - 1):] if len(self.frames) > 1 else []
+        a = torch.tensor(np.array(acts), dtype=torch.float32).reshape(1, -1, 2).to(self.device)
+        return self.model.observe(f, a if len(acts) else None)
+
+    @torch.no_grad()
+    def act(self, obs: dict) -> np.ndarray:
+        pixels = obs["pixels"]
+        if pixels.shape != (96, 96, 3):
+            raise ValueError(f"obs['pixels'] must be (96, 96, 3) uint8, got {pixels.shape}")
+        self.frames.append(pixels)
+        if not self.queue:
+            t0 = time.perf_counter()
+            state = self._state()
+            cost = self.make_cost(state)
+            K = self.planner.cfg.samples
+            rep = state.index(torch.zeros(K, dtype=torch.long, device=self.device))
+
+            def rollout_cost(actions):
+                return cost(self.model.imagine(rep, actions))
+
+            blocks = self.planner.plan(rollout_cost, self.planner.warm_start(self.execute_blocks))
+            if self.device.type == "cuda":
+                torch.cuda.synchronize()
+            self.latencies.append(time.perf_counter() - t0)
+            self.last_plan, self.last_state = blocks, state
+            fs = self.planner.cfg.frameskip
+            steps = blocks[: self.execute_blocks].repeat_interleave(fs, 0)
+            self.queue = list(steps.cpu().numpy())
+        a_norm = self.queue.pop(0)
+        self.actions.append(a_norm)
+        return self.model.normalizer.unnormalize(a_norm.astype(np.float64)).clip(0.0, 512.0).astype(np.float32)

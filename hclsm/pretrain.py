@@ -1,0 +1,68 @@
+"""Offline two-stage pretraining from any LeRobot PushT dataset.
+
+    python -m hclsm.pretrain --data data/pusht_sim --preset small --steps 20000 --out runs/small
+    python -m hclsm.pretrain --resume runs/small [--steps 30000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import torch
+
+from hclsm.config import HCLSMConfig
+from hclsm.data.clips import DatasetError, PushTClips
+from hclsm.training.checkpoint import CheckpointError, read
+from hclsm.training.trainer import Trainer
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(prog="python -m hclsm.pretrain", description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", help="local LeRobot dataset folder, or a hub repo id such as lerobot/pusht")
+    p.add_argument("--preset", default="small", choices=HCLSMConfig.preset_names())
+    p.add_argument("--steps", type=int, default=None, help="total optimiser steps (default 2000)")
+    p.add_argument("--out", help="run directory (checkpoints, logs, figures)")
+    p.add_argument("--resume", help="continue the run in this directory exactly where it stopped")
+    p.add_argument("--batch-size", type=int)
+    p.add_argument("--clip-len", type=int)
+    p.add_argument("--lr", type=float)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--val-fraction", type=float, default=0.1)
+    p.add_argument("--val-every", type=int, default=200)
+    p.add_argument("--ckpt-every", type=int, default=500)
+    p.add_argument("--time-budget-s", type=float, help="shrink --steps to what fits in this many seconds")
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    args = p.parse_args(argv)
+    try:
+        if args.resume:
+            ck = read(f"{args.resume}/last.pt")
+            cfg = HCLSMConfig.from_dict(ck["config"])
+            data = args.data or json.loads(open(f"{args.resume}/run.json").read())["data"]
+            clips = PushTClips.open(data, clip_len=cfg.clip_len)
+            tr = Trainer.resume(args.resume, clips, clips, steps=args.steps, device=args.device,
+                                val_every=args.val_every, ckpt_every=args.ckpt_every)
+        else:
+            if not args.data or not args.out:
+                p.error("--data and --out are required (or --resume RUN_DIR)")
+            over = {k: v for k, v in (("batch_size", args.batch_size), ("clip_len", args.clip_len),
+                                      ("lr", args.lr)) if v is not None}
+            cfg = HCLSMConfig.preset(args.preset, **over)
+            clips = PushTClips.open(args.data, clip_len=cfg.clip_len)
+            train, val = clips.split(args.val_fraction, seed=args.seed)
+            tr = Trainer(cfg, train, val, args.out, args.steps or 2000, device=args.device, seed=args.seed,
+                         val_every=args.val_every, ckpt_every=args.ckpt_every, time_budget_s=args.time_budget_s)
+            tr.run_dir.mkdir(parents=True, exist_ok=True)
+            (tr.run_dir / "run.json").write_text(json.dumps({"data": str(args.data), "argv": sys.argv[1:]}))
+    except (DatasetError, CheckpointError, ValueError) as e:
+        raise SystemExit(f"error: {e}") from None
+    res = tr.fit()
+    last = res.val_log[-1] if res.val_log else {}
+    print(f"done: {res.step} steps in {res.wall_s:.0f}s, non-finite steps {res.nonfinite_steps}, "
+          f"val recon {last.get('recon', float('nan')):.5f}, val pred_recon {last.get('pred_recon', float('nan')):.5f}; "
+          f"checkpoint {res.run_dir / 'last.pt'}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,274 @@
+"""Two-stage offline pretraining: EMA target, AdamW + cosine warmup, bf16 autocast on GPU, clipping,
+periodic validation, CSV log + PNG curves + slot-mask figure, atomic checkpoints, exact resume."""
+
+from __future__ import annotations
+
+import copy
+import csv
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from hclsm.config import HCLSMConfig
+from hclsm.data.clips import PushTClips
+from hclsm.training.checkpoint import FORMAT, read, save_atomic
+from hclsm.world_model.losses import compute_losses
+from hclsm.world_model.model import HCLSM
+
+LOG_KEYS = ("total", "recon", "pred_recon", "rollout_recon", "jepa", "reward", "agent", "pose", "existence",
+            "diversity", "event", "causal", "notears", "alive_slots")
+
+
+@dataclass
+class TrainResult:
+    run_dir: Path
+    step: int
+    train_log: list[dict]
+    val_log: list[dict]
+    nonfinite_steps: int
+    wall_s: float
+
+
+def lr_at(step: int, total: int, cfg: HCLSMConfig) -> float:
+    if step < cfg.warmup:
+        return cfg.lr * (step + 1) / cfg.warmup
+    p = (step - cfg.warmup) / max(1, total - cfg.warmup)
+    return cfg.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, p))))
+
+
+def stage_at(step: int, total: int, cfg: HCLSMConfig) -> int:
+    return 1 if step < int(cfg.stage1_fraction * total) else 2
+
+
+def to_device(batch: dict, device) -> dict:
+    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+
+
+class Trainer:
+    def __init__(self, cfg: HCLSMConfig, train: PushTClips, val: PushTClips, run_dir: str | Path, steps: int,
+                 device: str = "cpu", seed: int = 0, val_every: int = 200, ckpt_every: int = 500,
+                 val_batches: int = 4, progress: bool = True, bf16: bool | None = None,
+                 time_budget_s: float | None = None):
+        self.cfg, self.train_set, self.val_set = cfg, train, val
+        self.run_dir, self.steps, self.device = Path(run_dir), steps, torch.device(device)
+        self.val_every, self.ckpt_every, self.val_batches, self.progress = val_every, ckpt_every, val_batches, progress
+        self.bf16 = (self.device.type == "cuda") if bf16 is None else bf16
+        torch.manual_seed(seed)
+        self.model = HCLSM(cfg, train.normalizer).to(self.device)
+        self.target = copy.deepcopy(self.model).requires_grad_(False)
+        decay = [p for n, p in self.model.named_parameters() if p.dim() >= 2]
+        no_decay = [p for n, p in self.model.named_parameters() if p.dim() < 2]
+        self.opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
+                                      {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr, betas=(0.9, 0.98))
+        self.rng = np.random.default_rng(seed)
+        self.step = 0
+        self.nonfinite = 0
+        self.train_log: list[dict] = []
+        self.val_log: list[dict] = []
+        self.seed = seed
+        self.time_budget_s = time_budget_s
+        if len(train) == 0:
+            raise ValueError("the training split has no clips: use more episodes or a shorter --clip-len")
+
+    # ------------------------------------------------------------------ state
+    def state_dict(self) -> dict:
+        return {
+            "format": FORMAT, "config": self.cfg.to_dict(), "normalizer": self.train_set.normalizer.to_dict(),
+            "model": self.model.state_dict(), "target": self.target.state_dict(), "optim": self.opt.state_dict(),
+            "step": self.step, "steps": self.steps, "seed": self.seed, "nonfinite": self.nonfinite,
+            "rng_numpy": self.rng.bit_generator.state, "rng_torch": torch.get_rng_state(),
+            "rng_cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
+            "train_log": self.train_log, "val_log": self.val_log,
+            "train_episodes": self.train_set.episodes.tolist(), "val_episodes": self.val_set.episodes.tolist(),
+        }
+
+    def load_state_dict(self, ck: dict) -> None:
+        if ck["config"] != self.cfg.to_dict():
+            raise ValueError("the checkpoint's config differs from this run's; resume with the same preset/options")
+        self.model.load_state_dict(ck["model"])
+        self.target.load_state_dict(ck["target"])
+        self.opt.load_state_dict(ck["optim"])
+        self.step, self.nonfinite = ck["step"], ck["nonfinite"]
+        self.rng.bit_generator.state = ck["rng_numpy"]
+        torch.set_rng_state(ck["rng_torch"])
+        if ck.get("rng_cuda") is not None and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all(ck["rng_cuda"])
+        self.train_log, self.val_log = ck["train_log"], ck["val_log"]
+
+    def save(self, name: str = "last.pt") -> Path:
+        path = self.run_dir / name
+        save_atomic(self.state_dict(), path)
+        return path
+
+    @classmethod
+    def resume(cls, run_dir: str | Path, train: PushTClips, val: PushTClips, steps: int | None = None, **kw) -> Trainer:
+        ck = read(Path(run_dir) / "last.pt")
+        cfg = HCLSMConfig.from_dict(ck["config"])
+        tr = cls(cfg, train.subset(ck["train_episodes"], cfg.clip_len), val.subset(ck["val_episodes"], cfg.clip_len),
+                 run_dir, steps or ck["steps"], seed=ck["seed"], **kw)
+        tr.load_state_dict(ck)
+        return tr
+
+    # ------------------------------------------------------------------ loop
+    def _batch(self, ds: PushTClips, rng: np.random.Generator) -> dict:
+        idx = rng.integers(0, len(ds), self.cfg.batch_size)
+        return to_device(ds.get_batch(idx), self.device)
+
+    def _autocast(self):
+        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16)
+
+    def train_step(self) -> dict:
+        cfg = self.cfg
+        stage = stage_at(self.step, self.steps, cfg)
+        batch = self._batch(self.train_set, self.rng)
+        lr = lr_at(self.step, self.steps, cfg)
+        for g in self.opt.param_groups:
+            g["lr"] = lr
+        self.model.train()
+        with self._autocast():
+            out = compute_losses(self.model, self.target, batch, stage)
+        loss = out["total"]
+        self.opt.zero_grad(set_to_none=True)
+        if not torch.isfinite(loss):
+            self.nonfinite += 1  # counted and reported; never silently hidden
+        else:
+            loss.backward()
+            gnorm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)
+            if torch.isfinite(gnorm):
+                self.opt.step()
+            else:
+                self.nonfinite += 1
+            out["grad_norm"] = gnorm
+        with torch.no_grad():
+            for pt, po in zip(self.target.parameters(), self.model.parameters(), strict=True):
+                pt.lerp_(po, 1.0 - cfg.ema)
+            for bt, bo in zip(self.target.buffers(), self.model.buffers(), strict=True):
+                bt.copy_(bo)
+        if stage == 2 and "notears" in out:
+            self.model.dynamics.causal.update_multiplier(float(out["notears"]))
+        self.step += 1
+        row = {"step": self.step, "stage": stage, "lr": lr}
+        row.update({k: float(out[k].detach()) for k in (*LOG_KEYS, "grad_norm") if k in out})
+        self.train_log.append(row)
+        return row
+
+    @torch.no_grad()
+    def validate(self) -> dict:
+        self.model.eval()
+        rng = np.random.default_rng(1234)  # the same validation clips every time
+        rows = []
+        ds = self.val_set if len(self.val_set) else self.train_set
+        for _ in range(self.val_batches):
+            with self._autocast():
+                out = compute_losses(self.model, self.target, self._batch(ds, rng), 2)
+            rows.append({k: float(out[k]) for k in LOG_KEYS if k in out})
+        self.model.train()
+        return {"step": self.step} | {k: float(np.mean([r[k] for r in rows if k in r])) for k in rows[0]}
+
+    def fit(self) -> TrainResult:
+        from tqdm import tqdm
+
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        (self.run_dir / "config.json").write_text(json.dumps(self.cfg.to_dict(), indent=2))
+        t0 = time.perf_counter()
+        bar = tqdm(total=self.steps, initial=self.step, desc="pretrain", unit="step", disable=not self.progress)
+        while self.step < self.steps:
+            row = self.train_step()
+            if self.time_budget_s and self.step == 30:
+                # Fit the schedule (warmup, stage split, cosine) to the time budget once, early,
+                # from the measured step rate, so a budgeted run still ends with a full schedule.
+                rate = self.step / (time.perf_counter() - t0)
+                self.steps = max(self.step + 1, min(self.steps, int(self.time_budget_s * rate * 0.97)))
+                bar.total = self.steps
+            bar.update(1)
+            bar.set_postfix(stage=row["stage"], loss=f"{row['total']:.4f}", recon=f"{row['recon']:.4f}",
+                            alive=f"{row['alive_slots']:.1f}")
+            if self.step % self.val_every == 0 or self.step == self.steps:
+                self.val_log.append(self.validate())
+            if self.step % self.ckpt_every == 0 or self.step == self.steps:
+                self.save()
+                self.write_logs()
+        bar.close()
+        self.export(self.run_dir / "model.pt")
+        return TrainResult(self.run_dir, self.step, self.train_log, self.val_log, self.nonfinite,
+                           time.perf_counter() - t0)
+
+    def export(self, path: Path) -> Path:
+        """Model-only checkpoint (fp16 weights, config, data stats): what `hclsm.load_pretrained` reads."""
+        slim = {"format": FORMAT, "config": self.cfg.to_dict(), "normalizer": self.train_set.normalizer.to_dict(),
+                "model": {k: v.half() if v.is_floating_point() else v for k, v in self.model.state_dict().items()},
+                "step": self.step, "val_log": self.val_log, "nonfinite": self.nonfinite}
+        save_atomic(slim, path)
+        return path
+
+    # ------------------------------------------------------------------ outputs a person looks at
+    def write_logs(self) -> None:
+        for name, rows in (("train_log.csv", self.train_log), ("val_log.csv", self.val_log)):
+            if not rows:
+                continue
+            keys = sorted({k for r in rows for k in r}, key=lambda k: (k != "step", k))
+            with open(self.run_dir / name, "w", newline="") as f:
+                w = csv.DictWriter(f, keys)
+                w.writeheader()
+                w.writerows(rows)
+        try:
+            self.plot_curves()
+            self.plot_slots()
+        except Exception as e:  # a plotting problem must never lose a checkpoint
+            print(f"warning: could not draw figures: {e}")
+
+    def plot_curves(self) -> None:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        keys = ("total", "recon", "pred_recon", "jepa", "reward", "alive_slots")
+        fig, axes = plt.subplots(2, 3, figsize=(12, 6))
+        for ax, k in zip(axes.flat, keys, strict=True):
+            xs = [r["step"] for r in self.train_log if k in r]
+            ax.plot(xs, [r[k] for r in self.train_log if k in r], lw=0.7, label="train")
+            vx = [r["step"] for r in self.val_log if k in r]
+            if vx:
+                ax.plot(vx, [r[k] for r in self.val_log if k in r], "o-", ms=3, label="val")
+            ax.set_title(k)
+            ax.set_xlabel("step")
+            if k != "alive_slots":
+                ax.set_yscale("log")
+            ax.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(self.run_dir / "loss_curves.png", dpi=100)
+        plt.close(fig)
+
+    @torch.no_grad()
+    def plot_slots(self) -> None:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        ds = self.val_set if len(self.val_set) else self.train_set
+        b = to_device(ds.get_batch([0]), self.device)
+        self.model.eval()
+        st = self.model.observe(b["frames"][:, :1])
+        img, masks, _ = self.model.decoder(st.slots, st.alive)
+        self.model.train()
+        N = masks.shape[1]
+        fig, axes = plt.subplots(1, N + 2, figsize=(2 * (N + 2), 2.3))
+        axes[0].imshow(b["frames"][0, 0].permute(1, 2, 0).cpu().numpy())
+        axes[0].set_title("frame")
+        axes[1].imshow(img[0].permute(1, 2, 0).clamp(0, 1).cpu().numpy())
+        axes[1].set_title("recon")
+        for n in range(N):
+            axes[n + 2].imshow(masks[0, n].cpu().numpy(), vmin=0, vmax=1, cmap="viridis")
+            axes[n + 2].set_title(f"slot {n} p={float(st.alive[0, n]):.2f}", fontsize=8)
+        for ax in axes:
+            ax.axis("off")
+        fig.tight_layout()
+        fig.savefig(self.run_dir / "slot_masks.png", dpi=100)
+        plt.close(fig)

@@ -1,0 +1,62 @@
+"""L1: event detector (multi-scale frame differences + causal dilated conv) and a sparse transformer
+that attends only over detected event steps (and the current one), strictly causal in time."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+LAGS = (1, 2, 4)
+
+
+def lagged_differences(p: torch.Tensor) -> torch.Tensor:
+    """p (B, T, d) -> |p_t - p_{t-k}| for k in LAGS, (B, T, 3d); steps before the start compare to p_0."""
+    outs = []
+    for k in LAGS:
+        prev = torch.cat([p[:, :1].expand(-1, min(k, p.shape[1]), -1), p[:, :-k]], 1)[:, : p.shape[1]]
+        outs.append((p - prev).abs())
+    return torch.cat(outs, -1)
+
+
+class EventDetector(nn.Module):
+    """pooled (B, T, d) -> event logits (B, T); causal: output t sees inputs <= t."""
+
+    def __init__(self, d: int):
+        super().__init__()
+        self.inp = nn.Linear(3 * d, d)
+        self.conv1 = nn.Conv1d(d, d, 2, dilation=1)
+        self.conv2 = nn.Conv1d(d, d, 2, dilation=2)
+        self.out = nn.Linear(d, 1)
+
+    def forward(self, pooled: torch.Tensor) -> torch.Tensor:
+        x = torch.nn.functional.gelu(self.inp(lagged_differences(pooled))).transpose(1, 2)
+        x = x + torch.nn.functional.gelu(self.conv1(torch.nn.functional.pad(x, (1, 0))))  # left pad = causal
+        x = x + torch.nn.functional.gelu(self.conv2(torch.nn.functional.pad(x, (2, 0))))
+        return self.out(x.transpose(1, 2)).squeeze(-1)
+
+
+def causal_event_mask(event: torch.Tensor) -> torch.Tensor:
+    """event (B, T) bool -> attention mask (B, T, T), True = may attend: key s <= t and (event_s or s == t).
+
+    The diagonal is always allowed, so no row is ever fully masked (the paper's NaN).
+    """
+    T = event.shape[1]
+    causal = torch.ones(T, T, dtype=torch.bool, device=event.device).tril()
+    diag = torch.eye(T, dtype=torch.bool, device=event.device)
+    return causal & (event[:, None, :] | diag)
+
+
+class EventTransformer(nn.Module):
+    def __init__(self, d: int, heads: int, layers: int):
+        super().__init__()
+        self.layers = nn.ModuleList(
+            nn.TransformerEncoderLayer(d, heads, 2 * d, dropout=0.0, batch_first=True, norm_first=True)
+            for _ in range(layers))
+
+    def forward(self, x: torch.Tensor, event: torch.Tensor) -> torch.Tensor:
+        """x (B, T, d), event (B, T) bool -> (B, T, d)."""
+        heads = self.layers[0].self_attn.num_heads
+        mask = (~causal_event_mask(event)).repeat_interleave(heads, 0)  # bool, True = blocked
+        for layer in self.layers:
+            x = layer(x, src_mask=mask)
+        return x

@@ -1,0 +1,105 @@
+"""The dynamics hierarchy: relation graph + L0 SSMs (per object and global) + L1 events + L2 goal.
+
+Sequence mode (`sequence`) runs the whole clip in parallel (selective scan, masked attention);
+recurrent mode (`step`) advances one step from a `DynState`. Both compute the same predictions
+for the same inputs (tests). Given slots z_t and action a_t, both predict z_{t+1}.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from hclsm.config import HCLSMConfig
+from hclsm.world_model.causal import CausalGraph
+from hclsm.world_model.dynamics.events import EventDetector, EventTransformer
+from hclsm.world_model.dynamics.goal import GoalCompressor
+from hclsm.world_model.dynamics.ssm import SelectiveSSM
+from hclsm.world_model.relation import RelationGraph
+
+
+@dataclass
+class DynState:
+    h_obj: torch.Tensor  # (B*N, d_inner, S)
+    h_glob: torch.Tensor  # (B, d_inner, S)
+    hist: torch.Tensor  # (B, L, d) pooled inputs of the last L <= history steps (L1/L2 context)
+
+
+def pool(z: torch.Tensor, alive: torch.Tensor) -> torch.Tensor:
+    """Alive-weighted mean over slots: (..., N, d), (..., N) -> (..., d)."""
+    w = alive.to(z.dtype)[..., None]
+    return (w * z).sum(-2) / (w.sum(-2) + 1e-4)
+
+
+class Dynamics(nn.Module):
+    def __init__(self, cfg: HCLSMConfig):
+        super().__init__()
+        d = cfg.d_slot
+        self.cfg = cfg
+        self.action = nn.Sequential(nn.Linear(cfg.d_action, d), nn.GELU(), nn.Linear(d, d))
+        self.causal = CausalGraph(d, cfg.gumbel_tau)
+        self.relation = RelationGraph(d, cfg.gnn_chunk)
+        self.obj_ssm = SelectiveSSM(d, cfg.ssm_expand, cfg.ssm_state, cfg.use_reference_ssm)
+        self.glob_ssm = SelectiveSSM(d, cfg.ssm_expand, cfg.ssm_state, cfg.use_reference_ssm)
+        self.events = EventDetector(d)
+        self.event_tf = EventTransformer(d, cfg.n_heads, cfg.event_layers)
+        self.goal = GoalCompressor(d, cfg.n_heads, cfg.goal_queries, cfg.goal_layers)
+        self.mix = nn.Linear(3 * d, d)
+        self.head = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, 2 * d), nn.GELU(), nn.Linear(2 * d, d))
+
+    def _inputs(self, z, alive, a):
+        """z (..., N, d), alive (..., N), a (..., 2) -> per-object input u, pooled p, edge probs."""
+        shape = z.shape
+        zf, af = z.reshape(-1, *shape[-2:]), alive.reshape(-1, shape[-2])
+        p_edge = self.causal.probs(zf)
+        rel = self.relation(zf, self.causal.sample(p_edge).to(z.dtype), af)
+        act = self.action(a.to(z.dtype)).reshape(-1, 1, shape[-1])
+        u = zf + rel + act
+        return u.reshape(shape), pool(u, af).reshape(*shape[:-2], shape[-1]), p_edge.reshape(*shape[:-1], shape[-2])
+
+    def _context(self, hist: torch.Tensor):
+        """hist (B, L, d) pooled inputs -> (event logits (B, L), context (B, L, d)), causal in L."""
+        ev = self.events(hist)
+        ctx_e = self.event_tf(hist, ev > 0)
+        ctx_g = self.goal(hist)
+        return ev, ctx_e, ctx_g
+
+    def _predict(self, z, obj, glob, ctx_e, ctx_g):
+        h = obj + self.mix(torch.cat([glob, ctx_e, ctx_g], -1))[..., None, :]
+        return z + self.head(h)
+
+    def sequence(self, z: torch.Tensor, alive: torch.Tensor, a: torch.Tensor, state: DynState | None = None):
+        """z (B, T, N, d), alive (B, T, N), a (B, T, 2) -> dict(pred (B,T,N,d) = z_{t+1}, events (B,T),
+        edges (B,T,N,N), state after the last step). Needs T + history-so-far <= cfg.history."""
+        B, T, N, d = z.shape
+        u, p, edges = self._inputs(z, alive, a)
+        h_obj = state.h_obj if state is not None else None
+        h_glob = state.h_glob if state is not None else None
+        obj, h_obj = self.obj_ssm(u.transpose(1, 2).reshape(B * N, T, d), h_obj)
+        obj = obj.reshape(B, N, T, d).transpose(1, 2)
+        glob, h_glob = self.glob_ssm(p, h_glob)
+        hist = p if state is None else torch.cat([state.hist, p], 1)
+        if hist.shape[1] > self.cfg.history:
+            raise ValueError(f"sequence of {hist.shape[1]} steps exceeds history={self.cfg.history}; use step()")
+        ev, ctx_e, ctx_g = self._context(hist)
+        ev, ctx_e, ctx_g = ev[:, -T:], ctx_e[:, -T:], ctx_g[:, -T:]
+        pred = self._predict(z, obj, glob, ctx_e, ctx_g)
+        return {"pred": pred, "events": ev, "edges": edges, "state": DynState(h_obj, h_glob, hist)}
+
+    def initial_state(self, batch: int, device) -> DynState:
+        N, d = self.cfg.n_slots, self.cfg.d_slot
+        return DynState(self.obj_ssm.initial_state(batch * N, device), self.glob_ssm.initial_state(batch, device),
+                        torch.zeros(batch, 0, d, device=device))
+
+    def step(self, z: torch.Tensor, alive: torch.Tensor, a: torch.Tensor, state: DynState):
+        """z (B, N, d), alive (B, N), a (B, 2) -> (z_next (B, N, d), new state, event logit (B,), edges (B,N,N))."""
+        B, N, d = z.shape
+        u, p, edges = self._inputs(z, alive, a)
+        obj, h_obj = self.obj_ssm.step(u.reshape(B * N, d), state.h_obj)
+        glob, h_glob = self.glob_ssm.step(p, state.h_glob)
+        hist = torch.cat([state.hist, p[:, None]], 1)[:, -self.cfg.history:]
+        ev, ctx_e, ctx_g = self._context(hist)
+        pred = self._predict(z, obj.reshape(B, N, d), glob, ctx_e[:, -1], ctx_g[:, -1])
+        return pred, DynState(h_obj, h_glob, hist), ev[:, -1], edges

@@ -1,0 +1,142 @@
+"""The two-stage training objective.
+
+Stage 1: reconstruction (x w_recon_stage1) + slot diversity + existence (structure first).
+Stage 2 adds: JEPA prediction of the EMA target's slots (aligned by Hungarian matching on
+features, not index to index), pixel reconstruction of predicted and open-loop imagined
+slots, reward / agent / block-pose heads, event targets, and the causal graph's sparsity +
+NOTEARS augmented-Lagrangian term. Everything is computed in fp32 on top of bf16 activations.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from scipy.optimize import linear_sum_assignment
+
+from hclsm.world_model.dynamics.hierarchy import DynState
+
+
+def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean of x (B, T, ...) over valid (B, T) entries."""
+    m = mask.float().reshape(*mask.shape, *([1] * (x.dim() - mask.dim())))
+    return (x.float() * m).sum() / (m.expand_as(x).sum() + 1e-6)
+
+
+def match_slots(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Permutation of target slots that best matches pred, per (B, T): (B, T, N, d) x2 -> index (B, T, N)."""
+    cost = torch.cdist(pred.detach().float().flatten(0, 1), target.detach().float().flatten(0, 1)).cpu().numpy()
+    idx = np.stack([linear_sum_assignment(c)[1] for c in cost])
+    return torch.as_tensor(idx, device=pred.device).reshape(pred.shape[:3])
+
+
+def gather_slots(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    return torch.gather(x, 2, idx[..., None].expand(*idx.shape, x.shape[-1]))
+
+
+def diversity(slots: torch.Tensor, alive: torch.Tensor) -> torch.Tensor:
+    """Mean squared cosine similarity between different alive slots."""
+    z = F.normalize(slots.float(), dim=-1)
+    sim = z @ z.transpose(-1, -2)
+    w = alive[..., :, None] * alive[..., None, :]
+    eye = torch.eye(slots.shape[-2], device=slots.device)
+    w = w * (1 - eye)
+    return (w * sim * sim).sum() / (w.sum() + 1e-6)
+
+
+def pose_target(env_state: torch.Tensor) -> torch.Tensor:
+    """env_state (..., 10) -> block (x/256 - 1, y/256 - 1, cos, sin)."""
+    xy = env_state[..., :2] / 256.0 - 1.0
+    a = env_state[..., 2]
+    return torch.cat([xy, torch.cos(a)[..., None], torch.sin(a)[..., None]], -1).float()
+
+
+def compute_losses(model, target, batch: dict, stage: int) -> dict:
+    """batch: frames (B,T,3,96,96) uint8, actions (B,T,2), mask (B,T), reward (B,T), agent_pos (B,T,2),
+    optional env_state (B,T,10). Returns a dict of scalar tensors with 'total'."""
+    cfg = model.cfg
+    frames = model._frames(batch["frames"])
+    B, T = frames.shape[:2]
+    mask = batch["mask"]
+    actions = batch["actions"].float()
+    enc = model.encode_sequence(frames, actions[:, : T - 1])
+    slots, alive_logits = enc["slots"], enc["alive_logits"]
+    alive = torch.sigmoid(alive_logits.float())
+    out = {}
+
+    # --- reconstruction of every observed frame
+    image, masks, _ = model.decoder(slots.flatten(0, 1), alive.flatten(0, 1))
+    recon = ((image - frames.flatten(0, 1)) ** 2).mean((1, 2, 3)).reshape(B, T)
+    out["recon"] = masked_mean(recon, mask)
+    # --- existence: a slot is "used" when it owns a visible share of the image; learned death
+    used = (masks.detach().mean((2, 3)) > 0.001).float().reshape(B, T, -1)  # the agent is ~0.3% of the image
+    out["existence"] = masked_mean(F.binary_cross_entropy_with_logits(alive_logits.float(), used, reduction="none"),
+                                   mask)
+    out["diversity"] = diversity(slots, alive.detach())
+    out["alive_slots"] = (alive > cfg.alive_threshold).float().sum(-1).mean().detach()
+    out["ari_proxy"] = used.sum(-1).mean().detach()
+
+    # heads on posteriors (agent position is visible in every frame)
+    feats = model._features(slots, alive.detach())
+    out["agent"] = masked_mean(((model.agent_head(feats).float() - batch["agent_pos"].float()) ** 2).mean(-1), mask)
+    total = cfg.w_recon_stage1 * out["recon"] + cfg.w_diversity * out["diversity"] + cfg.w_existence * out["existence"]
+    total = total + cfg.w_agent * out["agent"]
+    has_pose = "env_state" in batch
+    if has_pose:
+        out["pose"] = masked_mean(((model.pose_head(feats).float() - pose_target(batch["env_state"])) ** 2).mean(-1),
+                                  mask)
+        total = total + cfg.w_pose * out["pose"]
+
+    if stage >= 2 and T > 1:
+        dyn = model.dynamics.sequence(slots[:, :-1], alive[:, :-1].detach(), actions[:, :-1])
+        pred = dyn["pred"]  # predictions of slots 1..T-1
+        m_next = mask[:, 1:] & mask[:, :-1]
+        with torch.no_grad():  # EMA target slots, started from the online posteriors (identity aligned)
+            tt = target.perception(frames[:, 1:].flatten(0, 1))
+            tgt, _ = target.slot_attention(tt, slots[:, 1:].detach().flatten(0, 1), 1)
+            tgt = tgt.reshape(B, T - 1, *tgt.shape[1:])
+        idx = match_slots(pred, tgt)
+        tgt = gather_slots(tgt, idx)
+        jepa = ((F.layer_norm(pred.float(), pred.shape[-1:]) - F.layer_norm(tgt.float(), tgt.shape[-1:])) ** 2)
+        out["jepa"] = masked_mean(jepa.mean((-1, -2)), m_next)
+        pred_alive = model.alive_probs(pred)
+        p_img, _, _ = model.decoder(pred.flatten(0, 1), pred_alive.flatten(0, 1))
+        out["pred_recon"] = masked_mean(((p_img - frames[:, 1:].flatten(0, 1)) ** 2).mean((1, 2, 3)).reshape(B, T - 1),
+                                        m_next)
+        # rewards: next.reward at row t is the coverage after action t, i.e. of state t+1
+        r_post = torch.sigmoid(model.reward_head(feats[:, 1:]).squeeze(-1).float())
+        r_pred = torch.sigmoid(model.reward_head(model._features(pred, pred_alive)).squeeze(-1).float())
+        r_tgt = batch["reward"][:, :-1].float()
+        out["reward"] = masked_mean((r_post - r_tgt) ** 2 + (r_pred - r_tgt) ** 2, m_next)
+        # events: the steps where the scene changes most (top quarter of the clip) are events
+        with torch.no_grad():
+            change = (slots[:, 1:] - slots[:, :-1]).float().norm(dim=-1).mean(-1)
+            thresh = torch.quantile(change, 0.75, dim=1, keepdim=True)
+            ev_tgt = torch.cat([torch.zeros(B, 1, device=change.device), (change >= thresh).float()], 1)[:, :-1]
+        out["event"] = masked_mean(F.binary_cross_entropy_with_logits(dyn["events"].float(), ev_tgt, reduction="none"),
+                                   m_next)
+        causal, h = model.dynamics.causal.loss(dyn["edges"].flatten(0, 1), cfg.w_causal_l1)
+        out["causal"], out["notears"] = causal, h
+        total = total + cfg.w_jepa * out["jepa"] + cfg.w_pred_recon * out["pred_recon"] + cfg.w_reward * out["reward"]
+        total = total + cfg.w_event * out["event"] + causal
+        # --- open-loop imagination: the last k steps from the dynamics state after T-1-k observed steps
+        k = min(cfg.rollout_steps, T - 2)
+        if k >= 1:
+            c = T - 1 - k  # observed steps consumed before imagining
+            ctx = model.dynamics.sequence(slots[:, :c], alive[:, :c].detach(), actions[:, :c])
+            st: DynState = ctx["state"]
+            z, a_prob = ctx["pred"][:, -1], model.alive_probs(ctx["pred"][:, -1])
+            imgs = []
+            for j in range(k):
+                z, st, _, _ = model.dynamics.step(z, a_prob, actions[:, c + j], st)
+                a_prob = model.alive_probs(z)
+                imgs.append(model.decoder(z, a_prob)[0])
+            imgs = torch.stack(imgs, 1)
+            real = frames[:, c + 1: c + 1 + k]
+            m_roll = mask[:, c + 1: c + 1 + k]
+            out["rollout_recon"] = masked_mean(((imgs - real) ** 2).mean((2, 3, 4)), m_roll)
+            total = total + cfg.w_pred_recon * out["rollout_recon"]
+    else:
+        total = total + 0.0 * sum(p.sum() for p in model.dynamics.parameters())  # keep DDP's graph complete
+    out["total"] = total
+    return out

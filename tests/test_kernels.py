@@ -1,0 +1,65 @@
+"""hclsm.kernels.ssm_scan: the fast paths equal the sequential reference (float64), gradients included."""
+
+import pytest
+import torch
+
+from hclsm.kernels import selective_scan, selective_scan_ref, selective_state_update
+
+
+def _inputs(n=3, T=7, D=5, S=4, dtype=torch.float64, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(n, T, D, generator=g, dtype=dtype)
+    dt = torch.nn.functional.softplus(torch.randn(n, T, D, generator=g, dtype=dtype))
+    A = -torch.rand(D, S, generator=g, dtype=dtype) * 3 - 0.1
+    B = torch.randn(n, T, S, generator=g, dtype=dtype)
+    C = torch.randn(n, T, S, generator=g, dtype=dtype)
+    Dv = torch.randn(D, generator=g, dtype=dtype)
+    h0 = torch.randn(n, D, S, generator=g, dtype=dtype)
+    return x, dt, A, B, C, Dv, h0
+
+
+@pytest.mark.parametrize("shape", [(3, 7, 5, 4), (2, 1, 3, 1), (4, 16, 6, 8), (1, 33, 2, 3)])
+def test_scan_matches_reference_including_last_state(shape):
+    n, T, D, S = shape
+    x, dt, A, B, C, Dv, h0 = _inputs(n, T, D, S, seed=T)
+    y_ref, h_ref = selective_scan_ref(x, dt, A, B, C, Dv, h0, return_last_state=True)
+    y, h = selective_scan(x, dt, A, B, C, Dv, h0, return_last_state=True)
+    assert torch.allclose(y.double(), y_ref.double(), rtol=1e-5, atol=1e-5)
+    assert torch.allclose(h.double(), h_ref.double(), rtol=1e-5, atol=1e-5)
+    # the reference itself equals a float64 loop written from the formula
+    h64 = h0.clone()
+    for t in range(T):
+        h64 = torch.exp(dt[:, t, :, None] * A) * h64 + dt[:, t, :, None] * B[:, t, None, :] * x[:, t, :, None]
+    assert torch.allclose(h_ref.double(), h64, rtol=1e-5, atol=1e-6)
+
+
+def test_gradients_of_every_input_match_reference():
+    args = [a.clone().requires_grad_(True) for a in _inputs(2, 9, 3, 4)]
+    args2 = [a.detach().clone().requires_grad_(True) for a in args]
+    (selective_scan(*args) ** 2).sum().backward()
+    (selective_scan_ref(*args2) ** 2).sum().backward()
+    for a, b in zip(args, args2, strict=True):
+        assert torch.allclose(a.grad, b.grad, rtol=1e-4, atol=1e-5)
+
+
+def test_state_update_is_one_step_of_the_scan():
+    x, dt, A, B, C, Dv, h0 = _inputs(3, 5, 4, 2)
+    y_ref, _ = selective_scan_ref(x, dt, A, B, C, Dv, h0, return_last_state=True)
+    h = h0
+    for t in range(5):
+        y, h = selective_state_update(h, x[:, t], dt[:, t], A, B[:, t], C[:, t], Dv)
+        assert torch.allclose(y.double(), y_ref[:, t].double(), rtol=1e-5, atol=1e-6)
+
+
+def test_bad_inputs_are_rejected():
+    x, dt, A, B, C, Dv, h0 = _inputs()
+    with pytest.raises(ValueError, match="A must be"):
+        selective_scan(x, dt, A[:, :2].T, B, C)
+    with pytest.raises(ValueError, match="B must be"):
+        selective_scan(x, dt, A, B[:, :3], C)
+    bad = dt.clone()
+    bad[0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        selective_scan(x, bad, A, B, C)
+    with pytest.raises(ValueError, match="h0"):
+        selective_scan(x, dt, A, B, C, Dv, h0[:, :1])

@@ -1,0 +1,98 @@
+"""Pretraining on a tiny generated dataset: it learns, resumes bit for bit, and checkpoints fail safely."""
+
+import shutil
+
+import pytest
+import torch
+
+from hclsm.config import HCLSMConfig
+from hclsm.data.clips import PushTClips
+from hclsm.training import checkpoint as ckpt
+from hclsm.training.trainer import Trainer
+
+CFG = HCLSMConfig.preset("tiny")
+
+
+def _splits(root, clip_len=CFG.clip_len):
+    return PushTClips.open(root, clip_len=clip_len).split(0.34, seed=0)
+
+
+def test_tiny_preset_learns_on_generated_data(tiny_dataset, tmp_path):
+    root, _ = tiny_dataset
+    train, val = _splits(root)
+    tr = Trainer(CFG, train, val, tmp_path / "run", steps=90, val_every=45, ckpt_every=90, progress=False)
+    before = tr.validate()
+    res = tr.fit()
+    after = res.val_log[-1]
+    # Held-out reconstruction and one-step prediction both fall by more than 3x in 90 CPU steps.
+    assert after["recon"] < before["recon"] / 3, (before, after)
+    assert after["pred_recon"] < before["pred_recon"] / 3, (before, after)
+    assert res.nonfinite_steps == 0
+    for f in ("last.pt", "model.pt", "train_log.csv", "val_log.csv", "loss_curves.png", "slot_masks.png"):
+        assert (tmp_path / "run" / f).exists(), f
+    m = ckpt.load_model(tmp_path / "run" / "model.pt")
+    assert m.cfg == CFG and m.normalizer == train.normalizer
+
+
+def test_resume_continues_bit_for_bit(tiny_dataset, tmp_path):
+    root, _ = tiny_dataset
+    train, val = _splits(root)
+    kw = dict(steps=6, val_every=100, ckpt_every=100, progress=False)
+    a = Trainer(CFG, train, val, tmp_path / "a", **kw)
+    a.fit()
+    b = Trainer(CFG, train, val, tmp_path / "b", **kw)
+    for _ in range(3):
+        b.train_step()
+    b.save()
+    del b
+    c = Trainer.resume(tmp_path / "b", train, val, val_every=100, ckpt_every=100, progress=False)
+    assert c.step == 3
+    c.fit()
+    for (n, pa), pc in zip(a.model.state_dict().items(), c.model.state_dict().values(), strict=True):
+        assert torch.equal(pa, pc), n
+    assert [r["total"] for r in a.train_log] == [r["total"] for r in c.train_log]
+
+
+def test_checkpoint_errors_and_atomic_save(tiny_dataset, tmp_path, monkeypatch):
+    root, _ = tiny_dataset
+    train, val = _splits(root)
+    tr = Trainer(CFG, train, val, tmp_path / "run", steps=1, progress=False)
+    good = tr.export(tmp_path / "model.pt")
+    with pytest.raises(ckpt.CheckpointError, match="does not exist"):
+        ckpt.load_model(tmp_path / "missing.pt")
+    with pytest.raises(ckpt.CheckpointError, match="preset 'tiny', not 'small'"):
+        ckpt.load_model(good, preset="small")
+    cut = tmp_path / "cut.pt"
+    cut.write_bytes(good.read_bytes()[:1000])
+    with pytest.raises(ckpt.CheckpointError, match="truncated"):
+        ckpt.load_model(cut)
+    other = torch.load(good, weights_only=False)
+    other["config"] = HCLSMConfig.preset("small").to_dict()
+    torch.save(other, tmp_path / "other.pt")
+    with pytest.raises(ckpt.CheckpointError, match="does not match preset 'small'"):
+        ckpt.load_model(tmp_path / "other.pt")
+    # a save that fails half-way leaves the good checkpoint untouched and no temp file behind
+    before = good.read_bytes()
+
+    def broken_save(obj, f):
+        f.write(b"partial")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(torch, "save", broken_save)
+    with pytest.raises(OSError, match="disk full"):
+        tr.export(good)
+    assert good.read_bytes() == before
+    assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_pretrain_cli_reports_bad_data_and_resume(tmp_path, tiny_dataset):
+    from hclsm import pretrain
+
+    with pytest.raises(SystemExit, match="does not exist"):
+        pretrain.main(["--data", str(tmp_path / "none"), "--out", str(tmp_path / "r"), "--preset", "tiny"])
+    root, _ = tiny_dataset
+    out = tmp_path / "cli"
+    pretrain.main(["--data", str(root), "--out", str(out), "--preset", "tiny", "--steps", "2", "--val-every", "2"])
+    shutil.copy(out / "last.pt", tmp_path / "keep.pt")
+    pretrain.main(["--resume", str(out), "--steps", "3", "--val-every", "3"])
+    assert torch.load(out / "last.pt", weights_only=False)["step"] == 3

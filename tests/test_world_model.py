@@ -1,0 +1,181 @@
+"""HCLSM (tiny preset): shapes, causality in time, equivariance, graph pieces, interface, bad input."""
+
+import pytest
+import torch
+
+from hclsm.config import HCLSMConfig
+from hclsm.world_model.causal import notears
+from hclsm.world_model.dynamics.events import causal_event_mask
+from hclsm.world_model.losses import compute_losses
+from hclsm.world_model.model import HCLSM
+from hclsm.world_model.relation import RelationGraph
+
+CFG = HCLSMConfig.preset("tiny")
+
+
+def _model(seed=0, **kw):
+    torch.manual_seed(seed)
+    return HCLSM(CFG.replace(**kw) if kw else CFG).eval()
+
+
+def _batch(B=2, T=5, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return {
+        "frames": torch.randint(0, 256, (B, T, 3, 96, 96), generator=g, dtype=torch.uint8),
+        "actions": torch.rand(B, T, 2, generator=g) * 2 - 1,
+        "mask": torch.ones(B, T, dtype=torch.bool),
+        "reward": torch.rand(B, T, generator=g),
+        "agent_pos": torch.rand(B, T, 2, generator=g) * 2 - 1,
+        "env_state": torch.rand(B, T, 10, generator=g, dtype=torch.float64) * 300,
+    }
+
+
+def test_shapes_through_every_layer():
+    m, b = _model(), _batch()
+    N, d = CFG.n_slots, CFG.d_slot
+    frames = b["frames"].float() / 255
+    tok = m.perception(frames[:, 0])
+    assert tok.shape == (2, 144, d)
+    slots, attn = m.slot_attention(tok, m.slot_attention.initial(2), 2)
+    assert slots.shape == (2, N, d) and attn.shape == (2, N, 144)
+    assert torch.allclose(attn.sum(1), torch.ones(2, 144), atol=1e-5)
+    img, masks, rgb = m.decoder(slots, torch.ones(2, N))
+    assert img.shape == (2, 3, 96, 96) and masks.shape == (2, N, 96, 96) and rgb.shape == (2, N, 3, 96, 96)
+    assert torch.allclose(masks.sum(1), torch.ones(2, 96, 96), atol=1e-5)
+    enc = m.encode_sequence(frames, b["actions"][:, :4])
+    assert enc["slots"].shape == (2, 5, N, d) and enc["alive_logits"].shape == (2, 5, N)
+    seq = m.dynamics.sequence(enc["slots"], torch.ones(2, 5, N), b["actions"])
+    assert seq["pred"].shape == (2, 5, N, d) and seq["events"].shape == (2, 5) and seq["edges"].shape == (2, 5, N, N)
+    st = m.observe(b["frames"], b["actions"])
+    traj = m.imagine(st, torch.zeros(2, 7, 2))
+    assert traj.slots.shape == (2, 7, N, d) and traj.alive.shape == (2, 7, N)
+    assert m.reward(st).shape == (2,) and m.reward(traj).shape == (2, 7)
+    assert m.render(st).shape == (2, 3, 96, 96)
+    assert m.agent_position(st).shape == (2, 2) and m.block_pose(traj).shape == (2, 7, 4)
+
+
+def test_no_output_depends_on_the_future():
+    m, b = _model(), _batch(T=6)
+    frames = b["frames"].float() / 255
+    k = 2
+    f2, a2 = frames.clone(), b["actions"].clone()
+    f2[:, k + 1:] = torch.rand_like(f2[:, k + 1:])
+    a2[:, k + 1:] = -a2[:, k + 1:]
+    with torch.no_grad():
+        e1, e2 = m.encode_sequence(frames, b["actions"][:, :5]), m.encode_sequence(f2, a2[:, :5])
+        assert torch.equal(e1["slots"][:, : k + 1], e2["slots"][:, : k + 1])
+        assert not torch.allclose(e1["slots"][:, k + 1:], e2["slots"][:, k + 1:])
+        alive = torch.ones(2, 6, CFG.n_slots)
+        s1 = m.dynamics.sequence(e1["slots"], alive, b["actions"])
+        z2 = e1["slots"].clone()
+        z2[:, k + 1:] += torch.randn_like(z2[:, k + 1:])
+        s2 = m.dynamics.sequence(z2, alive, a2)
+        for key in ("pred", "events"):
+            assert torch.allclose(s1[key][:, : k + 1], s2[key][:, : k + 1], atol=1e-6), key
+        assert not torch.allclose(s1["pred"][:, k + 1:], s2["pred"][:, k + 1:])
+
+
+def test_dynamics_are_slot_permutation_equivariant():
+    m = _model()
+    g = torch.Generator().manual_seed(1)
+    z = torch.randn(2, 4, CFG.n_slots, CFG.d_slot, generator=g)
+    alive = torch.rand(2, 4, CFG.n_slots, generator=g)
+    a = torch.rand(2, 4, 2, generator=g)
+    perm = torch.tensor([2, 0, 3, 1])
+    with torch.no_grad():
+        p1 = m.dynamics.sequence(z, alive, a)
+        p2 = m.dynamics.sequence(z[:, :, perm], alive[:, :, perm], a)
+    assert torch.allclose(p1["pred"][:, :, perm], p2["pred"], atol=1e-5)
+    assert torch.allclose(p1["edges"][:, :, perm][:, :, :, perm], p2["edges"], atol=1e-6)
+
+
+def test_chunked_relation_graph_equals_unchunked():
+    torch.manual_seed(0)
+    g = RelationGraph(16, chunk=5)
+    o, alive = torch.randn(3, 37, 16), torch.rand(3, 37)
+    gates = torch.rand(3, 37, 37)
+    assert torch.allclose(g(o, gates, alive, chunked=True), g(o, gates, alive, chunked=False), atol=1e-5)
+
+
+def test_notears_is_zero_on_a_dag_and_positive_on_a_cycle():
+    dag = torch.tensor([[0, 0.9, 0.5], [0, 0, 0.7], [0, 0, 0]])
+    cyc = dag.clone()
+    cyc[2, 0] = 0.8
+    assert abs(float(notears(dag))) < 1e-6
+    assert float(notears(cyc)) > 0.01
+
+
+def test_event_mask_is_causal_and_never_empty():
+    ev = torch.tensor([[False, True, False, False, True]])
+    m = causal_event_mask(ev)[0]
+    assert m.any(-1).all()  # every query may attend somewhere (the paper's NaN)
+    assert not m.triu(1).any()  # never the future
+    assert m[3].tolist() == [False, True, False, True, False]
+
+
+def test_augmented_lagrangian_multiplier_is_updated():
+    m = _model()
+    c = m.dynamics.causal
+    a0, r0 = float(c.alpha), float(c.rho)
+    c.update_multiplier(0.5)
+    assert float(c.alpha) == pytest.approx(a0 + r0 * 0.5) and float(c.rho) > r0
+
+
+def test_imagine_equals_repeated_step_and_sequence_mode():
+    m, b = _model(), _batch(T=4)
+    with torch.no_grad():
+        st = m.observe(b["frames"], b["actions"][:, :3])
+        acts = torch.rand(2, 6, 2) * 2 - 1
+        traj = m.imagine(st, acts)
+        s = st
+        for h in range(6):
+            s = m.step(s, acts[:, h])
+            assert torch.equal(traj.slots[:, h], s.slots)
+        # recurrent step mode == parallel sequence mode on the same inputs
+        z = torch.randn(2, 5, CFG.n_slots, CFG.d_slot)
+        alive = torch.rand(2, 5, CFG.n_slots)
+        a = torch.rand(2, 5, 2)
+        seq = m.dynamics.sequence(z, alive, a)
+        dyn = m.dynamics.initial_state(2, "cpu")
+        for t in range(5):
+            pred, dyn, ev, _ = m.dynamics.step(z[:, t], alive[:, t], a[:, t], dyn)
+            assert torch.allclose(pred, seq["pred"][:, t], atol=1e-5)
+            assert torch.allclose(ev, seq["events"][:, t], atol=1e-5)
+
+
+def test_candidate_expansion_of_a_state():
+    m, b = _model(), _batch(T=3)
+    st = m.observe(b["frames"], b["actions"][:, :2])
+    rep = st.index(torch.tensor([1, 1, 0]))
+    assert torch.equal(rep.slots[0], st.slots[1]) and torch.equal(rep.slots[2], st.slots[0])
+    with torch.no_grad():
+        a = torch.rand(1, 2)
+        assert torch.allclose(m.step(rep, a.expand(3, 2)).slots[0], m.step(st, a.expand(2, 2)).slots[1], atol=1e-6)
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_losses_are_finite_at_initialisation(seed):
+    torch.manual_seed(seed)
+    m = HCLSM(CFG).train()
+    out = compute_losses(m, HCLSM(CFG), _batch(seed=seed), stage=2)
+    for k, v in out.items():
+        assert torch.isfinite(v).all(), (seed, k)
+    out["total"].backward()
+    assert all(torch.isfinite(p.grad).all() for p in m.parameters() if p.grad is not None)
+
+
+def test_bad_inputs_give_clear_errors():
+    m, b = _model(), _batch(T=3)
+    with pytest.raises(ValueError, match="channels last"):
+        m.observe(b["frames"].permute(0, 1, 3, 4, 2), b["actions"])
+    with pytest.raises(ValueError, match=r"\(B, T, 3, 96, 96\)"):
+        m.observe(b["frames"][..., :64, :64], b["actions"])
+    bad = b["actions"].clone()
+    bad[0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        m.observe(b["frames"], bad)
+    st = m.observe(b["frames"], b["actions"])
+    with pytest.raises(ValueError, match="NaN"):
+        m.step(st, torch.full((2, 2), float("inf")))
+    with pytest.raises(ValueError, match="expected 2"):
+        m.observe(b["frames"], b["actions"][:, :1])

@@ -115,7 +115,7 @@ def build_agent(args, device):
     if args.agent == "oracle-cem":
         return OracleAgent(CEM(pcfg), args.protocol), None
     if args.agent.startswith("sb3:"):
-        from agents.sb3_agent import SB3Agent  # noqa: PLC0415
+        from agents.sb3_agent import SB3Agent
 
         return SB3Agent(args.agent[4:]), None
     if args.agent != "hclsm":

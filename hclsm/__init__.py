@@ -1,6 +1,16 @@
 """HCLSM: Hierarchical Causal Latent State Machine world model for PushT."""
 
+import gymnasium as _gym
+
 from hclsm.config import HCLSMConfig
+
+if "HCLSM-Dream-PushT" not in _gym.registry:
+    _gym.register(
+        "HCLSM-Dream-PushT",
+        entry_point="hclsm.envs.dream:HCLSMDreamEnv",
+        vector_entry_point="hclsm.envs.dream:HCLSMDreamVectorEnv",
+        max_episode_steps=300,
+    )
 
 __version__ = "0.1.0"
 

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 
 @dataclass
 class HCLSMConfig:
-    preset: str = "small"
+    preset_name: str = "small"
     # perception (ViT over 96x96, patch 8 -> 144 tokens)
     image_size: int = 96
     patch: int = 8
@@ -71,7 +71,7 @@ class HCLSMConfig:
     def preset(cls, name: str, **overrides) -> HCLSMConfig:
         if name not in _PRESETS:
             raise ValueError(f"unknown preset {name!r}; choose from {tuple(_PRESETS)}")
-        cfg = cls(preset=name, **_PRESETS[name])
+        cfg = cls(preset_name=name, **_PRESETS[name])
         return cfg.replace(**overrides) if overrides else cfg
 
     def replace(self, **kw) -> HCLSMConfig:
@@ -85,12 +85,15 @@ class HCLSMConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> HCLSMConfig:
+        d = dict(d)
+        if "preset" in d:  # checkpoints written before the field was renamed
+            d["preset_name"] = d.pop("preset")
         return cls(**d)
 
 
 _PRESETS: dict[str, dict] = {
     "tiny": dict(d_model=48, vit_depth=1, n_heads=2, n_slots=4, d_slot=32, slot_iters=2, dec_channels=16,
-                 ssm_state=8, ssm_expand=1, history=8, batch_size=8, clip_len=6, warmup=20, lr=2e-3),
+                 ssm_state=8, ssm_expand=1, history=12, batch_size=8, clip_len=6, warmup=20, lr=2e-3),
     "small": dict(),
     "base": dict(d_model=384, vit_depth=8, n_heads=6, n_slots=8, d_slot=256, dec_channels=64, ssm_state=32,
                  event_layers=2, goal_layers=2, batch_size=32, clip_len=16),

@@ -17,3 +17,18 @@ def tiny_dataset(tmp_path_factory):
     out = tmp_path_factory.mktemp("data") / "pusht_tiny"
     report = generate(out, episodes=TINY_EPISODES, seed=TINY_SEED, workers=1, episode_len=TINY_LEN, progress=False)
     return out, report
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tiny_dataset, tmp_path_factory):
+    """The tiny preset trained for 90 CPU steps on the tiny dataset: (validation before, TrainResult)."""
+    from hclsm.config import HCLSMConfig
+    from hclsm.data.clips import PushTClips
+    from hclsm.training.trainer import Trainer
+
+    cfg = HCLSMConfig.preset("tiny")
+    train, val = PushTClips.open(tiny_dataset[0], clip_len=cfg.clip_len).split(0.34, seed=0)
+    tr = Trainer(cfg, train, val, tmp_path_factory.mktemp("runs") / "tiny", steps=90, val_every=45, ckpt_every=90,
+                 progress=False)
+    before = tr.validate()
+    return before, tr.fit(), train

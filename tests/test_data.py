@@ -42,7 +42,7 @@ def test_writer_loader_round_trip(tiny_dataset):
 def test_generator_is_deterministic_and_seed_dependent(tmp_path):
     a = gen.generate(tmp_path / "a", episodes=2, seed=1, episode_len=15, progress=False)
     b = gen.generate(tmp_path / "b", episodes=2, seed=1, episode_len=15, progress=False)
-    c = gen.generate(tmp_path / "c", episodes=2, seed=2, episode_len=15, progress=False)
+    gen.generate(tmp_path / "c", episodes=2, seed=2, episode_len=15, progress=False)
     assert a["frames"] == b["frames"]
     ca, cb, cc = (PushTClips.open(tmp_path / n, clip_len=4) for n in "abc")
     np.testing.assert_array_equal(ca.arrays["action"], cb.arrays["action"])

@@ -17,20 +17,16 @@ def _splits(root, clip_len=CFG.clip_len):
     return PushTClips.open(root, clip_len=clip_len).split(0.34, seed=0)
 
 
-def test_tiny_preset_learns_on_generated_data(tiny_dataset, tmp_path):
-    root, _ = tiny_dataset
-    train, val = _splits(root)
-    tr = Trainer(CFG, train, val, tmp_path / "run", steps=90, val_every=45, ckpt_every=90, progress=False)
-    before = tr.validate()
-    res = tr.fit()
+def test_tiny_preset_learns_on_generated_data(tiny_run):
+    before, res, train = tiny_run
     after = res.val_log[-1]
     # Held-out reconstruction and one-step prediction both fall by more than 3x in 90 CPU steps.
     assert after["recon"] < before["recon"] / 3, (before, after)
     assert after["pred_recon"] < before["pred_recon"] / 3, (before, after)
     assert res.nonfinite_steps == 0
     for f in ("last.pt", "model.pt", "train_log.csv", "val_log.csv", "loss_curves.png", "slot_masks.png"):
-        assert (tmp_path / "run" / f).exists(), f
-    m = ckpt.load_model(tmp_path / "run" / "model.pt")
+        assert (res.run_dir / f).exists(), f
+    m = ckpt.load_model(res.run_dir / "model.pt")
     assert m.cfg == CFG and m.normalizer == train.normalizer
 
 

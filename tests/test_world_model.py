@@ -132,12 +132,13 @@ def test_imagine_equals_repeated_step_and_sequence_mode():
             s = m.step(s, acts[:, h])
             assert torch.equal(traj.slots[:, h], s.slots)
         # recurrent step mode == parallel sequence mode on the same inputs
-        z = torch.randn(2, 5, CFG.n_slots, CFG.d_slot)
-        alive = torch.rand(2, 5, CFG.n_slots)
-        a = torch.rand(2, 5, 2)
+        T = CFG.history  # the whole history window: covers the step mode's cached/windowed context
+        z = torch.randn(2, T, CFG.n_slots, CFG.d_slot)
+        alive = torch.rand(2, T, CFG.n_slots)
+        a = torch.rand(2, T, 2)
         seq = m.dynamics.sequence(z, alive, a)
         dyn = m.dynamics.initial_state(2, "cpu")
-        for t in range(5):
+        for t in range(T):
             pred, dyn, ev, _ = m.dynamics.step(z[:, t], alive[:, t], a[:, t], dyn)
             assert torch.allclose(pred, seq["pred"][:, t], atol=1e-5)
             assert torch.allclose(ev, seq["events"][:, t], atol=1e-5)

@@ -12,6 +12,7 @@ import numpy as np
 import torch
 
 from hclsm.envs import pusht_sim
+from hclsm.eval.protocols import p1_distance
 from hclsm.geometry import GOAL_POSE, tee_keypoints
 from hclsm.planners.cem import CEM
 
@@ -20,7 +21,8 @@ def sim_costs(sim, start_state: np.ndarray, actions_world: np.ndarray, goal: np.
     """Roll every candidate (K, L, 2) world-unit actions from start_state; cost of each (K,).
 
     mode 'task' (P2): mean keypoint distance to `goal` pose (later steps weigh more) minus coverage;
-    mode 'goal' (P1): final-state distance of (agent xy, block xy) to goal[6:8], goal[:2] plus angle error.
+    mode 'goal' (P1): best step's distance of (agent xy, block xy) to goal[6:8], goal[:2] (per 20 px) plus
+    angle error (per pi/9): the P1 success test, made continuous.
     """
     K, L = actions_world.shape[:2]
     out = np.empty(K)
@@ -34,12 +36,12 @@ def sim_costs(sim, start_state: np.ndarray, actions_world: np.ndarray, goal: np.
             if mode == "task":
                 dist[t] = np.linalg.norm(tee_keypoints(s[:3]) - tee_keypoints(goal[:3]), axis=-1).mean()
                 cov[t] = info["coverage"]
+            else:  # P1 succeeds at the first step within tolerance: score the best step of the horizon
+                dist[t] = p1_distance(s, goal)
         if mode == "task":
             out[k] = 0.02 * (w * dist).mean() - 2.0 * (w * cov).mean()
         else:
-            err = np.concatenate([s[6:8] - goal[6:8], s[:2] - goal[:2]])
-            ang = abs((s[2] - goal[2] + np.pi) % (2 * np.pi) - np.pi)
-            out[k] = np.linalg.norm(err) / 20.0 + ang / (np.pi / 9)
+            out[k] = dist.min() + 0.01 * dist[-1]
     return out
 
 

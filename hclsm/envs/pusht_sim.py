@@ -22,8 +22,8 @@ os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
 import cv2  # noqa: E402
-import gymnasium as gym  # noqa: E402
 import gym_pusht  # noqa: E402,F401  (registers gym_pusht/PushT-v0)
+import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 
 from hclsm.geometry import GOAL_POSE, tee_polygons  # noqa: E402,F401

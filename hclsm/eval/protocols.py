@@ -58,10 +58,21 @@ def p1_pairs(clips, n: int = 50, seed: int = 0) -> list[P1Pair]:
     return pairs
 
 
-def p1_success(state: np.ndarray, goal: np.ndarray) -> bool:
+def p1_errors(state: np.ndarray, goal: np.ndarray) -> tuple[float, float]:
+    """(||(agent xy, block xy) - goal|| in px, wrapped block-angle error in rad)."""
     err = np.concatenate([state[6:8] - goal[6:8], state[:2] - goal[:2]])
-    ang = abs((state[2] - goal[2] + math.pi) % (2 * math.pi) - math.pi)
-    return bool(np.linalg.norm(err) < P1_POS_TOL and ang < P1_ANGLE_TOL)
+    return float(np.linalg.norm(err)), abs((state[2] - goal[2] + math.pi) % (2 * math.pi) - math.pi)
+
+
+def p1_success(state: np.ndarray, goal: np.ndarray) -> bool:
+    pos, ang = p1_errors(state, goal)
+    return pos < P1_POS_TOL and ang < P1_ANGLE_TOL
+
+
+def p1_distance(state: np.ndarray, goal: np.ndarray) -> float:
+    """The success test made continuous: position error per 20 px + angle error per pi/9 (< 1 each = success)."""
+    pos, ang = p1_errors(state, goal)
+    return pos / P1_POS_TOL + ang / P1_ANGLE_TOL
 
 
 @dataclass
@@ -96,7 +107,8 @@ def run_p1(agent, pairs: list[P1Pair], on_episode: Callable | None = None, frame
             if frame_hook:
                 frame_hook(k, obs, agent)
         res = EpisodeResult(k, ok, t, max(covs, default=0.0), sum(covs), covs, list(getattr(agent, "latencies", [])),
-                            {"episode": pair.episode, "start": pair.start})
+                            {"episode": pair.episode, "start": pair.start,
+                             "final_distance": p1_distance(pusht_sim.get_state(env), pair.goal_state)})
         results.append(res)
         if on_episode:
             on_episode(res)

@@ -11,7 +11,7 @@ from hclsm.config import HCLSMConfig
 from hclsm.data.normalize import ActionNormalizer
 
 FORMAT = "hclsm-checkpoint-v1"
-DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[2] / "checkpoints" / "hclsm_small.pt"
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[2] / "checkpoints" / "hclsm_default.pt"
 
 
 class CheckpointError(ValueError):
@@ -55,13 +55,13 @@ def load_model(path: str | Path | None = None, device: str | torch.device = "cpu
     path = Path(path) if path is not None else DEFAULT_CHECKPOINT
     ck = read(path)
     cfg = HCLSMConfig.from_dict(ck["config"])
-    if preset is not None and cfg.preset != preset:
-        raise CheckpointError(f"{path} holds preset {cfg.preset!r}, not {preset!r}")
+    if preset is not None and cfg.preset_name != preset:
+        raise CheckpointError(f"{path} holds preset {cfg.preset_name!r}, not {preset!r}")
     model = HCLSM(cfg, ActionNormalizer.from_dict(ck["normalizer"]))
     state = {k: v.float() if v.is_floating_point() else v for k, v in ck["model"].items()}
     try:
         model.load_state_dict(state)
     except RuntimeError as e:
-        raise CheckpointError(f"{path} does not match preset {cfg.preset!r}: {str(e).splitlines()[0]}") from e
+        raise CheckpointError(f"{path} does not match preset {cfg.preset_name!r}: {str(e).splitlines()[0]}") from e
     model.train(False)
     return model.to(device)

@@ -157,6 +157,22 @@ class Trainer:
         self.train_log.append(row)
         return row
 
+    def rate_probe(self) -> float:
+        """Seconds of one stage-2 forward + backward on a training batch; no state changes."""
+        rng_state, torch_state = self.rng.bit_generator.state, torch.get_rng_state()
+        batch = self._batch(self.train_set, np.random.default_rng(0))
+        t0 = time.perf_counter()
+        with self._autocast():
+            out = compute_losses(self.model, self.target, batch, 2)
+        out["total"].backward()
+        self.opt.zero_grad(set_to_none=True)
+        if self.device.type == "cuda":
+            torch.cuda.synchronize()
+        dt = time.perf_counter() - t0
+        self.rng.bit_generator.state = rng_state
+        torch.set_rng_state(torch_state)
+        return dt
+
     @torch.no_grad()
     def validate(self) -> dict:
         self.model.eval()
@@ -180,10 +196,14 @@ class Trainer:
         while self.step < self.steps:
             row = self.train_step()
             if self.time_budget_s and self.step == 30:
-                # Fit the schedule (warmup, stage split, cosine) to the time budget once, early,
-                # from the measured step rate, so a budgeted run still ends with a full schedule.
-                rate = self.step / (time.perf_counter() - t0)
-                self.steps = max(self.step + 1, min(self.steps, int(self.time_budget_s * rate * 0.97)))
+                # Fit the schedule (warmup, stage split, cosine) to the time budget once, early, so a
+                # budgeted run still ends with a full schedule. Stage-2 steps cost more than the stage-1
+                # steps measured here: time one stage-2 step (not counted, RNG state restored) too.
+                t1 = self.rate_probe()
+                per1 = (time.perf_counter() - t0 - t1) / self.step
+                f1 = self.cfg.stage1_fraction
+                per_step = f1 * per1 + (1 - f1) * t1
+                self.steps = max(self.step + 1, min(self.steps, int(self.time_budget_s / per_step * 0.95)))
                 bar.total = self.steps
             bar.update(1)
             bar.set_postfix(stage=row["stage"], loss=f"{row['total']:.4f}", recon=f"{row['recon']:.4f}",

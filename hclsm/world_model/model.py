@@ -38,7 +38,7 @@ class LatentState:
         d = self.dyn
         N = self.slots.shape[1]
         obj = d.h_obj.reshape(-1, N, *d.h_obj.shape[1:])[idx].reshape(-1, *d.h_obj.shape[1:])
-        return LatentState(self.slots[idx], self.alive[idx], DynState(obj, d.h_glob[idx], d.hist[idx]))
+        return LatentState(self.slots[idx], self.alive[idx], DynState(obj, d.h_glob[idx], d.hist[idx], d.hist_ev[idx]))
 
 
 @dataclass
@@ -174,5 +174,5 @@ class HCLSM(nn.Module):
 
     def extra_repr(self) -> str:
         n = sum(p.numel() for p in self.parameters())
-        return f"preset={self.cfg.preset}, params={n / 1e6:.2f}M"
+        return f"preset={self.cfg.preset_name}, params={n / 1e6:.2f}M"
 

@@ -25,6 +25,7 @@ class DynState:
     h_obj: torch.Tensor  # (B*N, d_inner, S)
     h_glob: torch.Tensor  # (B, d_inner, S)
     hist: torch.Tensor  # (B, L, d) pooled inputs of the last L <= history steps (L1/L2 context)
+    hist_ev: torch.Tensor  # (B, L) event logits of those steps (cached so a step computes only its own)
 
 
 def pool(z: torch.Tensor, alive: torch.Tensor) -> torch.Tensor:
@@ -86,12 +87,13 @@ class Dynamics(nn.Module):
         ev, ctx_e, ctx_g = self._context(hist)
         ev, ctx_e, ctx_g = ev[:, -T:], ctx_e[:, -T:], ctx_g[:, -T:]
         pred = self._predict(z, obj, glob, ctx_e, ctx_g)
-        return {"pred": pred, "events": ev, "edges": edges, "state": DynState(h_obj, h_glob, hist)}
+        hist_ev = ev if state is None else torch.cat([state.hist_ev, ev], 1)
+        return {"pred": pred, "events": ev, "edges": edges, "state": DynState(h_obj, h_glob, hist, hist_ev)}
 
     def initial_state(self, batch: int, device) -> DynState:
         N, d = self.cfg.n_slots, self.cfg.d_slot
         return DynState(self.obj_ssm.initial_state(batch * N, device), self.glob_ssm.initial_state(batch, device),
-                        torch.zeros(batch, 0, d, device=device))
+                        torch.zeros(batch, 0, d, device=device), torch.zeros(batch, 0, device=device))
 
     def step(self, z: torch.Tensor, alive: torch.Tensor, a: torch.Tensor, state: DynState):
         """z (B, N, d), alive (B, N), a (B, 2) -> (z_next (B, N, d), new state, event logit (B,), edges (B,N,N))."""
@@ -100,6 +102,36 @@ class Dynamics(nn.Module):
         obj, h_obj = self.obj_ssm.step(u.reshape(B * N, d), state.h_obj)
         glob, h_glob = self.glob_ssm.step(p, state.h_glob)
         hist = torch.cat([state.hist, p[:, None]], 1)[:, -self.cfg.history:]
-        ev, ctx_e, ctx_g = self._context(hist)
-        pred = self._predict(z, obj.reshape(B, N, d), glob, ctx_e[:, -1], ctx_g[:, -1])
-        return pred, DynState(h_obj, h_glob, hist), ev[:, -1], edges
+        ev, ctx_e, ctx_g = self._context_last(hist, state.hist_ev[:, -(hist.shape[1] - 1):] if hist.shape[1] > 1
+                                               else state.hist_ev[:, :0])
+        hist_ev = torch.cat([state.hist_ev, ev[:, None].to(state.hist_ev.dtype)], 1)[:, -self.cfg.history:]
+        pred = self._predict(z, obj.reshape(B, N, d), glob, ctx_e, ctx_g)
+        return pred, DynState(h_obj, h_glob, hist, hist_ev), ev, edges
+
+    def _context_last(self, hist: torch.Tensor, past_ev: torch.Tensor):
+        """The last step's (event logit (B,), event context (B, d), goal context (B, d)) in O(window) work.
+
+        Same values as `_context(hist)[:, -1]` (tests): the event detector's receptive field is 8
+        steps, earlier event logits come from the cache, and with one L1 layer only the last query
+        of the event and goal attention is needed.
+        """
+        if len(self.event_tf.layers) > 1:  # deeper L1 needs every position of the lower layers
+            ev, ctx_e, ctx_g = self._context(hist)
+            return ev[:, -1], ctx_e[:, -1], ctx_g[:, -1]
+        ev = self.events(hist[:, -8:])[:, -1]
+        events = torch.cat([past_ev > 0, (ev > 0)[:, None]], 1)  # (B, L)
+        events[:, -1] = True  # a step always sees itself
+        layer = self.event_tf.layers[0]
+        x = hist[:, -1:]
+        kv = layer.norm1(hist)
+        att = layer.self_attn(layer.norm1(x), kv, kv, key_padding_mask=~events, need_weights=False)[0]
+        x = x + att
+        x = x + layer.linear2(layer.activation(layer.linear1(layer.norm2(x))))
+        ctx_e = x[:, 0]
+        g = self.goal
+        K, d = g.queries.shape
+        q = g.queries[None].expand(hist.shape[0], K, d)
+        kvg = g.norm(hist)
+        for attn in g.attn:
+            q = q + attn(q, kvg, kvg, need_weights=False)[0]
+        return ev, ctx_e, g.out(q.reshape(hist.shape[0], K * d))

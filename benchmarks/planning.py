@@ -1,0 +1,97 @@
+"""Replanning latency of CEM on the model, and dream-env throughput, beside gym_pusht's own pixel env.
+
+    python benchmarks/planning.py [--checkpoint PATH] [--device cpu|cuda] [--vector-envs 1024]
+
+In one run: (1) one CEM replan at the P1 planner size (300 samples x 30 iterations, horizon 5
+blocks x frameskip 5 = 25 model steps), mean and p95 of --repeats; (2) steps/s of the single
+dream env with pixel observations vs gym_pusht's pixel env (same process, random actions);
+(3) steps/s of the vectorised dream env with latent observations.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import gymnasium as gym  # noqa: E402
+from common import write_result  # noqa: E402
+
+import hclsm  # noqa: E402,F401
+from hclsm.envs import pusht_sim  # noqa: E402
+from hclsm.planners import CEM, PlannerConfig  # noqa: E402
+from hclsm.planners.costs import TaskCost  # noqa: E402
+from hclsm.training.checkpoint import load_model  # noqa: E402
+
+
+def replan_latency(model, device, repeats: int, sizes: dict) -> list[float]:
+    f = torch.from_numpy(pusht_sim.make_env().reset(seed=0)[0]["pixels"]).permute(2, 0, 1)[None, None].to(device)
+    cem = CEM(PlannerConfig(**sizes), device=device)
+    out = []
+    with torch.no_grad():
+        for _ in range(repeats + 1):
+            t0 = time.perf_counter()
+            st = model.observe(f)
+            rep = st.index(torch.zeros(sizes["samples"], dtype=torch.long, device=device))
+            cost = TaskCost(model)
+            cem.plan(lambda a, c=cost, r=rep: c(model.imagine(r, a)))
+            if device.type == "cuda":
+                torch.cuda.synchronize()
+            out.append(time.perf_counter() - t0)
+    return out[1:]  # the first includes one-time allocation
+
+
+def env_rate(env, steps: int) -> float:
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        _, _, term, trunc, _ = env.step(rng.uniform(50, 450, 2).astype(np.float32))
+        if term or trunc:
+            env.reset()
+    return steps / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--checkpoint", default=None)
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--env-steps", type=int, default=300)
+    p.add_argument("--vector-envs", type=int, default=256)
+    p.add_argument("--out", default=None)
+    args = p.parse_args()
+    device = torch.device(args.device)
+    model = load_model(args.checkpoint, device)
+    sizes = dict(samples=300, iterations=30, elites=30, horizon=5, frameskip=5)
+    lat = np.array(replan_latency(model, device, args.repeats, sizes))
+    sim = env_rate(pusht_sim.make_env(), args.env_steps)
+    dream = env_rate(gym.make("HCLSM-Dream-PushT", checkpoint=args.checkpoint, device=device), args.env_steps)
+    venv = gym.make_vec("HCLSM-Dream-PushT", num_envs=args.vector_envs, vectorization_mode="vector_entry_point",
+                        checkpoint=args.checkpoint, obs_type="latent", device=device)
+    venv.reset(seed=0)
+    n = max(10, args.env_steps // 10)
+    t0 = time.perf_counter()
+    for _ in range(n):
+        venv.step(np.random.uniform(50, 450, (args.vector_envs, 2)).astype(np.float32))
+    vec = n * args.vector_envs / (time.perf_counter() - t0)
+    res = {"preset": model.cfg.preset_name, "replan_s": lat.tolist(), "replan_mean_s": float(lat.mean()),
+           "replan_p95_s": float(np.percentile(lat, 95)), "planner": sizes, "gym_pusht_pixels_steps_per_s": sim,
+           "dream_pixels_steps_per_s": dream, "dream_vector_latent_steps_per_s": vec, "vector_envs": args.vector_envs}
+    md = "\n".join([
+        f"| measurement ({model.cfg.preset_name} preset) | value |", "|---|---|",
+        f"| CEM replan, 300 x 30, horizon 5 x frameskip 5 | mean {lat.mean() * 1000:.0f} ms, p95 "
+        f"{np.percentile(lat, 95) * 1000:.0f} ms |",
+        f"| gym_pusht pixel env, 1 process | {sim:.0f} steps/s |",
+        f"| HCLSM-Dream-PushT, pixels, single env | {dream:.0f} steps/s |",
+        f"| HCLSM-Dream-PushT, latent, {args.vector_envs} envs vectorised | {vec:.0f} steps/s |"])
+    write_result(f"planning_{device.type}", res, md, args.out)
+
+
+if __name__ == "__main__":
+    main()

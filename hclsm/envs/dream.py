@@ -1,0 +1,210 @@
+"""`HCLSM-Dream-PushT`: the learned world model as a gymnasium environment (single and vectorised).
+
+    import gymnasium as gym, hclsm
+    env = gym.make("HCLSM-Dream-PushT")                            # shipped checkpoint, pixels_agent_pos
+    env = gym.make("HCLSM-Dream-PushT", obs_type="latent")        # slots + alive probabilities
+    venv = gym.make_vec("HCLSM-Dream-PushT", num_envs=256, vectorization_mode="vector_entry_point")
+
+`reset` starts from real context frames: by default the first frame of `gym_pusht` reset with
+the same seed (so it works out of the box), or a random frame of `dataset` (a PushTClips), or
+`options={"frames": (T,96,96,3) uint8, "actions": (T-1,2) world units}`. `step` advances
+`model.step`; the reward is the reward head's (coverage/0.95, clipped); `terminated` when the
+predicted reward reaches `success_reward`; truncation at 300 steps (registration). Spaces are
+gym_pusht's: actions are absolute targets in [0, 512]^2.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode, VectorEnv
+
+OBS_TYPES = ("pixels_agent_pos", "latent")
+
+
+def _spaces(model, obs_type: str):
+    if obs_type not in OBS_TYPES:
+        raise ValueError(f"obs_type must be one of {OBS_TYPES}, got {obs_type!r}")
+    if obs_type == "latent":
+        n, d = model.cfg.n_slots, model.cfg.d_slot
+        obs = spaces.Box(-np.inf, np.inf, (n * d + n,), np.float32)
+    else:
+        obs = spaces.Dict({"pixels": spaces.Box(0, 255, (96, 96, 3), np.uint8),
+                           "agent_pos": spaces.Box(np.zeros(2), np.full(2, 512.0), dtype=np.float64)})
+    return obs, spaces.Box(0.0, 512.0, (2,), np.float32)
+
+
+class _DreamCore:
+    """Batched dream dynamics shared by the single and the vector env."""
+
+    def __init__(self, checkpoint=None, model=None, obs_type="pixels_agent_pos", device=None, dataset=None,
+                 success_reward: float = 0.98):
+        from hclsm.training.checkpoint import load_model
+
+        self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+        self.model = model.to(self.device).eval() if model is not None else load_model(checkpoint, self.device)
+        self.obs_type, self.dataset, self.success_reward = obs_type, dataset, success_reward
+        self.obs_space, self.act_space = _spaces(self.model, obs_type)
+        self._sim = None
+        self.state = None
+
+    def context(self, rng: np.random.Generator, seed, options) -> tuple[np.ndarray, np.ndarray]:
+        """One env's real context: frames (T,96,96,3) uint8, actions (T-1,2) world units."""
+        options = options or {}
+        if "frames" in options:
+            frames = np.asarray(options["frames"])
+            if frames.ndim == 3:
+                frames = frames[None]
+            if frames.ndim != 4 or frames.shape[1:] != (96, 96, 3) or frames.dtype != np.uint8:
+                raise ValueError(f"options['frames'] must be (T, 96, 96, 3) uint8, got {frames.shape} {frames.dtype}")
+            acts = np.asarray(options.get("actions", np.zeros((len(frames) - 1, 2))), dtype=np.float32)
+            if acts.shape != (len(frames) - 1, 2):
+                raise ValueError(f"options['actions'] must be ({len(frames) - 1}, 2), got {acts.shape}")
+            return frames, acts
+        if self.dataset is not None:
+            e = int(rng.choice(self.dataset.episodes))
+            ep = self.dataset.episode(e)
+            t = int(rng.integers(0, len(ep["frames"])))
+            return ep["frames"][t:t + 1], np.zeros((0, 2), np.float32)
+        from hclsm.envs import pusht_sim
+
+        if self._sim is None:
+            self._sim = pusht_sim.make_env()
+        obs, _ = self._sim.reset(seed=None if seed is None else int(seed))
+        return obs["pixels"][None], np.zeros((0, 2), np.float32)
+
+    @torch.no_grad()
+    def observe(self, contexts) -> None:
+        """Encode one context per env (equal lengths) into self.state."""
+        T = len(contexts[0][0])
+        if any(len(f) != T for f, _ in contexts):
+            raise ValueError("all contexts of a vector reset must have the same number of frames")
+        f = torch.from_numpy(np.stack([c[0] for c in contexts])).permute(0, 1, 4, 2, 3).to(self.device)
+        a = torch.from_numpy(np.stack([c[1] for c in contexts])).to(self.device)
+        a = self.model.normalizer.normalize(a.double()).float() if T > 1 else None
+        return self.model.observe(f, a)
+
+    def check_actions(self, actions: np.ndarray, n: int) -> np.ndarray:
+        a = np.asarray(actions, dtype=np.float32).reshape(n, -1) if np.ndim(actions) else None
+        if a is None or a.shape != (n, 2):
+            raise ValueError(f"action must have shape {(2,) if n == 1 else (n, 2)}, got {np.shape(actions)}")
+        if not np.isfinite(a).all():
+            raise ValueError(f"action contains NaN or inf: {actions}")
+        if (a < 0).any() or (a > 512).any():
+            raise ValueError(f"action {actions} is outside the action space [0, 512]^2; wrap the env in "
+                             "gymnasium.wrappers.ClipAction to clip instead")
+        return a
+
+    @torch.no_grad()
+    def step(self, actions: np.ndarray):
+        a = torch.from_numpy(actions).to(self.device)
+        a = self.model.normalizer.normalize(a.double()).float()
+        self.state = self.model.step(self.state, a)
+        reward = self.model.reward(self.state).clamp(0, 1)
+        return reward.cpu().numpy().astype(np.float64)
+
+    @torch.no_grad()
+    def observations(self, state=None):
+        st = state if state is not None else self.state
+        if self.obs_type == "latent":
+            flat = torch.cat([st.slots.flatten(1), st.alive], 1).float().cpu().numpy()
+            return flat
+        img = (self.model.render(st).clamp(0, 1) * 255).round().to(torch.uint8).permute(0, 2, 3, 1).cpu().numpy()
+        agent = self.model.normalizer.unnormalize(self.model.agent_position(st).double()).clamp(0, 512).cpu().numpy()
+        return {"pixels": img, "agent_pos": agent}
+
+
+def _row(obs, i):
+    return obs[i] if isinstance(obs, np.ndarray) else {k: v[i] for k, v in obs.items()}
+
+
+class HCLSMDreamEnv(gym.Env):
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(self, checkpoint=None, model=None, obs_type: str = "pixels_agent_pos", device=None, dataset=None,
+                 render_mode: str | None = "rgb_array", success_reward: float = 0.98):
+        super().__init__()
+        self.core = _DreamCore(checkpoint, model, obs_type, device, dataset, success_reward)
+        self.observation_space, self.action_space = self.core.obs_space, self.core.act_space
+        self.render_mode = render_mode
+        self._obs = None
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.core.state = self.core.observe([self.core.context(self.np_random, seed, options)])
+        self._obs = self.core.observations()
+        return _row(self._obs, 0), {}
+
+    def step(self, action):
+        if self.core.state is None:
+            raise RuntimeError("call reset() before step()")
+        r = self.core.step(self.core.check_actions(action, 1))
+        self._obs = self.core.observations()
+        terminated = bool(r[0] >= self.core.success_reward)
+        return _row(self._obs, 0), float(r[0]), terminated, False, {"is_success": terminated}
+
+    def render(self):
+        if self.core.state is None:
+            return None
+        if self.core.obs_type == "latent":
+            with torch.no_grad():
+                img = self.core.model.render(self.core.state)[0].clamp(0, 1)
+            return (img * 255).round().byte().permute(1, 2, 0).cpu().numpy()
+        return self._obs["pixels"][0]
+
+
+class HCLSMDreamVectorEnv(VectorEnv):
+    """A batch of dream envs stepped together on the model's device (same-step autoreset)."""
+
+    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
+
+    def __init__(self, num_envs: int = 8, checkpoint=None, model=None, obs_type: str = "pixels_agent_pos",
+                 device=None, dataset=None, max_episode_steps: int = 300, success_reward: float = 0.98, **_):
+        self.core = _DreamCore(checkpoint, model, obs_type, device, dataset, success_reward)
+        self.num_envs, self.max_episode_steps = num_envs, max_episode_steps
+        self.single_observation_space, self.single_action_space = self.core.obs_space, self.core.act_space
+        self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, num_envs)
+        self.action_space = gym.vector.utils.batch_space(self.single_action_space, num_envs)
+        self.t = np.zeros(num_envs, dtype=np.int64)
+        self._rngs = [np.random.default_rng(i) for i in range(num_envs)]
+        self._seeds: list = [None] * num_envs
+
+    def reset(self, *, seed=None, options=None):
+        seeds = list(range(seed, seed + self.num_envs)) if isinstance(seed, int) else (seed or [None] * self.num_envs)
+        self._rngs = [np.random.default_rng(s) for s in seeds]
+        self._seeds = seeds
+        self.core.state = self.core.observe([self.core.context(self._rngs[i], seeds[i], options)
+                                             for i in range(self.num_envs)])
+        self.t[:] = 0
+        return self.core.observations(), {}
+
+    def step(self, actions):
+        r = self.core.step(self.core.check_actions(actions, self.num_envs))
+        self.t += 1
+        obs = self.core.observations()
+        term = r >= self.core.success_reward
+        trunc = (self.t >= self.max_episode_steps) & ~term
+        infos: dict = {"is_success": term.copy()}
+        done = term | trunc
+        if done.any():
+            idx = np.nonzero(done)[0]
+            infos["final_obs"] = obs
+            fresh = self.core.observe([self.core.context(self._rngs[i], None, None) for i in idx])
+            sel = torch.as_tensor(idx, device=self.core.device)
+            st = self.core.state
+            N = st.slots.shape[1]
+            st.slots[sel], st.alive[sel] = fresh.slots, fresh.alive
+            h = st.dyn.h_obj.view(-1, N, *st.dyn.h_obj.shape[1:])
+            h[sel] = fresh.dyn.h_obj.view(-1, N, *fresh.dyn.h_obj.shape[1:])
+            st.dyn.h_glob[sel] = fresh.dyn.h_glob
+            # The batch shares one L1/L2 history tensor, so a reset env's history is zeroed rather than
+            # emptied: after an autoreset that env's events/goal context differ slightly from a fresh
+            # single env's (documented approximation; before any reset, vector == single envs, tested).
+            st.dyn.hist, st.dyn.hist_ev = st.dyn.hist.clone(), st.dyn.hist_ev.clone()
+            st.dyn.hist[sel] = 0.0
+            st.dyn.hist_ev[sel] = -1.0  # no events in the zeroed history
+            self.t[idx] = 0
+            obs = self.core.observations()
+        return obs, r, term, trunc, infos

@@ -1,0 +1,212 @@
+"""Planners, the MPC agent, the dream env and the evaluation protocols."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import hclsm  # noqa: F401  (registers HCLSM-Dream-PushT)
+from hclsm.config import HCLSMConfig
+from hclsm.data.clips import PushTClips
+from hclsm.eval import protocols
+from hclsm.planners import CEM, MPPI, PlannerConfig
+from hclsm.planners.costs import slot_set_distance
+from hclsm.world_model.model import HCLSM
+
+
+def _quadratic(target):
+    def cost(actions):  # (K, L, 2)
+        return ((actions - target) ** 2).sum((1, 2))
+    return cost
+
+
+@pytest.mark.parametrize("planner", [CEM, MPPI])
+def test_planners_find_the_optimum_of_a_quadratic(planner):
+    target = torch.tensor([0.3, -0.6])
+    p = planner(PlannerConfig(samples=200, iterations=15, elites=20, horizon=3, frameskip=2))
+    best = p.plan(_quadratic(target))
+    assert best.shape == (3, 2)
+    assert (best - target).abs().max() < 0.05
+
+
+def _double_integrator_cost(actions):
+    """Point mass: velocity += a; cost = distance of the final position to (0.8, -0.5) + effort."""
+    vel = torch.cumsum(actions * 0.1, 1)
+    pos = torch.cumsum(vel, 1)
+    return ((pos[:, -1] - torch.tensor([0.8, -0.5])) ** 2).sum(-1) + 0.01 * (actions ** 2).sum((1, 2))
+
+
+def test_cem_beats_random_shooting_on_the_same_budget():
+    cfg = PlannerConfig(samples=64, iterations=8, elites=8, horizon=6, frameskip=2, seed=1)
+    cem = CEM(cfg)
+    cem.plan(_double_integrator_cost)
+    shoot = CEM(PlannerConfig(samples=64 * 8, iterations=1, elites=8, horizon=6, frameskip=2, seed=1))
+    shoot.plan(_double_integrator_cost)
+    assert cem.last_cost < 0.5 * shoot.last_cost, (cem.last_cost, shoot.last_cost)
+
+
+def test_warm_start_shifts_the_previous_plan():
+    p = CEM(PlannerConfig(horizon=4))
+    p.mean = torch.arange(8.0).reshape(4, 2)
+    ws = p.warm_start(1)
+    assert torch.equal(ws[:3], p.mean[1:]) and torch.equal(ws[3], p.mean[3])
+
+
+def test_slot_set_distance_ignores_slot_order():
+    g = torch.randn(4, 8)
+    perm = g[[2, 0, 3, 1]][None]
+    other = torch.randn(1, 4, 8)
+    alive = torch.ones(4)
+    assert float(slot_set_distance(perm, g, alive)) < 1e-5
+    assert float(slot_set_distance(other, g, alive)) > 0.1
+
+
+def test_planner_config_rejects_bad_sizes():
+    with pytest.raises(ValueError, match="elites"):
+        PlannerConfig(samples=10, elites=20)
+    with pytest.raises(ValueError, match="horizon"):
+        PlannerConfig(horizon=0)
+
+
+def test_p1_pairs_are_deterministic_for_a_seed(tiny_dataset):
+    clips = PushTClips.open(tiny_dataset[0])
+    a, b = protocols.p1_pairs(clips, 5, seed=3), protocols.p1_pairs(clips, 5, seed=3)
+    c = protocols.p1_pairs(clips, 5, seed=4)
+    assert [(p.episode, p.start) for p in a] == [(p.episode, p.start) for p in b]
+    assert [(p.episode, p.start) for p in a] != [(p.episode, p.start) for p in c]
+    for p in a:
+        assert np.array_equal(p.goal_state, clips.episode(p.episode)["env_state"][p.start + 25])
+
+
+def test_wilson_interval():
+    lo, hi = protocols.wilson(37, 50)
+    assert lo == pytest.approx(0.604, abs=2e-3) and hi == pytest.approx(0.841, abs=2e-3)
+
+
+class _Oracle:
+    def __init__(self, planner):
+        from hclsm.envs.oracle import OracleMPC
+
+        self.inner = OracleMPC(planner, mode="goal")
+
+    def reset(self, goal_state=None, **_):
+        self.inner.reset(goal_state)
+        self.latencies = self.inner.latencies
+
+    def act(self, obs, env):
+        return self.inner.act(obs, env)
+
+
+def test_oracle_solves_the_p1_pairs_it_is_given(tiny_dataset):
+    pairs = protocols.p1_pairs(PushTClips.open(tiny_dataset[0]), 5, seed=0)
+    res = protocols.run_p1(_Oracle(CEM(PlannerConfig(samples=64, iterations=3, elites=8))), pairs)
+    assert sum(r.success for r in res) / len(res) >= 0.8, [(r.success, r.steps) for r in res]
+
+
+@pytest.fixture(scope="module")
+def dream_checkpoint(tmp_path_factory):
+    """An untrained tiny model saved as a checkpoint: the env's plumbing does not need a good model."""
+    from hclsm.data.normalize import ActionNormalizer
+    from hclsm.training.checkpoint import FORMAT, save_atomic
+
+    torch.manual_seed(0)
+    cfg = HCLSMConfig.preset("tiny")
+    m = HCLSM(cfg)
+    path = tmp_path_factory.mktemp("ck") / "tiny.pt"
+    save_atomic({"format": FORMAT, "config": cfg.to_dict(), "normalizer": ActionNormalizer.world().to_dict(),
+                 "model": m.state_dict()}, path)
+    return path
+
+
+@pytest.mark.parametrize("obs_type", ["pixels_agent_pos", "latent"])
+def test_dream_env_passes_gymnasium_and_sb3_checkers(dream_checkpoint, obs_type):
+    from gymnasium.utils.env_checker import check_env
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    env = gym.make("HCLSM-Dream-PushT", checkpoint=dream_checkpoint, obs_type=obs_type, device="cpu")
+    check_env(env.unwrapped, skip_render_check=True)
+    sb3_check_env(env.unwrapped, warn=False)
+    obs, _ = env.reset(seed=3)
+    assert env.observation_space.contains(obs)
+    obs, r, term, trunc, info = env.step(np.array([200.0, 300.0], np.float32))
+    assert 0.0 <= r <= 1.0 and env.observation_space.contains(obs)
+
+
+def test_dream_env_rejects_bad_actions(dream_checkpoint):
+    env = gym.make("HCLSM-Dream-PushT", checkpoint=dream_checkpoint, device="cpu").unwrapped
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="NaN"):
+        env.step(np.array([np.nan, 1.0]))
+    with pytest.raises(ValueError, match="ClipAction"):
+        env.step(np.array([600.0, 1.0]))
+    with pytest.raises(ValueError, match="shape"):
+        env.step(np.zeros(3))
+    with pytest.raises(ValueError, match=r"\(T, 96, 96, 3\)"):
+        env.reset(options={"frames": np.zeros((2, 64, 64, 3), np.uint8)})
+
+
+def test_vector_env_equals_single_envs(dream_checkpoint):
+    n = 3
+    venv = gym.make_vec("HCLSM-Dream-PushT", num_envs=n, vectorization_mode="vector_entry_point",
+                        checkpoint=dream_checkpoint, obs_type="latent", device="cpu")
+    singles = [gym.make("HCLSM-Dream-PushT", checkpoint=dream_checkpoint, obs_type="latent", device="cpu")
+               for _ in range(n)]
+    vo, _ = venv.reset(seed=10)
+    so = [e.reset(seed=10 + i)[0] for i, e in enumerate(singles)]
+    np.testing.assert_allclose(vo, np.stack(so), atol=1e-4)
+    rng = np.random.default_rng(0)
+    for _ in range(4):
+        acts = rng.uniform(0, 512, (n, 2)).astype(np.float32)
+        vo, vr, _, _, _ = venv.step(acts)
+        outs = [e.step(acts[i]) for i, e in enumerate(singles)]
+        np.testing.assert_allclose(vo, np.stack([o[0] for o in outs]), atol=1e-4)
+        np.testing.assert_allclose(vr, [o[1] for o in outs], atol=1e-5)
+
+
+
+def test_mpc_on_a_tiny_trained_model_beats_random_on_p1_cost(tiny_run, tiny_dataset):
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from agents.plan_pusht import ModelAgent, RandomAgent
+    from hclsm.training.checkpoint import load_model
+
+    _, res, _ = tiny_run
+    model = load_model(res.run_dir / "model.pt")
+    pairs = protocols.p1_pairs(PushTClips.open(tiny_dataset[0]), 4, seed=1)
+    final = {}
+    for name, agent in (("mpc", ModelAgent(model, CEM(PlannerConfig(samples=64, iterations=3, elites=8)), "p1",
+                                           torch.device("cpu"))),
+                        ("random", RandomAgent(0))):
+        results = protocols.run_p1(agent, pairs)
+        final[name] = float(np.mean([r.extra["final_distance"] for r in results]))
+    assert final["mpc"] < final["random"], final
+
+
+def test_sb3_wrappers_scale_actions_and_observations():
+    from hclsm.envs.wrappers import NormalizedAction, make_real_env
+
+    env = make_real_env()
+    obs, _ = env.reset(seed=0)
+    assert env.observation_space.contains(obs) and obs.shape == (18,)
+    world = np.array([[0.0, 512.0], [256.0, 100.0]], np.float32)
+    for w in world:
+        np.testing.assert_allclose(env.action(NormalizedAction.to_agent(w)), w, atol=1e-3)
+    with pytest.raises(ValueError, match="NaN"):
+        env.action(np.array([np.nan, 0.0]))
+
+
+@pytest.mark.parametrize("env_kind,algo", [("real", "ppo"), ("dream", "sac")])
+def test_short_sb3_training_gives_a_policy_the_harness_runs(tmp_path, env_kind, algo, dream_checkpoint):
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from agents.sb3_agent import SB3Agent
+    from agents.train_sb3 import train
+
+    path = train(algo, env_kind, 64, tmp_path / "sb3", n_envs=2, checkpoint=str(dream_checkpoint), progress=False)
+    agent = SB3Agent(path)
+    res = protocols.run_p2(agent, [1000], max_steps=5)
+    assert res[0].steps == 5 and len(agent.latencies) == 5

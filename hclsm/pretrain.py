@@ -2,12 +2,17 @@
 
     python -m hclsm.pretrain --data data/pusht_sim --preset small --steps 20000 --out runs/small
     python -m hclsm.pretrain --resume runs/small [--steps 30000]
+    torchrun --nproc-per-node 8 -m hclsm.pretrain --data ... --out ...     # DDP (add --fsdp for FSDP)
+
+Under torchrun, each rank trains on its own slice of the episodes with batch_size / world clips;
+only rank 0 logs and writes checkpoints; `--resume` works with any world size.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
 import torch
@@ -32,9 +37,23 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--val-fraction", type=float, default=0.1)
     p.add_argument("--val-every", type=int, default=200)
     p.add_argument("--ckpt-every", type=int, default=500)
+    p.add_argument("--fsdp", action="store_true", help="under torchrun: FSDP instead of DDP (larger presets)")
+    p.add_argument("--shard", choices=("episodes", "batch"), default="episodes",
+                   help="under torchrun: per-rank episode shards, or slices of one shared global batch")
     p.add_argument("--time-budget-s", type=float, help="shrink --steps to what fits in this many seconds")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     args = p.parse_args(argv)
+    distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
+    if distributed:
+        import torch.distributed as dist
+
+        cuda = args.device.startswith("cuda") and torch.cuda.is_available()
+        local = int(os.environ.get("LOCAL_RANK", "0"))
+        dist.init_process_group("nccl" if cuda else "gloo")
+        if cuda:
+            torch.cuda.set_device(local)
+            args.device = f"cuda:{local}"
+    dist_kw = dict(shard=args.shard, fsdp=args.fsdp)
     try:
         if args.resume:
             ck = read(f"{args.resume}/last.pt")
@@ -42,7 +61,7 @@ def main(argv: list[str] | None = None) -> None:
             data = args.data or json.loads(open(f"{args.resume}/run.json").read())["data"]
             clips = PushTClips.open(data, clip_len=cfg.clip_len)
             tr = Trainer.resume(args.resume, clips, clips, steps=args.steps, device=args.device,
-                                val_every=args.val_every, ckpt_every=args.ckpt_every)
+                                val_every=args.val_every, ckpt_every=args.ckpt_every, **dist_kw)
         else:
             if not args.data or not args.out:
                 p.error("--data and --out are required (or --resume RUN_DIR)")
@@ -52,12 +71,18 @@ def main(argv: list[str] | None = None) -> None:
             clips = PushTClips.open(args.data, clip_len=cfg.clip_len)
             train, val = clips.split(args.val_fraction, seed=args.seed)
             tr = Trainer(cfg, train, val, args.out, args.steps or 2000, device=args.device, seed=args.seed,
-                         val_every=args.val_every, ckpt_every=args.ckpt_every, time_budget_s=args.time_budget_s)
-            tr.run_dir.mkdir(parents=True, exist_ok=True)
-            (tr.run_dir / "run.json").write_text(json.dumps({"data": str(args.data), "argv": sys.argv[1:]}))
+                         val_every=args.val_every, ckpt_every=args.ckpt_every, time_budget_s=args.time_budget_s,
+                         **dist_kw)
+            if tr.rank == 0:
+                tr.run_dir.mkdir(parents=True, exist_ok=True)
+                (tr.run_dir / "run.json").write_text(json.dumps({"data": str(args.data), "argv": sys.argv[1:]}))
     except (DatasetError, CheckpointError, ValueError) as e:
         raise SystemExit(f"error: {e}") from None
     res = tr.fit()
+    if distributed:
+        dist.destroy_process_group()
+    if tr.rank != 0:
+        return
     last = res.val_log[-1] if res.val_log else {}
     print(f"done: {res.step} steps in {res.wall_s:.0f}s, non-finite steps {res.nonfinite_steps}, "
           f"val recon {last.get('recon', float('nan')):.5f}, val pred_recon {last.get('pred_recon', float('nan')):.5f}; "

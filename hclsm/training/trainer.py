@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.distributed as dist
 
 from hclsm.config import HCLSMConfig
 from hclsm.data.clips import PushTClips
@@ -53,7 +54,24 @@ class Trainer:
     def __init__(self, cfg: HCLSMConfig, train: PushTClips, val: PushTClips, run_dir: str | Path, steps: int,
                  device: str = "cpu", seed: int = 0, val_every: int = 200, ckpt_every: int = 500,
                  val_batches: int = 4, progress: bool = True, bf16: bool | None = None,
-                 time_budget_s: float | None = None):
+                 time_budget_s: float | None = None, shard: str = "episodes", fsdp: bool = False):
+        """Under torchrun (torch.distributed initialised) each rank takes batch_size / world clips:
+        shard="episodes" samples them from the rank's own slice of the training episodes;
+        shard="batch" takes the rank's slice of one global batch drawn from a shared RNG (so K
+        ranks see exactly the clips one process would). Only rank 0 logs and writes files."""
+        self.world = dist.get_world_size() if dist.is_initialized() else 1
+        self.rank = dist.get_rank() if dist.is_initialized() else 0
+        if cfg.batch_size % self.world:
+            raise ValueError(f"batch_size {cfg.batch_size} is not divisible by the world size {self.world}")
+        if shard not in ("episodes", "batch"):
+            raise ValueError(f"shard must be 'episodes' or 'batch', got {shard!r}")
+        self.shard, self.full_train = shard, train
+        if self.world > 1 and shard == "episodes":
+            mine = train.episodes[self.rank::self.world]
+            if len(mine) == 0:
+                raise ValueError(f"rank {self.rank} has no training episodes: fewer episodes than ranks")
+            train = train.subset(mine, cfg.clip_len)
+        progress = progress and self.rank == 0
         self.cfg, self.train_set, self.val_set = cfg, train, val
         self.run_dir, self.steps, self.device = Path(run_dir), steps, torch.device(device)
         self.val_every, self.ckpt_every, self.val_batches, self.progress = val_every, ckpt_every, val_batches, progress
@@ -61,6 +79,17 @@ class Trainer:
         torch.manual_seed(seed)
         self.model = HCLSM(cfg, train.normalizer).to(self.device)
         self.target = copy.deepcopy(self.model).requires_grad_(False)
+        self.engine = self.model  # what the loss is computed through: the model, or its DDP/FSDP wrapper
+        if self.world > 1:
+            ids = [self.device.index] if self.device.type == "cuda" else None
+            if fsdp:
+                from torch.distributed.fsdp import FullyShardedDataParallel as FSDP
+
+                self.engine = FSDP(self.model, device_id=self.device if ids else None, use_orig_params=True)
+            else:
+                self.engine = torch.nn.parallel.DistributedDataParallel(self.model, device_ids=ids,
+                                                                        find_unused_parameters=True)
+        self.fsdp = fsdp and self.world > 1
         decay = [p for n, p in self.model.named_parameters() if p.dim() >= 2]
         no_decay = [p for n, p in self.model.named_parameters() if p.dim() < 2]
         self.opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
@@ -76,15 +105,25 @@ class Trainer:
             raise ValueError("the training split has no clips: use more episodes or a shorter --clip-len")
 
     # ------------------------------------------------------------------ state
+    def model_state(self) -> dict:
+        if self.fsdp:
+            from torch.distributed.fsdp import FullStateDictConfig, StateDictType
+            from torch.distributed.fsdp import FullyShardedDataParallel as FSDP
+
+            with FSDP.state_dict_type(self.engine, StateDictType.FULL_STATE_DICT,
+                                      FullStateDictConfig(offload_to_cpu=True, rank0_only=True)):
+                return self.engine.state_dict()
+        return self.model.state_dict()
+
     def state_dict(self) -> dict:
         return {
             "format": FORMAT, "config": self.cfg.to_dict(), "normalizer": self.train_set.normalizer.to_dict(),
-            "model": self.model.state_dict(), "target": self.target.state_dict(), "optim": self.opt.state_dict(),
+            "model": self.model_state(), "target": self.target.state_dict(), "optim": self.opt.state_dict(),
             "step": self.step, "steps": self.steps, "seed": self.seed, "nonfinite": self.nonfinite,
             "rng_numpy": self.rng.bit_generator.state, "rng_torch": torch.get_rng_state(),
             "rng_cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
             "train_log": self.train_log, "val_log": self.val_log,
-            "train_episodes": self.train_set.episodes.tolist(), "val_episodes": self.val_set.episodes.tolist(),
+            "train_episodes": self.full_train.episodes.tolist(), "val_episodes": self.val_set.episodes.tolist(),
         }
 
     def load_state_dict(self, ck: dict) -> None:
@@ -92,7 +131,8 @@ class Trainer:
             raise ValueError("the checkpoint's config differs from this run's; resume with the same preset/options")
         self.model.load_state_dict(ck["model"])
         self.target.load_state_dict(ck["target"])
-        self.opt.load_state_dict(ck["optim"])
+        if not self.fsdp:  # FSDP keeps sharded optimiser state: it restarts its moments on resume
+            self.opt.load_state_dict(ck["optim"])
         self.step, self.nonfinite = ck["step"], ck["nonfinite"]
         self.rng.bit_generator.state = ck["rng_numpy"]
         torch.set_rng_state(ck["rng_torch"])
@@ -102,7 +142,9 @@ class Trainer:
 
     def save(self, name: str = "last.pt") -> Path:
         path = self.run_dir / name
-        save_atomic(self.state_dict(), path)
+        state = self.state_dict()  # every rank joins the FSDP gather; only rank 0 writes
+        if self.rank == 0:
+            save_atomic(state, path)
         return path
 
     @classmethod
@@ -115,9 +157,15 @@ class Trainer:
         return tr
 
     # ------------------------------------------------------------------ loop
-    def _batch(self, ds: PushTClips, rng: np.random.Generator) -> dict:
-        idx = rng.integers(0, len(ds), self.cfg.batch_size)
-        return to_device(ds.get_batch(idx), self.device)
+    def _batch(self, ds: PushTClips, rng: np.random.Generator, train: bool = False) -> dict:
+        B = self.cfg.batch_size
+        if train and self.world > 1:
+            if self.shard == "batch":  # every rank draws the same global batch and keeps its slice
+                idx = rng.integers(0, len(self.full_train), B)
+                b = B // self.world
+                return to_device(self.full_train.get_batch(idx[self.rank * b:(self.rank + 1) * b]), self.device)
+            return to_device(ds.get_batch(rng.integers(0, len(ds), B // self.world)), self.device)
+        return to_device(ds.get_batch(rng.integers(0, len(ds), B)), self.device)
 
     def _autocast(self):
         return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16)
@@ -125,20 +173,21 @@ class Trainer:
     def train_step(self) -> dict:
         cfg = self.cfg
         stage = stage_at(self.step, self.steps, cfg)
-        batch = self._batch(self.train_set, self.rng)
+        batch = self._batch(self.train_set, self.rng, train=True)
         lr = lr_at(self.step, self.steps, cfg)
         for g in self.opt.param_groups:
             g["lr"] = lr
         self.model.train()
         with self._autocast():
-            out = compute_losses(self.model, self.target, batch, stage)
+            out = self.engine(batch, self.target, stage)
         loss = out["total"]
         self.opt.zero_grad(set_to_none=True)
         if not torch.isfinite(loss):
             self.nonfinite += 1  # counted and reported; never silently hidden
         else:
             loss.backward()
-            gnorm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)
+            gnorm = (self.engine.clip_grad_norm_(cfg.grad_clip) if self.fsdp
+                     else torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip))
             if torch.isfinite(gnorm):
                 self.opt.step()
             else:
@@ -189,8 +238,9 @@ class Trainer:
     def fit(self) -> TrainResult:
         from tqdm import tqdm
 
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        (self.run_dir / "config.json").write_text(json.dumps(self.cfg.to_dict(), indent=2))
+        if self.rank == 0:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            (self.run_dir / "config.json").write_text(json.dumps(self.cfg.to_dict(), indent=2))
         t0 = time.perf_counter()
         bar = tqdm(total=self.steps, initial=self.step, desc="pretrain", unit="step", disable=not self.progress)
         while self.step < self.steps:
@@ -208,20 +258,22 @@ class Trainer:
             bar.update(1)
             bar.set_postfix(stage=row["stage"], loss=f"{row['total']:.4f}", recon=f"{row['recon']:.4f}",
                             alive=f"{row['alive_slots']:.1f}")
-            if self.step % self.val_every == 0 or self.step == self.steps:
+            if (self.step % self.val_every == 0 or self.step == self.steps) and self.rank == 0:
                 self.val_log.append(self.validate())
             if self.step % self.ckpt_every == 0 or self.step == self.steps:
                 self.save()
-                self.write_logs()
+                if self.rank == 0:
+                    self.write_logs()
         bar.close()
-        self.export(self.run_dir / "model.pt")
+        if self.rank == 0:
+            self.export(self.run_dir / "model.pt")
         return TrainResult(self.run_dir, self.step, self.train_log, self.val_log, self.nonfinite,
                            time.perf_counter() - t0)
 
     def export(self, path: Path) -> Path:
         """Model-only checkpoint (fp16 weights, config, data stats): what `hclsm.load_pretrained` reads."""
         slim = {"format": FORMAT, "config": self.cfg.to_dict(), "normalizer": self.train_set.normalizer.to_dict(),
-                "model": {k: v.half() if v.is_floating_point() else v for k, v in self.model.state_dict().items()},
+                "model": {k: v.half() if v.is_floating_point() else v for k, v in self.model_state().items()},
                 "step": self.step, "val_log": self.val_log, "nonfinite": self.nonfinite}
         save_atomic(slim, path)
         return path

@@ -35,13 +35,14 @@ def gather_slots(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
 
 
 def diversity(slots: torch.Tensor, alive: torch.Tensor) -> torch.Tensor:
-    """Mean squared cosine similarity between different alive slots."""
+    """Squared cosine similarity between different alive slots, averaged per frame, then over frames
+    (a mean over samples, so data-parallel halves average to the full batch's value)."""
     z = F.normalize(slots.float(), dim=-1)
     sim = z @ z.transpose(-1, -2)
     w = alive[..., :, None] * alive[..., None, :]
     eye = torch.eye(slots.shape[-2], device=slots.device)
     w = w * (1 - eye)
-    return (w * sim * sim).sum() / (w.sum() + 1e-6)
+    return ((w * sim * sim).sum((-1, -2)) / (w.sum((-1, -2)) + 1e-6)).mean()
 
 
 def pose_target(env_state: torch.Tensor) -> torch.Tensor:

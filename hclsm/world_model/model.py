@@ -133,7 +133,8 @@ class HCLSM(nn.Module):
                 # prediction loss trains the dynamics on the parallel pass).
                 with torch.no_grad():
                     alive = torch.sigmoid(lg.float())
-                    pred, dyn, _, _ = self.dynamics.step(s.detach(), alive, actions[:, t], dyn)
+                    # the expected graph (no Gumbel noise): tracking is deterministic given the data
+                    pred, dyn, _, _ = self.dynamics.step(s.detach(), alive, actions[:, t], dyn, sample=False)
                     init, _ = self.slot_attention.births(tokens[:, t], pred, attn, alive)
         slots_t, logits_t = torch.stack(slots, 1), torch.stack(logits, 1)
         return {"slots": slots_t, "alive_logits": logits_t, "attn": torch.stack(attns, 1), "tokens": tokens,
@@ -171,6 +172,12 @@ class HCLSM(nn.Module):
             slots.append(state.slots)
             alive.append(state.alive)
         return Trajectory(torch.stack(slots, 1), torch.stack(alive, 1), state)
+
+    def forward(self, batch: dict, target: HCLSM, stage: int) -> dict:
+        """The training losses (hclsm.world_model.losses); DDP/FSDP call this."""
+        from hclsm.world_model.losses import compute_losses
+
+        return compute_losses(self, target, batch, stage)
 
     def extra_repr(self) -> str:
         n = sum(p.numel() for p in self.parameters())

@@ -50,12 +50,13 @@ class Dynamics(nn.Module):
         self.mix = nn.Linear(3 * d, d)
         self.head = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, 2 * d), nn.GELU(), nn.Linear(2 * d, d))
 
-    def _inputs(self, z, alive, a):
+    def _inputs(self, z, alive, a, sample: bool = True):
         """z (..., N, d), alive (..., N), a (..., 2) -> per-object input u, pooled p, edge probs."""
         shape = z.shape
         zf, af = z.reshape(-1, *shape[-2:]), alive.reshape(-1, shape[-2])
         p_edge = self.causal.probs(zf)
-        rel = self.relation(zf, self.causal.sample(p_edge).to(z.dtype), af)
+        gates = self.causal.sample(p_edge) if sample else p_edge
+        rel = self.relation(zf, gates.to(z.dtype), af)
         act = self.action(a.to(z.dtype)).reshape(-1, 1, shape[-1])
         u = zf + rel + act
         return u.reshape(shape), pool(u, af).reshape(*shape[:-2], shape[-1]), p_edge.reshape(*shape[:-1], shape[-2])
@@ -95,10 +96,11 @@ class Dynamics(nn.Module):
         return DynState(self.obj_ssm.initial_state(batch * N, device), self.glob_ssm.initial_state(batch, device),
                         torch.zeros(batch, 0, d, device=device), torch.zeros(batch, 0, device=device))
 
-    def step(self, z: torch.Tensor, alive: torch.Tensor, a: torch.Tensor, state: DynState):
-        """z (B, N, d), alive (B, N), a (B, 2) -> (z_next (B, N, d), new state, event logit (B,), edges (B,N,N))."""
+    def step(self, z: torch.Tensor, alive: torch.Tensor, a: torch.Tensor, state: DynState, sample: bool = True):
+        """z (B, N, d), alive (B, N), a (B, 2) -> (z_next (B, N, d), new state, event logit (B,), edges (B,N,N)).
+        sample=False uses the expected causal graph instead of Gumbel samples (also in training mode)."""
         B, N, d = z.shape
-        u, p, edges = self._inputs(z, alive, a)
+        u, p, edges = self._inputs(z, alive, a, sample)
         obj, h_obj = self.obj_ssm.step(u.reshape(B * N, d), state.h_obj)
         glob, h_glob = self.glob_ssm.step(p, state.h_glob)
         hist = torch.cat([state.hist, p[:, None]], 1)[:, -self.cfg.history:]

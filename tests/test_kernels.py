@@ -63,3 +63,16 @@ def test_bad_inputs_are_rejected():
         selective_scan(x, bad, A, B, C)
     with pytest.raises(ValueError, match="h0"):
         selective_scan(x, dt, A, B, C, Dv, h0[:, :1])
+
+
+def test_triton_kernels_match_reference_under_the_interpreter():
+    """Forward + backward Triton kernels on CPU through TRITON_INTERPRET=1 (fp32 < 1e-5, bf16 < 1e-2)."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).with_name("triton_interpret_check.py")
+    env = dict(os.environ, TRITON_INTERPRET="1")
+    r = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stdout + r.stderr[-3000:]

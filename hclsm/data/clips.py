@@ -16,7 +16,6 @@ import hashlib
 import json
 import os
 import re
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -155,16 +154,6 @@ def build_frame_cache(ds, cache_dir: Path) -> np.memmap:
     os.replace(tmp, data_path)
     meta_path.write_text(json.dumps({"fingerprint": fp, "shape": list(shape)}))
     return np.memmap(data_path, dtype=np.uint8, mode="r", shape=shape)
-
-
-@dataclass
-class Clip:
-    frames: torch.Tensor  # (T, 3, 96, 96) uint8
-    actions: torch.Tensor  # (T, 2) float32 in [-1, 1]
-    mask: torch.Tensor  # (T,) bool, False on padding
-    reward: torch.Tensor  # (T,) float32, next.reward
-    agent_pos: torch.Tensor  # (T, 2) float32, normalised like actions
-    env_state: torch.Tensor | None  # (T, 10) float64 or None
 
 
 class PushTClips(torch.utils.data.Dataset):

@@ -6,12 +6,15 @@ Per track (tracks = batch x objects), with x_t, dt_t in R^D, B_t, C_t in R^S, A 
     y_t = h_t @ C_t + D * x_t                                                                   (D,)
 
 `selective_scan_ref` is the sequential loop the tests compare against. `selective_scan` is
-the one the model calls: a log2(T)-step associative (Hillis-Steele) scan in PyTorch, exact
-(no division by cumulative products, so no underflow), fp32 state, differentiable by autograd;
-it runs on CPU and GPU. `selective_state_update` is one recurrent step (imagination).
+the one the model calls: on CUDA the Triton forward/backward kernels of `ssm_triton`; on CPU a
+log2(T)-step associative (Hillis-Steele) scan in PyTorch, exact (no division by cumulative
+products, so no underflow), fp32 state, differentiable by autograd. `selective_state_update`
+is one recurrent step (imagination), plain PyTorch.
 """
 
 from __future__ import annotations
+
+import os
 
 import torch
 
@@ -64,9 +67,29 @@ def _associative_scan(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return b
 
 
+def _use_triton(x: torch.Tensor) -> bool:
+    if not x.is_cuda and os.environ.get("TRITON_INTERPRET") != "1":
+        return False
+    try:
+        import triton  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
 def selective_scan(x, dt, A, B, C, D=None, h0=None, return_last_state=False):
-    """Same signature and result as `selective_scan_ref`; parallel over T (log2 T steps), fp32 state."""
+    """Same signature and result as `selective_scan_ref`. On CUDA tensors: the Triton kernels
+    (`ssm_triton`, forward + backward); elsewhere a log2(T)-step parallel scan in PyTorch. fp32 state."""
     _check(x, dt, A, B, C, D, h0)
+    if _use_triton(x):
+        from hclsm.kernels.ssm_triton import selective_scan_triton
+
+        return selective_scan_triton(x, dt, A, B, C, D, h0, return_last_state)
+    return selective_scan_torch(x, dt, A, B, C, D, h0, return_last_state)
+
+
+def selective_scan_torch(x, dt, A, B, C, D=None, h0=None, return_last_state=False):
+    """The PyTorch parallel path (CPU default; also a GPU fallback without Triton)."""
     dtype = x.dtype
     xf, dtf = x.float(), dt.float()
     a = torch.exp(dtf[..., None] * A.float())  # (n, T, D, S)

@@ -75,7 +75,6 @@ def compute_losses(model, target, batch: dict, stage: int) -> dict:
                                    mask)
     out["diversity"] = diversity(slots, alive.detach())
     out["alive_slots"] = (alive > cfg.alive_threshold).float().sum(-1).mean().detach()
-    out["ari_proxy"] = used.sum(-1).mean().detach()
 
     # heads on posteriors (agent position is visible in every frame)
     feats = model._features(slots, alive.detach())

@@ -1,0 +1,90 @@
+"""Decomposition quality: FG-ARI and mBO of the decoder's alpha masks against the simulator's object masks.
+
+    python -m hclsm.eval.decomposition --data DIR [--checkpoint PATH] [--frames 200]
+
+Ground truth comes from `hclsm.envs.pusht_sim.object_masks` (background, goal, block, agent) of
+each frame's exact simulator state, so the dataset needs observation.environment_state.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+import torch
+
+
+def ari(true: np.ndarray, pred: np.ndarray) -> float:
+    """Adjusted Rand index of two labelings of the same pixels (1-D int arrays)."""
+    if true.size < 2:
+        return float("nan")
+    _, t = np.unique(true, return_inverse=True)
+    _, p = np.unique(pred, return_inverse=True)
+    table = np.zeros((t.max() + 1, p.max() + 1), dtype=np.int64)
+    np.add.at(table, (t, p), 1)
+
+    def comb2(x):
+        return (x * (x - 1) / 2.0).sum()
+
+    s_ij, s_a, s_b = comb2(table), comb2(table.sum(1)), comb2(table.sum(0))
+    total = comb2(np.array([true.size]))
+    expected = s_a * s_b / total
+    maximum = (s_a + s_b) / 2.0
+    if maximum == expected:  # a single cluster on both sides
+        return 1.0
+    return float((s_ij - expected) / (maximum - expected))
+
+
+def mean_best_overlap(true: np.ndarray, pred: np.ndarray, labels) -> float:
+    """Mean over ground-truth objects of the best IoU with any predicted segment."""
+    ious = []
+    for lab in labels:
+        t = true == lab
+        if not t.any():
+            continue
+        best = max(((t & (pred == k)).sum() / (t | (pred == k)).sum() for k in np.unique(pred)), default=0.0)
+        ious.append(best)
+    return float(np.mean(ious)) if ious else float("nan")
+
+
+@torch.no_grad()
+def evaluate(model, clips, frames: int = 200, seed: int = 0) -> dict:
+    from hclsm.envs import pusht_sim
+
+    if not clips.has_env_state:
+        raise ValueError("decomposition needs observation.environment_state (ground-truth masks)")
+    rng = np.random.default_rng(seed)
+    rows = rng.choice(len(clips.arrays["env_state"]), size=min(frames, len(clips.arrays["env_state"])), replace=False)
+    aris, mbos, alive_counts = [], [], []
+    for r in rows:
+        f = torch.from_numpy(np.asarray(clips.frames[r])).permute(2, 0, 1)[None, None]
+        st = model.observe(f)
+        _, masks, _ = model.decoder(st.slots, st.alive)
+        pred = masks[0].argmax(0).numpy().ravel()
+        gt = pusht_sim.object_masks(clips.arrays["env_state"][r]).ravel()
+        fg = gt != pusht_sim.BACKGROUND
+        aris.append(ari(gt[fg], pred[fg]))
+        mbos.append(mean_best_overlap(gt, pred, (pusht_sim.GOAL, pusht_sim.BLOCK, pusht_sim.AGENT)))
+        alive_counts.append(int((st.alive[0] > model.cfg.alive_threshold).sum()))
+    return {"frames": len(rows), "fg_ari": float(np.nanmean(aris)), "mbo": float(np.nanmean(mbos)),
+            "alive_slots_mean": float(np.mean(alive_counts)), "n_slots": model.cfg.n_slots,
+            "true_regions": 4, "true_objects": 3}
+
+
+def main(argv=None) -> None:
+    from hclsm.data.clips import PushTClips
+    from hclsm.training.checkpoint import load_model
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", required=True)
+    p.add_argument("--checkpoint", default=None)
+    p.add_argument("--frames", type=int, default=200)
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args(argv)
+    res = evaluate(load_model(args.checkpoint), PushTClips.open(args.data), args.frames, args.seed)
+    print(json.dumps(res, indent=2))
+
+
+if __name__ == "__main__":
+    main()

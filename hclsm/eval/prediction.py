@@ -1,0 +1,100 @@
+"""Open-loop prediction quality: imagine 1/5/10/25 steps from real context frames, read the block pose
+out of the imagined slots with a ridge probe fit on training slots, compare with copy-last-frame.
+
+    python -m hclsm.eval.prediction --data DIR [--checkpoint PATH] [--starts 100]
+
+The probe maps the model's permutation-invariant slot summary (alive-weighted mean and max over
+slots) to (x, y, cos, sin) of the block; it is fit on posterior slots of training episodes and
+applied unchanged to imagined slots of validation episodes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+import torch
+
+HORIZONS = (1, 5, 10, 25)
+
+
+def _target(env_state: np.ndarray) -> np.ndarray:
+    return np.stack([env_state[:, 0], env_state[:, 1], np.cos(env_state[:, 2]), np.sin(env_state[:, 2])], 1)
+
+
+@torch.no_grad()
+def _features(model, frames: np.ndarray) -> np.ndarray:
+    out = []
+    for i in range(0, len(frames), 64):
+        f = torch.from_numpy(np.asarray(frames[i:i + 64])).permute(0, 3, 1, 2)[:, None]
+        st = model.observe(f)
+        out.append(model._features(st.slots, st.alive).float().numpy())
+    return np.concatenate(out)
+
+
+def fit_ridge(x: np.ndarray, y: np.ndarray, lam: float = 1e-2):
+    mu, sd = x.mean(0), x.std(0) + 1e-6
+    xs = np.c_[(x - mu) / sd, np.ones(len(x))]
+    w = np.linalg.solve(xs.T @ xs + lam * len(x) * np.eye(xs.shape[1]), xs.T @ y)
+    return lambda z: np.c_[(z - mu) / sd, np.ones(len(z))] @ w
+
+
+def _errors(pred: np.ndarray, true_state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    pos = np.linalg.norm(pred[:, :2] - true_state[:, :2], axis=1)
+    ang = np.arctan2(pred[:, 3], pred[:, 2])
+    d = np.abs((ang - true_state[:, 2] + np.pi) % (2 * np.pi) - np.pi)
+    return pos, np.degrees(d)
+
+
+@torch.no_grad()
+def evaluate(model, train, val, context: int = 3, starts: int = 100, probe_frames: int = 2000, seed: int = 0) -> dict:
+    rng = np.random.default_rng(seed)
+    es = train.arrays["env_state"]
+    rows = np.concatenate([np.arange(train.ep_from[e], train.ep_from[e] + train.ep_len[e]) for e in train.episodes])
+    rows = rng.choice(rows, size=min(probe_frames, len(rows)), replace=False)
+    probe = fit_ridge(_features(model, train.frames[rows]), _target(es[rows]))
+    H = max(HORIZONS)
+    cands = [(int(e), s) for e in val.episodes for s in range(int(val.ep_len[e]) - context - H + 1)]
+    if not cands:
+        raise ValueError(f"validation episodes are shorter than context + {H} steps")
+    pick = [cands[i] for i in rng.choice(len(cands), size=min(starts, len(cands)), replace=False)]
+    res = {h: {"model_pos": [], "model_ang": [], "copy_pos": [], "copy_ang": []} for h in HORIZONS}
+    for e, s in pick:
+        ep = val.episode(e)
+        f = torch.from_numpy(ep["frames"][s:s + context]).permute(0, 3, 1, 2)[None]
+        acts = model.normalizer.normalize(torch.from_numpy(ep["action"][s:s + context + H - 1]).double()).float()[None]
+        st = model.observe(f, acts[:, : context - 1])
+        traj = model.imagine(st, acts[:, context - 1:])
+        feats = model._features(traj.slots[0], traj.alive[0]).float().numpy()  # (H, 2d)
+        pred = probe(feats)
+        last = ep["env_state"][s + context - 1]
+        for h in HORIZONS:
+            true = ep["env_state"][s + context - 1 + h][None]
+            p, a = _errors(pred[h - 1][None], true)
+            c = _target(last[None])
+            cp, ca = _errors(c, true)
+            res[h]["model_pos"].append(p[0])
+            res[h]["model_ang"].append(a[0])
+            res[h]["copy_pos"].append(cp[0])
+            res[h]["copy_ang"].append(ca[0])
+    return {str(h): {k: float(np.mean(v)) for k, v in r.items()} | {"starts": len(pick)} for h, r in res.items()}
+
+
+def main(argv=None) -> None:
+    from hclsm.data.clips import PushTClips
+    from hclsm.training.checkpoint import load_model
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", required=True, help="dataset with observation.environment_state")
+    p.add_argument("--checkpoint", default=None)
+    p.add_argument("--starts", type=int, default=100)
+    p.add_argument("--val-fraction", type=float, default=0.1)
+    args = p.parse_args(argv)
+    clips = PushTClips.open(args.data)
+    train, val = clips.split(args.val_fraction, seed=0)
+    print(json.dumps(evaluate(load_model(args.checkpoint), train, val, starts=args.starts), indent=2))
+
+
+if __name__ == "__main__":
+    main()

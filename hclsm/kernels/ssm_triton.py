@@ -1,0 +1,174 @@
+"""Triton selective scan: forward and backward kernels, same math and signature as `ssm_scan.selective_scan_ref`.
+
+Forward: one program per (track, BLOCK_D channels) holds h (BLOCK_D, S) in fp32 registers and walks
+T; it stores y, the last state, and the state at the start of every CHUNK steps (T / CHUNK states,
+never one per step). Backward: the same programs walk the chunks in reverse; inside a chunk the
+states h_{t-1} are recomputed from the chunk's stored start (O(T * CHUNK) work, no per-step
+states in HBM). Gradients that sum over channels (dB, dC) or over tracks (dA, dD) are combined
+with atomic adds into fp32 buffers.
+
+Tested against the reference on CPU through Triton's interpreter (TRITON_INTERPRET=1).
+"""
+
+from __future__ import annotations
+
+import torch
+import triton
+import triton.language as tl
+
+CHUNK = 8
+POISON = False  # tests set this: outputs start as NaN, so any element a kernel fails to write shows up
+
+
+def _out(*shape, device):
+    return torch.full(shape, float("nan"), device=device) if POISON else torch.empty(*shape, device=device)
+
+
+@triton.jit
+def _fwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, y_ptr, hlast_ptr, hck_ptr,
+         T, Dm, S, NCK,
+         HAS_D: tl.constexpr, HAS_H0: tl.constexpr, CHUNK: tl.constexpr,
+         BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr):
+    n = tl.program_id(0)
+    pd = tl.program_id(1)
+    offs_d = pd * BLOCK_D + tl.arange(0, BLOCK_D)
+    offs_s = tl.arange(0, BLOCK_S)
+    md = offs_d < Dm
+    ms = offs_s < S
+    m2 = md[:, None] & ms[None, :]
+    A = tl.load(A_ptr + offs_d[:, None] * S + offs_s[None, :], mask=m2, other=0.0).to(tl.float32)
+    if HAS_D:
+        Dv = tl.load(D_ptr + offs_d, mask=md, other=0.0).to(tl.float32)
+    hoff = n * Dm * S + offs_d[:, None] * S + offs_s[None, :]
+    if HAS_H0:
+        h = tl.load(h0_ptr + hoff, mask=m2, other=0.0).to(tl.float32)
+    else:
+        h = tl.zeros((BLOCK_D, BLOCK_S), dtype=tl.float32)
+    for t in range(0, T):
+        if t % CHUNK == 0:
+            tl.store(hck_ptr + (n * NCK + t // CHUNK) * Dm * S + offs_d[:, None] * S + offs_s[None, :], h, mask=m2)
+        row = n * T + t
+        x = tl.load(x_ptr + row * Dm + offs_d, mask=md, other=0.0).to(tl.float32)
+        dt = tl.load(dt_ptr + row * Dm + offs_d, mask=md, other=0.0).to(tl.float32)
+        Bt = tl.load(B_ptr + row * S + offs_s, mask=ms, other=0.0).to(tl.float32)
+        Ct = tl.load(C_ptr + row * S + offs_s, mask=ms, other=0.0).to(tl.float32)
+        h = tl.exp(dt[:, None] * A) * h + (dt * x)[:, None] * Bt[None, :]
+        y = tl.sum(h * Ct[None, :], axis=1)
+        if HAS_D:
+            y += Dv * x
+        tl.store(y_ptr + row * Dm + offs_d, y, mask=md)
+    tl.store(hlast_ptr + hoff, h, mask=m2)
+
+
+@triton.jit
+def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, hck_ptr, dy_ptr, dhlast_ptr,
+         dx_ptr, ddt_ptr, dA_ptr, dB_ptr, dC_ptr, dD_ptr, dh0_ptr,
+         T, Dm, S, NCK,
+         HAS_D: tl.constexpr, HAS_DHLAST: tl.constexpr, CHUNK: tl.constexpr,
+         BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr):
+    n = tl.program_id(0)
+    pd = tl.program_id(1)
+    offs_d = pd * BLOCK_D + tl.arange(0, BLOCK_D)
+    offs_s = tl.arange(0, BLOCK_S)
+    md = offs_d < Dm
+    ms = offs_s < S
+    m2 = md[:, None] & ms[None, :]
+    A = tl.load(A_ptr + offs_d[:, None] * S + offs_s[None, :], mask=m2, other=0.0).to(tl.float32)
+    if HAS_D:
+        Dv = tl.load(D_ptr + offs_d, mask=md, other=0.0).to(tl.float32)
+    hoff = n * Dm * S + offs_d[:, None] * S + offs_s[None, :]
+    if HAS_DHLAST:
+        g = tl.load(dhlast_ptr + hoff, mask=m2, other=0.0).to(tl.float32)  # dL/dh_T from the last state
+    else:
+        g = tl.zeros((BLOCK_D, BLOCK_S), dtype=tl.float32)
+    dA_acc = tl.zeros((BLOCK_D, BLOCK_S), dtype=tl.float32)
+    dD_acc = tl.zeros((BLOCK_D,), dtype=tl.float32)
+    for i in range(0, T):
+        t = T - 1 - i
+        c0 = (t // CHUNK) * CHUNK
+        # recompute h_{t-1}: from the chunk's stored start state, forward to t-1
+        hp = tl.load(hck_ptr + (n * NCK + t // CHUNK) * Dm * S + offs_d[:, None] * S + offs_s[None, :],
+                     mask=m2, other=0.0)
+        for u in range(c0, t):
+            ru = n * T + u
+            xu = tl.load(x_ptr + ru * Dm + offs_d, mask=md, other=0.0).to(tl.float32)
+            dtu = tl.load(dt_ptr + ru * Dm + offs_d, mask=md, other=0.0).to(tl.float32)
+            Bu = tl.load(B_ptr + ru * S + offs_s, mask=ms, other=0.0).to(tl.float32)
+            hp = tl.exp(dtu[:, None] * A) * hp + (dtu * xu)[:, None] * Bu[None, :]
+        row = n * T + t
+        x = tl.load(x_ptr + row * Dm + offs_d, mask=md, other=0.0).to(tl.float32)
+        dt = tl.load(dt_ptr + row * Dm + offs_d, mask=md, other=0.0).to(tl.float32)
+        Bt = tl.load(B_ptr + row * S + offs_s, mask=ms, other=0.0).to(tl.float32)
+        Ct = tl.load(C_ptr + row * S + offs_s, mask=ms, other=0.0).to(tl.float32)
+        dy = tl.load(dy_ptr + row * Dm + offs_d, mask=md, other=0.0).to(tl.float32)
+        dAt = tl.exp(dt[:, None] * A)
+        h = dAt * hp + (dt * x)[:, None] * Bt[None, :]
+        g += dy[:, None] * Ct[None, :]  # dL/dh_t
+        tl.atomic_add(dC_ptr + row * S + offs_s, tl.sum(h * dy[:, None], axis=0), mask=ms)
+        gB = tl.sum(g * Bt[None, :], axis=1)
+        dx = dt * gB
+        if HAS_D:
+            dx += Dv * dy
+            dD_acc += dy * x
+        tl.store(dx_ptr + row * Dm + offs_d, dx, mask=md)
+        gdA = g * dAt * hp
+        ddt = tl.sum(gdA * A, axis=1) + x * gB
+        tl.store(ddt_ptr + row * Dm + offs_d, ddt, mask=md)
+        dA_acc += gdA * dt[:, None]
+        tl.atomic_add(dB_ptr + row * S + offs_s, tl.sum(g * (dt * x)[:, None], axis=0), mask=ms)
+        g = g * dAt  # dL/dh_{t-1}
+    tl.store(dh0_ptr + hoff, g, mask=m2)
+    tl.atomic_add(dA_ptr + offs_d[:, None] * S + offs_s[None, :], dA_acc, mask=m2)
+    if HAS_D:
+        tl.atomic_add(dD_ptr + offs_d, dD_acc, mask=md)
+
+
+def _blocks(Dm: int, S: int) -> tuple[int, int]:
+    bs = triton.next_power_of_2(S)
+    bd = max(1, min(triton.next_power_of_2(Dm), max(16, 4096 // bs)))
+    return bd, bs
+
+
+class _TritonScan(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, dt, A, B, C, D, h0):
+        n, T, Dm = x.shape
+        S = A.shape[1]
+        x, dt, A, B, C = (t.contiguous() for t in (x, dt, A, B, C))
+        nck = triton.cdiv(T, CHUNK)
+        y, hlast = _out(n, T, Dm, device=x.device), _out(n, Dm, S, device=x.device)
+        hck = torch.empty(n, nck, Dm, S, device=x.device, dtype=torch.float32)
+        bd, bs = _blocks(Dm, S)
+        grid = (n, triton.cdiv(Dm, bd))
+        Dc = D.contiguous() if D is not None else x
+        h0c = h0.contiguous() if h0 is not None else x
+        _fwd[grid](x, dt, A, B, C, Dc, h0c, y, hlast, hck, T, Dm, S, nck,
+                   HAS_D=D is not None, HAS_H0=h0 is not None, CHUNK=CHUNK, BLOCK_D=bd, BLOCK_S=bs)
+        ctx.save_for_backward(x, dt, A, B, C, D if D is not None else torch.empty(0, device=x.device), hck)
+        ctx.has_d, ctx.has_h0 = D is not None, h0 is not None
+        return y.to(x.dtype), hlast
+
+    @staticmethod
+    def backward(ctx, dy, dhlast):
+        x, dt, A, B, C, D, hck = ctx.saved_tensors
+        n, T, Dm = x.shape
+        S = A.shape[1]
+        f32 = dict(device=x.device, dtype=torch.float32)
+        dx, ddt = _out(n, T, Dm, device=x.device), _out(n, T, Dm, device=x.device)
+        dA, dB, dC = torch.zeros(Dm, S, **f32), torch.zeros(n, T, S, **f32), torch.zeros(n, T, S, **f32)
+        dD, dh0 = torch.zeros(Dm, **f32), _out(n, Dm, S, device=x.device)
+        bd, bs = _blocks(Dm, S)
+        grid = (n, triton.cdiv(Dm, bd))
+        dyc = dy.contiguous().float()
+        dhl = dhlast.contiguous().float() if dhlast is not None else dyc
+        _bwd[grid](x, dt, A, B, C, D if ctx.has_d else x, hck, dyc, dhl, dx, ddt, dA, dB, dC, dD, dh0,
+                   T, Dm, S, hck.shape[1], HAS_D=ctx.has_d, HAS_DHLAST=dhlast is not None, CHUNK=CHUNK,
+                   BLOCK_D=bd, BLOCK_S=bs)
+        return (dx.to(x.dtype), ddt.to(dt.dtype), dA.to(A.dtype), dB.to(B.dtype), dC.to(C.dtype),
+                dD.to(D.dtype) if ctx.has_d else None, dh0 if ctx.has_h0 else None)
+
+
+def selective_scan_triton(x, dt, A, B, C, D=None, h0=None, return_last_state=False):
+    """Triton forward + backward; the signature and result of `selective_scan_ref` (fp32 state)."""
+    y, h = _TritonScan.apply(x, dt, A, B, C, D, h0)
+    return (y, h) if return_last_state else y

@@ -1,0 +1,40 @@
+"""Run by tests/test_kernels.py in a subprocess with TRITON_INTERPRET=1 (set before triton is imported):
+checks the Triton kernels against the float64 reference on fresh random inputs, outputs poisoned."""
+
+import sys
+
+import torch
+
+from hclsm.kernels import ssm_triton
+from hclsm.kernels.ssm_scan import selective_scan, selective_scan_ref
+
+ssm_triton.POISON = True
+SHAPES = [(2, 5, 3, 4), (3, 17, 6, 1), (1, 1, 5, 3), (2, 9, 33, 8)]  # odd D, S = 1, T = 1, D > one block
+failures = []
+for dtype, tol in ((torch.float32, 1e-5), (torch.bfloat16, 1e-2)):
+    for k, (n, T, D, S) in enumerate(SHAPES):
+        g = torch.Generator().manual_seed(100 + k)
+        x = torch.randn(n, T, D, generator=g)
+        dt = torch.nn.functional.softplus(torch.randn(n, T, D, generator=g))
+        A = -torch.rand(D, S, generator=g) * 2 - 0.1
+        B, C = torch.randn(n, T, S, generator=g), torch.randn(n, T, S, generator=g)
+        Dv, h0 = torch.randn(D, generator=g), torch.randn(n, D, S, generator=g)
+        args = [t.to(dtype).requires_grad_(True) for t in (x, dt, A, B, C, Dv, h0)]
+        ref_args = [t.detach().double().requires_grad_(True) for t in args]
+        y, h = selective_scan(*args, return_last_state=True)  # dispatches to Triton under the interpreter
+        yr, hr = selective_scan_ref(*ref_args, return_last_state=True)
+        gy, gh = torch.randn(y.shape, generator=g), torch.randn(h.shape, generator=g)
+        torch.autograd.backward([y, h], [gy.to(y.dtype), gh])
+        torch.autograd.backward([yr, hr], [gy.to(y.dtype).double(), gh.double()])
+
+        def rel(a, b):
+            return ((a.double() - b).abs().max() / (b.abs().max() + 1e-12)).item()
+
+        checks = {"y": rel(y, yr), "h": rel(h, hr)}
+        checks |= {f"d{name}": rel(a.grad, b.grad) for name, a, b in zip("x dt A B C D h0".split(), args, ref_args,
+                                                                        strict=True)}
+        for name, err in checks.items():
+            if not err < tol:  # NaN (an unwritten, poisoned element) fails too
+                failures.append(f"{dtype} {(n, T, D, S)} {name}: rel err {err}")
+print("\n".join(failures) or "ok")
+sys.exit(1 if failures else 0)

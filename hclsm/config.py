@@ -37,6 +37,7 @@ class HCLSMConfig:
     gnn_chunk: int = 32  # all-pairs edges computed in chunks of source nodes above this many slots
     # loss weights
     w_recon_stage1: float = 5.0
+    w_foreground: float = 10.0  # extra weight of pixels that differ from the batch's median frame
     w_diversity: float = 0.1
     w_existence: float = 0.1
     w_jepa: float = 1.0
@@ -93,7 +94,7 @@ class HCLSMConfig:
 
 _PRESETS: dict[str, dict] = {
     "tiny": dict(d_model=48, vit_depth=1, n_heads=2, n_slots=4, d_slot=32, slot_iters=2, dec_channels=16,
-                 ssm_state=8, ssm_expand=1, history=12, batch_size=8, clip_len=6, warmup=20, lr=2e-3),
+                 ssm_state=8, ssm_expand=1, history=12, batch_size=8, clip_len=6, warmup=20, lr=1e-3),
     "small": dict(),
     "base": dict(d_model=384, vit_depth=8, n_heads=6, n_slots=8, d_slot=256, dec_channels=64, ssm_state=32,
                  event_layers=2, goal_layers=2, batch_size=32, clip_len=16),

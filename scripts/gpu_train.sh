@@ -14,5 +14,7 @@ cp /tmp/data/meta/generation.json "$OUT/generation.json"
 echo "generation took $(( $(date +%s) - t0 ))s"
 python3 -m hclsm.pretrain --data /tmp/data --preset small --steps 100000 --time-budget-s "$SECS" --out /tmp/run \
   --val-every 250 --ckpt-every 1000 2>&1 | tr '\r' '\n' | grep -E "done|error|Error|pretrain:.*(00|50)/" | tail -25
-cp /tmp/run/model.pt /tmp/run/train_log.csv /tmp/run/val_log.csv /tmp/run/loss_curves.png /tmp/run/slot_masks.png "$OUT/"
+cp /tmp/run/model.pt /tmp/run/train_log.csv "$OUT/"  # at most 8 files come back
+python3 benchmarks/train_throughput.py --preset small --steps 20 --out "$OUT/bench" 2>&1 | tail -4
+python3 benchmarks/ssm_scan.py --no-compile --out "$OUT/bench" 2>&1 | tail -8
 echo "total $(( $(date +%s) - t0 ))s"

@@ -261,6 +261,12 @@ class PushTClips(torch.utils.data.Dataset):
             out = {k: v[0] for k, v in out.items()}
         return out
 
+    def median_frame(self, n: int = 512, seed: int = 0) -> torch.Tensor:
+        """Per-pixel median of up to n random frames of these episodes: the static scene, (3, 96, 96) uint8."""
+        rows = np.concatenate([np.arange(self.ep_from[e], self.ep_from[e] + self.ep_len[e]) for e in self.episodes])
+        pick = np.sort(np.random.default_rng(seed).choice(rows, size=min(n, len(rows)), replace=False))
+        return torch.from_numpy(np.median(np.asarray(self.frames[pick]), axis=0).astype(np.uint8)).permute(2, 0, 1)
+
     def episode(self, e: int) -> dict:
         """Whole episode e as arrays (frames (L,96,96,3) uint8, action/state in world units, env_state)."""
         lo, n = int(self.ep_from[e]), int(self.ep_len[e])

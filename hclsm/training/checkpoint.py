@@ -64,4 +64,5 @@ def load_model(path: str | Path | None = None, device: str | torch.device = "cpu
     except RuntimeError as e:
         raise CheckpointError(f"{path} does not match preset {cfg.preset_name!r}: {str(e).splitlines()[0]}") from e
     model.train(False)
+    torch.set_flush_denormal(True)  # denormal activations slow CPU inference several-fold (see trainer.py)
     return model.to(device)

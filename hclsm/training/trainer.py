@@ -76,8 +76,13 @@ class Trainer:
         self.run_dir, self.steps, self.device = Path(run_dir), steps, torch.device(device)
         self.val_every, self.ckpt_every, self.val_batches, self.progress = val_every, ckpt_every, val_batches, progress
         self.bf16 = (self.device.type == "cuda") if bf16 is None else bf16
+        # Trained weights drive some activations (exp(dt * A), saturated softmaxes) into denormal
+        # floats, which made CPU steps 3.4x slower (measured 4.6 s -> 1.35 s per tiny step).
+        torch.set_flush_denormal(True)
         torch.manual_seed(seed)
         self.model = HCLSM(cfg, train.normalizer).to(self.device)
+        # the static scene for the foreground-weighted reconstruction: identical on every rank
+        self.background = self.full_train.median_frame().to(self.device)
         self.target = copy.deepcopy(self.model).requires_grad_(False)
         self.engine = self.model  # what the loss is computed through: the model, or its DDP/FSDP wrapper
         if self.world > 1:
@@ -158,6 +163,9 @@ class Trainer:
 
     # ------------------------------------------------------------------ loop
     def _batch(self, ds: PushTClips, rng: np.random.Generator, train: bool = False) -> dict:
+        return self._draw(ds, rng, train) | {"background": self.background}
+
+    def _draw(self, ds: PushTClips, rng: np.random.Generator, train: bool) -> dict:
         B = self.cfg.batch_size
         if train and self.world > 1:
             if self.shard == "batch":  # every rank draws the same global batch and keeps its slice

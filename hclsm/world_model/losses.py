@@ -23,6 +23,23 @@ def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (x.float() * m).sum() / (m.expand_as(x).sum() + 1e-6)
 
 
+def foreground_weights(frames: torch.Tensor, w_fg: float, background: torch.Tensor | None = None) -> torch.Tensor:
+    """Per-pixel loss weights (B, T, 1, H, W): 1 + w_fg where a pixel differs from the static scene.
+
+    PushT's agent and block cover ~3% of the image; with plain MSE the decoder learned the table and
+    goal and stopped there (recon plateaued at the background's error), so slots never had to find
+    the objects. The static scene is the dataset's median frame (`background`, (3, H, W) in [0, 1],
+    from the trainer; the same on every data-parallel rank), else the batch's median frame."""
+    bg = background if background is not None else frames.flatten(0, 1).median(0).values
+    fg = ((frames - bg).abs().amax(2, keepdim=True) > 0.15).float()
+    return 1.0 + w_fg * fg
+
+
+def weighted_mse(img: torch.Tensor, target: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """(N, 3, H, W) x2, weights (N, 1, H, W) -> (N,) weighted mean squared error."""
+    return (w * (img - target) ** 2).sum((1, 2, 3)) / (3 * w.sum((1, 2, 3)))
+
+
 def match_slots(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """Permutation of target slots that best matches pred, per (B, T): (B, T, N, d) x2 -> index (B, T, N)."""
     cost = torch.cdist(pred.detach().float().flatten(0, 1), target.detach().float().flatten(0, 1)).cpu().numpy()
@@ -65,9 +82,11 @@ def compute_losses(model, target, batch: dict, stage: int) -> dict:
     alive = torch.sigmoid(alive_logits.float())
     out = {}
 
-    # --- reconstruction of every observed frame
+    # --- reconstruction of every observed frame, foreground pixels weighted up
+    bg = batch["background"].float() / 255.0 if "background" in batch else None
+    wpix = foreground_weights(frames, cfg.w_foreground, bg)
     image, masks, _ = model.decoder(slots.flatten(0, 1), alive.flatten(0, 1))
-    recon = ((image - frames.flatten(0, 1)) ** 2).mean((1, 2, 3)).reshape(B, T)
+    recon = weighted_mse(image, frames.flatten(0, 1), wpix.flatten(0, 1)).reshape(B, T)
     out["recon"] = masked_mean(recon, mask)
     # --- existence: a slot is "used" when it owns a visible share of the image; learned death
     used = (masks.detach().mean((2, 3)) > 0.001).float().reshape(B, T, -1)  # the agent is ~0.3% of the image
@@ -101,8 +120,8 @@ def compute_losses(model, target, batch: dict, stage: int) -> dict:
         out["jepa"] = masked_mean(jepa.mean((-1, -2)), m_next)
         pred_alive = model.alive_probs(pred)
         p_img, _, _ = model.decoder(pred.flatten(0, 1), pred_alive.flatten(0, 1))
-        out["pred_recon"] = masked_mean(((p_img - frames[:, 1:].flatten(0, 1)) ** 2).mean((1, 2, 3)).reshape(B, T - 1),
-                                        m_next)
+        out["pred_recon"] = masked_mean(
+            weighted_mse(p_img, frames[:, 1:].flatten(0, 1), wpix[:, 1:].flatten(0, 1)).reshape(B, T - 1), m_next)
         # rewards: next.reward at row t is the coverage after action t, i.e. of state t+1
         r_post = torch.sigmoid(model.reward_head(feats[:, 1:]).squeeze(-1).float())
         r_pred = torch.sigmoid(model.reward_head(model._features(pred, pred_alive)).squeeze(-1).float())
@@ -134,7 +153,8 @@ def compute_losses(model, target, batch: dict, stage: int) -> dict:
             imgs = torch.stack(imgs, 1)
             real = frames[:, c + 1: c + 1 + k]
             m_roll = mask[:, c + 1: c + 1 + k]
-            out["rollout_recon"] = masked_mean(((imgs - real) ** 2).mean((2, 3, 4)), m_roll)
+            err = weighted_mse(imgs.flatten(0, 1), real.flatten(0, 1), wpix[:, c + 1: c + 1 + k].flatten(0, 1))
+            out["rollout_recon"] = masked_mean(err.reshape(B, k), m_roll)
             total = total + cfg.w_pred_recon * out["rollout_recon"]
     else:
         total = total + 0.0 * sum(p.sum() for p in model.dynamics.parameters())  # keep DDP's graph complete

@@ -1,0 +1,74 @@
+"""Training throughput (frames/s = steps x batch x clip_len / s) of a preset on synthetic clips.
+
+    python benchmarks/train_throughput.py --preset small [--steps 30] [--device cuda]
+
+Synthetic uint8 clips isolate the model + optimiser from data loading (measured separately in
+benchmarks/data_throughput.py). Stage-2 steps (all losses), bf16 autocast on CUDA.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import write_result  # noqa: E402
+
+from hclsm.config import HCLSMConfig  # noqa: E402
+from hclsm.world_model.model import HCLSM  # noqa: E402
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--preset", default="small")
+    p.add_argument("--steps", type=int, default=30)
+    p.add_argument("--batch-size", type=int)
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--out", default=None)
+    args = p.parse_args()
+    cfg = HCLSMConfig.preset(args.preset, **({"batch_size": args.batch_size} if args.batch_size else {}))
+    dev = torch.device(args.device)
+    model = HCLSM(cfg).to(dev)
+    target = copy.deepcopy(model).requires_grad_(False)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    B, T = cfg.batch_size, cfg.clip_len
+    g = torch.Generator(device=dev).manual_seed(0)
+    batch = {"frames": torch.randint(0, 256, (B, T, 3, 96, 96), dtype=torch.uint8, device=dev, generator=g),
+             "actions": torch.rand(B, T, 2, device=dev, generator=g) * 2 - 1,
+             "mask": torch.ones(B, T, dtype=torch.bool, device=dev), "reward": torch.rand(B, T, device=dev, generator=g),
+             "agent_pos": torch.rand(B, T, 2, device=dev, generator=g) * 2 - 1,
+             "env_state": torch.rand(B, T, 10, device=dev, generator=g, dtype=torch.float64) * 300}
+
+    def step():
+        with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=dev.type == "cuda"):
+            loss = model(batch, target, 2)["total"]
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+
+    for _ in range(3):
+        step()
+    if dev.type == "cuda":
+        torch.cuda.synchronize()
+    t0 = time.perf_counter()
+    for _ in range(args.steps):
+        step()
+    if dev.type == "cuda":
+        torch.cuda.synchronize()
+    dt = time.perf_counter() - t0
+    fps = args.steps * B * T / dt
+    params = sum(q.numel() for q in model.parameters())
+    res = {"preset": args.preset, "batch_size": B, "clip_len": T, "steps_per_s": args.steps / dt,
+           "frames_per_s": fps, "params": params}
+    md = (f"| preset | params | batch x T | steps/s | training frames/s |\n|---|---|---|---|---|\n"
+          f"| {args.preset} | {params / 1e6:.2f}M | {B} x {T} | {args.steps / dt:.2f} | {fps:.0f} |")
+    write_result(f"train_throughput_{args.preset}_{dev.type}", res, md, args.out)
+
+
+if __name__ == "__main__":
+    main()

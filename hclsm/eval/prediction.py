@@ -4,8 +4,10 @@ out of the imagined slots with a ridge probe fit on training slots, compare with
     python -m hclsm.eval.prediction --data DIR [--checkpoint PATH] [--starts 100]
 
 The probe maps the model's permutation-invariant slot summary (alive-weighted mean and max over
-slots) to (x, y, cos, sin) of the block; it is fit on posterior slots of training episodes and
-applied unchanged to imagined slots of validation episodes.
+slots) to (x, y, cos, sin) of the block; it is fit on the states `observe` gives after the same
+3-frame context on training episodes (tracked slots differ from first-frame slots) and applied
+unchanged to imagined slots of validation episodes. Row 0 is the probe on the context's own
+posterior: the probe's error without any prediction.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ import json
 import numpy as np
 import torch
 
-HORIZONS = (1, 5, 10, 25)
+HORIZONS = (1, 5, 10, 25)  # plus 0: the probe on the last context frame's posterior (probe quality alone)
 
 
 def _target(env_state: np.ndarray) -> np.ndarray:
@@ -24,17 +26,23 @@ def _target(env_state: np.ndarray) -> np.ndarray:
 
 
 @torch.no_grad()
-def _features(model, frames: np.ndarray) -> np.ndarray:
-    out = []
-    for i in range(0, len(frames), 64):
-        f = torch.from_numpy(np.asarray(frames[i:i + 64])).permute(0, 3, 1, 2)[:, None]
-        st = model.observe(f)
-        out.append(model._features(st.slots, st.alive).float().numpy())
-    return np.concatenate(out)
+def _context_features(model, clips, picks, context: int) -> tuple[np.ndarray, np.ndarray]:
+    """Features of the state after observing `context` frames (with their actions) at each (episode, start),
+    and the true env_state of the last context frame: probe inputs made the way evaluation makes them."""
+    feats, states = [], []
+    for e, s in picks:
+        ep = clips.episode(e)
+        f = torch.from_numpy(ep["frames"][s:s + context]).permute(0, 3, 1, 2)[None]
+        a = model.normalizer.normalize(torch.from_numpy(ep["action"][s:s + context - 1]).double()).float()[None]
+        st = model.observe(f, a if context > 1 else None)
+        feats.append(model._features(st.slots, st.alive).float().numpy()[0])
+        states.append(ep["env_state"][s + context - 1])
+    return np.stack(feats), np.stack(states)
 
 
 def fit_ridge(x: np.ndarray, y: np.ndarray, lam: float = 1e-2):
-    mu, sd = x.mean(0), x.std(0) + 1e-6
+    mu, sd = x.mean(0), x.std(0)
+    sd = np.maximum(sd, 0.05 * sd.mean() + 1e-8)  # near-constant features must not blow up off-distribution
     xs = np.c_[(x - mu) / sd, np.ones(len(x))]
     w = np.linalg.solve(xs.T @ xs + lam * len(x) * np.eye(xs.shape[1]), xs.T @ y)
     return lambda z: np.c_[(z - mu) / sd, np.ones(len(z))] @ w
@@ -48,18 +56,18 @@ def _errors(pred: np.ndarray, true_state: np.ndarray) -> tuple[np.ndarray, np.nd
 
 
 @torch.no_grad()
-def evaluate(model, train, val, context: int = 3, starts: int = 100, probe_frames: int = 2000, seed: int = 0) -> dict:
+def evaluate(model, train, val, context: int = 3, starts: int = 100, probe_frames: int = 600, seed: int = 0) -> dict:
     rng = np.random.default_rng(seed)
-    es = train.arrays["env_state"]
-    rows = np.concatenate([np.arange(train.ep_from[e], train.ep_from[e] + train.ep_len[e]) for e in train.episodes])
-    rows = rng.choice(rows, size=min(probe_frames, len(rows)), replace=False)
-    probe = fit_ridge(_features(model, train.frames[rows]), _target(es[rows]))
+    train_picks = [(int(e), st) for e in train.episodes for st in range(int(train.ep_len[e]) - context + 1)]
+    train_picks = [train_picks[i] for i in rng.choice(len(train_picks), min(probe_frames, len(train_picks)), False)]
+    x, states = _context_features(model, train, train_picks, context)
+    probe = fit_ridge(x, _target(states))
     H = max(HORIZONS)
     cands = [(int(e), s) for e in val.episodes for s in range(int(val.ep_len[e]) - context - H + 1)]
     if not cands:
         raise ValueError(f"validation episodes are shorter than context + {H} steps")
     pick = [cands[i] for i in rng.choice(len(cands), size=min(starts, len(cands)), replace=False)]
-    res = {h: {"model_pos": [], "model_ang": [], "copy_pos": [], "copy_ang": []} for h in HORIZONS}
+    res = {h: {"model_pos": [], "model_ang": [], "copy_pos": [], "copy_ang": []} for h in (0, *HORIZONS)}
     for e, s in pick:
         ep = val.episode(e)
         f = torch.from_numpy(ep["frames"][s:s + context]).permute(0, 3, 1, 2)[None]
@@ -67,11 +75,12 @@ def evaluate(model, train, val, context: int = 3, starts: int = 100, probe_frame
         st = model.observe(f, acts[:, : context - 1])
         traj = model.imagine(st, acts[:, context - 1:])
         feats = model._features(traj.slots[0], traj.alive[0]).float().numpy()  # (H, 2d)
-        pred = probe(feats)
+        post = model._features(st.slots, st.alive).float().numpy()  # (1, 2d): h = 0
+        pred = np.concatenate([probe(post), probe(feats)])  # row h = h steps ahead
         last = ep["env_state"][s + context - 1]
-        for h in HORIZONS:
+        for h in (0, *HORIZONS):
             true = ep["env_state"][s + context - 1 + h][None]
-            p, a = _errors(pred[h - 1][None], true)
+            p, a = _errors(pred[h][None], true)
             c = _target(last[None])
             cp, ca = _errors(c, true)
             res[h]["model_pos"].append(p[0])

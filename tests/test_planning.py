@@ -166,7 +166,7 @@ def test_vector_env_equals_single_envs(dream_checkpoint):
 
 @pytest.mark.xfail(strict=True, reason=(
     "known shortfall, measured 2026-12-13: CEM on CPU-trained tiny models ends farther from P1 goals than "
-    "uniform random actions (this 90-step model: 18.4 vs 4.7; the shipped 1600-step model over 10 val20 "
+    "uniform random actions (the shipped 1600-step model over 10 val20 "
     "pairs: 17.1 vs 12.5, scripts/evaluate_shipped.sh). strict: remove this marker once it passes."))
 def test_mpc_on_a_tiny_trained_model_beats_random_on_p1_cost(tiny_run, tiny_dataset):
     import sys

@@ -36,5 +36,18 @@ for dtype, tol in ((torch.float32, 1e-5), (torch.bfloat16, 1e-2)):
         for name, err in checks.items():
             if not err < tol:  # NaN (an unwritten, poisoned element) fails too
                 failures.append(f"{dtype} {(n, T, D, S)} {name}: rel err {err}")
+# without D and h0 (the HAS_D / HAS_H0 = False paths), gradients of the remaining inputs
+g = torch.Generator().manual_seed(7)
+x, dt = torch.randn(2, 6, 5, generator=g), torch.nn.functional.softplus(torch.randn(2, 6, 5, generator=g))
+A = -torch.rand(5, 3, generator=g) - 0.1
+B, C = torch.randn(2, 6, 3, generator=g), torch.randn(2, 6, 3, generator=g)
+args = [t.requires_grad_(True) for t in (x, dt, A, B, C)]
+ref_args = [t.detach().double().requires_grad_(True) for t in args]
+selective_scan(*args).square().sum().backward()
+selective_scan_ref(*ref_args).square().sum().backward()
+for name, a, b in zip("x dt A B C".split(), args, ref_args, strict=True):
+    err = ((a.grad.double() - b.grad).abs().max() / b.grad.abs().max()).item()
+    if not err < 1e-5:
+        failures.append(f"no D/h0: d{name} rel err {err}")
 print("\n".join(failures) or "ok")
 sys.exit(1 if failures else 0)

@@ -25,13 +25,9 @@ def _out(*shape, device):
 
 
 @triton.jit
-def _fwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, y_ptr, hlast_ptr, hck_ptr,
-         T, Dm, S, NCK,
-         HAS_D: tl.constexpr, HAS_H0: tl.constexpr, CHUNK: tl.constexpr,
-         BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr):
-    n = tl.program_id(0)
-    pd = tl.program_id(1)
-    offs_d = pd * BLOCK_D + tl.arange(0, BLOCK_D)
+def _tile(A_ptr, D_ptr, Dm, S, HAS_D: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr):
+    """This program's channel block: offsets, masks, A (BLOCK_D, BLOCK_S) and D (BLOCK_D,) in fp32."""
+    offs_d = tl.program_id(1) * BLOCK_D + tl.arange(0, BLOCK_D)
     offs_s = tl.arange(0, BLOCK_S)
     md = offs_d < Dm
     ms = offs_s < S
@@ -39,6 +35,18 @@ def _fwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, y_ptr, hlast_ptr, hc
     A = tl.load(A_ptr + offs_d[:, None] * S + offs_s[None, :], mask=m2, other=0.0).to(tl.float32)
     if HAS_D:
         Dv = tl.load(D_ptr + offs_d, mask=md, other=0.0).to(tl.float32)
+    else:
+        Dv = tl.zeros((BLOCK_D,), dtype=tl.float32)
+    return offs_d, offs_s, md, ms, m2, A, Dv
+
+
+@triton.jit
+def _fwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, y_ptr, hlast_ptr, hck_ptr,
+         T, Dm, S, NCK,
+         HAS_D: tl.constexpr, HAS_H0: tl.constexpr, CHUNK: tl.constexpr,
+         BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr):
+    n = tl.program_id(0)
+    offs_d, offs_s, md, ms, m2, A, Dv = _tile(A_ptr, D_ptr, Dm, S, HAS_D, BLOCK_D, BLOCK_S)
     hoff = n * Dm * S + offs_d[:, None] * S + offs_s[None, :]
     if HAS_H0:
         h = tl.load(h0_ptr + hoff, mask=m2, other=0.0).to(tl.float32)
@@ -67,15 +75,7 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, hck_ptr, dy_ptr, dhlast_ptr,
          HAS_D: tl.constexpr, HAS_DHLAST: tl.constexpr, CHUNK: tl.constexpr,
          BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr):
     n = tl.program_id(0)
-    pd = tl.program_id(1)
-    offs_d = pd * BLOCK_D + tl.arange(0, BLOCK_D)
-    offs_s = tl.arange(0, BLOCK_S)
-    md = offs_d < Dm
-    ms = offs_s < S
-    m2 = md[:, None] & ms[None, :]
-    A = tl.load(A_ptr + offs_d[:, None] * S + offs_s[None, :], mask=m2, other=0.0).to(tl.float32)
-    if HAS_D:
-        Dv = tl.load(D_ptr + offs_d, mask=md, other=0.0).to(tl.float32)
+    offs_d, offs_s, md, ms, m2, A, Dv = _tile(A_ptr, D_ptr, Dm, S, HAS_D, BLOCK_D, BLOCK_S)
     hoff = n * Dm * S + offs_d[:, None] * S + offs_s[None, :]
     if HAS_DHLAST:
         g = tl.load(dhlast_ptr + hoff, mask=m2, other=0.0).to(tl.float32)  # dL/dh_T from the last state

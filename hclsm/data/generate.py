@@ -132,7 +132,7 @@ def _init_worker(counter) -> None:
 _COUNTER = None
 
 
-def write_shard(task: tuple[Path, list, int, dict, str]) -> dict:
+def write_shard(task: tuple[Path, list, str]) -> dict:
     """Roll a contiguous block of episodes and write them as one LeRobot dataset (a shard).
 
     Each worker encodes its own videos, so writing scales with workers; the shards are
@@ -142,7 +142,7 @@ def write_shard(task: tuple[Path, list, int, dict, str]) -> dict:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     datasets.disable_progress_bars()
-    root, episode_tasks, _, _, repo_id = task
+    root, episode_tasks, repo_id = task
     ds = LeRobotDataset.create(
         repo_id, fps=PUSHT_FPS, features=PUSHT_FEATURES, root=root, robot_type="pusht",
         use_videos=True, streaming_encoding=True, video_backend="pyav",
@@ -206,7 +206,7 @@ def generate(
     # A few shards per worker keep the workers busy to the end; contiguous blocks keep episode order.
     n_shards = min(episodes, workers * 4 if workers > 1 else 1)
     bounds = np.linspace(0, episodes, n_shards + 1).round().astype(int)
-    shards = [(partial / "shards" / f"{k:04d}", ep_tasks[bounds[k]:bounds[k + 1]], 0, mix, repo_id)
+    shards = [(partial / "shards" / f"{k:04d}", ep_tasks[bounds[k]:bounds[k + 1]], repo_id)
               for k in range(n_shards)]
     t0 = time.perf_counter()
     ctx = mp.get_context("spawn")

@@ -10,7 +10,6 @@ import json
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 
@@ -35,17 +34,20 @@ class SB3Agent:
         self.latencies = []
 
     def _obs(self, obs, env):
+        from hclsm.envs.dream import latent_observation
+        from hclsm.envs.wrappers import keypoint_observation
+
         if self.model is None:
             e = env.unwrapped
-            kp = e.get_keypoints(e._block_shapes).flatten()
-            return (np.concatenate([kp, np.asarray(e.agent.position)]) / 512.0).clip(0, 1).astype(np.float32)
+            return keypoint_observation(e.get_keypoints(e._block_shapes), e.agent.position)
         with torch.no_grad():
             f = torch.from_numpy(obs["pixels"]).permute(2, 0, 1)[None, None]
-            st = self.model.observe(f)
-            return torch.cat([st.slots.flatten(1), st.alive], 1)[0].float().numpy()
+            return latent_observation(self.model.observe(f))[0].numpy()
 
     def act(self, obs, env):
         t0 = time.perf_counter()
         a, _ = self.policy.predict(self._obs(obs, env), deterministic=True)
         self.latencies.append(time.perf_counter() - t0)
-        return ((np.clip(a, -1, 1) + 1.0) * 256.0).astype(np.float32)
+        from hclsm.envs.wrappers import agent_to_world
+
+        return agent_to_world(a)

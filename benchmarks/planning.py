@@ -26,23 +26,20 @@ import hclsm  # noqa: E402,F401
 from hclsm.envs import pusht_sim  # noqa: E402
 from hclsm.planners import CEM, PlannerConfig  # noqa: E402
 from hclsm.planners.costs import TaskCost  # noqa: E402
+from hclsm.planners.mpc import WorldModelMPC  # noqa: E402
 from hclsm.training.checkpoint import load_model  # noqa: E402
 
 
 def replan_latency(model, device, repeats: int, sizes: dict) -> list[float]:
-    f = torch.from_numpy(pusht_sim.make_env().reset(seed=0)[0]["pixels"]).permute(2, 0, 1)[None, None].to(device)
-    cem = CEM(PlannerConfig(**sizes), device=device)
+    """Seconds of WorldModelMPC's replan (observe + CEM over imagine), timed by the agent itself."""
+    obs = pusht_sim.make_env().reset(seed=0)[0]
+    mpc = WorldModelMPC(model, CEM(PlannerConfig(**sizes), device=device), lambda state: TaskCost(model),
+                        device=device)
     out = []
-    with torch.no_grad():
-        for _ in range(repeats + 1):
-            t0 = time.perf_counter()
-            st = model.observe(f)
-            rep = st.index(torch.zeros(sizes["samples"], dtype=torch.long, device=device))
-            cost = TaskCost(model)
-            cem.plan(lambda a, c=cost, r=rep: c(model.imagine(r, a)))
-            if device.type == "cuda":
-                torch.cuda.synchronize()
-            out.append(time.perf_counter() - t0)
+    for _ in range(repeats + 1):
+        mpc.reset()  # empty action queue and history: every act() replans from the same frame
+        mpc.act(obs)
+        out.append(mpc.latencies[-1])
     return out[1:]  # the first includes one-time allocation
 
 

@@ -109,11 +109,15 @@ class _DreamCore:
     def observations(self, state=None):
         st = state if state is not None else self.state
         if self.obs_type == "latent":
-            flat = torch.cat([st.slots.flatten(1), st.alive], 1).float().cpu().numpy()
-            return flat
+            return latent_observation(st).cpu().numpy()
         img = (self.model.render(st).clamp(0, 1) * 255).round().to(torch.uint8).permute(0, 2, 3, 1).cpu().numpy()
         agent = self.model.normalizer.unnormalize(self.model.agent_position(st).double()).clamp(0, 512).cpu().numpy()
         return {"pixels": img, "agent_pos": agent}
+
+
+def latent_observation(state) -> torch.Tensor:
+    """A LatentState -> the `latent` observation (B, N * d + N): slots flattened, then alive probabilities."""
+    return torch.cat([state.slots.flatten(1), state.alive], 1).float()
 
 
 def _row(obs, i):

@@ -12,6 +12,7 @@ import numpy as np
 import torch
 
 from hclsm.envs import pusht_sim
+from hclsm.envs.wrappers import agent_to_world
 from hclsm.eval.protocols import p1_distance
 from hclsm.geometry import GOAL_POSE, tee_keypoints
 from hclsm.planners.cem import CEM
@@ -62,20 +63,16 @@ class OracleMPC:
         self.planner.reset()
         self.latencies: list[float] = []
 
-    @staticmethod
-    def to_world(a_norm):
-        return ((np.asarray(a_norm, dtype=np.float64) + 1.0) * 256.0).clip(0, 512).astype(np.float32)
-
     def act(self, obs: dict, env) -> np.ndarray:
         if not self.queue:
             t0 = time.perf_counter()
             start = pusht_sim.get_state(env)
 
             def cost(actions: torch.Tensor) -> torch.Tensor:
-                return torch.from_numpy(sim_costs(self.sim, start, self.to_world(actions.numpy()), self.goal, self.mode))
+                return torch.from_numpy(sim_costs(self.sim, start, agent_to_world(actions.numpy()), self.goal, self.mode))
 
             blocks = self.planner.plan(cost, self.planner.warm_start(self.execute_blocks))
             self.latencies.append(time.perf_counter() - t0)
             fs = self.planner.cfg.frameskip
             self.queue = list(blocks[: self.execute_blocks].repeat_interleave(fs, 0).numpy())
-        return self.to_world(self.queue.pop(0))
+        return agent_to_world(self.queue.pop(0))

@@ -7,6 +7,16 @@ import numpy as np
 from gymnasium import spaces
 
 
+def agent_to_world(a) -> np.ndarray:
+    """(..., 2) agent actions in [-1, 1] (clipped) -> gym_pusht targets in [0, 512], float32."""
+    return ((np.clip(np.asarray(a, dtype=np.float64), -1.0, 1.0) + 1.0) * 256.0).astype(np.float32)
+
+
+def keypoint_observation(keypoints, agent_pos) -> np.ndarray:
+    """8 T keypoints (16,) + agent xy (2,) in px -> (18,) float32 in [0, 1]: what real-env SB3 policies see."""
+    return (np.concatenate([np.ravel(keypoints), np.ravel(agent_pos)]) / 512.0).clip(0, 1).astype(np.float32)
+
+
 class NormalizedAction(gym.ActionWrapper):
     """Agent actions in [-1, 1]^2 <-> gym_pusht's absolute targets in [0, 512]^2."""
 
@@ -18,7 +28,7 @@ class NormalizedAction(gym.ActionWrapper):
         a = np.asarray(a, dtype=np.float32)
         if not np.isfinite(a).all():
             raise ValueError(f"action contains NaN or inf: {a}")
-        return ((np.clip(a, -1.0, 1.0) + 1.0) * 256.0).astype(np.float32)
+        return agent_to_world(a)
 
     @staticmethod
     def to_agent(world: np.ndarray) -> np.ndarray:
@@ -33,7 +43,7 @@ class KeypointObservation(gym.ObservationWrapper):
         self.observation_space = spaces.Box(0.0, 1.0, (18,), np.float32)
 
     def observation(self, obs):
-        return (np.concatenate([obs["environment_state"], obs["agent_pos"]]) / 512.0).clip(0, 1).astype(np.float32)
+        return keypoint_observation(obs["environment_state"], obs["agent_pos"])
 
 
 def make_real_env(max_episode_steps: int = 300) -> gym.Env:

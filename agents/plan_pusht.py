@@ -32,6 +32,10 @@ from hclsm.planners.costs import GoalCost, TaskCost, pose_to_world  # noqa: E402
 from hclsm.planners.mpc import WorldModelMPC  # noqa: E402
 
 P2_SIZES = dict(samples=128, iterations=4, elites=16, horizon=8, frameskip=5)  # 40-step look-ahead
+# Without a GPU one imagine of the small preset over 40 steps takes 0.7 / 1.5 / 5.7 s for 8 / 32 / 128
+# candidates (2026-12-13, 1 thread): 128 x 4 would need an hour for 3 episodes. This keeps the
+# default CPU run to minutes; pass --samples/--iterations/--horizon for the GPU sizes.
+P2_SIZES_CPU = dict(samples=16, iterations=3, elites=4, horizon=5, frameskip=5)
 P1_SIZES = dict(samples=300, iterations=30, elites=30, horizon=5, frameskip=5)  # DINO-WM / LeWM protocol
 
 
@@ -87,23 +91,8 @@ class ModelAgent:
         return [(i * 255).astype(np.uint8) for i in imgs]
 
 
-class OracleAgent:
-    def __init__(self, planner, protocol):
-        from hclsm.envs.oracle import OracleMPC
-
-        self.inner = OracleMPC(planner, mode="task" if protocol == "p2" else "goal")
-        self.latencies = self.inner.latencies
-
-    def reset(self, goal_state=None, **_):
-        self.inner.reset(goal_state)
-        self.latencies = self.inner.latencies
-
-    def act(self, obs, env):
-        return self.inner.act(obs, env)
-
-
 def build_agent(args, device):
-    sizes = dict(P1_SIZES if args.protocol == "p1" else P2_SIZES)
+    sizes = dict(P1_SIZES if args.protocol == "p1" else P2_SIZES if device.type == "cuda" else P2_SIZES_CPU)
     for k in sizes:
         v = getattr(args, k)
         if v is not None:
@@ -113,7 +102,9 @@ def build_agent(args, device):
     if args.agent == "random":
         return RandomAgent(args.seed), None
     if args.agent == "oracle-cem":
-        return OracleAgent(CEM(pcfg), args.protocol), None
+        from hclsm.envs.oracle import OracleMPC
+
+        return OracleMPC(CEM(pcfg), mode="task" if args.protocol == "p2" else "goal"), None
     if args.agent.startswith("sb3:"):
         from agents.sb3_agent import SB3Agent
 
@@ -127,6 +118,11 @@ def build_agent(args, device):
     except CheckpointError as e:
         raise SystemExit(f"error: {e}") from None
     return ModelAgent(model, planner, args.protocol, device), model
+
+
+def planner_of(agent):
+    """The CEM/MPPI an agent plans with, or None (random, SB3)."""
+    return getattr(getattr(agent, "mpc", agent), "planner", None)
 
 
 def save_gif(path: Path, frames: list[np.ndarray]) -> None:
@@ -181,6 +177,10 @@ def main(argv=None) -> dict:
     out = Path(args.out) / f"{args.protocol}_{args.agent.replace(':', '_').replace('/', '_')}_{args.planner}"
     out.mkdir(parents=True, exist_ok=True)
     agent, model = build_agent(args, device)
+    if args.protocol == "p2" and device.type != "cuda" and planner_of(agent) is not None:
+        print(f"no GPU: P2 planner {planner_of(agent).cfg.samples} x {planner_of(agent).cfg.iterations}, horizon "
+              f"{planner_of(agent).cfg.horizon} blocks (GPU default: 128 x 4, horizon 8); --samples/--iterations/"
+              "--horizon override it", file=sys.stderr)
 
     from tqdm import tqdm
 
@@ -227,7 +227,7 @@ def main(argv=None) -> dict:
         summary = protocols.summarize(results, args.protocol) | {
             "agent": args.agent, "planner": args.planner, "device": str(device),
             "device_name": torch.cuda.get_device_name(0) if device.type == "cuda" else "cpu",
-            "planner_sizes": vars(agent.mpc.planner.cfg) if hasattr(agent, "mpc") else None,
+            "planner_sizes": vars(planner_of(agent).cfg) if planner_of(agent) else None,
             "checkpoint": args.checkpoint or "shipped", "wall_s": time.perf_counter() - t_start,
             "date": time.strftime("%Y-%m-%d")}
         (out / "results.json").write_text(json.dumps(

@@ -22,6 +22,7 @@ class HCLSMConfig:
     slot_iters_tracking: int = 1
     birth_threshold: float = 0.5  # residual attention a token must exceed for a dead slot to be born there
     alive_threshold: float = 0.5
+    min_owned_pixels: int = 8  # a slot owning fewer argmax pixels is taught to die (agent: ~28 px)
     # decoder (spatial broadcast at 12x12, upsampled x8)
     dec_channels: int = 48
     # dynamics

@@ -40,6 +40,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--fsdp", action="store_true", help="under torchrun: FSDP instead of DDP (larger presets)")
     p.add_argument("--shard", choices=("episodes", "batch"), default="episodes",
                    help="under torchrun: per-rank episode shards, or slices of one shared global batch")
+    p.add_argument("--reference-ssm", action="store_true",
+                   help="plain PyTorch SSM loop instead of the hclsm.kernels fast path (debugging)")
     p.add_argument("--time-budget-s", type=float, help="shrink --steps to what fits in this many seconds")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     args = p.parse_args(argv)
@@ -67,6 +69,8 @@ def main(argv: list[str] | None = None) -> None:
                 p.error("--data and --out are required (or --resume RUN_DIR)")
             over = {k: v for k, v in (("batch_size", args.batch_size), ("clip_len", args.clip_len),
                                       ("lr", args.lr)) if v is not None}
+            if args.reference_ssm:
+                over["use_reference_ssm"] = True
             cfg = HCLSMConfig.preset(args.preset, **over)
             clips = PushTClips.open(args.data, clip_len=cfg.clip_len)
             train, val = clips.split(args.val_fraction, seed=args.seed)

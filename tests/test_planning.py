@@ -10,7 +10,7 @@ from hclsm.config import HCLSMConfig
 from hclsm.data.clips import PushTClips
 from hclsm.eval import protocols
 from hclsm.planners import CEM, MPPI, PlannerConfig
-from hclsm.planners.costs import slot_set_distance
+from hclsm.planners.costs import p2_cost, slot_set_distance
 from hclsm.world_model.model import HCLSM
 
 
@@ -61,6 +61,17 @@ def test_slot_set_distance_ignores_slot_order():
     assert float(slot_set_distance(other, g, alive)) > 0.1
 
 
+def test_p2_cost_scores_the_best_step_and_rewards_success():
+    # (a) passes through the goal and drifts off; (b) creeps closer and ends nearer than (a) ends
+    dist = torch.tensor([[80.0, 5.0, 60.0], [80.0, 50.0, 30.0]], dtype=torch.float64)
+    cov = torch.tensor([[0.2, 0.96, 0.4], [0.2, 0.5, 0.7]], dtype=torch.float64)
+    c = p2_cost(dist, cov)
+    assert c[0] < c[1] - 5.0  # the success bonus (10) is what separates them
+    # the last step breaks ties between equal peaks
+    c2 = p2_cost(torch.tensor([[5.0, 60.0], [5.0, 20.0]]), torch.tensor([[0.96, 0.1], [0.96, 0.6]]))
+    assert c2[1] < c2[0]
+
+
 def test_planner_config_rejects_bad_sizes():
     with pytest.raises(ValueError, match="elites"):
         PlannerConfig(samples=10, elites=20)
@@ -83,24 +94,23 @@ def test_wilson_interval():
     assert lo == pytest.approx(0.604, abs=2e-3) and hi == pytest.approx(0.841, abs=2e-3)
 
 
-class _Oracle:
-    def __init__(self, planner):
-        from hclsm.envs.oracle import OracleMPC
-
-        self.inner = OracleMPC(planner, mode="goal")
-
-    def reset(self, goal_state=None, **_):
-        self.inner.reset(goal_state)
-        self.latencies = self.inner.latencies
-
-    def act(self, obs, env):
-        return self.inner.act(obs, env)
-
-
 def test_oracle_solves_the_p1_pairs_it_is_given(tiny_dataset):
     pairs = protocols.p1_pairs(PushTClips.open(tiny_dataset[0]), 5, seed=0)
-    res = protocols.run_p1(_Oracle(CEM(PlannerConfig(samples=64, iterations=3, elites=8))), pairs)
+    from hclsm.envs.oracle import OracleMPC
+
+    res = protocols.run_p1(OracleMPC(CEM(PlannerConfig(samples=64, iterations=3, elites=8)), mode="goal"), pairs)
     assert sum(r.success for r in res) / len(res) >= 0.8, [(r.success, r.steps) for r in res]
+
+
+def test_oracle_solves_a_p2_episode_and_commits_to_the_successful_plan():
+    """Seed 1003 with the P2 oracle design (best-step cost + commit; 20/20 on seeds 1000-1019 in
+    benchmarks/results, 2026-12-13) succeeds in ~42 steps; the last plan is executed to its success step."""
+    from hclsm.envs.oracle import OracleMPC
+
+    agent = OracleMPC(CEM(PlannerConfig(samples=64, iterations=3, elites=8, horizon=8, frameskip=5)))
+    (res,) = protocols.run_p2(agent, [1003], max_steps=100)
+    assert res.success and res.max_reward == 1.0, (res.steps, res.max_reward)
+    assert res.steps > 5 * len(res.latencies)  # at least one plan ran past the usual 5-step block
 
 
 @pytest.fixture(scope="module")
@@ -163,11 +173,10 @@ def test_vector_env_equals_single_envs(dream_checkpoint):
         np.testing.assert_allclose(vr, [o[1] for o in outs], atol=1e-5)
 
 
-
 @pytest.mark.xfail(strict=True, reason=(
     "known shortfall, measured 2026-12-13: CEM on CPU-trained tiny models ends farther from P1 goals than "
-    "uniform random actions (the shipped 1600-step model over 10 val20 "
-    "pairs: 17.1 vs 12.5, scripts/evaluate_shipped.sh). strict: remove this marker once it passes."))
+    "uniform random actions (checkpoints/hclsm_tiny_cpu.pt over 10 val20 pairs: 17.1 vs 12.5, "
+    "scripts/evaluate_shipped.sh; the H100-trained small checkpoint: 0/7, 15.0). strict: remove this marker once it passes."))
 def test_mpc_on_a_tiny_trained_model_beats_random_on_p1_cost(tiny_run, tiny_dataset):
     import sys
     from pathlib import Path

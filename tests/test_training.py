@@ -92,3 +92,28 @@ def test_pretrain_cli_reports_bad_data_and_resume(tmp_path, tiny_dataset):
     shutil.copy(out / "last.pt", tmp_path / "keep.pt")
     pretrain.main(["--resume", str(out), "--steps", "3", "--val-every", "3"])
     assert torch.load(out / "last.pt", weights_only=False)["step"] == 3
+
+
+def test_time_budget_ignores_one_off_startup_costs(tiny_dataset, tmp_path, monkeypatch):
+    """A fake clock: every loss evaluation takes 0.1 s and the very first one 20 s more (CUDA context,
+    Triton JIT). A 30 s budget leaves 5.3 s after step 30 (20 + 3.0 + two 0.1 s probes = 23.2 s spent),
+    i.e. 53 more steps: 83 in all (timing the first 30 steps instead would have stopped at ~37)."""
+    import hclsm.training.trainer as trainer_mod
+    import hclsm.world_model.losses as losses_mod
+
+    clock, real = {"t": 0.0, "calls": 0}, losses_mod.compute_losses
+
+    def fake_losses(*a, **k):
+        clock["t"] += 0.1 + (20.0 if clock["calls"] == 0 else 0.0)
+        clock["calls"] += 1
+        return real(*a, **k)
+
+    monkeypatch.setattr(trainer_mod, "compute_losses", fake_losses)  # rate_probe, validate
+    monkeypatch.setattr(losses_mod, "compute_losses", fake_losses)  # HCLSM.forward (train steps)
+    monkeypatch.setattr(trainer_mod.time, "perf_counter", lambda: clock["t"])
+    cfg = CFG.replace(batch_size=2, clip_len=4)
+    train, val = _splits(tiny_dataset[0], clip_len=4)
+    tr = Trainer(cfg, train, val, tmp_path / "run", steps=10_000, time_budget_s=30.0, val_every=10_000,
+                 ckpt_every=10_000, progress=False, val_batches=1)
+    res = tr.fit()
+    assert tr.steps in (82, 83) and res.step == tr.steps, tr.steps  # 82: 5.3 / 0.1 rounds down in floats

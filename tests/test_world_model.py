@@ -6,7 +6,7 @@ import torch
 from hclsm.config import HCLSMConfig
 from hclsm.world_model.causal import notears
 from hclsm.world_model.dynamics.events import causal_event_mask
-from hclsm.world_model.losses import compute_losses
+from hclsm.world_model.losses import compute_losses, slots_owning_pixels
 from hclsm.world_model.model import HCLSM
 from hclsm.world_model.relation import RelationGraph
 
@@ -111,6 +111,20 @@ def test_event_mask_is_causal_and_never_empty():
     assert m.any(-1).all()  # every query may attend somewhere (the paper's NaN)
     assert not m.triu(1).any()  # never the future
     assert m[3].tolist() == [False, True, False, True, False]
+
+
+def test_a_slot_is_used_only_where_it_owns_pixels_not_a_soft_share():
+    # slot 0 owns the background, slot 1 a 3x3 "agent" (9 px), slot 2 is everywhere but never the
+    # largest (a soft 20% share, which the old share rule counted as used), slot 3 owns 4 px.
+    logits = torch.zeros(1, 4, 96, 96)
+    logits[0, 0] = 3.0
+    logits[0, 2] = 2.0
+    logits[0, 1, 10:13, 10:13] = 9.0
+    logits[0, 3, 50:52, 50:52] = 9.0
+    masks = logits.softmax(1)
+    assert masks[0, 2].mean() > 0.2
+    assert slots_owning_pixels(masks, 8).tolist() == [[True, True, False, False]]
+    assert slots_owning_pixels(masks, 4).tolist() == [[True, True, False, True]]
 
 
 def test_augmented_lagrangian_multiplier_is_updated():

@@ -4,8 +4,9 @@
   permutations for N <= 7 slots, else a Sinkhorn soft matching), weighted by the goal's alive slots.
 - `pose_distance`: mean T-keypoint distance (px) between predicted and goal block poses.
 - `GoalCost`: P1 (reach a goal image): slot-set + agent position + block keypoint terms at the final state.
-- `TaskCost`: P2 (push the T onto its target): keypoint distance to the fixed goal pose along the
-  horizon, minus predicted reward, plus an approach term (reach the block before pushing it).
+- `p2_cost`: the P2 score of a trajectory from its keypoint distances and coverages: its best step.
+- `TaskCost`: P2 (push the T onto its target) on the model: `p2_cost` of the predicted block pose and
+  of the coverage the reward head implies, plus an approach term (reach the block before pushing it).
 """
 
 from __future__ import annotations
@@ -78,14 +79,28 @@ class GoalCost:
         return c + self.w_pose * pose_distance(pose, self.goal_pose)
 
 
+SUCCESS_COVERAGE = 0.95  # gym_pusht's success_threshold; its reward is coverage / 0.95 clipped to 1
+
+
+def p2_cost(kp_dist: torch.Tensor, coverage: torch.Tensor) -> torch.Tensor:
+    """(K, L) mean keypoint distance to the goal (px) and coverage -> (K,) cost of each trajectory.
+
+    Per step: distance per 50 px, minus twice the coverage, minus 10 once coverage passes success.
+    A trajectory scores its *best* step, since P2 succeeds at the first step past 0.95 (a mean or
+    last-step score prefers plans that approach slowly and never arrive); its last step adds a tenth
+    so that, among plans that peak alike, the one that stays near the goal wins. Measured with the
+    exact simulator in benchmarks/results/oracle_p2.md.
+    """
+    step = kp_dist / 50.0 - 2.0 * coverage - 10.0 * (coverage > SUCCESS_COVERAGE).to(kp_dist.dtype)
+    return step.min(1).values + 0.1 * step[:, -1]
+
+
 @dataclass
 class TaskCost:
-    """P2 cost: T keypoints onto the fixed target, predicted reward, and an approach term."""
+    """P2 cost on imagined trajectories: `p2_cost` plus an approach term (agent to block, px / 256)."""
 
     model: object
     goal_pose: torch.Tensor = None  # (3,) px
-    w_pose: float = 0.02
-    w_reward: float = 1.0
     w_approach: float = 0.5
 
     def __post_init__(self):
@@ -95,9 +110,7 @@ class TaskCost:
     def __call__(self, traj) -> torch.Tensor:
         pose = pose_to_world(self.model.block_pose(traj))  # (K, H, 3)
         dist = pose_distance(pose, self.goal_pose.to(pose.device))  # (K, H)
-        reward = self.model.reward(traj)  # (K, H)
+        coverage = SUCCESS_COVERAGE * self.model.reward(traj)  # the reward head predicts coverage / 0.95
         agent = self.model.normalizer.unnormalize(self.model.agent_position(traj)[:, -1])  # px
         approach = (agent - pose[:, -1, :2]).norm(dim=-1) / 256.0
-        H = dist.shape[1]
-        w = torch.linspace(0.5, 1.0, H, device=dist.device)  # later steps matter more
-        return (self.w_pose * dist * w).mean(-1) - self.w_reward * (reward * w).mean(-1) + self.w_approach * approach
+        return p2_cost(dist, coverage) + self.w_approach * approach

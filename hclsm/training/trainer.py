@@ -215,17 +215,20 @@ class Trainer:
         return row
 
     def rate_probe(self) -> float:
-        """Seconds of one stage-2 forward + backward on a training batch; no state changes."""
+        """Seconds of one stage-2 forward + backward on a training batch; no state changes.
+
+        Runs it twice and times the second: the first compiles stage 2's kernels."""
         rng_state, torch_state = self.rng.bit_generator.state, torch.get_rng_state()
         batch = self._batch(self.train_set, np.random.default_rng(0))
-        t0 = time.perf_counter()
-        with self._autocast():
-            out = compute_losses(self.model, self.target, batch, 2)
-        out["total"].backward()
-        self.opt.zero_grad(set_to_none=True)
-        if self.device.type == "cuda":
-            torch.cuda.synchronize()
-        dt = time.perf_counter() - t0
+        for _ in range(2):
+            t0 = time.perf_counter()
+            with self._autocast():
+                out = compute_losses(self.model, self.target, batch, 2)
+            out["total"].backward()
+            self.opt.zero_grad(set_to_none=True)
+            if self.device.type == "cuda":
+                torch.cuda.synchronize()
+            dt = time.perf_counter() - t0
         self.rng.bit_generator.state = rng_state
         torch.set_rng_state(torch_state)
         return dt
@@ -251,17 +254,22 @@ class Trainer:
             (self.run_dir / "config.json").write_text(json.dumps(self.cfg.to_dict(), indent=2))
         t0 = time.perf_counter()
         bar = tqdm(total=self.steps, initial=self.step, desc="pretrain", unit="step", disable=not self.progress)
+        first, t10 = self.step, None
         while self.step < self.steps:
             row = self.train_step()
-            if self.time_budget_s and self.step == 30:
+            if self.time_budget_s and self.step - first == 10:
+                t10 = time.perf_counter()
+            if self.time_budget_s and self.step - first == 30:
                 # Fit the schedule (warmup, stage split, cosine) to the time budget once, early, so a
-                # budgeted run still ends with a full schedule. Stage-2 steps cost more than the stage-1
-                # steps measured here: time one stage-2 step (not counted, RNG state restored) too.
-                t1 = self.rate_probe()
-                per1 = (time.perf_counter() - t0 - t1) / self.step
+                # budgeted run still ends with a full schedule. The first steps pay one-off costs (CUDA
+                # context, Triton JIT, autotuning; on an H100 they made a 270 s budget stop after 31 s),
+                # so stage-1 speed is timed over steps 10-30; stage-2 steps cost more: rate_probe times one.
+                per1 = (time.perf_counter() - t10) / 20
+                t2 = self.rate_probe()
                 f1 = self.cfg.stage1_fraction
-                per_step = f1 * per1 + (1 - f1) * t1
-                self.steps = max(self.step + 1, min(self.steps, int(self.time_budget_s / per_step * 0.95)))
+                per_step = f1 * per1 + (1 - f1) * t2
+                left = 0.95 * self.time_budget_s - (time.perf_counter() - t0)
+                self.steps = max(self.step + 1, min(self.steps, self.step + int(left / per_step)))
                 bar.total = self.steps
             bar.update(1)
             bar.set_postfix(stage=row["stage"], loss=f"{row['total']:.4f}", recon=f"{row['recon']:.4f}",
@@ -279,9 +287,11 @@ class Trainer:
                            time.perf_counter() - t0)
 
     def export(self, path: Path) -> Path:
-        """Model-only checkpoint (fp16 weights, config, data stats): what `hclsm.load_pretrained` reads."""
+        """Model-only checkpoint (fp16 CPU weights, config, data stats): what `hclsm.load_pretrained` reads.
+
+        CPU tensors, so a file trained on a GPU loads with a plain torch.load on a machine without one."""
         slim = {"format": FORMAT, "config": self.cfg.to_dict(), "normalizer": self.train_set.normalizer.to_dict(),
-                "model": {k: v.half() if v.is_floating_point() else v for k, v in self.model_state().items()},
+                "model": {k: (v.half() if v.is_floating_point() else v).cpu() for k, v in self.model_state().items()},
                 "step": self.step, "val_log": self.val_log, "nonfinite": self.nonfinite}
         save_atomic(slim, path)
         return path

@@ -51,6 +51,13 @@ def gather_slots(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     return torch.gather(x, 2, idx[..., None].expand(*idx.shape, x.shape[-1]))
 
 
+def slots_owning_pixels(masks: torch.Tensor, min_pixels: int) -> torch.Tensor:
+    """(B, N, H, W) alpha masks -> (B, N) bool: the slot is the argmax at >= min_pixels pixels."""
+    owner = masks.argmax(1).flatten(1)  # (B, H*W)
+    counts = F.one_hot(owner, masks.shape[1]).sum(1)  # (B, N)
+    return counts >= min_pixels
+
+
 def diversity(slots: torch.Tensor, alive: torch.Tensor) -> torch.Tensor:
     """Squared cosine similarity between different alive slots, averaged per frame, then over frames
     (a mean over samples, so data-parallel halves average to the full batch's value)."""
@@ -88,8 +95,10 @@ def compute_losses(model, target, batch: dict, stage: int) -> dict:
     image, masks, _ = model.decoder(slots.flatten(0, 1), alive.flatten(0, 1))
     recon = weighted_mse(image, frames.flatten(0, 1), wpix.flatten(0, 1)).reshape(B, T)
     out["recon"] = masked_mean(recon, mask)
-    # --- existence: a slot is "used" when it owns a visible share of the image; learned death
-    used = (masks.detach().mean((2, 3)) > 0.001).float().reshape(B, T, -1)  # the agent is ~0.3% of the image
+    # --- existence: a slot is "used" when it is the most visible slot (argmax of the alpha masks) at
+    # >= cfg.min_owned_pixels pixels; learned death. A soft-mask share would keep every slot alive
+    # (each one always holds a little of every pixel); the agent owns ~28 of the 9,216 pixels.
+    used = slots_owning_pixels(masks.detach(), cfg.min_owned_pixels).float().reshape(B, T, -1)
     out["existence"] = masked_mean(F.binary_cross_entropy_with_logits(alive_logits.float(), used, reduction="none"),
                                    mask)
     out["diversity"] = diversity(slots, alive.detach())

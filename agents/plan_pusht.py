@@ -174,6 +174,10 @@ def main(argv=None) -> dict:
     p.add_argument("--no-video", action="store_true")
     args = p.parse_args(argv)
     device = torch.device(args.device)
+    if device.type == "cpu" and "OMP_NUM_THREADS" not in os.environ:
+        # Planning runs thousands of small ops: one imagine of 16 x 25 took 0.25 s on 1 thread and 3.1 s on
+        # 2 threads of this 2-core machine while another process used a core (2026-12-13).
+        torch.set_num_threads(1)
     out = Path(args.out) / f"{args.protocol}_{args.agent.replace(':', '_').replace('/', '_')}_{args.planner}"
     out.mkdir(parents=True, exist_ok=True)
     agent, model = build_agent(args, device)

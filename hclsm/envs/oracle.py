@@ -3,11 +3,12 @@
 Its gap to HCLSM is the world model's fault. Each candidate is rolled from an exact restore of
 the real env's current state in a private state-only gym_pusht (no rendering).
 
-P2 design (measured in benchmarks/results/oracle_p2.md): candidates are scored by `p2_cost`, the
-best step of the look-ahead, the same cost HCLSM's `TaskCost` uses on imagined states; and when the
-chosen plan reaches success inside the horizon the agent commits to it up to that step instead of
-replanning, since the simulator is exact and replanning a few steps before the goal re-samples
-around a plan that already works and can lose it.
+P2 (benchmarks/results/oracle_p2.md): candidates are scored by `p2_cost`, the best step of the
+look-ahead, the same cost HCLSM's `TaskCost` uses on imagined states; when the chosen plan reaches
+success inside the horizon the agent commits to it up to that step instead of replanning (the
+simulator is exact, so the plan will work). What made P2 solvable was exactness: the same CEM with
+candidates rolled from gym_pusht's own inexact `reset_to_state` solved 0 of 4 seeds, with exact
+restores 4 of 4, whatever the cost.
 """
 
 from __future__ import annotations

@@ -86,10 +86,10 @@ def p2_cost(kp_dist: torch.Tensor, coverage: torch.Tensor) -> torch.Tensor:
     """(K, L) mean keypoint distance to the goal (px) and coverage -> (K,) cost of each trajectory.
 
     Per step: distance per 50 px, minus twice the coverage, minus 10 once coverage passes success.
-    A trajectory scores its *best* step, since P2 succeeds at the first step past 0.95 (a mean or
-    last-step score prefers plans that approach slowly and never arrive); its last step adds a tenth
-    so that, among plans that peak alike, the one that stays near the goal wins. Measured with the
-    exact simulator in benchmarks/results/oracle_p2.md.
+    A trajectory scores its *best* step, since P2 succeeds at the first step past 0.95 and a plan
+    that gets there and drifts off has done its job; its last step adds a tenth so that, among plans
+    that peak alike, the one that stays near the goal wins. With exact simulator copies this and a
+    horizon-mean cost both solve P2 seeds 1000-1003 (benchmarks/results/oracle_p2.md).
     """
     step = kp_dist / 50.0 - 2.0 * coverage - 10.0 * (coverage > SUCCESS_COVERAGE).to(kp_dist.dtype)
     return step.min(1).values + 0.1 * step[:, -1]

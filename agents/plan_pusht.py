@@ -36,6 +36,8 @@ P2_SIZES = dict(samples=128, iterations=4, elites=16, horizon=8, frameskip=5)  #
 # candidates (2026-12-13, 1 thread): 128 x 4 would need an hour for 3 episodes. This keeps the
 # default CPU run to minutes; pass --samples/--iterations/--horizon for the GPU sizes.
 P2_SIZES_CPU = dict(samples=16, iterations=3, elites=4, horizon=5, frameskip=5)
+# oracle-cem plans on the CPU simulator whatever the device: the design that solved 20/20 P2 seeds (README)
+ORACLE_P2_SIZES = dict(samples=64, iterations=3, elites=8, horizon=8, frameskip=5)
 P1_SIZES = dict(samples=300, iterations=30, elites=30, horizon=5, frameskip=5)  # DINO-WM / LeWM protocol
 
 
@@ -92,7 +94,12 @@ class ModelAgent:
 
 
 def build_agent(args, device):
-    sizes = dict(P1_SIZES if args.protocol == "p1" else P2_SIZES if device.type == "cuda" else P2_SIZES_CPU)
+    if args.protocol == "p1":
+        sizes = dict(P1_SIZES)
+    elif args.agent == "oracle-cem":
+        sizes = dict(ORACLE_P2_SIZES)
+    else:
+        sizes = dict(P2_SIZES if device.type == "cuda" else P2_SIZES_CPU)
     for k in sizes:
         v = getattr(args, k)
         if v is not None:
@@ -181,10 +188,10 @@ def main(argv=None) -> dict:
     out = Path(args.out) / f"{args.protocol}_{args.agent.replace(':', '_').replace('/', '_')}_{args.planner}"
     out.mkdir(parents=True, exist_ok=True)
     agent, model = build_agent(args, device)
-    if args.protocol == "p2" and device.type != "cuda" and planner_of(agent) is not None:
-        print(f"no GPU: P2 planner {planner_of(agent).cfg.samples} x {planner_of(agent).cfg.iterations}, horizon "
-              f"{planner_of(agent).cfg.horizon} blocks (GPU default: 128 x 4, horizon 8); --samples/--iterations/"
-              "--horizon override it", file=sys.stderr)
+    planner = planner_of(agent)
+    if args.protocol == "p2" and device.type != "cuda" and args.agent == "hclsm":
+        print(f"no GPU: P2 planner {planner.cfg.samples} x {planner.cfg.iterations}, horizon {planner.cfg.horizon} "
+              "blocks (GPU default: 128 x 4, horizon 8); --samples/--iterations/--horizon override it", file=sys.stderr)
 
     from tqdm import tqdm
 
@@ -231,7 +238,7 @@ def main(argv=None) -> dict:
         summary = protocols.summarize(results, args.protocol) | {
             "agent": args.agent, "planner": args.planner, "device": str(device),
             "device_name": torch.cuda.get_device_name(0) if device.type == "cuda" else "cpu",
-            "planner_sizes": vars(planner_of(agent).cfg) if planner_of(agent) else None,
+            "planner_sizes": vars(planner.cfg) if planner else None,
             "checkpoint": args.checkpoint or "shipped", "wall_s": time.perf_counter() - t_start,
             "date": time.strftime("%Y-%m-%d")}
         (out / "results.json").write_text(json.dumps(

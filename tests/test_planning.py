@@ -219,7 +219,9 @@ def test_short_sb3_training_gives_a_policy_the_harness_runs(tmp_path, env_kind, 
     from agents.sb3_agent import SB3Agent
     from agents.train_sb3 import train
 
-    path = train(algo, env_kind, 64, tmp_path / "sb3", n_envs=2, checkpoint=str(dream_checkpoint), progress=False)
+    # the CLI's progress bar (SB3 needs rich for it) on one of the two runs
+    path = train(algo, env_kind, 64, tmp_path / "sb3", n_envs=2, checkpoint=str(dream_checkpoint),
+                 progress=env_kind == "real")
     agent = SB3Agent(path)
     res = protocols.run_p2(agent, [1000], max_steps=5)
     assert res[0].steps == 5 and len(agent.latencies) == 5

@@ -41,6 +41,23 @@ def _tile(A_ptr, D_ptr, Dm, S, HAS_D: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK
 
 
 @triton.jit
+def _state_or_zero(ptr, hoff, m2, PRESENT: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr):
+    """(BLOCK_D, BLOCK_S) fp32 state tile at ptr + hoff, or zeros where the caller passed none."""
+    if PRESENT:
+        return tl.load(ptr + hoff, mask=m2, other=0.0).to(tl.float32)
+    return tl.zeros((BLOCK_D, BLOCK_S), dtype=tl.float32)
+
+
+@triton.jit
+def _inputs_at(x_ptr, dt_ptr, B_ptr, row, Dm, S, offs_d, md, offs_s, ms):
+    """x_t, dt_t (BLOCK_D,) and B_t (BLOCK_S,) of one (track, time) row, in fp32."""
+    x = tl.load(x_ptr + row * Dm + offs_d, mask=md, other=0.0).to(tl.float32)
+    dt = tl.load(dt_ptr + row * Dm + offs_d, mask=md, other=0.0).to(tl.float32)
+    Bt = tl.load(B_ptr + row * S + offs_s, mask=ms, other=0.0).to(tl.float32)
+    return x, dt, Bt
+
+
+@triton.jit
 def _fwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, y_ptr, hlast_ptr, hck_ptr,
          T, Dm, S, NCK,
          HAS_D: tl.constexpr, HAS_H0: tl.constexpr, CHUNK: tl.constexpr,
@@ -48,17 +65,12 @@ def _fwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, y_ptr, hlast_ptr, hc
     n = tl.program_id(0)
     offs_d, offs_s, md, ms, m2, A, Dv = _tile(A_ptr, D_ptr, Dm, S, HAS_D, BLOCK_D, BLOCK_S)
     hoff = n * Dm * S + offs_d[:, None] * S + offs_s[None, :]
-    if HAS_H0:
-        h = tl.load(h0_ptr + hoff, mask=m2, other=0.0).to(tl.float32)
-    else:
-        h = tl.zeros((BLOCK_D, BLOCK_S), dtype=tl.float32)
+    h = _state_or_zero(h0_ptr, hoff, m2, HAS_H0, BLOCK_D, BLOCK_S)
     for t in range(0, T):
         if t % CHUNK == 0:
             tl.store(hck_ptr + (n * NCK + t // CHUNK) * Dm * S + offs_d[:, None] * S + offs_s[None, :], h, mask=m2)
         row = n * T + t
-        x = tl.load(x_ptr + row * Dm + offs_d, mask=md, other=0.0).to(tl.float32)
-        dt = tl.load(dt_ptr + row * Dm + offs_d, mask=md, other=0.0).to(tl.float32)
-        Bt = tl.load(B_ptr + row * S + offs_s, mask=ms, other=0.0).to(tl.float32)
+        x, dt, Bt = _inputs_at(x_ptr, dt_ptr, B_ptr, row, Dm, S, offs_d, md, offs_s, ms)
         Ct = tl.load(C_ptr + row * S + offs_s, mask=ms, other=0.0).to(tl.float32)
         h = tl.exp(dt[:, None] * A) * h + (dt * x)[:, None] * Bt[None, :]
         y = tl.sum(h * Ct[None, :], axis=1)
@@ -77,10 +89,7 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, hck_ptr, dy_ptr, dhlast_ptr,
     n = tl.program_id(0)
     offs_d, offs_s, md, ms, m2, A, Dv = _tile(A_ptr, D_ptr, Dm, S, HAS_D, BLOCK_D, BLOCK_S)
     hoff = n * Dm * S + offs_d[:, None] * S + offs_s[None, :]
-    if HAS_DHLAST:
-        g = tl.load(dhlast_ptr + hoff, mask=m2, other=0.0).to(tl.float32)  # dL/dh_T from the last state
-    else:
-        g = tl.zeros((BLOCK_D, BLOCK_S), dtype=tl.float32)
+    g = _state_or_zero(dhlast_ptr, hoff, m2, HAS_DHLAST, BLOCK_D, BLOCK_S)  # dL/dh_T from the last state
     dA_acc = tl.zeros((BLOCK_D, BLOCK_S), dtype=tl.float32)
     dD_acc = tl.zeros((BLOCK_D,), dtype=tl.float32)
     for i in range(0, T):
@@ -90,15 +99,10 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, hck_ptr, dy_ptr, dhlast_ptr,
         hp = tl.load(hck_ptr + (n * NCK + t // CHUNK) * Dm * S + offs_d[:, None] * S + offs_s[None, :],
                      mask=m2, other=0.0)
         for u in range(c0, t):
-            ru = n * T + u
-            xu = tl.load(x_ptr + ru * Dm + offs_d, mask=md, other=0.0).to(tl.float32)
-            dtu = tl.load(dt_ptr + ru * Dm + offs_d, mask=md, other=0.0).to(tl.float32)
-            Bu = tl.load(B_ptr + ru * S + offs_s, mask=ms, other=0.0).to(tl.float32)
+            xu, dtu, Bu = _inputs_at(x_ptr, dt_ptr, B_ptr, n * T + u, Dm, S, offs_d, md, offs_s, ms)
             hp = tl.exp(dtu[:, None] * A) * hp + (dtu * xu)[:, None] * Bu[None, :]
         row = n * T + t
-        x = tl.load(x_ptr + row * Dm + offs_d, mask=md, other=0.0).to(tl.float32)
-        dt = tl.load(dt_ptr + row * Dm + offs_d, mask=md, other=0.0).to(tl.float32)
-        Bt = tl.load(B_ptr + row * S + offs_s, mask=ms, other=0.0).to(tl.float32)
+        x, dt, Bt = _inputs_at(x_ptr, dt_ptr, B_ptr, row, Dm, S, offs_d, md, offs_s, ms)
         Ct = tl.load(C_ptr + row * S + offs_s, mask=ms, other=0.0).to(tl.float32)
         dy = tl.load(dy_ptr + row * Dm + offs_d, mask=md, other=0.0).to(tl.float32)
         dAt = tl.exp(dt[:, None] * A)

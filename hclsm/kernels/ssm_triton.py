@@ -26,7 +26,9 @@ def _out(*shape, device):
 
 @triton.jit
 def _tile(A_ptr, D_ptr, Dm, S, HAS_D: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr):
-    """This program's channel block: offsets, masks, A (BLOCK_D, BLOCK_S) and D (BLOCK_D,) in fp32."""
+    """This program's track n and channel block: offsets, masks, A (BLOCK_D, BLOCK_S) and D (BLOCK_D,) in
+    fp32, and hoff, the offsets of its (BLOCK_D, BLOCK_S) tile in a (tracks, D, S) state."""
+    n = tl.program_id(0)
     offs_d = tl.program_id(1) * BLOCK_D + tl.arange(0, BLOCK_D)
     offs_s = tl.arange(0, BLOCK_S)
     md = offs_d < Dm
@@ -37,7 +39,8 @@ def _tile(A_ptr, D_ptr, Dm, S, HAS_D: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK
         Dv = tl.load(D_ptr + offs_d, mask=md, other=0.0).to(tl.float32)
     else:
         Dv = tl.zeros((BLOCK_D,), dtype=tl.float32)
-    return offs_d, offs_s, md, ms, m2, A, Dv
+    hoff = n * Dm * S + offs_d[:, None] * S + offs_s[None, :]
+    return n, offs_d, offs_s, md, ms, m2, A, Dv, hoff
 
 
 @triton.jit
@@ -62,9 +65,7 @@ def _fwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, y_ptr, hlast_ptr, hc
          T, Dm, S, NCK,
          HAS_D: tl.constexpr, HAS_H0: tl.constexpr, CHUNK: tl.constexpr,
          BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr):
-    n = tl.program_id(0)
-    offs_d, offs_s, md, ms, m2, A, Dv = _tile(A_ptr, D_ptr, Dm, S, HAS_D, BLOCK_D, BLOCK_S)
-    hoff = n * Dm * S + offs_d[:, None] * S + offs_s[None, :]
+    n, offs_d, offs_s, md, ms, m2, A, Dv, hoff = _tile(A_ptr, D_ptr, Dm, S, HAS_D, BLOCK_D, BLOCK_S)
     h = _state_or_zero(h0_ptr, hoff, m2, HAS_H0, BLOCK_D, BLOCK_S)
     for t in range(0, T):
         if t % CHUNK == 0:
@@ -86,9 +87,7 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, hck_ptr, dy_ptr, dhlast_ptr,
          T, Dm, S, NCK,
          HAS_D: tl.constexpr, HAS_DHLAST: tl.constexpr, CHUNK: tl.constexpr,
          BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr):
-    n = tl.program_id(0)
-    offs_d, offs_s, md, ms, m2, A, Dv = _tile(A_ptr, D_ptr, Dm, S, HAS_D, BLOCK_D, BLOCK_S)
-    hoff = n * Dm * S + offs_d[:, None] * S + offs_s[None, :]
+    n, offs_d, offs_s, md, ms, m2, A, Dv, hoff = _tile(A_ptr, D_ptr, Dm, S, HAS_D, BLOCK_D, BLOCK_S)
     g = _state_or_zero(dhlast_ptr, hoff, m2, HAS_DHLAST, BLOCK_D, BLOCK_S)  # dL/dh_T from the last state
     dA_acc = tl.zeros((BLOCK_D, BLOCK_S), dtype=tl.float32)
     dD_acc = tl.zeros((BLOCK_D,), dtype=tl.float32)

@@ -73,8 +73,9 @@ def main() -> None:
     args = p.parse_args()
     res = {}
     old = RESULTS / "oracle_p2.json" if args.out is None else Path(args.out) / "oracle_p2.json"
-    if old.exists() and json.loads(old.read_text()).get("seeds") == args.seeds:
-        res = json.loads(old.read_text())["variants"]
+    prev = json.loads(old.read_text()) if old.exists() else {}
+    if prev.get("seeds") == args.seeds:
+        res = prev["variants"]
     for v in args.variants:
         t0 = time.perf_counter()
         eps = protocols.run_p2(make(v), args.seeds, 300)

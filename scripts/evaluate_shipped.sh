@@ -1,5 +1,7 @@
 #!/usr/bin/env bash
-# Every number of the README's results table, on this machine's CPU (2 processes at a time).
+# A checkpoint's decomposition, prediction, P1 (10 val20 pairs) and short P2 numbers plus the planning
+# benchmark, with random and oracle-cem beside it, on this machine's CPU (2 processes at a time).
+# README's CPU P1 rows and tiny-model column come from it with checkpoints/hclsm_tiny_cpu.pt.
 #   bash scripts/evaluate_shipped.sh [CHECKPOINT]
 set -euo pipefail
 cd "$(dirname "$0")/.."

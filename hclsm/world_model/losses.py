@@ -54,7 +54,9 @@ def gather_slots(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
 def slots_owning_pixels(masks: torch.Tensor, min_pixels: int) -> torch.Tensor:
     """(B, N, H, W) alpha masks -> (B, N) bool: the slot is the argmax at >= min_pixels pixels."""
     owner = masks.argmax(1).flatten(1)  # (B, H*W)
-    counts = F.one_hot(owner, masks.shape[1]).sum(1)  # (B, N)
+    # scatter-add, not one_hot(...).sum: one_hot builds a (B, H*W, N) int64 tensor (113 MB per small-preset batch)
+    counts = torch.zeros(owner.shape[0], masks.shape[1], dtype=torch.int32, device=masks.device)
+    counts.scatter_add_(1, owner, torch.ones_like(owner, dtype=torch.int32))  # (B, N)
     return counts >= min_pixels
 
 

@@ -20,11 +20,17 @@ class HCLSMConfig:
     d_slot: int = 128
     slot_iters: int = 3  # first frame; later frames start from the dynamics' prediction
     slot_iters_tracking: int = 1
+    slot_init_noise: float = 0.0  # std of Gaussian noise on the learned slot starts while training (symmetry breaking)
     birth_threshold: float = 0.5  # residual attention a token must exceed for a dead slot to be born there
     alive_threshold: float = 0.5
     min_owned_pixels: int = 8  # a slot owning fewer argmax pixels is taught to die (agent: ~28 px)
-    # decoder (spatial broadcast at 12x12, upsampled x8)
+    existence_from_stage: int = 1  # 2: no existence loss (every slot alive) until slots have specialised
+    # decoder (spatial broadcast at dec_grid x dec_grid, upsampled by transposed convs to 96x96)
     dec_channels: int = 48
+    dec_grid: int = 12
+    dec_rgb: str = "linear"  # "sigmoid" only for checkpoints trained before 2026-12-13 (it saturates on white)
+    dec_pos_map: bool = True  # learned (dec_channels, dec_grid, dec_grid) map added to the broadcast
+    dec_norm: bool = True  # GroupNorm in the decoder's upsampling stack
     # dynamics
     d_action: int = 2
     ssm_state: int = 16
@@ -90,6 +96,10 @@ class HCLSMConfig:
         d = dict(d)
         if "preset" in d:  # checkpoints written before the field was renamed
             d["preset_name"] = d.pop("preset")
+        # checkpoints written before the decoder fix: sigmoid colours, no position map
+        d.setdefault("dec_rgb", "sigmoid")
+        d.setdefault("dec_pos_map", False)
+        d.setdefault("dec_norm", False)
         return cls(**d)
 
 

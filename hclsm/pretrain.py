@@ -11,6 +11,7 @@ only rank 0 logs and writes checkpoints; `--resume` works with any world size.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -21,6 +22,28 @@ from hclsm.config import HCLSMConfig
 from hclsm.data.clips import DatasetError, PushTClips
 from hclsm.training.checkpoint import CheckpointError, read
 from hclsm.training.trainer import Trainer
+
+
+def parse_overrides(items: list[str]) -> dict:
+    """["dec_grid=24", "slot_init_noise=0.3"] -> {"dec_grid": 24, "slot_init_noise": 0.3}, typed by the config field."""
+    fields = {f.name: f for f in dataclasses.fields(HCLSMConfig)}
+    out = {}
+    for item in items:
+        name, sep, raw = item.partition("=")
+        if not sep or name not in fields or name in ("extra", "preset_name"):
+            raise ValueError(f"--set {item!r}: expected FIELD=VALUE with FIELD one of "
+                             f"{sorted(k for k in fields if k not in ('extra', 'preset_name'))}")
+        kind = type(getattr(HCLSMConfig(), name))
+        try:
+            if kind is bool:
+                if raw.lower() not in ("1", "0", "true", "false"):
+                    raise ValueError
+                out[name] = raw.lower() in ("1", "true")
+            else:
+                out[name] = kind(raw)
+        except ValueError:
+            raise ValueError(f"--set {item!r}: {name} takes a {kind.__name__}, got {raw!r}") from None
+    return out
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -42,6 +65,8 @@ def main(argv: list[str] | None = None) -> None:
                    help="under torchrun: per-rank episode shards, or slices of one shared global batch")
     p.add_argument("--reference-ssm", action="store_true",
                    help="plain PyTorch SSM loop instead of the hclsm.kernels fast path (debugging)")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override any HCLSMConfig field, e.g. --set dec_grid=24 --set slot_init_noise=0.3 (repeatable)")
     p.add_argument("--time-budget-s", type=float, help="shrink --steps to what fits in this many seconds")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     args = p.parse_args(argv)
@@ -71,6 +96,7 @@ def main(argv: list[str] | None = None) -> None:
                                       ("lr", args.lr)) if v is not None}
             if args.reference_ssm:
                 over["use_reference_ssm"] = True
+            over.update(parse_overrides(args.set))
             cfg = HCLSMConfig.preset(args.preset, **over)
             clips = PushTClips.open(args.data, clip_len=cfg.clip_len)
             train, val = clips.split(args.val_fraction, seed=args.seed)

@@ -173,6 +173,32 @@ def test_vector_env_equals_single_envs(dream_checkpoint):
         np.testing.assert_allclose(vr, [o[1] for o in outs], atol=1e-5)
 
 
+def test_vector_env_after_one_autoreset_continues_like_a_fresh_single_env(dream_checkpoint):
+    # env 0 truncates and autoresets while env 1 runs on: its L1/L2 history must be empty, not zeros
+    kw = dict(checkpoint=dream_checkpoint, obs_type="latent", device="cpu")
+    venv = gym.make_vec("HCLSM-Dream-PushT", num_envs=2, vectorization_mode="vector_entry_point",
+                        max_episode_steps=50, **kw)
+    core = venv.unwrapped.core
+    context = core.context
+    core.context = lambda rng, seed, options: context(rng, 5 if seed is None else seed, options)  # autoreset: seed 5
+    single = gym.make("HCLSM-Dream-PushT", **kw)
+    venv.reset(seed=10)
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        venv.step(rng.uniform(0, 512, (2, 2)).astype(np.float32))
+    venv.unwrapped.t[0] = 49  # env 0 truncates on the next step
+    vo, _, _, trunc, _ = venv.step(rng.uniform(0, 512, (2, 2)).astype(np.float32))
+    assert trunc.tolist() == [True, False]
+    so, _ = single.reset(seed=5)
+    np.testing.assert_allclose(vo[0], so, atol=1e-4)
+    for _ in range(4):
+        a = rng.uniform(0, 512, (2, 2)).astype(np.float32)
+        vo, vr, _, _, _ = venv.step(a)
+        so, sr, _, _, _ = single.step(a[0])
+        np.testing.assert_allclose(vo[0], so, atol=1e-4)
+        np.testing.assert_allclose(vr[0], sr, atol=1e-5)
+
+
 @pytest.mark.xfail(strict=True, reason=(
     "known shortfall, measured 2026-12-13: CEM on CPU-trained tiny models ends farther from P1 goals than "
     "uniform random actions (checkpoints/hclsm_tiny_cpu.pt over 10 val20 pairs: 17.1 vs 12.5, "

@@ -97,6 +97,23 @@ def test_chunked_relation_graph_equals_unchunked():
     assert torch.allclose(g(o, gates, alive, chunked=True), g(o, gates, alive, chunked=False), atol=1e-5)
 
 
+def test_factored_edge_mlps_equal_the_literal_pairwise_mlps():
+    # the relation graph and the causal scorer split their first layer into per-node terms and
+    # (relation) apply the second after the sum over senders; both must equal the MLP on each pair
+    from hclsm.world_model.causal import CausalGraph
+
+    torch.manual_seed(0)
+    o, alive, gates = torch.randn(3, 7, 16, dtype=torch.float64), torch.rand(3, 7, dtype=torch.float64), \
+        torch.rand(3, 7, 7, dtype=torch.float64)
+    g = RelationGraph(16).double()
+    for src in (slice(0, 7), slice(2, 5)):
+        assert torch.allclose(g.messages(o, gates, alive, src), g.messages_reference(o, gates, alive, src), atol=1e-12)
+    c = CausalGraph(16).double()
+    src, dst = torch.broadcast_tensors(o[:, :, None], o[:, None, :])
+    literal = torch.sigmoid(c.score(torch.cat([src, dst], -1)).squeeze(-1)) * (1 - torch.eye(7, dtype=o.dtype))
+    assert torch.allclose(c.probs(o).double(), literal, atol=1e-6)  # probs are returned in fp32
+
+
 def test_notears_is_zero_on_a_dag_and_positive_on_a_cycle():
     dag = torch.tensor([[0, 0.9, 0.5], [0, 0, 0.7], [0, 0, 0]])
     cyc = dag.clone()
@@ -194,3 +211,75 @@ def test_bad_inputs_give_clear_errors():
         m.step(st, torch.full((2, 2), float("inf")))
     with pytest.raises(ValueError, match="expected 2"):
         m.observe(b["frames"], b["actions"][:, :1])
+
+
+def _fit_static_frame(cfg, steps=300, lr=2e-3):
+    """MSE after fitting the tiny decoder (one slot, zero latent) to one PushT-like frame: ~97% pure
+    white, a green bar and a grey bar. Returns (final MSE, MSE of an all-white image)."""
+    from hclsm.world_model.decoder import BroadcastDecoder
+
+    torch.manual_seed(0)
+    frame = torch.ones(1, 3, 96, 96)
+    frame[:, :, 40:46, 20:60] = torch.tensor([0.55, 0.93, 0.55])[:, None, None]
+    frame[:, :, 60:80, 50:56] = torch.tensor([0.47, 0.53, 0.6])[:, None, None]
+    dec = BroadcastDecoder(cfg.replace(n_slots=1))
+    opt = torch.optim.Adam(dec.parameters(), lr=lr)
+    z, alive = torch.zeros(1, 1, cfg.d_slot), torch.ones(1, 1)
+    for _ in range(steps):
+        loss = ((dec(z, alive)[0] - frame) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return float(((dec(z, alive)[0] - frame) ** 2).mean()), float(((1 - frame) ** 2).mean())
+
+
+def test_decoder_learns_a_mostly_white_frame_where_the_sigmoid_decoder_stalls():
+    # A sigmoid reaches white only at an infinite logit; the old decoder drove its shared bias up until
+    # it was saturated on the objects too and stalled at the all-white error. Linear colours, the
+    # position map and GroupNorm fit the frame.
+    err, white = _fit_static_frame(CFG)
+    assert err < 0.25 * white, (err, white)
+    old, _ = _fit_static_frame(CFG.replace(dec_rgb="sigmoid", dec_pos_map=False, dec_norm=False))
+    assert old > 0.6 * white, (old, white)
+
+
+def test_checkpoints_from_before_the_decoder_split_load_and_decode_the_same():
+    from hclsm.world_model.decoder import BroadcastDecoder
+
+    torch.manual_seed(0)
+    old_cfg = HCLSMConfig.from_dict({k: v for k, v in CFG.to_dict().items()
+                                     if k not in ("dec_rgb", "dec_pos_map", "dec_norm")})
+    assert (old_cfg.dec_rgb, old_cfg.dec_pos_map, old_cfg.dec_norm) == ("sigmoid", False, False)
+    dec = BroadcastDecoder(old_cfg).eval()
+    sd = dec.state_dict()
+    w_slot, b, w_coord = sd.pop("slot_in.weight"), sd.pop("slot_in.bias"), sd.pop("coord_in.weight")
+    sd["inp.weight"] = torch.cat([w_slot[:, :, None, None], w_coord], 1)  # the old 1x1 conv over [slot; coords]
+    sd["inp.bias"] = b
+    again = BroadcastDecoder(old_cfg).eval()
+    again.load_state_dict(sd)
+    z, alive = torch.randn(2, CFG.n_slots, CFG.d_slot), torch.rand(2, CFG.n_slots)
+    assert torch.allclose(dec(z, alive)[0], again(z, alive)[0], atol=1e-6)
+
+
+@pytest.mark.parametrize("event_layers", [1, 2])
+def test_left_padded_history_with_a_valid_mask_steps_like_the_unpadded_one(event_layers):
+    # what the vector dream env relies on after one env's autoreset: rows of different history
+    # lengths share one tensor, the shorter ones left-padded with junk that hist_valid masks out
+    from hclsm.world_model.dynamics.hierarchy import DynState
+    from hclsm.world_model.model import LatentState
+
+    m = _model(event_layers=event_layers)
+    B, pad = 2, 5
+    frames, actions = torch.rand(B, 4, 3, 96, 96), torch.rand(B, 3, 2) * 2 - 1
+    with torch.no_grad():
+        s = m.observe(frames, actions)
+        d = s.dyn
+        L = d.hist.shape[1]
+        padded = LatentState(s.slots, s.alive, DynState(
+            d.h_obj, d.h_glob, torch.cat([torch.randn(B, pad, d.hist.shape[2]) * 3, d.hist], 1),
+            torch.cat([torch.randn(B, pad) * 3, d.hist_ev], 1),
+            torch.cat([torch.zeros(B, pad, dtype=torch.bool), torch.ones(B, L, dtype=torch.bool)], 1)))
+        plan = torch.rand(B, 10, 2) * 2 - 1  # long enough for the padding to slide out of the history window
+        a, b = m.imagine(s, plan), m.imagine(padded, plan)
+    assert torch.allclose(a.slots, b.slots, atol=1e-5)
+    assert torch.allclose(a.alive, b.alive, atol=1e-6)

@@ -203,12 +203,30 @@ class HCLSMDreamVectorEnv(VectorEnv):
             h = st.dyn.h_obj.view(-1, N, *st.dyn.h_obj.shape[1:])
             h[sel] = fresh.dyn.h_obj.view(-1, N, *fresh.dyn.h_obj.shape[1:])
             st.dyn.h_glob[sel] = fresh.dyn.h_glob
-            # The batch shares one L1/L2 history tensor, so a reset env's history is zeroed rather than
-            # emptied: after an autoreset that env's events/goal context differ slightly from a fresh
-            # single env's (documented approximation; before any reset, vector == single envs, tested).
-            st.dyn.hist, st.dyn.hist_ev = st.dyn.hist.clone(), st.dyn.hist_ev.clone()
-            st.dyn.hist[sel] = 0.0
-            st.dyn.hist_ev[sel] = -1.0  # no events in the zeroed history
+            st.dyn = _with_fresh_history(st.dyn, sel, fresh.dyn)
             self.t[idx] = 0
             obs = self.core.observations()
         return obs, r, term, trunc, infos
+
+
+def _with_fresh_history(dyn, rows: torch.Tensor, fresh):
+    """The batch's L1/L2 history with `rows` replaced by `fresh`'s (one row each), right-aligned.
+
+    Rows share one (B, L, d) history; a reset row's shorter history is left-padded and the padding
+    marked invalid (`DynState.hist_valid`), so that env continues exactly as a fresh single env would."""
+    from hclsm.world_model.dynamics.hierarchy import DynState
+
+    valid, fvalid = dyn.valid(), fresh.valid()
+    L, Lf = dyn.hist.shape[1], fresh.hist.shape[1]
+    hist, hist_ev = dyn.hist, dyn.hist_ev
+    if Lf > L:  # the fresh context is longer than the shared window so far: left-pad every row
+        k = Lf - L
+        hist = torch.cat([hist.new_zeros(hist.shape[0], k, hist.shape[2]), hist], 1)
+        hist_ev = torch.cat([hist_ev.new_zeros(hist_ev.shape[0], k), hist_ev], 1)
+        valid = torch.cat([valid.new_zeros(valid.shape[0], k), valid], 1)
+        L = Lf
+    hist, hist_ev, valid = hist.clone(), hist_ev.clone(), valid.clone()
+    hist[rows], hist_ev[rows], valid[rows] = 0.0, 0.0, False
+    if Lf:
+        hist[rows, L - Lf:], hist_ev[rows, L - Lf:], valid[rows, L - Lf:] = fresh.hist, fresh.hist_ev, fvalid
+    return DynState(dyn.h_obj, dyn.h_glob, hist, hist_ev, valid)

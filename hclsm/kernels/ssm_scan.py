@@ -104,16 +104,21 @@ def selective_scan_torch(x, dt, A, B, C, D=None, h0=None, return_last_state=Fals
     return (y, h[:, -1]) if return_last_state else y
 
 
-def selective_state_update(h, x, dt, A, B, C, D=None):
-    """One recurrent step: h (tracks,D,S), x, dt (tracks,D), B, C (tracks,S) -> (y (tracks,D), h_next)."""
+def selective_state_update(h, x, dt, A, B, C, D=None, check_finite: bool = True):
+    """One recurrent step: h (tracks,D,S), x, dt (tracks,D), B, C (tracks,S) -> (y (tracks,D), h_next).
+
+    check_finite=False skips the NaN/inf check on dt, which on a GPU waits for the device every step;
+    callers that validated their inputs once (`HCLSM.imagine`) use it inside their loop.
+    """
     if x.dim() != 2 or dt.shape != x.shape or h.shape != (x.shape[0], x.shape[1], A.shape[1]):
         raise ValueError(f"state update expects h (tracks,D,S), x/dt (tracks,D); got h {tuple(h.shape)}, "
                          f"x {tuple(x.shape)}, dt {tuple(dt.shape)}")
-    if not torch.isfinite(dt).all():
+    if check_finite and not torch.isfinite(dt).all():
         raise ValueError("dt contains NaN or inf")
     dtype = x.dtype
     xf, dtf = x.float(), dt.float()
-    h = torch.exp(dtf[..., None] * A.float()) * h.float() + (dtf[..., None] * B.float()[:, None, :]) * xf[..., None]
+    # (dt * B) * x == (dt * x) * B: one (tracks, D) product instead of a second (tracks, D, S) one
+    h = torch.exp(dtf[..., None] * A.float()) * h.float() + (dtf * xf)[..., None] * B.float()[:, None, :]
     y = torch.einsum("nds,ns->nd", h, C.float())
     if D is not None:
         y = y + D.float() * xf

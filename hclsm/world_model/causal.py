@@ -31,9 +31,14 @@ class CausalGraph(nn.Module):
 
     def probs(self, o: torch.Tensor) -> torch.Tensor:
         """o (B, N, d) -> p (B, N, N), p[b, j, i] = P(edge j -> i), zero diagonal."""
-        N = o.shape[1]
-        src, dst = torch.broadcast_tensors(o[:, :, None], o[:, None, :])
-        p = torch.sigmoid(self.score(torch.cat([src, dst], -1)).squeeze(-1).float())
+        N, d = o.shape[1:]
+        # score(cat(src, dst)): the first layer is split into per-node source and destination terms
+        # (no (B, N, N, 2d) concatenation); same function as the literal MLP (tests)
+        lin1, act, lin2 = self.score
+        Ws, Wd = lin1.weight.split(d, dim=1)
+        hs = torch.nn.functional.linear(o, Ws, lin1.bias)[:, :, None]  # (B, N, 1, d): source j
+        hd = torch.nn.functional.linear(o, Wd)[:, None]  # (B, 1, N, d): destination i
+        p = torch.sigmoid(lin2(act(hs + hd)).squeeze(-1).float())
         return p * (1 - torch.eye(N, device=o.device))
 
     def sample(self, p: torch.Tensor) -> torch.Tensor:

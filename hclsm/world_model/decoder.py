@@ -1,5 +1,15 @@
 """Layer 2b: spatial broadcast decoder. Each slot paints RGB + an alpha logit; alphas are softmaxed
-over slots with log p_alive added, so dead slots paint nothing."""
+over slots with log p_alive added, so dead slots paint nothing.
+
+Colours are linear (`dec_rgb="linear"`), not a sigmoid: PushT frames are ~97% pure white, and a
+sigmoid can only reach 1.0 with an infinite logit. Chasing it drove the shared output bias up until
+the sigmoid saturated at the goal, block and agent pixels too, and their gradients vanished: fitting
+one static frame stalled at the all-white error (0.0033 MSE) while linear colours reached 0.0005
+(tiny decoder, 600 Adam steps, CPU, 2026-12-13). That stall is why earlier models never decomposed.
+A learned position map (`dec_pos_map`) lets the static scene be drawn without going through coords;
+GroupNorm in the upsampling stack (`dec_norm`) made the same fit 3x faster (free per-image latents,
+64 frames: 0.0013 vs 0.0038 MSE after 800 steps).
+"""
 
 from __future__ import annotations
 
@@ -14,25 +24,48 @@ class BroadcastDecoder(nn.Module):
 
     def __init__(self, cfg: HCLSMConfig):
         super().__init__()
-        c, self.grid = cfg.dec_channels, cfg.image_size // 8
+        c, self.grid = cfg.dec_channels, cfg.dec_grid
+        ups = cfg.image_size // cfg.dec_grid
+        if cfg.dec_grid * ups != cfg.image_size or ups < 2 or ups & (ups - 1):
+            raise ValueError(f"dec_grid {cfg.dec_grid} must divide image_size {cfg.image_size} by a power of two >= 2 "
+                             f"(e.g. 12, 24 or 48)")
         ys, xs = torch.meshgrid(torch.linspace(-1, 1, self.grid), torch.linspace(-1, 1, self.grid), indexing="ij")
         self.register_buffer("coords", torch.stack([xs, ys])[None], persistent=False)
-        self.inp = nn.Conv2d(cfg.d_slot + 2, c, 1)
+        # the 1x1 conv over [slot; coords] at every cell, split: a per-slot linear term plus a shared map
+        self.slot_in = nn.Linear(cfg.d_slot, c)
+        self.coord_in = nn.Conv2d(2, c, 1, bias=False)
+        self.pos_map = nn.Parameter(torch.zeros(1, c, self.grid, self.grid)) if cfg.dec_pos_map else None
+        self.linear_rgb = cfg.dec_rgb == "linear"
+        if cfg.dec_rgb not in ("linear", "sigmoid"):
+            raise ValueError(f"dec_rgb must be 'linear' or 'sigmoid', got {cfg.dec_rgb!r}")
         up = []
-        for _ in range(2):  # 12 -> 24 -> 48 with c channels; the last x2 goes straight to RGB + alpha
-            up += [nn.ConvTranspose2d(c, c, 4, 2, 1), nn.GELU(), nn.Conv2d(c, c, 3, padding=1), nn.GELU()]
+        for _ in range(ups.bit_length() - 2):  # e.g. 12 -> 24 -> 48; the last x2 goes straight to RGB + alpha
+            for layer in (nn.ConvTranspose2d(c, c, 4, 2, 1), nn.Conv2d(c, c, 3, padding=1)):
+                # (no placeholder module without dec_norm: older checkpoints' layer indices stay valid)
+                up += [layer, nn.GroupNorm(4, c), nn.GELU()] if cfg.dec_norm else [layer, nn.GELU()]
         self.up = nn.Sequential(*up)
         self.out = nn.ConvTranspose2d(c, 4, 4, 2, 1)  # 48 -> 96: no c-channel layer at full resolution (cost)
 
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # checkpoints from before the split held one 1x1 conv `inp` over [slot; coords]
+        w = state_dict.pop(prefix + "inp.weight", None)
+        if w is not None:
+            d = w.shape[1] - 2
+            state_dict[prefix + "slot_in.weight"] = w[:, :d, 0, 0]
+            state_dict[prefix + "slot_in.bias"] = state_dict.pop(prefix + "inp.bias")
+            state_dict[prefix + "coord_in.weight"] = w[:, d:]
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
     def forward(self, slots: torch.Tensor, alive: torch.Tensor):
         B, N, d = slots.shape
-        g = self.grid
-        z = slots.reshape(B * N, d, 1, 1).expand(-1, -1, g, g)
-        h = self.inp(torch.cat([z, self.coords.expand(B * N, -1, -1, -1).to(z.dtype)], 1))
+        pos = self.coord_in(self.coords.to(slots.dtype))
+        if self.pos_map is not None:
+            pos = pos + self.pos_map.to(slots.dtype)
+        h = self.slot_in(slots.reshape(B * N, d))[:, :, None, None] + pos  # (B*N, c, g, g)
         o = self.out(self.up(torch.nn.functional.gelu(h))).float()
         H = o.shape[-1]
         o = o.reshape(B, N, 4, H, H)
-        rgb = torch.sigmoid(o[:, :, :3])
+        rgb = o[:, :, :3] + 0.5 if self.linear_rgb else torch.sigmoid(o[:, :, :3])
         logit = o[:, :, 3] + torch.log(alive.float().clamp_min(1e-4))[..., None, None]
         masks = logit.softmax(dim=1)
         image = (masks[:, :, None] * rgb).sum(1)

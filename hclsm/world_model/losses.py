@@ -109,7 +109,8 @@ def compute_losses(model, target, batch: dict, stage: int) -> dict:
     # heads on posteriors (agent position is visible in every frame)
     feats = model._features(slots, alive.detach())
     out["agent"] = masked_mean(((model.agent_head(feats).float() - batch["agent_pos"].float()) ** 2).mean(-1), mask)
-    total = cfg.w_recon_stage1 * out["recon"] + cfg.w_diversity * out["diversity"] + cfg.w_existence * out["existence"]
+    w_exist = cfg.w_existence if stage >= cfg.existence_from_stage else 0.0
+    total = cfg.w_recon_stage1 * out["recon"] + cfg.w_diversity * out["diversity"] + w_exist * out["existence"]
     total = total + cfg.w_agent * out["agent"]
     has_pose = "env_state" in batch
     if has_pose:

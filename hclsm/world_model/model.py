@@ -38,7 +38,9 @@ class LatentState:
         d = self.dyn
         N = self.slots.shape[1]
         obj = d.h_obj.reshape(-1, N, *d.h_obj.shape[1:])[idx].reshape(-1, *d.h_obj.shape[1:])
-        return LatentState(self.slots[idx], self.alive[idx], DynState(obj, d.h_glob[idx], d.hist[idx], d.hist_ev[idx]))
+        valid = d.hist_valid[idx] if d.hist_valid is not None else None
+        return LatentState(self.slots[idx], self.alive[idx],
+                           DynState(obj, d.h_glob[idx], d.hist[idx], d.hist_ev[idx], valid))
 
 
 @dataclass
@@ -159,16 +161,21 @@ class HCLSM(nn.Module):
 
     def step(self, state: LatentState, action: torch.Tensor) -> LatentState:
         """One imagined step: action (B, 2) in [-1, 1] -> next LatentState."""
-        action = self._actions(action, state.slots.shape[0])
-        z, dyn, _, _ = self.dynamics.step(state.slots, state.alive, action, state.dyn)
+        return self._step(state, self._actions(action, state.slots.shape[0]), check_finite=True)
+
+    def _step(self, state: LatentState, action: torch.Tensor, check_finite: bool) -> LatentState:
+        z, dyn, _, _ = self.dynamics.step(state.slots, state.alive, action, state.dyn, check_finite=check_finite)
         return LatentState(z, self.alive_probs(z), dyn)
 
     def imagine(self, state: LatentState, actions: torch.Tensor) -> Trajectory:
-        """Roll (B, H, 2) actions from `state` without pixels -> Trajectory of H next states."""
+        """Roll (B, H, 2) actions from `state` without pixels -> Trajectory of H next states.
+
+        The actions are checked once here, not per step: a NaN check waits for the GPU, and a
+        horizon of such waits kept a GPU replan launch-bound."""
         actions = self._actions(actions, state.slots.shape[0])
         slots, alive = [], []
         for h in range(actions.shape[1]):
-            state = self.step(state, actions[:, h])
+            state = self._step(state, actions[:, h], check_finite=False)
             slots.append(state.slots)
             alive.append(state.alive)
         return Trajectory(torch.stack(slots, 1), torch.stack(alive, 1), state)

@@ -28,7 +28,12 @@ class SlotAttention(nn.Module):
         self.scale = d ** -0.5
 
     def initial(self, batch: int) -> torch.Tensor:
-        return self.init.expand(batch, -1, -1)
+        """(B, N, d) first-frame starts: the learned ones, plus noise while training when slot_init_noise > 0
+        (identical starts for every image let one slot win every pixel; noise breaks the tie)."""
+        init = self.init.expand(batch, -1, -1)
+        if self.training and self.cfg.slot_init_noise > 0:
+            init = init + self.cfg.slot_init_noise * torch.randn_like(init)
+        return init
 
     def forward(self, tokens: torch.Tensor, slots: torch.Tensor, iters: int):
         """tokens (B, M, d), slots (B, N, d) -> slots (B, N, d), attn (B, N, M) (sums to 1 over N)."""

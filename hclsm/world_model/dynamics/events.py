@@ -28,9 +28,24 @@ class EventDetector(nn.Module):
         self.conv2 = nn.Conv1d(d, d, 2, dilation=2)
         self.out = nn.Linear(d, 1)
 
-    def forward(self, pooled: torch.Tensor) -> torch.Tensor:
-        x = torch.nn.functional.gelu(self.inp(lagged_differences(pooled))).transpose(1, 2)
-        x = x + torch.nn.functional.gelu(self.conv1(torch.nn.functional.pad(x, (1, 0))))  # left pad = causal
+    def forward(self, pooled: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+        """pooled (B, T, d), valid (B, T) bool (True from some step on; None = all) -> logits (B, T).
+
+        Rows with invalid leading steps compute what the valid steps alone would: before the first
+        valid step the lag differences compare to it (as they compare to p_0), and the convolutions
+        see zeros there (as in their causal zero padding)."""
+        keep = None
+        if valid is not None:
+            first = valid.float().argmax(1)  # (B,) index of the first valid step
+            p0 = pooled.gather(1, first[:, None, None].expand(-1, 1, pooled.shape[-1]))
+            pooled = torch.where(valid[..., None], pooled, p0)
+            keep = valid[:, None, :].to(pooled.dtype)  # (B, 1, T) over the conv layout
+
+        def masked(x):
+            return x if keep is None else x * keep
+
+        x = masked(torch.nn.functional.gelu(self.inp(lagged_differences(pooled))).transpose(1, 2))
+        x = masked(x + torch.nn.functional.gelu(self.conv1(torch.nn.functional.pad(x, (1, 0)))))  # left pad = causal
         x = x + torch.nn.functional.gelu(self.conv2(torch.nn.functional.pad(x, (2, 0))))
         return self.out(x.transpose(1, 2)).squeeze(-1)
 

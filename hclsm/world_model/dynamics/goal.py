@@ -15,14 +15,20 @@ class GoalCompressor(nn.Module):
         self.norm = nn.LayerNorm(d)
         self.out = nn.Linear(queries * d, d)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """x (B, T, d) -> goal context (B, T, d); output t depends on x[:, :t+1] only."""
+    def forward(self, x: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+        """x (B, T, d), valid (B, T) bool or None -> goal context (B, T, d); output t depends on the
+        valid entries of x[:, :t+1] only (outputs at invalid steps are not meaningful)."""
         B, T, d = x.shape
         K = self.queries.shape[0]
         q = self.queries[None, None].expand(B, T, K, d).reshape(B, T * K, d)
         qt = torch.arange(T, device=x.device).repeat_interleave(K)  # step of each query
         blocked = torch.arange(T, device=x.device)[None, :] > qt[:, None]  # key s > t: future
         kv = self.norm(x)
+        mask = blocked
+        if valid is not None:
+            # an invalid query step may see no valid key at all: let every query see its own step
+            own = torch.arange(T, device=x.device)[None, :] == qt[:, None]
+            mask = (blocked[None] | (~valid[:, None, :] & ~own[None])).repeat_interleave(self.attn[0].num_heads, 0)
         for attn in self.attn:
-            q = q + attn(q, kv, kv, attn_mask=blocked, need_weights=False)[0]
+            q = q + attn(q, kv, kv, attn_mask=mask, need_weights=False)[0]
         return self.out(q.reshape(B, T, K * d))

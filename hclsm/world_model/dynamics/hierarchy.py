@@ -26,6 +26,16 @@ class DynState:
     h_glob: torch.Tensor  # (B, d_inner, S)
     hist: torch.Tensor  # (B, L, d) pooled inputs of the last L <= history steps (L1/L2 context)
     hist_ev: torch.Tensor  # (B, L) event logits of those steps (cached so a step computes only its own)
+    # (B, L) bool: which history entries are real. None = all. A batch whose rows have histories of
+    # different lengths (a vector env after one env's autoreset) left-pads the shorter ones; padded
+    # entries are masked everywhere, so each row computes what it would alone (tests).
+    hist_valid: torch.Tensor | None = None
+
+    def valid(self) -> torch.Tensor:
+        """(B, L) bool, all True when hist_valid is None."""
+        if self.hist_valid is not None:
+            return self.hist_valid
+        return torch.ones(self.hist.shape[:2], dtype=torch.bool, device=self.hist.device)
 
 
 def pool(z: torch.Tensor, alive: torch.Tensor) -> torch.Tensor:
@@ -61,11 +71,12 @@ class Dynamics(nn.Module):
         u = zf + rel + act
         return u.reshape(shape), pool(u, af).reshape(*shape[:-2], shape[-1]), p_edge.reshape(*shape[:-1], shape[-2])
 
-    def _context(self, hist: torch.Tensor):
-        """hist (B, L, d) pooled inputs -> (event logits (B, L), context (B, L, d)), causal in L."""
-        ev = self.events(hist)
-        ctx_e = self.event_tf(hist, ev > 0)
-        ctx_g = self.goal(hist)
+    def _context(self, hist: torch.Tensor, valid: torch.Tensor | None = None):
+        """hist (B, L, d) pooled inputs, valid (B, L) bool or None -> (event logits (B, L), event context
+        (B, L, d), goal context (B, L, d)), causal in L; entries where valid is False are never attended."""
+        ev = self.events(hist, valid)
+        ctx_e = self.event_tf(hist, ev > 0 if valid is None else (ev > 0) & valid)
+        ctx_g = self.goal(hist, valid)
         return ev, ctx_e, ctx_g
 
     def _predict(self, z, obj, glob, ctx_e, ctx_g):
@@ -85,43 +96,55 @@ class Dynamics(nn.Module):
         hist = p if state is None else torch.cat([state.hist, p], 1)
         if hist.shape[1] > self.cfg.history:
             raise ValueError(f"sequence of {hist.shape[1]} steps exceeds history={self.cfg.history}; use step()")
-        ev, ctx_e, ctx_g = self._context(hist)
+        valid = None
+        if state is not None and state.hist_valid is not None:
+            valid = torch.cat([state.hist_valid, torch.ones(B, T, dtype=torch.bool, device=z.device)], 1)
+        ev, ctx_e, ctx_g = self._context(hist, valid)
         ev, ctx_e, ctx_g = ev[:, -T:], ctx_e[:, -T:], ctx_g[:, -T:]
         pred = self._predict(z, obj, glob, ctx_e, ctx_g)
         hist_ev = ev if state is None else torch.cat([state.hist_ev, ev], 1)
-        return {"pred": pred, "events": ev, "edges": edges, "state": DynState(h_obj, h_glob, hist, hist_ev)}
+        return {"pred": pred, "events": ev, "edges": edges,
+                "state": DynState(h_obj, h_glob, hist, hist_ev, valid)}
 
     def initial_state(self, batch: int, device) -> DynState:
         N, d = self.cfg.n_slots, self.cfg.d_slot
         return DynState(self.obj_ssm.initial_state(batch * N, device), self.glob_ssm.initial_state(batch, device),
                         torch.zeros(batch, 0, d, device=device), torch.zeros(batch, 0, device=device))
 
-    def step(self, z: torch.Tensor, alive: torch.Tensor, a: torch.Tensor, state: DynState, sample: bool = True):
+    def step(self, z: torch.Tensor, alive: torch.Tensor, a: torch.Tensor, state: DynState, sample: bool = True,
+             check_finite: bool = True):
         """z (B, N, d), alive (B, N), a (B, 2) -> (z_next (B, N, d), new state, event logit (B,), edges (B,N,N)).
-        sample=False uses the expected causal graph instead of Gumbel samples (also in training mode)."""
+        sample=False uses the expected causal graph instead of Gumbel samples (also in training mode);
+        check_finite=False skips the SSMs' per-step NaN checks (a device sync each on a GPU)."""
         B, N, d = z.shape
         u, p, edges = self._inputs(z, alive, a, sample)
-        obj, h_obj = self.obj_ssm.step(u.reshape(B * N, d), state.h_obj)
-        glob, h_glob = self.glob_ssm.step(p, state.h_glob)
+        obj, h_obj = self.obj_ssm.step(u.reshape(B * N, d), state.h_obj, check_finite)
+        glob, h_glob = self.glob_ssm.step(p, state.h_glob, check_finite)
         hist = torch.cat([state.hist, p[:, None]], 1)[:, -self.cfg.history:]
+        valid = None
+        if state.hist_valid is not None:
+            valid = torch.cat([state.hist_valid, torch.ones(B, 1, dtype=torch.bool, device=z.device)],
+                              1)[:, -self.cfg.history:]
         ev, ctx_e, ctx_g = self._context_last(hist, state.hist_ev[:, -(hist.shape[1] - 1):] if hist.shape[1] > 1
-                                               else state.hist_ev[:, :0])
+                                               else state.hist_ev[:, :0], valid)
         hist_ev = torch.cat([state.hist_ev, ev[:, None].to(state.hist_ev.dtype)], 1)[:, -self.cfg.history:]
         pred = self._predict(z, obj.reshape(B, N, d), glob, ctx_e, ctx_g)
-        return pred, DynState(h_obj, h_glob, hist, hist_ev), ev, edges
+        return pred, DynState(h_obj, h_glob, hist, hist_ev, valid), ev, edges
 
-    def _context_last(self, hist: torch.Tensor, past_ev: torch.Tensor):
+    def _context_last(self, hist: torch.Tensor, past_ev: torch.Tensor, valid: torch.Tensor | None = None):
         """The last step's (event logit (B,), event context (B, d), goal context (B, d)) in O(window) work.
 
-        Same values as `_context(hist)[:, -1]` (tests): the event detector's receptive field is 8
-        steps, earlier event logits come from the cache, and with one L1 layer only the last query
+        Same values as `_context(hist, valid)[:, -1]` (tests): the event detector's receptive field is
+        8 steps, earlier event logits come from the cache, and with one L1 layer only the last query
         of the event and goal attention is needed.
         """
         if len(self.event_tf.layers) > 1:  # deeper L1 needs every position of the lower layers
-            ev, ctx_e, ctx_g = self._context(hist)
+            ev, ctx_e, ctx_g = self._context(hist, valid)
             return ev[:, -1], ctx_e[:, -1], ctx_g[:, -1]
-        ev = self.events(hist[:, -8:])[:, -1]
+        ev = self.events(hist[:, -8:], None if valid is None else valid[:, -8:])[:, -1]
         events = torch.cat([past_ev > 0, (ev > 0)[:, None]], 1)  # (B, L)
+        if valid is not None:
+            events = events & valid
         events[:, -1] = True  # a step always sees itself
         layer = self.event_tf.layers[0]
         x = hist[:, -1:]
@@ -134,6 +157,7 @@ class Dynamics(nn.Module):
         K, d = g.queries.shape
         q = g.queries[None].expand(hist.shape[0], K, d)
         kvg = g.norm(hist)
+        pad = None if valid is None else ~valid
         for attn in g.attn:
-            q = q + attn(q, kvg, kvg, need_weights=False)[0]
+            q = q + attn(q, kvg, kvg, key_padding_mask=pad, need_weights=False)[0]
         return ev, ctx_e, g.out(q.reshape(hist.shape[0], K * d))

@@ -48,8 +48,8 @@ class SelectiveSSM(nn.Module):
         y, h = scan(x.float(), dt, A, Bm, Cm, self.D.float(), h0, return_last_state=True)
         return self.out_proj((y * torch.nn.functional.silu(z.float())).to(u.dtype)), h
 
-    def step(self, u: torch.Tensor, h: torch.Tensor):
+    def step(self, u: torch.Tensor, h: torch.Tensor, check_finite: bool = True):
         """Recurrent mode: u (tracks, d), h (tracks, d_inner, S) -> (out (tracks, d), h_next)."""
         x, z, dt, Bm, Cm, A = self._inputs(u)
-        y, h = ssm_scan.selective_state_update(h, x.float(), dt, A, Bm, Cm, self.D.float())
+        y, h = ssm_scan.selective_state_update(h, x.float(), dt, A, Bm, Cm, self.D.float(), check_finite)
         return self.out_proj((y * torch.nn.functional.silu(z.float())).to(u.dtype)), h

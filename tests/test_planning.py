@@ -201,7 +201,7 @@ def test_vector_env_after_one_autoreset_continues_like_a_fresh_single_env(dream_
 
 @pytest.mark.xfail(strict=True, reason=(
     "known shortfall, measured 2026-12-13: CEM on CPU-trained tiny models ends farther from P1 goals than "
-    "uniform random actions (checkpoints/hclsm_tiny_cpu.pt over 10 val20 pairs: 17.1 vs 12.5, "
+    "uniform random actions (checkpoints/hclsm_tiny_cpu.pt over 10 val20 pairs: 20.5 vs 12.5, "
     "scripts/evaluate_shipped.sh; the H100-trained small checkpoint: 0/7, 15.0). strict: remove this marker once it passes."))
 def test_mpc_on_a_tiny_trained_model_beats_random_on_p1_cost(tiny_run, tiny_dataset):
     import sys

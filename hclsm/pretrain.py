@@ -26,14 +26,14 @@ from hclsm.training.trainer import Trainer
 
 def parse_overrides(items: list[str]) -> dict:
     """["dec_grid=24", "slot_init_noise=0.3"] -> {"dec_grid": 24, "slot_init_noise": 0.3}, typed by the config field."""
-    fields = {f.name: f for f in dataclasses.fields(HCLSMConfig)}
+    defaults = HCLSMConfig()
+    settable = sorted(f.name for f in dataclasses.fields(HCLSMConfig) if f.name not in ("extra", "preset_name"))
     out = {}
     for item in items:
         name, sep, raw = item.partition("=")
-        if not sep or name not in fields or name in ("extra", "preset_name"):
-            raise ValueError(f"--set {item!r}: expected FIELD=VALUE with FIELD one of "
-                             f"{sorted(k for k in fields if k not in ('extra', 'preset_name'))}")
-        kind = type(getattr(HCLSMConfig(), name))
+        if not sep or name not in settable:
+            raise ValueError(f"--set {item!r}: expected FIELD=VALUE with FIELD one of {settable}")
+        kind = type(getattr(defaults, name))
         try:
             if kind is bool:
                 if raw.lower() not in ("1", "0", "true", "false"):

@@ -3,12 +3,12 @@ over slots with log p_alive added, so dead slots paint nothing.
 
 Colours are linear (`dec_rgb="linear"`), not a sigmoid: PushT frames are ~97% pure white, and a
 sigmoid can only reach 1.0 with an infinite logit. Chasing it drove the shared output bias up until
-the sigmoid saturated at the goal, block and agent pixels too, and their gradients vanished: fitting
-one static frame stalled at the all-white error (0.0033 MSE) while linear colours reached 0.0005
-(tiny decoder, 600 Adam steps, CPU, 2026-12-13). That stall is why earlier models never decomposed.
-A learned position map (`dec_pos_map`) lets the static scene be drawn without going through coords;
-GroupNorm in the upsampling stack (`dec_norm`) made the same fit 3x faster (free per-image latents,
-64 frames: 0.0013 vs 0.0038 MSE after 800 steps).
+the sigmoid saturated at the goal, block and agent pixels too, and their gradients vanished. Fitted
+to 64 real frames from free latents (`python benchmarks/decoder_fit.py --data data/sim_cpu`, tiny
+preset, CPU, 2026-12-13), the sigmoid decoder stayed at the all-white error (0.0083 MSE after 800
+steps; all-white 0.0080), linear colours reached 0.0045, and linear colours + a learned position map
+(`dec_pos_map`, the static scene without going through coords) + GroupNorm in the upsampling stack
+(`dec_norm`) 0.0015. That stall is why earlier models never decomposed.
 """
 
 from __future__ import annotations

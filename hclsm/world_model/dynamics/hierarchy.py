@@ -37,6 +37,13 @@ class DynState:
             return self.hist_valid
         return torch.ones(self.hist.shape[:2], dtype=torch.bool, device=self.hist.device)
 
+    def valid_after(self, steps: int) -> torch.Tensor | None:
+        """hist_valid once `steps` new (always real) entries are appended; None while every entry is real."""
+        if self.hist_valid is None:
+            return None
+        new = torch.ones(self.hist_valid.shape[0], steps, dtype=torch.bool, device=self.hist_valid.device)
+        return torch.cat([self.hist_valid, new], 1)
+
 
 def pool(z: torch.Tensor, alive: torch.Tensor) -> torch.Tensor:
     """Alive-weighted mean over slots: (..., N, d), (..., N) -> (..., d)."""
@@ -96,9 +103,7 @@ class Dynamics(nn.Module):
         hist = p if state is None else torch.cat([state.hist, p], 1)
         if hist.shape[1] > self.cfg.history:
             raise ValueError(f"sequence of {hist.shape[1]} steps exceeds history={self.cfg.history}; use step()")
-        valid = None
-        if state is not None and state.hist_valid is not None:
-            valid = torch.cat([state.hist_valid, torch.ones(B, T, dtype=torch.bool, device=z.device)], 1)
+        valid = state.valid_after(T) if state is not None else None
         ev, ctx_e, ctx_g = self._context(hist, valid)
         ev, ctx_e, ctx_g = ev[:, -T:], ctx_e[:, -T:], ctx_g[:, -T:]
         pred = self._predict(z, obj, glob, ctx_e, ctx_g)
@@ -121,10 +126,9 @@ class Dynamics(nn.Module):
         obj, h_obj = self.obj_ssm.step(u.reshape(B * N, d), state.h_obj, check_finite)
         glob, h_glob = self.glob_ssm.step(p, state.h_glob, check_finite)
         hist = torch.cat([state.hist, p[:, None]], 1)[:, -self.cfg.history:]
-        valid = None
-        if state.hist_valid is not None:
-            valid = torch.cat([state.hist_valid, torch.ones(B, 1, dtype=torch.bool, device=z.device)],
-                              1)[:, -self.cfg.history:]
+        valid = state.valid_after(1)
+        if valid is not None:
+            valid = valid[:, -self.cfg.history:]
         ev, ctx_e, ctx_g = self._context_last(hist, state.hist_ev[:, -(hist.shape[1] - 1):] if hist.shape[1] > 1
                                                else state.hist_ev[:, :0], valid)
         hist_ev = torch.cat([state.hist_ev, ev[:, None].to(state.hist_ev.dtype)], 1)[:, -self.cfg.history:]

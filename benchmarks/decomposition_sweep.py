@@ -33,6 +33,9 @@ VARIANTS: dict[str, list[str]] = {
     "fg3_noise_exist2": ["w_foreground=3.0", "slot_init_noise=0.5", "existence_from_stage=2"],
     "fg3_noise": ["w_foreground=3.0", "slot_init_noise=0.5"],
     "fg3_noexist": ["w_foreground=3.0", "w_existence=0.0"],
+    "stage1_long": ["stage1_fraction=0.6"],  # CPU tiny: FG-ARI fell 0.318 -> 0.143 as stage 2 went on
+    # imagined slots trained like posteriors: heads + EMA-target matching on the open-loop steps, longer rollout
+    "imagined": ["w_imagined_heads=1.0", "w_rollout_jepa=1.0", "rollout_steps=6"],
     "vit1": ["vit_depth=1"],  # near-local tokens: one attention layer mixes less of the scene into each token
     "all": ["lr=1e-3", "grad_clip=5.0", "slot_init_noise=0.5", "dec_grid=24", "existence_from_stage=2"],
     "all_vit1": ["lr=1e-3", "grad_clip=5.0", "slot_init_noise=0.5", "dec_grid=24", "existence_from_stage=2",

@@ -1,11 +1,13 @@
 """Selective-scan speed on one GPU: sequential loop, its torch.compile, our Triton kernel, the memory floor.
 
-    python benchmarks/ssm_scan.py [--no-compile] [--out benchmarks/results]
+    python benchmarks/ssm_scan.py [--no-compile] [--mamba-src DIR] [--out benchmarks/results]
 
 In one run on one card: device copy bandwidth; then for (tracks, T, D, S) in SHAPES, forward and
 forward+backward times (triton.testing.do_bench, median ms) of `selective_scan_ref` (the loop),
-`torch.compile(selective_scan_ref)`, and `selective_scan` (Triton on CUDA); the floor is the bytes
-the forward must move (read x, dt, B, C, A, D; write y; fp32) divided by the measured bandwidth.
+`torch.compile(selective_scan_ref)`, and `selective_scan` (Triton on CUDA, each forward variant of
+FWD_VARIANTS); the floor is the bytes the forward must move (read x, dt, B, C, A, D; write y; fp32)
+divided by the measured bandwidth. Then one recurrent step, `selective_state_update`: the PyTorch
+reference, our Triton kernel and, with --mamba-src, mamba-ssm's Triton kernel.
 """
 
 from __future__ import annotations
@@ -43,18 +45,90 @@ def bandwidth() -> float:
     return 2 * a.numel() * 4 / (ms * 1e-3)  # bytes read + written per second
 
 
+STEP_SHAPES = [(128, 256, 32), (512, 512, 64), (4096, 512, 64), (1800, 256, 16)]  # last: a small-preset CEM step
+FWD_VARIANTS = {"ours": {"prefetch": False, "num_warps": 4}, "ours_prefetch": {"prefetch": True, "num_warps": 4},
+                "ours_prefetch_w8": {"prefetch": True, "num_warps": 8}}
+
+
+def load_mamba_state_update(src: str):
+    """mamba-ssm's Triton `selective_state_update`, imported from its unpacked source release without
+    building or importing its CUDA extensions (scripts/fetch_peer.sh): the package's __init__ (which
+    loads them) is replaced by a bare namespace."""
+    import importlib
+    import types
+
+    pkg = types.ModuleType("mamba_ssm")
+    pkg.__path__ = [str(Path(src) / "mamba_ssm")]
+    sys.modules["mamba_ssm"] = pkg
+    return importlib.import_module("mamba_ssm.ops.triton.selective_state_update").selective_state_update
+
+
+def step_inputs(n, D, S):
+    g = torch.Generator(device="cuda").manual_seed(1)
+    h = torch.randn(n, D, S, device="cuda", generator=g)
+    x = torch.randn(n, D, device="cuda", generator=g)
+    dt = torch.nn.functional.softplus(torch.randn(n, D, device="cuda", generator=g))
+    A = -torch.rand(D, S, device="cuda", generator=g) - 0.1
+    B, C = torch.randn(n, S, device="cuda", generator=g), torch.randn(n, S, device="cuda", generator=g)
+    return h, x, dt, A, B, C, torch.randn(D, device="cuda", generator=g)
+
+
+def markdown(result: dict) -> str:
+    """The results table (scan shapes, then one-step shapes) from a result dict."""
+    bw = result["copy_bandwidth_TBps"] * 1e12
+    rows = []
+    for r in result["shapes"]:
+        n, T, D, S = r["shape"]
+        best = min(r[f"{v}_fwd_ms"] for v in FWD_VARIANTS)
+        rows.append(f"| {n},{T},{D},{S} | {r['floor_ms']:.4f} | {r['loop_fwd_ms']:.3f} | "
+                    f"{r.get('compiled_fwd_ms', float('nan')):.3f} | "
+                    + " | ".join(f"{r[f'{v}_fwd_ms']:.4f}" for v in FWD_VARIANTS)
+                    + f" | {r['loop_fwd_ms'] / best:.0f}x loop, {best / r['floor_ms']:.1f}x floor | "
+                    f"{r['loop_fwdbwd_ms']:.3f} | {r.get('compiled_fwdbwd_ms', float('nan')):.3f} | "
+                    f"{r['ours_fwdbwd_ms']:.3f} ({r['loop_fwdbwd_ms'] / r['ours_fwdbwd_ms']:.0f}x loop) |")
+    srows = [f"| {n},{D},{S} | {r['floor_ms']:.4f} | {r['ref_ms']:.4f} | {r['ours_ms']:.4f} "
+             f"({r['ref_ms'] / r['ours_ms']:.1f}x) | {r.get('mamba_ms', float('nan')):.4f} |"
+             for r in result["step_shapes"] for n, D, S in [r["shape"]]]
+    md = "\n".join([
+        f"copy bandwidth {bw / 1e12:.2f} TB/s. Scan: median ms of triton.testing.do_bench; forward variants "
+        f"{FWD_VARIANTS}",
+        "", "| tracks,T,D,S | floor | loop fwd | compiled fwd | " + " | ".join(f"{v} fwd" for v in FWD_VARIANTS)
+        + " | best fwd | loop fwd+bwd | compiled fwd+bwd | ours fwd+bwd |",
+        "|---" * (8 + len(FWD_VARIANTS)) + "|", *rows,
+        "", "One recurrent step, `selective_state_update` (ms; mamba-ssm's updates its state in place):", "",
+        "| tracks,D,S | floor | PyTorch reference | ours (Triton) | mamba-ssm Triton |", "|---|---|---|---|---|",
+        *srows])
+    return md
+
+
 def main() -> None:
     from triton.testing import do_bench
 
+    from hclsm.kernels import ssm_triton
+    from hclsm.kernels.ssm_scan import selective_state_update, selective_state_update_ref
+
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--no-compile", action="store_true")
+    p.add_argument("--mamba-src", default=None, help="unpacked mamba-ssm source release (scripts/fetch_peer.sh)")
     p.add_argument("--out", default=None)
     args = p.parse_args()
     if not torch.cuda.is_available():
         raise SystemExit("benchmarks/ssm_scan.py measures GPU kernels: run it on a CUDA machine")
     bw = bandwidth()
     compiled = None if args.no_compile else torch.compile(selective_scan_ref)
-    rows, result = [], {"copy_bandwidth_TBps": bw / 1e12, "shapes": []}
+    result = {"copy_bandwidth_TBps": bw / 1e12, "shapes": [], "step_shapes": [], "fwd_variants": FWD_VARIANTS}
+    mamba = load_mamba_state_update(args.mamba_src) if args.mamba_src else None
+
+    def ms(fn, name):
+        try:
+            return do_bench(fn)
+        except Exception as e:  # a failed column is reported, not fatal: the others still get measured
+            print(f"{name} failed: {type(e).__name__}: {str(e)[:300]}", flush=True)
+            return float("nan")
+
+    def report():
+        write_result("ssm_scan", result, markdown(result), args.out)
+
     for n, T, D, S in SHAPES:
         floor = (4 * (2 * n * T * D + 2 * n * T * S + D * S + D) + 4 * n * T * D) / bw * 1e3
         r = {"shape": [n, T, D, S], "floor_ms": floor}
@@ -63,19 +137,33 @@ def main() -> None:
             fns["compiled"] = compiled
         for name, fn in fns.items():
             xs = inputs(n, T, D, S)
-            r[f"{name}_fwd_ms"] = do_bench(lambda f=fn, a=xs: f(*a))
+            if name == "ours":
+                for v, opts in FWD_VARIANTS.items():
+                    ssm_triton.FWD.update(opts)
+                    r[f"{v}_fwd_ms"] = ms(lambda f=fn, a=xs: f(*a), f"{v} fwd {r['shape']}")
+                ssm_triton.FWD.update(FWD_VARIANTS["ours"])
+            else:
+                r[f"{name}_fwd_ms"] = ms(lambda f=fn, a=xs: f(*a), f"{name} fwd {r['shape']}")
             xg = inputs(n, T, D, S, grad=True)
-            r[f"{name}_fwdbwd_ms"] = do_bench(lambda f=fn, a=xg: f(*a).sum().backward())
+            r[f"{name}_fwdbwd_ms"] = ms(lambda f=fn, a=xg: f(*a).sum().backward(), f"{name} fwd+bwd {r['shape']}")
         result["shapes"].append(r)
-        comp = f"{r['compiled_fwd_ms']:.3f}" if compiled is not None else "-"
-        rows.append(f"| {n},{T},{D},{S} | {r['floor_ms']:.4f} | {r['loop_fwd_ms']:.3f} | {comp} | {r['ours_fwd_ms']:.4f} "
-                    f"({r['loop_fwd_ms'] / r['ours_fwd_ms']:.0f}x loop, {r['ours_fwd_ms'] / floor:.1f}x floor) | "
-                    f"{r['loop_fwdbwd_ms']:.3f} | {r['ours_fwdbwd_ms']:.3f} "
-                    f"({r['loop_fwdbwd_ms'] / r['ours_fwdbwd_ms']:.0f}x) |")
-    md = "\n".join([f"copy bandwidth {bw / 1e12:.2f} TB/s\n",
-                    "| tracks,T,D,S | floor ms | loop fwd | compiled fwd | ours fwd | loop fwd+bwd | ours fwd+bwd |",
-                    "|---|---|---|---|---|---|---|", *rows])
-    write_result("ssm_scan", result, md, args.out)
+        report()  # after every shape: a run cut short still leaves what it measured
+
+    with torch.no_grad():
+        for n, D, S in STEP_SHAPES:
+            a = step_inputs(n, D, S)
+            r = {"shape": [n, D, S], "floor_ms": 4 * (2 * n * D * S + 4 * n * D + 2 * n * S + D * S + D) / bw * 1e3,
+                 "ref_ms": ms(lambda a=a: selective_state_update_ref(*a, check_finite=False), f"ref step {n, D, S}"),
+                 "ours_ms": ms(lambda a=a: selective_state_update(*a, check_finite=False), f"ours step {n, D, S}")}
+            y_ref, h_ref = selective_state_update_ref(*a)
+            y, h = selective_state_update(*a)
+            r["ours_max_abs_err"] = float(torch.maximum((y - y_ref).abs().max(), (h - h_ref).abs().max()))
+            if mamba is not None:
+                st = a[0].clone()  # mamba's kernel overwrites the state it is given
+                r["mamba_ms"] = ms(lambda st=st, a=a: mamba(st, *a[1:]), f"mamba step {n, D, S}")
+                r["mamba_max_abs_err"] = float((mamba(a[0].clone(), *a[1:]) - y_ref).abs().max())
+            result["step_shapes"].append(r)
+    report()
 
 
 if __name__ == "__main__":

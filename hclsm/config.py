@@ -53,6 +53,12 @@ class HCLSMConfig:
     w_agent: float = 1.0
     w_pose: float = 1.0
     w_event: float = 0.1
+    # stage 2: the agent / block-pose heads also read predicted and open-loop imagined slots, and the
+    # imagined slots are matched to the EMA target like one-step predictions. Without these only the
+    # imagined *pixels* were trained, and the slots drifted off the posterior distribution (25-step
+    # block error 5x copy-last; benchmarks/results/rollout_losses.md)
+    w_imagined_heads: float = 0.0
+    w_rollout_jepa: float = 0.0
     w_causal_l1: float = 1e-3
     gumbel_tau: float = 0.5
     # training

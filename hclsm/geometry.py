@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import torch
 
@@ -14,10 +16,17 @@ TEE_RECTS = np.array([
 GOAL_POSE = np.array([256.0, 256.0, np.pi / 4])
 
 
+@functools.lru_cache(maxsize=None)
+def _tee_local(dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """The (8, 2) keypoints in the block frame, copied to a device once (a copy per call would wait for
+    the host, and could not be recorded in a CUDA graph)."""
+    return torch.as_tensor(TEE_RECTS.reshape(8, 2), dtype=dtype, device=device)
+
+
 def tee_keypoints(pose):
     """pose (..., 3) = (x, y, angle) in world px -> (..., 8, 2) corner keypoints. numpy or torch."""
     if isinstance(pose, torch.Tensor):
-        local = torch.as_tensor(TEE_RECTS.reshape(8, 2), dtype=pose.dtype, device=pose.device)
+        local = _tee_local(pose.dtype, pose.device)
         c, s = torch.cos(pose[..., 2]), torch.sin(pose[..., 2])
         rot = torch.stack([torch.stack([c, -s], -1), torch.stack([s, c], -1)], -2)  # (..., 2, 2)
         return local @ rot.transpose(-1, -2) + pose[..., None, :2]

@@ -3,7 +3,12 @@
 import pytest
 import torch
 
-from hclsm.kernels import selective_scan, selective_scan_ref, selective_state_update
+from hclsm.kernels import (
+    selective_scan,
+    selective_scan_ref,
+    selective_state_update,
+    selective_state_update_ref,
+)
 
 
 def _inputs(n=3, T=7, D=5, S=4, dtype=torch.float64, seed=0):
@@ -49,6 +54,24 @@ def test_state_update_is_one_step_of_the_scan():
     for t in range(5):
         y, h = selective_state_update(h, x[:, t], dt[:, t], A, B[:, t], C[:, t], Dv)
         assert torch.allclose(y.double(), y_ref[:, t].double(), rtol=1e-5, atol=1e-6)
+
+
+def test_state_update_keeps_gradients_and_rejects_bad_shapes():
+    x, dt, A, B, C, Dv, h0 = (t[:, 0] if t.dim() == 3 and t.shape[1] == 7 else t for t in _inputs())
+    xg = x.clone().requires_grad_(True)
+    y, h = selective_state_update(h0, xg, dt, A, B, C, Dv)
+    y.sum().backward()  # training's open-loop rollout differentiates through the step
+    assert xg.grad is not None and torch.isfinite(xg.grad).all()
+    y_ref, _ = selective_state_update_ref(h0, x, dt, A, B, C, Dv)
+    assert torch.allclose(y.detach(), y_ref)
+    with pytest.raises(ValueError, match="B must be"):
+        selective_state_update(h0, x, dt, A, B[:, :2], C, Dv)
+    with pytest.raises(ValueError, match="h must be"):
+        selective_state_update(h0[:, :2], x, dt, A, B, C, Dv)
+    bad = dt.clone()
+    bad[0, 0] = float("inf")
+    with pytest.raises(ValueError, match="NaN or inf"):
+        selective_state_update(h0, x, bad, A, B, C, Dv)
 
 
 def test_bad_inputs_are_rejected():

@@ -251,3 +251,53 @@ def test_short_sb3_training_gives_a_policy_the_harness_runs(tmp_path, env_kind, 
     agent = SB3Agent(path)
     res = protocols.run_p2(agent, [1000], max_steps=5)
     assert res[0].steps == 5 and len(agent.latencies) == 5
+
+
+def _graph_case(model, seed):
+    """A start state for 16 candidates, a GoalCost and candidate actions on the model's device."""
+    from hclsm.planners.costs import GoalCost
+
+    device = next(model.parameters()).device
+    g = torch.Generator().manual_seed(seed)
+    frames = torch.randint(0, 256, (1, 3, 3, 96, 96), generator=g, dtype=torch.uint8).to(device)
+    with torch.no_grad():
+        state = model.observe(frames, (torch.rand(1, 2, 2, generator=g) * 2 - 1).to(device))
+        goal = model.observe(frames[:, -1:].flip(-1))
+    cost = GoalCost(model, goal.slots[0], goal.alive[0], model.agent_position(goal)[0],
+                    torch.tensor([256.0, 256.0, 0.5], device=device))
+    rep = state.index(torch.zeros(16, dtype=torch.long, device=device))
+    actions = (torch.rand(16, 10, 2, generator=g) * 2 - 1).to(device)
+    return rep, cost, actions
+
+
+def _tiny(device):
+    torch.manual_seed(0)
+    return HCLSM(HCLSMConfig.preset("tiny")).to(device).eval()
+
+
+def test_graphed_rollout_cost_rejects_what_it_cannot_replay():
+    from hclsm.planners.cuda_graph import GraphedRolloutCost
+
+    model = _tiny("cpu")
+    rep, cost, actions = _graph_case(model, 0)
+    with pytest.raises(ValueError, match="CUDA"):
+        GraphedRolloutCost(model)(rep, cost, actions)
+    with pytest.raises(ValueError, match="needs a CUDA device"):
+        from hclsm.planners.mpc import WorldModelMPC
+
+        WorldModelMPC(model, CEM(PlannerConfig(samples=8, iterations=1, elites=2)), lambda s: cost, cuda_graph=True)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a GPU (run on the device machine)")
+def test_graphed_rollout_cost_equals_eager_and_follows_new_inputs():
+    from hclsm.planners.cuda_graph import GraphedRolloutCost
+
+    model = _tiny("cuda")
+    graphed = GraphedRolloutCost(model)
+    for seed in (0, 1):  # the second call reuses the recorded graph with a new state, goal and actions
+        rep, cost, actions = _graph_case(model, seed)
+        with torch.no_grad():
+            eager = cost(model.rollout(rep, actions))
+            replay = graphed(rep, cost, actions)
+        assert torch.allclose(replay, eager, rtol=1e-4, atol=1e-5), (replay - eager).abs().max()
+    assert len(graphed.graphs) == 1 and None not in graphed.graphs.values()

@@ -6,12 +6,18 @@ import sys
 import torch
 
 from hclsm.kernels import ssm_triton
-from hclsm.kernels.ssm_scan import selective_scan, selective_scan_ref
+from hclsm.kernels.ssm_scan import (
+    selective_scan,
+    selective_scan_ref,
+    selective_state_update,
+    selective_state_update_ref,
+)
 
 ssm_triton.POISON = True
 SHAPES = [(2, 5, 3, 4), (3, 17, 6, 1), (1, 1, 5, 3), (2, 9, 33, 8)]  # odd D, S = 1, T = 1, D > one block
 failures = []
-for dtype, tol in ((torch.float32, 1e-5), (torch.bfloat16, 1e-2)):
+for dtype, tol, prefetch in ((torch.float32, 1e-5, False), (torch.bfloat16, 1e-2, False), (torch.float32, 1e-5, True)):
+    ssm_triton.FWD["prefetch"] = prefetch  # both forward variants the benchmark compares
     for k, (n, T, D, S) in enumerate(SHAPES):
         g = torch.Generator().manual_seed(100 + k)
         x = torch.randn(n, T, D, generator=g)
@@ -35,7 +41,8 @@ for dtype, tol in ((torch.float32, 1e-5), (torch.bfloat16, 1e-2)):
                                                                         strict=True)}
         for name, err in checks.items():
             if not err < tol:  # NaN (an unwritten, poisoned element) fails too
-                failures.append(f"{dtype} {(n, T, D, S)} {name}: rel err {err}")
+                failures.append(f"{dtype} prefetch={prefetch} {(n, T, D, S)} {name}: rel err {err}")
+ssm_triton.FWD["prefetch"] = False
 # without D and h0 (the HAS_D / HAS_H0 = False paths), gradients of the remaining inputs
 g = torch.Generator().manual_seed(7)
 x, dt = torch.randn(2, 6, 5, generator=g), torch.nn.functional.softplus(torch.randn(2, 6, 5, generator=g))
@@ -49,5 +56,24 @@ for name, a, b in zip("x dt A B C".split(), args, ref_args, strict=True):
     err = ((a.grad.double() - b.grad).abs().max() / b.grad.abs().max()).item()
     if not err < 1e-5:
         failures.append(f"no D/h0: d{name} rel err {err}")
+# the fused one-step update (no autograd: it is only dispatched to when no input needs a gradient)
+for dtype, tol in ((torch.float32, 1e-5), (torch.bfloat16, 1e-2)):
+    for k, (n, D, S) in enumerate([(3, 6, 4), (2, 33, 1), (1, 5, 16)]):
+        g = torch.Generator().manual_seed(300 + k)
+        h = torch.randn(n, D, S, generator=g)
+        x, dt = torch.randn(n, D, generator=g).to(dtype), torch.nn.functional.softplus(torch.randn(n, D, generator=g))
+        A = -torch.rand(D, S, generator=g) - 0.1
+        B, C, Dv = torch.randn(n, S, generator=g), torch.randn(n, S, generator=g), torch.randn(D, generator=g)
+        for d in (Dv, None):
+            h_before = h.clone()
+            y, hn = selective_state_update(h, x, dt, A, B, C, d)  # Triton under the interpreter
+            yr, hr = selective_state_update_ref(h.double(), x.double(), dt.double(), A.double(), B.double(),
+                                                C.double(), None if d is None else d.double())
+            for name, a, b in (("y", y, yr), ("h_next", hn, hr)):
+                err = ((a.double() - b).abs().max() / b.abs().max()).item()
+                if not err < tol:
+                    failures.append(f"state update {dtype} {(n, D, S)} D={d is not None} {name}: rel err {err}")
+            if not torch.equal(h, h_before):
+                failures.append("state update wrote into its input state")
 print("\n".join(failures) or "ok")
 sys.exit(1 if failures else 0)

@@ -2,10 +2,18 @@
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
 import torch
+
+
+@functools.lru_cache(maxsize=64)
+def _bounds(low: tuple, high: tuple, dtype: torch.dtype, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """(low, high) as tensors on a device, made once: a host-to-device copy per call waits for the host
+    and cannot be recorded in a CUDA graph (hclsm.planners.cuda_graph)."""
+    return torch.tensor(low, dtype=dtype, device=device), torch.tensor(high, dtype=dtype, device=device)
 
 
 @dataclass(frozen=True)
@@ -38,8 +46,7 @@ class ActionNormalizer:
 
     def _lohi(self, like):
         if isinstance(like, torch.Tensor):
-            return (torch.tensor(self.low, dtype=like.dtype, device=like.device),
-                    torch.tensor(self.high, dtype=like.dtype, device=like.device))
+            return _bounds(self.low, self.high, like.dtype, like.device)
         return np.asarray(self.low, dtype=np.float64), np.asarray(self.high, dtype=np.float64)
 
     def normalize(self, x):

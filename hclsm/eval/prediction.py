@@ -30,12 +30,13 @@ def _context_features(model, clips, picks, context: int) -> tuple[np.ndarray, np
     """Features of the state after observing `context` frames (with their actions) at each (episode, start),
     and the true env_state of the last context frame: probe inputs made the way evaluation makes them."""
     feats, states = [], []
+    dev = next(model.parameters()).device
     for e, s in picks:
         ep = clips.episode(e)
-        f = torch.from_numpy(ep["frames"][s:s + context]).permute(0, 3, 1, 2)[None]
+        f = torch.from_numpy(ep["frames"][s:s + context]).permute(0, 3, 1, 2)[None].to(dev)
         a = model.normalizer.normalize(torch.from_numpy(ep["action"][s:s + context - 1]).double()).float()[None]
-        st = model.observe(f, a if context > 1 else None)
-        feats.append(model._features(st.slots, st.alive).float().numpy()[0])
+        st = model.observe(f, a.to(dev) if context > 1 else None)
+        feats.append(model._features(st.slots, st.alive).float().cpu().numpy()[0])
         states.append(ep["env_state"][s + context - 1])
     return np.stack(feats), np.stack(states)
 
@@ -67,15 +68,17 @@ def evaluate(model, train, val, context: int = 3, starts: int = 100, probe_frame
     if not cands:
         raise ValueError(f"validation episodes are shorter than context + {H} steps")
     pick = [cands[i] for i in rng.choice(len(cands), size=min(starts, len(cands)), replace=False)]
+    dev = next(model.parameters()).device
     res = {h: {"model_pos": [], "model_ang": [], "copy_pos": [], "copy_ang": []} for h in (0, *HORIZONS)}
     for e, s in pick:
         ep = val.episode(e)
-        f = torch.from_numpy(ep["frames"][s:s + context]).permute(0, 3, 1, 2)[None]
+        f = torch.from_numpy(ep["frames"][s:s + context]).permute(0, 3, 1, 2)[None].to(dev)
         acts = model.normalizer.normalize(torch.from_numpy(ep["action"][s:s + context + H - 1]).double()).float()[None]
+        acts = acts.to(dev)
         st = model.observe(f, acts[:, : context - 1])
         traj = model.imagine(st, acts[:, context - 1:])
-        feats = model._features(traj.slots[0], traj.alive[0]).float().numpy()  # (H, 2d)
-        post = model._features(st.slots, st.alive).float().numpy()  # (1, 2d): h = 0
+        feats = model._features(traj.slots[0], traj.alive[0]).float().cpu().numpy()  # (H, 2d)
+        post = model._features(st.slots, st.alive).float().cpu().numpy()  # (1, 2d): h = 0
         pred = np.concatenate([probe(post), probe(feats)])  # row h = h steps ahead
         last = ep["env_state"][s + context - 1]
         for h in (0, *HORIZONS):
@@ -99,10 +102,11 @@ def main(argv=None) -> None:
     p.add_argument("--checkpoint", default=None)
     p.add_argument("--starts", type=int, default=100)
     p.add_argument("--val-fraction", type=float, default=0.1)
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     args = p.parse_args(argv)
     clips = PushTClips.open(args.data)
     train, val = clips.split(args.val_fraction, seed=0)
-    print(json.dumps(evaluate(load_model(args.checkpoint), train, val, starts=args.starts), indent=2))
+    print(json.dumps(evaluate(load_model(args.checkpoint, args.device), train, val, starts=args.starts), indent=2))
 
 
 if __name__ == "__main__":

@@ -9,7 +9,8 @@ Per track (tracks = batch x objects), with x_t, dt_t in R^D, B_t, C_t in R^S, A 
 the one the model calls: on CUDA the Triton forward/backward kernels of `ssm_triton`; on CPU a
 log2(T)-step associative (Hillis-Steele) scan in PyTorch, exact (no division by cumulative
 products, so no underflow), fp32 state, differentiable by autograd. `selective_state_update`
-is one recurrent step (imagination), plain PyTorch.
+is one recurrent step (imagination, planning): a fused Triton kernel on CUDA when no gradient is
+needed, else `selective_state_update_ref`, the plain PyTorch step with the same signature.
 """
 
 from __future__ import annotations
@@ -104,17 +105,32 @@ def selective_scan_torch(x, dt, A, B, C, D=None, h0=None, return_last_state=Fals
     return (y, h[:, -1]) if return_last_state else y
 
 
-def selective_state_update(h, x, dt, A, B, C, D=None, check_finite: bool = True):
-    """One recurrent step: h (tracks,D,S), x, dt (tracks,D), B, C (tracks,S) -> (y (tracks,D), h_next).
+def _check_step(h, x, dt, A, B, C, D):
+    if x.dim() != 2 or dt.shape != x.shape:
+        raise ValueError(f"x and dt must both be (tracks, D); got x {tuple(x.shape)}, dt {tuple(dt.shape)}")
+    n, d = x.shape
+    if A.dim() != 2 or A.shape[0] != d:
+        raise ValueError(f"A must be (D, S) with D={d}; got {tuple(A.shape)}")
+    s = A.shape[1]
+    if h.shape != (n, d, s):
+        raise ValueError(f"h must be (tracks, D, S) = {(n, d, s)}; got {tuple(h.shape)}")
+    for name, t in (("B", B), ("C", C)):
+        if t.shape != (n, s):
+            raise ValueError(f"{name} must be (tracks, S) = {(n, s)}; got {tuple(t.shape)}")
+    if D is not None and D.shape != (d,):
+        raise ValueError(f"D must be (D,) = ({d},); got {tuple(D.shape)}")
+
+
+def selective_state_update_ref(h, x, dt, A, B, C, D=None, check_finite: bool = True):
+    """One recurrent step in plain PyTorch: h (tracks,D,S), x, dt (tracks,D), A (D,S), B, C (tracks,S), D (D,)
+    -> (y (tracks,D), h_next (tracks,D,S) fp32). Differentiable (training's open-loop rollout uses it).
 
     check_finite=False skips the NaN/inf check on dt, which on a GPU waits for the device every step;
     callers that validated their inputs once (`HCLSM.imagine`) use it inside their loop.
     """
-    if x.dim() != 2 or dt.shape != x.shape or h.shape != (x.shape[0], x.shape[1], A.shape[1]):
-        raise ValueError(f"state update expects h (tracks,D,S), x/dt (tracks,D); got h {tuple(h.shape)}, "
-                         f"x {tuple(x.shape)}, dt {tuple(dt.shape)}")
+    _check_step(h, x, dt, A, B, C, D)
     if check_finite and not torch.isfinite(dt).all():
-        raise ValueError("dt contains NaN or inf")
+        raise ValueError("dt contains NaN or inf: the step sizes must be finite (softplus of a finite input)")
     dtype = x.dtype
     xf, dtf = x.float(), dt.float()
     # (dt * B) * x == (dt * x) * B: one (tracks, D) product instead of a second (tracks, D, S) one
@@ -123,3 +139,18 @@ def selective_state_update(h, x, dt, A, B, C, D=None, check_finite: bool = True)
     if D is not None:
         y = y + D.float() * xf
     return y.to(dtype), h
+
+
+def selective_state_update(h, x, dt, A, B, C, D=None, check_finite: bool = True):
+    """Same signature and result as `selective_state_update_ref`. On CUDA tensors with no gradient to
+    track, one fused Triton kernel (`ssm_triton._update`: the state is read and written once instead
+    of by five separate elementwise kernels); otherwise the reference."""
+    if _use_triton(x) and not (torch.is_grad_enabled() and any(
+            t is not None and t.requires_grad for t in (h, x, dt, A, B, C, D))):
+        _check_step(h, x, dt, A, B, C, D)
+        if check_finite and not torch.isfinite(dt).all():
+            raise ValueError("dt contains NaN or inf: the step sizes must be finite (softplus of a finite input)")
+        from hclsm.kernels.ssm_triton import selective_state_update_triton
+
+        return selective_state_update_triton(h, x, dt, A, B, C, D)
+    return selective_state_update_ref(h, x, dt, A, B, C, D, check_finite)

@@ -7,6 +7,8 @@ states h_{t-1} are recomputed from the chunk's stored start (O(T * CHUNK) work, 
 states in HBM). Gradients that sum over channels (dB, dC) or over tracks (dA, dD) are combined
 with atomic adds into fp32 buffers.
 
+`_update` is one recurrent step (imagination and planning call it once per imagined step).
+
 Tested against the reference on CPU through Triton's interpreter (TRITON_INTERPRET=1).
 """
 
@@ -17,6 +19,8 @@ import triton
 import triton.language as tl
 
 CHUNK = 8
+# Forward launch options; benchmarks/ssm_scan.py times the variants side by side on the card.
+FWD = {"prefetch": False, "num_warps": 4}
 POISON = False  # tests set this: outputs start as NaN, so any element a kernel fails to write shows up
 
 
@@ -63,21 +67,30 @@ def _inputs_at(x_ptr, dt_ptr, B_ptr, row, Dm, S, offs_d, md, offs_s, ms):
 @triton.jit
 def _fwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, y_ptr, hlast_ptr, hck_ptr,
          T, Dm, S, NCK,
-         HAS_D: tl.constexpr, HAS_H0: tl.constexpr, CHUNK: tl.constexpr,
+         HAS_D: tl.constexpr, HAS_H0: tl.constexpr, CHUNK: tl.constexpr, PREFETCH: tl.constexpr,
          BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr):
     n, offs_d, offs_s, md, ms, m2, A, Dv, hoff = _tile(A_ptr, D_ptr, Dm, S, HAS_D, BLOCK_D, BLOCK_S)
     h = _state_or_zero(h0_ptr, hoff, m2, HAS_H0, BLOCK_D, BLOCK_S)
+    x, dt, Bt = _inputs_at(x_ptr, dt_ptr, B_ptr, n * T, Dm, S, offs_d, md, offs_s, ms)
+    Ct = tl.load(C_ptr + n * T * S + offs_s, mask=ms, other=0.0).to(tl.float32)
     for t in range(0, T):
         if t % CHUNK == 0:
             tl.store(hck_ptr + (n * NCK + t // CHUNK) * Dm * S + offs_d[:, None] * S + offs_s[None, :], h, mask=m2)
         row = n * T + t
-        x, dt, Bt = _inputs_at(x_ptr, dt_ptr, B_ptr, row, Dm, S, offs_d, md, offs_s, ms)
-        Ct = tl.load(C_ptr + row * S + offs_s, mask=ms, other=0.0).to(tl.float32)
+        if PREFETCH:  # issue step t+1's loads before step t's math: they do not depend on h
+            nxt = n * T + tl.minimum(t + 1, T - 1)
+            xn, dtn, Bn = _inputs_at(x_ptr, dt_ptr, B_ptr, nxt, Dm, S, offs_d, md, offs_s, ms)
+            Cn = tl.load(C_ptr + nxt * S + offs_s, mask=ms, other=0.0).to(tl.float32)
+        else:
+            x, dt, Bt = _inputs_at(x_ptr, dt_ptr, B_ptr, row, Dm, S, offs_d, md, offs_s, ms)
+            Ct = tl.load(C_ptr + row * S + offs_s, mask=ms, other=0.0).to(tl.float32)
         h = tl.exp(dt[:, None] * A) * h + (dt * x)[:, None] * Bt[None, :]
         y = tl.sum(h * Ct[None, :], axis=1)
         if HAS_D:
             y += Dv * x
         tl.store(y_ptr + row * Dm + offs_d, y, mask=md)
+        if PREFETCH:
+            x, dt, Bt, Ct = xn, dtn, Bn, Cn
     tl.store(hlast_ptr + hoff, h, mask=m2)
 
 
@@ -126,6 +139,22 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, hck_ptr, dy_ptr, dhlast_ptr,
         tl.atomic_add(dD_ptr + offs_d, dD_acc, mask=md)
 
 
+@triton.jit
+def _update(h_ptr, x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, y_ptr, hout_ptr, Dm, S,
+            HAS_D: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr):
+    """One recurrent step of the scan: each program reads its (BLOCK_D, S) state tile once, writes h_next and y."""
+    n, offs_d, offs_s, md, ms, m2, A, Dv, hoff = _tile(A_ptr, D_ptr, Dm, S, HAS_D, BLOCK_D, BLOCK_S)
+    h = tl.load(h_ptr + hoff, mask=m2, other=0.0).to(tl.float32)
+    x, dt, Bt = _inputs_at(x_ptr, dt_ptr, B_ptr, n, Dm, S, offs_d, md, offs_s, ms)  # (tracks, D) rows: row = n
+    Ct = tl.load(C_ptr + n * S + offs_s, mask=ms, other=0.0).to(tl.float32)
+    h = tl.exp(dt[:, None] * A) * h + (dt * x)[:, None] * Bt[None, :]
+    y = tl.sum(h * Ct[None, :], axis=1)
+    if HAS_D:
+        y += Dv * x
+    tl.store(y_ptr + n * Dm + offs_d, y, mask=md)
+    tl.store(hout_ptr + hoff, h, mask=m2)
+
+
 def _blocks(Dm: int, S: int) -> tuple[int, int]:
     bs = triton.next_power_of_2(S)
     bd = max(1, min(triton.next_power_of_2(Dm), max(16, 4096 // bs)))
@@ -146,7 +175,8 @@ class _TritonScan(torch.autograd.Function):
         Dc = D.contiguous() if D is not None else x
         h0c = h0.contiguous() if h0 is not None else x
         _fwd[grid](x, dt, A, B, C, Dc, h0c, y, hlast, hck, T, Dm, S, nck,
-                   HAS_D=D is not None, HAS_H0=h0 is not None, CHUNK=CHUNK, BLOCK_D=bd, BLOCK_S=bs)
+                   HAS_D=D is not None, HAS_H0=h0 is not None, CHUNK=CHUNK, PREFETCH=FWD["prefetch"],
+                   BLOCK_D=bd, BLOCK_S=bs, num_warps=FWD["num_warps"])
         ctx.save_for_backward(x, dt, A, B, C, D if D is not None else torch.empty(0, device=x.device), hck)
         ctx.has_d, ctx.has_h0 = D is not None, h0 is not None
         return y.to(x.dtype), hlast
@@ -175,3 +205,16 @@ def selective_scan_triton(x, dt, A, B, C, D=None, h0=None, return_last_state=Fal
     """Triton forward + backward; the signature and result of `selective_scan_ref` (fp32 state)."""
     y, h = _TritonScan.apply(x, dt, A, B, C, D, h0)
     return (y, h) if return_last_state else y
+
+
+def selective_state_update_triton(h, x, dt, A, B, C, D=None):
+    """One fused step, no autograd (imagination, planning): the signature and result of
+    `ssm_scan.selective_state_update_ref`; h_next is a new fp32 tensor, h is left as it was."""
+    n, Dm = x.shape
+    S = A.shape[1]
+    h, x, dt, A, B, C = (t.contiguous() for t in (h, x, dt, A, B, C))
+    y, h_next = _out(n, Dm, device=x.device), _out(n, Dm, S, device=x.device)
+    bd, bs = _blocks(Dm, S)
+    _update[(n, triton.cdiv(Dm, bd))](h, x, dt, A, B, C, D.contiguous() if D is not None else x, y, h_next, Dm, S,
+                                      HAS_D=D is not None, BLOCK_D=bd, BLOCK_S=bs)
+    return y.to(x.dtype), h_next

@@ -75,15 +75,17 @@ class CEM:
         cfg = self.cfg
         mean = self.warm_start() if mean is None else mean.to(self.device)
         std = torch.full_like(mean, cfg.init_std)
-        best, best_cost = mean.clone(), float("inf")
+        # the best candidate so far stays on the device: no per-iteration wait for the GPU
+        best, best_cost = mean.clone(), torch.full((), float("inf"), device=self.device)
         for _ in range(cfg.iterations):
             a = self._sample(mean, std, cfg.samples)
             c = cost(expand_blocks(a, cfg.frameskip)).float()
             c = torch.where(torch.isfinite(c), c, torch.full_like(c, float("inf")))
-            i = int(c.argmin())
-            if float(c[i]) < best_cost:
-                best, best_cost = a[i].clone(), float(c[i])
+            i = c.argmin()
+            better = c[i] < best_cost
+            best = torch.where(better, a[i], best)
+            best_cost = torch.where(better, c[i], best_cost)
             mean, std = self._update(a, c, mean, std)
         self.mean = mean
-        self.last_cost = best_cost
+        self.last_cost = float(best_cost)
         return best

@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import functools
 import itertools
 from dataclasses import dataclass
 
@@ -19,13 +20,11 @@ import torch.nn.functional as F
 
 from hclsm.geometry import GOAL_POSE, tee_keypoints
 
-_PERMS: dict[int, torch.Tensor] = {}
 
-
-def _perms(n: int, device) -> torch.Tensor:
-    if n not in _PERMS:
-        _PERMS[n] = torch.tensor(list(itertools.permutations(range(n))))
-    return _PERMS[n].to(device)
+@functools.lru_cache(maxsize=None)
+def _perms(n: int, device: torch.device) -> torch.Tensor:
+    """(n!, n) permutations, made once per device (no host copy per cost call)."""
+    return torch.tensor(list(itertools.permutations(range(n))), device=device)
 
 
 def slot_set_distance(slots: torch.Tensor, goal: torch.Tensor, goal_alive: torch.Tensor) -> torch.Tensor:

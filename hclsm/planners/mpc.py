@@ -15,13 +15,20 @@ import numpy as np
 import torch
 
 from hclsm.planners.cem import CEM
+from hclsm.planners.cuda_graph import GraphedRolloutCost
 
 
 class WorldModelMPC:
     def __init__(self, model, planner: CEM, make_cost: Callable, context: int = 3, execute_blocks: int = 1,
-                 device: str | torch.device = "cpu"):
+                 device: str | torch.device = "cpu", cuda_graph: bool | None = None):
+        """cuda_graph: replay each planner iteration's rollout + cost as a CUDA graph (default: on a CUDA
+        device; hclsm.planners.cuda_graph)."""
         self.model, self.planner, self.make_cost = model, planner, make_cost
         self.context, self.execute_blocks, self.device = context, execute_blocks, torch.device(device)
+        use_graph = self.device.type == "cuda" if cuda_graph is None else cuda_graph
+        if use_graph and self.device.type != "cuda":
+            raise ValueError(f"cuda_graph=True needs a CUDA device, got {self.device}")
+        self.graphed = GraphedRolloutCost(model) if use_graph else None
         self.reset()
 
     def reset(self) -> None:
@@ -52,8 +59,10 @@ class WorldModelMPC:
             K = self.planner.cfg.samples
             rep = state.index(torch.zeros(K, dtype=torch.long, device=self.device))
 
-            def rollout_cost(actions):
-                return cost(self.model.imagine(rep, actions))
+            def rollout_cost(actions):  # the planner's samples are clamped to [-1, 1]: no per-call checks
+                if self.graphed is not None:
+                    return self.graphed(rep, cost, actions)
+                return cost(self.model.rollout(rep, actions))
 
             blocks = self.planner.plan(rollout_cost, self.planner.warm_start(self.execute_blocks))
             if self.device.type == "cuda":

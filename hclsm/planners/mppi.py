@@ -9,8 +9,11 @@ from hclsm.planners.cem import CEM
 
 class MPPI(CEM):
     def _update(self, a: torch.Tensor, costs: torch.Tensor, mean: torch.Tensor, std: torch.Tensor):
+        # non-finite costs count as the worst finite one; written without boolean indexing or .any(),
+        # which wait for the GPU
         finite = torch.isfinite(costs)
-        c = torch.where(finite, costs, costs[finite].max() if finite.any() else torch.zeros_like(costs))
+        worst = torch.where(finite, costs, torch.full_like(costs, -torch.inf)).max()
+        c = torch.where(finite, costs, torch.where(torch.isfinite(worst), worst, torch.zeros_like(worst)))
         c = (c - c.min()) / (c.max() - c.min() + 1e-8)  # scale-free temperature
         w = torch.softmax(-c / self.cfg.temperature, 0)
         new_mean = (w[:, None, None] * a).sum(0)

@@ -108,11 +108,19 @@ def compute_losses(model, target, batch: dict, stage: int) -> dict:
 
     # heads on posteriors (agent position is visible in every frame)
     feats = model._features(slots, alive.detach())
+    has_pose = "env_state" in batch
+
+    def head_errors(f: torch.Tensor, t0: int, t1: int) -> torch.Tensor:
+        """(B, t1-t0) squared errors of the agent (+ block-pose) heads on features f of frames t0..t1-1."""
+        err = ((model.agent_head(f).float() - batch["agent_pos"][:, t0:t1].float()) ** 2).mean(-1)
+        if has_pose:
+            err = err + ((model.pose_head(f).float() - pose_target(batch["env_state"][:, t0:t1])) ** 2).mean(-1)
+        return err
+
     out["agent"] = masked_mean(((model.agent_head(feats).float() - batch["agent_pos"].float()) ** 2).mean(-1), mask)
     w_exist = cfg.w_existence if stage >= cfg.existence_from_stage else 0.0
     total = cfg.w_recon_stage1 * out["recon"] + cfg.w_diversity * out["diversity"] + w_exist * out["existence"]
     total = total + cfg.w_agent * out["agent"]
-    has_pose = "env_state" in batch
     if has_pose:
         out["pose"] = masked_mean(((model.pose_head(feats).float() - pose_target(batch["env_state"])) ** 2).mean(-1),
                                   mask)
@@ -157,17 +165,30 @@ def compute_losses(model, target, batch: dict, stage: int) -> dict:
             ctx = model.dynamics.sequence(slots[:, :c], alive[:, :c].detach(), actions[:, :c])
             st: DynState = ctx["state"]
             z, a_prob = ctx["pred"][:, -1], model.alive_probs(ctx["pred"][:, -1])
-            imgs = []
+            imgs, zs, probs = [], [], []
             for j in range(k):
                 z, st, _, _ = model.dynamics.step(z, a_prob, actions[:, c + j], st)
                 a_prob = model.alive_probs(z)
                 imgs.append(model.decoder(z, a_prob)[0])
-            imgs = torch.stack(imgs, 1)
+                zs.append(z)
+                probs.append(a_prob)
+            imgs, zs, probs = torch.stack(imgs, 1), torch.stack(zs, 1), torch.stack(probs, 1)  # (B, k, ...)
             real = frames[:, c + 1: c + 1 + k]
             m_roll = mask[:, c + 1: c + 1 + k]
             err = weighted_mse(imgs.flatten(0, 1), real.flatten(0, 1), wpix[:, c + 1: c + 1 + k].flatten(0, 1))
             out["rollout_recon"] = masked_mean(err.reshape(B, k), m_roll)
             total = total + cfg.w_pred_recon * out["rollout_recon"]
+            if cfg.w_rollout_jepa > 0:  # imagined slots vs the EMA target of the frames they imagine
+                tgt_r = tgt[:, c: c + k]
+                tgt_r = gather_slots(tgt_r, match_slots(zs, tgt_r))
+                jr = (F.layer_norm(zs.float(), zs.shape[-1:]) - F.layer_norm(tgt_r.float(), tgt_r.shape[-1:])) ** 2
+                out["rollout_jepa"] = masked_mean(jr.mean((-1, -2)), m_roll)
+                total = total + cfg.w_rollout_jepa * out["rollout_jepa"]
+            if cfg.w_imagined_heads > 0:  # the heads (and so the planner's costs) must read imagined states
+                e1 = head_errors(model._features(pred, pred_alive.detach()), 1, T)
+                e2 = head_errors(model._features(zs, probs.detach()), c + 1, c + 1 + k)
+                out["imagined_heads"] = 0.5 * (masked_mean(e1, m_next) + masked_mean(e2, m_roll))
+                total = total + cfg.w_imagined_heads * out["imagined_heads"]
     else:
         total = total + 0.0 * sum(p.sum() for p in model.dynamics.parameters())  # keep DDP's graph complete
     out["total"] = total

@@ -172,7 +172,11 @@ class HCLSM(nn.Module):
 
         The actions are checked once here, not per step: a NaN check waits for the GPU, and a
         horizon of such waits kept a GPU replan launch-bound."""
-        actions = self._actions(actions, state.slots.shape[0])
+        return self.rollout(state, self._actions(actions, state.slots.shape[0]))
+
+    def rollout(self, state: LatentState, actions: torch.Tensor) -> Trajectory:
+        """`imagine` without the input checks, for callers that validated their actions (a planner's
+        samples are clamped to [-1, 1]) or must not wait for the GPU (a CUDA-graph capture)."""
         slots, alive = [], []
         for h in range(actions.shape[1]):
             state = self._step(state, actions[:, h], check_finite=False)

@@ -51,5 +51,6 @@ class SelectiveSSM(nn.Module):
     def step(self, u: torch.Tensor, h: torch.Tensor, check_finite: bool = True):
         """Recurrent mode: u (tracks, d), h (tracks, d_inner, S) -> (out (tracks, d), h_next)."""
         x, z, dt, Bm, Cm, A = self._inputs(u)
-        y, h = ssm_scan.selective_state_update(h, x.float(), dt, A, Bm, Cm, self.D.float(), check_finite)
+        update = ssm_scan.selective_state_update_ref if self.use_reference else ssm_scan.selective_state_update
+        y, h = update(h, x.float(), dt, A, Bm, Cm, self.D.float(), check_finite)
         return self.out_proj((y * torch.nn.functional.silu(z.float())).to(u.dtype)), h

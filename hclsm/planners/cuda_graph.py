@@ -1,0 +1,98 @@
+"""A planner's rollout cost, `cost(model.rollout(state, actions))`, recorded once and replayed as a CUDA graph.
+
+On a GPU one replan at the P1 size is 30 iterations x 25 imagined steps of ~150 small kernels each.
+Launched one at a time from Python, the GPU waits for the launches: 3.3 s per replan on an H100
+(benchmarks/NOTES.md, 2026-12-13). A CUDA graph records the kernels of one call and replays them with
+a single launch. What a graph reads lives in static buffers: the candidate actions and every tensor of
+the start state and of the cost (goal slots, goal pose, ...) are copied into them before each replay.
+A call with new shapes (another history length, sample count, goal) records one more graph.
+
+Everything inside the call must stay on the device: no `.item()`, no host-to-device copies, no
+input checks that wait for the GPU (hence `model.rollout`, and the per-device constants in
+hclsm.geometry, hclsm.data.normalize and hclsm.planners.costs).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+
+import torch
+
+
+def _clone(obj):
+    """A copy of a dataclass tree whose tensors are fresh buffers (modules and other values are shared)."""
+    if isinstance(obj, torch.Tensor):
+        return obj.clone()
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return dataclasses.replace(obj, **{f.name: _clone(getattr(obj, f.name)) for f in dataclasses.fields(obj)
+                                           if f.init})
+    return obj
+
+
+def _tensors(obj) -> list[torch.Tensor | None]:
+    """The tensors of a dataclass tree in field order (None where a tensor field is unset)."""
+    if isinstance(obj, torch.Tensor) or obj is None:
+        return [obj]
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return [t for f in dataclasses.fields(obj) if f.init for t in _tensors(getattr(obj, f.name))]
+    return []
+
+
+def _signature(tensors) -> tuple:
+    return tuple(None if t is None else (tuple(t.shape), t.dtype, t.device) for t in tensors)
+
+
+class GraphedRolloutCost:
+    """`__call__(state, cost, actions) -> (K,) costs`, the same values as `cost(model.rollout(state, actions))`.
+
+    state: LatentState with K rows; cost: a dataclass cost (GoalCost, TaskCost) or any callable on a
+    Trajectory whose tensors are dataclass fields; actions: (K, L, 2) CUDA tensor. One graph per
+    distinct set of shapes, kept for the object's lifetime (each holds its own memory pool).
+    """
+
+    def __init__(self, model, warmup: int = 2):
+        self.model, self.warmup = model, warmup
+        self.graphs: dict[tuple, tuple | None] = {}  # None: capture failed for these shapes, run eagerly
+
+    def __call__(self, state, cost, actions: torch.Tensor) -> torch.Tensor:
+        if actions.device.type != "cuda":
+            raise ValueError(f"CUDA graphs need CUDA tensors; actions are on {actions.device}")
+        if not dataclasses.is_dataclass(cost):
+            # a graph bakes in the tensors it read; only a dataclass cost's tensors can be swapped per call
+            raise TypeError(f"GraphedRolloutCost needs a dataclass cost (GoalCost, TaskCost); got {type(cost).__name__}")
+        live = _tensors(state) + _tensors(cost) + [actions]
+        key = (_signature(live), type(cost))
+        if key not in self.graphs:
+            try:
+                self.graphs[key] = self._record(state, cost, actions)
+            except RuntimeError as e:  # something in the call cannot be captured: run it eagerly from now on
+                warnings.warn(f"CUDA graph capture failed ({str(e).splitlines()[0][:200]}); planning runs eagerly",
+                              stacklevel=2)
+                self.graphs[key] = None
+        if self.graphs[key] is None:
+            return cost(self.model.rollout(state, actions))
+        graph, static, out = self.graphs[key]
+        for dst, src in zip(static, live, strict=True):
+            if dst is not None:
+                dst.copy_(src)
+        graph.replay()
+        return out.clone()  # the next replay overwrites `out`
+
+    def _record(self, state, cost, actions):
+        st, co, a = _clone(state), _clone(cost), actions.clone()
+        static = _tensors(st) + _tensors(co) + [a]
+
+        def run():
+            return co(self.model.rollout(st, a))
+
+        side = torch.cuda.Stream()
+        side.wait_stream(torch.cuda.current_stream())
+        with torch.cuda.stream(side):  # warm-up: lazy inits and allocator growth happen outside the capture
+            for _ in range(self.warmup):
+                run()
+        torch.cuda.current_stream().wait_stream(side)
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph):
+            out = run()
+        return graph, static, out

@@ -53,6 +53,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--steps", type=int, default=None, help="total optimiser steps (default 2000)")
     p.add_argument("--out", help="run directory (checkpoints, logs, figures)")
     p.add_argument("--resume", help="continue the run in this directory exactly where it stopped")
+    p.add_argument("--init", metavar="CHECKPOINT",
+                   help="fine-tune: start from this checkpoint's weights and config (its preset; --set still applies)")
     p.add_argument("--batch-size", type=int)
     p.add_argument("--clip-len", type=int)
     p.add_argument("--lr", type=float)
@@ -97,12 +99,16 @@ def main(argv: list[str] | None = None) -> None:
             if args.reference_ssm:
                 over["use_reference_ssm"] = True
             over.update(parse_overrides(args.set))
-            cfg = HCLSMConfig.preset(args.preset, **over)
+            init = read(args.init) if args.init else None
+            cfg = (HCLSMConfig.from_dict(init["config"]).replace(**over) if init
+                   else HCLSMConfig.preset(args.preset, **over))
             clips = PushTClips.open(args.data, clip_len=cfg.clip_len)
             train, val = clips.split(args.val_fraction, seed=args.seed)
             tr = Trainer(cfg, train, val, args.out, args.steps or 2000, device=args.device, seed=args.seed,
                          val_every=args.val_every, ckpt_every=args.ckpt_every, time_budget_s=args.time_budget_s,
                          **dist_kw)
+            if init:
+                tr.init_weights(init["model"])
             if tr.rank == 0:
                 tr.run_dir.mkdir(parents=True, exist_ok=True)
                 (tr.run_dir / "run.json").write_text(json.dumps({"data": str(args.data), "argv": sys.argv[1:]}))

@@ -20,3 +20,19 @@ def test_mean_best_overlap():
     p = np.array([3, 3, 3, 4, 4, 4])
     # object 1: best IoU 2/3 (segment 3); object 2: IoU 1/4 with segment 4 and 1/4 with 3 -> 0.25
     assert mean_best_overlap(t, p, (1, 2)) == pytest.approx((2 / 3 + 0.25) / 2)
+
+
+def test_prediction_probe_and_pose_errors_against_hand_values():
+    from hclsm.eval.prediction import _errors, fit_ridge
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(400, 6))
+    w, b = rng.normal(size=(6, 4)), rng.normal(size=4)
+    probe = fit_ridge(x, x @ w + b, lam=1e-4)
+    z = rng.normal(size=(50, 6))
+    assert np.abs(probe(z) - (z @ w + b)).max() < 1e-2  # a linear map is recovered off the training points
+    # pose error: position in px, angle wrapped: 350 deg vs 10 deg is 20 deg apart
+    pred = np.array([[100.0, 200.0, np.cos(np.radians(350)), np.sin(np.radians(350))]])
+    true = np.array([[103.0, 204.0, np.radians(10), 0, 0, 0, 0, 0, 0, 0]])
+    pos, ang = _errors(pred, true)
+    assert pos[0] == pytest.approx(5.0) and ang[0] == pytest.approx(20.0)

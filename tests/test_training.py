@@ -93,6 +93,23 @@ def test_pretrain_cli_reports_bad_data_and_resume(tmp_path, tiny_dataset):
     pretrain.main(["--resume", str(out), "--steps", "3", "--val-every", "3"])
     assert torch.load(out / "last.pt", weights_only=False)["step"] == 3
 
+    # --init fine-tunes from a checkpoint's weights (one warm-up step moves them by ~lr; the NOTEARS multipliers
+    # are the trainer's own state), with the checkpoint's preset and the --set overrides
+    ft = tmp_path / "ft"
+    pretrain.main(["--data", str(root), "--out", str(ft), "--init", str(out / "model.pt"), "--steps", "1",
+                   "--val-every", "1", "--set", "w_imagined_heads=1.0"])
+    src = torch.load(out / "model.pt", weights_only=False)
+    ck = torch.load(ft / "last.pt", weights_only=False)
+    assert ck["step"] == 1 and ck["config"]["w_imagined_heads"] == 1.0 and ck["config"]["preset_name"] == "tiny"
+    moved = [k for k, v in src["model"].items() if v.is_floating_point() and not k.endswith((".alpha", ".rho"))
+             and not torch.allclose(v.float(), ck["model"][k].float(), atol=1e-2)]
+    assert not moved, f"one fine-tuning step moved {moved[:3]} far from the initial weights"
+    small = tmp_path / "small.pt"  # weights of another preset are refused by name
+    cfg_small = dict(src, config=dict(src["config"], d_slot=64))
+    torch.save(cfg_small, small)
+    with pytest.raises(SystemExit, match="do not fit preset"):
+        pretrain.main(["--data", str(root), "--out", str(tmp_path / "bad"), "--init", str(small), "--steps", "1"])
+
 
 def test_time_budget_ignores_one_off_startup_costs(tiny_dataset, tmp_path, monkeypatch):
     """A fake clock: every loss evaluation takes 0.1 s and the very first one 20 s more (CUDA context,

@@ -57,11 +57,12 @@ def evaluate(model, clips, frames: int = 200, seed: int = 0) -> dict:
     rng = np.random.default_rng(seed)
     rows = rng.choice(len(clips.arrays["env_state"]), size=min(frames, len(clips.arrays["env_state"])), replace=False)
     aris, mbos, alive_counts = [], [], []
+    dev = next(model.parameters()).device
     for r in rows:
-        f = torch.from_numpy(np.asarray(clips.frames[r])).permute(2, 0, 1)[None, None]
+        f = torch.from_numpy(np.asarray(clips.frames[r])).permute(2, 0, 1)[None, None].to(dev)
         st = model.observe(f)
         _, masks, _ = model.decoder(st.slots, st.alive)
-        pred = masks[0].argmax(0).numpy().ravel()
+        pred = masks[0].argmax(0).cpu().numpy().ravel()
         gt = pusht_sim.object_masks(clips.arrays["env_state"][r]).ravel()
         fg = gt != pusht_sim.BACKGROUND
         aris.append(ari(gt[fg], pred[fg]))
@@ -81,8 +82,9 @@ def main(argv=None) -> None:
     p.add_argument("--checkpoint", default=None)
     p.add_argument("--frames", type=int, default=200)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     args = p.parse_args(argv)
-    res = evaluate(load_model(args.checkpoint), PushTClips.open(args.data), args.frames, args.seed)
+    res = evaluate(load_model(args.checkpoint, args.device), PushTClips.open(args.data), args.frames, args.seed)
     print(json.dumps(res, indent=2))
 
 

@@ -7,7 +7,8 @@ The probe maps the model's permutation-invariant slot summary (alive-weighted me
 slots) to (x, y, cos, sin) of the block; it is fit on the states `observe` gives after the same
 3-frame context on training episodes (tracked slots differ from first-frame slots) and applied
 unchanged to imagined slots of validation episodes. Row 0 is the probe on the context's own
-posterior: the probe's error without any prediction.
+posterior: the probe's error without any prediction. `head_pos` / `head_ang` are the same errors for
+the model's own block-pose head (trained on posteriors; what the planners' costs read).
 """
 
 from __future__ import annotations
@@ -69,7 +70,7 @@ def evaluate(model, train, val, context: int = 3, starts: int = 100, probe_frame
         raise ValueError(f"validation episodes are shorter than context + {H} steps")
     pick = [cands[i] for i in rng.choice(len(cands), size=min(starts, len(cands)), replace=False)]
     dev = next(model.parameters()).device
-    res = {h: {"model_pos": [], "model_ang": [], "copy_pos": [], "copy_ang": []} for h in (0, *HORIZONS)}
+    res = {h: {"model_pos": [], "model_ang": [], "head_pos": [], "head_ang": [], "copy_pos": [], "copy_ang": []} for h in (0, *HORIZONS)}
     for e, s in pick:
         ep = val.episode(e)
         f = torch.from_numpy(ep["frames"][s:s + context]).permute(0, 3, 1, 2)[None].to(dev)
@@ -80,6 +81,9 @@ def evaluate(model, train, val, context: int = 3, starts: int = 100, probe_frame
         feats = model._features(traj.slots[0], traj.alive[0]).float().cpu().numpy()  # (H, 2d)
         post = model._features(st.slots, st.alive).float().cpu().numpy()  # (1, 2d): h = 0
         pred = np.concatenate([probe(post), probe(feats)])  # row h = h steps ahead
+        # the model's own block-pose head (what the planners' costs read), px like the probe
+        head = torch.cat([model.block_pose(st), model.block_pose(traj)[0]]).float().cpu().numpy()
+        head[:, :2] = (head[:, :2] + 1.0) * 256.0
         last = ep["env_state"][s + context - 1]
         for h in (0, *HORIZONS):
             true = ep["env_state"][s + context - 1 + h][None]
@@ -88,6 +92,9 @@ def evaluate(model, train, val, context: int = 3, starts: int = 100, probe_frame
             cp, ca = _errors(c, true)
             res[h]["model_pos"].append(p[0])
             res[h]["model_ang"].append(a[0])
+            hp, ha = _errors(head[h][None], true)
+            res[h]["head_pos"].append(hp[0])
+            res[h]["head_ang"].append(ha[0])
             res[h]["copy_pos"].append(cp[0])
             res[h]["copy_ang"].append(ca[0])
     return {str(h): {k: float(np.mean(v)) for k, v in r.items()} | {"starts": len(pick)} for h, r in res.items()}

@@ -46,6 +46,7 @@ def bandwidth() -> float:
 
 
 STEP_SHAPES = [(128, 256, 32), (512, 512, 64), (4096, 512, 64), (1800, 256, 16)]  # last: a small-preset CEM step
+BWD_CHUNKS = (4, 16)  # beside the default CHUNK = 8
 FWD_VARIANTS = {"ours": {"prefetch": False, "num_warps": 4}, "ours_prefetch": {"prefetch": True, "num_warps": 4},
                 "ours_prefetch_w8": {"prefetch": True, "num_warps": 8}}
 
@@ -85,7 +86,8 @@ def markdown(result: dict) -> str:
                     + " | ".join(f"{r[f'{v}_fwd_ms']:.4f}" for v in FWD_VARIANTS)
                     + f" | {r['loop_fwd_ms'] / best:.0f}x loop, {best / r['floor_ms']:.1f}x floor | "
                     f"{r['loop_fwdbwd_ms']:.3f} | {r.get('compiled_fwdbwd_ms', float('nan')):.3f} | "
-                    f"{r['ours_fwdbwd_ms']:.3f} ({r['loop_fwdbwd_ms'] / r['ours_fwdbwd_ms']:.0f}x loop) |")
+                    f"{r['ours_fwdbwd_ms']:.3f} ({r['loop_fwdbwd_ms'] / r['ours_fwdbwd_ms']:.0f}x loop) | "
+                    + " | ".join(f"{r.get(f'ours_chunk{c}_fwdbwd_ms', float('nan')):.3f}" for c in BWD_CHUNKS) + " |")
     srows = [f"| {n},{D},{S} | {r['floor_ms']:.4f} | {r['ref_ms']:.4f} | {r['ours_ms']:.4f} "
              f"({r['ref_ms'] / r['ours_ms']:.1f}x) | {r.get('mamba_ms', float('nan')):.4f} |"
              for r in result["step_shapes"] for n, D, S in [r["shape"]]]
@@ -93,8 +95,9 @@ def markdown(result: dict) -> str:
         f"copy bandwidth {bw / 1e12:.2f} TB/s. Scan: median ms of triton.testing.do_bench; forward variants "
         f"{FWD_VARIANTS}",
         "", "| tracks,T,D,S | floor | loop fwd | compiled fwd | " + " | ".join(f"{v} fwd" for v in FWD_VARIANTS)
-        + " | best fwd | loop fwd+bwd | compiled fwd+bwd | ours fwd+bwd |",
-        "|---" * (8 + len(FWD_VARIANTS)) + "|", *rows,
+        + " | best fwd | loop fwd+bwd | compiled fwd+bwd | ours fwd+bwd (CHUNK 8) | "
+        + " | ".join(f"CHUNK {c}" for c in BWD_CHUNKS) + " |",
+        "|---" * (8 + len(FWD_VARIANTS) + len(BWD_CHUNKS)) + "|", *rows,
         "", "One recurrent step, `selective_state_update` (ms; mamba-ssm's updates its state in place):", "",
         "| tracks,D,S | floor | PyTorch reference | ours (Triton) | mamba-ssm Triton |", "|---|---|---|---|---|",
         *srows])
@@ -146,6 +149,11 @@ def main() -> None:
                 r[f"{name}_fwd_ms"] = ms(lambda f=fn, a=xs: f(*a), f"{name} fwd {r['shape']}")
             xg = inputs(n, T, D, S, grad=True)
             r[f"{name}_fwdbwd_ms"] = ms(lambda f=fn, a=xg: f(*a).sum().backward(), f"{name} fwd+bwd {r['shape']}")
+            if name == "ours":  # the backward's recompute span
+                for c in BWD_CHUNKS:
+                    ssm_triton.CHUNK = c
+                    r[f"ours_chunk{c}_fwdbwd_ms"] = ms(lambda f=fn, a=xg: f(*a).sum().backward(), f"chunk {c}")
+                ssm_triton.CHUNK = 8
         result["shapes"].append(r)
         report()  # after every shape: a run cut short still leaves what it measured
 

@@ -16,8 +16,9 @@ from hclsm.kernels.ssm_scan import (
 ssm_triton.POISON = True
 SHAPES = [(2, 5, 3, 4), (3, 17, 6, 1), (1, 1, 5, 3), (2, 9, 33, 8)]  # odd D, S = 1, T = 1, D > one block
 failures = []
-for dtype, tol, prefetch in ((torch.float32, 1e-5, False), (torch.bfloat16, 1e-2, False), (torch.float32, 1e-5, True)):
-    ssm_triton.FWD["prefetch"] = prefetch  # both forward variants the benchmark compares
+for dtype, tol, prefetch, chunk in ((torch.float32, 1e-5, False, 8), (torch.bfloat16, 1e-2, False, 8),
+                                    (torch.float32, 1e-5, True, 4), (torch.float32, 1e-5, False, 16)):
+    ssm_triton.FWD["prefetch"], ssm_triton.CHUNK = prefetch, chunk  # the variants the benchmark compares
     for k, (n, T, D, S) in enumerate(SHAPES):
         g = torch.Generator().manual_seed(100 + k)
         x = torch.randn(n, T, D, generator=g)
@@ -41,8 +42,8 @@ for dtype, tol, prefetch in ((torch.float32, 1e-5, False), (torch.bfloat16, 1e-2
                                                                         strict=True)}
         for name, err in checks.items():
             if not err < tol:  # NaN (an unwritten, poisoned element) fails too
-                failures.append(f"{dtype} prefetch={prefetch} {(n, T, D, S)} {name}: rel err {err}")
-ssm_triton.FWD["prefetch"] = False
+                failures.append(f"{dtype} prefetch={prefetch} chunk={chunk} {(n, T, D, S)} {name}: rel err {err}")
+ssm_triton.FWD["prefetch"], ssm_triton.CHUNK = False, 8
 # without D and h0 (the HAS_D / HAS_H0 = False paths), gradients of the remaining inputs
 g = torch.Generator().manual_seed(7)
 x, dt = torch.randn(2, 6, 5, generator=g), torch.nn.functional.softplus(torch.randn(2, 6, 5, generator=g))

@@ -18,9 +18,10 @@ import torch
 import triton
 import triton.language as tl
 
-CHUNK = 8
-# Forward launch options; benchmarks/ssm_scan.py times the variants side by side on the card.
+# Forward launch options, and CHUNK (steps between stored states: the backward recomputes up to CHUNK - 1
+# steps per step, the forward stores T / CHUNK states); benchmarks/ssm_scan.py times the variants side by side.
 FWD = {"prefetch": False, "num_warps": 4}
+CHUNK = 8
 POISON = False  # tests set this: outputs start as NaN, so any element a kernel fails to write shows up
 
 
@@ -167,7 +168,8 @@ class _TritonScan(torch.autograd.Function):
         n, T, Dm = x.shape
         S = A.shape[1]
         x, dt, A, B, C = (t.contiguous() for t in (x, dt, A, B, C))
-        nck = triton.cdiv(T, CHUNK)
+        chunk = CHUNK
+        nck = triton.cdiv(T, chunk)
         y, hlast = _out(n, T, Dm, device=x.device), _out(n, Dm, S, device=x.device)
         hck = torch.empty(n, nck, Dm, S, device=x.device, dtype=torch.float32)
         bd, bs = _blocks(Dm, S)
@@ -175,10 +177,10 @@ class _TritonScan(torch.autograd.Function):
         Dc = D.contiguous() if D is not None else x
         h0c = h0.contiguous() if h0 is not None else x
         _fwd[grid](x, dt, A, B, C, Dc, h0c, y, hlast, hck, T, Dm, S, nck,
-                   HAS_D=D is not None, HAS_H0=h0 is not None, CHUNK=CHUNK, PREFETCH=FWD["prefetch"],
+                   HAS_D=D is not None, HAS_H0=h0 is not None, CHUNK=chunk, PREFETCH=FWD["prefetch"],
                    BLOCK_D=bd, BLOCK_S=bs, num_warps=FWD["num_warps"])
         ctx.save_for_backward(x, dt, A, B, C, D if D is not None else torch.empty(0, device=x.device), hck)
-        ctx.has_d, ctx.has_h0 = D is not None, h0 is not None
+        ctx.has_d, ctx.has_h0, ctx.chunk = D is not None, h0 is not None, chunk
         return y.to(x.dtype), hlast
 
     @staticmethod
@@ -195,7 +197,7 @@ class _TritonScan(torch.autograd.Function):
         dyc = dy.contiguous().float()
         dhl = dhlast.contiguous().float() if dhlast is not None else dyc
         _bwd[grid](x, dt, A, B, C, D if ctx.has_d else x, hck, dyc, dhl, dx, ddt, dA, dB, dC, dD, dh0,
-                   T, Dm, S, hck.shape[1], HAS_D=ctx.has_d, HAS_DHLAST=dhlast is not None, CHUNK=CHUNK,
+                   T, Dm, S, hck.shape[1], HAS_D=ctx.has_d, HAS_DHLAST=dhlast is not None, CHUNK=ctx.chunk,
                    BLOCK_D=bd, BLOCK_S=bs)
         return (dx.to(x.dtype), ddt.to(dt.dtype), dA.to(A.dtype), dB.to(B.dtype), dC.to(C.dtype),
                 dD.to(D.dtype) if ctx.has_d else None, dh0 if ctx.has_h0 else None)

@@ -46,9 +46,9 @@ def bandwidth() -> float:
 
 
 STEP_SHAPES = [(128, 256, 32), (512, 512, 64), (4096, 512, 64), (1800, 256, 16)]  # last: a small-preset CEM step
-BWD_CHUNKS = (4, 16)  # beside the default CHUNK = 8
-FWD_VARIANTS = {"ours": {"prefetch": False, "num_warps": 4}, "ours_prefetch": {"prefetch": True, "num_warps": 4},
-                "ours_prefetch_w8": {"prefetch": True, "num_warps": 8}}
+BWD_CHUNKS = (8, 16)  # beside the default CHUNK = 4
+FWD_VARIANTS = {"ours": {"prefetch": True, "num_warps": 4}, "ours_no_prefetch": {"prefetch": False, "num_warps": 4},
+                "ours_w8": {"prefetch": True, "num_warps": 8}}
 
 
 def load_mamba_state_update(src: str):
@@ -95,7 +95,7 @@ def markdown(result: dict) -> str:
         f"copy bandwidth {bw / 1e12:.2f} TB/s. Scan: median ms of triton.testing.do_bench; forward variants "
         f"{FWD_VARIANTS}",
         "", "| tracks,T,D,S | floor | loop fwd | compiled fwd | " + " | ".join(f"{v} fwd" for v in FWD_VARIANTS)
-        + " | best fwd | loop fwd+bwd | compiled fwd+bwd | ours fwd+bwd (CHUNK 8) | "
+        + " | best fwd | loop fwd+bwd | compiled fwd+bwd | ours fwd+bwd (CHUNK 4) | "
         + " | ".join(f"CHUNK {c}" for c in BWD_CHUNKS) + " |",
         "|---" * (8 + len(FWD_VARIANTS) + len(BWD_CHUNKS)) + "|", *rows,
         "", "One recurrent step, `selective_state_update` (ms; mamba-ssm's updates its state in place):", "",
@@ -153,7 +153,7 @@ def main() -> None:
                 for c in BWD_CHUNKS:
                     ssm_triton.CHUNK = c
                     r[f"ours_chunk{c}_fwdbwd_ms"] = ms(lambda f=fn, a=xg: f(*a).sum().backward(), f"chunk {c}")
-                ssm_triton.CHUNK = 8
+                ssm_triton.CHUNK = 4
         result["shapes"].append(r)
         report()  # after every shape: a run cut short still leaves what it measured
 
@@ -168,8 +168,10 @@ def main() -> None:
             r["ours_max_abs_err"] = float(torch.maximum((y - y_ref).abs().max(), (h - h_ref).abs().max()))
             if mamba is not None:
                 st = a[0].clone()  # mamba's kernel overwrites the state it is given
-                r["mamba_ms"] = ms(lambda st=st, a=a: mamba(st, *a[1:]), f"mamba step {n, D, S}")
-                r["mamba_max_abs_err"] = float((mamba(a[0].clone(), *a[1:]) - y_ref).abs().max())
+                # 2.3.2.post1 fails without dt_bias (`*... if dt_bias is not None else 0` unpacks an int): zeros
+                kw = {"dt_bias": torch.zeros(D, device="cuda")}
+                r["mamba_ms"] = ms(lambda st=st, a=a: mamba(st, *a[1:], **kw), f"mamba step {n, D, S}")
+                r["mamba_max_abs_err"] = float((mamba(a[0].clone(), *a[1:], **kw) - y_ref).abs().max())
             result["step_shapes"].append(r)
     report()
 

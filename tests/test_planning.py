@@ -290,14 +290,16 @@ def test_graphed_rollout_cost_rejects_what_it_cannot_replay():
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a GPU (run on the device machine)")
 def test_graphed_rollout_cost_equals_eager_and_follows_new_inputs():
+    from hclsm.planners.costs import TaskCost
     from hclsm.planners.cuda_graph import GraphedRolloutCost
 
     model = _tiny("cuda")
     graphed = GraphedRolloutCost(model)
     for seed in (0, 1):  # the second call reuses the recorded graph with a new state, goal and actions
         rep, cost, actions = _graph_case(model, seed)
-        with torch.no_grad():
-            eager = cost(model.rollout(rep, actions))
-            replay = graphed(rep, cost, actions)
-        assert torch.allclose(replay, eager, rtol=1e-4, atol=1e-5), (replay - eager).abs().max()
-    assert len(graphed.graphs) == 1 and None not in graphed.graphs.values()
+        for c in (cost, TaskCost(model)):  # TaskCost keeps its default goal pose on the CPU
+            with torch.no_grad():
+                eager = c(model.rollout(rep, actions))
+                replay = graphed(rep, c, actions)
+            assert torch.allclose(replay, eager, rtol=1e-4, atol=1e-5), (replay - eager).abs().max()
+    assert len(graphed.graphs) == 2 and None not in graphed.graphs.values()

@@ -2,6 +2,7 @@
 
 import shutil
 
+import numpy as np
 import pytest
 import torch
 
@@ -134,3 +135,23 @@ def test_time_budget_ignores_one_off_startup_costs(tiny_dataset, tmp_path, monke
                  ckpt_every=10_000, progress=False, val_batches=1)
     res = tr.fit()
     assert tr.steps in (82, 83) and res.step == tr.steps, tr.steps  # 82: 5.3 / 0.1 rounds down in floats
+
+
+def test_fit_heads_lowers_head_errors_and_changes_only_the_heads(tiny_run, tiny_dataset, tmp_path):
+    from hclsm.training import fit_heads
+
+    _, res, _ = tiny_run
+    src, out = res.run_dir / "model.pt", tmp_path / "heads.pt"
+    with pytest.raises(SystemExit, match="must differ"):
+        fit_heads.main(["--checkpoint", str(src), "--data", str(tiny_dataset[0]), "--out", str(src)])
+    fit_heads.main(["--checkpoint", str(src), "--data", str(tiny_dataset[0]), "--out", str(out), "--starts", "80",
+                    "--horizon", "5", "--steps", "400", "--device", "cpu"])
+    a, b = torch.load(src, weights_only=False), torch.load(out, weights_only=False)
+    changed = {k.split(".")[0] for k in a["model"] if not torch.equal(a["model"][k], b["model"][k])}
+    assert changed == set(fit_heads.HEADS)
+    fit = b["head_fit"]
+    # on the states it was fit to (averaged over horizons 0..5); held-out gains need more than 6 episodes
+    # (checkpoints/MODEL_CARD.md has them for the small model)
+    for k in ("agent_px", "block_px"):
+        assert np.mean(fit["fit_after"][k]) < 0.9 * np.mean(fit["fit_before"][k]), (k, fit)
+    assert len(fit["held_out_after"]["agent_px"]) == 6

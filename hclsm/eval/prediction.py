@@ -8,7 +8,8 @@ slots) to (x, y, cos, sin) of the block; it is fit on the states `observe` gives
 3-frame context on training episodes (tracked slots differ from first-frame slots) and applied
 unchanged to imagined slots of validation episodes. Row 0 is the probe on the context's own
 posterior: the probe's error without any prediction. `head_pos` / `head_ang` are the same errors for
-the model's own block-pose head (trained on posteriors; what the planners' costs read).
+the model's own block-pose head (trained on posteriors; what the planners' costs read), and
+`agent_head_pos` / `agent_copy_pos` the agent-position head's error (px) beside copy-last's.
 """
 
 from __future__ import annotations
@@ -70,7 +71,8 @@ def evaluate(model, train, val, context: int = 3, starts: int = 100, probe_frame
         raise ValueError(f"validation episodes are shorter than context + {H} steps")
     pick = [cands[i] for i in rng.choice(len(cands), size=min(starts, len(cands)), replace=False)]
     dev = next(model.parameters()).device
-    res = {h: {"model_pos": [], "model_ang": [], "head_pos": [], "head_ang": [], "copy_pos": [], "copy_ang": []} for h in (0, *HORIZONS)}
+    res = {h: {k: [] for k in ("model_pos", "model_ang", "head_pos", "head_ang", "copy_pos", "copy_ang",
+                                                "agent_head_pos", "agent_copy_pos")} for h in (0, *HORIZONS)}
     for e, s in pick:
         ep = val.episode(e)
         f = torch.from_numpy(ep["frames"][s:s + context]).permute(0, 3, 1, 2)[None].to(dev)
@@ -84,6 +86,8 @@ def evaluate(model, train, val, context: int = 3, starts: int = 100, probe_frame
         # the model's own block-pose head (what the planners' costs read), px like the probe
         head = torch.cat([model.block_pose(st), model.block_pose(traj)[0]]).float().cpu().numpy()
         head[:, :2] = (head[:, :2] + 1.0) * 256.0
+        agent = model.normalizer.unnormalize(torch.cat([model.agent_position(st), model.agent_position(traj)[0]]))
+        agent = agent.double().cpu().numpy()  # (1 + H, 2) px: the agent-position head (P1's cost reads it)
         last = ep["env_state"][s + context - 1]
         for h in (0, *HORIZONS):
             true = ep["env_state"][s + context - 1 + h][None]
@@ -95,6 +99,8 @@ def evaluate(model, train, val, context: int = 3, starts: int = 100, probe_frame
             hp, ha = _errors(head[h][None], true)
             res[h]["head_pos"].append(hp[0])
             res[h]["head_ang"].append(ha[0])
+            res[h]["agent_head_pos"].append(float(np.linalg.norm(agent[h] - true[0, 6:8])))
+            res[h]["agent_copy_pos"].append(float(np.linalg.norm(last[6:8] - true[0, 6:8])))
             res[h]["copy_pos"].append(cp[0])
             res[h]["copy_ang"].append(ca[0])
     return {str(h): {k: float(np.mean(v)) for k, v in r.items()} | {"starts": len(pick)} for h, r in res.items()}

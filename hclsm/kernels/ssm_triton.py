@@ -20,8 +20,8 @@ import triton.language as tl
 
 # Forward launch options, and CHUNK (steps between stored states: the backward recomputes up to CHUNK - 1
 # steps per step, the forward stores T / CHUNK states); benchmarks/ssm_scan.py times the variants side by side.
-FWD = {"prefetch": False, "num_warps": 4}
-CHUNK = 8
+FWD = {"prefetch": True, "num_warps": 4}
+CHUNK = 4
 POISON = False  # tests set this: outputs start as NaN, so any element a kernel fails to write shows up
 
 

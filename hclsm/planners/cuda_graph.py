@@ -20,13 +20,15 @@ import warnings
 import torch
 
 
-def _clone(obj):
-    """A copy of a dataclass tree whose tensors are fresh buffers (modules and other values are shared)."""
+def _clone(obj, device: torch.device):
+    """A copy of a dataclass tree whose tensors are fresh buffers on `device` (a cost's CPU constant, e.g.
+    TaskCost's default goal pose, would otherwise be copied to the GPU inside the capture, which fails);
+    modules and other values are shared."""
     if isinstance(obj, torch.Tensor):
-        return obj.clone()
+        return obj.to(device, copy=True)
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return dataclasses.replace(obj, **{f.name: _clone(getattr(obj, f.name)) for f in dataclasses.fields(obj)
-                                           if f.init})
+        return dataclasses.replace(obj, **{f.name: _clone(getattr(obj, f.name), device)
+                                           for f in dataclasses.fields(obj) if f.init})
     return obj
 
 
@@ -37,10 +39,6 @@ def _tensors(obj) -> list[torch.Tensor | None]:
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
         return [t for f in dataclasses.fields(obj) if f.init for t in _tensors(getattr(obj, f.name))]
     return []
-
-
-def _signature(tensors) -> tuple:
-    return tuple(None if t is None else (tuple(t.shape), t.dtype, t.device) for t in tensors)
 
 
 class GraphedRolloutCost:
@@ -62,7 +60,7 @@ class GraphedRolloutCost:
             # a graph bakes in the tensors it read; only a dataclass cost's tensors can be swapped per call
             raise TypeError(f"GraphedRolloutCost needs a dataclass cost (GoalCost, TaskCost); got {type(cost).__name__}")
         live = _tensors(state) + _tensors(cost) + [actions]
-        key = (_signature(live), type(cost))
+        key = (tuple(None if t is None else (tuple(t.shape), t.dtype) for t in live), type(cost))
         if key not in self.graphs:
             try:
                 self.graphs[key] = self._record(state, cost, actions)
@@ -80,7 +78,7 @@ class GraphedRolloutCost:
         return out.clone()  # the next replay overwrites `out`
 
     def _record(self, state, cost, actions):
-        st, co, a = _clone(state), _clone(cost), actions.clone()
+        st, co, a = _clone(state, actions.device), _clone(cost, actions.device), actions.clone()
         static = _tensors(st) + _tensors(co) + [a]
 
         def run():

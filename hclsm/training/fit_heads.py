@@ -1,0 +1,148 @@
+"""Refit a trained model's readout heads (agent position, block pose, reward) on the states planners see.
+
+    python -m hclsm.training.fit_heads --checkpoint runs/small/model.pt --data DIR --out runs/small/model_heads.pt
+
+During pretraining the heads read posteriors only, and they are trained jointly with a moving
+encoder on small batches. Refitting the same head architecture on frozen slots recovers far more
+(`benchmarks/pose_readout.py`: tiny checkpoint, block 44.7 -> 26.8 px, angle 77 -> 36 deg), and
+the planners' costs read *imagined* states, which drift away from posteriors. So: everything but
+the heads stays frozen; the states are the posterior after a real `context`-frame history plus the
+states `imagine` reaches from it under the recorded actions, 1..horizon steps ahead; the targets
+are the simulator's values at those steps (needs observation.environment_state). The result is
+a copy of the checkpoint with new head weights and a `head_fit` record of what was done.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import time
+
+import numpy as np
+import torch
+
+from hclsm.training.checkpoint import CheckpointError, read, save_atomic
+from hclsm.world_model.losses import pose_target
+
+HEADS = ("agent_head", "pose_head", "reward_head")
+
+
+@torch.no_grad()
+def collect(model, clips, starts: int, context: int, horizon: int, seed: int, batch: int = 32):
+    """Features (M, horizon + 1, 2d) of the posterior (h = 0) and imagined states, and their targets:
+    agent (M, H+1, 2) normalised, pose (M, H+1, 4), reward (M, H+1) (coverage / 0.95 of that state)."""
+    dev = next(model.parameters()).device
+    span = context + horizon
+    cands = [(int(e), s) for e in clips.episodes for s in range(1, int(clips.ep_len[e]) - span + 1)]
+    if not cands:
+        raise ValueError(f"no episode is longer than context + horizon + 1 = {span + 1} steps")
+    rng = np.random.default_rng(seed)
+    picks = [cands[i] for i in rng.choice(len(cands), size=min(starts, len(cands)), replace=False)]
+    feats, agent, pose, reward = [], [], [], []
+    for i in range(0, len(picks), batch):
+        eps = [(clips.episode(e), s) for e, s in picks[i:i + batch]]
+        f = torch.from_numpy(np.stack([ep["frames"][s:s + context] for ep, s in eps])).permute(0, 1, 4, 2, 3)
+        a = torch.from_numpy(np.stack([ep["action"][s:s + span - 1] for ep, s in eps])).double()
+        a = model.normalizer.normalize(a).float().to(dev)
+        st = model.observe(f.to(dev), a[:, : context - 1])
+        traj = model.imagine(st, a[:, context - 1:])
+        slots = torch.cat([st.slots[:, None], traj.slots], 1)
+        alive = torch.cat([st.alive[:, None], traj.alive], 1)
+        feats.append(model._features(slots, alive).float().cpu())
+        rows = [slice(s + context - 1, s + span) for _, s in eps]  # the frames of h = 0..horizon
+        env = torch.from_numpy(np.stack([ep["env_state"][r] for (ep, _), r in zip(eps, rows, strict=True)]))
+        agent.append(model.normalizer.normalize(env[..., 6:8].double()).float())
+        pose.append(pose_target(env))
+        # next.reward at row t is the coverage after action t: the state at row t + 1's reward is row t's
+        reward.append(torch.from_numpy(np.stack([ep["reward"][r.start - 1: r.stop - 1] for (ep, _), r
+                                                 in zip(eps, rows, strict=True)])).float())
+    return torch.cat(feats), torch.cat(agent), torch.cat(pose), torch.cat(reward)
+
+
+def errors(model, feats, agent, pose, reward) -> dict:
+    """Per-horizon errors of the model's heads: agent and block position (px), block angle (deg), reward (abs)."""
+    with torch.no_grad():
+        pa = model.normalizer.unnormalize(model.agent_head(feats).float())
+        ta = model.normalizer.unnormalize(agent)
+        pp, r = model.pose_head(feats).float(), torch.sigmoid(model.reward_head(feats).squeeze(-1).float())
+    ang = torch.atan2(pp[..., 3], pp[..., 2]) - torch.atan2(pose[..., 3], pose[..., 2])
+    ang = torch.rad2deg(torch.remainder(ang + torch.pi, 2 * torch.pi) - torch.pi).abs()
+    return {"agent_px": (pa - ta).norm(dim=-1).mean(0).tolist(),
+            "block_px": ((pp[..., :2] - pose[..., :2]) * 256).norm(dim=-1).mean(0).tolist(),
+            "angle_deg": ang.mean(0).tolist(), "reward_abs": (r - reward).abs().mean(0).tolist()}
+
+
+def fit(model, feats, agent, pose, reward, steps: int, lr: float = 1e-3, seed: int = 0) -> None:
+    """Adam on the three heads only, every horizon weighted alike (the losses of pretraining's heads)."""
+    torch.manual_seed(seed)
+    params = [p for h in HEADS for p in getattr(model, h).parameters()]
+    opt = torch.optim.Adam(params, lr=lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
+    x, n = feats.flatten(0, 1), feats.shape[0] * feats.shape[1]
+    ya, yp, yr = agent.flatten(0, 1), pose.flatten(0, 1), reward.flatten(0, 1)
+    g = torch.Generator().manual_seed(seed)
+    for _ in range(steps):
+        i = torch.randint(n, (512,), generator=g)
+        loss = ((model.agent_head(x[i]).float() - ya[i]) ** 2).mean() \
+            + ((model.pose_head(x[i]).float() - yp[i]) ** 2).mean() \
+            + ((torch.sigmoid(model.reward_head(x[i]).squeeze(-1).float()) - yr[i]) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+
+
+def main(argv=None) -> None:
+    from hclsm.data.clips import DatasetError, PushTClips
+    from hclsm.training.checkpoint import load_model
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--data", required=True, help="dataset with observation.environment_state (the targets)")
+    p.add_argument("--out", required=True, help="new checkpoint (the input is never overwritten)")
+    p.add_argument("--starts", type=int, default=2000, help="(episode, start) pairs, 90%% fit / 10%% held out")
+    p.add_argument("--context", type=int, default=3)
+    p.add_argument("--horizon", type=int, default=25)
+    p.add_argument("--steps", type=int, default=3000)
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    args = p.parse_args(argv)
+    if str(args.out) == str(args.checkpoint):
+        raise SystemExit("error: --out must differ from --checkpoint (the trained checkpoint is kept)")
+    t0 = time.time()
+    torch.set_flush_denormal(True)
+    try:
+        ck = read(args.checkpoint)
+        model = load_model(args.checkpoint, args.device).requires_grad_(False)
+        clips = PushTClips.open(args.data)
+    except (CheckpointError, DatasetError) as e:
+        raise SystemExit(f"error: {e}") from None
+    if not clips.has_env_state:
+        raise SystemExit(f"error: {args.data} has no observation.environment_state; the head targets come from it")
+    train, val = clips.split(0.1, seed=0)
+    data = collect(model, train, args.starts, args.context, args.horizon, seed=0)
+    held = collect(model, val, max(64, args.starts // 10), args.context, args.horizon, seed=1)
+    model = model.cpu()
+    before, fit_before = errors(model, *held), errors(model, *data)
+    for h in HEADS:
+        getattr(model, h).requires_grad_(True)
+    fit(model, *data, steps=args.steps)
+    after, fit_after = errors(model, *held), errors(model, *data)
+    out = copy.copy(ck)
+    out["model"] = {k: v.clone() for k, v in ck["model"].items()}
+    for k, v in model.state_dict().items():
+        if k.split(".")[0] in HEADS:
+            out["model"][k] = v.detach().clone().to(ck["model"][k].dtype)
+    out["head_fit"] = {"from": str(args.checkpoint), "data": str(args.data), "starts": len(data[0]),
+                       "context": args.context, "horizon": args.horizon, "steps": args.steps,
+                       "held_out_before": before, "held_out_after": after, "fit_before": fit_before,
+                       "fit_after": fit_after, "wall_s": time.time() - t0}
+    save_atomic(out, args.out)
+    shown = sorted({h for h in (0, 1, 5, 10, args.horizon) if h <= args.horizon})
+    for name, e in (("before", before), ("after", after)):
+        cols = {k: [round(v[h], 3 if k == "reward_abs" else 1) for h in shown] for k, v in e.items()}
+        print(f"held-out errors {name} (h = {', '.join(map(str, shown))}): {cols}")
+    print(f"wrote {args.out} in {time.time() - t0:.0f}s")
+
+
+if __name__ == "__main__":
+    main()

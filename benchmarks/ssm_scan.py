@@ -170,7 +170,7 @@ def main() -> None:
                 st = a[0].clone()  # mamba's kernel overwrites the state it is given
                 # 2.3.2.post1 fails without dt_bias (`*... if dt_bias is not None else 0` unpacks an int): zeros
                 kw = {"dt_bias": torch.zeros(D, device="cuda")}
-                r["mamba_ms"] = ms(lambda st=st, a=a: mamba(st, *a[1:], **kw), f"mamba step {n, D, S}")
+                r["mamba_ms"] = ms(lambda st=st, a=a, kw=kw: mamba(st, *a[1:], **kw), f"mamba step {n, D, S}")
                 r["mamba_max_abs_err"] = float((mamba(a[0].clone(), *a[1:], **kw) - y_ref).abs().max())
             result["step_shapes"].append(r)
     report()

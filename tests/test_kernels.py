@@ -88,6 +88,10 @@ def test_bad_inputs_are_rejected():
         selective_scan(x, dt, A, B, C, Dv, h0[:, :1])
 
 
+@pytest.mark.skipif(tuple(int(v) for v in __import__("numpy").__version__.split(".")[:2]) >= (2, 5),
+                    reason="Triton 3.6's interpreter calls int() on 1-element arrays for scalar kernel arguments "
+                           "(interpreter.py: `int(self.handle.data)`), which numpy >= 2.5 refuses; this project's "
+                           "venv has numpy 2.2 (lerobot pins < 2.3), the device image 2.5.2")
 def test_triton_kernels_match_reference_under_the_interpreter():
     """Forward + backward Triton kernels on CPU through TRITON_INTERPRET=1 (fp32 < 1e-5, bf16 < 1e-2)."""
     import os

@@ -43,7 +43,7 @@ for dtype, tol, prefetch, chunk in ((torch.float32, 1e-5, False, 8), (torch.bflo
         for name, err in checks.items():
             if not err < tol:  # NaN (an unwritten, poisoned element) fails too
                 failures.append(f"{dtype} prefetch={prefetch} chunk={chunk} {(n, T, D, S)} {name}: rel err {err}")
-ssm_triton.FWD["prefetch"], ssm_triton.CHUNK = False, 8
+ssm_triton.FWD["prefetch"], ssm_triton.CHUNK = True, 4  # the defaults
 # without D and h0 (the HAS_D / HAS_H0 = False paths), gradients of the remaining inputs
 g = torch.Generator().manual_seed(7)
 x, dt = torch.randn(2, 6, 5, generator=g), torch.nn.functional.softplus(torch.randn(2, 6, 5, generator=g))

@@ -1,11 +1,12 @@
 """A planner's rollout cost, `cost(model.rollout(state, actions))`, recorded once and replayed as a CUDA graph.
 
-On a GPU one replan at the P1 size is 30 iterations x 25 imagined steps of ~150 small kernels each.
-Launched one at a time from Python, the GPU waits for the launches: 3.3 s per replan on an H100
-(benchmarks/NOTES.md, 2026-12-13). A CUDA graph records the kernels of one call and replays them with
-a single launch. What a graph reads lives in static buffers: the candidate actions and every tensor of
-the start state and of the cost (goal slots, goal pose, ...) are copied into them before each replay.
-A call with new shapes (another history length, sample count, goal) records one more graph.
+On a GPU one replan at the P1 size is 30 iterations x 25 imagined steps of many small kernels each.
+Launched one at a time from Python, the GPU waits for the launches: 3.6 s per replan on an H100,
+580 ms replayed as graphs (small preset, benchmarks/NOTES.md, 2026-12-14). A CUDA graph
+records the kernels of one call and replays them with a single launch. What a graph reads lives
+in static buffers: the candidate actions and every tensor of the start state and of the cost (goal
+slots, goal pose, ...) are copied into them before each replay. A call with new shapes (another
+history length, sample count, goal) records one more graph.
 
 Everything inside the call must stay on the device: no `.item()`, no host-to-device copies, no
 input checks that wait for the GPU (hence `model.rollout`, and the per-device constants in

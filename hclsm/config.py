@@ -54,9 +54,11 @@ class HCLSMConfig:
     w_pose: float = 1.0
     w_event: float = 0.1
     # stage 2: the agent / block-pose heads also read predicted and open-loop imagined slots, and the
-    # imagined slots are matched to the EMA target like one-step predictions. Without these only the
-    # imagined *pixels* were trained, and the slots drifted off the posterior distribution (25-step
-    # block error 5x copy-last; benchmarks/results/rollout_losses.md)
+    # imagined slots are matched to the EMA target like one-step predictions (otherwise only imagined
+    # *pixels* are trained). Off by default: measured only as a 700-step CPU fine-tune of
+    # checkpoints/hclsm_tiny_cpu.pt (2026-12-14, 30 val20 starts), where the 25-step block error fell
+    # from 293 to 242 px (ridge probe) and 127 to 92 px (pose head), copy-last 57 px; from scratch
+    # (372 CPU steps) it ended with one slot alive
     w_imagined_heads: float = 0.0
     w_rollout_jepa: float = 0.0
     w_causal_l1: float = 1e-3

@@ -25,6 +25,7 @@ from common import write_result  # noqa: E402
 
 from hclsm.data.clips import PushTClips  # noqa: E402
 from hclsm.training.checkpoint import load_model  # noqa: E402
+from hclsm.training.fit_heads import pose_errors  # noqa: E402
 
 
 class AttentionReadout(nn.Module):
@@ -48,11 +49,9 @@ def targets(env_state: np.ndarray) -> torch.Tensor:
 
 
 def errors(pred: torch.Tensor, tgt: torch.Tensor) -> dict:
-    pos = ((pred[:, :2] - tgt[:, :2]) * 256).norm(dim=1).mean()
-    ang = torch.atan2(pred[:, 3], pred[:, 2]) - torch.atan2(tgt[:, 3], tgt[:, 2])
-    ang = torch.rad2deg(torch.remainder(ang + torch.pi, 2 * torch.pi) - torch.pi).abs().mean()
+    pos, ang = pose_errors(pred[:, :4], tgt[:, :4])
     agent = ((pred[:, 4:6] - tgt[:, 4:6]) * 256).norm(dim=1).mean()
-    return {"block_px": float(pos), "angle_deg": float(ang), "agent_px": float(agent)}
+    return {"block_px": float(pos.mean()), "angle_deg": float(ang.mean()), "agent_px": float(agent)}
 
 
 def fit(readout: nn.Module, inputs, tgt, train, steps: int, seed: int = 0) -> nn.Module:
@@ -99,7 +98,9 @@ def main() -> None:
     model = model.cpu()
     feats = model._features(slots, alive)
     d = slots.shape[-1]
+    torch.manual_seed(0)  # the readouts' initial weights: the same numbers on every run
     pooled = fit(nn.Sequential(nn.Linear(2 * d, d), nn.GELU(), nn.Linear(d, 6)), [feats], tgt, train, args.steps)
+    torch.manual_seed(0)
     attn = fit(AttentionReadout(d, 6), [slots, alive], tgt, train, args.steps)
     with torch.no_grad():
         own = torch.cat([model.pose_head(feats), model.agent_head(feats)], 1)

@@ -105,7 +105,7 @@ def selective_scan_torch(x, dt, A, B, C, D=None, h0=None, return_last_state=Fals
     return (y, h[:, -1]) if return_last_state else y
 
 
-def _check_step(h, x, dt, A, B, C, D):
+def _check_step(h, x, dt, A, B, C, D, check_finite: bool):
     if x.dim() != 2 or dt.shape != x.shape:
         raise ValueError(f"x and dt must both be (tracks, D); got x {tuple(x.shape)}, dt {tuple(dt.shape)}")
     n, d = x.shape
@@ -119,6 +119,8 @@ def _check_step(h, x, dt, A, B, C, D):
             raise ValueError(f"{name} must be (tracks, S) = {(n, s)}; got {tuple(t.shape)}")
     if D is not None and D.shape != (d,):
         raise ValueError(f"D must be (D,) = ({d},); got {tuple(D.shape)}")
+    if check_finite and not torch.isfinite(dt).all():
+        raise ValueError("dt contains NaN or inf: the step sizes must be finite (softplus of a finite input)")
 
 
 def selective_state_update_ref(h, x, dt, A, B, C, D=None, check_finite: bool = True):
@@ -128,9 +130,7 @@ def selective_state_update_ref(h, x, dt, A, B, C, D=None, check_finite: bool = T
     check_finite=False skips the NaN/inf check on dt, which on a GPU waits for the device every step;
     callers that validated their inputs once (`HCLSM.imagine`) use it inside their loop.
     """
-    _check_step(h, x, dt, A, B, C, D)
-    if check_finite and not torch.isfinite(dt).all():
-        raise ValueError("dt contains NaN or inf: the step sizes must be finite (softplus of a finite input)")
+    _check_step(h, x, dt, A, B, C, D, check_finite)
     dtype = x.dtype
     xf, dtf = x.float(), dt.float()
     # (dt * B) * x == (dt * x) * B: one (tracks, D) product instead of a second (tracks, D, S) one
@@ -147,9 +147,7 @@ def selective_state_update(h, x, dt, A, B, C, D=None, check_finite: bool = True)
     of by five separate elementwise kernels); otherwise the reference."""
     if _use_triton(x) and not (torch.is_grad_enabled() and any(
             t is not None and t.requires_grad for t in (h, x, dt, A, B, C, D))):
-        _check_step(h, x, dt, A, B, C, D)
-        if check_finite and not torch.isfinite(dt).all():
-            raise ValueError("dt contains NaN or inf: the step sizes must be finite (softplus of a finite input)")
+        _check_step(h, x, dt, A, B, C, D, check_finite)
         from hclsm.kernels.ssm_triton import selective_state_update_triton
 
         return selective_state_update_triton(h, x, dt, A, B, C, D)

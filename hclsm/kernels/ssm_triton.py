@@ -66,6 +66,21 @@ def _inputs_at(x_ptr, dt_ptr, B_ptr, row, Dm, S, offs_d, md, offs_s, ms):
 
 
 @triton.jit
+def _advance(h, A, x, dt, Bt):
+    """h_t = exp(dt_t A) h_{t-1} + (dt_t x_t) B_t on a (BLOCK_D, BLOCK_S) tile."""
+    return tl.exp(dt[:, None] * A) * h + (dt * x)[:, None] * Bt[None, :]
+
+
+@triton.jit
+def _readout(h, Ct, Dv, x, HAS_D: tl.constexpr):
+    """y_t = h_t C_t (+ D x_t): (BLOCK_D,)."""
+    y = tl.sum(h * Ct[None, :], axis=1)
+    if HAS_D:
+        y += Dv * x
+    return y
+
+
+@triton.jit
 def _fwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, y_ptr, hlast_ptr, hck_ptr,
          T, Dm, S, NCK,
          HAS_D: tl.constexpr, HAS_H0: tl.constexpr, CHUNK: tl.constexpr, PREFETCH: tl.constexpr,
@@ -85,11 +100,8 @@ def _fwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, y_ptr, hlast_ptr, hc
         else:
             x, dt, Bt = _inputs_at(x_ptr, dt_ptr, B_ptr, row, Dm, S, offs_d, md, offs_s, ms)
             Ct = tl.load(C_ptr + row * S + offs_s, mask=ms, other=0.0).to(tl.float32)
-        h = tl.exp(dt[:, None] * A) * h + (dt * x)[:, None] * Bt[None, :]
-        y = tl.sum(h * Ct[None, :], axis=1)
-        if HAS_D:
-            y += Dv * x
-        tl.store(y_ptr + row * Dm + offs_d, y, mask=md)
+        h = _advance(h, A, x, dt, Bt)
+        tl.store(y_ptr + row * Dm + offs_d, _readout(h, Ct, Dv, x, HAS_D), mask=md)
         if PREFETCH:
             x, dt, Bt, Ct = xn, dtn, Bn, Cn
     tl.store(hlast_ptr + hoff, h, mask=m2)
@@ -113,7 +125,7 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, hck_ptr, dy_ptr, dhlast_ptr,
                      mask=m2, other=0.0)
         for u in range(c0, t):
             xu, dtu, Bu = _inputs_at(x_ptr, dt_ptr, B_ptr, n * T + u, Dm, S, offs_d, md, offs_s, ms)
-            hp = tl.exp(dtu[:, None] * A) * hp + (dtu * xu)[:, None] * Bu[None, :]
+            hp = _advance(hp, A, xu, dtu, Bu)
         row = n * T + t
         x, dt, Bt = _inputs_at(x_ptr, dt_ptr, B_ptr, row, Dm, S, offs_d, md, offs_s, ms)
         Ct = tl.load(C_ptr + row * S + offs_s, mask=ms, other=0.0).to(tl.float32)
@@ -148,11 +160,8 @@ def _update(h_ptr, x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, y_ptr, hout_ptr, D
     h = tl.load(h_ptr + hoff, mask=m2, other=0.0).to(tl.float32)
     x, dt, Bt = _inputs_at(x_ptr, dt_ptr, B_ptr, n, Dm, S, offs_d, md, offs_s, ms)  # (tracks, D) rows: row = n
     Ct = tl.load(C_ptr + n * S + offs_s, mask=ms, other=0.0).to(tl.float32)
-    h = tl.exp(dt[:, None] * A) * h + (dt * x)[:, None] * Bt[None, :]
-    y = tl.sum(h * Ct[None, :], axis=1)
-    if HAS_D:
-        y += Dv * x
-    tl.store(y_ptr + n * Dm + offs_d, y, mask=md)
+    h = _advance(h, A, x, dt, Bt)
+    tl.store(y_ptr + n * Dm + offs_d, _readout(h, Ct, Dv, x, HAS_D), mask=md)
     tl.store(hout_ptr + hoff, h, mask=m2)
 
 

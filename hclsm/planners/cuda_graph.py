@@ -45,8 +45,8 @@ def _tensors(obj) -> list[torch.Tensor | None]:
 class GraphedRolloutCost:
     """`__call__(state, cost, actions) -> (K,) costs`, the same values as `cost(model.rollout(state, actions))`.
 
-    state: LatentState with K rows; cost: a dataclass cost (GoalCost, TaskCost) or any callable on a
-    Trajectory whose tensors are dataclass fields; actions: (K, L, 2) CUDA tensor. One graph per
+    state: LatentState with K rows; cost: a dataclass cost on a Trajectory (GoalCost, TaskCost), whose
+    tensor fields are what changes between calls; actions: (K, L, 2) CUDA tensor. One graph per
     distinct set of shapes, kept for the object's lifetime (each holds its own memory pool).
     """
 

@@ -48,21 +48,30 @@ def read(path: str | Path) -> dict:
     return ck
 
 
-def load_model(path: str | Path | None = None, device: str | torch.device = "cpu", preset: str | None = None):
-    """Build the model a checkpoint describes and load its weights (EMA-free online weights)."""
+def load_weights(model, state: dict, error: str) -> None:
+    """Load a checkpoint's weights (bf16-saved tensors back to fp32); a mismatch raises CheckpointError
+    starting with `error`, followed by PyTorch's first line (which keys or shapes differ)."""
+    try:
+        model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state.items()})
+    except RuntimeError as e:
+        raise CheckpointError(f"{error}: {str(e).splitlines()[0]}") from e
+
+
+def build_model(ck: dict, path: str | Path, device: str | torch.device = "cpu", preset: str | None = None):
+    """The model a checkpoint dict (from `read(path)`) describes, with its weights, in eval mode on `device`."""
     from hclsm.world_model.model import HCLSM
 
-    path = Path(path) if path is not None else DEFAULT_CHECKPOINT
-    ck = read(path)
     cfg = HCLSMConfig.from_dict(ck["config"])
     if preset is not None and cfg.preset_name != preset:
         raise CheckpointError(f"{path} holds preset {cfg.preset_name!r}, not {preset!r}")
     model = HCLSM(cfg, ActionNormalizer.from_dict(ck["normalizer"]))
-    state = {k: v.float() if v.is_floating_point() else v for k, v in ck["model"].items()}
-    try:
-        model.load_state_dict(state)
-    except RuntimeError as e:
-        raise CheckpointError(f"{path} does not match preset {cfg.preset_name!r}: {str(e).splitlines()[0]}") from e
+    load_weights(model, ck["model"], f"{path} does not match preset {cfg.preset_name!r}")
     model.train(False)
     torch.set_flush_denormal(True)  # denormal activations slow CPU inference several-fold (see trainer.py)
     return model.to(device)
+
+
+def load_model(path: str | Path | None = None, device: str | torch.device = "cpu", preset: str | None = None):
+    """Build the model a checkpoint describes and load its weights (EMA-free online weights)."""
+    path = Path(path) if path is not None else DEFAULT_CHECKPOINT
+    return build_model(read(path), path, device, preset)

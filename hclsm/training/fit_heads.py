@@ -4,7 +4,8 @@
 
 During pretraining the heads read posteriors only, and they are trained jointly with a moving
 encoder on small batches. Refitting the same head architecture on frozen slots recovers far more
-(`benchmarks/pose_readout.py`: tiny checkpoint, block 44.7 -> 26.8 px, angle 77 -> 36 deg), and
+(`python benchmarks/pose_readout.py --checkpoint checkpoints/hclsm_tiny_cpu.pt --data data/val20
+--frames 1200 --steps 1000`, CPU, 2026-12-14: block 44.7 -> 28.0 px, angle 77 -> 35 deg), and
 the planners' costs read *imagined* states, which drift away from posteriors. So: everything but
 the heads stays frozen; the states are the posterior after a real `context`-frame history plus the
 states `imagine` reaches from it under the recorded actions, 1..horizon steps ahead; the targets
@@ -21,7 +22,7 @@ import time
 import numpy as np
 import torch
 
-from hclsm.training.checkpoint import CheckpointError, read, save_atomic
+from hclsm.training.checkpoint import CheckpointError, build_model, read, save_atomic
 from hclsm.world_model.losses import pose_target
 
 HEADS = ("agent_head", "pose_head", "reward_head")
@@ -59,16 +60,22 @@ def collect(model, clips, starts: int, context: int, horizon: int, seed: int, ba
     return torch.cat(feats), torch.cat(agent), torch.cat(pose), torch.cat(reward)
 
 
+def pose_errors(pred: torch.Tensor, true: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Block poses (..., 4) as `pose_target` gives them (x/256 - 1, y/256 - 1, cos, sin) -> per-element
+    position error (px) and wrapped angle error (deg)."""
+    ang = torch.atan2(pred[..., 3], pred[..., 2]) - torch.atan2(true[..., 3], true[..., 2])
+    ang = torch.rad2deg(torch.remainder(ang + torch.pi, 2 * torch.pi) - torch.pi).abs()
+    return ((pred[..., :2] - true[..., :2]) * 256).norm(dim=-1), ang
+
+
 def errors(model, feats, agent, pose, reward) -> dict:
     """Per-horizon errors of the model's heads: agent and block position (px), block angle (deg), reward (abs)."""
     with torch.no_grad():
         pa = model.normalizer.unnormalize(model.agent_head(feats).float())
         ta = model.normalizer.unnormalize(agent)
         pp, r = model.pose_head(feats).float(), torch.sigmoid(model.reward_head(feats).squeeze(-1).float())
-    ang = torch.atan2(pp[..., 3], pp[..., 2]) - torch.atan2(pose[..., 3], pose[..., 2])
-    ang = torch.rad2deg(torch.remainder(ang + torch.pi, 2 * torch.pi) - torch.pi).abs()
-    return {"agent_px": (pa - ta).norm(dim=-1).mean(0).tolist(),
-            "block_px": ((pp[..., :2] - pose[..., :2]) * 256).norm(dim=-1).mean(0).tolist(),
+    pos, ang = pose_errors(pp, pose)
+    return {"agent_px": (pa - ta).norm(dim=-1).mean(0).tolist(), "block_px": pos.mean(0).tolist(),
             "angle_deg": ang.mean(0).tolist(), "reward_abs": (r - reward).abs().mean(0).tolist()}
 
 
@@ -94,7 +101,6 @@ def fit(model, feats, agent, pose, reward, steps: int, lr: float = 1e-3, seed: i
 
 def main(argv=None) -> None:
     from hclsm.data.clips import DatasetError, PushTClips
-    from hclsm.training.checkpoint import load_model
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--checkpoint", required=True)
@@ -112,7 +118,7 @@ def main(argv=None) -> None:
     torch.set_flush_denormal(True)
     try:
         ck = read(args.checkpoint)
-        model = load_model(args.checkpoint, args.device).requires_grad_(False)
+        model = build_model(ck, args.checkpoint, args.device).requires_grad_(False)
         clips = PushTClips.open(args.data)
     except (CheckpointError, DatasetError) as e:
         raise SystemExit(f"error: {e}") from None

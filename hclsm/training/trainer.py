@@ -17,7 +17,7 @@ import torch.distributed as dist
 
 from hclsm.config import HCLSMConfig
 from hclsm.data.clips import PushTClips
-from hclsm.training.checkpoint import FORMAT, CheckpointError, read, save_atomic
+from hclsm.training.checkpoint import FORMAT, load_weights, read, save_atomic
 from hclsm.world_model.losses import compute_losses
 from hclsm.world_model.model import HCLSM
 
@@ -155,11 +155,7 @@ class Trainer:
     def init_weights(self, state: dict) -> None:
         """Start from trained weights (fine-tuning, `pretrain --init`): the model and its EMA target take
         them; optimiser, schedule and step count start fresh. Every rank loads the same file."""
-        try:
-            self.model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state.items()})
-        except RuntimeError as e:
-            raise CheckpointError(f"--init weights do not fit preset {self.cfg.preset_name!r}: "
-                                  f"{str(e).splitlines()[0]}") from e
+        load_weights(self.model, state, f"--init weights do not fit preset {self.cfg.preset_name!r}")
         self.target.load_state_dict(self.model.state_dict())
 
     @classmethod

@@ -270,6 +270,11 @@ def main(argv=None) -> dict:
               f"{summary['success_rate']:.2f} ({lo:.2f}-{hi:.2f}) | {summary['avg_max_reward']:.3f} | "
               f"{summary['avg_sum_reward']:.2f} | "
               f"{'-' if lat is None else f'{lat * 1000:.0f} / {lat95 * 1000:.0f} ms'} | {summary['device_name']} |")
+        if "mean_final_distance" in summary:
+            print(f"P1 distance (success units; < 1 in position and angle = success): start "
+                  f"{summary.get('mean_start_distance', float('nan')):.2f} -> final {summary['mean_final_distance']:.2f}; "
+                  f"final errors {summary.get('mean_final_position_error_px', float('nan')):.1f} px, "
+                  f"{summary.get('mean_final_angle_error_deg', float('nan')):.1f} deg")
         print(f"wrote {out}/results.json, coverage.png{'' if args.no_video else ', episode GIFs'}")
     return summary
 

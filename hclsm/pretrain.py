@@ -70,6 +70,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="override any HCLSMConfig field, e.g. --set dec_grid=24 --set slot_init_noise=0.3 (repeatable)")
     p.add_argument("--time-budget-s", type=float, help="shrink --steps to what fits in this many seconds")
+    p.add_argument("--pause-after-s", type=float, metavar="SECONDS",
+                   help="stop after this many seconds with a checkpoint; --resume RUN_DIR continues exactly")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     args = p.parse_args(argv)
     distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
@@ -114,13 +116,14 @@ def main(argv: list[str] | None = None) -> None:
                 (tr.run_dir / "run.json").write_text(json.dumps({"data": str(args.data), "argv": sys.argv[1:]}))
     except (DatasetError, CheckpointError, ValueError) as e:
         raise SystemExit(f"error: {e}") from None
-    res = tr.fit()
+    res = tr.fit(pause_after_s=args.pause_after_s)
     if distributed:
         dist.destroy_process_group()
     if tr.rank != 0:
         return
     last = res.val_log[-1] if res.val_log else {}
-    print(f"done: {res.step} steps in {res.wall_s:.0f}s, non-finite steps {res.nonfinite_steps}, "
+    state = "done" if res.step >= tr.steps else f"paused at step {res.step} of {tr.steps} (--resume {tr.run_dir})"
+    print(f"{state}: {res.step} steps in {res.wall_s:.0f}s, non-finite steps {res.nonfinite_steps}, "
           f"val recon {last.get('recon', float('nan')):.5f}, val pred_recon {last.get('pred_recon', float('nan')):.5f}; "
           f"checkpoint {res.run_dir / 'last.pt'}")
 

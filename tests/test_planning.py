@@ -100,6 +100,11 @@ def test_oracle_solves_the_p1_pairs_it_is_given(tiny_dataset):
 
     res = protocols.run_p1(OracleMPC(CEM(PlannerConfig(samples=64, iterations=3, elites=8)), mode="goal"), pairs)
     assert sum(r.success for r in res) / len(res) >= 0.8, [(r.success, r.steps) for r in res]
+    for r in res:  # the recorded errors agree with the success test
+        inside = r.extra["final_position_error_px"] < 20 and r.extra["final_angle_error_deg"] < 20
+        assert inside == r.success, r.extra
+    s = protocols.summarize(res, "p1")
+    assert s["mean_final_distance"] < s["mean_start_distance"], s
 
 
 def test_oracle_solves_a_p2_episode_and_commits_to_the_successful_plan():

@@ -38,9 +38,10 @@ def test_resume_continues_bit_for_bit(tiny_dataset, tmp_path):
     a = Trainer(CFG, train, val, tmp_path / "a", **kw)
     a.fit()
     b = Trainer(CFG, train, val, tmp_path / "b", **kw)
-    for _ in range(3):
+    for _ in range(2):
         b.train_step()
-    b.save()
+    b.fit(pause_after_s=0.0)  # --pause-after-s: one more step, then a resumable checkpoint
+    assert b.step == 3 and (tmp_path / "b" / "model.pt").exists()
     del b
     c = Trainer.resume(tmp_path / "b", train, val, val_every=100, ckpt_every=100, progress=False)
     assert c.step == 3

@@ -98,6 +98,7 @@ def run_p1(agent, pairs: list[P1Pair], on_episode: Callable | None = None, frame
         pusht_sim.restore_by_replay(env, pair.first_state, pair.actions)
         obs = pusht_sim.observe(env)
         agent.reset(goal_image=goal_img, goal_state=pair.goal_state)
+        start_distance = p1_distance(pusht_sim.get_state(env), pair.goal_state)  # what doing nothing scores
         ok, t, covs = p1_success(pusht_sim.get_state(env), pair.goal_state), 0, []
         while not ok and t < P1_BUDGET:
             obs, r, _, _, info = env.step(agent.act(obs, env))
@@ -106,9 +107,12 @@ def run_p1(agent, pairs: list[P1Pair], on_episode: Callable | None = None, frame
             ok = p1_success(pusht_sim.get_state(env), pair.goal_state)
             if frame_hook:
                 frame_hook(k, obs, agent)
+        final = pusht_sim.get_state(env)
+        pos, ang = p1_errors(final, pair.goal_state)
         res = EpisodeResult(k, ok, t, max(covs, default=0.0), sum(covs), covs, list(getattr(agent, "latencies", [])),
-                            {"episode": pair.episode, "start": pair.start,
-                             "final_distance": p1_distance(pusht_sim.get_state(env), pair.goal_state)})
+                            {"episode": pair.episode, "start": pair.start, "start_distance": start_distance,
+                             "final_distance": p1_distance(final, pair.goal_state),
+                             "final_position_error_px": pos, "final_angle_error_deg": math.degrees(ang)})
         results.append(res)
         if on_episode:
             on_episode(res)
@@ -152,4 +156,10 @@ def summarize(results: list[EpisodeResult], protocol: str) -> dict:
            "latency_p95_s": float(np.percentile(lat, 95)) if lat.size else None}
     if protocol == "p2":
         out["pc_success"] = 100.0 * out["success_rate"]
+    if protocol == "p1" and n:
+        # distance in success units (< 1 in position and angle = success); start = what doing nothing scores
+        for key in ("start_distance", "final_distance", "final_position_error_px", "final_angle_error_deg"):
+            vals = [r.extra[key] for r in results if key in r.extra]
+            if vals:
+                out[f"mean_{key}"] = float(np.mean(vals))
     return out

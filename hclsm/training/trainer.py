@@ -252,7 +252,10 @@ class Trainer:
         self.model.train()
         return {"step": self.step} | {k: float(np.mean([r[k] for r in rows if k in r])) for k in rows[0]}
 
-    def fit(self) -> TrainResult:
+    def fit(self, pause_after_s: float | None = None) -> TrainResult:
+        """Train to `self.steps`. With `pause_after_s`, stop early once that many seconds have passed,
+        with a checkpoint that `resume` continues exactly (the schedule stays fitted to `self.steps`):
+        how a long run is cut into short leases of a machine that may be taken back."""
         from tqdm import tqdm
 
         if self.rank == 0:
@@ -282,10 +285,13 @@ class Trainer:
                             alive=f"{row['alive_slots']:.1f}")
             if (self.step % self.val_every == 0 or self.step == self.steps) and self.rank == 0:
                 self.val_log.append(self.validate())
-            if self.step % self.ckpt_every == 0 or self.step == self.steps:
+            pause = pause_after_s is not None and time.perf_counter() - t0 >= pause_after_s
+            if self.step % self.ckpt_every == 0 or self.step == self.steps or pause:
                 self.save()
                 if self.rank == 0:
                     self.write_logs()
+            if pause:
+                break
         bar.close()
         if self.rank == 0:
             self.export(self.run_dir / "model.pt")

@@ -56,10 +56,10 @@ class RandomAgent:
 class ModelAgent:
     """WorldModelMPC with the protocol's cost: GoalCost from the goal image (P1) or TaskCost (P2)."""
 
-    def __init__(self, model, planner, protocol: str, device):
+    def __init__(self, model, planner, protocol: str, device, compile_step: bool = False):
         self.model, self.protocol, self.device = model, protocol, device
         self.goal_cost_args = None
-        self.mpc = WorldModelMPC(model, planner, self._make_cost, device=device)
+        self.mpc = WorldModelMPC(model, planner, self._make_cost, device=device, compile_step=compile_step)
         self.latencies = self.mpc.latencies
 
     def _make_cost(self, state):
@@ -124,7 +124,7 @@ def build_agent(args, device):
         model = load_model(args.checkpoint, device=device)
     except CheckpointError as e:
         raise SystemExit(f"error: {e}") from None
-    return ModelAgent(model, planner, args.protocol, device), model
+    return ModelAgent(model, planner, args.protocol, device, compile_step=args.compile), model
 
 
 def planner_of(agent):
@@ -179,6 +179,9 @@ def main(argv=None) -> dict:
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--out", default="out/plan_pusht")
     p.add_argument("--no-video", action="store_true")
+    p.add_argument("--compile", action="store_true",
+                   help="hclsm agent: imagine with torch.compile'd model steps (the first replan compiles, about "
+                        "a minute on a CPU; `benchmarks/planning.py --compile` times both)")
     args = p.parse_args(argv)
     device = torch.device(args.device)
     if device.type == "cpu" and "OMP_NUM_THREADS" not in os.environ:

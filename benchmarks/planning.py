@@ -30,17 +30,18 @@ from hclsm.planners.mpc import WorldModelMPC  # noqa: E402
 from hclsm.training.checkpoint import load_model  # noqa: E402
 
 
-def replan_latency(model, device, repeats: int, sizes: dict, cuda_graph: bool | None = None) -> list[float]:
+def replan_latency(model, device, repeats: int, sizes: dict, cuda_graph: bool | None = None,
+                   compile_step: bool = False) -> list[float]:
     """Seconds of WorldModelMPC's replan (observe + CEM over imagine), timed by the agent itself."""
     obs = pusht_sim.make_env().reset(seed=0)[0]
     mpc = WorldModelMPC(model, CEM(PlannerConfig(**sizes), device=device), lambda state: TaskCost(model),
-                        device=device, cuda_graph=cuda_graph)
+                        device=device, cuda_graph=cuda_graph, compile_step=compile_step)
     out = []
     for _ in range(repeats + 1):
         mpc.reset()  # empty action queue and history: every act() replans from the same frame
         mpc.act(obs)
         out.append(mpc.latencies[-1])
-    return out[1:]  # the first includes one-time allocation (and on a GPU the CUDA-graph recording)
+    return out[1:]  # the first includes one-time allocation, compilation, and on a GPU the graph recording
 
 
 def env_rate(env, steps: int) -> float:
@@ -61,6 +62,8 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--env-steps", type=int, default=300)
     p.add_argument("--vector-envs", type=int, default=256)
+    p.add_argument("--compile", action="store_true",
+                   help="also time the replan with the compiled model step (WorldModelMPC(compile_step=True))")
     p.add_argument("--out", default=None)
     args = p.parse_args()
     device = torch.device(args.device)
@@ -68,6 +71,7 @@ def main() -> None:
     sizes = dict(samples=300, iterations=30, elites=30, horizon=5, frameskip=5)
     lat = np.array(replan_latency(model, device, args.repeats, sizes))  # CUDA graphs on a GPU (the default)
     eager = np.array(replan_latency(model, device, args.repeats, sizes, False)) if device.type == "cuda" else None
+    comp = np.array(replan_latency(model, device, args.repeats, sizes, compile_step=True)) if args.compile else None
     sim = env_rate(pusht_sim.make_env(), args.env_steps)
     dream = env_rate(gym.make("HCLSM-Dream-PushT", checkpoint=args.checkpoint, device=device), args.env_steps)
     venv = gym.make_vec("HCLSM-Dream-PushT", num_envs=args.vector_envs, vectorization_mode="vector_entry_point",
@@ -80,7 +84,8 @@ def main() -> None:
     vec = n * args.vector_envs / (time.perf_counter() - t0)
     res = {"preset": model.cfg.preset_name, "replan_s": lat.tolist(), "replan_mean_s": float(lat.mean()),
            "replan_p95_s": float(np.percentile(lat, 95)), "cuda_graph": device.type == "cuda",
-           "replan_eager_mean_s": None if eager is None else float(eager.mean()), "planner": sizes, "gym_pusht_pixels_steps_per_s": sim,
+           "replan_eager_mean_s": None if eager is None else float(eager.mean()),
+           "replan_compiled_mean_s": None if comp is None else float(comp.mean()), "planner": sizes, "gym_pusht_pixels_steps_per_s": sim,
            "dream_pixels_steps_per_s": dream, "dream_vector_latent_steps_per_s": vec, "vector_envs": args.vector_envs}
     md = "\n".join([
         f"| measurement ({model.cfg.preset_name} preset) | value |", "|---|---|",
@@ -88,6 +93,8 @@ def main() -> None:
         f"{np.percentile(lat, 95) * 1000:.0f} ms{' (CUDA graphs)' if device.type == 'cuda' else ''} |",
         *([f"| same, kernels launched one by one (no CUDA graph) | mean {eager.mean() * 1000:.0f} ms |"]
           if eager is not None else []),
+        *([f"| same, compiled model step (torch.compile){' + CUDA graphs' if device.type == 'cuda' else ''} | "
+           f"mean {comp.mean() * 1000:.0f} ms |"] if comp is not None else []),
         f"| gym_pusht pixel env, 1 process | {sim:.0f} steps/s |",
         f"| HCLSM-Dream-PushT, pixels, single env | {dream:.0f} steps/s |",
         f"| HCLSM-Dream-PushT, latent, {args.vector_envs} envs vectorised | {vec:.0f} steps/s |"])

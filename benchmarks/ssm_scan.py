@@ -6,7 +6,8 @@ In one run on one card: device copy bandwidth; then for (tracks, T, D, S) in SHA
 forward+backward times (triton.testing.do_bench, median ms) of `selective_scan_ref` (the loop),
 `torch.compile(selective_scan_ref)`, and `selective_scan` (Triton on CUDA, each forward variant of
 FWD_VARIANTS); the floor is the bytes the forward must move (read x, dt, B, C, A, D; write y; fp32)
-divided by the measured bandwidth. Then one recurrent step, `selective_state_update`: the PyTorch
+divided by the measured bandwidth, and the exp floor the exps it must compute (one per track, step,
+channel and state) divided by the measured exp rate. Then one recurrent step, `selective_state_update`: the PyTorch
 reference, our Triton kernel and, with --mamba-src, mamba-ssm's Triton kernel.
 """
 
@@ -17,6 +18,8 @@ import sys
 from pathlib import Path
 
 import torch
+import triton
+import triton.language as tl
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import write_result  # noqa: E402
@@ -43,6 +46,26 @@ def bandwidth() -> float:
     b = torch.empty_like(a)
     ms = do_bench(lambda: b.copy_(a))
     return 2 * a.numel() * 4 / (ms * 1e-3)  # bytes read + written per second
+
+
+@triton.jit
+def _exps(x_ptr, y_ptr, ITERS: tl.constexpr, BLOCK: tl.constexpr):
+    offs = tl.program_id(0) * BLOCK + tl.arange(0, BLOCK)
+    v = tl.load(x_ptr + offs)
+    for _ in range(ITERS):  # a chain per element; the many resident warps hide its latency
+        v = tl.exp(v * -0.5)
+    tl.store(y_ptr + offs, v)
+
+
+def exp_rate(numel: int = 64 * 2**20 // 4, iters: int = 64, device: str = "cuda") -> float:
+    """Measured exp throughput of the card (exps/s): the scan needs one exp per (track, step, channel,
+    state), so tracks*T*D*S / this rate is a compute floor beside the memory floor."""
+    from triton.testing import do_bench
+
+    x = torch.rand(numel, device=device)
+    y = torch.empty_like(x)
+    ms = do_bench(lambda: _exps[(numel // 1024,)](x, y, ITERS=iters, BLOCK=1024))
+    return numel * iters / (ms * 1e-3)
 
 
 STEP_SHAPES = [(128, 256, 32), (512, 512, 64), (4096, 512, 64), (1800, 256, 16)]  # last: a small-preset CEM step
@@ -81,10 +104,12 @@ def markdown(result: dict) -> str:
     for r in result["shapes"]:
         n, T, D, S = r["shape"]
         best = min(r[f"{v}_fwd_ms"] for v in FWD_VARIANTS)
-        rows.append(f"| {n},{T},{D},{S} | {r['floor_ms']:.4f} | {r['loop_fwd_ms']:.3f} | "
+        rows.append(f"| {n},{T},{D},{S} | {r['floor_ms']:.4f} | {r.get('exp_floor_ms', float('nan')):.4f} | "
+                    f"{r['loop_fwd_ms']:.3f} | "
                     f"{r.get('compiled_fwd_ms', float('nan')):.3f} | "
                     + " | ".join(f"{r[f'{v}_fwd_ms']:.4f}" for v in FWD_VARIANTS)
                     + f" | {r['loop_fwd_ms'] / best:.0f}x loop, {best / r['floor_ms']:.1f}x floor | "
+                    f"{r.get('ours_unchecked_fwd_ms', float('nan')):.4f} | "
                     f"{r['loop_fwdbwd_ms']:.3f} | {r.get('compiled_fwdbwd_ms', float('nan')):.3f} | "
                     f"{r['ours_fwdbwd_ms']:.3f} ({r['loop_fwdbwd_ms'] / r['ours_fwdbwd_ms']:.0f}x loop) | "
                     + " | ".join(f"{r.get(f'ours_chunk{c}_fwdbwd_ms', float('nan')):.3f}" for c in BWD_CHUNKS) + " |")
@@ -92,12 +117,13 @@ def markdown(result: dict) -> str:
              f"({r['ref_ms'] / r['ours_ms']:.1f}x) | {r.get('mamba_ms', float('nan')):.4f} |"
              for r in result["step_shapes"] for n, D, S in [r["shape"]]]
     md = "\n".join([
-        f"copy bandwidth {bw / 1e12:.2f} TB/s. Scan: median ms of triton.testing.do_bench; forward variants "
+        f"copy bandwidth {bw / 1e12:.2f} TB/s; exp rate {result.get('exp_rate_per_s', float('nan')) / 1e12:.2f} T/s "
+        f"(exp floor = tracks*T*D*S exps at that rate). Scan: median ms of triton.testing.do_bench; forward variants "
         f"{FWD_VARIANTS}",
-        "", "| tracks,T,D,S | floor | loop fwd | compiled fwd | " + " | ".join(f"{v} fwd" for v in FWD_VARIANTS)
-        + " | best fwd | loop fwd+bwd | compiled fwd+bwd | ours fwd+bwd (CHUNK 4) | "
+        "", "| tracks,T,D,S | floor | exp floor | loop fwd | compiled fwd | " + " | ".join(f"{v} fwd" for v in FWD_VARIANTS)
+        + " | best fwd | ours fwd, check_finite=False | loop fwd+bwd | compiled fwd+bwd | ours fwd+bwd (CHUNK 4) | "
         + " | ".join(f"CHUNK {c}" for c in BWD_CHUNKS) + " |",
-        "|---" * (8 + len(FWD_VARIANTS) + len(BWD_CHUNKS)) + "|", *rows,
+        "|---" * (10 + len(FWD_VARIANTS) + len(BWD_CHUNKS)) + "|", *rows,
         "", "One recurrent step, `selective_state_update` (ms; mamba-ssm's updates its state in place):", "",
         "| tracks,D,S | floor | PyTorch reference | ours (Triton) | mamba-ssm Triton |", "|---|---|---|---|---|",
         *srows])
@@ -112,14 +138,22 @@ def main() -> None:
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--no-compile", action="store_true")
+    p.add_argument("--compile-shapes", choices=("all", "headline"), default="all",
+                   help="headline: the torch.compile columns only at (512,16,512,64), the shape the targets name "
+                        "(compiling the unrolled loop takes about a minute per shape)")
     p.add_argument("--mamba-src", default=None, help="unpacked mamba-ssm source release (scripts/fetch_peer.sh)")
     p.add_argument("--out", default=None)
     args = p.parse_args()
     if not torch.cuda.is_available():
         raise SystemExit("benchmarks/ssm_scan.py measures GPU kernels: run it on a CUDA machine")
     bw = bandwidth()
+    try:
+        er = exp_rate()
+    except Exception as e:  # the compute floor is a side column: never lose the run to it
+        print(f"exp rate failed: {type(e).__name__}: {str(e)[:300]}", flush=True)
+        er = float("nan")
     compiled = None if args.no_compile else torch.compile(selective_scan_ref)
-    result = {"copy_bandwidth_TBps": bw / 1e12, "shapes": [], "step_shapes": [], "fwd_variants": FWD_VARIANTS}
+    result = {"copy_bandwidth_TBps": bw / 1e12, "exp_rate_per_s": er, "shapes": [], "step_shapes": [], "fwd_variants": FWD_VARIANTS}
     mamba = load_mamba_state_update(args.mamba_src) if args.mamba_src else None
 
     def ms(fn, name):
@@ -134,9 +168,9 @@ def main() -> None:
 
     for n, T, D, S in SHAPES:
         floor = (4 * (2 * n * T * D + 2 * n * T * S + D * S + D) + 4 * n * T * D) / bw * 1e3
-        r = {"shape": [n, T, D, S], "floor_ms": floor}
+        r = {"shape": [n, T, D, S], "floor_ms": floor, "exp_floor_ms": n * T * D * S / er * 1e3}
         fns = {"loop": selective_scan_ref, "ours": selective_scan}
-        if compiled is not None:
+        if compiled is not None and (args.compile_shapes == "all" or (n, T, D, S) == (512, 16, 512, 64)):
             fns["compiled"] = compiled
         for name, fn in fns.items():
             xs = inputs(n, T, D, S)
@@ -145,6 +179,8 @@ def main() -> None:
                     ssm_triton.FWD.update(opts)
                     r[f"{v}_fwd_ms"] = ms(lambda f=fn, a=xs: f(*a), f"{v} fwd {r['shape']}")
                 ssm_triton.FWD.update(FWD_VARIANTS["ours"])
+                # the same without the NaN test of dt (a reduction + host sync per call)
+                r["ours_unchecked_fwd_ms"] = ms(lambda f=fn, a=xs: f(*a, check_finite=False), f"unchecked {r['shape']}")
             else:
                 r[f"{name}_fwd_ms"] = ms(lambda f=fn, a=xs: f(*a), f"{name} fwd {r['shape']}")
             xg = inputs(n, T, D, S, grad=True)

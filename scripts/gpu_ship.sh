@@ -5,6 +5,9 @@
 # it exactly: `pretrain --pause-after-s`) and returns the model so far in $OUT. The call that finishes
 # the run also returns its decomposition, prediction and P1 (10 val20 pairs) numbers. Calls made while
 # the machine stays warm continue where the last one stopped; a fresh machine starts over.
+# With .peer carried (scripts/fetch_peer.sh), the first call also runs benchmarks/ssm_scan.py and the
+# CUDA-only tests on the GPU while the CPU cores generate (the GPU is idle then); the call that finishes
+# the run also times planning with the new model (benchmarks/planning.py --compile).
 #   bash scripts/gpu_ship.sh EPISODES STEPS CHUNK_SECONDS [-- EXTRA PRETRAIN ARGS (first call only)]
 set -uo pipefail
 source "$(dirname "$0")/gpu_setup.sh"
@@ -12,12 +15,18 @@ EPISODES=${1:-400}; STEPS=${2:-2400}; CHUNK=${3:-150}; shift 3 || true; [ "${1:-
 t0=$(date +%s)
 RUN=runs/gpu_ship
 if [ ! -f data/gpu/meta/info.json ] || [ ! -f data/val20/meta/info.json ]; then
+  if [ -d .peer ]; then  # the GPU is idle while the CPU cores generate
+    bash "$(dirname "$0")/gpu_bench.sh" > "$OUT/gpu_bench.log" 2>&1 &
+    BENCH=$!
+  fi
   python3 -m hclsm.data.generate --out data/val20 --episodes 20 --episode-len 120 --seed 424242 --workers 3 \
     --overwrite 2>&1 | generation_summary 1 &
+  VAL=$!
   python3 -m hclsm.data.generate --out data/gpu --episodes "$EPISODES" --episode-len 200 --workers 13 \
     --overwrite 2>&1 | generation_summary 2
-  wait
+  wait "$VAL"
   echo "generation done at $(( $(date +%s) - t0 ))s"
+  [ -n "${BENCH:-}" ] && { wait "$BENCH"; echo "benchmarks done at $(( $(date +%s) - t0 ))s"; tail -4 "$OUT/gpu_bench.log"; }
   rm -rf "$RUN"
 fi
 if [ -f "$RUN/last.pt" ]; then
@@ -34,6 +43,7 @@ echo "training chunk done at $(( $(date +%s) - t0 ))s"
 python3 -c "import torch, sys; ck = torch.load('$RUN/last.pt', weights_only=False); sys.exit(ck['step'] < ck['steps'])" \
   || { echo "total $(( $(date +%s) - t0 ))s (run not finished: call again)"; exit 0; }
 CK=$RUN/model.pt
+if [ "${EVAL:-1}" = 1 ]; then  # EVAL=0: evaluate the returned model elsewhere (scripts/evaluate_shipped.sh)
 python3 -m hclsm.eval.decomposition --data data/val20 --checkpoint $CK --frames 200 > "$OUT/decomposition.json" 2>/dev/null &
 python3 -m hclsm.eval.prediction --data data/val20 --checkpoint $CK --starts 60 --val-fraction 0.5 > "$OUT/prediction.json" 2>/dev/null
 wait
@@ -50,4 +60,7 @@ for name in ("decomposition", "prediction"):
     except Exception as e:
         print(name, "failed:", e)
 PY
+fi
+timeout 200 python3 benchmarks/planning.py --checkpoint $CK --repeats 3 --env-steps 300 --vector-envs 256 --compile \
+  --out "$OUT/bench" 2>&1 | grep -v -i warn | tail -12
 echo "total $(( $(date +%s) - t0 ))s"

@@ -308,3 +308,40 @@ def test_graphed_rollout_cost_equals_eager_and_follows_new_inputs():
                 replay = graphed(rep, c, actions)
             assert torch.allclose(replay, eager, rtol=1e-4, atol=1e-5), (replay - eager).abs().max()
     assert len(graphed.graphs) == 2 and None not in graphed.graphs.values()
+
+
+def test_padded_history_and_compiled_step_give_the_same_rollout_with_one_compile():
+    """A state padded to the model's window imagines what the unpadded one does, and its compiled
+    step (here the "eager" backend: tracing without code generation) compiles once for the whole
+    horizon; the unpadded history changes shape every step, so it would recompile every step."""
+    from torch._dynamo.testing import CompileCounter
+
+    model = _tiny("cpu")
+    rep, cost, actions = _graph_case(model, 0)
+    padded = rep.padded(model.cfg.history)
+    assert padded.dyn.hist.shape[1] == model.cfg.history and not padded.dyn.valid()[:, 0].any()
+    counter = CompileCounter()
+    step = model.compiled_step(backend=counter)
+    with torch.no_grad():
+        eager = model.rollout(rep, actions)
+        for traj in (model.rollout(padded, actions), model.rollout(padded, actions, step)):
+            assert torch.allclose(traj.slots, eager.slots, atol=1e-5), (traj.slots - eager.slots).abs().max()
+            assert torch.allclose(cost(traj), cost(eager), atol=1e-5)
+    assert counter.frame_count == 1
+    torch._dynamo.reset()
+
+
+def test_mpc_with_compiled_step_plans_like_the_eager_one(monkeypatch):
+    from hclsm.planners import mpc as mpc_module
+    from hclsm.planners.costs import TaskCost
+
+    monkeypatch.setattr(mpc_module, "COMPILE_BACKEND", "eager")
+    model = _tiny("cpu")
+    obs = {"pixels": np.full((96, 96, 3), 255, np.uint8), "agent_pos": np.array([100.0, 200.0], np.float32)}
+    acts = []
+    for compiled in (False, True):
+        cfg = PlannerConfig(samples=16, iterations=2, elites=4, horizon=2, frameskip=2, seed=0)
+        agent = mpc_module.WorldModelMPC(model, CEM(cfg), lambda state: TaskCost(model), compile_step=compiled)
+        acts.append(agent.act(obs))
+    np.testing.assert_allclose(acts[0], acts[1], atol=1e-3)
+    torch._dynamo.reset()

@@ -44,6 +44,21 @@ for dtype, tol, prefetch, chunk in ((torch.float32, 1e-5, False, 8), (torch.bflo
             if not err < tol:  # NaN (an unwritten, poisoned element) fails too
                 failures.append(f"{dtype} prefetch={prefetch} chunk={chunk} {(n, T, D, S)} {name}: rel err {err}")
 ssm_triton.FWD["prefetch"], ssm_triton.CHUNK = True, 4  # the defaults
+# the forward without gradients (no chunk-start states stored), with and without the dt check
+for k, (n, T, D, S) in enumerate(SHAPES):
+    g = torch.Generator().manual_seed(200 + k)
+    x, dt = torch.randn(n, T, D, generator=g), torch.nn.functional.softplus(torch.randn(n, T, D, generator=g))
+    A = -torch.rand(D, S, generator=g) - 0.1
+    B, C, Dv, h0 = (torch.randn(n, T, S, generator=g), torch.randn(n, T, S, generator=g), torch.randn(D, generator=g),
+                    torch.randn(n, D, S, generator=g))
+    yr, hr = selective_scan_ref(*(t.double() for t in (x, dt, A, B, C, Dv, h0)), return_last_state=True)
+    for check in (True, False):
+        with torch.no_grad():
+            y, h = selective_scan(x, dt, A, B, C, Dv, h0, return_last_state=True, check_finite=check)
+        for name, a, b in (("y", y, yr), ("h", h, hr)):
+            err = ((a.double() - b).abs().max() / b.abs().max()).item()
+            if not err < 1e-5:
+                failures.append(f"no-grad forward check_finite={check} {(n, T, D, S)} {name}: rel err {err}")
 # without D and h0 (the HAS_D / HAS_H0 = False paths), gradients of the remaining inputs
 g = torch.Generator().manual_seed(7)
 x, dt = torch.randn(2, 6, 5, generator=g), torch.nn.functional.softplus(torch.randn(2, 6, 5, generator=g))

@@ -20,7 +20,7 @@ import os
 import torch
 
 
-def _check(x, dt, A, B, C, D, h0):
+def _check(x, dt, A, B, C, D, h0, check_finite: bool = True):
     if x.dim() != 3 or dt.shape != x.shape:
         raise ValueError(f"x and dt must both be (tracks, T, D); got x {tuple(x.shape)}, dt {tuple(dt.shape)}")
     n, T, d = x.shape
@@ -34,13 +34,15 @@ def _check(x, dt, A, B, C, D, h0):
         raise ValueError(f"D must be (D,) = ({d},); got {tuple(D.shape)}")
     if h0 is not None and h0.shape != (n, d, s):
         raise ValueError(f"h0 must be (tracks, D, S) = {(n, d, s)}; got {tuple(h0.shape)}")
-    if not torch.isfinite(dt).all():
+    if check_finite and not torch.isfinite(dt).all():
         raise ValueError("dt contains NaN or inf: the step sizes must be finite (softplus of a finite input)")
 
 
-def selective_scan_ref(x, dt, A, B, C, D=None, h0=None, return_last_state=False):
-    """Sequential reference: x, dt (tracks,T,D); A (D,S); B, C (tracks,T,S); D (D,); h0 (tracks,D,S) -> y (tracks,T,D)."""
-    _check(x, dt, A, B, C, D, h0)
+def selective_scan_ref(x, dt, A, B, C, D=None, h0=None, return_last_state=False, check_finite=True):
+    """Sequential reference: x, dt (tracks,T,D); A (D,S); B, C (tracks,T,S); D (D,); h0 (tracks,D,S) -> y (tracks,T,D).
+
+    check_finite=False skips the NaN/inf test of dt, which waits for the GPU (a host sync per call)."""
+    _check(x, dt, A, B, C, D, h0, check_finite)
     n, T, d = x.shape
     dtype = x.dtype
     x, dt, A, B, C = x.float(), dt.float(), A.float(), B.float(), C.float()
@@ -78,10 +80,10 @@ def _use_triton(x: torch.Tensor) -> bool:
     return True
 
 
-def selective_scan(x, dt, A, B, C, D=None, h0=None, return_last_state=False):
+def selective_scan(x, dt, A, B, C, D=None, h0=None, return_last_state=False, check_finite=True):
     """Same signature and result as `selective_scan_ref`. On CUDA tensors: the Triton kernels
     (`ssm_triton`, forward + backward); elsewhere a log2(T)-step parallel scan in PyTorch. fp32 state."""
-    _check(x, dt, A, B, C, D, h0)
+    _check(x, dt, A, B, C, D, h0, check_finite)
     if _use_triton(x):
         from hclsm.kernels.ssm_triton import selective_scan_triton
 

@@ -84,13 +84,13 @@ def _readout(h, Ct, Dv, x, HAS_D: tl.constexpr):
 def _fwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, y_ptr, hlast_ptr, hck_ptr,
          T, Dm, S, NCK,
          HAS_D: tl.constexpr, HAS_H0: tl.constexpr, CHUNK: tl.constexpr, PREFETCH: tl.constexpr,
-         BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr):
+         SAVE: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr):
     n, offs_d, offs_s, md, ms, m2, A, Dv, hoff = _tile(A_ptr, D_ptr, Dm, S, HAS_D, BLOCK_D, BLOCK_S)
     h = _state_or_zero(h0_ptr, hoff, m2, HAS_H0, BLOCK_D, BLOCK_S)
     x, dt, Bt = _inputs_at(x_ptr, dt_ptr, B_ptr, n * T, Dm, S, offs_d, md, offs_s, ms)
     Ct = tl.load(C_ptr + n * T * S + offs_s, mask=ms, other=0.0).to(tl.float32)
     for t in range(0, T):
-        if t % CHUNK == 0:
+        if SAVE and t % CHUNK == 0:  # the backward's chunk starts; a forward without gradients skips them
             tl.store(hck_ptr + (n * NCK + t // CHUNK) * Dm * S + offs_d[:, None] * S + offs_s[None, :], h, mask=m2)
         row = n * T + t
         if PREFETCH:  # issue step t+1's loads before step t's math: they do not depend on h
@@ -174,20 +174,9 @@ def _blocks(Dm: int, S: int) -> tuple[int, int]:
 class _TritonScan(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x, dt, A, B, C, D, h0):
-        n, T, Dm = x.shape
-        S = A.shape[1]
         x, dt, A, B, C = (t.contiguous() for t in (x, dt, A, B, C))
         chunk = CHUNK
-        nck = triton.cdiv(T, chunk)
-        y, hlast = _out(n, T, Dm, device=x.device), _out(n, Dm, S, device=x.device)
-        hck = torch.empty(n, nck, Dm, S, device=x.device, dtype=torch.float32)
-        bd, bs = _blocks(Dm, S)
-        grid = (n, triton.cdiv(Dm, bd))
-        Dc = D.contiguous() if D is not None else x
-        h0c = h0.contiguous() if h0 is not None else x
-        _fwd[grid](x, dt, A, B, C, Dc, h0c, y, hlast, hck, T, Dm, S, nck,
-                   HAS_D=D is not None, HAS_H0=h0 is not None, CHUNK=chunk, PREFETCH=FWD["prefetch"],
-                   BLOCK_D=bd, BLOCK_S=bs, num_warps=FWD["num_warps"])
+        y, hlast, hck = _forward(x, dt, A, B, C, D, h0, chunk)
         ctx.save_for_backward(x, dt, A, B, C, D if D is not None else torch.empty(0, device=x.device), hck)
         ctx.has_d, ctx.has_h0, ctx.chunk = D is not None, h0 is not None, chunk
         return y.to(x.dtype), hlast
@@ -212,9 +201,35 @@ class _TritonScan(torch.autograd.Function):
                 dD.to(D.dtype) if ctx.has_d else None, dh0 if ctx.has_h0 else None)
 
 
+def _forward(x, dt, A, B, C, D, h0, chunk: int | None):
+    """Launch the forward on contiguous inputs -> (y fp32, last state, chunk-start states or None).
+    chunk=None: no gradient will be taken, so the chunk starts are neither stored nor allocated (at
+    (512,16,512,64) with CHUNK 4 they are 67 MB, more than the forward's inputs and outputs together)."""
+    n, T, Dm = x.shape
+    S = A.shape[1]
+    y, hlast = _out(n, T, Dm, device=x.device), _out(n, Dm, S, device=x.device)
+    nck = triton.cdiv(T, chunk) if chunk else 1
+    hck = torch.empty(n, nck, Dm, S, device=x.device, dtype=torch.float32) if chunk else None
+    bd, bs = _blocks(Dm, S)
+    grid = (n, triton.cdiv(Dm, bd))
+    Dc = D.contiguous() if D is not None else x
+    h0c = h0.contiguous() if h0 is not None else x
+    _fwd[grid](x, dt, A, B, C, Dc, h0c, y, hlast, hck if chunk else x, T, Dm, S, nck,
+               HAS_D=D is not None, HAS_H0=h0 is not None, CHUNK=chunk or 1, PREFETCH=FWD["prefetch"],
+               SAVE=bool(chunk), BLOCK_D=bd, BLOCK_S=bs, num_warps=FWD["num_warps"])
+    return y, hlast, hck
+
+
 def selective_scan_triton(x, dt, A, B, C, D=None, h0=None, return_last_state=False):
-    """Triton forward + backward; the signature and result of `selective_scan_ref` (fp32 state)."""
-    y, h = _TritonScan.apply(x, dt, A, B, C, D, h0)
+    """Triton forward + backward; the signature and result of `selective_scan_ref` (fp32 state).
+    Without a gradient to take (no input requires one, or grad mode is off) the forward alone runs,
+    storing nothing for a backward."""
+    inputs = (x, dt, A, B, C, D, h0)
+    if torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in inputs):
+        y, h = _TritonScan.apply(*inputs)
+    else:
+        y, h, _ = _forward(*(t.contiguous() for t in (x, dt, A, B, C)), D, h0, None)
+        y = y.to(x.dtype)
     return (y, h) if return_last_state else y
 
 

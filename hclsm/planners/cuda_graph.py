@@ -50,8 +50,9 @@ class GraphedRolloutCost:
     distinct set of shapes, kept for the object's lifetime (each holds its own memory pool).
     """
 
-    def __init__(self, model, warmup: int = 2):
-        self.model, self.warmup = model, warmup
+    def __init__(self, model, warmup: int = 2, step=None):
+        """step: the model step to record (`model.compiled_step()`), else the model's eager one."""
+        self.model, self.warmup, self.step = model, warmup, step
         self.graphs: dict[tuple, tuple | None] = {}  # None: capture failed for these shapes, run eagerly
 
     def __call__(self, state, cost, actions: torch.Tensor) -> torch.Tensor:
@@ -70,7 +71,7 @@ class GraphedRolloutCost:
                               stacklevel=2)
                 self.graphs[key] = None
         if self.graphs[key] is None:
-            return cost(self.model.rollout(state, actions))
+            return cost(self.model.rollout(state, actions, self.step))
         graph, static, out = self.graphs[key]
         for dst, src in zip(static, live, strict=True):
             if dst is not None:
@@ -83,11 +84,11 @@ class GraphedRolloutCost:
         static = _tensors(st) + _tensors(co) + [a]
 
         def run():
-            return co(self.model.rollout(st, a))
+            return co(self.model.rollout(st, a, self.step))
 
         side = torch.cuda.Stream()
         side.wait_stream(torch.cuda.current_stream())
-        with torch.cuda.stream(side):  # warm-up: lazy inits and allocator growth happen outside the capture
+        with torch.cuda.stream(side):  # warm-up: lazy inits, compilation, allocator growth happen outside the capture
             for _ in range(self.warmup):
                 run()
         torch.cuda.current_stream().wait_stream(side)

@@ -17,18 +17,23 @@ import torch
 from hclsm.planners.cem import CEM
 from hclsm.planners.cuda_graph import GraphedRolloutCost
 
+COMPILE_BACKEND = "inductor"  # torch.compile backend of compile_step (tests use "eager": tracing only, fast)
+
 
 class WorldModelMPC:
     def __init__(self, model, planner: CEM, make_cost: Callable, context: int = 3, execute_blocks: int = 1,
-                 device: str | torch.device = "cpu", cuda_graph: bool | None = None):
+                 device: str | torch.device = "cpu", cuda_graph: bool | None = None, compile_step: bool = False):
         """cuda_graph: replay each planner iteration's rollout + cost as a CUDA graph (default: on a CUDA
-        device; hclsm.planners.cuda_graph)."""
+        device; hclsm.planners.cuda_graph). compile_step: imagine with `model.compiled_step()` (fused
+        kernels; the first replan compiles, ~1 min on a CPU), the start state's history padded to the
+        model's window so every step has one shape."""
         self.model, self.planner, self.make_cost = model, planner, make_cost
         self.context, self.execute_blocks, self.device = context, execute_blocks, torch.device(device)
         use_graph = self.device.type == "cuda" if cuda_graph is None else cuda_graph
         if use_graph and self.device.type != "cuda":
             raise ValueError(f"cuda_graph=True needs a CUDA device, got {self.device}")
-        self.graphed = GraphedRolloutCost(model) if use_graph else None
+        self.step = model.compiled_step(COMPILE_BACKEND) if compile_step else None
+        self.graphed = GraphedRolloutCost(model, step=self.step) if use_graph else None
         self.reset()
 
     def reset(self) -> None:
@@ -58,11 +63,13 @@ class WorldModelMPC:
             cost = self.make_cost(state)
             K = self.planner.cfg.samples
             rep = state.index(torch.zeros(K, dtype=torch.long, device=self.device))
+            if self.step is not None:
+                rep = rep.padded(self.model.cfg.history)
 
             def rollout_cost(actions):  # the planner's samples are clamped to [-1, 1]: no per-call checks
                 if self.graphed is not None:
                     return self.graphed(rep, cost, actions)
-                return cost(self.model.rollout(rep, actions))
+                return cost(self.model.rollout(rep, actions, self.step))
 
             blocks = self.planner.plan(rollout_cost, self.planner.warm_start(self.execute_blocks))
             if self.device.type == "cuda":

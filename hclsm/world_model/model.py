@@ -13,6 +13,8 @@ Actions are normalised to [-1, 1] (`model.normalizer` maps them to and from gym_
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -32,6 +34,10 @@ class LatentState:
     slots: torch.Tensor  # (B, N, d)
     alive: torch.Tensor  # (B, N) existence probabilities
     dyn: DynState  # SSM states + L1/L2 history
+
+    def padded(self, length: int) -> LatentState:
+        """This state with its L1/L2 history left-padded to `length` (DynState.padded)."""
+        return LatentState(self.slots, self.alive, self.dyn.padded(length))
 
     def index(self, idx) -> LatentState:
         """Select / repeat batch rows (e.g. one state -> K candidates with idx = zeros(K))."""
@@ -174,15 +180,21 @@ class HCLSM(nn.Module):
         horizon of such waits kept a GPU replan launch-bound."""
         return self.rollout(state, self._actions(actions, state.slots.shape[0]))
 
-    def rollout(self, state: LatentState, actions: torch.Tensor) -> Trajectory:
+    def rollout(self, state: LatentState, actions: torch.Tensor, step: Callable | None = None) -> Trajectory:
         """`imagine` without the input checks, for callers that validated their actions (a planner's
-        samples are clamped to [-1, 1]) or must not wait for the GPU (a CUDA-graph capture)."""
+        samples are clamped to [-1, 1]) or must not wait for the GPU (a CUDA-graph capture).
+        step: `(state, action) -> state` in place of the unchecked `_step` (a compiled one, `compiled_step`)."""
         slots, alive = [], []
         for h in range(actions.shape[1]):
-            state = self._step(state, actions[:, h], check_finite=False)
+            state = step(state, actions[:, h]) if step is not None else self._step(state, actions[:, h], False)
             slots.append(state.slots)
             alive.append(state.alive)
         return Trajectory(torch.stack(slots, 1), torch.stack(alive, 1), state)
+
+    def compiled_step(self, backend: str = "inductor") -> Callable:
+        """`torch.compile` of the unchecked step for fixed shapes: planners call it 25 x 30 times per
+        replan with the same shapes once the state's history is padded (`LatentState.padded`)."""
+        return torch.compile(functools.partial(self._step, check_finite=False), dynamic=False, backend=backend)
 
     def forward(self, batch: dict, target: HCLSM, stage: int) -> dict:
         """The training losses (hclsm.world_model.losses); DDP/FSDP call this."""

@@ -37,6 +37,19 @@ class DynState:
             return self.hist_valid
         return torch.ones(self.hist.shape[:2], dtype=torch.bool, device=self.hist.device)
 
+    def padded(self, length: int) -> DynState:
+        """The same state with its history left-padded to `length` entries, the padding marked invalid.
+        Every later step then sees a (B, length) history (the window slides), so a compiled or
+        graph-captured step meets one shape instead of one per history length; the predictions are
+        the same (padding is masked everywhere; tests)."""
+        k = length - self.hist.shape[1]
+        if k <= 0:
+            return self
+        B, _, d = self.hist.shape
+        return DynState(self.h_obj, self.h_glob, torch.cat([self.hist.new_zeros(B, k, d), self.hist], 1),
+                        torch.cat([self.hist_ev.new_zeros(B, k), self.hist_ev], 1),
+                        torch.cat([torch.zeros(B, k, dtype=torch.bool, device=self.hist.device), self.valid()], 1))
+
     def valid_after(self, steps: int) -> torch.Tensor | None:
         """hist_valid once `steps` new (always real) entries are appended; None while every entry is real."""
         if self.hist_valid is None:
@@ -125,13 +138,18 @@ class Dynamics(nn.Module):
         u, p, edges = self._inputs(z, alive, a, sample)
         obj, h_obj = self.obj_ssm.step(u.reshape(B * N, d), state.h_obj, check_finite)
         glob, h_glob = self.glob_ssm.step(p, state.h_glob, check_finite)
-        hist = torch.cat([state.hist, p[:, None]], 1)[:, -self.cfg.history:]
-        valid = state.valid_after(1)
-        if valid is not None:
-            valid = valid[:, -self.cfg.history:]
-        ev, ctx_e, ctx_g = self._context_last(hist, state.hist_ev[:, -(hist.shape[1] - 1):] if hist.shape[1] > 1
-                                               else state.hist_ev[:, :0], valid)
-        hist_ev = torch.cat([state.hist_ev, ev[:, None].to(state.hist_ev.dtype)], 1)[:, -self.cfg.history:]
+        # keep the last history - 1 entries, then append: the new history is a fresh contiguous tensor
+        # of at most `history` entries (a slice of a longer one would change strides, and so recompile
+        # a compiled step, once the window is full)
+        first = max(0, state.hist.shape[1] - (self.cfg.history - 1))
+        past, past_ev = state.hist[:, first:], state.hist_ev[:, first:]
+        hist = torch.cat([past, p[:, None]], 1)
+        valid = None
+        if state.hist_valid is not None:
+            new = torch.ones(B, 1, dtype=torch.bool, device=state.hist_valid.device)
+            valid = torch.cat([state.hist_valid[:, first:], new], 1)
+        ev, ctx_e, ctx_g = self._context_last(hist, past_ev, valid)
+        hist_ev = torch.cat([past_ev, ev[:, None].to(past_ev.dtype)], 1)
         pred = self._predict(z, obj.reshape(B, N, d), glob, ctx_e, ctx_g)
         return pred, DynState(h_obj, h_glob, hist, hist_ev, valid), ev, edges
 

@@ -84,6 +84,11 @@ def test_bad_inputs_are_rejected():
     bad[0, 0, 0] = float("nan")
     with pytest.raises(ValueError, match="NaN"):
         selective_scan(x, bad, A, B, C)
+    # check_finite=False (callers that validated dt, or must not wait for the GPU) skips only that test:
+    # the NaN then shows in the output, and shape errors are still raised
+    assert torch.isnan(selective_scan(x, bad, A, B, C, check_finite=False)).any()
+    with pytest.raises(ValueError, match="B must be"):
+        selective_scan(x, bad, A, B[:, :3], C, check_finite=False)
     with pytest.raises(ValueError, match="h0"):
         selective_scan(x, dt, A, B, C, Dv, h0[:, :1])
 

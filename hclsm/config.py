@@ -25,6 +25,12 @@ class HCLSMConfig:
     alive_threshold: float = 0.5
     min_owned_pixels: int = 8  # a slot owning fewer argmax pixels is taught to die (agent: ~28 px)
     existence_from_stage: int = 1  # 2: no existence loss (every slot alive) until slots have specialised
+    # what "owning a pixel" means for the existence target: "masks" = the argmax of the rendered alpha masks,
+    # which carry log p_alive, so a slot that starts to die loses pixels and is taught to die faster (the
+    # 6 -> 2 collapse within 20 steps of a CPU small-preset run, 2026-12-14); "unbiased" = the argmax of
+    # the decoder's own alpha logits, as if every slot were alive, which breaks that loop. Untested in
+    # training (no GPU lease): the decomposition sweep's variant "exist_unbiased"
+    existence_target: str = "masks"
     # decoder (spatial broadcast at dec_grid x dec_grid, upsampled by transposed convs to 96x96)
     dec_channels: int = 48
     dec_grid: int = 12

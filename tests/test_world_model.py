@@ -142,6 +142,12 @@ def test_a_slot_is_used_only_where_it_owns_pixels_not_a_soft_share():
     assert masks[0, 2].mean() > 0.2
     assert slots_owning_pixels(masks, 8).tolist() == [[True, True, False, False]]
     assert slots_owning_pixels(masks, 4).tolist() == [[True, True, False, True]]
+    # a dying slot (p_alive 1e-4) loses its patch in the rendered masks, which would teach it to die;
+    # the unbiased target asks who would own the pixel if it were alive and keeps it
+    alive = torch.tensor([[1.0, 1e-4, 1.0, 1.0]])
+    rendered = (logits + alive.log()[..., None, None]).softmax(1)
+    assert slots_owning_pixels(rendered, 8).tolist() == [[True, False, False, False]]
+    assert slots_owning_pixels(rendered, 8, alive).tolist() == [[True, True, False, False]]
 
 
 def test_augmented_lagrangian_multiplier_is_updated():
@@ -194,6 +200,17 @@ def test_losses_are_finite_at_initialisation(seed):
         assert torch.isfinite(v).all(), (seed, k)
     out["total"].backward()
     assert all(torch.isfinite(p.grad).all() for p in m.parameters() if p.grad is not None)
+
+
+def test_unbiased_existence_target_trains_and_bad_targets_are_named():
+    torch.manual_seed(0)
+    cfg = CFG.replace(existence_target="unbiased")
+    m = HCLSM(cfg).train()
+    out = compute_losses(m, HCLSM(cfg), _batch(), stage=1)
+    assert torch.isfinite(out["existence"]) and torch.isfinite(out["total"])
+    with pytest.raises(ValueError, match="existence_target must be"):
+        bad = CFG.replace(existence_target="soft")
+        compute_losses(HCLSM(bad), HCLSM(bad), _batch(), stage=1)
 
 
 def test_bad_inputs_give_clear_errors():

@@ -51,9 +51,16 @@ def gather_slots(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     return torch.gather(x, 2, idx[..., None].expand(*idx.shape, x.shape[-1]))
 
 
-def slots_owning_pixels(masks: torch.Tensor, min_pixels: int) -> torch.Tensor:
-    """(B, N, H, W) alpha masks -> (B, N) bool: the slot is the argmax at >= min_pixels pixels."""
-    owner = masks.argmax(1).flatten(1)  # (B, H*W)
+def slots_owning_pixels(masks: torch.Tensor, min_pixels: int, alive: torch.Tensor | None = None) -> torch.Tensor:
+    """(B, N, H, W) alpha masks -> (B, N) bool: the slot is the argmax at >= min_pixels pixels.
+
+    With alive (B, N), the argmax is of the masks without the decoder's log p_alive term (the masks are a
+    softmax over slots of alpha logit + log p_alive, so log mask - log p_alive is the alpha logit up to a
+    per-pixel constant): who would own each pixel if every slot were alive."""
+    score = masks
+    if alive is not None:  # the decoder's own clamps, so a dead slot's logit is recovered exactly
+        score = masks.clamp_min(1e-30).log() - alive.float().clamp_min(1e-4).log()[..., None, None]
+    owner = score.argmax(1).flatten(1)  # (B, H*W)
     # scatter-add, not one_hot(...).sum: one_hot builds a (B, H*W, N) int64 tensor (113 MB per small-preset batch)
     counts = torch.zeros(owner.shape[0], masks.shape[1], dtype=torch.int32, device=masks.device)
     counts.scatter_add_(1, owner, torch.ones_like(owner, dtype=torch.int32))  # (B, N)
@@ -100,7 +107,10 @@ def compute_losses(model, target, batch: dict, stage: int) -> dict:
     # --- existence: a slot is "used" when it is the most visible slot (argmax of the alpha masks) at
     # >= cfg.min_owned_pixels pixels; learned death. A soft-mask share would keep every slot alive
     # (each one always holds a little of every pixel); the agent owns ~28 of the 9,216 pixels.
-    used = slots_owning_pixels(masks.detach(), cfg.min_owned_pixels).float().reshape(B, T, -1)
+    if cfg.existence_target not in ("masks", "unbiased"):
+        raise ValueError(f"existence_target must be 'masks' or 'unbiased', got {cfg.existence_target!r}")
+    unbiased = alive.detach().flatten(0, 1) if cfg.existence_target == "unbiased" else None
+    used = slots_owning_pixels(masks.detach(), cfg.min_owned_pixels, unbiased).float().reshape(B, T, -1)
     out["existence"] = masked_mean(F.binary_cross_entropy_with_logits(alive_logits.float(), used, reduction="none"),
                                    mask)
     out["diversity"] = diversity(slots, alive.detach())

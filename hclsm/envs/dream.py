@@ -216,16 +216,10 @@ def _with_fresh_history(dyn, rows: torch.Tensor, fresh):
     marked invalid (`DynState.hist_valid`), so that env continues exactly as a fresh single env would."""
     from hclsm.world_model.dynamics.hierarchy import DynState
 
+    dyn = dyn.padded(fresh.hist.shape[1])  # a fresh context longer than the shared window: left-pad every row
     valid, fvalid = dyn.valid(), fresh.valid()
     L, Lf = dyn.hist.shape[1], fresh.hist.shape[1]
-    hist, hist_ev = dyn.hist, dyn.hist_ev
-    if Lf > L:  # the fresh context is longer than the shared window so far: left-pad every row
-        k = Lf - L
-        hist = torch.cat([hist.new_zeros(hist.shape[0], k, hist.shape[2]), hist], 1)
-        hist_ev = torch.cat([hist_ev.new_zeros(hist_ev.shape[0], k), hist_ev], 1)
-        valid = torch.cat([valid.new_zeros(valid.shape[0], k), valid], 1)
-        L = Lf
-    hist, hist_ev, valid = hist.clone(), hist_ev.clone(), valid.clone()
+    hist, hist_ev, valid = dyn.hist.clone(), dyn.hist_ev.clone(), valid.clone()
     hist[rows], hist_ev[rows], valid[rows] = 0.0, 0.0, False
     if Lf:
         hist[rows, L - Lf:], hist_ev[rows, L - Lf:], valid[rows, L - Lf:] = fresh.hist, fresh.hist_ev, fvalid

@@ -28,8 +28,9 @@ class HCLSMConfig:
     # what "owning a pixel" means for the existence target: "masks" = the argmax of the rendered alpha masks,
     # which carry log p_alive, so a slot that starts to die loses pixels and is taught to die faster (the
     # 6 -> 2 collapse within 20 steps of a CPU small-preset run, 2026-12-14); "unbiased" = the argmax of
-    # the decoder's own alpha logits, as if every slot were alive, which breaks that loop. Untested in
-    # training (no GPU lease): the decomposition sweep's variant "exist_unbiased"
+    # the decoder's own alpha logits, as if every slot were alive, which breaks that loop. Measured only
+    # on the tiny preset, where no slot dies either way (FG-ARI 0.278 vs 0.263, checkpoints/MODEL_CARD.md);
+    # untested on the small preset, where the collapse happens: the decomposition sweep's "exist_unbiased"
     existence_target: str = "masks"
     # decoder (spatial broadcast at dec_grid x dec_grid, upsampled by transposed convs to 96x96)
     dec_channels: int = 48

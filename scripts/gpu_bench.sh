@@ -8,7 +8,9 @@
 set -uo pipefail
 source "$(dirname "$0")/gpu_setup.sh"
 t0=$(date +%s)
-python3 -m pip install -q --no-index --no-deps --target /tmp/site .peer/*.whl
+# a target of their own: gpu_ship.sh runs this script while its generators import from /tmp/site
+python3 -m pip install -q --no-index --no-deps --target /tmp/peer_site .peer/*.whl
+export PYTHONPATH=/tmp/peer_site:$PYTHONPATH
 mkdir -p /tmp/peer "$OUT/bench" "$OUT/bench_compile" && tar -xzf .peer/mamba_ssm-*.tar.gz -C /tmp/peer
 MAMBA=$(ls -d /tmp/peer/mamba_ssm-*)
 { python3 -m pytest -q -p no:cacheprovider tests/test_kernels.py

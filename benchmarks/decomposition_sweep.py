@@ -29,7 +29,8 @@ VARIANTS: dict[str, list[str]] = {
     "init_noise": ["slot_init_noise=0.5"],
     "grid24": ["dec_grid=24"],
     "exist_stage2": ["existence_from_stage=2"],
-    "exist_unbiased": ["existence_target=unbiased"],  # ownership without the alive bias (config comment)
+    "exist_masks": ["existence_target=masks"],  # the pre-2026-12-14 existence target (config comment)
+    "dyn_detach": ["dyn_grad_to_slots=false"],  # stage-2 prediction terms do not train the slots (config)
     "fg3": ["w_foreground=3.0"],  # foreground weight 10 kept the static scene from being learned (CPU probe)
     "fg3_noise_exist2": ["w_foreground=3.0", "slot_init_noise=0.5", "existence_from_stage=2"],
     "fg3_noise": ["w_foreground=3.0", "slot_init_noise=0.5"],

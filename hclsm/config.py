@@ -26,12 +26,12 @@ class HCLSMConfig:
     min_owned_pixels: int = 8  # a slot owning fewer argmax pixels is taught to die (agent: ~28 px)
     existence_from_stage: int = 1  # 2: no existence loss (every slot alive) until slots have specialised
     # what "owning a pixel" means for the existence target: "masks" = the argmax of the rendered alpha masks,
-    # which carry log p_alive, so a slot that starts to die loses pixels and is taught to die faster (the
-    # 6 -> 2 collapse within 20 steps of a CPU small-preset run, 2026-12-14); "unbiased" = the argmax of
-    # the decoder's own alpha logits, as if every slot were alive, which breaks that loop. Measured only
-    # on the tiny preset, where no slot dies either way (FG-ARI 0.278 vs 0.263, checkpoints/MODEL_CARD.md);
-    # untested on the small preset, where the collapse happens: the decomposition sweep's "exist_unbiased"
-    existence_target: str = "masks"
+    # which carry log p_alive, so a slot that starts to die loses pixels and is taught to die faster;
+    # "unbiased" = the argmax of the decoder's own alpha logits, as if every slot were alive, which breaks
+    # that loop. The default since 2026-12-14: on the small preset (H100, same data) "masks" ended with one
+    # slot alive and FG-ARI 0.000, "unbiased" kept 6 of 6 alive in 4 of 4 seeds, FG-ARI 0.18-0.26; on the
+    # tiny preset, where no slot dies either way, 0.278 vs 0.263 (checkpoints/MODEL_CARD.md)
+    existence_target: str = "unbiased"
     # decoder (spatial broadcast at dec_grid x dec_grid, upsampled by transposed convs to 96x96)
     dec_channels: int = 48
     dec_grid: int = 12
@@ -55,6 +55,9 @@ class HCLSMConfig:
     w_diversity: float = 0.1
     w_existence: float = 0.1
     w_jepa: float = 1.0
+    # False: the stage-2 prediction terms train the dynamics (and decoder, heads) but not the slots they
+    # start from; perception then learns from reconstruction, diversity, existence and the heads only
+    dyn_grad_to_slots: bool = True
     w_pred_recon: float = 1.0
     w_reward: float = 1.0
     w_agent: float = 1.0
@@ -115,6 +118,7 @@ class HCLSMConfig:
         d.setdefault("dec_rgb", "sigmoid")
         d.setdefault("dec_pos_map", False)
         d.setdefault("dec_norm", False)
+        d.setdefault("existence_target", "masks")  # checkpoints written before 2026-12-14 trained with it
         return cls(**d)
 
 

@@ -27,17 +27,30 @@ if [ ! -f data/gpu/meta/info.json ] || [ ! -f data/val20/meta/info.json ]; then
   wait "$VAL"
   echo "generation done at $(( $(date +%s) - t0 ))s"
   [ -n "${BENCH:-}" ] && { wait "$BENCH"; echo "benchmarks done at $(( $(date +%s) - t0 ))s"; tail -4 "$OUT/gpu_bench.log"; }
-  rm -rf "$RUN"
+  rm -rf "$RUN" runs/gpu_ship_b
 fi
-if [ -f "$RUN/last.pt" ]; then
-  ARGS=(--resume "$RUN")
-else
-  ARGS=(--data data/gpu --preset small --steps "$STEPS" --out "$RUN" "$@")
+# one chunk of run $1 (extra first-call pretrain args after it), its model returned as $OUT/$2
+train_chunk() {
+  local run=$1 name=$2; shift 2
+  local args=(--data data/gpu --preset small --steps "$STEPS" --out "$run" "$@")
+  [ -f "$run/last.pt" ] && args=(--resume "$run")
+  python3 -m hclsm.pretrain "${args[@]}" --val-every 250 --ckpt-every 100000 --pause-after-s "$CHUNK" 2>&1 \
+    | tr '\r' '\n' | grep -v "step/s" > "$run.log"
+  grep -E "^done|^paused|error|Error" "$run.log" | tail -4 | sed "s|^|$run: |"
+  # a run that died without saying so: its last lines (the first 2026-12-14 call lost one this way)
+  [ -f "$run/model.pt" ] || { echo "$run: no model; log tail:"; tail -15 "$run.log"; return; }
+  cp "$run/model.pt" "$OUT/$name.pt"
+  mkdir -p "$OUT/$name"; cp "$run"/*.png "$run"/*.csv "$run/run.json" "$OUT/$name/" 2>/dev/null
+}
+# ALSO="--set FIELD=VALUE ...": a second run beside the first, on the same GPU and data (runs/gpu_ship_b,
+# returned as $OUT/hclsm_small_b.pt), to compare two settings in one lease
+if [ -n "${ALSO:-}" ]; then
+  # shellcheck disable=SC2086
+  train_chunk runs/gpu_ship_b hclsm_small_b "$@" $ALSO &
+  SECOND=$!
 fi
-python3 -m hclsm.pretrain "${ARGS[@]}" --val-every 250 --ckpt-every 100000 --pause-after-s "$CHUNK" 2>&1 \
-  | tr '\r' '\n' | grep -E "^done|^paused|error|Error" | tail -4
-cp "$RUN/model.pt" "$OUT/hclsm_small.pt"
-cp "$RUN"/*.png "$RUN"/*.csv "$RUN/run.json" "$OUT/" 2>/dev/null
+train_chunk "$RUN" hclsm_small "$@"
+[ -n "${SECOND:-}" ] && wait "$SECOND"
 echo "training chunk done at $(( $(date +%s) - t0 ))s"
 # evaluate only once the run has all its steps
 python3 -c "import torch, sys; ck = torch.load('$RUN/last.pt', weights_only=False); sys.exit(ck['step'] < ck['steps'])" \

@@ -116,6 +116,44 @@ def test_frame_cache_is_reused_and_corruption_is_reported(tiny_dataset, tmp_path
         PushTClips.open(root, cache_dir=cache)
 
 
+def test_two_trainings_building_one_frame_cache_at_once_both_succeed(tiny_dataset, tmp_path, monkeypatch):
+    """Two pretrain runs started together on one dataset both build its frame cache; every rename
+    waits here until both builders reach it, the interleaving that lost a run on the GPU machine."""
+    import os
+    import threading
+
+    from hclsm.data import clips
+
+    root, _ = tiny_dataset
+    cache = tmp_path / "cache"
+    both = threading.Barrier(2, timeout=30)
+    real_replace = os.replace
+
+    def replace_when_both_are_here(src, dst):
+        both.wait()
+        real_replace(src, dst)
+
+    monkeypatch.setattr(clips.os, "replace", replace_when_both_are_here)
+    opened, failed = [], []
+
+    def open_clips():
+        try:
+            opened.append(PushTClips.open(root, cache_dir=cache))
+        except Exception as e:  # noqa: BLE001 - reported by the assertion below
+            failed.append(e)
+
+    threads = [threading.Thread(target=open_clips) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not failed, failed
+    monkeypatch.setattr(clips.os, "replace", real_replace)
+    again = PushTClips.open(root, cache_dir=cache)  # the cache that landed is complete and valid
+    np.testing.assert_array_equal(np.asarray(opened[0].frames), np.asarray(again.frames))
+    assert sorted(p.name for p in cache.iterdir()) == ["cache.json", "frames.u8"]  # no temporary left
+
+
 def test_missing_path_and_offline_hub_give_clear_errors(tmp_path):
     with pytest.raises(DatasetError, match="does not exist.*hclsm.data.generate"):
         PushTClips.open(tmp_path / "nope")

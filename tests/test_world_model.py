@@ -202,15 +202,35 @@ def test_losses_are_finite_at_initialisation(seed):
     assert all(torch.isfinite(p.grad).all() for p in m.parameters() if p.grad is not None)
 
 
-def test_unbiased_existence_target_trains_and_bad_targets_are_named():
+@pytest.mark.parametrize("target", ["unbiased", "masks"])
+def test_existence_targets_train_and_bad_targets_are_named(target):
     torch.manual_seed(0)
-    cfg = CFG.replace(existence_target="unbiased")
+    cfg = CFG.replace(existence_target=target)
     m = HCLSM(cfg).train()
     out = compute_losses(m, HCLSM(cfg), _batch(), stage=1)
     assert torch.isfinite(out["existence"]) and torch.isfinite(out["total"])
     with pytest.raises(ValueError, match="existence_target must be"):
         bad = CFG.replace(existence_target="soft")
         compute_losses(HCLSM(bad), HCLSM(bad), _batch(), stage=1)
+
+
+@pytest.mark.parametrize("grad_to_slots", [True, False])
+def test_prediction_terms_reach_perception_only_when_allowed(grad_to_slots):
+    """dyn_grad_to_slots=False: JEPA and predicted-frame losses train the dynamics, never the slots."""
+    torch.manual_seed(0)
+    cfg = CFG.replace(dyn_grad_to_slots=grad_to_slots)
+    m = HCLSM(cfg).train()
+    out = compute_losses(m, HCLSM(cfg), _batch(), stage=2)
+    # the slots' makers; the existence head is not one (it also reads predicted slots, by design)
+    percep = list(m.perception.parameters()) + [p for n, p in m.slot_attention.named_parameters()
+                                                if not n.startswith("exist.")]
+    dyn = [p for p in m.dynamics.parameters() if p.requires_grad]
+    for term in ("jepa", "pred_recon"):
+        g_percep = torch.autograd.grad(out[term], percep, retain_graph=True, allow_unused=True)
+        g_dyn = torch.autograd.grad(out[term], dyn, retain_graph=True, allow_unused=True)
+        reached = any(g is not None and g.abs().sum() > 0 for g in g_percep)
+        assert reached == grad_to_slots, term
+        assert any(g is not None and g.abs().sum() > 0 for g in g_dyn), term  # the dynamics still learn
 
 
 def test_bad_inputs_give_clear_errors():
@@ -300,3 +320,20 @@ def test_left_padded_history_with_a_valid_mask_steps_like_the_unpadded_one(event
         a, b = m.imagine(s, plan), m.imagine(padded, plan)
     assert torch.allclose(a.slots, b.slots, atol=1e-5)
     assert torch.allclose(a.alive, b.alive, atol=1e-6)
+
+
+def test_shipped_checkpoint_is_what_its_model_card_says():
+    """checkpoints/hclsm_default.pt: small preset, fixed decoder, unbiased existence target, <= 15 MB."""
+    from pathlib import Path
+
+    import hclsm
+
+    path = Path(__file__).resolve().parents[1] / "checkpoints" / "hclsm_default.pt"
+    assert path.stat().st_size <= 15_000_000
+    m = hclsm.load_pretrained()
+    cfg = m.cfg
+    assert (cfg.preset_name, cfg.dec_rgb, cfg.dec_pos_map, cfg.existence_target) == ("small", "linear", True,
+                                                                                      "unbiased")
+    frames = torch.full((1, 1, 3, 96, 96), 255, dtype=torch.uint8)
+    state = m.observe(frames)
+    assert state.slots.shape == (1, cfg.n_slots, cfg.d_slot) and torch.isfinite(state.slots).all()

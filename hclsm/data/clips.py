@@ -16,6 +16,7 @@ import hashlib
 import json
 import os
 import re
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -146,13 +147,19 @@ def build_frame_cache(ds, cache_dir: Path) -> np.memmap:
                                f"delete {cache_dir} and it is rebuilt on the next run.")
         return np.memmap(data_path, dtype=np.uint8, mode="r", shape=shape)
     frames = decode_all_frames(ds)
-    tmp = data_path.with_suffix(".tmp")
+    # Temporary names of this process's own: two trainings started together on one dataset both
+    # build the cache, and with one shared temporary file the second rename found it gone. Both
+    # write the same bytes, so whichever rename lands last is the cache.
+    tag = f"{os.getpid()}.{threading.get_ident()}.tmp"
+    tmp = data_path.with_name(f"{data_path.name}.{tag}")
     mm = np.memmap(tmp, dtype=np.uint8, mode="w+", shape=shape)
     mm[:] = frames
     mm.flush()
     del mm
     os.replace(tmp, data_path)
-    meta_path.write_text(json.dumps({"fingerprint": fp, "shape": list(shape)}))
+    meta_tmp = meta_path.with_name(f"{meta_path.name}.{tag}")
+    meta_tmp.write_text(json.dumps({"fingerprint": fp, "shape": list(shape)}))
+    os.replace(meta_tmp, meta_path)  # a reader never sees a half-written cache.json
     return np.memmap(data_path, dtype=np.uint8, mode="r", shape=shape)
 
 

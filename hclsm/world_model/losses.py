@@ -137,7 +137,11 @@ def compute_losses(model, target, batch: dict, stage: int) -> dict:
         total = total + cfg.w_pose * out["pose"]
 
     if stage >= 2 and T > 1:
-        dyn = model.dynamics.sequence(slots[:, :-1], alive[:, :-1].detach(), actions[:, :-1])
+        # The guard against collapse: with gradients from the prediction terms, slots that all carry the
+        # same vector are the easiest to predict, and on the small preset the slots' squared cosine
+        # similarity jumped from 0.02 to 0.95 within 50 steps of stage 2 (checkpoints/MODEL_CARD.md).
+        z_dyn = slots if cfg.dyn_grad_to_slots else slots.detach()
+        dyn = model.dynamics.sequence(z_dyn[:, :-1], alive[:, :-1].detach(), actions[:, :-1])
         pred = dyn["pred"]  # predictions of slots 1..T-1
         m_next = mask[:, 1:] & mask[:, :-1]
         with torch.no_grad():  # EMA target slots, started from the online posteriors (identity aligned)
@@ -172,7 +176,7 @@ def compute_losses(model, target, batch: dict, stage: int) -> dict:
         k = min(cfg.rollout_steps, T - 2)
         if k >= 1:
             c = T - 1 - k  # observed steps consumed before imagining
-            ctx = model.dynamics.sequence(slots[:, :c], alive[:, :c].detach(), actions[:, :c])
+            ctx = model.dynamics.sequence(z_dyn[:, :c], alive[:, :c].detach(), actions[:, :c])
             st: DynState = ctx["state"]
             z, a_prob = ctx["pred"][:, -1], model.alive_probs(ctx["pred"][:, -1])
             imgs, zs, probs = [], [], []

@@ -1,6 +1,6 @@
 """Which training choices let slots decompose PushT? Train config variants side by side, score each.
 
-    python benchmarks/decomposition_sweep.py --data data/gpu --val-data data/val_sweep --seconds 300 \
+    python benchmarks/decomposition_sweep.py --data data/gpu --val-data data/val_sweep --seconds 300 [--steps N] \
         [--variants base,noise,...] [--preset small] [-- EXTRA PRETRAIN ARGS]
 
 Every variant is `python -m hclsm.pretrain` with its own `--set FIELD=VALUE` overrides and the same
@@ -30,7 +30,9 @@ VARIANTS: dict[str, list[str]] = {
     "grid24": ["dec_grid=24"],
     "exist_stage2": ["existence_from_stage=2"],
     "exist_masks": ["existence_target=masks"],  # the pre-2026-12-14 existence target (config comment)
-    "dyn_detach": ["dyn_grad_to_slots=false"],  # stage-2 prediction terms do not train the slots (config)
+    "dyn_detach": ["dyn_grad_to_slots=false"],  # stage-2 terms do not train the slots (config)
+    "track_prev": ["track_init=previous"],  # tracking starts from the last frame's slots (config)
+    "track_prev_detach": ["track_init=previous", "dyn_grad_to_slots=false"],
     "fg3": ["w_foreground=3.0"],  # foreground weight 10 kept the static scene from being learned (CPU probe)
     "fg3_noise_exist2": ["w_foreground=3.0", "slot_init_noise=0.5", "existence_from_stage=2"],
     "fg3_noise": ["w_foreground=3.0", "slot_init_noise=0.5"],
@@ -53,6 +55,9 @@ def main() -> None:
     p.add_argument("--data", required=True, help="training dataset (LeRobot folder)")
     p.add_argument("--val-data", required=True, help="held-out dataset with environment_state, for FG-ARI")
     p.add_argument("--seconds", type=float, default=300.0, help="wall-clock training budget per variant")
+    p.add_argument("--steps", type=int, default=None,
+                   help="train every variant this many steps instead (a time budget fits each variant's schedule "
+                        "to its own speed, so variants that share a CPU unevenly end at different steps)")
     p.add_argument("--variants", default=",".join(VARIANTS), help=f"comma list from {list(VARIANTS)}")
     p.add_argument("--preset", default="small")
     p.add_argument("--frames", type=int, default=200, help="held-out frames scored per variant")
@@ -63,6 +68,9 @@ def main() -> None:
     bad = [n for n in names if n not in VARIANTS]
     if bad:
         raise SystemExit(f"error: unknown variants {bad}; choose from {list(VARIANTS)}")
+    if args.steps is not None and args.steps < 1:
+        raise SystemExit(f"error: --steps must be >= 1, got {args.steps}")
+    budget = ["--steps", str(args.steps)] if args.steps else ["--steps", "1000000", "--time-budget-s", str(args.seconds)]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
 
@@ -70,7 +78,7 @@ def main() -> None:
     t0 = time.time()
     for n in names:
         cmd = [sys.executable, "-m", "hclsm.pretrain", "--data", args.data, "--preset", args.preset,
-               "--steps", "1000000", "--time-budget-s", str(args.seconds), "--out", str(out / n),
+               *budget, "--out", str(out / n),
                "--val-every", "250", "--ckpt-every", "100000", *[a for s in VARIANTS[n] for a in ("--set", s)], *extra]
         log = open(out / f"{n}.log", "w")
         procs[n] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=os.environ.copy()), cmd)
@@ -103,14 +111,15 @@ def main() -> None:
     def f(x, spec):
         return format(x, spec) if isinstance(x, (int, float)) else "-"
 
-    md = [f"Decomposition sweep: preset {args.preset}, {args.seconds:.0f} s per variant (all at once), "
+    each = f"{args.steps} steps" if args.steps else f"{args.seconds:.0f} s"
+    md = [f"Decomposition sweep: preset {args.preset}, {each} per variant (all at once), "
           f"data {args.data}, scored on {args.frames} frames of {args.val_data}",
           "", "| variant | overrides | steps | val recon | FG-ARI | mBO | alive |", "|---|---|---|---|---|---|---|"]
     for r in rows:
         md.append(f"| {r['variant']} | {' '.join(r['overrides']) or '(preset)'} | {r.get('steps', 'failed')} | "
                   f"{f(r.get('val_recon'), '.4f')} | {f(r.get('fg_ari'), '.3f')} | {f(r.get('mbo'), '.3f')} | "
                   f"{f(r.get('alive_slots_mean'), '.1f')} of {r.get('n_slots', '-')} |")
-    write_result("decomposition_sweep", {"seconds": args.seconds, "preset": args.preset, "data": args.data,
+    write_result("decomposition_sweep", {"seconds": args.seconds, "steps": args.steps, "preset": args.preset, "data": args.data,
                                          "val_data": args.val_data, "rows": rows}, "\n".join(md),
                  Path(args.results) if args.results else None)
 

@@ -20,6 +20,10 @@ class HCLSMConfig:
     d_slot: int = 128
     slot_iters: int = 3  # first frame; later frames start from the dynamics' prediction
     slot_iters_tracking: int = 1
+    # where frame t+1's slot attention starts: "prediction" = the dynamics' prediction (SAVi); "previous" =
+    # frame t's slots. A dynamics that maps distinct slots onto one vector makes tracked slots copies of
+    # each other within a clip (slot similarity 0.43 at frame 0 -> 0.99 at frame 1 in the 2026-12-14 model)
+    track_init: str = "prediction"
     slot_init_noise: float = 0.0  # std of Gaussian noise on the learned slot starts while training (symmetry breaking)
     birth_threshold: float = 0.5  # residual attention a token must exceed for a dead slot to be born there
     alive_threshold: float = 0.5
@@ -55,8 +59,8 @@ class HCLSMConfig:
     w_diversity: float = 0.1
     w_existence: float = 0.1
     w_jepa: float = 1.0
-    # False: the stage-2 prediction terms train the dynamics (and decoder, heads) but not the slots they
-    # start from; perception then learns from reconstruction, diversity, existence and the heads only
+    # False: the stage-2 terms (prediction, reward) train the dynamics, decoder and heads but not the
+    # slots; perception then learns from stage 1's terms only (reconstruction, diversity, existence, heads)
     dyn_grad_to_slots: bool = True
     w_pred_recon: float = 1.0
     w_reward: float = 1.0

@@ -54,8 +54,9 @@ def test_shapes_through_every_layer():
     assert m.agent_position(st).shape == (2, 2) and m.block_pose(traj).shape == (2, 7, 4)
 
 
-def test_no_output_depends_on_the_future():
-    m, b = _model(), _batch(T=6)
+@pytest.mark.parametrize("track_init", ["prediction", "previous"])
+def test_no_output_depends_on_the_future(track_init):
+    m, b = _model(track_init=track_init), _batch(T=6)
     frames = b["frames"].float() / 255
     k = 2
     f2, a2 = frames.clone(), b["actions"].clone()
@@ -73,6 +74,21 @@ def test_no_output_depends_on_the_future():
         for key in ("pred", "events"):
             assert torch.allclose(s1[key][:, : k + 1], s2[key][:, : k + 1], atol=1e-6), key
         assert not torch.allclose(s1["pred"][:, k + 1:], s2["pred"][:, k + 1:])
+
+
+def test_tracking_starts_from_the_prediction_or_from_the_previous_slots():
+    """track_init="previous": the posteriors never see the dynamics, so the actions cannot change them."""
+    b = _batch(T=4)
+    frames, flipped = b["frames"].float() / 255, -b["actions"][:, :3]
+    with torch.no_grad():
+        for track_init, same in (("prediction", False), ("previous", True)):
+            m = _model(track_init=track_init)
+            s1 = m.encode_sequence(frames, b["actions"][:, :3])["slots"]
+            s2 = m.encode_sequence(frames, flipped)["slots"]
+            assert torch.equal(s1[:, 0], s2[:, 0])
+            assert torch.allclose(s1, s2) == same, track_init
+    with pytest.raises(ValueError, match="track_init must be 'prediction' or 'previous', got 'dynamics'"):
+        _model(track_init="dynamics")
 
 
 def test_dynamics_are_slot_permutation_equivariant():
@@ -216,7 +232,7 @@ def test_existence_targets_train_and_bad_targets_are_named(target):
 
 @pytest.mark.parametrize("grad_to_slots", [True, False])
 def test_prediction_terms_reach_perception_only_when_allowed(grad_to_slots):
-    """dyn_grad_to_slots=False: JEPA and predicted-frame losses train the dynamics, never the slots."""
+    """dyn_grad_to_slots=False: the stage-2 terms train the dynamics, never the slots."""
     torch.manual_seed(0)
     cfg = CFG.replace(dyn_grad_to_slots=grad_to_slots)
     m = HCLSM(cfg).train()
@@ -225,7 +241,7 @@ def test_prediction_terms_reach_perception_only_when_allowed(grad_to_slots):
     percep = list(m.perception.parameters()) + [p for n, p in m.slot_attention.named_parameters()
                                                 if not n.startswith("exist.")]
     dyn = [p for p in m.dynamics.parameters() if p.requires_grad]
-    for term in ("jepa", "pred_recon"):
+    for term in ("jepa", "pred_recon", "reward"):
         g_percep = torch.autograd.grad(out[term], percep, retain_graph=True, allow_unused=True)
         g_dyn = torch.autograd.grad(out[term], dyn, retain_graph=True, allow_unused=True)
         reached = any(g is not None and g.abs().sum() > 0 for g in g_percep)

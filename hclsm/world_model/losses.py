@@ -157,7 +157,8 @@ def compute_losses(model, target, batch: dict, stage: int) -> dict:
         out["pred_recon"] = masked_mean(
             weighted_mse(p_img, frames[:, 1:].flatten(0, 1), wpix[:, 1:].flatten(0, 1)).reshape(B, T - 1), m_next)
         # rewards: next.reward at row t is the coverage after action t, i.e. of state t+1
-        r_post = torch.sigmoid(model.reward_head(feats[:, 1:]).squeeze(-1).float())
+        f_post = feats if cfg.dyn_grad_to_slots else feats.detach()  # a stage-2 term: the guard covers it too
+        r_post = torch.sigmoid(model.reward_head(f_post[:, 1:]).squeeze(-1).float())
         r_pred = torch.sigmoid(model.reward_head(model._features(pred, pred_alive)).squeeze(-1).float())
         r_tgt = batch["reward"][:, :-1].float()
         out["reward"] = masked_mean((r_post - r_tgt) ** 2 + (r_pred - r_tgt) ** 2, m_next)

@@ -62,6 +62,8 @@ class HCLSM(nn.Module):
     def __init__(self, cfg: HCLSMConfig | None = None, normalizer: ActionNormalizer | None = None):
         super().__init__()
         self.cfg = cfg = cfg or HCLSMConfig.preset("small")
+        if cfg.track_init not in ("prediction", "previous"):
+            raise ValueError(f"track_init must be 'prediction' or 'previous', got {cfg.track_init!r}")
         self.normalizer = normalizer or ActionNormalizer.world()
         d = cfg.d_slot
         self.perception = Perception(cfg)
@@ -143,7 +145,8 @@ class HCLSM(nn.Module):
                     alive = torch.sigmoid(lg.float())
                     # the expected graph (no Gumbel noise): tracking is deterministic given the data
                     pred, dyn, _, _ = self.dynamics.step(s.detach(), alive, actions[:, t], dyn, sample=False)
-                    init, _ = self.slot_attention.births(tokens[:, t], pred, attn, alive)
+                    start = pred if cfg.track_init == "prediction" else s.detach()
+                    init, _ = self.slot_attention.births(tokens[:, t], start, attn, alive)
         slots_t, logits_t = torch.stack(slots, 1), torch.stack(logits, 1)
         return {"slots": slots_t, "alive_logits": logits_t, "attn": torch.stack(attns, 1), "tokens": tokens,
                 "dyn": dyn}

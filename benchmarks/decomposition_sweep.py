@@ -32,7 +32,8 @@ VARIANTS: dict[str, list[str]] = {
     "exist_masks": ["existence_target=masks"],  # the pre-2026-12-14 existence target (config comment)
     "dyn_detach": ["dyn_grad_to_slots=false"],  # stage-2 terms do not train the slots (config)
     "track_prev": ["track_init=previous"],  # tracking starts from the last frame's slots (config)
-    "track_prev_detach": ["track_init=previous", "dyn_grad_to_slots=false"],
+    "track_prev_detach": ["track_init=previous", "dyn_grad_to_slots=false"],  # the defaults since 2026-12-14
+    "pre_2026_12_14": ["track_init=prediction", "dyn_grad_to_slots=true"],  # the shipped model's settings
     "fg3": ["w_foreground=3.0"],  # foreground weight 10 kept the static scene from being learned (CPU probe)
     "fg3_noise_exist2": ["w_foreground=3.0", "slot_init_noise=0.5", "existence_from_stage=2"],
     "fg3_noise": ["w_foreground=3.0", "slot_init_noise=0.5"],

@@ -22,8 +22,10 @@ class HCLSMConfig:
     slot_iters_tracking: int = 1
     # where frame t+1's slot attention starts: "prediction" = the dynamics' prediction (SAVi); "previous" =
     # frame t's slots. A dynamics that maps distinct slots onto one vector makes tracked slots copies of
-    # each other within a clip (slot similarity 0.43 at frame 0 -> 0.99 at frame 1 in the 2026-12-14 model)
-    track_init: str = "prediction"
+    # each other within a clip (slot similarity 0.43 at frame 0 -> 0.99 at frame 1 in the 2026-12-14 model).
+    # "previous" + dyn_grad_to_slots=False are the defaults since 2026-12-14: tiny preset, 1,500 steps on
+    # the CPU, FG-ARI 0.736 vs 0.222 (checkpoints/MODEL_CARD.md); not yet measured on the small preset
+    track_init: str = "previous"
     slot_init_noise: float = 0.0  # std of Gaussian noise on the learned slot starts while training (symmetry breaking)
     birth_threshold: float = 0.5  # residual attention a token must exceed for a dead slot to be born there
     alive_threshold: float = 0.5
@@ -61,7 +63,7 @@ class HCLSMConfig:
     w_jepa: float = 1.0
     # False: the stage-2 terms (prediction, reward) train the dynamics, decoder and heads but not the
     # slots; perception then learns from stage 1's terms only (reconstruction, diversity, existence, heads)
-    dyn_grad_to_slots: bool = True
+    dyn_grad_to_slots: bool = False
     w_pred_recon: float = 1.0
     w_reward: float = 1.0
     w_agent: float = 1.0
@@ -123,6 +125,8 @@ class HCLSMConfig:
         d.setdefault("dec_pos_map", False)
         d.setdefault("dec_norm", False)
         d.setdefault("existence_target", "masks")  # checkpoints written before 2026-12-14 trained with it
+        d.setdefault("track_init", "prediction")  # and tracked from the prediction,
+        d.setdefault("dyn_grad_to_slots", True)  # with every loss training the slots
         return cls(**d)
 
 

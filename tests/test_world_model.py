@@ -339,7 +339,8 @@ def test_left_padded_history_with_a_valid_mask_steps_like_the_unpadded_one(event
 
 
 def test_shipped_checkpoint_is_what_its_model_card_says():
-    """checkpoints/hclsm_default.pt: small preset, fixed decoder, unbiased existence target, <= 15 MB."""
+    """checkpoints/hclsm_default.pt: small preset, fixed decoder, unbiased existence target, <= 15 MB;
+    tracked from the prediction, every loss training the slots (the defaults it was trained with)."""
     from pathlib import Path
 
     import hclsm
@@ -350,6 +351,8 @@ def test_shipped_checkpoint_is_what_its_model_card_says():
     cfg = m.cfg
     assert (cfg.preset_name, cfg.dec_rgb, cfg.dec_pos_map, cfg.existence_target) == ("small", "linear", True,
                                                                                       "unbiased")
+    # written before track_init and dyn_grad_to_slots existed: loads with what it was trained with
+    assert (cfg.track_init, cfg.dyn_grad_to_slots) == ("prediction", True)
     frames = torch.full((1, 1, 3, 96, 96), 255, dtype=torch.uint8)
     state = m.observe(frames)
     assert state.slots.shape == (1, cfg.n_slots, cfg.d_slot) and torch.isfinite(state.slots).all()

@@ -18,7 +18,7 @@ class HCLSMConfig:
     # slots
     n_slots: int = 6
     d_slot: int = 128
-    slot_iters: int = 3  # first frame; later frames start from the dynamics' prediction
+    slot_iters: int = 3  # first frame; later frames start from track_init's slots
     slot_iters_tracking: int = 1
     # where frame t+1's slot attention starts: "prediction" = the dynamics' prediction (SAVi); "previous" =
     # frame t's slots. A dynamics that maps distinct slots onto one vector makes tracked slots copies of

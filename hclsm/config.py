@@ -91,6 +91,13 @@ class HCLSMConfig:
     rollout_steps: int = 3  # open-loop imagination steps trained in stage 2
     extra: dict = field(default_factory=dict)
 
+    def __post_init__(self):
+        # the string-valued choices, checked once here for presets, --set, replace() and loaded checkpoints
+        for name, allowed in _CHOICES.items():
+            value = getattr(self, name)
+            if value not in allowed:
+                raise ValueError(f"{name} must be {' or '.join(map(repr, allowed))}, got {value!r}")
+
     @property
     def n_tokens(self) -> int:
         return (self.image_size // self.patch) ** 2
@@ -129,6 +136,12 @@ class HCLSMConfig:
         d.setdefault("dyn_grad_to_slots", True)  # with every loss training the slots
         return cls(**d)
 
+
+_CHOICES: dict[str, tuple[str, ...]] = {
+    "dec_rgb": ("linear", "sigmoid"),
+    "existence_target": ("masks", "unbiased"),
+    "track_init": ("prediction", "previous"),
+}
 
 _PRESETS: dict[str, dict] = {
     "tiny": dict(d_model=48, vit_depth=1, n_heads=2, n_slots=4, d_slot=32, slot_iters=2, dec_channels=16,

@@ -36,8 +36,6 @@ class BroadcastDecoder(nn.Module):
         self.coord_in = nn.Conv2d(2, c, 1, bias=False)
         self.pos_map = nn.Parameter(torch.zeros(1, c, self.grid, self.grid)) if cfg.dec_pos_map else None
         self.linear_rgb = cfg.dec_rgb == "linear"
-        if cfg.dec_rgb not in ("linear", "sigmoid"):
-            raise ValueError(f"dec_rgb must be 'linear' or 'sigmoid', got {cfg.dec_rgb!r}")
         up = []
         for _ in range(ups.bit_length() - 2):  # e.g. 12 -> 24 -> 48; the last x2 goes straight to RGB + alpha
             for layer in (nn.ConvTranspose2d(c, c, 4, 2, 1), nn.Conv2d(c, c, 3, padding=1)):

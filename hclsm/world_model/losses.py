@@ -107,8 +107,6 @@ def compute_losses(model, target, batch: dict, stage: int) -> dict:
     # --- existence: a slot is "used" when it is the most visible slot (argmax of the alpha masks) at
     # >= cfg.min_owned_pixels pixels; learned death. A soft-mask share would keep every slot alive
     # (each one always holds a little of every pixel); the agent owns ~28 of the 9,216 pixels.
-    if cfg.existence_target not in ("masks", "unbiased"):
-        raise ValueError(f"existence_target must be 'masks' or 'unbiased', got {cfg.existence_target!r}")
     unbiased = alive.detach().flatten(0, 1) if cfg.existence_target == "unbiased" else None
     used = slots_owning_pixels(masks.detach(), cfg.min_owned_pixels, unbiased).float().reshape(B, T, -1)
     out["existence"] = masked_mean(F.binary_cross_entropy_with_logits(alive_logits.float(), used, reduction="none"),

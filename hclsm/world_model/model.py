@@ -62,8 +62,6 @@ class HCLSM(nn.Module):
     def __init__(self, cfg: HCLSMConfig | None = None, normalizer: ActionNormalizer | None = None):
         super().__init__()
         self.cfg = cfg = cfg or HCLSMConfig.preset("small")
-        if cfg.track_init not in ("prediction", "previous"):
-            raise ValueError(f"track_init must be 'prediction' or 'previous', got {cfg.track_init!r}")
         self.normalizer = normalizer or ActionNormalizer.world()
         d = cfg.d_slot
         self.perception = Perception(cfg)

@@ -93,7 +93,7 @@ def compute_losses(model, target, batch: dict, stage: int) -> dict:
     B, T = frames.shape[:2]
     mask = batch["mask"]
     actions = batch["actions"].float()
-    enc = model.encode_sequence(frames, actions[:, : T - 1])
+    enc = model.encode_sequence(frames, actions[:, : T - 1], need_state=False)
     slots, alive_logits = enc["slots"], enc["alive_logits"]
     alive = torch.sigmoid(alive_logits.float())
     out = {}

@@ -118,13 +118,18 @@ class HCLSM(nn.Module):
         return torch.sigmoid(self.slot_attention.alive_logits(slots).float())
 
     # ---------------------------------------------------------------- perception + tracking
-    def encode_sequence(self, frames: torch.Tensor, actions: torch.Tensor | None):
-        """Slot posteriors along a clip, each frame's slot attention started from the dynamics' prediction.
+    def encode_sequence(self, frames: torch.Tensor, actions: torch.Tensor | None, need_state: bool = True):
+        """Slot posteriors along a clip, each frame's slot attention started from the dynamics' prediction
+        or the previous frame's slots (`cfg.track_init`).
 
         frames (B,T,3,96,96) float, actions (B,T-1|T,2) -> dict(slots (B,T,N,d), alive_logits (B,T,N),
-        attn (B,T,N,M), tokens (B,T,M,d), state: LatentState at T-1).
+        attn (B,T,N,M), tokens (B,T,M,d), dyn: DynState after the T-1 actions). need_state=False (the
+        training losses, which run the dynamics on the whole clip themselves): with track_init="previous"
+        the per-frame dynamics steps are skipped and dyn is None.
         """
         cfg = self.cfg
+        track = cfg.track_init == "prediction"
+        run_dynamics = track or need_state
         B, T = frames.shape[:2]
         tokens = self.perception(frames.reshape(B * T, *frames.shape[2:])).reshape(B, T, cfg.n_tokens, -1)
         init = self.slot_attention.initial(B)
@@ -137,17 +142,18 @@ class HCLSM(nn.Module):
             logits.append(lg)
             attns.append(attn)
             if t < T - 1:
-                # The init for t+1 is the dynamics' prediction; no gradient flows through it (the
-                # prediction loss trains the dynamics on the parallel pass).
+                # The init for t+1 is the dynamics' prediction (or frame t's slots); no gradient flows
+                # through it (the prediction loss trains the dynamics on the parallel pass).
                 with torch.no_grad():
                     alive = torch.sigmoid(lg.float())
-                    # the expected graph (no Gumbel noise): tracking is deterministic given the data
-                    pred, dyn, _, _ = self.dynamics.step(s.detach(), alive, actions[:, t], dyn, sample=False)
-                    start = pred if cfg.track_init == "prediction" else s.detach()
+                    if run_dynamics:
+                        # the expected graph (no Gumbel noise): tracking is deterministic given the data
+                        pred, dyn, _, _ = self.dynamics.step(s.detach(), alive, actions[:, t], dyn, sample=False)
+                    start = pred if track else s.detach()
                     init, _ = self.slot_attention.births(tokens[:, t], start, attn, alive)
         slots_t, logits_t = torch.stack(slots, 1), torch.stack(logits, 1)
         return {"slots": slots_t, "alive_logits": logits_t, "attn": torch.stack(attns, 1), "tokens": tokens,
-                "dyn": dyn}
+                "dyn": dyn if run_dynamics else None}
 
     # ---------------------------------------------------------------- public interface
     def observe(self, frames: torch.Tensor, actions: torch.Tensor | None = None) -> LatentState:

@@ -74,6 +74,49 @@ FWD_VARIANTS = {"ours": {"prefetch": True, "num_warps": 4}, "ours_no_prefetch": 
                 "ours_w8": {"prefetch": True, "num_warps": 8}}
 
 
+SWEEP = {"block_d": (16, 32, 64, 128), "num_warps": (1, 2, 4, 8), "exp2": (False, True)}
+
+
+def fwd_sweep(out: str | None) -> None:
+    """--fwd-sweep: the forward (no gradient, check_finite=False) at every shape for each launch option in
+    SWEEP, with its max abs error against the reference; writes ssm_scan_fwd_sweep.{json,md}."""
+    import itertools
+
+    from triton.testing import do_bench
+
+    from hclsm.kernels import ssm_triton
+
+    default = dict(ssm_triton.FWD)
+    rows, result = [], {"sweep": SWEEP, "default": default, "shapes": []}
+    for n, T, D, S in SHAPES:
+        xs = inputs(n, T, D, S)
+        y_ref = selective_scan_ref(*xs, check_finite=False)
+        r = {"shape": [n, T, D, S], "configs": []}
+        for bd, w, e2 in itertools.product(*SWEEP.values()):
+            ssm_triton.FWD.update(block_d=bd, num_warps=w, exp2=e2)
+            try:
+                err = float((selective_scan(*xs, check_finite=False) - y_ref).abs().max())
+                t = do_bench(lambda a=xs: selective_scan(*a, check_finite=False))
+            except Exception as ex:  # a launch the card cannot fit (registers, shared memory) is a row, not the end
+                print(f"{bd, w, e2} at {n, T, D, S} failed: {type(ex).__name__}: {str(ex)[:200]}", flush=True)
+                err, t = float("nan"), float("nan")
+            r["configs"].append({"block_d": bd, "num_warps": w, "exp2": e2, "fwd_ms": t, "max_abs_err": err})
+        ssm_triton.FWD.update(default)
+        r["default_fwd_ms"] = do_bench(lambda a=xs: selective_scan(*a, check_finite=False))
+        ok = [c for c in r["configs"] if c["fwd_ms"] == c["fwd_ms"]]
+        best = min(ok, key=lambda c: c["fwd_ms"])
+        r["best"] = best
+        result["shapes"].append(r)
+        rows.append(f"| {n},{T},{D},{S} | {r['default_fwd_ms']:.4f} | {best['fwd_ms']:.4f} | block_d {best['block_d']}, "
+                    f"{best['num_warps']} warps, exp2 {best['exp2']} | {best['max_abs_err']:.1e} | "
+                    + ", ".join(f"{c['block_d']}/{c['num_warps']}/{'e2' if c['exp2'] else 'e'}: {c['fwd_ms']:.3f}"
+                                for c in sorted(ok, key=lambda c: c["fwd_ms"])[:6]) + " |")
+        md = "\n".join([f"Forward launch sweep (median ms, do_bench, check_finite=False); default {default}", "",
+                        "| tracks,T,D,S | default | best | best option | its max abs err | six fastest (block_d/warps/exp) |",
+                        "|---|---|---|---|---|---|", *rows])
+        write_result("ssm_scan_fwd_sweep", result, md, out)  # after every shape, as the main run does
+
+
 def load_mamba_state_update(src: str):
     """mamba-ssm's Triton `selective_state_update`, imported from its unpacked source release without
     building or importing its CUDA extensions (scripts/fetch_peer.sh): the package's __init__ (which
@@ -142,10 +185,13 @@ def main() -> None:
                    help="headline: the torch.compile columns only at (512,16,512,64), the shape the targets name "
                         "(compiling the unrolled loop takes about a minute per shape)")
     p.add_argument("--mamba-src", default=None, help="unpacked mamba-ssm source release (scripts/fetch_peer.sh)")
+    p.add_argument("--fwd-sweep", action="store_true", help="only time the forward's launch options (SWEEP)")
     p.add_argument("--out", default=None)
     args = p.parse_args()
     if not torch.cuda.is_available():
         raise SystemExit("benchmarks/ssm_scan.py measures GPU kernels: run it on a CUDA machine")
+    if args.fwd_sweep:
+        return fwd_sweep(args.out)
     bw = bandwidth()
     try:
         er = exp_rate()

@@ -7,7 +7,8 @@
 # the machine stays warm continue where the last one stopped; a fresh machine starts over.
 # With .peer carried (scripts/fetch_peer.sh), the first call also runs benchmarks/ssm_scan.py and the
 # CUDA-only tests on the GPU while the CPU cores generate (the GPU is idle then); the call that finishes
-# the run also times planning with the new model (benchmarks/planning.py --compile).
+# the run also times planning with the new model (benchmarks/planning.py --compile); without it, the first
+# call times the scan forward's launch options instead (benchmarks/ssm_scan.py --fwd-sweep).
 #   bash scripts/gpu_ship.sh EPISODES STEPS CHUNK_SECONDS [-- EXTRA PRETRAIN ARGS (first call only)]
 set -uo pipefail
 source "$(dirname "$0")/gpu_setup.sh"
@@ -18,6 +19,10 @@ if [ ! -f data/gpu/meta/info.json ] || [ ! -f data/val20/meta/info.json ]; then
   if [ -d .peer ]; then  # the GPU is idle while the CPU cores generate
     bash "$(dirname "$0")/gpu_bench.sh" > "$OUT/gpu_bench.log" 2>&1 &
     BENCH=$!
+  else  # without the peer: the scan forward's launch-option sweep (a minute or two)
+    mkdir -p "$OUT/bench"
+    python3 benchmarks/ssm_scan.py --fwd-sweep --out "$OUT/bench" > "$OUT/fwd_sweep.log" 2>&1 &
+    BENCH=$!
   fi
   python3 -m hclsm.data.generate --out data/val20 --episodes 20 --episode-len 120 --seed 424242 --workers 3 \
     --overwrite 2>&1 | generation_summary 1 &
@@ -26,8 +31,9 @@ if [ ! -f data/gpu/meta/info.json ] || [ ! -f data/val20/meta/info.json ]; then
     --overwrite 2>&1 | generation_summary 2
   wait "$VAL"
   echo "generation done at $(( $(date +%s) - t0 ))s"
-  [ -n "${BENCH:-}" ] && { wait "$BENCH"; echo "benchmarks done at $(( $(date +%s) - t0 ))s"; tail -4 "$OUT/gpu_bench.log"; }
-  rm -rf "$RUN" runs/gpu_ship_b
+  [ -n "${BENCH:-}" ] && { wait "$BENCH"; echo "benchmarks done at $(( $(date +%s) - t0 ))s"
+                            tail -4 "$OUT"/gpu_bench.log "$OUT"/fwd_sweep.log 2>/dev/null; }
+  rm -rf "$RUN" runs/gpu_ship_?
 fi
 # one chunk of run $1 (extra first-call pretrain args after it), its model returned as $OUT/$2
 train_chunk() {
@@ -42,15 +48,22 @@ train_chunk() {
   cp "$run/model.pt" "$OUT/$name.pt"
   mkdir -p "$OUT/$name"; cp "$run"/*.png "$run"/*.csv "$run/run.json" "$OUT/$name/" 2>/dev/null
 }
-# ALSO="--set FIELD=VALUE ...": a second run beside the first, on the same GPU and data (runs/gpu_ship_b,
-# returned as $OUT/hclsm_small_b.pt), to compare two settings in one lease
+# ALSO="--set FIELD=VALUE ...[; --set ...]": more runs beside the first, one per ';'-separated setting, on
+# the same GPU and data (runs/gpu_ship_b, _c, ... returned as $OUT/hclsm_small_b.pt, _c.pt, ...), to compare
+# settings or seeds in one lease (three at once trained 2,350 frames/s together on an H100, one alone 1,270)
+OTHERS=()
 if [ -n "${ALSO:-}" ]; then
-  # shellcheck disable=SC2086
-  train_chunk runs/gpu_ship_b hclsm_small_b "$@" $ALSO &
-  SECOND=$!
+  IFS=';' read -ra SETTINGS <<< "$ALSO"
+  letters=(b c d e f)
+  for i in "${!SETTINGS[@]}"; do
+    l=${letters[$i]}
+    # shellcheck disable=SC2086
+    train_chunk "runs/gpu_ship_$l" "hclsm_small_$l" "$@" ${SETTINGS[$i]} &
+    OTHERS+=($!)
+  done
 fi
 train_chunk "$RUN" hclsm_small "$@"
-[ -n "${SECOND:-}" ] && wait "$SECOND"
+for pid in "${OTHERS[@]}"; do wait "$pid"; done
 echo "training chunk done at $(( $(date +%s) - t0 ))s"
 # evaluate only once the run has all its steps
 python3 -c "import torch, sys; ck = torch.load('$RUN/last.pt', weights_only=False); sys.exit(ck['step'] < ck['steps'])" \

@@ -20,7 +20,9 @@ import triton.language as tl
 
 # Forward launch options, and CHUNK (steps between stored states: the backward recomputes up to CHUNK - 1
 # steps per step, the forward stores T / CHUNK states); benchmarks/ssm_scan.py times the variants side by side.
-FWD = {"prefetch": True, "num_warps": 4}
+# block_d None: _blocks' choice (4096 // S channels per program); exp2: tl.exp2 on A * log2(e), scaled once per
+# program, where tl.exp multiplies by log2(e) on every element (benchmarks/ssm_scan.py --fwd-sweep times both).
+FWD = {"prefetch": True, "num_warps": 4, "block_d": None, "exp2": False}
 CHUNK = 4
 POISON = False  # tests set this: outputs start as NaN, so any element a kernel fails to write shows up
 
@@ -72,6 +74,14 @@ def _advance(h, A, x, dt, Bt):
 
 
 @triton.jit
+def _advance_fwd(h, A, x, dt, Bt, EXP2: tl.constexpr):
+    """_advance for the forward; EXP2: A arrives already scaled by log2(e)."""
+    if EXP2:
+        return tl.exp2(dt[:, None] * A) * h + (dt * x)[:, None] * Bt[None, :]
+    return _advance(h, A, x, dt, Bt)
+
+
+@triton.jit
 def _readout(h, Ct, Dv, x, HAS_D: tl.constexpr):
     """y_t = h_t C_t (+ D x_t): (BLOCK_D,)."""
     y = tl.sum(h * Ct[None, :], axis=1)
@@ -84,8 +94,10 @@ def _readout(h, Ct, Dv, x, HAS_D: tl.constexpr):
 def _fwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, y_ptr, hlast_ptr, hck_ptr,
          T, Dm, S, NCK,
          HAS_D: tl.constexpr, HAS_H0: tl.constexpr, CHUNK: tl.constexpr, PREFETCH: tl.constexpr,
-         SAVE: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr):
+         SAVE: tl.constexpr, EXP2: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr):
     n, offs_d, offs_s, md, ms, m2, A, Dv, hoff = _tile(A_ptr, D_ptr, Dm, S, HAS_D, BLOCK_D, BLOCK_S)
+    if EXP2:
+        A = A * 1.4426950408889634  # log2(e): exp(dt A) = exp2(dt (A log2 e))
     h = _state_or_zero(h0_ptr, hoff, m2, HAS_H0, BLOCK_D, BLOCK_S)
     x, dt, Bt = _inputs_at(x_ptr, dt_ptr, B_ptr, n * T, Dm, S, offs_d, md, offs_s, ms)
     Ct = tl.load(C_ptr + n * T * S + offs_s, mask=ms, other=0.0).to(tl.float32)
@@ -100,7 +112,7 @@ def _fwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, y_ptr, hlast_ptr, hc
         else:
             x, dt, Bt = _inputs_at(x_ptr, dt_ptr, B_ptr, row, Dm, S, offs_d, md, offs_s, ms)
             Ct = tl.load(C_ptr + row * S + offs_s, mask=ms, other=0.0).to(tl.float32)
-        h = _advance(h, A, x, dt, Bt)
+        h = _advance_fwd(h, A, x, dt, Bt, EXP2)
         tl.store(y_ptr + row * Dm + offs_d, _readout(h, Ct, Dv, x, HAS_D), mask=md)
         if PREFETCH:
             x, dt, Bt, Ct = xn, dtn, Bn, Cn
@@ -211,12 +223,13 @@ def _forward(x, dt, A, B, C, D, h0, chunk: int | None):
     nck = triton.cdiv(T, chunk) if chunk else 1
     hck = torch.empty(n, nck, Dm, S, device=x.device, dtype=torch.float32) if chunk else None
     bd, bs = _blocks(Dm, S)
+    bd = FWD["block_d"] or bd
     grid = (n, triton.cdiv(Dm, bd))
     Dc = D.contiguous() if D is not None else x
     h0c = h0.contiguous() if h0 is not None else x
     _fwd[grid](x, dt, A, B, C, Dc, h0c, y, hlast, hck if chunk else x, T, Dm, S, nck,
                HAS_D=D is not None, HAS_H0=h0 is not None, CHUNK=chunk or 1, PREFETCH=FWD["prefetch"],
-               SAVE=bool(chunk), BLOCK_D=bd, BLOCK_S=bs, num_warps=FWD["num_warps"])
+               SAVE=bool(chunk), EXP2=FWD["exp2"], BLOCK_D=bd, BLOCK_S=bs, num_warps=FWD["num_warps"])
     return y, hlast, hck
 
 

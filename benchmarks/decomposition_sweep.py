@@ -34,6 +34,10 @@ VARIANTS: dict[str, list[str]] = {
     "track_prev": ["track_init=previous"],  # tracking starts from the last frame's slots (config)
     "track_prev_detach": ["track_init=previous", "dyn_grad_to_slots=false"],  # the defaults since 2026-12-14
     "pre_2026_12_14": ["track_init=prediction", "dyn_grad_to_slots=true"],  # the shipped model's settings
+    # predicted slots compared in raw space (their norm drifted under layer_norm, config jepa_space), and
+    # open-loop imagined slots matched to the EMA target as one-step predictions are
+    "jepa_raw": ["jepa_space=raw"],
+    "jepa_raw_roll": ["jepa_space=raw", "w_rollout_jepa=1.0"],
     "fg3": ["w_foreground=3.0"],  # foreground weight 10 kept the static scene from being learned (CPU probe)
     "fg3_noise_exist2": ["w_foreground=3.0", "slot_init_noise=0.5", "existence_from_stage=2"],
     "fg3_noise": ["w_foreground=3.0", "slot_init_noise=0.5"],

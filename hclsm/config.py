@@ -61,6 +61,12 @@ class HCLSMConfig:
     w_diversity: float = 0.1
     w_existence: float = 0.1
     w_jepa: float = 1.0
+    # how predicted slots are compared with their targets: "layer_norm" (each vector layer-normed first:
+    # blind to scale, so imagined slots may drift in norm; the shipped model's grew to 2.0x the posteriors'
+    # over 25 steps, `hclsm.eval.prediction`'s latent_norm_ratio) or "raw" (squared error over the target's
+    # mean square: scale counts too; safe from collapse only when the slots get no gradient from it,
+    # dyn_grad_to_slots=False)
+    jepa_space: str = "layer_norm"
     # False: the stage-2 terms (prediction, reward) train the dynamics, decoder and heads but not the
     # slots; perception then learns from stage 1's terms only (reconstruction, diversity, existence, heads)
     dyn_grad_to_slots: bool = False
@@ -141,6 +147,7 @@ _CHOICES: dict[str, tuple[str, ...]] = {
     "dec_rgb": ("linear", "sigmoid"),
     "existence_target": ("masks", "unbiased"),
     "track_init": ("prediction", "previous"),
+    "jepa_space": ("layer_norm", "raw"),
 }
 
 _PRESETS: dict[str, dict] = {

@@ -230,6 +230,25 @@ def test_existence_targets_train_and_bad_targets_are_named(target):
         compute_losses(HCLSM(bad), HCLSM(bad), _batch(), stage=1)
 
 
+def test_raw_jepa_space_counts_scale_and_trains_finite():
+    """jepa_space="raw": a prediction at twice the target's scale costs exactly 1 (layer_norm: 0, blind to it);
+    the stage-2 losses with it and the open-loop term are finite, with finite gradients."""
+    from hclsm.world_model.losses import slot_prediction_error
+
+    t = torch.randn(2, 3, 4, 8)
+    assert torch.allclose(slot_prediction_error(2 * t, t, "raw"), torch.ones(2, 3))
+    assert slot_prediction_error(2 * t, t, "layer_norm").abs().max() < 1e-4
+    torch.manual_seed(0)
+    cfg = CFG.replace(jepa_space="raw", w_rollout_jepa=1.0)
+    m = HCLSM(cfg).train()
+    out = compute_losses(m, HCLSM(cfg), _batch(), stage=2)
+    assert torch.isfinite(out["jepa"]) and torch.isfinite(out["rollout_jepa"]) and out["rollout_jepa"] > 0
+    out["total"].backward()
+    assert all(torch.isfinite(p.grad).all() for p in m.parameters() if p.grad is not None)
+    with pytest.raises(ValueError, match="jepa_space"):
+        CFG.replace(jepa_space="cosine")
+
+
 @pytest.mark.parametrize("grad_to_slots", [True, False])
 def test_prediction_terms_reach_perception_only_when_allowed(grad_to_slots):
     """dyn_grad_to_slots=False: the stage-2 terms train the dynamics, never the slots."""

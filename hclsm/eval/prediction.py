@@ -10,6 +10,11 @@ unchanged to imagined slots of validation episodes. Row 0 is the probe on the co
 posterior: the probe's error without any prediction. `head_pos` / `head_ang` are the same errors for
 the model's own block-pose head (trained on posteriors; what the planners' costs read), and
 `agent_head_pos` / `agent_copy_pos` the agent-position head's error (px) beside copy-last's.
+`latent_err` / `latent_copy_err` read no probe or head: the imagined slots' distance to the posterior slots
+of the true frames (the whole clip encoded with its actions, slots matched one to one), relative to the
+posteriors' norm, beside the last context posterior's (copy-last in latent space); `latent_norm_ratio` is
+the imagined slots' mean norm over the posteriors'. A probe or head error far above copy-last with a latent
+error below it points at the readout; both above it, at the dynamics.
 """
 
 from __future__ import annotations
@@ -58,6 +63,19 @@ def _errors(pred: np.ndarray, true_state: np.ndarray) -> tuple[np.ndarray, np.nd
     return pos, np.degrees(d)
 
 
+def _latent_errors(imagined: torch.Tensor, copy: torch.Tensor, post: torch.Tensor) -> dict:
+    """(N, d) slot sets -> relative distances of the imagined and the copied set to the posterior set,
+    each matched to it one to one (slot order is not identity across separately made sets)."""
+    from hclsm.world_model.losses import gather_slots, match_slots
+
+    def dist(a):
+        m = gather_slots(post[None, None], match_slots(a[None, None], post[None, None]))[0, 0]
+        return float((a - m).norm() / m.norm().clamp_min(1e-8))
+
+    return {"latent_err": dist(imagined), "latent_copy_err": dist(copy),
+            "latent_norm_ratio": float(imagined.norm(dim=-1).mean() / post.norm(dim=-1).mean().clamp_min(1e-8))}
+
+
 @torch.no_grad()
 def evaluate(model, train, val, context: int = 3, starts: int = 100, probe_frames: int = 600, seed: int = 0) -> dict:
     rng = np.random.default_rng(seed)
@@ -72,7 +90,8 @@ def evaluate(model, train, val, context: int = 3, starts: int = 100, probe_frame
     pick = [cands[i] for i in rng.choice(len(cands), size=min(starts, len(cands)), replace=False)]
     dev = next(model.parameters()).device
     res = {h: {k: [] for k in ("model_pos", "model_ang", "head_pos", "head_ang", "copy_pos", "copy_ang",
-                                                "agent_head_pos", "agent_copy_pos")} for h in (0, *HORIZONS)}
+                                                "agent_head_pos", "agent_copy_pos", "latent_err", "latent_copy_err",
+                                                "latent_norm_ratio")} for h in (0, *HORIZONS)}
     for e, s in pick:
         ep = val.episode(e)
         f = torch.from_numpy(ep["frames"][s:s + context]).permute(0, 3, 1, 2)[None].to(dev)
@@ -89,6 +108,12 @@ def evaluate(model, train, val, context: int = 3, starts: int = 100, probe_frame
         agent = model.normalizer.unnormalize(torch.cat([model.agent_position(st), model.agent_position(traj)[0]]))
         agent = agent.double().cpu().numpy()  # (1 + H, 2) px: the agent-position head (P1's cost reads it)
         last = ep["env_state"][s + context - 1]
+        # posteriors of the true frames context-1 .. context-1+H, tracked through the whole clip
+        clip = torch.from_numpy(ep["frames"][s:s + context + H]).permute(0, 3, 1, 2)[None].to(dev)
+        post_seq = model.encode_sequence(model._frames(clip), acts, need_state=False)["slots"][0, context - 1:]
+        imag = torch.cat([st.slots, traj.slots[0]])  # (1 + H, N, d): row h = h steps ahead
+        for h in (0, *HORIZONS):
+            res[h].update({k: res[h][k] + [v] for k, v in _latent_errors(imag[h], post_seq[0], post_seq[h]).items()})
         for h in (0, *HORIZONS):
             true = ep["env_state"][s + context - 1 + h][None]
             p, a = _errors(pred[h][None], true)

@@ -47,6 +47,15 @@ def match_slots(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return torch.as_tensor(idx, device=pred.device).reshape(pred.shape[:3])
 
 
+def slot_prediction_error(pred: torch.Tensor, target: torch.Tensor, space: str) -> torch.Tensor:
+    """(..., N, d) predicted and target slots -> (...) mean error: squared error of layer-normed vectors
+    ("layer_norm") or squared error relative to the target's mean square ("raw", see HCLSMConfig.jepa_space)."""
+    pred, target = pred.float(), target.float()
+    if space == "layer_norm":
+        return ((F.layer_norm(pred, pred.shape[-1:]) - F.layer_norm(target, target.shape[-1:])) ** 2).mean((-1, -2))
+    return ((pred - target) ** 2).mean((-1, -2)) / target.square().mean((-1, -2)).clamp_min(1e-8)
+
+
 def gather_slots(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     return torch.gather(x, 2, idx[..., None].expand(*idx.shape, x.shape[-1]))
 
@@ -148,8 +157,7 @@ def compute_losses(model, target, batch: dict, stage: int) -> dict:
             tgt = tgt.reshape(B, T - 1, *tgt.shape[1:])
         idx = match_slots(pred, tgt)
         tgt = gather_slots(tgt, idx)
-        jepa = ((F.layer_norm(pred.float(), pred.shape[-1:]) - F.layer_norm(tgt.float(), tgt.shape[-1:])) ** 2)
-        out["jepa"] = masked_mean(jepa.mean((-1, -2)), m_next)
+        out["jepa"] = masked_mean(slot_prediction_error(pred, tgt, cfg.jepa_space), m_next)
         pred_alive = model.alive_probs(pred)
         p_img, _, _ = model.decoder(pred.flatten(0, 1), pred_alive.flatten(0, 1))
         out["pred_recon"] = masked_mean(
@@ -194,8 +202,7 @@ def compute_losses(model, target, batch: dict, stage: int) -> dict:
             if cfg.w_rollout_jepa > 0:  # imagined slots vs the EMA target of the frames they imagine
                 tgt_r = tgt[:, c: c + k]
                 tgt_r = gather_slots(tgt_r, match_slots(zs, tgt_r))
-                jr = (F.layer_norm(zs.float(), zs.shape[-1:]) - F.layer_norm(tgt_r.float(), tgt_r.shape[-1:])) ** 2
-                out["rollout_jepa"] = masked_mean(jr.mean((-1, -2)), m_roll)
+                out["rollout_jepa"] = masked_mean(slot_prediction_error(zs, tgt_r, cfg.jepa_space), m_roll)
                 total = total + cfg.w_rollout_jepa * out["rollout_jepa"]
             if cfg.w_imagined_heads > 0:  # the heads (and so the planner's costs) must read imagined states
                 e1 = head_errors(model._features(pred, pred_alive.detach()), 1, T)

@@ -65,26 +65,41 @@ fi
 train_chunk "$RUN" hclsm_small "$@"
 for pid in "${OTHERS[@]}"; do wait "$pid"; done
 echo "training chunk done at $(( $(date +%s) - t0 ))s"
-# evaluate only once the run has all its steps
-python3 -c "import torch, sys; ck = torch.load('$RUN/last.pt', weights_only=False); sys.exit(ck['step'] < ck['steps'])" \
-  || { echo "total $(( $(date +%s) - t0 ))s (run not finished: call again)"; exit 0; }
+# evaluate only once every run has all its steps
+python3 - "$RUN" runs/gpu_ship_? <<'PY' || { echo "total $(( $(date +%s) - t0 ))s (runs not finished: call again)"; exit 0; }
+import glob, sys, torch
+left = {r: (ck["step"], ck["steps"]) for r in sys.argv[1:] if glob.glob(f"{r}/last.pt")
+        for ck in [torch.load(f"{r}/last.pt", weights_only=False)] if ck["step"] < ck["steps"]}
+print("unfinished:", left) if left else None
+sys.exit(bool(left))
+PY
 CK=$RUN/model.pt
-if [ "${EVAL:-1}" = 1 ]; then  # EVAL=0: evaluate the returned model elsewhere (scripts/evaluate_shipped.sh)
-python3 -m hclsm.eval.decomposition --data data/val20 --checkpoint $CK --frames 200 > "$OUT/decomposition.json" 2>/dev/null &
-python3 -m hclsm.eval.prediction --data data/val20 --checkpoint $CK --starts 60 --val-fraction 0.5 > "$OUT/prediction.json" 2>/dev/null
+if [ "${EVAL:-1}" = 1 ]; then  # EVAL=0: evaluate the returned models elsewhere (scripts/evaluate_shipped.sh)
+# every run of this lease at once (16 cores): decomposition, prediction, P1 on 10 val20 pairs -> $OUT/eval_NAME/
+for run in "$RUN" runs/gpu_ship_?; do
+  [ -f "$run/model.pt" ] || continue
+  e=$OUT/eval_$(basename "$run"); mkdir -p "$e"
+  { python3 -m hclsm.eval.decomposition --data data/val20 --checkpoint "$run/model.pt" --frames 200 > "$e/decomposition.json" 2>/dev/null &
+    python3 -m hclsm.eval.prediction --data data/val20 --checkpoint "$run/model.pt" --starts 60 --val-fraction 0.5 \
+      > "$e/prediction.json" 2>/dev/null &
+    timeout 200 python3 agents/plan_pusht.py --protocol p1 --episodes 10 --data data/val20 --agent hclsm \
+      --checkpoint "$run/model.pt" --out "$e/p1" --no-video 2>/dev/null | tail -3 > "$e/p1.txt"; wait; } &
+done
 wait
-timeout 150 python3 agents/plan_pusht.py --protocol p1 --episodes 10 --data data/val20 --agent hclsm --checkpoint $CK \
-  --out "$OUT/p1" --no-video 2>/dev/null | tail -4
+python3 benchmarks/slot_similarity.py --data data/val20 --checkpoints "$RUN/model.pt" runs/gpu_ship_?/model.pt \
+  --out "$OUT/slot_similarity" 2>/dev/null | tail -8
 python3 - <<'PY'
-import json, os
-o = os.environ["OUT"]
-for name in ("decomposition", "prediction"):
-    try:
-        r = json.load(open(f"{o}/{name}.json"))
-        print(name, r if name == "decomposition" else
-              {h: (round(v["model_pos"], 1), round(v["head_pos"], 1), round(v["copy_pos"], 1)) for h, v in r.items()})
-    except Exception as e:
-        print(name, "failed:", e)
+import glob, json, os
+for e in sorted(glob.glob(os.environ["OUT"] + "/eval_*")):
+    for name in ("decomposition", "prediction"):
+        try:
+            r = json.load(open(f"{e}/{name}.json"))
+            print(os.path.basename(e), name, r if name == "decomposition" else
+                  {h: (round(v["model_pos"], 1), round(v["head_pos"], 1), round(v["copy_pos"], 1),
+                       round(v["latent_err"], 2), round(v["latent_copy_err"], 2)) for h, v in r.items()})
+        except Exception as ex:
+            print(os.path.basename(e), name, "failed:", ex)
+    print(os.path.basename(e), "p1", open(f"{e}/p1.txt").read().strip()[-300:])
 PY
 fi
 timeout 200 python3 benchmarks/planning.py --checkpoint $CK --repeats 3 --env-steps 300 --vector-envs 256 --compile \

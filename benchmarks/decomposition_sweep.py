@@ -38,6 +38,7 @@ VARIANTS: dict[str, list[str]] = {
     # open-loop imagined slots matched to the EMA target as one-step predictions are
     "jepa_raw": ["jepa_space=raw"],
     "jepa_raw_roll": ["jepa_space=raw", "w_rollout_jepa=1.0"],
+    "jepa_raw_roll_post": ["jepa_space=raw", "w_rollout_jepa=1.0", "jepa_target=posterior"],  # target: the posterior
     "fg3": ["w_foreground=3.0"],  # foreground weight 10 kept the static scene from being learned (CPU probe)
     "fg3_noise_exist2": ["w_foreground=3.0", "slot_init_noise=0.5", "existence_from_stage=2"],
     "fg3_noise": ["w_foreground=3.0", "slot_init_noise=0.5"],

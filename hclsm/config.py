@@ -67,6 +67,11 @@ class HCLSMConfig:
     # mean square: scale counts too; safe from collapse only when the slots get no gradient from it,
     # dyn_grad_to_slots=False)
     jepa_space: str = "layer_norm"
+    # what predicted slots are compared with: "ema" (the EMA target encoder's slots of the next frame,
+    # one slot-attention iteration from the online posterior: the guard against collapse when the
+    # prediction terms train the slots) or "posterior" (the online posterior slots themselves, detached:
+    # what observe gives and the decoder and heads read; safe only with dyn_grad_to_slots=False)
+    jepa_target: str = "ema"
     # False: the stage-2 terms (prediction, reward) train the dynamics, decoder and heads but not the
     # slots; perception then learns from stage 1's terms only (reconstruction, diversity, existence, heads)
     dyn_grad_to_slots: bool = False
@@ -103,6 +108,9 @@ class HCLSMConfig:
             value = getattr(self, name)
             if value not in allowed:
                 raise ValueError(f"{name} must be {' or '.join(map(repr, allowed))}, got {value!r}")
+        if self.jepa_target == "posterior" and self.dyn_grad_to_slots:
+            raise ValueError("jepa_target='posterior' with dyn_grad_to_slots=True would let the prediction loss move "
+                             "its own target (the slots); set dyn_grad_to_slots=False or jepa_target='ema'")
 
     @property
     def n_tokens(self) -> int:
@@ -148,6 +156,7 @@ _CHOICES: dict[str, tuple[str, ...]] = {
     "existence_target": ("masks", "unbiased"),
     "track_init": ("prediction", "previous"),
     "jepa_space": ("layer_norm", "raw"),
+    "jepa_target": ("ema", "posterior"),
 }
 
 _PRESETS: dict[str, dict] = {

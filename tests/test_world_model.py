@@ -249,6 +249,34 @@ def test_raw_jepa_space_counts_scale_and_trains_finite():
         CFG.replace(jepa_space="cosine")
 
 
+def test_posterior_jepa_target_is_the_detached_posterior():
+    """jepa_target="posterior": the one-step prediction error is measured against the online posterior of the
+    next frame (0 when the dynamics predicts it exactly), and never with slots that the loss could move."""
+    from hclsm.world_model import losses
+
+    torch.manual_seed(0)
+    cfg = CFG.replace(jepa_target="posterior", jepa_space="raw")
+    m, b = HCLSM(cfg).train(), _batch()
+    seen = {}
+    real = losses.slot_prediction_error
+
+    def spy(pred, tgt, space):
+        seen["tgt"] = tgt
+        return real(pred, tgt, space)
+
+    losses.slot_prediction_error = spy
+    try:
+        losses.compute_losses(m, None, b, stage=2)  # no EMA target model needed
+    finally:
+        losses.slot_prediction_error = real
+    with torch.no_grad():
+        post = m.encode_sequence(m._frames(b["frames"]), b["actions"][:, :-1].float(), need_state=False)["slots"]
+    assert not seen["tgt"].requires_grad
+    assert torch.allclose(seen["tgt"].sort(-2).values, post[:, 1:].sort(-2).values, atol=1e-5)
+    with pytest.raises(ValueError, match="dyn_grad_to_slots=False"):
+        CFG.replace(jepa_target="posterior", dyn_grad_to_slots=True)
+
+
 @pytest.mark.parametrize("grad_to_slots", [True, False])
 def test_prediction_terms_reach_perception_only_when_allowed(grad_to_slots):
     """dyn_grad_to_slots=False: the stage-2 terms train the dynamics, never the slots."""

@@ -151,10 +151,13 @@ def compute_losses(model, target, batch: dict, stage: int) -> dict:
         dyn = model.dynamics.sequence(z_dyn[:, :-1], alive[:, :-1].detach(), actions[:, :-1])
         pred = dyn["pred"]  # predictions of slots 1..T-1
         m_next = mask[:, 1:] & mask[:, :-1]
-        with torch.no_grad():  # EMA target slots, started from the online posteriors (identity aligned)
-            tt = target.perception(frames[:, 1:].flatten(0, 1))
-            tgt, _ = target.slot_attention(tt, slots[:, 1:].detach().flatten(0, 1), 1)
-            tgt = tgt.reshape(B, T - 1, *tgt.shape[1:])
+        if cfg.jepa_target == "posterior":
+            tgt = slots[:, 1:].detach()
+        else:
+            with torch.no_grad():  # EMA target slots, started from the online posteriors (identity aligned)
+                tt = target.perception(frames[:, 1:].flatten(0, 1))
+                tgt, _ = target.slot_attention(tt, slots[:, 1:].detach().flatten(0, 1), 1)
+                tgt = tgt.reshape(B, T - 1, *tgt.shape[1:])
         idx = match_slots(pred, tgt)
         tgt = gather_slots(tgt, idx)
         out["jepa"] = masked_mean(slot_prediction_error(pred, tgt, cfg.jepa_space), m_next)

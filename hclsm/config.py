@@ -65,8 +65,10 @@ class HCLSMConfig:
     # blind to scale, so imagined slots may drift in norm; the shipped model's grew to 2.0x the posteriors'
     # over 25 steps, `hclsm.eval.prediction`'s latent_norm_ratio) or "raw" (squared error over the target's
     # mean square: scale counts too; safe from collapse only when the slots get no gradient from it,
-    # dyn_grad_to_slots=False)
-    jepa_space: str = "layer_norm"
+    # dyn_grad_to_slots=False). "raw" with w_rollout_jepa=1 (the defaults since 2026-12-15) on the tiny preset,
+    # 1,500 CPU steps, one seed: 5-step latent error 0.107 vs 0.521 with the former defaults (copy-last 0.426),
+    # 25-step 0.75 vs 1.49 (copy 0.83-0.89), norm ratio at 25 steps 1.10 vs 1.74 (checkpoints/MODEL_CARD.md)
+    jepa_space: str = "raw"
     # what predicted slots are compared with: "ema" (the EMA target encoder's slots of the next frame,
     # one slot-attention iteration from the online posterior: the guard against collapse when the
     # prediction terms train the slots) or "posterior" (the online posterior slots themselves, detached:
@@ -87,7 +89,7 @@ class HCLSMConfig:
     # from 293 to 242 px (ridge probe) and 127 to 92 px (pose head), copy-last 57 px; from scratch
     # (372 CPU steps) it ended with one slot alive
     w_imagined_heads: float = 0.0
-    w_rollout_jepa: float = 0.0
+    w_rollout_jepa: float = 1.0  # the open-loop imagined slots vs their targets (see jepa_space)
     w_causal_l1: float = 1e-3
     gumbel_tau: float = 0.5
     # training
@@ -148,6 +150,7 @@ class HCLSMConfig:
         d.setdefault("existence_target", "masks")  # checkpoints written before 2026-12-14 trained with it
         d.setdefault("track_init", "prediction")  # and tracked from the prediction,
         d.setdefault("dyn_grad_to_slots", True)  # with every loss training the slots
+        d.setdefault("jepa_space", "layer_norm")  # and before 2026-12-15, predictions compared layer-normed
         return cls(**d)
 
 

@@ -152,7 +152,8 @@ def test_fit_heads_lowers_head_errors_and_changes_only_the_heads(tiny_run, tiny_
     assert changed == set(fit_heads.HEADS)
     fit = b["head_fit"]
     # on the states it was fit to (averaged over horizons 0..5); held-out gains need more than 6 episodes
-    # (checkpoints/MODEL_CARD.md has them for the small model)
+    # (checkpoints/MODEL_CARD.md has them for the small model). Since the open-loop term trains imagined slots
+    # (w_rollout_jepa=1, 2026-12-15) the heads start closer on imagined states: block 115 -> 106 px here
     for k in ("agent_px", "block_px"):
-        assert np.mean(fit["fit_after"][k]) < 0.9 * np.mean(fit["fit_before"][k]), (k, fit)
+        assert np.mean(fit["fit_after"][k]) < 0.95 * np.mean(fit["fit_before"][k]), (k, fit)
     assert len(fit["held_out_after"]["agent_px"]) == 6

@@ -261,7 +261,7 @@ def test_posterior_jepa_target_is_the_detached_posterior():
     real = losses.slot_prediction_error
 
     def spy(pred, tgt, space):
-        seen["tgt"] = tgt
+        seen.setdefault("tgt", tgt)  # the first call is the one-step term; the open-loop one follows
         return real(pred, tgt, space)
 
     losses.slot_prediction_error = spy

@@ -19,9 +19,9 @@ if [ ! -f data/gpu/meta/info.json ] || [ ! -f data/val20/meta/info.json ]; then
   if [ -d .peer ]; then  # the GPU is idle while the CPU cores generate
     bash "$(dirname "$0")/gpu_bench.sh" > "$OUT/gpu_bench.log" 2>&1 &
     BENCH=$!
-  else  # without the peer: the scan forward's launch-option sweep (a minute or two)
+  else  # without the peer: the scan forward's launch-option sweep, cut at SWEEP_S (training waits for it)
     mkdir -p "$OUT/bench"
-    python3 benchmarks/ssm_scan.py --fwd-sweep --out "$OUT/bench" > "$OUT/fwd_sweep.log" 2>&1 &
+    timeout "${SWEEP_S:-110}" python3 benchmarks/ssm_scan.py --fwd-sweep --out "$OUT/bench" > "$OUT/fwd_sweep.log" 2>&1 &
     BENCH=$!
   fi
   python3 -m hclsm.data.generate --out data/val20 --episodes 20 --episode-len 120 --seed 424242 --workers 3 \

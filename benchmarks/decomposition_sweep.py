@@ -31,14 +31,16 @@ VARIANTS: dict[str, list[str]] = {
     "exist_stage2": ["existence_from_stage=2"],
     "exist_masks": ["existence_target=masks"],  # the pre-2026-12-14 existence target (config comment)
     "dyn_detach": ["dyn_grad_to_slots=false"],  # stage-2 terms do not train the slots (config)
-    "track_prev": ["track_init=previous"],  # tracking starts from the last frame's slots (config)
-    "track_prev_detach": ["track_init=previous", "dyn_grad_to_slots=false"],  # the defaults since 2026-12-14
-    "pre_2026_12_14": ["track_init=prediction", "dyn_grad_to_slots=true"],  # the shipped model's settings
+    "track_prev": ["track_init=previous", "dyn_grad_to_slots=true", "jepa_target=ema"],  # from the last frame's slots
+    "track_prev_detach": ["track_init=previous", "dyn_grad_to_slots=false", "jepa_target=ema", "jepa_space=layer_norm",
+                          "w_rollout_jepa=0.0"],  # the defaults of 2026-12-14
+    "pre_2026_12_14": ["track_init=prediction", "dyn_grad_to_slots=true", "jepa_target=ema", "jepa_space=layer_norm",
+                       "w_rollout_jepa=0.0"],  # the shipped model's settings
     # predicted slots compared in raw space (their norm drifted under layer_norm, config jepa_space), and
     # open-loop imagined slots matched to the EMA target as one-step predictions are
-    "jepa_raw": ["jepa_space=raw"],
-    "jepa_raw_roll": ["jepa_space=raw", "w_rollout_jepa=1.0"],
-    "jepa_raw_roll_post": ["jepa_space=raw", "w_rollout_jepa=1.0", "jepa_target=posterior"],  # target: the posterior
+    "jepa_raw": ["jepa_space=raw", "w_rollout_jepa=0.0", "jepa_target=ema"],
+    "jepa_raw_roll": ["jepa_space=raw", "w_rollout_jepa=1.0", "jepa_target=ema"],
+    "jepa_raw_roll_post": ["jepa_space=raw", "w_rollout_jepa=1.0", "jepa_target=posterior"],  # the defaults since 12-15
     "fg3": ["w_foreground=3.0"],  # foreground weight 10 kept the static scene from being learned (CPU probe)
     "fg3_noise_exist2": ["w_foreground=3.0", "slot_init_noise=0.5", "existence_from_stage=2"],
     "fg3_noise": ["w_foreground=3.0", "slot_init_noise=0.5"],

@@ -74,7 +74,7 @@ FWD_VARIANTS = {"ours": {"prefetch": True, "num_warps": 4}, "ours_no_prefetch": 
                 "ours_w8": {"prefetch": True, "num_warps": 8}}
 
 
-SWEEP = {"block_d": (16, 32, 64, 128), "num_warps": (1, 2, 4, 8), "exp2": (False, True)}
+SWEEP = {"block_d": (16, 32, 64, 128), "num_warps": (2, 4, 8), "exp2": (False, True)}
 
 
 def fwd_sweep(out: str | None) -> None:
@@ -88,7 +88,8 @@ def fwd_sweep(out: str | None) -> None:
 
     default = dict(ssm_triton.FWD)
     rows, result = [], {"sweep": SWEEP, "default": default, "shapes": []}
-    for n, T, D, S in SHAPES:
+    headline = (512, 16, 512, 64)  # first: the shape the targets name, in case the run is cut short
+    for n, T, D, S in [headline] + [s for s in SHAPES if s != headline]:
         xs = inputs(n, T, D, S)
         y_ref = selective_scan_ref(*xs, check_finite=False)
         r = {"shape": [n, T, D, S], "configs": []}

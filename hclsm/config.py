@@ -72,8 +72,10 @@ class HCLSMConfig:
     # what predicted slots are compared with: "ema" (the EMA target encoder's slots of the next frame,
     # one slot-attention iteration from the online posterior: the guard against collapse when the
     # prediction terms train the slots) or "posterior" (the online posterior slots themselves, detached:
-    # what observe gives and the decoder and heads read; safe only with dyn_grad_to_slots=False)
-    jepa_target: str = "ema"
+    # what observe gives and the decoder and heads read; safe only with dyn_grad_to_slots=False). Tiny preset,
+    # 1,500 CPU steps, one seed, with raw + rollout: 1-step latent error 0.027 vs 0.094 with "ema" (copy-last
+    # 0.135), 5- to 25-step errors alike (0.109 / 0.272 / 0.775 vs 0.107 / 0.240 / 0.752); no EMA forward
+    jepa_target: str = "posterior"
     # False: the stage-2 terms (prediction, reward) train the dynamics, decoder and heads but not the
     # slots; perception then learns from stage 1's terms only (reconstruction, diversity, existence, heads)
     dyn_grad_to_slots: bool = False
@@ -151,6 +153,7 @@ class HCLSMConfig:
         d.setdefault("track_init", "prediction")  # and tracked from the prediction,
         d.setdefault("dyn_grad_to_slots", True)  # with every loss training the slots
         d.setdefault("jepa_space", "layer_norm")  # and before 2026-12-15, predictions compared layer-normed
+        d.setdefault("jepa_target", "ema")  # with the EMA encoder's slots
         return cls(**d)
 
 

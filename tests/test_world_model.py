@@ -281,7 +281,8 @@ def test_posterior_jepa_target_is_the_detached_posterior():
 def test_prediction_terms_reach_perception_only_when_allowed(grad_to_slots):
     """dyn_grad_to_slots=False: the stage-2 terms train the dynamics, never the slots."""
     torch.manual_seed(0)
-    cfg = CFG.replace(dyn_grad_to_slots=grad_to_slots)
+    # with gradients to the slots the target must be the EMA encoder's (the posterior one is refused)
+    cfg = CFG.replace(dyn_grad_to_slots=grad_to_slots, jepa_target="ema" if grad_to_slots else "posterior")
     m = HCLSM(cfg).train()
     out = compute_losses(m, HCLSM(cfg), _batch(), stage=2)
     # the slots' makers; the existence head is not one (it also reads predicted slots, by design)
@@ -400,6 +401,7 @@ def test_shipped_checkpoint_is_what_its_model_card_says():
                                                                                       "unbiased")
     # written before track_init and dyn_grad_to_slots existed: loads with what it was trained with
     assert (cfg.track_init, cfg.dyn_grad_to_slots) == ("prediction", True)
+    assert (cfg.jepa_space, cfg.jepa_target, cfg.w_rollout_jepa) == ("layer_norm", "ema", 0.0)
     frames = torch.full((1, 1, 3, 96, 96), 255, dtype=torch.uint8)
     state = m.observe(frames)
     assert state.slots.shape == (1, cfg.n_slots, cfg.d_slot) and torch.isfinite(state.slots).all()

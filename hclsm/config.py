@@ -24,7 +24,9 @@ class HCLSMConfig:
     # frame t's slots. A dynamics that maps distinct slots onto one vector makes tracked slots copies of
     # each other within a clip (slot similarity 0.43 at frame 0 -> 0.99 at frame 1 in the 2026-12-14 model).
     # "previous" + dyn_grad_to_slots=False are the defaults since 2026-12-14: tiny preset, 1,500 steps on
-    # the CPU, FG-ARI 0.736 vs 0.222 (checkpoints/MODEL_CARD.md); not yet measured on the small preset
+    # the CPU, FG-ARI 0.736 vs 0.222 in one run, but 0.257 when the same settings were trained again
+    # (2026-12-15: a different random stream), so seeds decide more than these settings there
+    # (checkpoints/MODEL_CARD.md); not yet measured on the small preset
     track_init: str = "previous"
     slot_init_noise: float = 0.0  # std of Gaussian noise on the learned slot starts while training (symmetry breaking)
     birth_threshold: float = 0.5  # residual attention a token must exceed for a dead slot to be born there
@@ -84,12 +86,11 @@ class HCLSMConfig:
     w_agent: float = 1.0
     w_pose: float = 1.0
     w_event: float = 0.1
-    # stage 2: the agent / block-pose heads also read predicted and open-loop imagined slots, and the
-    # imagined slots are matched to the EMA target like one-step predictions (otherwise only imagined
-    # *pixels* are trained). Off by default: measured only as a 700-step CPU fine-tune of
-    # checkpoints/hclsm_tiny_cpu.pt (2026-12-14, 30 val20 starts), where the 25-step block error fell
-    # from 293 to 242 px (ridge probe) and 127 to 92 px (pose head), copy-last 57 px; from scratch
-    # (372 CPU steps) it ended with one slot alive
+    # stage 2: the agent / block-pose heads also read predicted and open-loop imagined slots. Off by default:
+    # measured only as a 700-step CPU fine-tune of checkpoints/hclsm_tiny_cpu.pt together with
+    # w_rollout_jepa=1 (2026-12-14, 30 val20 starts), where the 25-step block error fell from 293 to 242 px
+    # (ridge probe) and 127 to 92 px (pose head), copy-last 57 px; from scratch (372 CPU steps, the settings
+    # of that day) it ended with one slot alive
     w_imagined_heads: float = 0.0
     w_rollout_jepa: float = 1.0  # the open-loop imagined slots vs their targets (see jepa_space)
     w_causal_l1: float = 1e-3

@@ -11,6 +11,7 @@
 # call times the scan forward's launch options instead (benchmarks/ssm_scan.py --fwd-sweep).
 #   bash scripts/gpu_ship.sh EPISODES STEPS CHUNK_SECONDS [-- EXTRA PRETRAIN ARGS (first call only)]
 set -uo pipefail
+shopt -s nullglob  # runs/gpu_ship_? names only the extra runs that exist
 source "$(dirname "$0")/gpu_setup.sh"
 EPISODES=${1:-400}; STEPS=${2:-2400}; CHUNK=${3:-150}; shift 3 || true; [ "${1:-}" = "--" ] && shift
 t0=$(date +%s)

@@ -36,3 +36,18 @@ def test_prediction_probe_and_pose_errors_against_hand_values():
     true = np.array([[103.0, 204.0, np.radians(10), 0, 0, 0, 0, 0, 0, 0]])
     pos, ang = _errors(pred, true)
     assert pos[0] == pytest.approx(5.0) and ang[0] == pytest.approx(20.0)
+
+
+def test_latent_errors_match_slots_and_count_scale():
+    """A permuted copy of the posterior set is error 0 (slot order is not identity); twice the posterior is
+    error 1 with norm ratio 2."""
+    import torch
+
+    from hclsm.eval.prediction import _latent_errors
+
+    post = torch.tensor([[3.0, 0.0, 0.0], [0.0, 4.0, 0.0]])
+    r = _latent_errors(post.flip(0), 2 * post, post)
+    assert r["latent_err"] == 0.0 and abs(r["latent_copy_err"] - 1.0) < 1e-6
+    assert r["latent_norm_ratio"] == 1.0
+    r = _latent_errors(2 * post, post, post)
+    assert abs(r["latent_norm_ratio"] - 2.0) < 1e-6 and abs(r["latent_err"] - 1.0) < 1e-6

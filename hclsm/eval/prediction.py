@@ -113,7 +113,8 @@ def evaluate(model, train, val, context: int = 3, starts: int = 100, probe_frame
         post_seq = model.encode_sequence(model._frames(clip), acts, need_state=False)["slots"][0, context - 1:]
         imag = torch.cat([st.slots, traj.slots[0]])  # (1 + H, N, d): row h = h steps ahead
         for h in (0, *HORIZONS):
-            res[h].update({k: res[h][k] + [v] for k, v in _latent_errors(imag[h], post_seq[0], post_seq[h]).items()})
+            for k, v in _latent_errors(imag[h], post_seq[0], post_seq[h]).items():
+                res[h][k].append(v)
         for h in (0, *HORIZONS):
             true = ep["env_state"][s + context - 1 + h][None]
             p, a = _errors(pred[h][None], true)

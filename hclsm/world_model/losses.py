@@ -202,7 +202,7 @@ def compute_losses(model, target, batch: dict, stage: int) -> dict:
             err = weighted_mse(imgs.flatten(0, 1), real.flatten(0, 1), wpix[:, c + 1: c + 1 + k].flatten(0, 1))
             out["rollout_recon"] = masked_mean(err.reshape(B, k), m_roll)
             total = total + cfg.w_pred_recon * out["rollout_recon"]
-            if cfg.w_rollout_jepa > 0:  # imagined slots vs the EMA target of the frames they imagine
+            if cfg.w_rollout_jepa > 0:  # imagined slots vs the targets (jepa_target) of the frames they imagine
                 tgt_r = tgt[:, c: c + k]
                 tgt_r = gather_slots(tgt_r, match_slots(zs, tgt_r))
                 out["rollout_jepa"] = masked_mean(slot_prediction_error(zs, tgt_r, cfg.jepa_space), m_roll)

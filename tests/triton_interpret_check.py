@@ -16,6 +16,7 @@ from hclsm.kernels.ssm_scan import (
 ssm_triton.POISON = True
 SHAPES = [(2, 5, 3, 4), (3, 17, 6, 1), (1, 1, 5, 3), (2, 9, 33, 8)]  # odd D, S = 1, T = 1, D > one block
 failures = []
+DEFAULTS = dict(ssm_triton.FWD), ssm_triton.CHUNK
 # the variants the benchmark compares (the last: benchmarks/ssm_scan.py --fwd-sweep's exp2 and block_d options,
 # block_d 2 so that D = 3..33 spans several blocks with a partial last one)
 for dtype, tol, prefetch, chunk, launch in ((torch.float32, 1e-5, False, 8, {}), (torch.bfloat16, 1e-2, False, 8, {}),
@@ -48,8 +49,8 @@ for dtype, tol, prefetch, chunk, launch in ((torch.float32, 1e-5, False, 8, {}),
             if not err < tol:  # NaN (an unwritten, poisoned element) fails too
                 failures.append(f"{dtype} prefetch={prefetch} chunk={chunk} {launch} {(n, T, D, S)} {name}: "
                                 f"rel err {err}")
-ssm_triton.FWD.update(prefetch=True, exp2=False, block_d=None)  # the defaults
-ssm_triton.CHUNK = 4
+ssm_triton.FWD.update(DEFAULTS[0])  # back to the defaults for the checks below
+ssm_triton.CHUNK = DEFAULTS[1]
 # the forward without gradients (no chunk-start states stored), with and without the dt check
 for k, (n, T, D, S) in enumerate(SHAPES):
     g = torch.Generator().manual_seed(200 + k)

@@ -115,7 +115,6 @@ def evaluate(model, train, val, context: int = 3, starts: int = 100, probe_frame
         for h in (0, *HORIZONS):
             for k, v in _latent_errors(imag[h], post_seq[0], post_seq[h]).items():
                 res[h][k].append(v)
-        for h in (0, *HORIZONS):
             true = ep["env_state"][s + context - 1 + h][None]
             p, a = _errors(pred[h][None], true)
             c = _target(last[None])

@@ -56,16 +56,18 @@ class RandomAgent:
 class ModelAgent:
     """WorldModelMPC with the protocol's cost: GoalCost from the goal image (P1) or TaskCost (P2)."""
 
-    def __init__(self, model, planner, protocol: str, device, compile_step: bool = False):
+    def __init__(self, model, planner, protocol: str, device, compile_step: bool = False,
+                 goal_weights: dict | None = None, relative_step_px: float | None = None):
         self.model, self.protocol, self.device = model, protocol, device
-        self.goal_cost_args = None
-        self.mpc = WorldModelMPC(model, planner, self._make_cost, device=device, compile_step=compile_step)
+        self.goal_cost_args, self.goal_weights = None, goal_weights or {}
+        self.mpc = WorldModelMPC(model, planner, self._make_cost, device=device, compile_step=compile_step,
+                                 relative_step_px=relative_step_px)
         self.latencies = self.mpc.latencies
 
     def _make_cost(self, state):
         if self.protocol == "p2":
             return TaskCost(self.model)
-        return GoalCost(self.model, **self.goal_cost_args)
+        return GoalCost(self.model, **self.goal_cost_args, **self.goal_weights)
 
     @torch.no_grad()
     def reset(self, goal_image=None, **_):
@@ -124,7 +126,24 @@ def build_agent(args, device):
         model = load_model(args.checkpoint, device=device)
     except CheckpointError as e:
         raise SystemExit(f"error: {e}") from None
-    return ModelAgent(model, planner, args.protocol, device, compile_step=args.compile), model
+    return ModelAgent(model, planner, args.protocol, device, compile_step=args.compile,
+                      goal_weights=args.goal_weights, relative_step_px=args.relative_step), model
+
+
+GOAL_WEIGHTS = ("w_slots", "w_agent", "w_pose")
+
+
+def goal_weights(text: str) -> dict:
+    """--goal-weights "W_SLOTS,W_AGENT,W_POSE" -> GoalCost's weights; three finite numbers >= 0, not all 0."""
+    try:
+        w = [float(v) for v in text.split(",")]
+    except ValueError:
+        w = []
+    if len(w) != 3 or not all(np.isfinite(v) and v >= 0 for v in w) or not any(w):
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not three comma-separated weights >= 0, not all zero (slot set, agent position, block "
+            f"pose per px), e.g. 1,1,0.02 (the default) or 1,0,0 (slots only)")
+    return dict(zip(GOAL_WEIGHTS, w, strict=True))
 
 
 def planner_of(agent):
@@ -179,6 +198,13 @@ def main(argv=None) -> dict:
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--out", default="out/plan_pusht")
     p.add_argument("--no-video", action="store_true")
+    p.add_argument("--goal-weights", type=goal_weights, default=None, metavar="W_SLOTS,W_AGENT,W_POSE",
+                   help="p1, hclsm agent: weights of GoalCost's three terms (slot-set distance to the goal image's "
+                        "slots, agent-head distance, block-pose keypoint distance per px); default 1,1,0.02")
+    p.add_argument("--relative-step", type=float, default=None, metavar="PX",
+                   help="hclsm agent: plan each action block as a move of at most PX px from the previous block's "
+                        "target (the offline data's policies move at most 40 px per step) instead of a target "
+                        "anywhere on the table")
     p.add_argument("--compile", action="store_true",
                    help="hclsm agent: imagine with torch.compile'd model steps (the first replan compiles, about "
                         "a minute on a CPU; `benchmarks/planning.py --compile` times both)")
@@ -242,7 +268,8 @@ def main(argv=None) -> dict:
             "agent": args.agent, "planner": args.planner, "device": str(device),
             "device_name": torch.cuda.get_device_name(0) if device.type == "cuda" else "cpu",
             "planner_sizes": vars(planner.cfg) if planner else None,
-            "checkpoint": args.checkpoint or "shipped", "wall_s": time.perf_counter() - t_start,
+            "checkpoint": args.checkpoint or "shipped", "goal_weights": args.goal_weights,
+            "relative_step_px": args.relative_step, "wall_s": time.perf_counter() - t_start,
             "date": time.strftime("%Y-%m-%d")}
         (out / "results.json").write_text(json.dumps(
             {"summary": summary, "episodes": [vars(r) for r in results]}, indent=1, default=float))

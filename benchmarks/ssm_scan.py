@@ -70,8 +70,9 @@ def exp_rate(numel: int = 64 * 2**20 // 4, iters: int = 64, device: str = "cuda"
 
 STEP_SHAPES = [(128, 256, 32), (512, 512, 64), (4096, 512, 64), (1800, 256, 16)]  # last: a small-preset CEM step
 BWD_CHUNKS = (8, 16)  # beside the default CHUNK = 4
-FWD_VARIANTS = {"ours": {"prefetch": True, "num_warps": 4}, "ours_no_prefetch": {"prefetch": False, "num_warps": 4},
-                "ours_w8": {"prefetch": True, "num_warps": 8}}
+# forward launch options beside the defaults (changes to ssm_triton.FWD): the defaults before 2026-12-15 (tl.exp,
+# 4 warps; the contended sweep that replaced them is to be confirmed on an idle card) and exp2 at 4 warps
+FWD_VARIANTS = {"ours": {}, "ours_until_2026_12_15": {"exp2": False, "num_warps": 4}, "ours_w4": {"num_warps": 4}}
 
 
 SWEEP = {"block_d": (16, 32, 64, 128), "num_warps": (2, 4, 8), "exp2": (False, True)}
@@ -153,7 +154,7 @@ def markdown(result: dict) -> str:
                     f"{r.get('compiled_fwd_ms', float('nan')):.3f} | "
                     + " | ".join(f"{r[f'{v}_fwd_ms']:.4f}" for v in FWD_VARIANTS)
                     + f" | {r['loop_fwd_ms'] / best:.0f}x loop, {best / r['floor_ms']:.1f}x floor | "
-                    f"{r.get('ours_unchecked_fwd_ms', float('nan')):.4f} | "
+                    + " | ".join(f"{r.get(f'{v}_unchecked_fwd_ms', float('nan')):.4f}" for v in FWD_VARIANTS) + " | "
                     f"{r['loop_fwdbwd_ms']:.3f} | {r.get('compiled_fwdbwd_ms', float('nan')):.3f} | "
                     f"{r['ours_fwdbwd_ms']:.3f} ({r['loop_fwdbwd_ms'] / r['ours_fwdbwd_ms']:.0f}x loop) | "
                     + " | ".join(f"{r.get(f'ours_chunk{c}_fwdbwd_ms', float('nan')):.3f}" for c in BWD_CHUNKS) + " |")
@@ -165,9 +166,9 @@ def markdown(result: dict) -> str:
         f"(exp floor = tracks*T*D*S exps at that rate). Scan: median ms of triton.testing.do_bench; forward variants "
         f"{FWD_VARIANTS}",
         "", "| tracks,T,D,S | floor | exp floor | loop fwd | compiled fwd | " + " | ".join(f"{v} fwd" for v in FWD_VARIANTS)
-        + " | best fwd | ours fwd, check_finite=False | loop fwd+bwd | compiled fwd+bwd | ours fwd+bwd (CHUNK 4) | "
+        + " | best fwd | " + " | ".join(f"{v} fwd, check_finite=False" for v in FWD_VARIANTS) + " | loop fwd+bwd | compiled fwd+bwd | ours fwd+bwd (CHUNK 4) | "
         + " | ".join(f"CHUNK {c}" for c in BWD_CHUNKS) + " |",
-        "|---" * (10 + len(FWD_VARIANTS) + len(BWD_CHUNKS)) + "|", *rows,
+        "|---" * (9 + 2 * len(FWD_VARIANTS) + len(BWD_CHUNKS)) + "|", *rows,
         "", "One recurrent step, `selective_state_update` (ms; mamba-ssm's updates its state in place):", "",
         "| tracks,D,S | floor | PyTorch reference | ours (Triton) | mamba-ssm Triton |", "|---|---|---|---|---|",
         *srows])
@@ -193,6 +194,7 @@ def main() -> None:
         raise SystemExit("benchmarks/ssm_scan.py measures GPU kernels: run it on a CUDA machine")
     if args.fwd_sweep:
         return fwd_sweep(args.out)
+    fwd_default = dict(ssm_triton.FWD)
     bw = bandwidth()
     try:
         er = exp_rate()
@@ -223,11 +225,12 @@ def main() -> None:
             xs = inputs(n, T, D, S)
             if name == "ours":
                 for v, opts in FWD_VARIANTS.items():
-                    ssm_triton.FWD.update(opts)
+                    ssm_triton.FWD.update({**fwd_default, **opts})
                     r[f"{v}_fwd_ms"] = ms(lambda f=fn, a=xs: f(*a), f"{v} fwd {r['shape']}")
-                ssm_triton.FWD.update(FWD_VARIANTS["ours"])
-                # the same without the NaN test of dt (a reduction + host sync per call)
-                r["ours_unchecked_fwd_ms"] = ms(lambda f=fn, a=xs: f(*a, check_finite=False), f"unchecked {r['shape']}")
+                    # the same without the NaN test of dt (a reduction + host sync per call)
+                    r[f"{v}_unchecked_fwd_ms"] = ms(lambda f=fn, a=xs: f(*a, check_finite=False),
+                                                    f"{v} unchecked {r['shape']}")
+                ssm_triton.FWD.update(fwd_default)
             else:
                 r[f"{name}_fwd_ms"] = ms(lambda f=fn, a=xs: f(*a), f"{name} fwd {r['shape']}")
             xg = inputs(n, T, D, S, grad=True)

@@ -8,7 +8,7 @@
 # With .peer carried (scripts/fetch_peer.sh), the first call also runs benchmarks/ssm_scan.py and the
 # CUDA-only tests on the GPU while the CPU cores generate (the GPU is idle then); the call that finishes
 # the run also times planning with the new model (benchmarks/planning.py --compile); without it, the first
-# call times the scan forward's launch options instead (benchmarks/ssm_scan.py --fwd-sweep).
+# call times the scan forward's launch options after generating (benchmarks/ssm_scan.py --fwd-sweep).
 #   bash scripts/gpu_ship.sh EPISODES STEPS CHUNK_SECONDS [-- EXTRA PRETRAIN ARGS (first call only)]
 set -uo pipefail
 shopt -s nullglob  # runs/gpu_ship_? names only the extra runs that exist
@@ -16,13 +16,10 @@ source "$(dirname "$0")/gpu_setup.sh"
 EPISODES=${1:-400}; STEPS=${2:-2400}; CHUNK=${3:-150}; shift 3 || true; [ "${1:-}" = "--" ] && shift
 t0=$(date +%s)
 RUN=runs/gpu_ship
+mkdir -p runs  # ignored by git, so a fresh machine's copy has none (the first 2026-12-15 call lost its chunk so)
 if [ ! -f data/gpu/meta/info.json ] || [ ! -f data/val20/meta/info.json ]; then
   if [ -d .peer ]; then  # the GPU is idle while the CPU cores generate
     bash "$(dirname "$0")/gpu_bench.sh" > "$OUT/gpu_bench.log" 2>&1 &
-    BENCH=$!
-  else  # without the peer: the scan forward's launch-option sweep, cut at SWEEP_S (training waits for it)
-    mkdir -p "$OUT/bench"
-    timeout "${SWEEP_S:-110}" python3 benchmarks/ssm_scan.py --fwd-sweep --out "$OUT/bench" > "$OUT/fwd_sweep.log" 2>&1 &
     BENCH=$!
   fi
   python3 -m hclsm.data.generate --out data/val20 --episodes 20 --episode-len 120 --seed 424242 --workers 3 \
@@ -32,6 +29,12 @@ if [ ! -f data/gpu/meta/info.json ] || [ ! -f data/val20/meta/info.json ]; then
     --overwrite 2>&1 | generation_summary 2
   wait "$VAL"
   echo "generation done at $(( $(date +%s) - t0 ))s"
+  if [ ! -d .peer ]; then  # without the peer: the scan forward's launch-option sweep, cut at SWEEP_S, on an
+    # idle machine (beside generation its default ran 2-7x slower than on an idle card, 2026-12-15)
+    mkdir -p "$OUT/bench"
+    timeout "${SWEEP_S:-110}" python3 benchmarks/ssm_scan.py --fwd-sweep --out "$OUT/bench" > "$OUT/fwd_sweep.log" 2>&1
+    tail -7 "$OUT/fwd_sweep.log"
+  fi
   [ -n "${BENCH:-}" ] && { wait "$BENCH"; echo "benchmarks done at $(( $(date +%s) - t0 ))s"
                             tail -4 "$OUT"/gpu_bench.log "$OUT"/fwd_sweep.log 2>/dev/null; }
   rm -rf "$RUN" runs/gpu_ship_?
@@ -71,6 +74,7 @@ python3 - "$RUN" runs/gpu_ship_? <<'PY' || { echo "total $(( $(date +%s) - t0 ))
 import glob, sys, torch
 left = {r: (ck["step"], ck["steps"]) for r in sys.argv[1:] if glob.glob(f"{r}/last.pt")
         for ck in [torch.load(f"{r}/last.pt", weights_only=False)] if ck["step"] < ck["steps"]}
+left.update({r: "no checkpoint" for r in sys.argv[1:] if not glob.glob(f"{r}/last.pt")})  # a run that died
 print("unfinished:", left) if left else None
 sys.exit(bool(left))
 PY
@@ -103,6 +107,6 @@ for e in sorted(glob.glob(os.environ["OUT"] + "/eval_*")):
     print(os.path.basename(e), "p1", open(f"{e}/p1.txt").read().strip()[-300:])
 PY
 fi
-timeout 200 python3 benchmarks/planning.py --checkpoint $CK --repeats 3 --env-steps 300 --vector-envs 256 --compile \
+[ -f "$CK" ] && timeout 200 python3 benchmarks/planning.py --checkpoint $CK --repeats 3 --env-steps 300 --vector-envs 256 --compile \
   --out "$OUT/bench" 2>&1 | grep -v -i warn | tail -12
 echo "total $(( $(date +%s) - t0 ))s"

@@ -228,6 +228,27 @@ def test_mpc_on_a_tiny_trained_model_beats_random_on_p1_cost(tiny_run, tiny_data
     assert final["mpc"] < final["random"], final
 
 
+def test_goal_weights_reach_the_p1_cost_and_bad_ones_are_refused(dream_checkpoint):
+    import argparse
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from agents.plan_pusht import ModelAgent, goal_weights
+    from hclsm.training.checkpoint import load_model
+
+    assert goal_weights("1,0,0.5") == {"w_slots": 1.0, "w_agent": 0.0, "w_pose": 0.5}
+    for bad in ("1,0", "1,x,0", "0,0,0", "1,-1,0", "1,nan,0"):
+        with pytest.raises(argparse.ArgumentTypeError, match="three comma-separated weights"):
+            goal_weights(bad)
+    model = load_model(dream_checkpoint)
+    agent = ModelAgent(model, CEM(PlannerConfig(samples=8, iterations=1, elites=2)), "p1", torch.device("cpu"),
+                       goal_weights=goal_weights("0,0,1"))
+    agent.reset(goal_image=np.full((96, 96, 3), 255, np.uint8))
+    cost = agent._make_cost(None)
+    assert (cost.w_slots, cost.w_agent, cost.w_pose) == (0.0, 0.0, 1.0)
+
+
 def test_sb3_wrappers_scale_actions_and_observations():
     from hclsm.envs.wrappers import NormalizedAction, make_real_env
 
@@ -345,3 +366,36 @@ def test_mpc_with_compiled_step_plans_like_the_eager_one(monkeypatch):
         acts.append(agent.act(obs))
     np.testing.assert_allclose(acts[0], acts[1], atol=1e-3)
     torch._dynamo.reset()
+
+
+def test_chain_blocks_moves_each_target_at_most_one_step_from_the_last():
+    from hclsm.planners.mpc import chain_blocks
+
+    deltas = torch.tensor([[[1.0, 1.0], [1.0, 1.0], [0.5, -1.0]]])
+    out = chain_blocks(deltas, torch.tensor([0.0, 0.9]), torch.tensor([0.1, 0.2]))
+    # each block moves delta * step from the last; y stops at the table's edge (1.0) and moves back from there
+    np.testing.assert_allclose(out[0].numpy(), [[0.1, 1.0], [0.2, 1.0], [0.25, 0.8]], atol=1e-6)
+
+
+def test_relative_mpc_executes_targets_within_the_step_of_the_last_action():
+    from hclsm.planners.costs import TaskCost
+    from hclsm.planners.mpc import WorldModelMPC
+
+    model = _tiny("cpu")
+    with pytest.raises(ValueError, match="relative_step_px must be > 0"):
+        WorldModelMPC(model, CEM(PlannerConfig()), lambda s: TaskCost(model), relative_step_px=0.0)
+    cfg = PlannerConfig(samples=16, iterations=2, elites=4, horizon=3, frameskip=2, init_std=1.0, seed=0)
+    agent = WorldModelMPC(model, CEM(cfg), lambda state: TaskCost(model), relative_step_px=10.0)
+    obs = {"pixels": np.full((96, 96, 3), 255, np.uint8), "agent_pos": np.array([100.0, 200.0], np.float32)}
+    acts = [agent.act(obs)]
+    with torch.no_grad():
+        head = model.normalizer.unnormalize(model.agent_position(agent.last_state)[0].clamp(-1, 1).double()).numpy()
+    acts += [agent.act(obs) for _ in range(5)]  # one block of 2 env steps per replan: 3 replans
+    per_px = (np.asarray(model.normalizer.high) - np.asarray(model.normalizer.low)) / 512.0
+    tol = 10.0 * per_px + 1e-3
+    assert np.all(np.abs(acts[0] - head) <= tol)  # first block: from the agent head's reading
+    for b in (0, 2, 4):
+        np.testing.assert_array_equal(acts[b], acts[b + 1])  # a block repeats its target
+    for b in (2, 4):
+        assert np.all(np.abs(acts[b] - acts[b - 1]) <= tol)  # later blocks: from the last executed action
+    assert np.abs(np.stack(acts) - acts[0]).max() > 1.0  # and the plan does move

@@ -344,6 +344,17 @@ def test_decoder_learns_a_mostly_white_frame_where_the_sigmoid_decoder_stalls():
     assert old > 0.6 * white, (old, white)
 
 
+def test_configs_from_before_a_field_existed_load_with_what_they_were_trained_with():
+    """A checkpoint's config saved before a training option existed gets the value it trained with, not
+    today's default (the 2026-12-14 shipped model: tracking from the prediction, EMA layer-norm target)."""
+    newer = ("existence_target", "track_init", "dyn_grad_to_slots", "jepa_space", "jepa_target")
+    old = HCLSMConfig.from_dict({k: v for k, v in CFG.replace(w_rollout_jepa=0.0).to_dict().items()
+                                 if k not in newer})
+    assert (old.existence_target, old.track_init, old.dyn_grad_to_slots) == ("masks", "prediction", True)
+    assert (old.jepa_space, old.jepa_target) == ("layer_norm", "ema")
+    assert HCLSMConfig.from_dict(CFG.to_dict()) == CFG  # a config saved today comes back unchanged
+
+
 def test_checkpoints_from_before_the_decoder_split_load_and_decode_the_same():
     from hclsm.world_model.decoder import BroadcastDecoder
 
@@ -387,8 +398,9 @@ def test_left_padded_history_with_a_valid_mask_steps_like_the_unpadded_one(event
 
 
 def test_shipped_checkpoint_is_what_its_model_card_says():
-    """checkpoints/hclsm_default.pt: small preset, fixed decoder, unbiased existence target, <= 15 MB;
-    tracked from the prediction, every loss training the slots (the defaults it was trained with)."""
+    """checkpoints/hclsm_default.pt: small preset, fixed decoder, unbiased existence target, <= 15 MB,
+    trained with the 2026-12-15 defaults (tracking from the previous frame, no prediction gradient into
+    the slots, raw-space one-step and open-loop prediction against the detached posterior)."""
     from pathlib import Path
 
     import hclsm
@@ -399,9 +411,8 @@ def test_shipped_checkpoint_is_what_its_model_card_says():
     cfg = m.cfg
     assert (cfg.preset_name, cfg.dec_rgb, cfg.dec_pos_map, cfg.existence_target) == ("small", "linear", True,
                                                                                       "unbiased")
-    # written before track_init and dyn_grad_to_slots existed: loads with what it was trained with
-    assert (cfg.track_init, cfg.dyn_grad_to_slots) == ("prediction", True)
-    assert (cfg.jepa_space, cfg.jepa_target, cfg.w_rollout_jepa) == ("layer_norm", "ema", 0.0)
+    assert (cfg.track_init, cfg.dyn_grad_to_slots) == ("previous", False)
+    assert (cfg.jepa_space, cfg.jepa_target, cfg.w_rollout_jepa) == ("raw", "posterior", 1.0)
     frames = torch.full((1, 1, 3, 96, 96), 255, dtype=torch.uint8)
     state = m.observe(frames)
     assert state.slots.shape == (1, cfg.n_slots, cfg.d_slot) and torch.isfinite(state.slots).all()

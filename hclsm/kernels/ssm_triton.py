@@ -22,7 +22,10 @@ import triton.language as tl
 # steps per step, the forward stores T / CHUNK states); benchmarks/ssm_scan.py times the variants side by side.
 # block_d None: _blocks' choice (4096 // S channels per program); exp2: tl.exp2 on A * log2(e), scaled once per
 # program, where tl.exp multiplies by log2(e) on every element (benchmarks/ssm_scan.py --fwd-sweep times both).
-FWD = {"prefetch": True, "num_warps": 4, "block_d": None, "exp2": False}
+# exp2 with 2 warps since 2026-12-15: the one H100 sweep so far (run beside data generation, so noisy;
+# benchmarks/results/h100/ssm_scan_fwd_sweep_contended.md) had exp2 faster for all 12 (block_d, warps) pairs
+# at (512,16,512,64), 0.150 ms at 2 warps vs 0.243 for the former {"num_warps": 4, "exp2": False}, same error.
+FWD = {"prefetch": True, "num_warps": 2, "block_d": None, "exp2": True}
 CHUNK = 4
 POISON = False  # tests set this: outputs start as NaN, so any element a kernel fails to write shows up
 

@@ -20,13 +20,32 @@ from hclsm.planners.cuda_graph import GraphedRolloutCost
 COMPILE_BACKEND = "inductor"  # torch.compile backend of compile_step (tests use "eager": tracing only, fast)
 
 
+def chain_blocks(deltas: torch.Tensor, anchor: torch.Tensor, step: torch.Tensor) -> torch.Tensor:
+    """Relative plans -> absolute targets: deltas (K, H, 2) in [-1, 1], anchor (2,) and step (2,) in normalised
+    action units -> (K, H, 2) targets, each block's = the previous one's + delta * step, kept on the table
+    ([-1, 1]) at every block, so a move back from the edge moves. Block h moves the target at most `step`
+    from block h-1's, as the data's policies do (hclsm.data.policies.max_step)."""
+    out, t = [], anchor.expand(deltas.shape[0], 2)
+    for h in range(deltas.shape[1]):  # H is a handful of blocks
+        t = (t + deltas[:, h] * step).clamp(-1.0, 1.0)
+        out.append(t)
+    return torch.stack(out, 1)
+
+
 class WorldModelMPC:
     def __init__(self, model, planner: CEM, make_cost: Callable, context: int = 3, execute_blocks: int = 1,
-                 device: str | torch.device = "cpu", cuda_graph: bool | None = None, compile_step: bool = False):
+                 device: str | torch.device = "cpu", cuda_graph: bool | None = None, compile_step: bool = False,
+                 relative_step_px: float | None = None):
         """cuda_graph: replay each planner iteration's rollout + cost as a CUDA graph (default: on a CUDA
         device; hclsm.planners.cuda_graph). compile_step: imagine with `model.compiled_step()` (fused
         kernels; the first replan compiles, ~1 min on a CPU), the start state's history padded to the
-        model's window so every step has one shape."""
+        model's window so every step has one shape. relative_step_px: plan each block's target as a move of
+        at most this many px from the previous block's (`chain_blocks`, anchored at the last executed action,
+        or the agent head's reading before the first), not anywhere on the table: the offline data never
+        moves the target more than 40 px from the agent, so far targets are actions the model never saw."""
+        if relative_step_px is not None and not relative_step_px > 0:
+            raise ValueError(f"relative_step_px must be > 0 px (or None for absolute targets), got {relative_step_px}")
+        self.relative_step_px = relative_step_px
         self.model, self.planner, self.make_cost = model, planner, make_cost
         self.context, self.execute_blocks, self.device = context, execute_blocks, torch.device(device)
         use_graph = self.device.type == "cuda" if cuda_graph is None else cuda_graph
@@ -51,6 +70,20 @@ class WorldModelMPC:
         a = torch.tensor(np.array(acts), dtype=torch.float32).reshape(1, -1, 2).to(self.device)
         return self.model.observe(f, a if len(acts) else None)
 
+    def _targets(self, state) -> Callable[[torch.Tensor], torch.Tensor]:
+        """The map from the planner's (K, H, 2) blocks to the targets executed and imagined: the identity
+        (absolute targets) or `chain_blocks` from this replan's anchor."""
+        if self.relative_step_px is None:
+            return lambda blocks: blocks
+        norm = self.model.normalizer
+        if self.actions:
+            anchor = torch.as_tensor(np.asarray(self.actions[-1]), dtype=torch.float32, device=self.device)
+        else:  # no action yet: where the agent head puts the agent (normalised action units)
+            anchor = self.model.agent_position(state)[0].float().clamp(-1.0, 1.0)
+        span = torch.as_tensor(np.asarray(norm.high) - np.asarray(norm.low), dtype=torch.float32, device=self.device)
+        step = 2.0 * self.relative_step_px / span
+        return lambda blocks: chain_blocks(blocks, anchor, step)
+
     @torch.no_grad()
     def act(self, obs: dict) -> np.ndarray:
         pixels = obs["pixels"]
@@ -66,17 +99,21 @@ class WorldModelMPC:
             if self.step is not None:
                 rep = rep.padded(self.model.cfg.history)
 
+            fs = self.planner.cfg.frameskip
+            targets = self._targets(state)
+
             def rollout_cost(actions):  # the planner's samples are clamped to [-1, 1]: no per-call checks
+                if self.relative_step_px is not None:  # (K, H * fs, 2): each block repeated fs times
+                    actions = targets(actions[:, ::fs]).repeat_interleave(fs, 1)
                 if self.graphed is not None:
                     return self.graphed(rep, cost, actions)
                 return cost(self.model.rollout(rep, actions, self.step))
 
-            blocks = self.planner.plan(rollout_cost, self.planner.warm_start(self.execute_blocks))
+            blocks = targets(self.planner.plan(rollout_cost, self.planner.warm_start(self.execute_blocks))[None])[0]
             if self.device.type == "cuda":
                 torch.cuda.synchronize()
             self.latencies.append(time.perf_counter() - t0)
             self.last_plan, self.last_state = blocks, state
-            fs = self.planner.cfg.frameskip
             steps = blocks[: self.execute_blocks].repeat_interleave(fs, 0)
             self.queue = list(steps.cpu().numpy())
         a_norm = self.queue.pop(0)

@@ -39,6 +39,12 @@ P2_SIZES_CPU = dict(samples=16, iterations=3, elites=4, horizon=5, frameskip=5)
 # oracle-cem plans on the CPU simulator whatever the device: the design that solved 20/20 P2 seeds (README)
 ORACLE_P2_SIZES = dict(samples=64, iterations=3, elites=8, horizon=8, frameskip=5)
 P1_SIZES = dict(samples=300, iterations=30, elites=30, horizon=5, frameskip=5)  # DINO-WM / LeWM protocol
+# The hclsm agent plans moves of at most this many px per action block, not targets anywhere on the table:
+# the offline data moves the target at most 40 px from the agent per step, and on targets the table over
+# the model's heads were off by more than the truth moved (benchmarks/planner_actions.py). P1 with the
+# shipped model, 10 val20 pairs, CEM 64 x 3 (2026-12-15, CPU): final distance 16.88 absolute, 10.59 / 8.88 /
+# 10.21 with 40 / 20 / 10 px; P2, 3 CPU episodes: avg max reward 0.010 absolute, 0.047 with 20 px.
+RELATIVE_STEP_PX = 20.0
 
 
 class RandomAgent:
@@ -57,7 +63,7 @@ class ModelAgent:
     """WorldModelMPC with the protocol's cost: GoalCost from the goal image (P1) or TaskCost (P2)."""
 
     def __init__(self, model, planner, protocol: str, device, compile_step: bool = False,
-                 goal_weights: dict | None = None, relative_step_px: float | None = None):
+                 goal_weights: dict | None = None, relative_step_px: float | None = RELATIVE_STEP_PX):
         self.model, self.protocol, self.device = model, protocol, device
         self.goal_cost_args, self.goal_weights = None, goal_weights or {}
         self.mpc = WorldModelMPC(model, planner, self._make_cost, device=device, compile_step=compile_step,
@@ -142,8 +148,22 @@ def goal_weights(text: str) -> dict:
     if len(w) != 3 or not all(np.isfinite(v) and v >= 0 for v in w) or not any(w):
         raise argparse.ArgumentTypeError(
             f"{text!r} is not three comma-separated weights >= 0, not all zero (slot set, agent position, block "
-            f"pose per px), e.g. 1,1,0.02 (the default) or 1,0,0 (slots only)")
+            f"pose per px), e.g. 1,30,0.02 (the default) or 1,0,0 (slots only)")
     return dict(zip(GOAL_WEIGHTS, w, strict=True))
+
+
+def step_px(text: str) -> float | None:
+    """--relative-step PX: a finite number of px > 0, or "none" (absolute targets)."""
+    if text.strip().lower() == "none":
+        return None
+    try:
+        v = float(text)
+    except ValueError:
+        v = float("nan")
+    if not (np.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a step in px > 0 or 'none', e.g. 20 (the default; the "
+                                         f"data moves at most 40)")
+    return v
 
 
 def planner_of(agent):
@@ -200,11 +220,11 @@ def main(argv=None) -> dict:
     p.add_argument("--no-video", action="store_true")
     p.add_argument("--goal-weights", type=goal_weights, default=None, metavar="W_SLOTS,W_AGENT,W_POSE",
                    help="p1, hclsm agent: weights of GoalCost's three terms (slot-set distance to the goal image's "
-                        "slots, agent-head distance, block-pose keypoint distance per px); default 1,1,0.02")
-    p.add_argument("--relative-step", type=float, default=None, metavar="PX",
+                        "slots, agent-head distance, block-pose keypoint distance per px); default 1,30,0.02")
+    p.add_argument("--relative-step", type=step_px, default=RELATIVE_STEP_PX, metavar="PX",
                    help="hclsm agent: plan each action block as a move of at most PX px from the previous block's "
-                        "target (the offline data's policies move at most 40 px per step) instead of a target "
-                        "anywhere on the table")
+                        "target (the offline data's policies move at most 40 px per step); 'none': targets "
+                        f"anywhere on the table (before 2026-12-15). Default {RELATIVE_STEP_PX:g}")
     p.add_argument("--compile", action="store_true",
                    help="hclsm agent: imagine with torch.compile'd model steps (the first replan compiles, about "
                         "a minute on a CPU; `benchmarks/planning.py --compile` times both)")

@@ -207,7 +207,8 @@ def test_vector_env_after_one_autoreset_continues_like_a_fresh_single_env(dream_
 @pytest.mark.xfail(strict=True, reason=(
     "known shortfall, measured 2026-12-13: CEM on CPU-trained tiny models ends farther from P1 goals than "
     "uniform random actions (checkpoints/hclsm_tiny_cpu.pt over 10 val20 pairs: 20.5 vs 12.5, "
-    "scripts/evaluate_shipped.sh; the H100-trained small checkpoint: 0/7, 15.0). strict: remove this marker once it passes."))
+    "scripts/evaluate_shipped.sh); still so on 2026-12-15 with 20 px moves per block. The shipped small model "
+    "with that planner ends nearer than random (6.79 vs 12.5, README). strict: remove this marker once it passes."))
 def test_mpc_on_a_tiny_trained_model_beats_random_on_p1_cost(tiny_run, tiny_dataset):
     import sys
     from pathlib import Path
@@ -228,16 +229,20 @@ def test_mpc_on_a_tiny_trained_model_beats_random_on_p1_cost(tiny_run, tiny_data
     assert final["mpc"] < final["random"], final
 
 
-def test_goal_weights_reach_the_p1_cost_and_bad_ones_are_refused(dream_checkpoint):
+def test_goal_weights_and_relative_step_reach_the_planner_and_bad_ones_are_refused(dream_checkpoint):
     import argparse
     import sys
     from pathlib import Path
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from agents.plan_pusht import ModelAgent, goal_weights
+    from agents.plan_pusht import ModelAgent, goal_weights, step_px
     from hclsm.training.checkpoint import load_model
 
     assert goal_weights("1,0,0.5") == {"w_slots": 1.0, "w_agent": 0.0, "w_pose": 0.5}
+    assert step_px("20") == 20.0 and step_px("none") is None
+    for bad in ("0", "-5", "inf", "x"):
+        with pytest.raises(argparse.ArgumentTypeError, match="not a step in px > 0 or 'none'"):
+            step_px(bad)
     for bad in ("1,0", "1,x,0", "0,0,0", "1,-1,0", "1,nan,0"):
         with pytest.raises(argparse.ArgumentTypeError, match="three comma-separated weights"):
             goal_weights(bad)

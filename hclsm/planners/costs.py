@@ -66,7 +66,10 @@ class GoalCost:
     goal_agent: torch.Tensor  # (2,) normalised
     goal_pose: torch.Tensor  # (3,) px, predicted from the goal image
     w_slots: float = 1.0
-    w_agent: float = 1.0
+    # P1's success test weighs the agent's position error (px) like the block's, and at 1.0 this term (squared,
+    # normalised units: 100 px = 0.15) was a tenth of the pose term's (100 px = 2). With relative targets (20 px),
+    # 10 val20 pairs, CEM 64 x 3, the shipped model (2026-12-15, CPU): final distance 8.88 at 1.0, 6.79 at 30.
+    w_agent: float = 30.0
     w_pose: float = 0.02  # per px of keypoint distance
 
     def __call__(self, traj) -> torch.Tensor:

@@ -252,6 +252,10 @@ def test_goal_weights_and_relative_step_reach_the_planner_and_bad_ones_are_refus
     agent.reset(goal_image=np.full((96, 96, 3), 255, np.uint8))
     cost = agent._make_cost(None)
     assert (cost.w_slots, cost.w_agent, cost.w_pose) == (0.0, 0.0, 1.0)
+    assert agent.mpc.relative_step_px == 20.0  # the default: moves of at most 20 px per block
+    absolute = ModelAgent(model, CEM(PlannerConfig(samples=8, iterations=1, elites=2)), "p2", torch.device("cpu"),
+                          relative_step_px=step_px("none"))
+    assert absolute.mpc.relative_step_px is None
 
 
 def test_sb3_wrappers_scale_actions_and_observations():

@@ -29,7 +29,7 @@ from common import write_result  # noqa: E402
 
 from hclsm.data.clips import PushTClips  # noqa: E402
 from hclsm.envs import pusht_sim  # noqa: E402
-from hclsm.planners.mpc import chain_blocks  # noqa: E402
+from hclsm.planners.mpc import chain_blocks, normalised_step  # noqa: E402
 from hclsm.training.checkpoint import load_model  # noqa: E402
 
 CONTEXT, BLOCKS, FRAMESKIP = 3, 5, 5
@@ -43,9 +43,8 @@ def action_sets(model, ep: dict, s: int, K: int, step_px: float, rng: np.random.
     H = BLOCKS * FRAMESKIP
     data = norm.normalize(ep["action"][s:s + H].astype(np.float64))[None].repeat(K, 0)
     blocks = torch.from_numpy(rng.normal(0.0, 0.5, (K, BLOCKS, 2))).float().clamp(-1.0, 1.0)
-    span = torch.tensor(np.asarray(norm.high) - np.asarray(norm.low), dtype=torch.float32)
     anchor = torch.from_numpy(norm.normalize(ep["action"][s - 1].astype(np.float64))).float()
-    rel = chain_blocks(blocks, anchor, 2.0 * step_px / span)
+    rel = chain_blocks(blocks, anchor, normalised_step(norm, step_px))
     return {"data": data.astype(np.float32),
             "absolute": blocks.repeat_interleave(FRAMESKIP, 1).numpy(),
             "relative": rel.repeat_interleave(FRAMESKIP, 1).numpy()}

@@ -36,7 +36,7 @@ if [ ! -f data/gpu/meta/info.json ] || [ ! -f data/val20/meta/info.json ]; then
     tail -7 "$OUT/fwd_sweep.log"
   fi
   [ -n "${BENCH:-}" ] && { wait "$BENCH"; echo "benchmarks done at $(( $(date +%s) - t0 ))s"
-                            tail -4 "$OUT"/gpu_bench.log "$OUT"/fwd_sweep.log 2>/dev/null; }
+                            tail -4 "$OUT"/gpu_bench.log; }
   rm -rf "$RUN" runs/gpu_ship_?
 fi
 # one chunk of run $1 (extra first-call pretrain args after it), its model returned as $OUT/$2

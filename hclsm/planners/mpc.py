@@ -32,6 +32,12 @@ def chain_blocks(deltas: torch.Tensor, anchor: torch.Tensor, step: torch.Tensor)
     return torch.stack(out, 1)
 
 
+def normalised_step(normalizer, px: float, device=None) -> torch.Tensor:
+    """(2,) the size of a `px`-pixel move in the normalised action units of `normalizer` (per axis)."""
+    span = np.asarray(normalizer.high, dtype=np.float64) - np.asarray(normalizer.low, dtype=np.float64)
+    return torch.as_tensor(2.0 * px / span, dtype=torch.float32, device=device)
+
+
 class WorldModelMPC:
     def __init__(self, model, planner: CEM, make_cost: Callable, context: int = 3, execute_blocks: int = 1,
                  device: str | torch.device = "cpu", cuda_graph: bool | None = None, compile_step: bool = False,
@@ -75,13 +81,11 @@ class WorldModelMPC:
         (absolute targets) or `chain_blocks` from this replan's anchor."""
         if self.relative_step_px is None:
             return lambda blocks: blocks
-        norm = self.model.normalizer
         if self.actions:
             anchor = torch.as_tensor(np.asarray(self.actions[-1]), dtype=torch.float32, device=self.device)
         else:  # no action yet: where the agent head puts the agent (normalised action units)
             anchor = self.model.agent_position(state)[0].float().clamp(-1.0, 1.0)
-        span = torch.as_tensor(np.asarray(norm.high) - np.asarray(norm.low), dtype=torch.float32, device=self.device)
-        step = 2.0 * self.relative_step_px / span
+        step = normalised_step(self.model.normalizer, self.relative_step_px, self.device)
         return lambda blocks: chain_blocks(blocks, anchor, step)
 
     @torch.no_grad()

@@ -26,7 +26,8 @@ class HCLSMConfig:
     # "previous" + dyn_grad_to_slots=False are the defaults since 2026-12-14: tiny preset, 1,500 steps on
     # the CPU, FG-ARI 0.736 vs 0.222 in one run, but 0.257 when the same settings were trained again
     # (2026-12-15: a different random stream), so seeds decide more than these settings there
-    # (checkpoints/MODEL_CARD.md); not yet measured on the small preset
+    # (checkpoints/MODEL_CARD.md). On the small preset (H100, 2026-12-15, 1,952 steps, the shipped model)
+    # FG-ARI 0.826 vs 0.230 for the 2026-12-14 model trained without them
     track_init: str = "previous"
     slot_init_noise: float = 0.0  # std of Gaussian noise on the learned slot starts while training (symmetry breaking)
     birth_threshold: float = 0.5  # residual attention a token must exceed for a dead slot to be born there
@@ -64,7 +65,7 @@ class HCLSMConfig:
     w_existence: float = 0.1
     w_jepa: float = 1.0
     # how predicted slots are compared with their targets: "layer_norm" (each vector layer-normed first:
-    # blind to scale, so imagined slots may drift in norm; the shipped model's grew to 2.0x the posteriors'
+    # blind to scale, so imagined slots may drift in norm; the 2026-12-14 model's grew to 2.0x the posteriors'
     # over 25 steps, `hclsm.eval.prediction`'s latent_norm_ratio) or "raw" (squared error over the target's
     # mean square: scale counts too; safe from collapse only when the slots get no gradient from it,
     # dyn_grad_to_slots=False). "raw" with w_rollout_jepa=1 (the defaults since 2026-12-15) on the tiny preset,

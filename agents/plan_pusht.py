@@ -63,8 +63,10 @@ class ModelAgent:
     """WorldModelMPC with the protocol's cost: GoalCost from the goal image (P1) or TaskCost (P2)."""
 
     def __init__(self, model, planner, protocol: str, device, compile_step: bool = False,
-                 goal_weights: dict | None = None, relative_step_px: float | None = RELATIVE_STEP_PX):
+                 goal_weights: dict | None = None, relative_step_px: float | None = RELATIVE_STEP_PX,
+                 correct_agent: bool = True):
         self.model, self.protocol, self.device = model, protocol, device
+        self.correct_agent = correct_agent  # GoalCost.agent_offset from obs["agent_pos"]
         self.goal_cost_args, self.goal_weights = None, goal_weights or {}
         self.mpc = WorldModelMPC(model, planner, self._make_cost, device=device, compile_step=compile_step,
                                  relative_step_px=relative_step_px)
@@ -73,7 +75,10 @@ class ModelAgent:
     def _make_cost(self, state):
         if self.protocol == "p2":
             return TaskCost(self.model)
-        return GoalCost(self.model, **self.goal_cost_args, **self.goal_weights)
+        offset = None
+        if self.correct_agent and self.mpc.observed_agent_pos is not None:
+            offset = self.mpc.observed_agent_pos - self.model.agent_position(state)[0].float()
+        return GoalCost(self.model, **self.goal_cost_args, **self.goal_weights, agent_offset=offset)
 
     @torch.no_grad()
     def reset(self, goal_image=None, **_):
@@ -133,7 +138,8 @@ def build_agent(args, device):
     except CheckpointError as e:
         raise SystemExit(f"error: {e}") from None
     return ModelAgent(model, planner, args.protocol, device, compile_step=args.compile,
-                      goal_weights=args.goal_weights, relative_step_px=args.relative_step), model
+                      goal_weights=args.goal_weights, relative_step_px=args.relative_step,
+                      correct_agent=args.correct_agent), model
 
 
 GOAL_WEIGHTS = ("w_slots", "w_agent", "w_pose")
@@ -225,6 +231,9 @@ def main(argv=None) -> dict:
                    help="hclsm agent: plan each action block as a move of at most PX px from the previous block's "
                         "target (the offline data's policies move at most 40 px per step); 'none': targets "
                         f"anywhere on the table (before 2026-12-15). Default {RELATIVE_STEP_PX:g}")
+    p.add_argument("--no-agent-correction", dest="correct_agent", action="store_false",
+                   help="p1, hclsm agent: let the goal cost read the agent from the agent head alone, not shifted by "
+                        "the head's error on the observed obs['agent_pos'] (the default shifts it)")
     p.add_argument("--compile", action="store_true",
                    help="hclsm agent: imagine with torch.compile'd model steps (the first replan compiles, about "
                         "a minute on a CPU; `benchmarks/planning.py --compile` times both)")

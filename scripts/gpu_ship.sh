@@ -8,7 +8,9 @@
 # With .peer carried (scripts/fetch_peer.sh), the first call also runs benchmarks/ssm_scan.py and the
 # CUDA-only tests on the GPU while the CPU cores generate (the GPU is idle then); the call that finishes
 # the run also times planning with the new model (benchmarks/planning.py --compile); without it, the first
-# call times the scan forward's launch options after generating (benchmarks/ssm_scan.py --fwd-sweep).
+# call times the scan forward's launch options after generating (benchmarks/ssm_scan.py --fwd-sweep), and with
+# FULL_S=SECONDS the whole scan benchmark after that (benchmarks/ssm_scan.py --no-compile).
+# MIX=... sets the training data's --policy-mix (hclsm.data.generate; default its own).
 #   bash scripts/gpu_ship.sh EPISODES STEPS CHUNK_SECONDS [-- EXTRA PRETRAIN ARGS (first call only)]
 set -uo pipefail
 shopt -s nullglob  # runs/gpu_ship_? names only the extra runs that exist
@@ -26,14 +28,18 @@ if [ ! -f data/gpu/meta/info.json ] || [ ! -f data/val20/meta/info.json ]; then
     --overwrite 2>&1 | generation_summary 1 &
   VAL=$!
   python3 -m hclsm.data.generate --out data/gpu --episodes "$EPISODES" --episode-len 200 --workers 13 \
-    --overwrite 2>&1 | generation_summary 2
+    ${MIX:+--policy-mix "$MIX"} --overwrite 2>&1 | generation_summary 2
   wait "$VAL"
   echo "generation done at $(( $(date +%s) - t0 ))s"
-  if [ ! -d .peer ]; then  # without the peer: the scan forward's launch-option sweep, cut at SWEEP_S, on an
+  if [ ! -d .peer ] && [ "${SWEEP_S:-110}" != 0 ]; then  # (SWEEP_S=0: no sweep) without the peer: the scan forward's launch-option sweep, cut at SWEEP_S, on an
     # idle machine (beside generation its default ran 2-7x slower than on an idle card, 2026-12-15)
     mkdir -p "$OUT/bench"
     timeout "${SWEEP_S:-110}" python3 benchmarks/ssm_scan.py --fwd-sweep --out "$OUT/bench" > "$OUT/fwd_sweep.log" 2>&1
     tail -7 "$OUT/fwd_sweep.log"
+    if [ -n "${FULL_S:-}" ]; then  # and, when asked, the whole scan benchmark (every shape, fwd+bwd, one step)
+      timeout "$FULL_S" python3 benchmarks/ssm_scan.py --no-compile --out "$OUT/bench_full" > "$OUT/scan_full.log" 2>&1
+      tail -12 "$OUT/scan_full.log"
+    fi
   fi
   [ -n "${BENCH:-}" ] && { wait "$BENCH"; echo "benchmarks done at $(( $(date +%s) - t0 ))s"
                             tail -4 "$OUT"/gpu_bench.log; }

@@ -252,10 +252,44 @@ def test_goal_weights_and_relative_step_reach_the_planner_and_bad_ones_are_refus
     agent.reset(goal_image=np.full((96, 96, 3), 255, np.uint8))
     cost = agent._make_cost(None)
     assert (cost.w_slots, cost.w_agent, cost.w_pose) == (0.0, 0.0, 1.0)
+    assert cost.agent_offset is None  # no observation yet: nothing to correct the agent head by
     assert agent.mpc.relative_step_px == 20.0  # the default: moves of at most 20 px per block
     absolute = ModelAgent(model, CEM(PlannerConfig(samples=8, iterations=1, elites=2)), "p2", torch.device("cpu"),
                           relative_step_px=step_px("none"))
     assert absolute.mpc.relative_step_px is None
+
+
+def test_goal_cost_reads_the_agent_shifted_by_the_heads_error_on_the_observed_position(dream_checkpoint):
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from agents.plan_pusht import ModelAgent
+    from hclsm.training.checkpoint import load_model
+
+    model = load_model(dream_checkpoint)
+    obs = {"pixels": np.full((96, 96, 3), 255, np.uint8), "agent_pos": np.array([100.0, 200.0], np.float32)}
+    costs = {}
+    for correct in (True, False):
+        agent = ModelAgent(model, CEM(PlannerConfig(samples=8, iterations=1, elites=2, horizon=2)), "p1",
+                           torch.device("cpu"), correct_agent=correct)
+        agent.reset(goal_image=np.full((96, 96, 3), 255, np.uint8))
+        agent.act(obs, None)
+        costs[correct] = agent._make_cost(agent.mpc.last_state)
+    with torch.no_grad():
+        head = model.agent_position(agent.mpc.last_state)[0]
+    observed = torch.as_tensor(model.normalizer.normalize(obs["agent_pos"].astype(np.float64)), dtype=torch.float32)
+    torch.testing.assert_close(costs[True].agent_offset, observed - head)
+    assert costs[False].agent_offset is None
+    # a state the head reads at `head` is costed as if it were at the observed position
+    goal = costs[True].goal_agent
+    traj = model.imagine(agent.mpc.last_state, torch.zeros(1, 1, 2))
+    with torch.no_grad():
+        read = model.agent_position(traj)[:, -1]
+        c_on, c_off = costs[True](traj), costs[False](traj)
+    w = costs[True].w_agent
+    expected = w * (((read + observed - head - goal) ** 2).sum(-1) - ((read - goal) ** 2).sum(-1))
+    torch.testing.assert_close(c_on - c_off, expected, rtol=1e-4, atol=1e-5)
 
 
 def test_sb3_wrappers_scale_actions_and_observations():
@@ -397,12 +431,15 @@ def test_relative_mpc_executes_targets_within_the_step_of_the_last_action():
     agent = WorldModelMPC(model, CEM(cfg), lambda state: TaskCost(model), relative_step_px=10.0)
     obs = {"pixels": np.full((96, 96, 3), 255, np.uint8), "agent_pos": np.array([100.0, 200.0], np.float32)}
     acts = [agent.act(obs)]
-    with torch.no_grad():
-        head = model.normalizer.unnormalize(model.agent_position(agent.last_state)[0].clamp(-1, 1).double()).numpy()
     acts += [agent.act(obs) for _ in range(5)]  # one block of 2 env steps per replan: 3 replans
     per_px = (np.asarray(model.normalizer.high) - np.asarray(model.normalizer.low)) / 512.0
     tol = 10.0 * per_px + 1e-3
-    assert np.all(np.abs(acts[0] - head) <= tol)  # first block: from the agent head's reading
+    assert np.all(np.abs(acts[0] - obs["agent_pos"]) <= tol)  # first block: from the observed agent position
+    blind = WorldModelMPC(model, CEM(cfg), lambda state: TaskCost(model), relative_step_px=10.0)
+    first = blind.act({"pixels": obs["pixels"]})  # no agent_pos in the observation: from the agent head
+    with torch.no_grad():
+        head = model.normalizer.unnormalize(model.agent_position(blind.last_state)[0].clamp(-1, 1).double()).numpy()
+    assert np.all(np.abs(first - head) <= tol) and np.abs(first - obs["agent_pos"]).max() > 10.0
     for b in (0, 2, 4):
         np.testing.assert_array_equal(acts[b], acts[b + 1])  # a block repeats its target
     for b in (2, 4):

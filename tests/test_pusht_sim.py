@@ -99,3 +99,16 @@ def test_restore_rejects_bad_state():
         ps.restore(env, np.zeros(5))
     with pytest.raises(ValueError, match="non-finite"):
         ps.restore(env, np.full(10, np.nan))
+
+
+def test_blocks_policy_holds_each_target_for_a_block_and_moves_it_at_most_block_step():
+    from hclsm.data.policies import BLOCK_STEPS
+
+    states, actions, contacts = _record(seed=1, steps=200, kind="blocks")
+    pol = Policy(kind="blocks", noise=3.0, rng=np.random.default_rng(1))
+    blocks = actions.reshape(-1, BLOCK_STEPS, 2)
+    assert (blocks == blocks[:, :1]).all(), "a target must be held for BLOCK_STEPS steps"
+    moves = np.linalg.norm(np.diff(blocks[:, 0], axis=0), axis=1)
+    assert moves.max() <= pol.block_step + 1e-3 and moves.max() > 0.3 * pol.block_step
+    assert np.linalg.norm(actions[0] - states[0, 6:8]) <= pol.block_step + 1e-3  # first block: from the agent
+    assert (contacts > 0).sum() > 20, "blocks of moves aimed near the block must push it (seed 1: 97% contact)"

@@ -71,11 +71,16 @@ class GoalCost:
     # 10 val20 pairs, CEM 64 x 3, the shipped model (2026-12-15, CPU): final distance 8.88 at 1.0, 6.79 at 30.
     w_agent: float = 30.0
     w_pose: float = 0.02  # per px of keypoint distance
+    # (2,) normalised: observed agent position minus the agent head's reading of the current state, added to
+    # every imagined reading, so the head's error on the present (15 px on val20) does not count as distance
+    agent_offset: torch.Tensor | None = None
 
     def __call__(self, traj) -> torch.Tensor:
         last = traj.slots[:, -1], traj.alive[:, -1]
         c = self.w_slots * slot_set_distance(last[0], self.goal_slots, self.goal_alive)
         agent = self.model.agent_position(traj)[:, -1]
+        if self.agent_offset is not None:
+            agent = agent + self.agent_offset
         c = c + self.w_agent * ((agent - self.goal_agent) ** 2).sum(-1)
         pose = pose_to_world(self.model.block_pose(traj)[:, -1])
         return c + self.w_pose * pose_distance(pose, self.goal_pose)

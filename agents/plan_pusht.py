@@ -298,7 +298,8 @@ def main(argv=None) -> dict:
             "device_name": torch.cuda.get_device_name(0) if device.type == "cuda" else "cpu",
             "planner_sizes": vars(planner.cfg) if planner else None,
             "checkpoint": args.checkpoint or "shipped", "goal_weights": args.goal_weights,
-            "relative_step_px": args.relative_step, "wall_s": time.perf_counter() - t_start,
+            "relative_step_px": args.relative_step, "agent_correction": args.correct_agent,
+            "wall_s": time.perf_counter() - t_start,
             "date": time.strftime("%Y-%m-%d")}
         (out / "results.json").write_text(json.dumps(
             {"summary": summary, "episodes": [vars(r) for r in results]}, indent=1, default=float))

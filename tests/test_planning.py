@@ -207,8 +207,9 @@ def test_vector_env_after_one_autoreset_continues_like_a_fresh_single_env(dream_
 @pytest.mark.xfail(strict=True, reason=(
     "known shortfall, measured 2026-12-13: CEM on CPU-trained tiny models ends farther from P1 goals than "
     "uniform random actions (checkpoints/hclsm_tiny_cpu.pt over 10 val20 pairs: 20.5 vs 12.5, "
-    "scripts/evaluate_shipped.sh); still so on 2026-12-15 with 20 px moves per block. The shipped small model "
-    "with that planner ends nearer than random (6.79 vs 12.5, README). strict: remove this marker once it passes."))
+    "scripts/evaluate_shipped.sh); still so on 2026-12-15 with 20 px moves per block and the observed-agent "
+    "correction. The shipped small model with that planner ends nearer than random (50 val20 pairs: 6.03 vs "
+    "12.01, success 0.22 vs 0.14, README). strict: remove this marker once it passes."))
 def test_mpc_on_a_tiny_trained_model_beats_random_on_p1_cost(tiny_run, tiny_dataset):
     import sys
     from pathlib import Path

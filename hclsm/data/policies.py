@@ -11,8 +11,10 @@ target (not from the agent), 70% of the time toward a point near the block. The 
 policies steer the target 40 px ahead of the agent toward a waypoint held for several steps,
 so the agent's motion follows from its recent velocity as well as from the action; a model
 trained only on them need not learn what a held or reversed target does, which is what a
-planner asks it (2026-12-15: the shipped model's imagined agent was 60-160 px off after 25
-steps of 20 px moves, benchmarks/planner_actions.py).
+planner asks it (2026-12-15: the shipped model's agent head on imagined states was 53 px off after
+25 steps of 20 px moves in which the agent moved 35, benchmarks/results/planner_actions.md). Not a
+default: on the tiny preset a quarter of "blocks" episodes did not lower that drift
+(benchmarks/results/blocks_policy_tiny/); the small preset is untried.
 """
 
 from __future__ import annotations

@@ -31,8 +31,9 @@ if [ ! -f data/gpu/meta/info.json ] || [ ! -f data/val20/meta/info.json ]; then
     ${MIX:+--policy-mix "$MIX"} --overwrite 2>&1 | generation_summary 2
   wait "$VAL"
   echo "generation done at $(( $(date +%s) - t0 ))s"
-  if [ ! -d .peer ] && [ "${SWEEP_S:-110}" != 0 ]; then  # (SWEEP_S=0: no sweep) without the peer: the scan forward's launch-option sweep, cut at SWEEP_S, on an
-    # idle machine (beside generation its default ran 2-7x slower than on an idle card, 2026-12-15)
+  # without the peer: the scan forward's launch-option sweep, cut at SWEEP_S (0: none), on an idle machine
+  # (beside generation its default ran 2-7x slower than on an idle card, 2026-12-15)
+  if [ ! -d .peer ] && [ "${SWEEP_S:-110}" != 0 ]; then
     mkdir -p "$OUT/bench"
     timeout "${SWEEP_S:-110}" python3 benchmarks/ssm_scan.py --fwd-sweep --out "$OUT/bench" > "$OUT/fwd_sweep.log" 2>&1
     tail -7 "$OUT/fwd_sweep.log"

@@ -47,8 +47,9 @@ class WorldModelMPC:
         kernels; the first replan compiles, ~1 min on a CPU), the start state's history padded to the
         model's window so every step has one shape. relative_step_px: plan each block's target as a move of
         at most this many px from the previous block's (`chain_blocks`, anchored at the last executed action,
-        before the first at obs["agent_pos"], else the agent head's reading), not anywhere on the table: the offline data never
-        moves the target more than 40 px from the agent, so far targets are actions the model never saw."""
+        before the first at obs["agent_pos"], else the agent head's reading), not anywhere on the table: the
+        offline data never moves the target more than 40 px from the agent, so far targets are actions the
+        model never saw."""
         if relative_step_px is not None and not relative_step_px > 0:
             raise ValueError(f"relative_step_px must be > 0 px (or None for absolute targets), got {relative_step_px}")
         self.relative_step_px = relative_step_px
@@ -69,7 +70,7 @@ class WorldModelMPC:
         self.latencies: list[float] = []
         self.last_plan: torch.Tensor | None = None
         self.last_state = None
-        self.observed_agent_pos: torch.Tensor | None = None  # (2,) normalised, from obs["agent_pos"] if given
+        self.observed_agent_pos: torch.Tensor | None = None  # (2,) normalised obs["agent_pos"] at the last replan
 
     def _state(self):
         f = torch.from_numpy(np.stack(self.frames)).permute(0, 3, 1, 2)[None].to(self.device)
@@ -97,11 +98,11 @@ class WorldModelMPC:
         if pixels.shape != (96, 96, 3):
             raise ValueError(f"obs['pixels'] must be (96, 96, 3) uint8, got {pixels.shape}")
         self.frames.append(pixels)
-        if obs.get("agent_pos") is not None:
-            pos = self.model.normalizer.normalize(np.asarray(obs["agent_pos"], dtype=np.float64))
-            self.observed_agent_pos = torch.as_tensor(pos, dtype=torch.float32, device=self.device)
         if not self.queue:
             t0 = time.perf_counter()
+            if obs.get("agent_pos") is not None:  # read by _targets and by make_cost, both only at a replan
+                pos = self.model.normalizer.normalize(np.asarray(obs["agent_pos"], dtype=np.float64))
+                self.observed_agent_pos = torch.as_tensor(pos, dtype=torch.float32, device=self.device)
             state = self._state()
             cost = self.make_cost(state)
             K = self.planner.cfg.samples

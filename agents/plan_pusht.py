@@ -45,6 +45,10 @@ P1_SIZES = dict(samples=300, iterations=30, elites=30, horizon=5, frameskip=5)  
 # shipped model, 10 val20 pairs, CEM 64 x 3 (2026-12-15, CPU): final distance 16.88 absolute, 10.59 / 8.88 /
 # 10.21 with 40 / 20 / 10 px; P2, 3 CPU episodes: avg max reward 0.010 absolute, 0.047 with 20 px.
 RELATIVE_STEP_PX = 20.0
+# The costs count imagined block motion only once the agent path (agent dynamics) has come this close to the
+# T (hclsm.planners.costs.contact_gate). P1, 50 val20 pairs, CEM 64 x 3, horizon 3, shipped model, reader and
+# agent dynamics (2026-12-15, CPU): success 0.34 with the gate at 45 px, 0.24 without (README).
+CONTACT_PX = 45.0
 
 
 class RandomAgent:
@@ -60,36 +64,77 @@ class RandomAgent:
 
 
 class ModelAgent:
-    """WorldModelMPC with the protocol's cost: GoalCost from the goal image (P1) or TaskCost (P2)."""
+    """WorldModelMPC with the protocol's cost: GoalCost from the goal image (P1) or TaskCost (P2).
+
+    Both costs shift imagined agent readings by the agent head's error on the observed obs["agent_pos"]
+    (correct_agent). With a `reader` (hclsm.world_model.state_reader) they also shift imagined block poses
+    by the pose head's error on the present frame as the reader reads it, and P1's goal agent position and
+    block pose are the reader's reading of the goal image, not the heads'."""
 
     def __init__(self, model, planner, protocol: str, device, compile_step: bool = False,
                  goal_weights: dict | None = None, relative_step_px: float | None = RELATIVE_STEP_PX,
-                 correct_agent: bool = True):
-        self.model, self.protocol, self.device = model, protocol, device
-        self.correct_agent = correct_agent  # GoalCost.agent_offset from obs["agent_pos"]
+                 correct_agent: bool = True, reader=None, agent_dynamics=None, contact_px: float | None = None):
+        self.model, self.protocol, self.device, self.reader = model, protocol, device, reader
+        self.agent_dynamics = agent_dynamics  # hclsm.world_model.agent_dynamics: the costs' agent_path
+        self.contact_px = contact_px  # the costs' contact gate (needs agent dynamics)
+        self.correct_agent = correct_agent  # the costs' agent_offset from obs["agent_pos"]
         self.goal_cost_args, self.goal_weights = None, goal_weights or {}
         self.mpc = WorldModelMPC(model, planner, self._make_cost, device=device, compile_step=compile_step,
                                  relative_step_px=relative_step_px)
         self.latencies = self.mpc.latencies
 
     def _make_cost(self, state):
+        offsets = self._offsets(state)
         if self.protocol == "p2":
-            return TaskCost(self.model)
-        offset = None
+            return TaskCost(self.model, **offsets)
+        return GoalCost(self.model, **self.goal_cost_args, **self.goal_weights, **offsets)
+
+    def _offsets(self, state) -> dict:
+        """The heads' errors on the present: agent_offset from obs["agent_pos"] (if correct_agent), pose_offset
+        from the reader's reading of the last frame (if a reader); None where there is nothing to read. And
+        agent_path, the agent dynamics from the observed positions, when there are dynamics and a position."""
+        agent = pose = path = None
         if self.correct_agent and self.mpc.observed_agent_pos is not None:
-            offset = self.mpc.observed_agent_pos - self.model.agent_position(state)[0].float()
-        return GoalCost(self.model, **self.goal_cost_args, **self.goal_weights, agent_offset=offset)
+            agent = self.mpc.observed_agent_pos - self.model.agent_position(state)[0].float()
+        block_now = None  # the block's present pose, for the contact gate: the reader's, else the pose head's
+        if self.reader is not None and self.mpc.frames:
+            _, read = self.reader.read(self._frame(self.mpc.frames[-1]))
+            pose, block_now = read[0] - pose_to_world(self.model.block_pose(state)[0]), read[0]
+        elif self.contact_px is not None and self.agent_dynamics is not None:
+            block_now = pose_to_world(self.model.block_pose(state)[0])
+        if self.agent_dynamics is not None and self.mpc.agent_px:
+            path = self._agent_path()
+        return {"agent_offset": agent, "pose_offset": pose, "agent_path": path, "block_now": block_now,
+                "contact_px": self.contact_px}
+
+    def _agent_path(self):
+        """(K, H, 2) normalised actions -> (K, H, 2) normalised agent positions, from the last two observed
+        positions and the last executed action (before any: as if the agent had been holding still there)."""
+        norm, dev = self.model.normalizer, self.device
+        hist = [torch.as_tensor(p, dtype=torch.float32, device=dev) for p in self.mpc.agent_px]
+        p_now, p_prev = hist[-1], hist[0]
+        a_prev = p_now
+        if self.mpc.actions:
+            a_prev = norm.unnormalize(torch.as_tensor(self.mpc.actions[-1], dtype=torch.float32, device=dev))
+        dyn = self.agent_dynamics
+        return lambda actions: norm.normalize(dyn.rollout(p_now, p_prev, a_prev, norm.unnormalize(actions)))
+
+    def _frame(self, pixels: np.ndarray) -> torch.Tensor:
+        """(96, 96, 3) uint8 -> (1, 3, 96, 96) on the device."""
+        return torch.from_numpy(np.ascontiguousarray(pixels)).permute(2, 0, 1)[None].to(self.device)
 
     @torch.no_grad()
     def reset(self, goal_image=None, **_):
         self.mpc.reset()
         self.latencies = self.mpc.latencies
         if goal_image is not None:
-            f = torch.from_numpy(goal_image).permute(2, 0, 1)[None, None].to(self.device)
-            g = self.model.observe(f)
-            self.goal_cost_args = dict(goal_slots=g.slots[0], goal_alive=g.alive[0],
-                                       goal_agent=self.model.agent_position(g)[0],
-                                       goal_pose=pose_to_world(self.model.block_pose(g)[0]))
+            f = self._frame(goal_image)
+            g = self.model.observe(f[:, None])
+            agent, pose = self.model.agent_position(g)[0], pose_to_world(self.model.block_pose(g)[0])
+            if self.reader is not None:
+                agent_px, pose = (v[0] for v in self.reader.read(f))
+                agent = self.model.normalizer.normalize(agent_px.double()).float()
+            self.goal_cost_args = dict(goal_slots=g.slots[0], goal_alive=g.alive[0], goal_agent=agent, goal_pose=pose)
 
     def act(self, obs, env):
         return self.mpc.act(obs)
@@ -132,14 +177,24 @@ def build_agent(args, device):
     if args.agent != "hclsm":
         raise SystemExit(f"error: unknown --agent {args.agent!r}; use hclsm, random, oracle-cem or sb3:PATH")
     from hclsm.training.checkpoint import CheckpointError, load_model
+    from hclsm.world_model.agent_dynamics import AgentDynamics
+    from hclsm.world_model.state_reader import load_reader
+
+    def chosen(value):  # "shipped" -> the default file (None), "none" -> not used (False), else the path
+        return None if value == "shipped" else (False if value.lower() == "none" else value)
 
     try:
         model = load_model(args.checkpoint, device=device)
-    except CheckpointError as e:
+        reader = chosen(args.reader)
+        reader = load_reader(reader, device) if reader is not False else None
+        dyn = chosen(args.agent_dynamics)
+        dyn = AgentDynamics.load(dyn) if dyn is not False else None
+    except (CheckpointError, ValueError) as e:
         raise SystemExit(f"error: {e}") from None
     return ModelAgent(model, planner, args.protocol, device, compile_step=args.compile,
                       goal_weights=args.goal_weights, relative_step_px=args.relative_step,
-                      correct_agent=args.correct_agent), model
+                      correct_agent=args.correct_agent, reader=reader, agent_dynamics=dyn,
+                      contact_px=args.contact_px), model
 
 
 GOAL_WEIGHTS = ("w_slots", "w_agent", "w_pose")
@@ -158,8 +213,8 @@ def goal_weights(text: str) -> dict:
     return dict(zip(GOAL_WEIGHTS, w, strict=True))
 
 
-def step_px(text: str) -> float | None:
-    """--relative-step PX: a finite number of px > 0, or "none" (absolute targets)."""
+def px_or_none(text: str, what: str, example: str) -> float | None:
+    """A finite number of px > 0, or "none"; else an argparse error naming `what` and an `example`."""
     if text.strip().lower() == "none":
         return None
     try:
@@ -167,9 +222,18 @@ def step_px(text: str) -> float | None:
     except ValueError:
         v = float("nan")
     if not (np.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"{text!r} is not a step in px > 0 or 'none', e.g. 20 (the default; the "
-                                         f"data moves at most 40)")
+        raise argparse.ArgumentTypeError(f"{text!r} is not {what} in px > 0 or 'none', e.g. {example}")
     return v
+
+
+def step_px(text: str) -> float | None:
+    """--relative-step PX, or "none" (absolute targets)."""
+    return px_or_none(text, "a step", f"{RELATIVE_STEP_PX:g} (the default; the data moves at most 40)")
+
+
+def contact_px(text: str) -> float | None:
+    """--contact-px PX, or "none" (no contact gate)."""
+    return px_or_none(text, "a distance", f"{CONTACT_PX:g} (the default)")
 
 
 def planner_of(agent):
@@ -205,7 +269,8 @@ def plot_coverage(path: Path, results, title: str) -> None:
     plt.close(fig)
 
 
-def main(argv=None) -> dict:
+def make_parser() -> argparse.ArgumentParser:
+    """The command line of this script (also read by benchmarks that build the same agents: build_agent)."""
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--protocol", choices=("p1", "p2"), default="p2")
     p.add_argument("--agent", default="hclsm", help="hclsm | random | oracle-cem | sb3:PATH")
@@ -232,12 +297,28 @@ def main(argv=None) -> dict:
                         "target (the offline data's policies move at most 40 px per step); 'none': targets "
                         f"anywhere on the table (before 2026-12-15). Default {RELATIVE_STEP_PX:g}")
     p.add_argument("--no-agent-correction", dest="correct_agent", action="store_false",
-                   help="p1, hclsm agent: let the goal cost read the agent from the agent head alone, not shifted by "
-                        "the head's error on the observed obs['agent_pos'] (the default shifts it)")
+                   help="hclsm agent: let the cost read the agent from the agent head alone, not shifted by the "
+                        "head's error on the observed obs['agent_pos'] (the default shifts it)")
+    p.add_argument("--reader", default="shipped", metavar="PATH",
+                   help="hclsm agent: the state reader (python -m hclsm.training.fit_reader) that corrects the pose "
+                        "head on the present frame and, in p1, reads the goal image's agent position and block pose; "
+                        "'shipped' (default): checkpoints/state_reader.pt; 'none': the model's heads alone")
+    p.add_argument("--agent-dynamics", default="shipped", metavar="PATH",
+                   help="hclsm agent: the agent's proprioceptive dynamics (python -m hclsm.training.fit_agent_dynamics) "
+                        "that the costs predict the agent with, from obs['agent_pos'] and the planned actions, in place "
+                        "of the model's agent head; 'shipped' (default): checkpoints/agent_dynamics.json; 'none': "
+                        "the head")
+    p.add_argument("--contact-px", type=contact_px, default=CONTACT_PX, metavar="PX",
+                   help="hclsm agent with agent dynamics: count imagined block motion only once the predicted agent "
+                        f"path has come within PX px of the T's outline; 'none': off. Default {CONTACT_PX:g}")
     p.add_argument("--compile", action="store_true",
                    help="hclsm agent: imagine with torch.compile'd model steps (the first replan compiles, about "
                         "a minute on a CPU; `benchmarks/planning.py --compile` times both)")
-    args = p.parse_args(argv)
+    return p
+
+
+def main(argv=None) -> dict:
+    args = make_parser().parse_args(argv)
     device = torch.device(args.device)
     if device.type == "cpu" and "OMP_NUM_THREADS" not in os.environ:
         # Planning runs thousands of small ops: one imagine of 16 x 25 took 0.25 s on 1 thread and 3.1 s on
@@ -299,6 +380,9 @@ def main(argv=None) -> dict:
             "planner_sizes": vars(planner.cfg) if planner else None,
             "checkpoint": args.checkpoint or "shipped", "goal_weights": args.goal_weights,
             "relative_step_px": args.relative_step, "agent_correction": args.correct_agent,
+            "reader": args.reader if args.agent == "hclsm" else None,
+            "agent_dynamics": args.agent_dynamics if args.agent == "hclsm" else None,
+            "contact_px": args.contact_px if args.agent == "hclsm" else None,
             "wall_s": time.perf_counter() - t_start,
             "date": time.strftime("%Y-%m-%d")}
         (out / "results.json").write_text(json.dumps(

@@ -36,6 +36,15 @@ def tee_keypoints(pose):
     return TEE_RECTS.reshape(8, 2) @ np.swapaxes(rot, -1, -2) + pose[..., None, :2]
 
 
+def tee_outline(pose: torch.Tensor, per_edge: int = 4) -> torch.Tensor:
+    """pose (3,) = (x, y, angle) px -> (8 * per_edge, 2) points along the T's two rectangles' edges, corners
+    included, at most 120 / per_edge px apart (torch)."""
+    k = tee_keypoints(pose).reshape(2, 4, 2)
+    nxt = k.roll(-1, dims=1)
+    f = torch.arange(per_edge, dtype=pose.dtype, device=pose.device)[:, None, None, None] / per_edge  # (E,1,1,1)
+    return (k + f * (nxt - k)).reshape(-1, 2)
+
+
 def tee_polygons(pose) -> list[np.ndarray]:
     """World-frame vertices of the two rectangles, [(4, 2), (4, 2)] (numpy)."""
     k = tee_keypoints(np.asarray(pose, dtype=np.float64))

@@ -32,3 +32,22 @@ def tiny_run(tiny_dataset, tmp_path_factory):
                  progress=False)
     before = tr.validate()
     return before, tr.fit(), train
+
+
+@pytest.fixture(scope="session")
+def dream_checkpoint(tmp_path_factory):
+    """An untrained tiny model saved as a checkpoint: the env's plumbing does not need a good model."""
+    import torch
+
+    from hclsm.config import HCLSMConfig
+    from hclsm.data.normalize import ActionNormalizer
+    from hclsm.training.checkpoint import FORMAT, save_atomic
+    from hclsm.world_model.model import HCLSM
+
+    torch.manual_seed(0)
+    cfg = HCLSMConfig.preset("tiny")
+    m = HCLSM(cfg)
+    path = tmp_path_factory.mktemp("ck") / "tiny.pt"
+    save_atomic({"format": FORMAT, "config": cfg.to_dict(), "normalizer": ActionNormalizer.world().to_dict(),
+                 "model": m.state_dict()}, path)
+    return path

@@ -72,6 +72,30 @@ def test_p2_cost_scores_the_best_step_and_rewards_success():
     assert c2[1] < c2[0]
 
 
+def test_contact_gate_keeps_an_untouched_block_where_it_is():
+    from shapely.geometry import Point, Polygon
+
+    from hclsm.geometry import tee_outline, tee_polygons
+    from hclsm.planners.costs import contact_gate, gated_pose
+
+    block = torch.tensor([256.0, 256.0, 0.7], dtype=torch.float64)
+    pts = tee_outline(block)
+    assert pts.shape == (32, 2)
+    boundary = Polygon(tee_polygons(block.numpy())[0]).boundary.union(Polygon(tee_polygons(block.numpy())[1]).boundary)
+    assert max(boundary.distance(Point(*p)) for p in pts.numpy()) < 1e-9  # every point on an edge
+    # path 0 stays 200 px away; path 1 passes 10 px from a corner at step 2 and leaves again
+    corner = pts[0]
+    far = corner + torch.tensor([200.0, 200.0], dtype=torch.float64)
+    path = torch.stack([far.expand(4, 2), torch.stack([far, far, corner + 10.0 / 2 ** 0.5, far])])
+    g = contact_gate(path, block, radius_px=45.0)
+    assert g[0].max() < 1e-6
+    assert g[1, :2].max() < 1e-6 and g[1, 2:].min() > 0.99  # touched at step 2: moved from then on
+    pose = torch.tensor([[300.0, 200.0, 0.7 + 2 * np.pi - 0.1]], dtype=torch.float64)
+    torch.testing.assert_close(gated_pose(pose, block, torch.zeros(1)), block[None])
+    moved = gated_pose(pose, block, torch.full((1,), 0.5))
+    torch.testing.assert_close(moved, torch.tensor([[278.0, 228.0, 0.65]], dtype=torch.float64))  # angle wrapped
+
+
 def test_planner_config_rejects_bad_sizes():
     with pytest.raises(ValueError, match="elites"):
         PlannerConfig(samples=10, elites=20)
@@ -116,21 +140,6 @@ def test_oracle_solves_a_p2_episode_and_commits_to_the_successful_plan():
     (res,) = protocols.run_p2(agent, [1003], max_steps=100)
     assert res.success and res.max_reward == 1.0, (res.steps, res.max_reward)
     assert res.steps > 5 * len(res.latencies)  # at least one plan ran past the usual 5-step block
-
-
-@pytest.fixture(scope="module")
-def dream_checkpoint(tmp_path_factory):
-    """An untrained tiny model saved as a checkpoint: the env's plumbing does not need a good model."""
-    from hclsm.data.normalize import ActionNormalizer
-    from hclsm.training.checkpoint import FORMAT, save_atomic
-
-    torch.manual_seed(0)
-    cfg = HCLSMConfig.preset("tiny")
-    m = HCLSM(cfg)
-    path = tmp_path_factory.mktemp("ck") / "tiny.pt"
-    save_atomic({"format": FORMAT, "config": cfg.to_dict(), "normalizer": ActionNormalizer.world().to_dict(),
-                 "model": m.state_dict()}, path)
-    return path
 
 
 @pytest.mark.parametrize("obs_type", ["pixels_agent_pos", "latent"])
@@ -236,14 +245,17 @@ def test_goal_weights_and_relative_step_reach_the_planner_and_bad_ones_are_refus
     from pathlib import Path
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from agents.plan_pusht import ModelAgent, goal_weights, step_px
+    from agents.plan_pusht import ModelAgent, contact_px, goal_weights, step_px
     from hclsm.training.checkpoint import load_model
 
     assert goal_weights("1,0,0.5") == {"w_slots": 1.0, "w_agent": 0.0, "w_pose": 0.5}
     assert step_px("20") == 20.0 and step_px("none") is None
+    assert contact_px("45") == 45.0 and contact_px("None") is None
     for bad in ("0", "-5", "inf", "x"):
         with pytest.raises(argparse.ArgumentTypeError, match="not a step in px > 0 or 'none'"):
             step_px(bad)
+        with pytest.raises(argparse.ArgumentTypeError, match="not a distance in px > 0 or 'none', e.g. 45"):
+            contact_px(bad)
     for bad in ("1,0", "1,x,0", "0,0,0", "1,-1,0", "1,nan,0"):
         with pytest.raises(argparse.ArgumentTypeError, match="three comma-separated weights"):
             goal_weights(bad)

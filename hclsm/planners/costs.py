@@ -7,18 +7,22 @@
 - `p2_cost`: the P2 score of a trajectory from its keypoint distances and coverages: its best step.
 - `TaskCost`: P2 (push the T onto its target) on the model: `p2_cost` of the predicted block pose and
   of the coverage the reward head implies, plus an approach term (reach the block before pushing it).
+- Both can read the agent from an `agent_path` (the agent's own dynamics on the imagined actions) instead
+  of the agent head, shift the block by the pose head's error on the present (`pose_offset`), and hold an
+  untouched block still (`contact_gate`, `gated_pose`).
 """
 
 from __future__ import annotations
 
 import functools
 import itertools
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 
-from hclsm.geometry import GOAL_POSE, tee_keypoints
+from hclsm.geometry import GOAL_POSE, tee_keypoints, tee_outline
 
 
 @functools.lru_cache(maxsize=None)
@@ -51,6 +55,23 @@ def pose_to_world(pose4: torch.Tensor) -> torch.Tensor:
     return torch.cat([xy, torch.atan2(pose4[..., 3], pose4[..., 2])[..., None]], -1)
 
 
+def contact_gate(agent_px: torch.Tensor, block_now: torch.Tensor, radius_px: float, soft_px: float = 5.0) -> torch.Tensor:
+    """agent_px (K, H, 2) imagined agent path, block_now (3,) px -> (K, H) in (0, 1): about 1 from the first
+    step at which the path has come within radius_px of the T's outline, about 0 before (a block nobody has
+    touched has not moved)."""
+    pts = tee_outline(block_now.to(agent_px.dtype))  # (P, 2)
+    d = (agent_px[:, :, None] - pts).norm(dim=-1).amin(-1)  # (K, H)
+    return torch.sigmoid((radius_px - d.cummin(1).values) / soft_px)
+
+
+def gated_pose(pose: torch.Tensor, block_now: torch.Tensor, gate: torch.Tensor) -> torch.Tensor:
+    """Imagined poses (..., 3) moved back toward block_now (3,) px: block_now + gate * (pose - block_now),
+    the angle difference wrapped to (-pi, pi]."""
+    d = pose - block_now
+    d = torch.cat([d[..., :2], torch.remainder(d[..., 2:] + torch.pi, 2 * torch.pi) - torch.pi], -1)
+    return block_now + gate[..., None] * d
+
+
 def pose_distance(pose: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
     """Mean keypoint distance (px): pose (..., 3), goal (3,) or broadcastable -> (...)."""
     return (tee_keypoints(pose) - tee_keypoints(goal)).norm(dim=-1).mean(-1)
@@ -74,16 +95,46 @@ class GoalCost:
     # (2,) normalised: observed agent position minus the agent head's reading of the current state, added to
     # every imagined reading, so the head's error on the present (15 px on val20) does not count as distance
     agent_offset: torch.Tensor | None = None
+    # (3,) px, px, rad: the same for the block pose, from a better reading of the present frame than the pose
+    # head's (hclsm.world_model.state_reader), so the head's error on the present does not count either
+    pose_offset: torch.Tensor | None = None
+    # (K, H, 2) normalised actions -> (K, H, 2) normalised agent positions, e.g. AgentDynamics from the observed
+    # positions (hclsm.world_model.agent_dynamics); in place of the agent head and agent_offset when given
+    agent_path: Callable | None = None
+    # with agent_path and block_now ((3,) px, the block's present pose): imagined block poses count as moved
+    # only once the agent path has come within contact_px of the T (contact_gate); the pose head's imagined
+    # motion of a block the agent never reaches is the model's error, and planners chased it
+    block_now: torch.Tensor | None = None
+    contact_px: float | None = None
 
     def __call__(self, traj) -> torch.Tensor:
         last = traj.slots[:, -1], traj.alive[:, -1]
         c = self.w_slots * slot_set_distance(last[0], self.goal_slots, self.goal_alive)
-        agent = self.model.agent_position(traj)[:, -1]
-        if self.agent_offset is not None:
-            agent = agent + self.agent_offset
+        agent = imagined_agent(self, traj)
         c = c + self.w_agent * ((agent - self.goal_agent) ** 2).sum(-1)
-        pose = pose_to_world(self.model.block_pose(traj)[:, -1])
+        pose = imagined_pose(self, traj)[:, -1]
         return c + self.w_pose * pose_distance(pose, self.goal_pose)
+
+
+def imagined_agent(cost, traj) -> torch.Tensor:
+    """(K, 2) normalised agent position at the end of `traj`: cost.agent_path of its actions when the cost has
+    one, else the agent head's reading shifted by cost.agent_offset (if any)."""
+    if cost.agent_path is not None:
+        return cost.agent_path(traj.actions)[:, -1]
+    agent = cost.model.agent_position(traj)[:, -1]
+    return agent if cost.agent_offset is None else agent + cost.agent_offset
+
+
+def imagined_pose(cost, traj) -> torch.Tensor:
+    """(K, H, 3) px block poses along `traj`: the pose head's, shifted by cost.pose_offset (if any), and gated by
+    contact (`contact_gate`) when the cost has contact_px, an agent_path and block_now."""
+    pose = pose_to_world(cost.model.block_pose(traj))
+    if cost.pose_offset is not None:
+        pose = pose + cost.pose_offset
+    if cost.contact_px is not None and cost.agent_path is not None and cost.block_now is not None:
+        agent_px = cost.model.normalizer.unnormalize(cost.agent_path(traj.actions))
+        pose = gated_pose(pose, cost.block_now, contact_gate(agent_px, cost.block_now, cost.contact_px))
+    return pose
 
 
 SUCCESS_COVERAGE = 0.95  # gym_pusht's success_threshold; its reward is coverage / 0.95 clipped to 1
@@ -104,20 +155,26 @@ def p2_cost(kp_dist: torch.Tensor, coverage: torch.Tensor) -> torch.Tensor:
 
 @dataclass
 class TaskCost:
-    """P2 cost on imagined trajectories: `p2_cost` plus an approach term (agent to block, px / 256)."""
+    """P2 cost on imagined trajectories: `p2_cost` plus an approach term (agent to block, px / 256).
+    agent_offset, pose_offset, agent_path: as GoalCost's."""
 
     model: object
     goal_pose: torch.Tensor = None  # (3,) px
     w_approach: float = 0.5
+    agent_offset: torch.Tensor | None = None  # (2,) normalised
+    pose_offset: torch.Tensor | None = None  # (3,) px, px, rad
+    agent_path: Callable | None = None
+    block_now: torch.Tensor | None = None
+    contact_px: float | None = None
 
     def __post_init__(self):
         if self.goal_pose is None:
             self.goal_pose = torch.tensor(GOAL_POSE, dtype=torch.float32)
 
     def __call__(self, traj) -> torch.Tensor:
-        pose = pose_to_world(self.model.block_pose(traj))  # (K, H, 3)
+        pose = imagined_pose(self, traj)  # (K, H, 3)
         dist = pose_distance(pose, self.goal_pose.to(pose.device))  # (K, H)
         coverage = SUCCESS_COVERAGE * self.model.reward(traj)  # the reward head predicts coverage / 0.95
-        agent = self.model.normalizer.unnormalize(self.model.agent_position(traj)[:, -1])  # px
-        approach = (agent - pose[:, -1, :2]).norm(dim=-1) / 256.0
+        agent = imagined_agent(self, traj)
+        approach = (self.model.normalizer.unnormalize(agent) - pose[:, -1, :2]).norm(dim=-1) / 256.0  # px / 256
         return p2_cost(dist, coverage) + self.w_approach * approach

@@ -71,6 +71,7 @@ class WorldModelMPC:
         self.last_plan: torch.Tensor | None = None
         self.last_state = None
         self.observed_agent_pos: torch.Tensor | None = None  # (2,) normalised obs["agent_pos"] at the last replan
+        self.agent_px: deque = deque(maxlen=2)  # (2,) px obs["agent_pos"] of the last two steps (agent dynamics)
 
     def _state(self):
         f = torch.from_numpy(np.stack(self.frames)).permute(0, 3, 1, 2)[None].to(self.device)
@@ -98,10 +99,12 @@ class WorldModelMPC:
         if pixels.shape != (96, 96, 3):
             raise ValueError(f"obs['pixels'] must be (96, 96, 3) uint8, got {pixels.shape}")
         self.frames.append(pixels)
+        if obs.get("agent_pos") is not None:
+            self.agent_px.append(np.asarray(obs["agent_pos"], dtype=np.float64))
         if not self.queue:
             t0 = time.perf_counter()
             if obs.get("agent_pos") is not None:  # read by _targets and by make_cost, both only at a replan
-                pos = self.model.normalizer.normalize(np.asarray(obs["agent_pos"], dtype=np.float64))
+                pos = self.model.normalizer.normalize(self.agent_px[-1])
                 self.observed_agent_pos = torch.as_tensor(pos, dtype=torch.float32, device=self.device)
             state = self._state()
             cost = self.make_cost(state)

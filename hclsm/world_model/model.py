@@ -51,11 +51,13 @@ class LatentState:
 
 @dataclass
 class Trajectory:
-    """Imagined states along a horizon: slots (B,H,N,d), alive (B,H,N); `last` is the final LatentState."""
+    """Imagined states along a horizon: slots (B,H,N,d), alive (B,H,N); `last` is the final LatentState;
+    actions (B,H,2): the normalised actions imagined (costs that model the agent themselves read them)."""
 
     slots: torch.Tensor
     alive: torch.Tensor
     last: LatentState
+    actions: torch.Tensor | None = None
 
 
 class HCLSM(nn.Module):
@@ -196,7 +198,7 @@ class HCLSM(nn.Module):
             state = step(state, actions[:, h]) if step is not None else self._step(state, actions[:, h], False)
             slots.append(state.slots)
             alive.append(state.alive)
-        return Trajectory(torch.stack(slots, 1), torch.stack(alive, 1), state)
+        return Trajectory(torch.stack(slots, 1), torch.stack(alive, 1), state, actions)
 
     def compiled_step(self, backend: str = "inductor") -> Callable:
         """`torch.compile` of the unchecked step for fixed shapes: planners call it 25 x 30 times per

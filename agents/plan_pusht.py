@@ -30,6 +30,7 @@ from hclsm.eval import protocols  # noqa: E402
 from hclsm.planners import CEM, MPPI, PlannerConfig  # noqa: E402
 from hclsm.planners.costs import GoalCost, TaskCost, pose_to_world  # noqa: E402
 from hclsm.planners.mpc import WorldModelMPC  # noqa: E402
+from hclsm.world_model.agent_dynamics import AgentPath  # noqa: E402
 
 P2_SIZES = dict(samples=128, iterations=4, elites=16, horizon=8, frameskip=5)  # 40-step look-ahead
 # Without a GPU one imagine of the small preset over 40 steps takes 0.7 / 1.5 / 5.7 s for 8 / 32 / 128
@@ -107,7 +108,7 @@ class ModelAgent:
         return {"agent_offset": agent, "pose_offset": pose, "agent_path": path, "block_now": block_now,
                 "contact_px": self.contact_px}
 
-    def _agent_path(self):
+    def _agent_path(self) -> AgentPath:
         """(K, H, 2) normalised actions -> (K, H, 2) normalised agent positions, from the last two observed
         positions and the last executed action (before any: as if the agent had been holding still there)."""
         norm, dev = self.model.normalizer, self.device
@@ -116,8 +117,7 @@ class ModelAgent:
         a_prev = p_now
         if self.mpc.actions:
             a_prev = norm.unnormalize(torch.as_tensor(self.mpc.actions[-1], dtype=torch.float32, device=dev))
-        dyn = self.agent_dynamics
-        return lambda actions: norm.normalize(dyn.rollout(p_now, p_prev, a_prev, norm.unnormalize(actions)))
+        return AgentPath(self.agent_dynamics, norm, p_now, p_prev, a_prev)
 
     def _frame(self, pixels: np.ndarray) -> torch.Tensor:
         """(96, 96, 3) uint8 -> (1, 3, 96, 96) on the device."""

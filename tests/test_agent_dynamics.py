@@ -80,3 +80,32 @@ def test_costs_predict_the_agent_with_the_agent_path_when_given(dream_checkpoint
         diff = 0.5 * ((model.normalizer.unnormalize(actions[:, -1]) - block).norm(dim=-1)
                       - (head_px - block).norm(dim=-1)) / 256.0
         torch.testing.assert_close(t_path - t_head, diff, rtol=1e-4, atol=1e-5)
+
+
+def test_a_graphed_cost_reads_each_replans_agent_path(dream_checkpoint):
+    """CUDA graphs replay a cost recorded once and copy every tensor of the new cost into the recorded one's
+    buffers (hclsm.planners.cuda_graph). The agent path's present must be among those tensors, or every replay
+    would predict the agent from the first replan's position. Emulated here on the CPU with the same helpers."""
+    from hclsm.planners.costs import GoalCost
+    from hclsm.planners.cuda_graph import _clone, _tensors
+    from hclsm.training.checkpoint import load_model
+    from hclsm.world_model.agent_dynamics import AgentPath
+
+    model = load_model(dream_checkpoint)
+    dyn = AgentDynamics((0.7, -0.1, 0.3, 0.1, 0.0))
+    st = model.observe(torch.full((1, 1, 3, 96, 96), 1.0))
+    traj = model.rollout(st.index(torch.zeros(2, dtype=torch.long)), torch.zeros(2, 3, 2))
+
+    def cost(x):
+        p = torch.tensor([x, 200.0])
+        return GoalCost(model, goal_slots=st.slots[0], goal_alive=st.alive[0], goal_agent=torch.zeros(2),
+                        goal_pose=torch.tensor([256.0, 256.0, 0.0]), agent_path=AgentPath(dyn, model.normalizer, p, p, p))
+
+    first, second = cost(100.0), cost(400.0)
+    recorded = _clone(first, torch.device("cpu"))
+    for dst, src in zip(_tensors(recorded), _tensors(second), strict=True):
+        if dst is not None:
+            dst.copy_(src)
+    with torch.no_grad():
+        torch.testing.assert_close(recorded(traj), second(traj))
+        assert not torch.allclose(first(traj), second(traj))

@@ -77,6 +77,24 @@ class AgentDynamics:
         return cls(tuple(float(c) for c in d["coef"]), d.get("record", {}))
 
 
+@dataclass
+class AgentPath:
+    """What the costs take as `agent_path`: (K, H, 2) normalised actions -> (K, H, 2) normalised agent positions,
+    rolled from one present (p_now, p_prev, a_prev: (2,) px). A dataclass of tensors, not a closure, so that a
+    CUDA graph recorded with one replan's cost reads the next replan's present (hclsm.planners.cuda_graph
+    copies every tensor of a dataclass cost into its buffers before each replay)."""
+
+    dynamics: AgentDynamics
+    normalizer: object  # hclsm.data.normalize.ActionNormalizer of the model
+    p_now: torch.Tensor
+    p_prev: torch.Tensor
+    a_prev: torch.Tensor
+
+    def __call__(self, actions: torch.Tensor) -> torch.Tensor:
+        n = self.normalizer
+        return n.normalize(self.dynamics.rollout(self.p_now, self.p_prev, self.a_prev, n.unnormalize(actions)))
+
+
 def design(episodes: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
     """Rows [p_t, p_t-1, a_t, a_t-1, 1] -> p_t+1 for both axes of every step t with a predecessor and a successor."""
     X, Y = [], []

@@ -98,8 +98,9 @@ class GoalCost:
     # (3,) px, px, rad: the same for the block pose, from a better reading of the present frame than the pose
     # head's (hclsm.world_model.state_reader), so the head's error on the present does not count either
     pose_offset: torch.Tensor | None = None
-    # (K, H, 2) normalised actions -> (K, H, 2) normalised agent positions, e.g. AgentDynamics from the observed
-    # positions (hclsm.world_model.agent_dynamics); in place of the agent head and agent_offset when given
+    # (K, H, 2) normalised actions -> (K, H, 2) normalised agent positions, in place of the agent head and
+    # agent_offset when given: hclsm.world_model.agent_dynamics.AgentPath. Use a dataclass of tensors like it,
+    # not a closure: a CUDA graph (hclsm.planners.cuda_graph) swaps in a new cost's tensors, not its closures
     agent_path: Callable | None = None
     # with agent_path and block_now ((3,) px, the block's present pose): imagined block poses count as moved
     # only once the agent path has come within contact_px of the T (contact_gate); the pose head's imagined

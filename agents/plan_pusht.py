@@ -30,7 +30,7 @@ from hclsm.eval import protocols  # noqa: E402
 from hclsm.planners import CEM, MPPI, PlannerConfig  # noqa: E402
 from hclsm.planners.costs import GoalCost, TaskCost, pose_to_world  # noqa: E402
 from hclsm.planners.mpc import WorldModelMPC  # noqa: E402
-from hclsm.world_model.agent_dynamics import AgentPath  # noqa: E402
+from hclsm.world_model.agent_dynamics import AgentDynamics, AgentPath  # noqa: E402
 
 P2_SIZES = dict(samples=128, iterations=4, elites=16, horizon=8, frameskip=5)  # 40-step look-ahead
 # Without a GPU one imagine of the small preset over 40 steps takes 0.7 / 1.5 / 5.7 s for 8 / 32 / 128
@@ -177,7 +177,6 @@ def build_agent(args, device):
     if args.agent != "hclsm":
         raise SystemExit(f"error: unknown --agent {args.agent!r}; use hclsm, random, oracle-cem or sb3:PATH")
     from hclsm.training.checkpoint import CheckpointError, load_model
-    from hclsm.world_model.agent_dynamics import AgentDynamics
     from hclsm.world_model.state_reader import load_reader
 
     def chosen(value):  # "shipped" -> the default file (None), "none" -> not used (False), else the path

@@ -111,29 +111,36 @@ class GoalCost:
     def __call__(self, traj) -> torch.Tensor:
         last = traj.slots[:, -1], traj.alive[:, -1]
         c = self.w_slots * slot_set_distance(last[0], self.goal_slots, self.goal_alive)
-        agent = imagined_agent(self, traj)
+        path = agent_path_of(self, traj)
+        agent = imagined_agent(self, traj, path)
         c = c + self.w_agent * ((agent - self.goal_agent) ** 2).sum(-1)
-        pose = imagined_pose(self, traj)[:, -1]
+        pose = imagined_pose(self, traj, path)[:, -1]
         return c + self.w_pose * pose_distance(pose, self.goal_pose)
 
 
-def imagined_agent(cost, traj) -> torch.Tensor:
-    """(K, 2) normalised agent position at the end of `traj`: cost.agent_path of its actions when the cost has
+def agent_path_of(cost, traj) -> torch.Tensor | None:
+    """(K, H, 2) normalised agent positions along `traj` from cost.agent_path, or None without one. Rolled once
+    per cost call: both the agent and the pose term read it."""
+    return None if cost.agent_path is None else cost.agent_path(traj.actions)
+
+
+def imagined_agent(cost, traj, path: torch.Tensor | None) -> torch.Tensor:
+    """(K, 2) normalised agent position at the end of `traj`: the end of `path` (agent_path_of) when there is
     one, else the agent head's reading shifted by cost.agent_offset (if any)."""
-    if cost.agent_path is not None:
-        return cost.agent_path(traj.actions)[:, -1]
+    if path is not None:
+        return path[:, -1]
     agent = cost.model.agent_position(traj)[:, -1]
     return agent if cost.agent_offset is None else agent + cost.agent_offset
 
 
-def imagined_pose(cost, traj) -> torch.Tensor:
+def imagined_pose(cost, traj, path: torch.Tensor | None) -> torch.Tensor:
     """(K, H, 3) px block poses along `traj`: the pose head's, shifted by cost.pose_offset (if any), and gated by
-    contact (`contact_gate`) when the cost has contact_px, an agent_path and block_now."""
+    contact (`contact_gate`) when the cost has contact_px and block_now and there is a `path`."""
     pose = pose_to_world(cost.model.block_pose(traj))
     if cost.pose_offset is not None:
         pose = pose + cost.pose_offset
-    if cost.contact_px is not None and cost.agent_path is not None and cost.block_now is not None:
-        agent_px = cost.model.normalizer.unnormalize(cost.agent_path(traj.actions))
+    if cost.contact_px is not None and path is not None and cost.block_now is not None:
+        agent_px = cost.model.normalizer.unnormalize(path)
         pose = gated_pose(pose, cost.block_now, contact_gate(agent_px, cost.block_now, cost.contact_px))
     return pose
 
@@ -173,9 +180,10 @@ class TaskCost:
             self.goal_pose = torch.tensor(GOAL_POSE, dtype=torch.float32)
 
     def __call__(self, traj) -> torch.Tensor:
-        pose = imagined_pose(self, traj)  # (K, H, 3)
+        path = agent_path_of(self, traj)
+        pose = imagined_pose(self, traj, path)  # (K, H, 3)
         dist = pose_distance(pose, self.goal_pose.to(pose.device))  # (K, H)
         coverage = SUCCESS_COVERAGE * self.model.reward(traj)  # the reward head predicts coverage / 0.95
-        agent = imagined_agent(self, traj)
+        agent = imagined_agent(self, traj, path)
         approach = (self.model.normalizer.unnormalize(agent) - pose[:, -1, :2]).norm(dim=-1) / 256.0  # px / 256
         return p2_cost(dist, coverage) + self.w_approach * approach

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from hclsm.training.fit_heads import pose_errors
 from hclsm.world_model.state_reader import StateReader, StateReaderConfig, reader_targets, save_reader
 
 
@@ -40,9 +41,7 @@ def reader_errors(reader: StateReader, frames: torch.Tensor, targets: torch.Tens
     """Mean agent and block position errors (px) and block angle error (deg, mean and median) over frames."""
     out = torch.cat([reader(frames[i:i + batch]) for i in range(0, len(frames), batch)])
     agent = ((out[:, :2] - targets[:, :2]) * 256.0).norm(dim=-1)
-    block = ((out[:, 2:4] - targets[:, 2:4]) * 256.0).norm(dim=-1)
-    d = torch.atan2(out[:, 5], out[:, 4]) - torch.atan2(targets[:, 5], targets[:, 4])
-    ang = torch.rad2deg(torch.remainder(d + math.pi, 2 * math.pi) - math.pi).abs()
+    block, ang = pose_errors(out[:, 2:], targets[:, 2:])  # the block part has pose_target's layout
     return {"agent_px": agent.mean().item(), "block_px": block.mean().item(), "angle_deg": ang.mean().item(),
             "angle_deg_median": ang.median().item()}
 

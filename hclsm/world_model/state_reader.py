@@ -23,6 +23,8 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from hclsm.world_model.losses import pose_target
+
 FORMAT = "hclsm-state-reader-v1"
 DEFAULT_READER = Path(__file__).resolve().parents[2] / "checkpoints" / "state_reader.pt"
 
@@ -76,9 +78,7 @@ class StateReader(nn.Module):
 
 def reader_targets(agent_px: torch.Tensor, env_state: torch.Tensor) -> torch.Tensor:
     """agent (..., 2) px and env_state (..., >= 3: block x, y, angle) -> (..., 6), the reader's outputs' units."""
-    a = env_state[..., 2]
-    return torch.cat([agent_px / 256.0 - 1.0, env_state[..., :2] / 256.0 - 1.0,
-                      torch.cos(a)[..., None], torch.sin(a)[..., None]], -1).float()
+    return torch.cat([(agent_px / 256.0 - 1.0).float(), pose_target(env_state)], -1)
 
 
 def save_reader(reader: StateReader, path: str | Path, record: dict) -> None:

@@ -31,6 +31,7 @@ from hclsm.planners import CEM, MPPI, PlannerConfig  # noqa: E402
 from hclsm.planners.costs import GoalCost, TaskCost, pose_to_world  # noqa: E402
 from hclsm.planners.mpc import WorldModelMPC  # noqa: E402
 from hclsm.world_model.agent_dynamics import AgentDynamics, AgentPath  # noqa: E402
+from hclsm.world_model.block_dynamics import BlockPath  # noqa: E402
 
 P2_SIZES = dict(samples=128, iterations=4, elites=16, horizon=8, frameskip=5)  # 40-step look-ahead
 # Without a GPU one imagine of the small preset over 40 steps takes 0.7 / 1.5 / 5.7 s for 8 / 32 / 128
@@ -45,7 +46,11 @@ P1_SIZES = dict(samples=300, iterations=30, elites=30, horizon=5, frameskip=5)  
 # the model's heads were off by more than the truth moved (benchmarks/planner_actions.py). P1 with the
 # shipped model, 10 val20 pairs, CEM 64 x 3 (2026-12-15, CPU): final distance 16.88 absolute, 10.59 / 8.88 /
 # 10.21 with 40 / 20 / 10 px; P2, 3 CPU episodes: avg max reward 0.010 absolute, 0.047 with 20 px.
-RELATIVE_STEP_PX = 20.0
+# With the block dynamics (session 11) 20 px per 5-step block is too slow: the data's agent covers ~360 px
+# in 25 steps, 20 px moves at most 200 px in P1's 50. With them, CPU, 2026-12-15: P1 (50 pairs, CEM 64 x 3,
+# horizon 3) 0.36 at 20 px, 0.40 at 60, 0.34 at 100; P2 (3 episodes, the CPU default) avg max reward 0.042
+# at 20 px, 0.660 (1 of 3 solved) at 60.
+RELATIVE_STEP_PX = 60.0
 # The costs count imagined block motion only once the agent path (agent dynamics) has come this close to the
 # T (hclsm.planners.costs.contact_gate). P1, 50 val20 pairs, CEM 64 x 3, horizon 3, shipped model, reader and
 # agent dynamics (2026-12-15, CPU): success 0.34 with the gate at 45 px, 0.24 without (README).
@@ -70,13 +75,18 @@ class ModelAgent:
     Both costs shift imagined agent readings by the agent head's error on the observed obs["agent_pos"]
     (correct_agent). With a `reader` (hclsm.world_model.state_reader) they also shift imagined block poses
     by the pose head's error on the present frame as the reader reads it, and P1's goal agent position and
-    block pose are the reader's reading of the goal image, not the heads'."""
+    block pose are the reader's reading of the goal image, not the heads'. With `agent_dynamics` the agent
+    is predicted from obs["agent_pos"] and the imagined actions; with `block_dynamics` as well, the block
+    is rolled from the reader's present pose along that agent path, not taken from the pose head."""
 
     def __init__(self, model, planner, protocol: str, device, compile_step: bool = False,
                  goal_weights: dict | None = None, relative_step_px: float | None = RELATIVE_STEP_PX,
-                 correct_agent: bool = True, reader=None, agent_dynamics=None, contact_px: float | None = None):
+                 correct_agent: bool = True, reader=None, agent_dynamics=None, contact_px: float | None = None,
+                 block_dynamics=None):
         self.model, self.protocol, self.device, self.reader = model, protocol, device, reader
         self.agent_dynamics = agent_dynamics  # hclsm.world_model.agent_dynamics: the costs' agent_path
+        # hclsm.world_model.block_dynamics: the costs' block_path (needs the reader and agent dynamics)
+        self.block_dynamics = block_dynamics
         self.contact_px = contact_px  # the costs' contact gate (needs agent dynamics)
         self.correct_agent = correct_agent  # the costs' agent_offset from obs["agent_pos"]
         self.goal_cost_args, self.goal_weights = None, goal_weights or {}
@@ -103,10 +113,13 @@ class ModelAgent:
             pose, block_now = read[0] - pose_to_world(self.model.block_pose(state)[0]), read[0]
         elif self.contact_px is not None and self.agent_dynamics is not None:
             block_now = pose_to_world(self.model.block_pose(state)[0])
+        blocks = None
         if self.agent_dynamics is not None and self.mpc.agent_px:
             path = self._agent_path()
+            if self.block_dynamics is not None and self.reader is not None:
+                blocks = BlockPath(self.block_dynamics, block_now, path.p_prev, path.p_now)
         return {"agent_offset": agent, "pose_offset": pose, "agent_path": path, "block_now": block_now,
-                "contact_px": self.contact_px}
+                "contact_px": self.contact_px, "block_path": blocks}
 
     def _agent_path(self) -> AgentPath:
         """(K, H, 2) normalised actions -> (K, H, 2) normalised agent positions, from the last two observed
@@ -177,6 +190,7 @@ def build_agent(args, device):
     if args.agent != "hclsm":
         raise SystemExit(f"error: unknown --agent {args.agent!r}; use hclsm, random, oracle-cem or sb3:PATH")
     from hclsm.training.checkpoint import CheckpointError, load_model
+    from hclsm.world_model.block_dynamics import load_block_dynamics
     from hclsm.world_model.state_reader import load_reader
 
     def chosen(value):  # "shipped" -> the default file (None), "none" -> not used (False), else the path
@@ -188,12 +202,21 @@ def build_agent(args, device):
         reader = load_reader(reader, device) if reader is not False else None
         dyn = chosen(args.agent_dynamics)
         dyn = AgentDynamics.load(dyn) if dyn is not False else None
+        blocks = chosen(args.block_dynamics)
+        if blocks is not False and (reader is None or dyn is None):
+            # the block is rolled from the reader's present pose along the agent dynamics' path
+            if blocks is not None:  # asked for by path: say why it cannot be used
+                raise ValueError("--block-dynamics rolls the block from the reader's present pose along the agent "
+                                 "dynamics' path; it needs --reader and --agent-dynamics (or pass --block-dynamics none)")
+            print("block dynamics off: they need the state reader and the agent dynamics", file=sys.stderr)
+            blocks = False
+        blocks = load_block_dynamics(blocks, device) if blocks is not False else None
     except (CheckpointError, ValueError) as e:
         raise SystemExit(f"error: {e}") from None
     return ModelAgent(model, planner, args.protocol, device, compile_step=args.compile,
                       goal_weights=args.goal_weights, relative_step_px=args.relative_step,
                       correct_agent=args.correct_agent, reader=reader, agent_dynamics=dyn,
-                      contact_px=args.contact_px), model
+                      contact_px=args.contact_px, block_dynamics=blocks), model
 
 
 GOAL_WEIGHTS = ("w_slots", "w_agent", "w_pose")
@@ -227,7 +250,7 @@ def px_or_none(text: str, what: str, example: str) -> float | None:
 
 def step_px(text: str) -> float | None:
     """--relative-step PX, or "none" (absolute targets)."""
-    return px_or_none(text, "a step", f"{RELATIVE_STEP_PX:g} (the default; the data moves at most 40)")
+    return px_or_none(text, "a step", f"{RELATIVE_STEP_PX:g} (the default)")
 
 
 def contact_px(text: str) -> float | None:
@@ -293,7 +316,8 @@ def make_parser() -> argparse.ArgumentParser:
                         "slots, agent-head distance, block-pose keypoint distance per px); default 1,30,0.02")
     p.add_argument("--relative-step", type=step_px, default=RELATIVE_STEP_PX, metavar="PX",
                    help="hclsm agent: plan each action block as a move of at most PX px from the previous block's "
-                        "target (the offline data's policies move at most 40 px per step); 'none': targets "
+                        "target (the offline data's policies move the target at most 40 px from the agent per step); "
+                        "'none': targets "
                         f"anywhere on the table (before 2026-12-15). Default {RELATIVE_STEP_PX:g}")
     p.add_argument("--no-agent-correction", dest="correct_agent", action="store_false",
                    help="hclsm agent: let the cost read the agent from the agent head alone, not shifted by the "
@@ -307,6 +331,11 @@ def make_parser() -> argparse.ArgumentParser:
                         "that the costs predict the agent with, from obs['agent_pos'] and the planned actions, in place "
                         "of the model's agent head; 'shipped' (default): checkpoints/agent_dynamics.json; 'none': "
                         "the head")
+    p.add_argument("--block-dynamics", default="shipped", metavar="PATH",
+                   help="hclsm agent with the reader and agent dynamics: the learned contact dynamics of the block "
+                        "(python -m hclsm.training.fit_block_dynamics) that the costs roll the block with along the "
+                        "predicted agent path, in place of the model's pose head; 'shipped' (default): "
+                        "checkpoints/block_dynamics.pt; 'none': the pose head (then --relative-step 20 suits it)")
     p.add_argument("--contact-px", type=contact_px, default=CONTACT_PX, metavar="PX",
                    help="hclsm agent with agent dynamics: count imagined block motion only once the predicted agent "
                         f"path has come within PX px of the T's outline; 'none': off. Default {CONTACT_PX:g}")
@@ -382,6 +411,7 @@ def main(argv=None) -> dict:
             "reader": args.reader if args.agent == "hclsm" else None,
             "agent_dynamics": args.agent_dynamics if args.agent == "hclsm" else None,
             "contact_px": args.contact_px if args.agent == "hclsm" else None,
+            "block_dynamics": args.block_dynamics if args.agent == "hclsm" else None,
             "wall_s": time.perf_counter() - t_start,
             "date": time.strftime("%Y-%m-%d")}
         (out / "results.json").write_text(json.dumps(

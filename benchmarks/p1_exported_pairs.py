@@ -39,18 +39,20 @@ def export(data: str, out: str, n: int) -> None:
     print(f"wrote {len(pairs)} pairs of {data} to {out}")
 
 
-def load_pairs(path: str, n: int | None) -> list[protocols.P1Pair]:
+def load_pairs(path: str, n: int | None, skip: int = 0) -> list[protocols.P1Pair]:
+    """Pairs skip .. skip + n - 1 of the file (all from skip on when n is None)."""
     z = np.load(path)
     count = len([k for k in z.files if k.endswith("_where")])
+    stop = count if n is None else min(count, skip + n)
     return [protocols.P1Pair(int(z[f"{k}_where"][0]), int(z[f"{k}_where"][1]), z[f"{k}_first"], z[f"{k}_actions"],
-                             z[f"{k}_goal"]) for k in range(min(count, n or count))]
+                             z[f"{k}_goal"]) for k in range(skip, stop)]
 
 
-def run(pairs_path: str, out: str, n: int | None, agent_args: list[str]) -> dict:
+def run(pairs_path: str, out: str, n: int | None, agent_args: list[str], skip: int = 0) -> dict:
     args = plan_pusht.make_parser().parse_args(["--protocol", "p1", *agent_args])
     device = torch.device(args.device)
     agent, _ = plan_pusht.build_agent(args, device)
-    pairs = load_pairs(pairs_path, n)
+    pairs = load_pairs(pairs_path, n, skip)
     t0 = time.time()
 
     def on_episode(r):
@@ -61,6 +63,7 @@ def run(pairs_path: str, out: str, n: int | None, agent_args: list[str]) -> dict
     results = protocols.run_p1(agent, pairs, on_episode)
     summary = protocols.summarize(results, "p1") | {
         "device_name": torch.cuda.get_device_name(0) if device.type == "cuda" else "cpu", "agent_args": agent_args,
+        "pairs": pairs_path, "skip": skip,
         "planner_sizes": vars(plan_pusht.planner_of(agent).cfg) if plan_pusht.planner_of(agent) else None,
         "wall_s": time.time() - t0, "date": time.strftime("%Y-%m-%d")}
     Path(out).parent.mkdir(parents=True, exist_ok=True)
@@ -84,12 +87,13 @@ def main(argv=None) -> None:
     r = sub.add_parser("run")
     r.add_argument("--pairs", required=True, help="the .npz `export` wrote")
     r.add_argument("--out", required=True)
-    r.add_argument("--first", type=int, default=None, help="only the first N pairs")
+    r.add_argument("--first", type=int, default=None, help="only N pairs (from --skip on)")
+    r.add_argument("--skip", type=int, default=0, help="leave out the first N pairs (to split a run over processes)")
     a = p.parse_args(argv)
     if a.cmd == "export":
         export(a.data, a.out, a.pairs)
     else:
-        run(a.pairs, a.out, a.first, agent_args)
+        run(a.pairs, a.out, a.first, agent_args, a.skip)
 
 
 if __name__ == "__main__":

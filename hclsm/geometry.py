@@ -14,6 +14,8 @@ TEE_RECTS = np.array([
     [(-SCALE / 2, SCALE), (-SCALE / 2, LENGTH * SCALE), (SCALE / 2, LENGTH * SCALE), (SCALE / 2, SCALE)],
 ])
 GOAL_POSE = np.array([256.0, 256.0, np.pi / 4])
+# The T as two boxes in the block frame (centre, half size), px: the bar and the stem of TEE_RECTS
+_BOXES = ((0.0, SCALE / 2, LENGTH * SCALE / 2, SCALE / 2), (0.0, SCALE * (1 + LENGTH) / 2, SCALE / 2, SCALE * (LENGTH - 1) / 2))
 
 
 @functools.lru_cache(maxsize=None)
@@ -49,3 +51,51 @@ def tee_polygons(pose) -> list[np.ndarray]:
     """World-frame vertices of the two rectangles, [(4, 2), (4, 2)] (numpy)."""
     k = tee_keypoints(np.asarray(pose, dtype=np.float64))
     return [k[:4], k[4:]]
+
+
+def to_block_frame(block: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """block (..., 3) = (x, y, angle) px, points (..., P, 2) world px -> (..., P, 2) in the block's frame."""
+    c, s = torch.cos(block[..., 2:3]), torch.sin(block[..., 2:3])  # (..., 1)
+    d = points - block[..., None, :2]
+    return torch.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
+
+
+def tee_nearest(local: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(..., 2) points in the block frame -> the nearest point of the T (..., 2) and the distance to it (...,)
+    (px; the point itself and 0 inside the T)."""
+    best_p = best_d = None
+    for cx, cy, hx, hy in _BOXES:
+        q = torch.stack([local[..., 0].clamp(cx - hx, cx + hx), local[..., 1].clamp(cy - hy, cy + hy)], -1)
+        d = (local - q).norm(dim=-1)
+        if best_d is None:
+            best_p, best_d = q, d
+        else:
+            closer = d < best_d
+            best_p, best_d = torch.where(closer[..., None], q, best_p), torch.minimum(d, best_d)
+    return best_p, best_d
+
+
+def tee_distance(local: torch.Tensor) -> torch.Tensor:
+    """(..., 2) points in the block frame -> (...,) distance (px) to the T (0 inside it)."""
+    return tee_nearest(local)[1]
+
+
+@functools.lru_cache(maxsize=None)
+def _tee_fill(spacing: float, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """(P, 2) centres of a `spacing`-px grid's cells that lie inside the T, block frame (made once per device)."""
+    xs = np.arange(-LENGTH * SCALE / 2 + spacing / 2, LENGTH * SCALE / 2, spacing)
+    ys = np.arange(spacing / 2, LENGTH * SCALE, spacing)
+    pts = np.stack(np.meshgrid(xs, ys, indexing="ij"), -1).reshape(-1, 2)
+    inside = tee_nearest(torch.as_tensor(pts))[1] == 0
+    return torch.as_tensor(pts[inside.numpy()], dtype=dtype, device=device)
+
+
+def tee_coverage(pose: torch.Tensor, goal: torch.Tensor, spacing: float = 3.0) -> torch.Tensor:
+    """pose (..., 3), goal (3,) px -> (...,) the fraction of the goal T that the T at `pose` covers, as gym_pusht's
+    reward measures it (intersection area / goal area), from a `spacing`-px grid of points inside the T (both Ts
+    have one area, so the fraction of the block's points inside the goal T is that ratio). At 3 px (700 points)
+    it is 0.004 off on average and at most 0.04 (a shift below the grid's spacing moves no point across an edge)."""
+    local = _tee_fill(spacing, pose.dtype, pose.device)  # (P, 2)
+    c, s = torch.cos(pose[..., 2:3]), torch.sin(pose[..., 2:3])
+    world = torch.stack([c * local[:, 0] - s * local[:, 1], s * local[:, 0] + c * local[:, 1]], -1) + pose[..., None, :2]
+    return (tee_nearest(to_block_frame(goal, world))[1] == 0).to(pose.dtype).mean(-1)

@@ -116,6 +116,26 @@ def test_frame_cache_is_reused_and_corruption_is_reported(tiny_dataset, tmp_path
         PushTClips.open(root, cache_dir=cache)
 
 
+def test_a_video_with_dropped_frames_is_refused(tiny_dataset, tmp_path):
+    """lerobot's streaming encoder drops frames under CPU load (a warning only); the episode's video is then
+    shorter than its rows and every later frame of it belongs to another step. The loader must refuse it.
+    Emulated by shortening episode 2's video span in the metadata, as a drop of 2 frames leaves it."""
+    import shutil
+
+    import pyarrow.parquet as pq
+
+    root = tmp_path / "dropped"
+    shutil.copytree(tiny_dataset[0], root, ignore=shutil.ignore_patterns("hclsm_cache"))
+    path = next((root / "meta" / "episodes").rglob("*.parquet"))
+    table = pq.read_table(path)
+    key = "videos/observation.image/to_timestamp"
+    to = table.column(key).to_pylist()
+    to[2] -= 0.2  # 2 frames at 10 fps
+    pq.write_table(table.set_column(table.schema.get_field_index(key), key, [to]), path)
+    with pytest.raises(DatasetError, match="episode 2 .* video frames for .* rows: frames were dropped"):
+        PushTClips.open(root, cache_dir=tmp_path / "cache")
+
+
 def test_two_trainings_building_one_frame_cache_at_once_both_succeed(tiny_dataset, tmp_path, monkeypatch):
     """Two pretrain runs started together on one dataset both build its frame cache; every rename
     waits here until both builders reach it, the interleaving that lost a run on the GPU machine."""

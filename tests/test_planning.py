@@ -217,7 +217,7 @@ def test_vector_env_after_one_autoreset_continues_like_a_fresh_single_env(dream_
     "known shortfall, measured 2026-12-13: CEM on CPU-trained tiny models ends farther from P1 goals than "
     "uniform random actions (checkpoints/hclsm_tiny_cpu.pt over 10 val20 pairs: 20.5 vs 12.5, "
     "scripts/evaluate_shipped.sh); still so on 2026-12-15 with 20 px moves per block and the observed-agent "
-    "correction. The shipped small model with that planner ends nearer than random (50 val20 pairs: 6.03 vs "
+    "correction, and with session 11's 60 px moves. The shipped small model with that planner ends nearer than random (50 val20 pairs: 6.03 vs "
     "12.01, success 0.22 vs 0.14, README). strict: remove this marker once it passes."))
 def test_mpc_on_a_tiny_trained_model_beats_random_on_p1_cost(tiny_run, tiny_dataset):
     import sys
@@ -266,7 +266,7 @@ def test_goal_weights_and_relative_step_reach_the_planner_and_bad_ones_are_refus
     cost = agent._make_cost(None)
     assert (cost.w_slots, cost.w_agent, cost.w_pose) == (0.0, 0.0, 1.0)
     assert cost.agent_offset is None  # no observation yet: nothing to correct the agent head by
-    assert agent.mpc.relative_step_px == 20.0  # the default: moves of at most 20 px per block
+    assert agent.mpc.relative_step_px == 60.0  # the default: moves of at most 60 px per block
     absolute = ModelAgent(model, CEM(PlannerConfig(samples=8, iterations=1, elites=2)), "p2", torch.device("cpu"),
                           relative_step_px=step_px("none"))
     assert absolute.mpc.relative_step_px is None

@@ -110,6 +110,12 @@ def decode_all_frames(ds) -> np.ndarray:
     by_file: dict[Path, list[tuple[int, int, float]]] = {}
     for e in range(meta.total_episodes):
         row = eps[e]
+        span = round((float(row[f"videos/{IMAGE_KEY}/to_timestamp"]) - float(row[f"videos/{IMAGE_KEY}/from_timestamp"]))
+                     * meta.fps)
+        if span != int(row["length"]):  # lerobot's streaming encoder drops frames when its queue fills
+            raise DatasetError(f"episode {e} of {meta.root} has {span} video frames for {int(row['length'])} rows: "
+                               "frames were dropped while encoding, so the video no longer lines up with the "
+                               "states; regenerate the dataset (hclsm.data.generate no longer drops frames)")
         path = Path(meta.root) / meta.get_video_file_path(e, IMAGE_KEY)
         by_file.setdefault(path, []).append(
             (int(row["dataset_from_index"]), int(row["length"]), float(row[f"videos/{IMAGE_KEY}/from_timestamp"])))

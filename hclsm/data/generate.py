@@ -146,6 +146,10 @@ def write_shard(task: tuple[Path, list, str]) -> dict:
     ds = LeRobotDataset.create(
         repo_id, fps=PUSHT_FPS, features=PUSHT_FEATURES, root=root, robot_type="pusht",
         use_videos=True, streaming_encoding=True, video_backend="pyav",
+        # lerobot's streaming encoder drops frames (a warning, nothing more) when its queue of 30 fills, which
+        # a busy CPU causes: the video then no longer lines up with the states. 0 is an unbounded queue; it
+        # holds at most one episode, since save_episode waits for the encoder to finish it.
+        encoder_queue_maxsize=0,
     )
     stats = {"frames": 0, "contact_frames": 0, "coverage_sum": 0.0, "success_episodes": 0, "policies": {},
              "sim_s": 0.0}

@@ -9,7 +9,8 @@
   of the coverage the reward head implies, plus an approach term (reach the block before pushing it).
 - Both can read the agent from an `agent_path` (the agent's own dynamics on the imagined actions) instead
   of the agent head, shift the block by the pose head's error on the present (`pose_offset`), and hold an
-  untouched block still (`contact_gate`, `gated_pose`).
+  untouched block still (`contact_gate`, `gated_pose`); or take the block from a `block_path` (the learned
+  contact dynamics on that agent path) instead of the pose head.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from hclsm.geometry import GOAL_POSE, tee_keypoints, tee_outline
+from hclsm.geometry import GOAL_POSE, tee_coverage, tee_keypoints, tee_outline
 
 
 @functools.lru_cache(maxsize=None)
@@ -107,6 +108,9 @@ class GoalCost:
     # motion of a block the agent never reaches is the model's error, and planners chased it
     block_now: torch.Tensor | None = None
     contact_px: float | None = None
+    # with agent_path: (K, H, 2) px agent path and actions -> (K, H, 3) px block poses, in place of the pose head
+    # (and of pose_offset and the gate): hclsm.world_model.block_dynamics.BlockPath, a dataclass like AgentPath
+    block_path: Callable | None = None
 
     def __call__(self, traj) -> torch.Tensor:
         last = traj.slots[:, -1], traj.alive[:, -1]
@@ -134,8 +138,12 @@ def imagined_agent(cost, traj, path: torch.Tensor | None) -> torch.Tensor:
 
 
 def imagined_pose(cost, traj, path: torch.Tensor | None) -> torch.Tensor:
-    """(K, H, 3) px block poses along `traj`: the pose head's, shifted by cost.pose_offset (if any), and gated by
-    contact (`contact_gate`) when the cost has contact_px and block_now and there is a `path`."""
+    """(K, H, 3) px block poses along `traj`: cost.block_path's on the agent `path` when there are both, else the
+    pose head's, shifted by cost.pose_offset (if any), and gated by contact (`contact_gate`) when the cost has
+    contact_px and block_now and there is a `path`."""
+    if cost.block_path is not None and path is not None:
+        n = cost.model.normalizer
+        return cost.block_path(n.unnormalize(path), n.unnormalize(traj.actions))
     pose = pose_to_world(cost.model.block_pose(traj))
     if cost.pose_offset is not None:
         pose = pose + cost.pose_offset
@@ -164,7 +172,8 @@ def p2_cost(kp_dist: torch.Tensor, coverage: torch.Tensor) -> torch.Tensor:
 @dataclass
 class TaskCost:
     """P2 cost on imagined trajectories: `p2_cost` plus an approach term (agent to block, px / 256).
-    agent_offset, pose_offset, agent_path: as GoalCost's."""
+    agent_offset, pose_offset, agent_path, block_path: as GoalCost's; with a block path the coverage is that of
+    its poses (hclsm.geometry.tee_coverage), not the reward head's."""
 
     model: object
     goal_pose: torch.Tensor = None  # (3,) px
@@ -174,6 +183,7 @@ class TaskCost:
     agent_path: Callable | None = None
     block_now: torch.Tensor | None = None
     contact_px: float | None = None
+    block_path: Callable | None = None
 
     def __post_init__(self):
         if self.goal_pose is None:
@@ -182,8 +192,12 @@ class TaskCost:
     def __call__(self, traj) -> torch.Tensor:
         path = agent_path_of(self, traj)
         pose = imagined_pose(self, traj, path)  # (K, H, 3)
-        dist = pose_distance(pose, self.goal_pose.to(pose.device))  # (K, H)
-        coverage = SUCCESS_COVERAGE * self.model.reward(traj)  # the reward head predicts coverage / 0.95
+        goal = self.goal_pose.to(pose.device)
+        dist = pose_distance(pose, goal)  # (K, H)
+        if self.block_path is not None and path is not None:  # the coverage of the poses the block path rolled
+            coverage = tee_coverage(pose, goal)
+        else:  # the reward head predicts coverage / 0.95 of the imagined slots
+            coverage = SUCCESS_COVERAGE * self.model.reward(traj)
         agent = imagined_agent(self, traj, path)
         approach = (self.model.normalizer.unnormalize(agent) - pose[:, -1, :2]).norm(dim=-1) / 256.0  # px / 256
         return p2_cost(dist, coverage) + self.w_approach * approach

@@ -1,0 +1,194 @@
+"""Fit the block's contact dynamics (hclsm.world_model.block_dynamics) to a dataset's simulator states.
+
+    python -m hclsm.training.fit_block_dynamics --data data/sim_cpu data/sim_blocks --val-data data/val20 --out checkpoints/block_dynamics.pt
+
+Uses `observation.environment_state` (block pose), `observation.state` (agent) and `action`, so it needs
+datasets from `python -m hclsm.data.generate` (lerobot/pusht has no block states). The loss is the error of
+`--unroll`-step open-loop rollouts under the recorded agent positions, so that errors that compound over
+the planner's horizon are what is trained away. Held out: the mean T-keypoint distance (px) after 1 step
+(pushed steps only) and after 25 steps, beside copy-last's (the block stays put), written into the file's
+`fit` record, and a PNG of them along training beside the file. Nothing is written unless training finishes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from pathlib import Path
+
+import torch
+
+from hclsm.planners.costs import pose_distance
+from hclsm.world_model.block_dynamics import BlockDynamics, BlockDynamicsConfig, save_block_dynamics
+
+
+def episodes_of(clips) -> list[dict[str, torch.Tensor]]:
+    """Per episode: block (L, 3) px/rad, agent (L, 2) px, action (L, 2) px (float32)."""
+    if not clips.has_env_state:
+        raise ValueError(f"{clips.root} has no observation.environment_state, where the block pose comes from; "
+                         f"use a dataset from `python -m hclsm.data.generate`")
+    out = []
+    for e in clips.episodes:
+        ep = clips.episode(int(e))
+        out.append({"block": torch.tensor(ep["env_state"][:, :3], dtype=torch.float32),
+                    "agent": torch.tensor(ep["state"], dtype=torch.float32),
+                    "action": torch.tensor(ep["action"], dtype=torch.float32)})
+    return out
+
+
+def windows(episodes: list[dict], length: int, stride: int = 1) -> dict[str, torch.Tensor]:
+    """Every `length`-step stretch t..t+length (t >= 1, so the agent at t-1 exists), stacked:
+    block (W, length+1, 3), agent (W, length+2, 2) from t-1, action (W, length, 2)."""
+    b, p, a = [], [], []
+    for ep in episodes:
+        L = len(ep["block"])
+        for t in range(1, L - length, stride):
+            b.append(ep["block"][t:t + length + 1])
+            p.append(ep["agent"][t - 1:t + length + 1])
+            a.append(ep["action"][t:t + length])
+    if not b:
+        raise ValueError(f"no episode is longer than {length + 1} steps; use --unroll below the episode length")
+    return {"block": torch.stack(b), "agent": torch.stack(p), "action": torch.stack(a)}
+
+
+def rollout(model: BlockDynamics, w: dict[str, torch.Tensor]) -> torch.Tensor:
+    """Open loop from each window's first block pose under its recorded agent -> (W, length, 3) poses."""
+    return model.rollout(w["block"][:, 0], w["agent"][:, 0], w["agent"][:, 1], w["agent"][:, 2:], w["action"])
+
+
+def pose_error(pred: torch.Tensor, true: torch.Tensor) -> torch.Tensor:
+    """(..., 3) -> (...,) squared error in T-bar units: position / 60 px and angle (rad), wrapped."""
+    d = pred - true
+    ang = torch.remainder(d[..., 2] + math.pi, 2 * math.pi) - math.pi
+    return ((d[..., :2] / 60.0) ** 2).sum(-1) + ang ** 2
+
+
+@torch.no_grad()
+def held_out_errors(model: BlockDynamics, one: dict, long: dict) -> dict:
+    """one: 1-step windows, long: 25-step windows -> mean keypoint distances (px), the model's and copy-last's."""
+    p1 = rollout(model, one)[:, 0]
+    true1, start1 = one["block"][:, 1], one["block"][:, 0]
+    pushed = (true1 - start1).abs().amax(-1) > 1e-3
+    p25 = rollout(model, long)[:, -1]
+    true25, start25 = long["block"][:, -1], long["block"][:, 0]
+    return {"step1_px": pose_distance(p1[pushed], true1[pushed]).mean().item(),
+            "step1_copy_px": pose_distance(start1[pushed], true1[pushed]).mean().item(),
+            "step25_px": pose_distance(p25, true25).mean().item(),
+            "step25_copy_px": pose_distance(start25, true25).mean().item(),
+            # steps the contact mask holds still although the block moved (the model cannot mend these)
+            "missed_push_frac": (~model.contact(start1, one["agent"][:, 1], one["agent"][:, 2]) & pushed)
+            .float().sum().item() / max(int(pushed.sum()), 1)}
+
+
+def fit(model: BlockDynamics, w: dict, steps: int, batch: int = 256, lr: float = 1e-3, seed: int = 0,
+        on_step=None) -> None:
+    """AdamW, warm-up then cosine, on pose_error summed over each window's rollout; on_step(step, loss)."""
+    g = torch.Generator().manual_seed(seed)
+    opt = torch.optim.AdamW(model.parameters(), lr, weight_decay=1e-4)
+    warm = max(1, steps // 20)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: min(1.0, (s + 1) / warm) * 0.5 * (1.0 + math.cos(math.pi * s / steps)))
+    model.train(True)
+    n = len(w["block"])
+    for step in range(steps):
+        i = torch.randint(n, (batch,), generator=g)
+        sub = {k: v[i] for k, v in w.items()}
+        loss = pose_error(rollout(model, sub), sub["block"][:, 1:]).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        if on_step:
+            on_step(step, loss.item())
+    model.train(False)
+
+
+def plot_history(path: Path, history: list[dict]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    steps = [h["step"] for h in history]
+    for key, label, style in (("step1_px", "1 step", "-o"), ("step25_px", "25 steps", "-s")):
+        ax.plot(steps, [h[key] for h in history], style, label=f"model, {label}")
+        ax.axhline(history[-1][key.replace("_px", "_copy_px")], ls="--", color=ax.lines[-1].get_color(),
+                   label=f"copy-last, {label}")
+    ax.set_xlabel("step")
+    ax.set_ylabel("held-out keypoint error (px)")
+    ax.set_yscale("log")
+    ax.legend(fontsize=8)
+    ax.set_title("block dynamics under the recorded agent, held-out episodes")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def main(argv=None) -> dict:
+    from tqdm import tqdm
+
+    from hclsm.data.clips import DatasetError, PushTClips
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", required=True, nargs="+", help="datasets with observation.environment_state")
+    p.add_argument("--val-data", default=None, help="held-out dataset (default: a tenth of each --data's episodes)")
+    p.add_argument("--out", required=True, help="file to write (e.g. checkpoints/block_dynamics.pt)")
+    p.add_argument("--steps", type=int, default=3000)
+    p.add_argument("--unroll", type=int, default=8, help="env steps per training rollout")
+    p.add_argument("--batch", type=int, default=256)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--eval-every", type=int, default=500)
+    p.add_argument("--hidden", type=int, default=BlockDynamicsConfig.hidden)
+    p.add_argument("--layers", type=int, default=BlockDynamicsConfig.layers)
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args(argv)
+    if min(args.steps, args.unroll, args.batch, args.eval_every, args.hidden, args.layers) < 1:
+        raise SystemExit(f"error: --steps, --unroll, --batch, --eval-every, --hidden and --layers must be >= 1 (got "
+                         f"{args.steps}, {args.unroll}, {args.batch}, {args.eval_every}, {args.hidden}, {args.layers})")
+    t0 = time.time()
+    try:
+        parts = [PushTClips.open(d) for d in args.data]
+        if args.val_data:
+            train_eps = [e for c in parts for e in episodes_of(c)]
+            val_eps = episodes_of(PushTClips.open(args.val_data))
+        else:
+            splits = [c.split(0.1, seed=0) for c in parts]
+            train_eps = [e for c, _ in splits for e in episodes_of(c)]
+            val_eps = [e for _, v in splits for e in episodes_of(v)]
+        w = windows(train_eps, args.unroll)
+        one, long = windows(val_eps, 1), windows(val_eps, 25, stride=5)
+    except (DatasetError, ValueError) as e:
+        raise SystemExit(f"error: {e}") from None
+    torch.manual_seed(args.seed)
+    model = BlockDynamics(BlockDynamicsConfig(hidden=args.hidden, layers=args.layers))
+    history = [{"step": 0, **held_out_errors(model, one, long)}]
+    bar = tqdm(total=args.steps, desc="fit_block_dynamics", unit="step")
+
+    def on_step(step, loss):
+        bar.update(1)
+        if (step + 1) % args.eval_every == 0 or step + 1 == args.steps:
+            history.append({"step": step + 1, **held_out_errors(model, one, long)})
+            model.train(True)
+            h = history[-1]
+            bar.set_postfix(loss=f"{loss:.4f}", step1=f"{h['step1_px']:.2f}px", step25=f"{h['step25_px']:.1f}px")
+
+    fit(model, w, args.steps, args.batch, args.lr, args.seed, on_step)
+    bar.close()
+    h = history[-1]
+    record = {"data": [str(d) for d in args.data], "val_data": str(args.val_data or "10% of each --data's episodes"),
+              "train_windows": len(w["block"]), "unroll": args.unroll, "steps": args.steps, "batch": args.batch,
+              "seed": args.seed, "held_out": h, "history": history, "wall_s": time.time() - t0,
+              "date": time.strftime("%Y-%m-%d")}
+    out = Path(args.out)
+    save_block_dynamics(model, out, record)
+    plot_history(out.with_suffix(".png"), history)
+    print(f"held-out keypoint error: 1 pushed step {h['step1_px']:.2f} px (copy-last {h['step1_copy_px']:.2f}), "
+          f"25 steps {h['step25_px']:.1f} px (copy-last {h['step25_copy_px']:.1f}); pushes the contact mask misses "
+          f"{100 * h['missed_push_frac']:.1f}%; wrote {out} and {out.with_suffix('.png')} in {time.time() - t0:.0f} s")
+    return record
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,130 @@
+"""The block's motion under the agent's pushes, learned from a dataset's states (contact dynamics).
+
+gym_pusht's T is quasi-static: its pymunk space has damping 0 (the fraction of a body's velocity kept per
+second), so the T keeps no velocity between steps (val20's recorded block speed is below 1 px/s on 59% of
+steps), and its next pose is a function of its pose and of the agent's motion over the step.
+
+This module learns that function. An MLP in the block's own frame maps the agent's positions at t-1, t,
+t+1, its action target at t, and the T's points nearest the agent, to the block's displacement over the
+step. The displacement is zero unless the agent comes within `contact_px` of the T: it cannot move a block
+it does not touch. In the block frame one push is the same function wherever on the table it happens.
+
+Planners pair it with the agent dynamics (hclsm.world_model.agent_dynamics: the agent's exact path under
+the imagined actions) and the state reader (the present block pose): `BlockPath` is what the costs call.
+It stands beside the slot world model, whose imagined pushes it replaces in the costs when given
+(`agents/plan_pusht.py --block-dynamics`); the slots still encode the goal image for the slot term.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+import torch.nn as nn
+
+from hclsm.geometry import tee_distance, tee_nearest, to_block_frame
+
+FORMAT = "hclsm-block-dynamics-v1"
+DEFAULT_BLOCK_DYNAMICS = Path(__file__).resolve().parents[2] / "checkpoints" / "block_dynamics.pt"
+UNIT_PX = 60.0  # half the T's bar: positions and displacements are learned in these units, angles as arc at this radius
+
+
+@dataclass
+class BlockDynamicsConfig:
+    hidden: int = 256
+    layers: int = 3
+    # the agent's centre within this of the T's surface at t, t+1 or between them: the step may move the block.
+    # The agent's radius is 15 px; the margin covers a corner the segment p_t -> p_t+1 cuts
+    contact_px: float = 22.0
+
+
+class BlockDynamics(nn.Module):
+    """next block pose = block + R(angle) * mlp(agent motion in the block frame) * contact, per env step."""
+
+    def __init__(self, cfg: BlockDynamicsConfig | None = None):
+        super().__init__()
+        self.cfg = cfg = cfg or BlockDynamicsConfig()
+        dims = [14] + [cfg.hidden] * cfg.layers  # 4 points, 2 nearest T points and distances (displacement)
+        layers: list[nn.Module] = []
+        for i, o in zip(dims[:-1], dims[1:], strict=True):
+            layers += [nn.Linear(i, o), nn.SiLU()]
+        self.mlp = nn.Sequential(*layers, nn.Linear(dims[-1], 3))
+        nn.init.zeros_(self.mlp[-1].weight)  # starts as copy-last: the block stays where it is
+        nn.init.zeros_(self.mlp[-1].bias)
+
+    def contact(self, block: torch.Tensor, p_now: torch.Tensor, p_next: torch.Tensor) -> torch.Tensor:
+        """(..., 3), (..., 2), (..., 2) px -> (...,) bool: the agent comes within contact_px of the T this step."""
+        pts = torch.stack([p_now, (p_now + p_next) / 2, p_next], -2)  # (..., 3, 2)
+        return tee_distance(to_block_frame(block, pts)).amin(-1) < self.cfg.contact_px
+
+    def displacement(self, block, p_prev, p_now, p_next, action) -> torch.Tensor:
+        """(..., 3) block pose px; (..., 2) agent at t-1, t, t+1 and the action target at t, px -> (..., 3) the
+        network's (dx, dy) px and d-angle rad over the step in the world frame, before the contact mask."""
+        local = to_block_frame(block, torch.stack([p_prev, p_now, p_next, action], -2))  # (..., 4, 2) px
+        # where the agent meets the T decides the push; the network gets it, not only raw coordinates
+        near, dist = tee_nearest(local[..., 1:3, :])  # (..., 2, 2), (..., 2) at t and t+1
+        x = torch.cat([local.flatten(-2), near.flatten(-2), dist], -1) / UNIT_PX
+        out = self.mlp(x)
+        c, s = torch.cos(block[..., 2]), torch.sin(block[..., 2])
+        dx, dy = out[..., 0] * UNIT_PX, out[..., 1] * UNIT_PX
+        return torch.stack([c * dx - s * dy, s * dx + c * dy, out[..., 2]], -1)
+
+    def forward(self, block, p_prev, p_now, p_next, action) -> torch.Tensor:
+        """One env step: (..., 3) block pose px and (..., 2) agent positions / action px -> (..., 3) next pose."""
+        move = self.contact(block, p_now, p_next).to(block.dtype)[..., None]
+        return block + move * self.displacement(block, p_prev, p_now, p_next, action)
+
+    def rollout(self, block_now: torch.Tensor, p_prev: torch.Tensor, p_now: torch.Tensor, path: torch.Tensor,
+                actions: torch.Tensor) -> torch.Tensor:
+        """block_now (3,) or (K, 3); p_prev, p_now (2,) px (the agent's last two positions); path (K, H, 2) px the
+        agent after each action; actions (K, H, 2) px -> (K, H, 3) block poses after each action."""
+        K = path.shape[0]
+        b, q, p, out = block_now.expand(K, 3), p_prev.expand(K, 2), p_now.expand(K, 2), []
+        for h in range(path.shape[1]):  # H is a few tens of env steps
+            nxt = path[:, h]
+            b = self(b, q, p, nxt, actions[:, h])
+            q, p = p, nxt
+            out.append(b)
+        return torch.stack(out, 1)
+
+
+@dataclass
+class BlockPath:
+    """What the costs take as `block_path`: agent path (K, H, 2) px and actions (K, H, 2) px -> (K, H, 3) px block
+    poses, rolled from one present (block_now (3,) px, the agent's p_prev, p_now (2,) px). A dataclass of tensors,
+    like hclsm.world_model.agent_dynamics.AgentPath, so a CUDA graph reads each replan's present."""
+
+    dynamics: BlockDynamics
+    block_now: torch.Tensor
+    p_prev: torch.Tensor
+    p_now: torch.Tensor
+
+    def __call__(self, path: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        return self.dynamics.rollout(self.block_now, self.p_prev, self.p_now, path, actions)
+
+
+def save_block_dynamics(model: BlockDynamics, path: str | Path, record: dict) -> None:
+    from hclsm.training.checkpoint import save_atomic  # temp file, then rename
+
+    save_atomic({"format": FORMAT, "config": asdict(model.cfg), "model": model.state_dict(), "fit": record}, path)
+
+
+def load_block_dynamics(path: str | Path | None = None, device: str | torch.device = "cpu") -> BlockDynamics:
+    """The model a `fit_block_dynamics` file holds (default: the shipped checkpoints/block_dynamics.pt), in eval mode."""
+    from hclsm.training.checkpoint import CheckpointError
+
+    path = Path(path) if path is not None else DEFAULT_BLOCK_DYNAMICS
+    if not path.exists():
+        raise CheckpointError(f"block dynamics {path} does not exist; fit one with "
+                              f"`python -m hclsm.training.fit_block_dynamics`")
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:
+        raise CheckpointError(f"block dynamics {path} is truncated or not a file torch can read ({type(e).__name__})") from e
+    if not isinstance(ck, dict) or ck.get("format") != FORMAT:
+        raise CheckpointError(f"{path} is not a block-dynamics file (expected format {FORMAT!r})")
+    model = BlockDynamics(BlockDynamicsConfig(**ck["config"]))
+    model.load_state_dict(ck["model"])
+    model.fit_record = ck.get("fit", {})
+    return model.train(False).requires_grad_(False).to(device)

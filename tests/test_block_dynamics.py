@@ -1,0 +1,180 @@
+"""The block's learned contact dynamics: geometry, the contact mask, learning on tiny data, files, use in costs."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from hclsm.data.clips import PushTClips
+from hclsm.geometry import (
+    GOAL_POSE,
+    TEE_RECTS,
+    tee_coverage,
+    tee_distance,
+    tee_keypoints,
+    tee_polygons,
+    to_block_frame,
+)
+from hclsm.training.checkpoint import CheckpointError
+from hclsm.training.fit_block_dynamics import episodes_of, fit, held_out_errors, main, windows
+from hclsm.world_model.block_dynamics import (
+    BlockDynamics,
+    BlockDynamicsConfig,
+    BlockPath,
+    load_block_dynamics,
+    save_block_dynamics,
+)
+
+
+def test_block_frame_and_distance_to_the_tee():
+    """The T's world keypoints map back to gym_pusht's local corners at any pose; distances to the T by hand."""
+    pose = torch.tensor([300.0, 200.0, 1.1], dtype=torch.float64)
+    local = to_block_frame(pose, tee_keypoints(pose))
+    torch.testing.assert_close(local, torch.as_tensor(TEE_RECTS.reshape(8, 2)))
+    pts = torch.tensor([[0.0, -20.0],  # 20 below the bar
+                        [0.0, 50.0],  # inside the stem
+                        [100.0, 15.0],  # 40 right of the bar's end
+                        [30.0, 60.0],  # 15 right of the stem
+                        [63.0, 34.0]])  # off the bar's corner (60, 30): 3-4-5
+    torch.testing.assert_close(tee_distance(pts), torch.tensor([20.0, 0.0, 40.0, 15.0, 5.0]))
+
+
+def test_tee_coverage_matches_the_polygon_intersection_gym_pusht_measures():
+    """gym_pusht's reward is area(block T & goal T) / area(goal T) (shapely polygons); the grid estimate is within
+    0.04 of it (0.01 on average) at poses from far off to on target."""
+    import shapely.geometry as sg
+    import shapely.ops
+
+    rng = np.random.default_rng(0)
+    goal = torch.tensor(GOAL_POSE)
+    union = lambda pose: shapely.ops.unary_union([sg.Polygon(p) for p in tee_polygons(pose)])  # noqa: E731
+    g = union(GOAL_POSE)
+    poses = GOAL_POSE + rng.normal(0, 1, (40, 3)) * np.array([30.0, 30.0, 0.5]) * rng.uniform(0, 1, (40, 1))
+    truth = np.array([union(p).intersection(g).area / g.area for p in poses])
+    est = tee_coverage(torch.tensor(poses), goal).numpy()
+    assert np.abs(est - truth).max() < 0.04 and np.abs(est - truth).mean() < 0.01, np.abs(est - truth)
+    assert truth.min() < 0.3 and truth.max() > 0.9  # the poses span the range
+    assert tee_coverage(goal, goal).item() == 1.0
+
+
+def test_an_untouched_block_stays_exactly_where_it_is_whatever_the_weights():
+    torch.manual_seed(0)
+    model = BlockDynamics(BlockDynamicsConfig(hidden=16, layers=1))
+    for p in model.parameters():
+        torch.nn.init.normal_(p)  # a network that moves everything it is asked about
+    block = torch.tensor([[256.0, 256.0, 0.3]] * 2)
+    far = torch.tensor([[100.0, 450.0], [256.0, 256.0 + 60.0]])  # far away; the second is inside the stem
+    nxt = far + 3.0
+    out = model(block, far, far, nxt, nxt)
+    torch.testing.assert_close(out[0], block[0])
+    assert (out[1] - block[1]).abs().max() > 1e-3  # in contact: it moves
+
+
+def test_block_dynamics_learn_pushes_on_tiny_data(tiny_dataset):
+    """On the 6-episode dataset, 400 steps take the one-step error of pushed steps well under copy-last's
+    (the untrained model is copy-last exactly: its output layer starts at zero)."""
+    eps = episodes_of(PushTClips.open(tiny_dataset[0]))
+    train, val = eps[:5], eps[5:]
+    torch.manual_seed(0)
+    model = BlockDynamics(BlockDynamicsConfig(hidden=64, layers=2))
+    one, long = windows(val + train, 1), windows(val + train, 25, stride=5)
+    before = held_out_errors(model, one, long)
+    assert before["step1_px"] == pytest.approx(before["step1_copy_px"])
+    assert before["step1_copy_px"] > 1.0  # the data has pushes
+    fit(model, windows(train, 4), steps=400, batch=64, lr=3e-3)
+    after = held_out_errors(model, windows(val, 1), windows(val, 25, stride=5))
+    assert after["step1_px"] < 0.7 * after["step1_copy_px"], after
+    assert after["missed_push_frac"] < 0.05
+
+
+def test_fit_cli_writes_a_file_that_loads_and_refuses_bad_input(tiny_dataset, tmp_path):
+    out = tmp_path / "bd.pt"
+    record = main(["--data", str(tiny_dataset[0]), "--out", str(out), "--steps", "20", "--unroll", "2",
+                   "--hidden", "32", "--layers", "1", "--eval-every", "10"])
+    assert out.exists() and out.with_suffix(".png").exists()
+    assert [h["step"] for h in record["history"]] == [0, 10, 20]
+    model = load_block_dynamics(out)
+    assert model.cfg.hidden == 32 and model.fit_record["steps"] == 20
+    with pytest.raises(SystemExit, match="must be >= 1"):
+        main(["--data", str(tiny_dataset[0]), "--out", str(tmp_path / "x.pt"), "--unroll", "0"])
+    with pytest.raises(SystemExit, match="use --unroll below the episode length"):
+        main(["--data", str(tiny_dataset[0]), "--out", str(tmp_path / "x.pt"), "--unroll", "500"])
+    assert not (tmp_path / "x.pt").exists()  # nothing half-written
+
+
+def test_block_dynamics_files_are_checked(tmp_path):
+    with pytest.raises(CheckpointError, match="does not exist; fit one"):
+        load_block_dynamics(tmp_path / "missing.pt")
+    good = tmp_path / "good.pt"
+    save_block_dynamics(BlockDynamics(BlockDynamicsConfig(hidden=8, layers=1)), good, {"steps": 0})
+    (tmp_path / "cut.pt").write_bytes(good.read_bytes()[:100])
+    with pytest.raises(CheckpointError, match="truncated"):
+        load_block_dynamics(tmp_path / "cut.pt")
+    torch.save({"format": "hclsm-state-reader-v1"}, tmp_path / "other.pt")
+    with pytest.raises(CheckpointError, match="not a block-dynamics file"):
+        load_block_dynamics(tmp_path / "other.pt")
+
+
+def test_costs_take_the_block_from_the_block_path_when_given(dream_checkpoint):
+    """With a block path and an agent path, GoalCost's pose term is the path's last pose against the goal
+    (not the pose head's) and TaskCost's coverage is the rolled poses'; BlockPath rolls the dynamics from its present; a CUDA graph's copy helpers see
+    BlockPath's tensors, so each replan's present reaches a recorded graph."""
+    from hclsm.planners.costs import GoalCost, TaskCost, p2_cost, pose_distance
+    from hclsm.planners.cuda_graph import _clone, _tensors
+    from hclsm.training.checkpoint import load_model
+
+    model = load_model(dream_checkpoint)
+    st = model.observe(torch.full((1, 1, 3, 96, 96), 1.0))
+    actions = torch.tensor([[[0.1, 0.2]] * 3, [[-0.4, 0.0]] * 3])
+    traj = model.rollout(st.index(torch.zeros(2, dtype=torch.long)), actions)
+    torch.manual_seed(1)
+    dyn = BlockDynamics(BlockDynamicsConfig(hidden=16, layers=1))
+    torch.nn.init.normal_(dyn.mlp[-1].weight, std=0.1)
+
+    def cost(block_x):
+        p = model.normalizer.unnormalize(torch.tensor([0.0, 0.0]))
+        path = lambda a: a  # noqa: E731  (the agent is at its target)
+        goal = torch.tensor([256.0, 256.0, math.pi / 4])
+        return GoalCost(model, goal_slots=st.slots[0], goal_alive=st.alive[0], goal_agent=torch.zeros(2),
+                        goal_pose=goal, w_slots=0.0, w_agent=0.0, agent_path=path,
+                        block_path=BlockPath(dyn, torch.tensor([block_x, 250.0, 0.2]), p, p))
+
+    first, second = cost(240.0), cost(330.0)
+    with torch.no_grad():
+        px = model.normalizer.unnormalize(actions)
+        blocks = dyn.rollout(second.block_path.block_now, second.block_path.p_prev, second.block_path.p_now, px, px)
+        torch.testing.assert_close(second(traj), 0.02 * pose_distance(blocks[:, -1], second.goal_pose))
+        # TaskCost (P2) scores the same poses, its coverage from their geometry (not the reward head)
+        task = TaskCost(model, agent_path=second.agent_path, block_path=second.block_path)
+        goal = task.goal_pose
+        approach = (px[:, -1] - blocks[:, -1, :2]).norm(dim=-1) / 256.0
+        torch.testing.assert_close(task(traj), p2_cost(pose_distance(blocks, goal), tee_coverage(blocks, goal))
+                                   + 0.5 * approach)
+        recorded = _clone(first, torch.device("cpu"))
+        for dst, src in zip(_tensors(recorded), _tensors(second), strict=True):
+            if dst is not None:
+                dst.copy_(src)
+        torch.testing.assert_close(recorded(traj), second(traj))
+        assert not torch.allclose(first(traj), second(traj))
+
+
+def test_plan_pusht_needs_the_reader_and_agent_dynamics_for_block_dynamics(dream_checkpoint, tmp_path):
+    from agents import plan_pusht
+
+    bd = tmp_path / "bd.pt"
+    save_block_dynamics(BlockDynamics(BlockDynamicsConfig(hidden=8, layers=1)), bd, {})
+    args = plan_pusht.make_parser().parse_args(["--checkpoint", str(dream_checkpoint), "--reader", "none",
+                                                "--block-dynamics", str(bd), "--device", "cpu"])
+    with pytest.raises(SystemExit, match="needs --reader and --agent-dynamics"):
+        plan_pusht.build_agent(args, torch.device("cpu"))
+    args = plan_pusht.make_parser().parse_args(["--checkpoint", str(dream_checkpoint), "--block-dynamics",
+                                                str(tmp_path / "nope.pt"), "--device", "cpu"])
+    with pytest.raises(SystemExit, match="does not exist"):
+        plan_pusht.build_agent(args, torch.device("cpu"))
+    # the default (the shipped file) is on with the reader and the agent dynamics, and off without them
+    args = plan_pusht.make_parser().parse_args(["--checkpoint", str(dream_checkpoint), "--device", "cpu"])
+    assert plan_pusht.build_agent(args, torch.device("cpu"))[0].block_dynamics is not None
+    args = plan_pusht.make_parser().parse_args(["--checkpoint", str(dream_checkpoint), "--reader", "none",
+                                                "--device", "cpu"])
+    assert plan_pusht.build_agent(args, torch.device("cpu"))[0].block_dynamics is None

@@ -96,7 +96,7 @@ def test_fit_cli_writes_a_file_that_loads_and_refuses_bad_input(tiny_dataset, tm
     assert [h["step"] for h in record["history"]] == [0, 10, 20]
     model = load_block_dynamics(out)
     assert model.cfg.hidden == 32 and model.fit_record["steps"] == 20
-    with pytest.raises(SystemExit, match="must be >= 1"):
+    with pytest.raises(SystemExit, match="--unroll 0: must be >= 1"):
         main(["--data", str(tiny_dataset[0]), "--out", str(tmp_path / "x.pt"), "--unroll", "0"])
     with pytest.raises(SystemExit, match="use --unroll below the episode length"):
         main(["--data", str(tiny_dataset[0]), "--out", str(tmp_path / "x.pt"), "--unroll", "500"])

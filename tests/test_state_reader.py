@@ -64,7 +64,7 @@ def test_fit_reader_cli_writes_a_loadable_file_and_refuses_bad_input(tiny_datase
     assert r.fit_record["held_out"] == record["held_out"]
     f = torch.zeros(1, 3, 96, 96)
     assert torch.isfinite(r(f)).all()
-    with pytest.raises(SystemExit, match="--steps, --batch and --eval-every must be >= 1"):
+    with pytest.raises(SystemExit, match="--steps 0: must be >= 1"):
         main(["--data", str(tiny_dataset[0]), "--out", str(tmp_path / "x.pt"), "--steps", "0"])
     assert not (tmp_path / "x.pt").exists()
     with pytest.raises(CheckpointError, match="is not a state reader"):

@@ -34,18 +34,24 @@ def save_atomic(obj: dict, path: str | Path) -> None:
             tmp.unlink()
 
 
-def read(path: str | Path) -> dict:
-    path = Path(path)
+def load_tagged(path: Path, fmt: str, what: str, make_hint: str, wrong_hint: str = "") -> dict:
+    """The dict a torch file written with {"format": fmt, ...} holds (HCLSM checkpoints, the state reader,
+    the block dynamics); CheckpointError naming `what` and the fix when the file is missing
+    (make_hint: how to make one), truncated, or of another kind (wrong_hint: where such a file goes)."""
     if not path.exists():
-        raise CheckpointError(f"checkpoint {path} does not exist; train one with `python -m hclsm.pretrain` "
-                              f"or omit the path to use the shipped {DEFAULT_CHECKPOINT.name}")
+        raise CheckpointError(f"{what} {path} does not exist; {make_hint}")
     try:
         ck = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as e:
-        raise CheckpointError(f"checkpoint {path} is truncated or not a checkpoint ({type(e).__name__}: {e})") from e
-    if not isinstance(ck, dict) or ck.get("format") != FORMAT:
-        raise CheckpointError(f"{path} is not an HCLSM checkpoint (format {ck.get('format') if isinstance(ck, dict) else type(ck)})")
+        raise CheckpointError(f"{what} {path} is truncated or not a file torch can read ({type(e).__name__})") from e
+    if not isinstance(ck, dict) or ck.get("format") != fmt:
+        raise CheckpointError(f"{path} is not a {what} file (expected format {fmt!r}){wrong_hint}")
     return ck
+
+
+def read(path: str | Path) -> dict:
+    return load_tagged(Path(path), FORMAT, "HCLSM checkpoint", f"train one with `python -m hclsm.pretrain` or omit "
+                       f"the path to use the shipped {DEFAULT_CHECKPOINT.name}")
 
 
 def load_weights(model, state: dict, error: str) -> None:

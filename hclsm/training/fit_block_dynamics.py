@@ -12,7 +12,6 @@ the planner's horizon are what is trained away. Held out: the mean T-keypoint di
 
 from __future__ import annotations
 
-import argparse
 import math
 import time
 from pathlib import Path
@@ -20,6 +19,14 @@ from pathlib import Path
 import torch
 
 from hclsm.planners.costs import pose_distance
+from hclsm.training.minibatch_fit import (
+    check_at_least_one,
+    evaluated_progress,
+    fit_minibatches,
+    fit_parser,
+    plot_history,
+    train_and_val,
+)
 from hclsm.world_model.block_dynamics import BlockDynamics, BlockDynamicsConfig, save_block_dynamics
 
 
@@ -83,96 +90,44 @@ def held_out_errors(model: BlockDynamics, one: dict, long: dict) -> dict:
 
 def fit(model: BlockDynamics, w: dict, steps: int, batch: int = 256, lr: float = 1e-3, seed: int = 0,
         on_step=None) -> None:
-    """AdamW, warm-up then cosine, on pose_error summed over each window's rollout; on_step(step, loss)."""
-    g = torch.Generator().manual_seed(seed)
-    opt = torch.optim.AdamW(model.parameters(), lr, weight_decay=1e-4)
-    warm = max(1, steps // 20)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: min(1.0, (s + 1) / warm) * 0.5 * (1.0 + math.cos(math.pi * s / steps)))
-    model.train(True)
-    n = len(w["block"])
-    for step in range(steps):
-        i = torch.randint(n, (batch,), generator=g)
+    """`fit_minibatches` on pose_error summed over each window's rollout; on_step(step, loss) after each step."""
+
+    def loss_of(i):
         sub = {k: v[i] for k, v in w.items()}
-        loss = pose_error(rollout(model, sub), sub["block"][:, 1:]).mean()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        sched.step()
-        if on_step:
-            on_step(step, loss.item())
-    model.train(False)
+        return pose_error(rollout(model, sub), sub["block"][:, 1:]).mean()
+
+    fit_minibatches(model, len(w["block"]), batch, loss_of, steps, lr, seed, on_step)
 
 
-def plot_history(path: Path, history: list[dict]) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 3.5))
-    steps = [h["step"] for h in history]
-    for key, label, style in (("step1_px", "1 step", "-o"), ("step25_px", "25 steps", "-s")):
-        ax.plot(steps, [h[key] for h in history], style, label=f"model, {label}")
-        ax.axhline(history[-1][key.replace("_px", "_copy_px")], ls="--", color=ax.lines[-1].get_color(),
-                   label=f"copy-last, {label}")
-    ax.set_xlabel("step")
-    ax.set_ylabel("held-out keypoint error (px)")
-    ax.set_yscale("log")
-    ax.legend(fontsize=8)
-    ax.set_title("block dynamics under the recorded agent, held-out episodes")
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+def plot_errors(path: Path, history: list[dict]) -> None:
+    curves = [("step1_px", "1 step", "-o", "step1_copy_px"), ("step25_px", "25 steps", "-s", "step25_copy_px")]
+    plot_history(path, history, curves, "block dynamics under the recorded agent, held-out episodes",
+                 "held-out keypoint error (px)")
 
 
 def main(argv=None) -> dict:
-    from tqdm import tqdm
+    from hclsm.data.clips import DatasetError
 
-    from hclsm.data.clips import DatasetError, PushTClips
-
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--data", required=True, nargs="+", help="datasets with observation.environment_state")
-    p.add_argument("--val-data", default=None, help="held-out dataset (default: a tenth of each --data's episodes)")
-    p.add_argument("--out", required=True, help="file to write (e.g. checkpoints/block_dynamics.pt)")
-    p.add_argument("--steps", type=int, default=3000)
+    p = fit_parser(__doc__.split("\n\n")[0], "checkpoints/block_dynamics.pt", batch=256, lr=1e-3)
     p.add_argument("--unroll", type=int, default=8, help="env steps per training rollout")
-    p.add_argument("--batch", type=int, default=256)
-    p.add_argument("--lr", type=float, default=1e-3)
-    p.add_argument("--eval-every", type=int, default=500)
     p.add_argument("--hidden", type=int, default=BlockDynamicsConfig.hidden)
     p.add_argument("--layers", type=int, default=BlockDynamicsConfig.layers)
-    p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
-    if min(args.steps, args.unroll, args.batch, args.eval_every, args.hidden, args.layers) < 1:
-        raise SystemExit(f"error: --steps, --unroll, --batch, --eval-every, --hidden and --layers must be >= 1 (got "
-                         f"{args.steps}, {args.unroll}, {args.batch}, {args.eval_every}, {args.hidden}, {args.layers})")
+    check_at_least_one(args, "steps", "unroll", "batch", "eval_every", "hidden", "layers")
     t0 = time.time()
     try:
-        parts = [PushTClips.open(d) for d in args.data]
-        if args.val_data:
-            train_eps = [e for c in parts for e in episodes_of(c)]
-            val_eps = episodes_of(PushTClips.open(args.val_data))
-        else:
-            splits = [c.split(0.1, seed=0) for c in parts]
-            train_eps = [e for c, _ in splits for e in episodes_of(c)]
-            val_eps = [e for _, v in splits for e in episodes_of(v)]
+        train, val = train_and_val(args)
+        train_eps = [e for c in train for e in episodes_of(c)]
+        val_eps = [e for c in val for e in episodes_of(c)]
         w = windows(train_eps, args.unroll)
         one, long = windows(val_eps, 1), windows(val_eps, 25, stride=5)
     except (DatasetError, ValueError) as e:
         raise SystemExit(f"error: {e}") from None
     torch.manual_seed(args.seed)
     model = BlockDynamics(BlockDynamicsConfig(hidden=args.hidden, layers=args.layers))
-    history = [{"step": 0, **held_out_errors(model, one, long)}]
-    bar = tqdm(total=args.steps, desc="fit_block_dynamics", unit="step")
-
-    def on_step(step, loss):
-        bar.update(1)
-        if (step + 1) % args.eval_every == 0 or step + 1 == args.steps:
-            history.append({"step": step + 1, **held_out_errors(model, one, long)})
-            model.train(True)
-            h = history[-1]
-            bar.set_postfix(loss=f"{loss:.4f}", step1=f"{h['step1_px']:.2f}px", step25=f"{h['step25_px']:.1f}px")
+    on_step, history, bar = evaluated_progress(
+        model, args.steps, args.eval_every, lambda: held_out_errors(model, one, long), "fit_block_dynamics",
+        lambda h, loss: {"loss": f"{loss:.4f}", "step1": f"{h['step1_px']:.2f}px", "step25": f"{h['step25_px']:.1f}px"})
 
     fit(model, w, args.steps, args.batch, args.lr, args.seed, on_step)
     bar.close()
@@ -183,7 +138,7 @@ def main(argv=None) -> dict:
               "date": time.strftime("%Y-%m-%d")}
     out = Path(args.out)
     save_block_dynamics(model, out, record)
-    plot_history(out.with_suffix(".png"), history)
+    plot_errors(out.with_suffix(".png"), history)
     print(f"held-out keypoint error: 1 pushed step {h['step1_px']:.2f} px (copy-last {h['step1_copy_px']:.2f}), "
           f"25 steps {h['step25_px']:.1f} px (copy-last {h['step25_copy_px']:.1f}); pushes the contact mask misses "
           f"{100 * h['missed_push_frac']:.1f}%; wrote {out} and {out.with_suffix('.png')} in {time.time() - t0:.0f} s")

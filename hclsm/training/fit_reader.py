@@ -10,8 +10,6 @@ along training is written beside it. Nothing is written unless training finishes
 
 from __future__ import annotations
 
-import argparse
-import math
 import time
 from pathlib import Path
 
@@ -19,6 +17,14 @@ import numpy as np
 import torch
 
 from hclsm.training.fit_heads import pose_errors
+from hclsm.training.minibatch_fit import (
+    check_at_least_one,
+    evaluated_progress,
+    fit_minibatches,
+    fit_parser,
+    plot_history,
+    train_and_val,
+)
 from hclsm.world_model.state_reader import StateReader, StateReaderConfig, reader_targets, save_reader
 
 
@@ -48,91 +54,38 @@ def reader_errors(reader: StateReader, frames: torch.Tensor, targets: torch.Tens
 
 def fit(reader: StateReader, frames: torch.Tensor, targets: torch.Tensor, steps: int, batch: int = 64,
         lr: float = 2e-3, seed: int = 0, on_step=None) -> None:
-    """AdamW (linear warm-up over 5% of the steps, then cosine decay) on the squared error of all six outputs;
-    on_step(step, loss) after each step."""
-    g = torch.Generator().manual_seed(seed)
-    opt = torch.optim.AdamW(reader.parameters(), lr, weight_decay=1e-4)
-    warm = max(1, steps // 20)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: min(1.0, (s + 1) / warm) * 0.5 * (1.0 + math.cos(math.pi * s / steps)))
-    reader.train(True)
-    for step in range(steps):
-        i = torch.randint(len(frames), (batch,), generator=g)
-        loss = ((reader(frames[i]) - targets[i]) ** 2).mean()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        sched.step()
-        if on_step:
-            on_step(step, loss.item())
-    reader.train(False)
+    """`fit_minibatches` on the squared error of all six outputs; on_step(step, loss) after each step."""
+    fit_minibatches(reader, len(frames), batch, lambda i: ((reader(frames[i]) - targets[i]) ** 2).mean(),
+                    steps, lr, seed, on_step)
 
 
-def plot_history(path: Path, history: list[dict]) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 3.5))
-    steps = [h["step"] for h in history]
-    for key, label in (("agent_px", "agent (px)"), ("block_px", "block (px)"), ("angle_deg", "block angle (deg)")):
-        ax.plot(steps, [h[key] for h in history], marker="o", label=label)
-    ax.set_xlabel("step")
-    ax.set_ylabel("held-out error")
-    ax.set_yscale("log")
-    ax.legend()
-    ax.set_title("state reader, held-out frames")
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+def plot_errors(path: Path, history: list[dict]) -> None:
+    curves = [("agent_px", "agent (px)", "-o", None), ("block_px", "block (px)", "-o", None),
+              ("angle_deg", "block angle (deg)", "-o", None)]
+    plot_history(path, history, curves, "state reader, held-out frames", "held-out error")
 
 
 def main(argv=None) -> dict:
-    from tqdm import tqdm
+    from hclsm.data.clips import DatasetError
 
-    from hclsm.data.clips import DatasetError, PushTClips
-
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--data", required=True, nargs="+",
-                   help="datasets with observation.environment_state (the block labels)")
-    p.add_argument("--val-data", default=None, help="held-out dataset (default: a tenth of --data's episodes)")
-    p.add_argument("--out", required=True, help="reader file to write (e.g. checkpoints/state_reader.pt)")
-    p.add_argument("--steps", type=int, default=3000)
-    p.add_argument("--batch", type=int, default=64)
-    p.add_argument("--lr", type=float, default=2e-3)
-    p.add_argument("--eval-every", type=int, default=500)
-    p.add_argument("--seed", type=int, default=0)
+    p = fit_parser(__doc__.split("\n\n")[0], "checkpoints/state_reader.pt", batch=64, lr=2e-3)
     args = p.parse_args(argv)
-    if args.steps < 1 or args.batch < 1 or args.eval_every < 1:
-        raise SystemExit(f"error: --steps, --batch and --eval-every must be >= 1 (got {args.steps}, {args.batch}, "
-                         f"{args.eval_every})")
+    check_at_least_one(args, "steps", "batch", "eval_every")
     t0 = time.time()
     try:
-        parts = [PushTClips.open(d) for d in args.data]
-        if args.val_data:
-            pairs = [(c, None) for c in parts] + [(None, PushTClips.open(args.val_data))]
-        else:
-            pairs = [c.split(0.1, seed=0) for c in parts]
-        train = [frames_and_targets(c) for c, _ in pairs if c is not None]
-        val = [frames_and_targets(v) for _, v in pairs if v is not None]
+        train_clips, val_clips = train_and_val(args)
+        train = [frames_and_targets(c) for c in train_clips]
+        val = [frames_and_targets(v) for v in val_clips]
         x, y = torch.cat([f for f, _ in train]), torch.cat([t for _, t in train])
         xv, yv = torch.cat([f for f, _ in val]), torch.cat([t for _, t in val])
     except (DatasetError, ValueError) as e:
         raise SystemExit(f"error: {e}") from None
     torch.manual_seed(args.seed)
     reader = StateReader(StateReaderConfig())
-    history = [{"step": 0, **reader_errors(reader, xv, yv)}]
-    bar = tqdm(total=args.steps, desc="fit_reader", unit="step")
-
-    def on_step(step, loss):
-        bar.update(1)
-        if (step + 1) % args.eval_every == 0 or step + 1 == args.steps:
-            history.append({"step": step + 1, **reader_errors(reader, xv, yv)})
-            reader.train(True)
-            h = history[-1]
-            bar.set_postfix(loss=f"{loss:.4f}", agent=f"{h['agent_px']:.1f}px", block=f"{h['block_px']:.1f}px",
-                            angle=f"{h['angle_deg']:.1f}deg")
+    on_step, history, bar = evaluated_progress(
+        reader, args.steps, args.eval_every, lambda: reader_errors(reader, xv, yv), "fit_reader",
+        lambda h, loss: {"loss": f"{loss:.4f}", "agent": f"{h['agent_px']:.1f}px", "block": f"{h['block_px']:.1f}px",
+                         "angle": f"{h['angle_deg']:.1f}deg"})
 
     fit(reader, x, y, args.steps, args.batch, args.lr, args.seed, on_step)
     bar.close()
@@ -142,7 +95,7 @@ def main(argv=None) -> dict:
               "date": time.strftime("%Y-%m-%d")}
     out = Path(args.out)
     save_reader(reader, out, record)
-    plot_history(out.with_suffix(".png"), history)
+    plot_errors(out.with_suffix(".png"), history)
     h = history[-1]
     print(f"held-out ({len(xv)} frames): agent {h['agent_px']:.1f} px, block {h['block_px']:.1f} px, angle "
           f"{h['angle_deg']:.1f} deg (median {h['angle_deg_median']:.1f}); wrote {out} and {out.with_suffix('.png')} "

@@ -112,18 +112,10 @@ def save_block_dynamics(model: BlockDynamics, path: str | Path, record: dict) ->
 
 def load_block_dynamics(path: str | Path | None = None, device: str | torch.device = "cpu") -> BlockDynamics:
     """The model a `fit_block_dynamics` file holds (default: the shipped checkpoints/block_dynamics.pt), in eval mode."""
-    from hclsm.training.checkpoint import CheckpointError
+    from hclsm.training.checkpoint import load_tagged
 
     path = Path(path) if path is not None else DEFAULT_BLOCK_DYNAMICS
-    if not path.exists():
-        raise CheckpointError(f"block dynamics {path} does not exist; fit one with "
-                              f"`python -m hclsm.training.fit_block_dynamics`")
-    try:
-        ck = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as e:
-        raise CheckpointError(f"block dynamics {path} is truncated or not a file torch can read ({type(e).__name__})") from e
-    if not isinstance(ck, dict) or ck.get("format") != FORMAT:
-        raise CheckpointError(f"{path} is not a block-dynamics file (expected format {FORMAT!r})")
+    ck = load_tagged(path, FORMAT, "block-dynamics", "fit one with `python -m hclsm.training.fit_block_dynamics`")
     model = BlockDynamics(BlockDynamicsConfig(**ck["config"]))
     model.load_state_dict(ck["model"])
     model.fit_record = ck.get("fit", {})

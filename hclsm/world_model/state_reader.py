@@ -89,18 +89,11 @@ def save_reader(reader: StateReader, path: str | Path, record: dict) -> None:
 
 def load_reader(path: str | Path | None = None, device: str | torch.device = "cpu") -> StateReader:
     """The reader a `fit_reader` file holds (default: the shipped checkpoints/state_reader.pt), in eval mode."""
-    from hclsm.training.checkpoint import CheckpointError
+    from hclsm.training.checkpoint import load_tagged
 
     path = Path(path) if path is not None else DEFAULT_READER
-    if not path.exists():
-        raise CheckpointError(f"state reader {path} does not exist; train one with `python -m hclsm.training.fit_reader`")
-    try:
-        ck = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as e:
-        raise CheckpointError(f"state reader {path} is truncated or not a file torch can read ({type(e).__name__})") from e
-    if not isinstance(ck, dict) or ck.get("format") != FORMAT:
-        raise CheckpointError(f"{path} is not a state reader (expected format {FORMAT!r}); an HCLSM checkpoint "
-                              f"goes to --checkpoint")
+    ck = load_tagged(path, FORMAT, "state reader", "train one with `python -m hclsm.training.fit_reader`",
+                     "; an HCLSM checkpoint goes to --checkpoint")
     reader = StateReader(StateReaderConfig(**ck["config"]))
     reader.load_state_dict(ck["model"])
     reader.fit_record = ck.get("fit", {})

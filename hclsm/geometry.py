@@ -28,10 +28,7 @@ def _tee_local(dtype: torch.dtype, device: torch.device) -> torch.Tensor:
 def tee_keypoints(pose):
     """pose (..., 3) = (x, y, angle) in world px -> (..., 8, 2) corner keypoints. numpy or torch."""
     if isinstance(pose, torch.Tensor):
-        local = _tee_local(pose.dtype, pose.device)
-        c, s = torch.cos(pose[..., 2]), torch.sin(pose[..., 2])
-        rot = torch.stack([torch.stack([c, -s], -1), torch.stack([s, c], -1)], -2)  # (..., 2, 2)
-        return local @ rot.transpose(-1, -2) + pose[..., None, :2]
+        return from_block_frame(pose, _tee_local(pose.dtype, pose.device))
     pose = np.asarray(pose, dtype=np.float64)
     c, s = np.cos(pose[..., 2]), np.sin(pose[..., 2])
     rot = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
@@ -58,6 +55,13 @@ def to_block_frame(block: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     c, s = torch.cos(block[..., 2:3]), torch.sin(block[..., 2:3])  # (..., 1)
     d = points - block[..., None, :2]
     return torch.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
+
+
+def from_block_frame(block: torch.Tensor, local: torch.Tensor) -> torch.Tensor:
+    """block (..., 3) = (x, y, angle) px, local (..., P, 2) or (P, 2) in the block's frame -> (..., P, 2) world px."""
+    c, s = torch.cos(block[..., 2:3]), torch.sin(block[..., 2:3])  # (..., 1)
+    world = torch.stack([c * local[..., 0] - s * local[..., 1], s * local[..., 0] + c * local[..., 1]], -1)
+    return world + block[..., None, :2]
 
 
 def tee_nearest(local: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -95,7 +99,5 @@ def tee_coverage(pose: torch.Tensor, goal: torch.Tensor, spacing: float = 3.0) -
     reward measures it (intersection area / goal area), from a `spacing`-px grid of points inside the T (both Ts
     have one area, so the fraction of the block's points inside the goal T is that ratio). At 3 px (700 points)
     it is 0.004 off on average and at most 0.04 (a shift below the grid's spacing moves no point across an edge)."""
-    local = _tee_fill(spacing, pose.dtype, pose.device)  # (P, 2)
-    c, s = torch.cos(pose[..., 2:3]), torch.sin(pose[..., 2:3])
-    world = torch.stack([c * local[:, 0] - s * local[:, 1], s * local[:, 0] + c * local[:, 1]], -1) + pose[..., None, :2]
+    world = from_block_frame(pose, _tee_fill(spacing, pose.dtype, pose.device))  # (..., P, 2)
     return (tee_nearest(to_block_frame(goal, world))[1] == 0).to(pose.dtype).mean(-1)

@@ -84,7 +84,7 @@ def held_out_errors(model: BlockDynamics, one: dict, long: dict) -> dict:
             "step25_px": pose_distance(p25, true25).mean().item(),
             "step25_copy_px": pose_distance(start25, true25).mean().item(),
             # steps the contact mask holds still although the block moved (the model cannot mend these)
-            "missed_push_frac": (~model.contact(start1, one["agent"][:, 1], one["agent"][:, 2]) & pushed)
+            "missed_push_frac": (~model.contact(start1, *one["agent"].unbind(1), one["action"][:, 0]) & pushed)
             .float().sum().item() / max(int(pushed.sum()), 1)}
 
 

@@ -23,7 +23,7 @@ from pathlib import Path
 import torch
 import torch.nn as nn
 
-from hclsm.geometry import tee_distance, tee_nearest, to_block_frame
+from hclsm.geometry import from_block_frame, tee_distance, tee_nearest, to_block_frame
 
 FORMAT = "hclsm-block-dynamics-v1"
 DEFAULT_BLOCK_DYNAMICS = Path(__file__).resolve().parents[2] / "checkpoints" / "block_dynamics.pt"
@@ -53,27 +53,29 @@ class BlockDynamics(nn.Module):
         nn.init.zeros_(self.mlp[-1].weight)  # starts as copy-last: the block stays where it is
         nn.init.zeros_(self.mlp[-1].bias)
 
-    def contact(self, block: torch.Tensor, p_now: torch.Tensor, p_next: torch.Tensor) -> torch.Tensor:
-        """(..., 3), (..., 2), (..., 2) px -> (...,) bool: the agent comes within contact_px of the T this step."""
-        pts = torch.stack([p_now, (p_now + p_next) / 2, p_next], -2)  # (..., 3, 2)
-        return tee_distance(to_block_frame(block, pts)).amin(-1) < self.cfg.contact_px
-
-    def displacement(self, block, p_prev, p_now, p_next, action) -> torch.Tensor:
-        """(..., 3) block pose px; (..., 2) agent at t-1, t, t+1 and the action target at t, px -> (..., 3) the
-        network's (dx, dy) px and d-angle rad over the step in the world frame, before the contact mask."""
-        local = to_block_frame(block, torch.stack([p_prev, p_now, p_next, action], -2))  # (..., 4, 2) px
+    def _inputs(self, block, p_prev, p_now, p_next, action) -> tuple[torch.Tensor, torch.Tensor]:
+        """(..., 3) block pose px; (..., 2) agent at t-1, t, t+1 and the action target at t, px -> the network's
+        input (..., 14) and (...,) bool: the agent comes within contact_px of the T at t, t+1 or half-way."""
+        pts = torch.stack([p_prev, p_now, p_next, action, (p_now + p_next) / 2], -2)
+        local = to_block_frame(block, pts)  # (..., 5, 2) px
         # where the agent meets the T decides the push; the network gets it, not only raw coordinates
         near, dist = tee_nearest(local[..., 1:3, :])  # (..., 2, 2), (..., 2) at t and t+1
-        x = torch.cat([local.flatten(-2), near.flatten(-2), dist], -1) / UNIT_PX
-        out = self.mlp(x)
-        c, s = torch.cos(block[..., 2]), torch.sin(block[..., 2])
-        dx, dy = out[..., 0] * UNIT_PX, out[..., 1] * UNIT_PX
-        return torch.stack([c * dx - s * dy, s * dx + c * dy, out[..., 2]], -1)
+        touching = torch.minimum(dist.amin(-1), tee_distance(local[..., 4, :])) < self.cfg.contact_px
+        return torch.cat([local[..., :4, :].flatten(-2), near.flatten(-2), dist], -1) / UNIT_PX, touching
+
+    def contact(self, block, p_prev, p_now, p_next, action) -> torch.Tensor:
+        """(...,) bool: the step may move the block (arguments as forward's)."""
+        return self._inputs(block, p_prev, p_now, p_next, action)[1]
 
     def forward(self, block, p_prev, p_now, p_next, action) -> torch.Tensor:
-        """One env step: (..., 3) block pose px and (..., 2) agent positions / action px -> (..., 3) next pose."""
-        move = self.contact(block, p_now, p_next).to(block.dtype)[..., None]
-        return block + move * self.displacement(block, p_prev, p_now, p_next, action)
+        """One env step: (..., 3) block pose px; (..., 2) agent at t-1, t, t+1 and the action target at t, px ->
+        (..., 3) the next pose: the network's displacement (dx, dy) px and d-angle rad, turned from the block's
+        frame to the world's, where the agent touches the T, else none."""
+        x, touching = self._inputs(block, p_prev, p_now, p_next, action)
+        out = self.mlp(x)
+        xy = from_block_frame(block, out[..., None, :2] * UNIT_PX)[..., 0, :]  # block xy + the turned displacement
+        step = torch.cat([xy, block[..., 2:] + out[..., 2:]], -1)
+        return torch.where(touching[..., None], step, block)
 
     def rollout(self, block_now: torch.Tensor, p_prev: torch.Tensor, p_now: torch.Tensor, path: torch.Tensor,
                 actions: torch.Tensor) -> torch.Tensor:

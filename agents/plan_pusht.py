@@ -103,11 +103,13 @@ class ModelAgent:
     def _offsets(self, state) -> dict:
         """The heads' errors on the present: agent_offset from obs["agent_pos"] (if correct_agent), pose_offset
         from the reader's reading of the last frame (if a reader); None where there is nothing to read. And
-        agent_path, the agent dynamics from the observed positions, when there are dynamics and a position."""
+        agent_path, the agent dynamics from the observed positions, when there are dynamics and a position; and
+        block_path, the block dynamics rolled from the reader's present pose along that path, when there are
+        block dynamics, a reader and an agent path."""
         agent = pose = path = None
         if self.correct_agent and self.mpc.observed_agent_pos is not None:
             agent = self.mpc.observed_agent_pos - self.model.agent_position(state)[0].float()
-        block_now = None  # the block's present pose, for the contact gate: the reader's, else the pose head's
+        block_now = None  # the block's present pose (contact gate, block path): the reader's, else the pose head's
         if self.reader is not None and self.mpc.frames:
             _, read = self.reader.read(self._frame(self.mpc.frames[-1]))
             pose, block_now = read[0] - pose_to_world(self.model.block_pose(state)[0]), read[0]

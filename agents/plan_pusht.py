@@ -28,7 +28,7 @@ import torch  # noqa: E402
 
 from hclsm.eval import protocols  # noqa: E402
 from hclsm.planners import CEM, MPPI, PlannerConfig  # noqa: E402
-from hclsm.planners.costs import GoalCost, TaskCost, pose_to_world  # noqa: E402
+from hclsm.planners.costs import GoalCost, TaskCost, pose_distance, pose_to_world  # noqa: E402
 from hclsm.planners.mpc import WorldModelMPC  # noqa: E402
 from hclsm.world_model.agent_dynamics import AgentDynamics, AgentPath  # noqa: E402
 from hclsm.world_model.block_dynamics import BlockPath  # noqa: E402
@@ -37,7 +37,9 @@ P2_SIZES = dict(samples=128, iterations=4, elites=16, horizon=8, frameskip=5)  #
 # Without a GPU one imagine of the small preset over 40 steps takes 0.7 / 1.5 / 5.7 s for 8 / 32 / 128
 # candidates (2026-12-13, 1 thread): 128 x 4 would need an hour for 3 episodes. This keeps the
 # default CPU run to minutes; pass --samples/--iterations/--horizon for the GPU sizes.
-P2_SIZES_CPU = dict(samples=16, iterations=3, elites=4, horizon=5, frameskip=5)
+# Horizon 8 (the oracle's 40-step look-ahead) since session 12: with the pose refiner, seeds 1000-1009 on this CPU,
+# 2/10 solved and 0.866 avg max reward at horizon 8 against 1/10 and 0.776 at 5 (1.44 vs 1.03 s per replan).
+P2_SIZES_CPU = dict(samples=16, iterations=3, elites=4, horizon=8, frameskip=5)
 # oracle-cem plans on the CPU simulator whatever the device: the design that solved 20/20 P2 seeds (README)
 ORACLE_P2_SIZES = dict(samples=64, iterations=3, elites=8, horizon=8, frameskip=5)
 P1_SIZES = dict(samples=300, iterations=30, elites=30, horizon=5, frameskip=5)  # DINO-WM / LeWM protocol
@@ -73,7 +75,7 @@ class ModelAgent:
     """WorldModelMPC with the protocol's cost: GoalCost from the goal image (P1) or TaskCost (P2).
 
     Both costs shift imagined agent readings by the agent head's error on the observed obs["agent_pos"]
-    (correct_agent). With a `reader` (hclsm.world_model.state_reader) they also shift imagined block poses
+    (correct_agent). With a `reader` (hclsm.world_model.state_reader, or a pose_refiner.RefinedReader) they also shift imagined block poses
     by the pose head's error on the present frame as the reader reads it, and P1's goal agent position and
     block pose are the reader's reading of the goal image, not the heads'. With `agent_dynamics` the agent
     is predicted from obs["agent_pos"] and the imagined actions; with `block_dynamics` as well, the block
@@ -82,8 +84,11 @@ class ModelAgent:
     def __init__(self, model, planner, protocol: str, device, compile_step: bool = False,
                  goal_weights: dict | None = None, relative_step_px: float | None = RELATIVE_STEP_PX,
                  correct_agent: bool = True, reader=None, agent_dynamics=None, contact_px: float | None = None,
-                 block_dynamics=None):
+                 block_dynamics=None, fine_step: tuple[float, float] | None = None):
         self.model, self.protocol, self.device, self.reader = model, protocol, device, reader
+        # (step px, within px): plan moves of at most `step` px per block once the present block pose is within
+        # `within` px (mean T-keypoint distance) of the goal pose, else relative_step_px
+        self.relative_step_px, self.fine_step = relative_step_px, fine_step
         self.agent_dynamics = agent_dynamics  # hclsm.world_model.agent_dynamics: the costs' agent_path
         # hclsm.world_model.block_dynamics: the costs' block_path (needs the reader and agent dynamics)
         self.block_dynamics = block_dynamics
@@ -96,9 +101,13 @@ class ModelAgent:
 
     def _make_cost(self, state):
         offsets = self._offsets(state)
-        if self.protocol == "p2":
-            return TaskCost(self.model, **offsets)
-        return GoalCost(self.model, **self.goal_cost_args, **self.goal_weights, **offsets)
+        cost = (TaskCost(self.model, **offsets) if self.protocol == "p2"
+                else GoalCost(self.model, **self.goal_cost_args, **self.goal_weights, **offsets))
+        if self.fine_step is not None and self.relative_step_px is not None and cost.block_now is not None:
+            # read by WorldModelMPC._targets after this call, at the same replan
+            near = pose_distance(cost.block_now, cost.goal_pose.to(cost.block_now.device)).item() < self.fine_step[1]
+            self.mpc.relative_step_px = self.fine_step[0] if near else self.relative_step_px
+        return cost
 
     def _offsets(self, state) -> dict:
         """The heads' errors on the present: agent_offset from obs["agent_pos"] (if correct_agent), pose_offset
@@ -177,6 +186,8 @@ def build_agent(args, device):
         v = getattr(args, k)
         if v is not None:
             sizes[k] = v
+    if args.init_std is not None:
+        sizes["init_std"] = args.init_std
     pcfg = PlannerConfig(**sizes, seed=args.seed)
     planner = (MPPI if args.planner == "mppi" else CEM)(pcfg, device=device)
     if args.agent == "random":
@@ -193,32 +204,43 @@ def build_agent(args, device):
         raise SystemExit(f"error: unknown --agent {args.agent!r}; use hclsm, random, oracle-cem or sb3:PATH")
     from hclsm.training.checkpoint import CheckpointError, load_model
     from hclsm.world_model.block_dynamics import load_block_dynamics
+    from hclsm.world_model.pose_refiner import RefinedReader, load_pose_refiner
     from hclsm.world_model.state_reader import load_reader
 
     def chosen(value):  # "shipped" -> the default file (None), "none" -> not used (False), else the path
         return None if value == "shipped" else (False if value.lower() == "none" else value)
 
+    def needs(value, possible: bool, option: str, why: str, note: str):
+        """A chosen() value that depends on another part: kept where `possible`; else the default switches
+        itself off with a note, and a path asked for explicitly is an error that says why."""
+        if value is False or possible:
+            return value
+        if value is not None:
+            raise ValueError(f"{option} {why} (or pass {option} none)")
+        print(note, file=sys.stderr)
+        return False
+
     try:
         model = load_model(args.checkpoint, device=device)
         reader = chosen(args.reader)
         reader = load_reader(reader, device) if reader is not False else None
+        refiner = needs(chosen(args.pose_refiner), reader is not None, "--pose-refiner",
+                        "refines the reader's reading of the block; it needs --reader", "pose refiner off: it needs the state reader")
+        if refiner is not False:
+            reader = RefinedReader(reader, load_pose_refiner(refiner, device))
         dyn = chosen(args.agent_dynamics)
         dyn = AgentDynamics.load(dyn) if dyn is not False else None
-        blocks = chosen(args.block_dynamics)
-        if blocks is not False and (reader is None or dyn is None):
-            # the block is rolled from the reader's present pose along the agent dynamics' path
-            if blocks is not None:  # asked for by path: say why it cannot be used
-                raise ValueError("--block-dynamics rolls the block from the reader's present pose along the agent "
-                                 "dynamics' path; it needs --reader and --agent-dynamics (or pass --block-dynamics none)")
-            print("block dynamics off: they need the state reader and the agent dynamics", file=sys.stderr)
-            blocks = False
+        # the block is rolled from the reader's present pose along the agent dynamics' path
+        blocks = needs(chosen(args.block_dynamics), reader is not None and dyn is not None, "--block-dynamics",
+                       "rolls the block from the reader's present pose along the agent dynamics' path; it needs "
+                       "--reader and --agent-dynamics", "block dynamics off: they need the state reader and the agent dynamics")
         blocks = load_block_dynamics(blocks, device) if blocks is not False else None
     except (CheckpointError, ValueError) as e:
         raise SystemExit(f"error: {e}") from None
     return ModelAgent(model, planner, args.protocol, device, compile_step=args.compile,
                       goal_weights=args.goal_weights, relative_step_px=args.relative_step,
                       correct_agent=args.correct_agent, reader=reader, agent_dynamics=dyn,
-                      contact_px=args.contact_px, block_dynamics=blocks), model
+                      contact_px=args.contact_px, block_dynamics=blocks, fine_step=args.fine_step), model
 
 
 GOAL_WEIGHTS = ("w_slots", "w_agent", "w_pose")
@@ -258,6 +280,17 @@ def step_px(text: str) -> float | None:
 def contact_px(text: str) -> float | None:
     """--contact-px PX, or "none" (no contact gate)."""
     return px_or_none(text, "a distance", f"{CONTACT_PX:g} (the default)")
+
+
+def fine_step(text: str) -> tuple[float, float]:
+    """--fine-step "PX,WITHIN_PX": two finite numbers > 0."""
+    try:
+        v = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        v = ()
+    if len(v) != 2 or not all(np.isfinite(x) and x > 0 for x in v):
+        raise argparse.ArgumentTypeError(f"{text!r} is not PX,WITHIN_PX, two numbers of px > 0, e.g. 20,20")
+    return v
 
 
 def planner_of(agent):
@@ -307,6 +340,8 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--iterations", type=int)
     p.add_argument("--elites", type=int)
     p.add_argument("--horizon", type=int)
+    p.add_argument("--init-std", type=float, default=None,
+                   help="the planner's first sampling std per block, in normalised action units (default 0.5)")
     p.add_argument("--frameskip", type=int)
     p.add_argument("--max-steps", type=int, default=300, help="p2 episode length")
     p.add_argument("--seed", type=int, default=0, help="planner RNG seed")
@@ -321,6 +356,9 @@ def make_parser() -> argparse.ArgumentParser:
                         "target (the offline data's policies move the target at most 40 px from the agent per step); "
                         "'none': targets "
                         f"anywhere on the table (before 2026-12-15). Default {RELATIVE_STEP_PX:g}")
+    p.add_argument("--fine-step", type=fine_step, default=None, metavar="PX,WITHIN_PX",
+                   help="hclsm agent with --relative-step: moves of at most PX px per block once the present block "
+                        "pose is within WITHIN_PX px (mean T-keypoint distance) of the goal; default off")
     p.add_argument("--no-agent-correction", dest="correct_agent", action="store_false",
                    help="hclsm agent: let the cost read the agent from the agent head alone, not shifted by the "
                         "head's error on the observed obs['agent_pos'] (the default shifts it)")
@@ -338,6 +376,10 @@ def make_parser() -> argparse.ArgumentParser:
                         "(python -m hclsm.training.fit_block_dynamics) that the costs roll the block with along the "
                         "predicted agent path, in place of the model's pose head; 'shipped' (default): "
                         "checkpoints/block_dynamics.pt; 'none': the pose head (then --relative-step 20 suits it)")
+    p.add_argument("--pose-refiner", default="shipped", metavar="PATH",
+                   help="hclsm agent with the reader: the pose refiner (python -m hclsm.training.fit_pose_refiner) "
+                        "that refines the reader's block pose on the present frame (and P1's goal image) in 3 steps; "
+                        "'shipped' (default): checkpoints/pose_refiner.pt; 'none': the reader alone")
     p.add_argument("--contact-px", type=contact_px, default=CONTACT_PX, metavar="PX",
                    help="hclsm agent with agent dynamics: count imagined block motion only once the predicted agent "
                         f"path has come within PX px of the T's outline; 'none': off. Default {CONTACT_PX:g}")
@@ -414,6 +456,8 @@ def main(argv=None) -> dict:
             "agent_dynamics": args.agent_dynamics if args.agent == "hclsm" else None,
             "contact_px": args.contact_px if args.agent == "hclsm" else None,
             "block_dynamics": args.block_dynamics if args.agent == "hclsm" else None,
+            "pose_refiner": args.pose_refiner if args.agent == "hclsm" else None,
+            "fine_step": args.fine_step if args.agent == "hclsm" else None,
             "wall_s": time.perf_counter() - t_start,
             "date": time.strftime("%Y-%m-%d")}
         (out / "results.json").write_text(json.dumps(

@@ -101,6 +101,9 @@ def test_planner_config_rejects_bad_sizes():
         PlannerConfig(samples=10, elites=20)
     with pytest.raises(ValueError, match="horizon"):
         PlannerConfig(horizon=0)
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="init_std and min_std must be > 0"):
+            PlannerConfig(init_std=bad)
 
 
 def test_p1_pairs_are_deterministic_for_a_seed(tiny_dataset):
@@ -270,6 +273,44 @@ def test_goal_weights_and_relative_step_reach_the_planner_and_bad_ones_are_refus
     absolute = ModelAgent(model, CEM(PlannerConfig(samples=8, iterations=1, elites=2)), "p2", torch.device("cpu"),
                           relative_step_px=step_px("none"))
     assert absolute.mpc.relative_step_px is None
+
+
+def test_fine_step_plans_short_moves_once_the_block_is_near_the_goal(dream_checkpoint):
+    """P2 with --fine-step 20,15: 60 px moves while the reader puts the block 30 px from the goal pose, 20 px
+    moves at 10 px, back to 60 px when it is pushed away again; bad values are refused with the form."""
+    import argparse
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from agents.plan_pusht import ModelAgent, fine_step
+    from hclsm.geometry import GOAL_POSE
+    from hclsm.training.checkpoint import load_model
+    from hclsm.world_model.agent_dynamics import AgentDynamics
+
+    assert fine_step("20,15") == (20.0, 15.0)
+    for bad in ("20", "20,0", "x,5", "20,inf"):
+        with pytest.raises(argparse.ArgumentTypeError, match="not PX,WITHIN_PX"):
+            fine_step(bad)
+
+    class Reader:  # puts the block where the test says
+        pose = None
+
+        def read(self, frames):
+            return torch.zeros(1, 2), self.pose[None]
+
+    model, reader = load_model(dream_checkpoint), Reader()
+    agent = ModelAgent(model, CEM(PlannerConfig(samples=8, iterations=1, elites=2, horizon=2)), "p2",
+                       torch.device("cpu"), reader=reader, agent_dynamics=AgentDynamics.load(None),
+                       fine_step=(20.0, 15.0))
+    obs = {"pixels": np.full((96, 96, 3), 255, np.uint8), "agent_pos": np.array([100.0, 100.0], np.float32)}
+    seen = []
+    for shift in (30.0, 10.0, 30.0):
+        reader.pose = torch.tensor(GOAL_POSE, dtype=torch.float32) + torch.tensor([shift, 0.0, 0.0])
+        agent.mpc.queue = []  # replan at this step
+        agent.act(obs, None)
+        seen.append(agent.mpc.relative_step_px)
+    assert seen == [60.0, 20.0, 60.0]
 
 
 def test_goal_cost_reads_the_agent_shifted_by_the_heads_error_on_the_observed_position(dream_checkpoint):

@@ -31,6 +31,8 @@ class PlannerConfig:
         for k in ("samples", "iterations", "horizon", "frameskip"):
             if getattr(self, k) < 1:
                 raise ValueError(f"planner {k} must be >= 1, got {getattr(self, k)}")
+        if not (self.init_std > 0 and self.min_std > 0):  # also refuses NaN
+            raise ValueError(f"planner init_std and min_std must be > 0, got {self.init_std} and {self.min_std}")
         if not 1 <= self.elites <= self.samples:
             raise ValueError(f"elites must be in [1, samples={self.samples}], got {self.elites}")
 

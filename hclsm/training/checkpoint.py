@@ -49,6 +49,27 @@ def load_tagged(path: Path, fmt: str, what: str, make_hint: str, wrong_hint: str
     return ck
 
 
+def save_fitted(model, path: str | Path, fmt: str, record: dict, half: bool = False) -> None:
+    """A small model beside the world model (state reader, pose refiner, block dynamics), its dataclass config
+    (`model.cfg`) and its `fit` record, as {"format": fmt, ...} (temp file, then rename); half: fp16 weights."""
+    from dataclasses import asdict
+
+    weights = model.state_dict()
+    if half:
+        weights = {k: v.half() if v.is_floating_point() else v for k, v in weights.items()}
+    save_atomic({"format": fmt, "config": asdict(model.cfg), "model": weights, "fit": record}, path)
+
+
+def load_fitted(path: str | Path, fmt: str, what: str, make_hint: str, build, device="cpu", wrong_hint: str = ""):
+    """What save_fitted wrote: build(**config) with the file's weights (cast to the module's dtypes), its `fit`
+    record as .fit_record, frozen, in eval mode, on `device`; CheckpointError as load_tagged's."""
+    ck = load_tagged(Path(path), fmt, what, make_hint, wrong_hint)
+    model = build(**ck["config"])
+    model.load_state_dict(ck["model"])
+    model.fit_record = ck.get("fit", {})
+    return model.train(False).requires_grad_(False).to(device)
+
+
 def read(path: str | Path) -> dict:
     return load_tagged(Path(path), FORMAT, "HCLSM checkpoint", f"train one with `python -m hclsm.pretrain` or omit "
                        f"the path to use the shipped {DEFAULT_CHECKPOINT.name}")

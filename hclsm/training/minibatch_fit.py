@@ -70,7 +70,8 @@ def train_and_val(args: argparse.Namespace) -> tuple[list, list]:
     return [t for t, _ in splits], [v for _, v in splits]
 
 
-def plot_history(path: Path, history: list[dict], curves, title: str, ylabel: str) -> None:
+def plot_history(path: Path, history: list[dict], curves, title: str, ylabel: str,
+                 baseline_label: str = "copy-last") -> None:
     """A PNG of held-out errors along training, log scale: history [{"step": s, key: value, ...}], curves
     [(key, label, matplotlib format, baseline key or None)]; a baseline is drawn dashed at its last value."""
     import matplotlib
@@ -78,16 +79,20 @@ def plot_history(path: Path, history: list[dict], curves, title: str, ylabel: st
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 3.5))
+    many = len(curves) > 3  # then the legend goes below the axes, not over the curves
+    fig, ax = plt.subplots(figsize=(7, 5) if many else (6, 3.5))
     steps = [h["step"] for h in history]
     for key, label, fmt, base in curves:
         ax.plot(steps, [h[key] for h in history], fmt, label=label)
         if base is not None:
-            ax.axhline(history[-1][base], ls="--", color=ax.lines[-1].get_color(), label=f"{label}: copy-last")
+            ax.axhline(history[-1][base], ls="--", color=ax.lines[-1].get_color(), label=f"{label}: {baseline_label}")
     ax.set_xlabel("step")
     ax.set_ylabel(ylabel)
     ax.set_yscale("log")
-    ax.legend(fontsize=8)
+    if many:
+        ax.legend(fontsize=7, ncol=2, loc="upper center", bbox_to_anchor=(0.5, -0.15))
+    else:
+        ax.legend(fontsize=8)
     ax.set_title(title)
     fig.tight_layout()
     fig.savefig(path, dpi=100)

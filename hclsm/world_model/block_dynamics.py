@@ -17,7 +17,7 @@ It stands beside the slot world model, whose imagined pushes it replaces in the 
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -107,18 +107,15 @@ class BlockPath:
 
 
 def save_block_dynamics(model: BlockDynamics, path: str | Path, record: dict) -> None:
-    from hclsm.training.checkpoint import save_atomic  # temp file, then rename
+    from hclsm.training.checkpoint import save_fitted  # temp file, then rename
 
-    save_atomic({"format": FORMAT, "config": asdict(model.cfg), "model": model.state_dict(), "fit": record}, path)
+    save_fitted(model, path, FORMAT, record)
 
 
 def load_block_dynamics(path: str | Path | None = None, device: str | torch.device = "cpu") -> BlockDynamics:
     """The model a `fit_block_dynamics` file holds (default: the shipped checkpoints/block_dynamics.pt), in eval mode."""
-    from hclsm.training.checkpoint import load_tagged
+    from hclsm.training.checkpoint import load_fitted
 
-    path = Path(path) if path is not None else DEFAULT_BLOCK_DYNAMICS
-    ck = load_tagged(path, FORMAT, "block-dynamics", "fit one with `python -m hclsm.training.fit_block_dynamics`")
-    model = BlockDynamics(BlockDynamicsConfig(**ck["config"]))
-    model.load_state_dict(ck["model"])
-    model.fit_record = ck.get("fit", {})
-    return model.train(False).requires_grad_(False).to(device)
+    return load_fitted(path or DEFAULT_BLOCK_DYNAMICS, FORMAT, "block-dynamics",
+                       "fit one with `python -m hclsm.training.fit_block_dynamics`",
+                       lambda **cfg: BlockDynamics(BlockDynamicsConfig(**cfg)), device)

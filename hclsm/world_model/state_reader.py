@@ -17,7 +17,7 @@ and 3.4 deg off on val20 frames, and 47 of the 50 P1 goals it reads pass the suc
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -82,19 +82,16 @@ def reader_targets(agent_px: torch.Tensor, env_state: torch.Tensor) -> torch.Ten
 
 
 def save_reader(reader: StateReader, path: str | Path, record: dict) -> None:
-    from hclsm.training.checkpoint import save_atomic  # temp file, then rename
+    from hclsm.training.checkpoint import save_fitted  # temp file, then rename
 
-    save_atomic({"format": FORMAT, "config": asdict(reader.cfg), "model": reader.state_dict(), "fit": record}, path)
+    save_fitted(reader, path, FORMAT, record)
 
 
 def load_reader(path: str | Path | None = None, device: str | torch.device = "cpu") -> StateReader:
     """The reader a `fit_reader` file holds (default: the shipped checkpoints/state_reader.pt), in eval mode."""
-    from hclsm.training.checkpoint import load_tagged
+    from hclsm.training.checkpoint import load_fitted
 
-    path = Path(path) if path is not None else DEFAULT_READER
-    ck = load_tagged(path, FORMAT, "state reader", "train one with `python -m hclsm.training.fit_reader`",
-                     "; an HCLSM checkpoint goes to --checkpoint")
-    reader = StateReader(StateReaderConfig(**ck["config"]))
-    reader.load_state_dict(ck["model"])
-    reader.fit_record = ck.get("fit", {})
-    return reader.train(False).to(device)
+    return load_fitted(path or DEFAULT_READER, FORMAT, "state reader",
+                       "train one with `python -m hclsm.training.fit_reader`",
+                       lambda **cfg: StateReader(StateReaderConfig(**cfg)), device,
+                       "; an HCLSM checkpoint goes to --checkpoint")

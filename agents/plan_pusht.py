@@ -188,7 +188,10 @@ def build_agent(args, device):
             sizes[k] = v
     if args.init_std is not None:
         sizes["init_std"] = args.init_std
-    pcfg = PlannerConfig(**sizes, seed=args.seed)
+    try:
+        pcfg = PlannerConfig(**sizes, seed=args.seed)
+    except ValueError as e:  # --samples 0, --init-std -1, ...: the config's message names the value
+        raise SystemExit(f"error: {e}") from None
     planner = (MPPI if args.planner == "mppi" else CEM)(pcfg, device=device)
     if args.agent == "random":
         return RandomAgent(args.seed), None

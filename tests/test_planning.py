@@ -106,6 +106,20 @@ def test_planner_config_rejects_bad_sizes():
             PlannerConfig(init_std=bad)
 
 
+def test_plan_pusht_refuses_bad_planner_sizes_with_the_value(dream_checkpoint):
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from agents import plan_pusht
+
+    for extra, msg in ((["--init-std", "-1"], "init_std and min_std must be > 0, got -1.0"),
+                       (["--samples", "0"], "planner samples must be >= 1, got 0")):
+        args = plan_pusht.make_parser().parse_args(["--checkpoint", str(dream_checkpoint), "--device", "cpu", *extra])
+        with pytest.raises(SystemExit, match=msg):
+            plan_pusht.build_agent(args, torch.device("cpu"))
+
+
 def test_p1_pairs_are_deterministic_for_a_seed(tiny_dataset):
     clips = PushTClips.open(tiny_dataset[0])
     a, b = protocols.p1_pairs(clips, 5, seed=3), protocols.p1_pairs(clips, 5, seed=3)

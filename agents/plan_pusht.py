@@ -37,9 +37,10 @@ P2_SIZES = dict(samples=128, iterations=4, elites=16, horizon=8, frameskip=5)  #
 # Without a GPU one imagine of the small preset over 40 steps takes 0.7 / 1.5 / 5.7 s for 8 / 32 / 128
 # candidates (2026-12-13, 1 thread): 128 x 4 would need an hour for 3 episodes. This keeps the
 # default CPU run to minutes; pass --samples/--iterations/--horizon for the GPU sizes.
-# Horizon 8 (the oracle's 40-step look-ahead) since session 12: with the pose refiner, seeds 1000-1009 on this CPU,
-# 2/10 solved and 0.866 avg max reward at horizon 8 against 1/10 and 0.776 at 5 (1.44 vs 1.03 s per replan).
-P2_SIZES_CPU = dict(samples=16, iterations=3, elites=4, horizon=8, frameskip=5)
+# Horizon 5, not the oracle's 8: with the pose refiner, P2 seeds 1000-1019 on this CPU (session 12), 5/20 solved and
+# 0.860 avg max reward at horizon 5 against 2/20 and 0.764 at 8 (0.92 vs 1.29 s per replan). On seeds 1000-1009
+# alone 8 looked better (2/10, 0.866 against 1/10, 0.776): ten episodes do not separate the two.
+P2_SIZES_CPU = dict(samples=16, iterations=3, elites=4, horizon=5, frameskip=5)
 # oracle-cem plans on the CPU simulator whatever the device: the design that solved 20/20 P2 seeds (README)
 ORACLE_P2_SIZES = dict(samples=64, iterations=3, elites=8, horizon=8, frameskip=5)
 P1_SIZES = dict(samples=300, iterations=30, elites=30, horizon=5, frameskip=5)  # DINO-WM / LeWM protocol

@@ -50,6 +50,11 @@ def tee_polygons(pose) -> list[np.ndarray]:
     return [k[:4], k[4:]]
 
 
+def wrap_angle(angle: torch.Tensor) -> torch.Tensor:
+    """Angles (rad, any shape) wrapped to [-pi, pi): the difference of two poses' angles, the short way round."""
+    return torch.remainder(angle + torch.pi, 2 * torch.pi) - torch.pi
+
+
 def to_block_frame(block: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     """block (..., 3) = (x, y, angle) px, points (..., P, 2) world px -> (..., P, 2) in the block's frame."""
     c, s = torch.cos(block[..., 2:3]), torch.sin(block[..., 2:3])  # (..., 1)

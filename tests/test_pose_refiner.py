@@ -6,6 +6,7 @@ import torch
 
 from hclsm.data.clips import PushTClips
 from hclsm.envs.pusht_sim import BLOCK, object_masks
+from hclsm.geometry import wrap_angle
 from hclsm.training.checkpoint import CheckpointError
 from hclsm.training.fit_pose_refiner import fit, frames_and_poses, main, perturbed, refined_errors
 from hclsm.world_model.pose_refiner import (
@@ -43,8 +44,7 @@ def test_a_step_with_the_exact_correction_lands_on_the_true_pose(monkeypatch):
     monkeypatch.setattr(r, "forward", lambda frames, g: correction_target(g, true))
     out = r.step(torch.zeros(2, 3, 96, 96), guess)
     torch.testing.assert_close(out[:, :2], true[:, :2])
-    d = torch.remainder(out[:, 2] - true[:, 2] + torch.pi, 2 * torch.pi) - torch.pi
-    assert d.abs().max() < 1e-5
+    assert wrap_angle(out[:, 2] - true[:, 2]).abs().max() < 1e-5
     # an untrained refiner keeps the guess (its last layer starts at zero)
     torch.testing.assert_close(PoseRefiner().refine(torch.zeros(2, 3, 96, 96), guess), guess)
 

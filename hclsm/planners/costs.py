@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from hclsm.geometry import GOAL_POSE, tee_coverage, tee_keypoints, tee_outline
+from hclsm.geometry import GOAL_POSE, tee_coverage, tee_keypoints, tee_outline, wrap_angle
 
 
 @functools.lru_cache(maxsize=None)
@@ -69,7 +69,7 @@ def gated_pose(pose: torch.Tensor, block_now: torch.Tensor, gate: torch.Tensor) 
     """Imagined poses (..., 3) moved back toward block_now (3,) px: block_now + gate * (pose - block_now),
     the angle difference wrapped to (-pi, pi]."""
     d = pose - block_now
-    d = torch.cat([d[..., :2], torch.remainder(d[..., 2:] + torch.pi, 2 * torch.pi) - torch.pi], -1)
+    d = torch.cat([d[..., :2], wrap_angle(d[..., 2:])], -1)
     return block_now + gate[..., None] * d
 
 

@@ -12,12 +12,12 @@ the planner's horizon are what is trained away. Held out: the mean T-keypoint di
 
 from __future__ import annotations
 
-import math
 import time
 from pathlib import Path
 
 import torch
 
+from hclsm.geometry import wrap_angle
 from hclsm.planners.costs import pose_distance
 from hclsm.training.minibatch_fit import (
     check_at_least_one,
@@ -67,7 +67,7 @@ def rollout(model: BlockDynamics, w: dict[str, torch.Tensor]) -> torch.Tensor:
 def pose_error(pred: torch.Tensor, true: torch.Tensor) -> torch.Tensor:
     """(..., 3) -> (...,) squared error in T-bar units: position / 60 px and angle (rad), wrapped."""
     d = pred - true
-    ang = torch.remainder(d[..., 2] + math.pi, 2 * math.pi) - math.pi
+    ang = wrap_angle(d[..., 2])
     return ((d[..., :2] / 60.0) ** 2).sum(-1) + ang ** 2
 
 

@@ -22,6 +22,7 @@ import time
 import numpy as np
 import torch
 
+from hclsm.geometry import wrap_angle
 from hclsm.training.checkpoint import CheckpointError, build_model, read, save_atomic
 from hclsm.world_model.losses import pose_target
 
@@ -64,7 +65,7 @@ def pose_errors(pred: torch.Tensor, true: torch.Tensor) -> tuple[torch.Tensor, t
     """Block poses (..., 4) as `pose_target` gives them (x/256 - 1, y/256 - 1, cos, sin) -> per-element
     position error (px) and wrapped angle error (deg)."""
     ang = torch.atan2(pred[..., 3], pred[..., 2]) - torch.atan2(true[..., 3], true[..., 2])
-    ang = torch.rad2deg(torch.remainder(ang + torch.pi, 2 * torch.pi) - torch.pi).abs()
+    ang = torch.rad2deg(wrap_angle(ang)).abs()
     return ((pred[..., :2] - true[..., :2]) * 256).norm(dim=-1), ang
 
 

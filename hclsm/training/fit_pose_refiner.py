@@ -22,6 +22,7 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
+from hclsm.geometry import wrap_angle
 from hclsm.training.fit_reader import frames_and_targets
 from hclsm.training.minibatch_fit import (
     check_at_least_one,
@@ -64,8 +65,7 @@ def perturbed(pose: torch.Tensor, noise_px: tuple[float, float], noise_deg: tupl
 
 def pose_errors_px_deg(pred: torch.Tensor, true: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(B, 3) px/rad poses -> per-pose position error (px) and wrapped angle error (deg)."""
-    ang = torch.remainder(pred[:, 2] - true[:, 2] + torch.pi, 2 * torch.pi) - torch.pi
-    return (pred[:, :2] - true[:, :2]).norm(dim=-1), torch.rad2deg(ang).abs()
+    return (pred[:, :2] - true[:, :2]).norm(dim=-1), torch.rad2deg(wrap_angle(pred[:, 2] - true[:, 2])).abs()
 
 
 @torch.no_grad()

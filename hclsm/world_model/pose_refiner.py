@@ -25,7 +25,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from hclsm.geometry import from_block_frame
+from hclsm.geometry import from_block_frame, to_block_frame, wrap_angle
+from hclsm.world_model.state_reader import conv_stage, frames_in_unit_range
 
 FORMAT = "hclsm-pose-refiner-v1"
 DEFAULT_POSE_REFINER = Path(__file__).resolve().parents[2] / "checkpoints" / "pose_refiner.pt"
@@ -43,12 +44,6 @@ class PoseRefinerConfig:
     iterations: int = 3  # refinement steps in `refine`
 
 
-def _stage(cin: int, cout: int) -> list[nn.Module]:
-    """A stride-2 conv + a 3x3 conv, each GroupNorm + GELU: halves the resolution."""
-    return [nn.Conv2d(cin, cout, 3, 2, 1), nn.GroupNorm(4, cout), nn.GELU(),
-            nn.Conv2d(cout, cout, 3, 1, 1), nn.GroupNorm(4, cout), nn.GELU()]
-
-
 class PoseRefiner(nn.Module):
     """forward(frames (B, 3, 96, 96), guess (B, 3) px/rad) -> (B, 3) the correction in the network's units;
     `step` applies one, `refine` several."""
@@ -57,7 +52,7 @@ class PoseRefiner(nn.Module):
         super().__init__()
         self.cfg = cfg = cfg or PoseRefinerConfig()
         w = cfg.width
-        self.features = nn.Sequential(*_stage(3, w), *_stage(w, 2 * w), *_stage(2 * w, 4 * w))
+        self.features = nn.Sequential(*conv_stage(3, w), *conv_stage(w, 2 * w), *conv_stage(2 * w, 4 * w))
         side = cfg.view // 8
         # the view is canonical, so where a feature sits says where the T is: a dense layer keeps that
         self.head = nn.Sequential(nn.Flatten(), nn.Linear(4 * w * side * side, cfg.hidden), nn.GELU(),
@@ -73,13 +68,10 @@ class PoseRefiner(nn.Module):
     def view(self, frames: torch.Tensor, guess: torch.Tensor) -> torch.Tensor:
         """frames (B, 3, 96, 96) uint8 or float in [0, 1], guess (B, 3) px/rad -> (B, 3, view, view): the frame
         resampled on the grid fixed in the guessed block frame."""
-        if frames.dim() != 4 or tuple(frames.shape[1:]) != (3, 96, 96):
-            hint = " (channels last? use frames.permute(0, 3, 1, 2))" if frames.dim() == 4 and frames.shape[-1] == 3 else ""
-            raise ValueError(f"frames must be (B, 3, 96, 96); got {tuple(frames.shape)}{hint}")
+        x = frames_in_unit_range(frames)
         if guess.shape != (frames.shape[0], 3):
             raise ValueError(f"guess must be ({frames.shape[0]}, 3) block poses (x px, y px, angle rad); "
                              f"got {tuple(guess.shape)}")
-        x = frames.float() / 255.0 if frames.dtype == torch.uint8 else frames.float()
         world = from_block_frame(guess.float(), self.local_grid)  # (B, S*S, 2) px
         grid = (world / (WORLD_PX / 2) - 1.0).reshape(-1, self.cfg.view, self.cfg.view, 2)
         return F.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=False)
@@ -104,11 +96,8 @@ class PoseRefiner(nn.Module):
 def correction_target(guess: torch.Tensor, true: torch.Tensor) -> torch.Tensor:
     """What `forward` should output for guess and true poses (B, 3) px/rad: the true pose relative to the guess,
     (dx, dy) in the guessed frame / POS_UNIT and the wrapped d-angle / ANGLE_UNIT."""
-    c, s = torch.cos(guess[:, 2]), torch.sin(guess[:, 2])
-    d = true[:, :2] - guess[:, :2]
-    local = torch.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], -1)
-    dang = torch.remainder(true[:, 2] - guess[:, 2] + torch.pi, 2 * torch.pi) - torch.pi
-    return torch.cat([local / POS_UNIT, dang[:, None] / ANGLE_UNIT], -1).float()
+    local = to_block_frame(guess, true[:, None, :2])[:, 0]
+    return torch.cat([local / POS_UNIT, wrap_angle(true[:, 2:] - guess[:, 2:]) / ANGLE_UNIT], -1).float()
 
 
 class RefinedReader:

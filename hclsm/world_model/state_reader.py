@@ -36,10 +36,18 @@ class StateReaderConfig:
     hidden: int = 256  # MLP width
 
 
-def _stage(cin: int, cout: int) -> list[nn.Module]:
+def conv_stage(cin: int, cout: int) -> list[nn.Module]:
     """A stride-2 conv + a 3x3 conv, each GroupNorm + GELU: halves the resolution."""
     return [nn.Conv2d(cin, cout, 3, 2, 1), nn.GroupNorm(4, cout), nn.GELU(),
             nn.Conv2d(cout, cout, 3, 1, 1), nn.GroupNorm(4, cout), nn.GELU()]
+
+
+def frames_in_unit_range(frames: torch.Tensor) -> torch.Tensor:
+    """(B, 3, 96, 96) uint8 or float in [0, 1] -> float in [0, 1]; ValueError naming the shape otherwise."""
+    if frames.dim() != 4 or tuple(frames.shape[1:]) != (3, 96, 96):
+        hint = " (channels last? use frames.permute(0, 3, 1, 2))" if frames.dim() == 4 and frames.shape[-1] == 3 else ""
+        raise ValueError(f"frames must be (B, 3, 96, 96); got {tuple(frames.shape)}{hint}")
+    return frames.float() / 255.0 if frames.dtype == torch.uint8 else frames.float()
 
 
 class StateReader(nn.Module):
@@ -50,7 +58,7 @@ class StateReader(nn.Module):
         super().__init__()
         self.cfg = cfg = cfg or StateReaderConfig()
         w = cfg.width
-        self.features = nn.Sequential(*_stage(3, w), *_stage(w, 2 * w), nn.Conv2d(2 * w, 2 * w, 3, 1, 1), nn.GELU())
+        self.features = nn.Sequential(*conv_stage(3, w), *conv_stage(w, 2 * w), nn.Conv2d(2 * w, 2 * w, 3, 1, 1), nn.GELU())
         self.keypoint_logits = nn.Conv2d(2 * w, cfg.keypoints, 1)
         grid = torch.linspace(-1, 1, 24)
         ys, xs = torch.meshgrid(grid, grid, indexing="ij")
@@ -59,11 +67,7 @@ class StateReader(nn.Module):
         self.head = nn.Sequential(nn.Linear(3 * cfg.keypoints + 2 * w, cfg.hidden), nn.GELU(), nn.Linear(cfg.hidden, 6))
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
-        if frames.dim() != 4 or tuple(frames.shape[1:]) != (3, 96, 96):
-            hint = " (channels last? use frames.permute(0, 3, 1, 2))" if frames.dim() == 4 and frames.shape[-1] == 3 else ""
-            raise ValueError(f"frames must be (B, 3, 96, 96); got {tuple(frames.shape)}{hint}")
-        x = frames.float() / 255.0 if frames.dtype == torch.uint8 else frames.float()
-        f = self.features(x)  # (B, 2w, 24, 24)
+        f = self.features(frames_in_unit_range(frames))  # (B, 2w, 24, 24)
         p = self.keypoint_logits(f).flatten(2).softmax(-1)  # (B, K, 576): where each keypoint sits
         kx, ky = p @ self.grid_x, p @ self.grid_y  # (B, K) expected positions, finer than the 24-cell grid
         return self.head(torch.cat([kx, ky, p.amax(-1), f.mean((2, 3))], -1))

@@ -88,6 +88,21 @@ def test_block_dynamics_learn_pushes_on_tiny_data(tiny_dataset):
     assert after["missed_push_frac"] < 0.05
 
 
+def test_fit_cli_reads_a_states_only_dataset(tmp_path):
+    """`generate --no-images` -> fit_block_dynamics: no video decoded, no frame cache built."""
+    from hclsm.data.generate import main as generate
+
+    data = tmp_path / "states"
+    generate(["--out", str(data), "--episodes", "4", "--episode-len", "30", "--seed", "5", "--workers", "1",
+              "--no-images", "--policy-mix", "pusher=1"])
+    out = tmp_path / "bd.pt"
+    record = main(["--data", str(data), "--out", str(out), "--steps", "10", "--hidden", "16", "--layers", "1",
+                   "--eval-every", "10"])
+    assert record["train_windows"] > 0
+    assert not (data / "hclsm_cache").exists()  # nothing decoded
+    assert load_block_dynamics(out).fit_record["steps"] == 10
+
+
 def test_fit_cli_writes_a_file_that_loads_and_refuses_bad_input(tiny_dataset, tmp_path):
     out = tmp_path / "bd.pt"
     record = main(["--data", str(tiny_dataset[0]), "--out", str(out), "--steps", "20", "--unroll", "2",
@@ -178,3 +193,16 @@ def test_plan_pusht_needs_the_reader_and_agent_dynamics_for_block_dynamics(dream
     args = plan_pusht.make_parser().parse_args(["--checkpoint", str(dream_checkpoint), "--reader", "none",
                                                 "--device", "cpu"])
     assert plan_pusht.build_agent(args, torch.device("cpu"))[0].block_dynamics is None
+
+
+def test_block_step_floor_benchmark_finds_the_simulator_nearly_deterministic(tiny_dataset, tmp_path):
+    """benchmarks/block_step_floor.py: a restored state stepped again lands near the recorded next pose (pymunk's
+    contact caches are all it loses), far nearer than copy-last; the learned model's row is there beside it."""
+    from benchmarks.block_step_floor import main as floor
+
+    rows = floor(["--data", str(tiny_dataset[0]), "--out", str(tmp_path)])["rows"]
+    exact, copy = rows["simulator, restored state"], rows["copy-last"]
+    assert exact["steps"] == copy["steps"] > 0
+    assert exact["median_px"] < 0.1 * copy["median_px"], rows
+    assert rows["simulator, block velocity zeroed"]["mean_px"] >= exact["mean_px"] - 1e-9
+    assert (tmp_path / "block_step_floor.md").exists()

@@ -27,7 +27,7 @@ def test_writer_loader_round_trip(tiny_dataset):
     seqs = np.random.SeedSequence(TINY_SEED).spawn(TINY_EPISODES)
     mix = gen.parse_mix("explore=0.4,pusher=0.45,random=0.15")
     for e in (0, TINY_EPISODES - 1):
-        ep = gen.rollout((e, seqs[e], TINY_LEN, mix))
+        ep = gen.rollout((e, seqs[e], TINY_LEN, mix, True))
         got = clips.episode(e)
         np.testing.assert_array_equal(got["action"], ep["action"])
         np.testing.assert_array_equal(got["env_state"], ep["observation.environment_state"])
@@ -37,6 +37,31 @@ def test_writer_loader_round_trip(tiny_dataset):
         assert diff.mean() < 3.0, diff.mean()
     assert 0.0 < report["contact_fraction"] <= 1.0
     assert json.loads((root / "meta" / "generation.json").read_text())["frames"] == ds.meta.total_frames
+
+
+def test_states_only_dataset_holds_the_same_episodes(tiny_dataset, tmp_path):
+    """--no-images writes the same states and actions as the video dataset of the same seed, without video;
+    StateEpisodes reads both; the clip loader refuses it and says why."""
+    from hclsm.data.states import StateEpisodes
+
+    root, _ = tiny_dataset
+    out = tmp_path / "states"
+    gen.main(["--out", str(out), "--episodes", str(TINY_EPISODES), "--seed", str(TINY_SEED), "--workers", "1",
+              "--episode-len", str(TINY_LEN), "--no-images"])
+    assert not (out / "videos").exists()
+    assert json.loads((out / "meta" / "generation.json").read_text())["images"] is False
+    full, states = StateEpisodes.open(root), StateEpisodes.open(out)
+    assert len(full) == len(states) == TINY_EPISODES and states.has_env_state
+    for e in range(TINY_EPISODES):
+        a, b = full.episode(e), states.episode(e)
+        for k in ("action", "state", "env_state", "reward"):
+            np.testing.assert_array_equal(a[k], b[k])
+    train, val = states.split(0.5, seed=3)
+    t_clip, v_clip = PushTClips.open(root, clip_len=4).split(0.5, seed=3)
+    np.testing.assert_array_equal(train.episodes, t_clip.episodes)
+    np.testing.assert_array_equal(val.episodes, v_clip.episodes)
+    with pytest.raises(DatasetError, match="states-only dataset"):
+        PushTClips.open(out)
 
 
 def test_generator_is_deterministic_and_seed_dependent(tmp_path):

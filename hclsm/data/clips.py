@@ -74,24 +74,69 @@ def open_lerobot(data: str | Path, root: str | Path | None = None):
         ) from e
 
 
-def validate_features(meta) -> None:
-    """Raise DatasetError unless the dataset has PushT's fps, image shape and feature names."""
+def validate_features(meta, images: bool = True) -> None:
+    """Raise DatasetError unless the dataset has PushT's fps and feature names, and (images) its image shape.
+    images=False: the states and actions only (what `hclsm.data.states` reads; `generate --no-images` writes)."""
     feats = meta.features
-    missing = [k for k in REQUIRED_KEYS if k not in feats]
+    required = REQUIRED_KEYS if images else tuple(k for k in REQUIRED_KEYS if k != IMAGE_KEY)
+    missing = [k for k in required if k not in feats]
     if missing:
+        hint = (" It is a states-only dataset (`python -m hclsm.data.generate --no-images`): the dynamics fits "
+                "read it, models that see frames need a dataset with video.") if missing == [IMAGE_KEY] else ""
         raise DatasetError(
             f"dataset at {meta.root} lacks features {missing} (it has {sorted(feats)}). HCLSM needs lerobot/pusht's "
-            f"names: {list(REQUIRED_KEYS)}."
+            f"names: {list(required)}.{hint}"
         )
     if meta.fps != PUSHT_FPS:
         raise DatasetError(f"dataset fps is {meta.fps}, PushT is {PUSHT_FPS}: resample it or regenerate it.")
-    shape = tuple(feats[IMAGE_KEY]["shape"])
-    if shape != IMAGE_SHAPE:
-        raise DatasetError(
-            f"{IMAGE_KEY} has shape {shape}; HCLSM expects {IMAGE_SHAPE} (height, width, channel) 96x96 RGB."
-        )
+    if images:
+        shape = tuple(feats[IMAGE_KEY]["shape"])
+        if shape != IMAGE_SHAPE:
+            raise DatasetError(
+                f"{IMAGE_KEY} has shape {shape}; HCLSM expects {IMAGE_SHAPE} (height, width, channel) 96x96 RGB."
+            )
     if tuple(feats[ACTION_KEY]["shape"]) != (2,):
         raise DatasetError(f"{ACTION_KEY} has shape {feats[ACTION_KEY]['shape']}, expected (2,) (target x, y).")
+
+
+def read_columns(ds) -> dict:
+    """A LeRobotDataset's per-frame arrays (no frames): action, state (N, 2) float32, reward (N,), env_state
+    (N, 10) float64 or None, and per episode ep_from, ep_len (E,) int64. Raises DatasetError on non-finite actions."""
+    meta = ds.meta
+    # Arrow, not lerobot's torch transform: that one casts float64 to float32, and exact
+    # simulator restores need the float64 environment state.
+    table = ds.hf_dataset.with_format("arrow")[:]
+
+    def column(key, dtype):
+        col = table.column(key).combine_chunks()
+        if pa.types.is_list(col.type) or pa.types.is_fixed_size_list(col.type):
+            col = col.flatten()
+        return np.asarray(col, dtype=dtype).reshape(len(table), -1)
+
+    arrays = {
+        "action": column(ACTION_KEY, np.float32),
+        "state": column(STATE_KEY, np.float32),
+        "reward": column("next.reward", np.float32).reshape(-1),
+        "env_state": column(ENV_STATE_KEY, np.float64) if ENV_STATE_KEY in meta.features else None,
+    }
+    eps = meta.episodes
+    arrays["ep_from"] = np.asarray(eps["dataset_from_index"], dtype=np.int64)
+    arrays["ep_len"] = np.asarray(eps["length"], dtype=np.int64)
+    if not np.isfinite(arrays["action"]).all():
+        raise DatasetError(f"dataset at {meta.root} has non-finite actions; regenerate or clean it.")
+    return arrays
+
+
+def episode_split(episodes: np.ndarray, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Episode ids -> (training ids, validation ids), sorted, disjoint; at least one validation episode when
+    there are >= 2 and val_fraction > 0."""
+    if not 0.0 <= val_fraction < 1.0:
+        raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
+    perm = np.random.default_rng(seed).permutation(episodes)
+    n_val = int(round(len(perm) * val_fraction))
+    if val_fraction > 0 and len(perm) >= 2:
+        n_val = max(n_val, 1)
+    return np.sort(perm[n_val:]), np.sort(perm[:n_val])
 
 
 def _fingerprint(meta) -> str:
@@ -197,27 +242,7 @@ class PushTClips(torch.utils.data.Dataset):
         ds = open_lerobot(data, root)
         validate_features(ds.meta)
         meta = ds.meta
-        # Arrow, not lerobot's torch transform: that one casts float64 to float32, and exact
-        # simulator restores need the float64 environment state.
-        table = ds.hf_dataset.with_format("arrow")[:]
-
-        def column(key, dtype):
-            col = table.column(key).combine_chunks()
-            if pa.types.is_list(col.type) or pa.types.is_fixed_size_list(col.type):
-                col = col.flatten()
-            return np.asarray(col, dtype=dtype).reshape(len(table), -1)
-
-        arrays = {
-            "action": column(ACTION_KEY, np.float32),
-            "state": column(STATE_KEY, np.float32),
-            "reward": column("next.reward", np.float32).reshape(-1),
-            "env_state": column(ENV_STATE_KEY, np.float64) if ENV_STATE_KEY in meta.features else None,
-        }
-        eps = meta.episodes
-        arrays["ep_from"] = np.asarray(eps["dataset_from_index"], dtype=np.int64)
-        arrays["ep_len"] = np.asarray(eps["length"], dtype=np.int64)
-        if not np.isfinite(arrays["action"]).all():
-            raise DatasetError(f"dataset at {meta.root} has non-finite actions; regenerate or clean it.")
+        arrays = read_columns(ds)
         normalizer = ActionNormalizer.from_stats(meta.stats[ACTION_KEY])
         cache = Path(cache_dir) if cache_dir is not None else Path(meta.root) / "hclsm_cache"
         frames = build_frame_cache(ds, cache)
@@ -228,14 +253,9 @@ class PushTClips(torch.utils.data.Dataset):
                           self.root, stride)
 
     def split(self, val_fraction: float = 0.1, seed: int = 0) -> tuple[PushTClips, PushTClips]:
-        """Episode-level split (no episode in both); at least one validation episode when there are >= 2."""
-        if not 0.0 <= val_fraction < 1.0:
-            raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
-        perm = np.random.default_rng(seed).permutation(self.episodes)
-        n_val = int(round(len(perm) * val_fraction))
-        if val_fraction > 0 and len(perm) >= 2:
-            n_val = max(n_val, 1)
-        return self.subset(np.sort(perm[n_val:])), self.subset(np.sort(perm[:n_val]))
+        """Episode-level split (no episode in both; `episode_split`)."""
+        train, val = episode_split(self.episodes, val_fraction, seed)
+        return self.subset(train), self.subset(val)
 
     def __len__(self) -> int:
         return len(self.index)

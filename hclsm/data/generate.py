@@ -27,10 +27,13 @@ import numpy as np
 
 os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints a banner per video otherwise
 
-from hclsm.data.features import PUSHT_FEATURES, PUSHT_FPS, TASK
+from hclsm.data.features import IMAGE_KEY, PUSHT_FEATURES, PUSHT_FPS, TASK
 from hclsm.data.policies import POLICIES, Policy
 
 NOISE_LEVELS = (0.0, 3.0, 10.0, 25.0)
+# `--no-images`: every feature but the video. The simulator then renders nothing (gym_pusht's "state"
+# observations), which is what makes such a dataset ~20x faster to write; only the dynamics fits can use it.
+STATE_FEATURES = {k: v for k, v in PUSHT_FEATURES.items() if k != IMAGE_KEY}
 
 
 def parse_mix(text: str) -> dict[str, float]:
@@ -53,26 +56,27 @@ def parse_mix(text: str) -> dict[str, float]:
     return {k: v / total for k, v in mix.items()}
 
 
-def rollout(task: tuple[int, np.random.SeedSequence, int, dict[str, float]]) -> dict:
-    """Roll one episode; returns numpy arrays for every feature + contact counts."""
+def rollout(task: tuple[int, np.random.SeedSequence, int, dict[str, float], bool]) -> dict:
+    """Roll one episode; returns numpy arrays for every feature (the frames only if `images`) + contact counts."""
     from hclsm.envs import pusht_sim  # imported in the worker: pygame/pymunk per process
 
-    index, seq, length, mix = task
+    index, seq, length, mix, images = task
     rng = np.random.default_rng(seq)
-    env = _worker_env(pusht_sim)
+    env = _worker_env(pusht_sim, images)
     kind = rng.choice(list(mix), p=list(mix.values()))
     policy = Policy(kind=str(kind), noise=float(rng.choice(NOISE_LEVELS)), rng=rng)
     env.reset(seed=int(rng.integers(2**31)))
     # Start from a clean restore of reset's state: reset's own physics step can leave cached
     # contacts that a later restore cannot rebuild, so episodes would not replay exactly.
     pusht_sim.restore(env, pusht_sim.get_state(env))
-    obs = pusht_sim.observe(env)
+    obs = pusht_sim.observe(env) if images else None
     frames, states, env_states, actions, rewards, successes, dones, contacts, covers = ([] for _ in range(9))
     for t in range(length):
         s = pusht_sim.get_state(env)
         a = policy(s)
-        frames.append(obs["pixels"])
-        states.append(obs["agent_pos"].astype(np.float32))
+        if images:
+            frames.append(obs["pixels"])
+        states.append(s[6:8].astype(np.float32))  # = obs["agent_pos"]: both read the agent body's position
         env_states.append(s)
         actions.append(a)
         obs, r, terminated, _, info = env.step(a)
@@ -84,10 +88,9 @@ def rollout(task: tuple[int, np.random.SeedSequence, int, dict[str, float]]) -> 
         dones.append(done)
         if done:
             break
-    return {
+    out = {
         "index": index,
         "policy": policy.kind,
-        "observation.image": np.stack(frames),
         "observation.state": np.stack(states),
         "observation.environment_state": np.stack(env_states),
         "action": np.stack(actions).astype(np.float32),
@@ -97,16 +100,18 @@ def rollout(task: tuple[int, np.random.SeedSequence, int, dict[str, float]]) -> 
         "contacts": np.asarray(contacts),
         "coverage": np.asarray(covers),
     }
+    if images:
+        out[IMAGE_KEY] = np.stack(frames)
+    return out
 
 
-_ENV = None  # one simulator per worker process, reused across its episodes
+_ENVS: dict = {}  # one simulator per worker process and observation type, reused across its episodes
 
 
-def _worker_env(pusht_sim):
-    global _ENV
-    if _ENV is None:
-        _ENV = pusht_sim.make_env(max_episode_steps=None)
-    return _ENV
+def _worker_env(pusht_sim, images: bool = True):
+    if images not in _ENVS:
+        _ENVS[images] = pusht_sim.make_env("pixels_agent_pos" if images else "state", max_episode_steps=None)
+    return _ENVS[images]
 
 
 def check_out_dir(out: Path, overwrite: bool) -> Path:
@@ -143,9 +148,10 @@ def write_shard(task: tuple[Path, list, str]) -> dict:
 
     datasets.disable_progress_bars()
     root, episode_tasks, repo_id = task
+    images = all(t[4] for t in episode_tasks)
     ds = LeRobotDataset.create(
-        repo_id, fps=PUSHT_FPS, features=PUSHT_FEATURES, root=root, robot_type="pusht",
-        use_videos=True, streaming_encoding=True, video_backend="pyav",
+        repo_id, fps=PUSHT_FPS, features=PUSHT_FEATURES if images else STATE_FEATURES, root=root,
+        robot_type="pusht", use_videos=images, streaming_encoding=images, video_backend="pyav",
         # lerobot's streaming encoder drops frames (a warning, nothing more) when its queue of 30 fills, which
         # a busy CPU causes: the video then no longer lines up with the states. 0 is an unbounded queue; it
         # holds at most one episode, since save_episode waits for the encoder to finish it.
@@ -154,19 +160,19 @@ def write_shard(task: tuple[Path, list, str]) -> dict:
     stats = {"frames": 0, "contact_frames": 0, "coverage_sum": 0.0, "success_episodes": 0, "policies": {},
              "sim_s": 0.0}
     try:
-        _fill_shard(ds, episode_tasks, stats)
+        _fill_shard(ds, episode_tasks, stats, PUSHT_FEATURES if images else STATE_FEATURES)
     finally:
         ds.finalize()  # also on interruption: stops the encoder threads before the caller deletes the folder
     return stats
 
 
-def _fill_shard(ds, episode_tasks, stats) -> None:
+def _fill_shard(ds, episode_tasks, stats, features) -> None:
     for ep_task in episode_tasks:
         t0 = time.perf_counter()
         ep = rollout(ep_task)
         stats["sim_s"] += time.perf_counter() - t0
         for t in range(len(ep["action"])):
-            ds.add_frame({k: ep[k][t] for k in PUSHT_FEATURES} | {"task": TASK})
+            ds.add_frame({k: ep[k][t] for k in features} | {"task": TASK})
         ds.save_episode()
         stats["frames"] += len(ep["action"])
         stats["contact_frames"] += int((ep["contacts"] > 0).sum())
@@ -188,8 +194,10 @@ def generate(
     overwrite: bool = False,
     repo_id: str = "local/pusht_sim",
     progress: bool = True,
+    images: bool = True,
 ) -> dict:
-    """Write the dataset and return the report (also saved as <out>/meta/generation.json)."""
+    """Write the dataset and return the report (also saved as <out>/meta/generation.json). images=False: no
+    video and no rendering (STATE_FEATURES), for the dynamics fits (hclsm.data.states)."""
     from lerobot.datasets.aggregate import aggregate_datasets
     from tqdm import tqdm
 
@@ -206,7 +214,7 @@ def generate(
     partial.mkdir(parents=True)
 
     seqs = np.random.SeedSequence(seed).spawn(episodes)
-    ep_tasks = [(i, seqs[i], episode_len, mix) for i in range(episodes)]
+    ep_tasks = [(i, seqs[i], episode_len, mix, images) for i in range(episodes)]
     # A few shards per worker keep the workers busy to the end; contiguous blocks keep episode order.
     n_shards = min(episodes, workers * 4 if workers > 1 else 1)
     bounds = np.linspace(0, episodes, n_shards + 1).round().astype(int)
@@ -256,6 +264,7 @@ def generate(
         "workers": workers,
         "episode_len": episode_len,
         "policy_mix": mix,
+        "images": images,
         "wall_s": wall,
         "frames_per_s": n_frames / wall,
         "sim_frames_per_s_in_workers": n_frames / max(sum(s["sim_s"] for s in shard_stats), 1e-9),
@@ -279,10 +288,13 @@ def main(argv: list[str] | None = None) -> None:
                    help=f"weights over {POLICIES}, e.g. pusher=1")
     p.add_argument("--repo-id", default="local/pusht_sim", help="repo id recorded in the dataset metadata")
     p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
+    p.add_argument("--no-images", dest="images", action="store_false",
+                   help="states and actions only, no video and no rendering (about 20x faster): for the block and "
+                        "agent dynamics fits, not for models that see frames")
     args = p.parse_args(argv)
     try:
         report = generate(args.out, args.episodes, args.seed, args.workers, args.episode_len, args.policy_mix,
-                          args.overwrite, args.repo_id)
+                          args.overwrite, args.repo_id, images=args.images)
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None
     print(

@@ -3,7 +3,7 @@
     python -m hclsm.training.fit_agent_dynamics --data data/sim_cpu --val-data data/val20 --out checkpoints/agent_dynamics.json
 
 Uses `observation.state` (agent xy) and `action` only, so any LeRobot PushT dataset works, lerobot/pusht
-included. Prints and records the held-out RMS one-step error beside copy-last's.
+included, and states-only datasets (`generate --no-images`). Prints and records the held-out RMS one-step error beside copy-last's.
 """
 
 from __future__ import annotations
@@ -27,7 +27,8 @@ def copy_last_rms(episodes) -> float:
 
 
 def main(argv=None) -> dict:
-    from hclsm.data.clips import DatasetError, PushTClips
+    from hclsm.data.clips import DatasetError
+    from hclsm.data.states import StateEpisodes
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--data", required=True, help="dataset (local LeRobot root or repo id)")
@@ -36,8 +37,8 @@ def main(argv=None) -> dict:
     args = p.parse_args(argv)
     t0 = time.time()
     try:
-        clips = PushTClips.open(args.data)
-        train, val = (clips, PushTClips.open(args.val_data)) if args.val_data else clips.split(0.1, seed=0)
+        clips = StateEpisodes.open(args.data)  # states and actions only: no frame is decoded
+        train, val = (clips, StateEpisodes.open(args.val_data)) if args.val_data else clips.split(0.1, seed=0)
         tr, va = episodes_of(train), episodes_of(val)
         dyn = AgentDynamics.fit(tr)
     except (DatasetError, ValueError) as e:

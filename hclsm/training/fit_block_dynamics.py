@@ -1,11 +1,15 @@
 """Fit the block's contact dynamics (hclsm.world_model.block_dynamics) to a dataset's simulator states.
 
-    python -m hclsm.training.fit_block_dynamics --data data/sim_cpu data/sim_blocks --val-data data/val20 --out checkpoints/block_dynamics.pt
+    python -m hclsm.training.fit_block_dynamics --data data/states_4000 --val-data data/val20 --out runs/block_dynamics.pt --steps 20000
+
+(data/states_4000 is `python -m hclsm.data.generate --out data/states_4000 --episodes 4000
+--episode-len 150 --seed 31337 --workers 2 --no-images --policy-mix explore=0.2,pusher=0.4,random=0.1,blocks=0.3`,
+6.5 min on this 2-core CPU)
 
 Uses `observation.environment_state` (block pose), `observation.state` (agent) and `action`, so it needs
-datasets from `python -m hclsm.data.generate` (lerobot/pusht has no block states). The loss is the error of
-`--unroll`-step open-loop rollouts under the recorded agent positions, so that errors that compound over
-the planner's horizon are what is trained away. Held out: the mean T-keypoint distance (px) after 1 step
+datasets from `python -m hclsm.data.generate` (lerobot/pusht has no block states); states-only datasets
+(`--no-images`) do, and no frame is decoded (hclsm.data.states). The loss is the error of `--unroll`-step
+open-loop rollouts under the recorded agent positions. Held out: the mean T-keypoint distance (px) after 1 step
 (pushed steps only) and after 25 steps, beside copy-last's (the block stays put), written into the file's
 `fit` record, and a PNG of them along training beside the file. Nothing is written unless training finishes.
 """
@@ -107,8 +111,13 @@ def plot_errors(path: Path, history: list[dict]) -> None:
 
 def main(argv=None) -> dict:
     from hclsm.data.clips import DatasetError
+    from hclsm.data.states import StateEpisodes
 
     p = fit_parser(__doc__.split("\n\n")[0], "checkpoints/block_dynamics.pt", batch=256, lr=1e-3)
+    # 8 stays the default. On 600k states-only steps (CPU, 2026-12-15) unroll 1 fits the one step better (held
+    # out 2.07-2.09 px after 20k steps of training, 1.82 after 80k; unroll 8 after 20k, in a prototype fit on
+    # equivalent data: 2.97) and 25 open-loop steps worse (36.7-41.3 px against 29.8). In P2 (seeds 1000-1019)
+    # the 80k-step unroll-1 fit solved 5/20, as the shipped unroll-8 fit (results/default_2026-12-15/p2_session13)
     p.add_argument("--unroll", type=int, default=8, help="env steps per training rollout")
     p.add_argument("--hidden", type=int, default=BlockDynamicsConfig.hidden)
     p.add_argument("--layers", type=int, default=BlockDynamicsConfig.layers)
@@ -116,7 +125,7 @@ def main(argv=None) -> dict:
     check_at_least_one(args, "steps", "unroll", "batch", "eval_every", "hidden", "layers")
     t0 = time.time()
     try:
-        train, val = train_and_val(args)
+        train, val = train_and_val(args, StateEpisodes.open)
         train_eps = [e for c in train for e in episodes_of(c)]
         val_eps = [e for c in val for e in episodes_of(c)]
         w = windows(train_eps, args.unroll)

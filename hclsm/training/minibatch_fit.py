@@ -58,14 +58,17 @@ def check_at_least_one(args: argparse.Namespace, *names: str) -> None:
         raise SystemExit(f"error: {', '.join(bad)}: must be >= 1")
 
 
-def train_and_val(args: argparse.Namespace) -> tuple[list, list]:
-    """(training PushTClips, held-out PushTClips): --data and --val-data, or without --val-data a tenth of each
-    --data's episodes held out. Raises hclsm.data.clips.DatasetError on a bad dataset."""
-    from hclsm.data.clips import PushTClips
+def train_and_val(args: argparse.Namespace, open_data=None) -> tuple[list, list]:
+    """(training datasets, held-out datasets) opened with `open_data` (default PushTClips.open; the dynamics fits
+    pass hclsm.data.states.StateEpisodes.open, which decodes no frames): --data and --val-data, or without
+    --val-data a tenth of each --data's episodes held out. Raises hclsm.data.clips.DatasetError on a bad dataset."""
+    if open_data is None:
+        from hclsm.data.clips import PushTClips
 
-    parts = [PushTClips.open(d) for d in args.data]
+        open_data = PushTClips.open
+    parts = [open_data(d) for d in args.data]
     if args.val_data:
-        return parts, [PushTClips.open(args.val_data)]
+        return parts, [open_data(args.val_data)]
     splits = [c.split(0.1, seed=0) for c in parts]
     return [t for t, _ in splits], [v for _, v in splits]
 

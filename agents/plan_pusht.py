@@ -35,8 +35,9 @@ from hclsm.world_model.block_dynamics import BlockPath  # noqa: E402
 
 P2_SIZES = dict(samples=128, iterations=4, elites=16, horizon=8, frameskip=5)  # 40-step look-ahead
 # Without a GPU one imagine of the small preset over 40 steps takes 0.7 / 1.5 / 5.7 s for 8 / 32 / 128
-# candidates (2026-12-13, 1 thread): 128 x 4 would need an hour for 3 episodes. This keeps the
-# default CPU run to minutes; pass --samples/--iterations/--horizon for the GPU sizes.
+# candidates (2026-12-13, 1 thread). With the agent and block dynamics the P2 cost needs no imagining
+# (TaskCost.reads_imagination), and 128 x 4 at horizon 8 replans in 0.28 s on this CPU (session 13), but it
+# solved 5 of seeds 1000-1019 (0.833 avg max reward) against 4 (0.773) for the CPU sizes below at 89 ms.
 # Horizon 5, not the oracle's 8: with the pose refiner, P2 seeds 1000-1019 on this CPU (session 12), 5/20 solved and
 # 0.860 avg max reward at horizon 5 against 2/20 and 0.764 at 8 (0.92 vs 1.29 s per replan). On seeds 1000-1009
 # alone 8 looked better (2/10, 0.866 against 1/10, 0.776): ten episodes do not separate the two.

@@ -15,6 +15,7 @@ TEE_RECTS = np.array([
 ])
 GOAL_POSE = np.array([256.0, 256.0, np.pi / 4])
 # The T as two boxes in the block frame (centre, half size), px: the bar and the stem of TEE_RECTS
+TEE_AREA = 2 * LENGTH * SCALE * SCALE - SCALE * SCALE  # px^2: the bar (120 x 30) and the stem below it (30 x 90)
 _BOXES = ((0.0, SCALE / 2, LENGTH * SCALE / 2, SCALE / 2), (0.0, SCALE * (1 + LENGTH) / 2, SCALE / 2, SCALE * (LENGTH - 1) / 2))
 
 
@@ -89,20 +90,48 @@ def tee_distance(local: torch.Tensor) -> torch.Tensor:
     return tee_nearest(local)[1]
 
 
-@functools.lru_cache(maxsize=None)
-def _tee_fill(spacing: float, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
-    """(P, 2) centres of a `spacing`-px grid's cells that lie inside the T, block frame (made once per device)."""
-    xs = np.arange(-LENGTH * SCALE / 2 + spacing / 2, LENGTH * SCALE / 2, spacing)
-    ys = np.arange(spacing / 2, LENGTH * SCALE, spacing)
-    pts = np.stack(np.meshgrid(xs, ys, indexing="ij"), -1).reshape(-1, 2)
-    inside = tee_nearest(torch.as_tensor(pts))[1] == 0
-    return torch.as_tensor(pts[inside.numpy()], dtype=dtype, device=device)
+def _clipped_edge_area(edges: torch.Tensor, poly: torch.Tensor, sign: float, strict: bool) -> torch.Tensor:
+    """Green's-theorem share of the edges' parts inside a convex polygon: edges (..., E, 2, 2) segments p -> q, poly
+    (..., 4, 2) with orientation `sign` (+1 counter-clockwise) -> (...,) sum of cross(p', q') / 2 over each edge's
+    part [p', q'] inside poly (Cyrus-Beck clipping). `strict`: an edge lying on poly's boundary counts as outside, so
+    that an edge the two polygons share is counted once (the other polygon's pass counts it)."""
+    p, d = edges[..., 0, :], edges[..., 1, :] - edges[..., 0, :]  # (..., E, 2)
+    c = poly[..., None, :, :]  # (..., 1, 4, 2)
+    e = torch.roll(c, -1, -2) - c  # poly's edges
+    rel = p[..., :, None, :] - c  # (..., E, 4, 2)
+    a = sign * (e[..., 0] * rel[..., 1] - e[..., 1] * rel[..., 0])  # inside half-plane k at t: a + t b >= 0
+    b = sign * (e[..., 0] * d[..., None, 1] - e[..., 1] * d[..., None, 0])
+    t = -a / torch.where(b == 0, torch.ones_like(b), b)
+    lo = torch.where(b > 0, t, torch.zeros_like(t)).amax(-1).clamp(min=0.0)
+    hi = torch.where(b < 0, t, torch.ones_like(t)).amin(-1).clamp(max=1.0)
+    parallel_out = (b == 0) & ((a <= 0) if strict else (a < 0))  # parallel to an edge and outside it
+    keep = (hi > lo) & ~parallel_out.any(-1)
+    p0, p1 = p + lo[..., None] * d, p + hi[..., None] * d
+    return torch.where(keep, (p0[..., 0] * p1[..., 1] - p1[..., 0] * p0[..., 1]) / 2, torch.zeros_like(lo)).sum(-1)
 
 
-def tee_coverage(pose: torch.Tensor, goal: torch.Tensor, spacing: float = 3.0) -> torch.Tensor:
-    """pose (..., 3), goal (3,) px -> (...,) the fraction of the goal T that the T at `pose` covers, as gym_pusht's
-    reward measures it (intersection area / goal area), from a `spacing`-px grid of points inside the T (both Ts
-    have one area, so the fraction of the block's points inside the goal T is that ratio). At 3 px (700 points)
-    it is 0.004 off on average and at most 0.04 (a shift below the grid's spacing moves no point across an edge)."""
-    world = from_block_frame(pose, _tee_fill(spacing, pose.dtype, pose.device))  # (..., P, 2)
-    return (tee_nearest(to_block_frame(goal, world))[1] == 0).to(pose.dtype).mean(-1)
+def tee_coverage(pose: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+    """pose (..., 3), goal (3,) px -> (...,) the fraction of the goal T that the T at `pose` covers, exactly as
+    gym_pusht's reward measures it (intersection area / goal area, shapely polygons). Each T is two rectangles
+    that do not overlap, so the intersection is the sum of four convex intersections, each the area inside
+    both boundaries (Green's theorem on the edges clipped by the other rectangle). It replaced a 3 px point
+    grid that was 0.006 optimistic and 0.014 off (std) near the goal, where P2's 0.95 is decided."""
+    local = torch.as_tensor(TEE_RECTS, dtype=pose.dtype, device=pose.device)  # (2, 4, 2)
+    mine = from_block_frame(pose, local.reshape(8, 2)).reshape(*pose.shape[:-1], 2, 4, 2)
+    theirs = from_block_frame(goal.to(pose.dtype), local.reshape(8, 2)).reshape(*goal.shape[:-1], 2, 4, 2)
+    theirs = theirs.expand(*mine.shape)
+    sign = 1.0 if _signed_area(local[0]) > 0 else -1.0  # both Ts' rectangles turn the same way
+    area = torch.zeros(pose.shape[:-1], dtype=pose.dtype, device=pose.device)
+    for i in range(2):
+        for j in range(2):
+            a, b = mine[..., i, :, :], theirs[..., j, :, :]
+            a_edges = torch.stack([a, torch.roll(a, -1, -2)], -2)  # (..., 4, 2, 2)
+            b_edges = torch.stack([b, torch.roll(b, -1, -2)], -2)
+            area = area + _clipped_edge_area(a_edges, b, sign, strict=False) + _clipped_edge_area(b_edges, a, sign, strict=True)
+    return sign * area / TEE_AREA
+
+
+def _signed_area(poly: torch.Tensor) -> torch.Tensor:
+    """(4, 2) -> signed area (positive counter-clockwise in x-right, y-up axes)."""
+    q = torch.roll(poly, -1, 0)
+    return (poly[:, 0] * q[:, 1] - q[:, 0] * poly[:, 1]).sum() / 2

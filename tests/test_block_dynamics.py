@@ -41,8 +41,8 @@ def test_block_frame_and_distance_to_the_tee():
 
 
 def test_tee_coverage_matches_the_polygon_intersection_gym_pusht_measures():
-    """gym_pusht's reward is area(block T & goal T) / area(goal T) (shapely polygons); the grid estimate is within
-    0.04 of it (0.01 on average) at poses from far off to on target."""
+    """gym_pusht's reward is area(block T & goal T) / area(goal T) (shapely polygons); tee_coverage computes it
+    exactly, at poses from far off to on target and on it (where edges coincide), batched, in float32 too."""
     import shapely.geometry as sg
     import shapely.ops
 
@@ -51,11 +51,16 @@ def test_tee_coverage_matches_the_polygon_intersection_gym_pusht_measures():
     union = lambda pose: shapely.ops.unary_union([sg.Polygon(p) for p in tee_polygons(pose)])  # noqa: E731
     g = union(GOAL_POSE)
     poses = GOAL_POSE + rng.normal(0, 1, (40, 3)) * np.array([30.0, 30.0, 0.5]) * rng.uniform(0, 1, (40, 1))
+    poses[:5, 2] += np.pi / 2  # turned a quarter: other edges cross
     truth = np.array([union(p).intersection(g).area / g.area for p in poses])
     est = tee_coverage(torch.tensor(poses), goal).numpy()
-    assert np.abs(est - truth).max() < 0.04 and np.abs(est - truth).mean() < 0.01, np.abs(est - truth)
+    np.testing.assert_allclose(est, truth, atol=1e-9)
     assert truth.min() < 0.3 and truth.max() > 0.9  # the poses span the range
-    assert tee_coverage(goal, goal).item() == 1.0
+    assert tee_coverage(goal, goal).item() == pytest.approx(1.0, abs=1e-12)
+    assert tee_coverage(torch.tensor([60.0, 60.0, 0.3], dtype=torch.float64), goal).item() == 0.0  # apart
+    est32 = tee_coverage(torch.tensor(poses, dtype=torch.float32)[None].expand(3, -1, -1), goal.float())
+    assert est32.shape == (3, 40)
+    np.testing.assert_allclose(est32[1].numpy(), truth, atol=1e-4)
 
 
 def test_an_untouched_block_stays_exactly_where_it_is_whatever_the_weights():
@@ -135,7 +140,7 @@ def test_costs_take_the_block_from_the_block_path_when_given(dream_checkpoint):
     """With a block path and an agent path, GoalCost's pose term is the path's last pose against the goal
     (not the pose head's) and TaskCost's coverage is the rolled poses'; BlockPath rolls the dynamics from its present; a CUDA graph's copy helpers see
     BlockPath's tensors, so each replan's present reaches a recorded graph."""
-    from hclsm.planners.costs import GoalCost, TaskCost, p2_cost, pose_distance
+    from hclsm.planners.costs import GoalCost, PlannedActions, TaskCost, p2_cost, pose_distance
     from hclsm.planners.cuda_graph import _clone, _tensors
     from hclsm.training.checkpoint import load_model
 
@@ -166,6 +171,10 @@ def test_costs_take_the_block_from_the_block_path_when_given(dream_checkpoint):
         approach = (px[:, -1] - blocks[:, -1, :2]).norm(dim=-1) / 256.0
         torch.testing.assert_close(task(traj), p2_cost(pose_distance(blocks, goal), tee_coverage(blocks, goal))
                                    + 0.5 * approach)
+        # it reads the actions alone, so the planner may skip imagining: the same cost from PlannedActions
+        assert not task.reads_imagination
+        torch.testing.assert_close(task(PlannedActions(actions)), task(traj))
+        assert TaskCost(model, agent_path=second.agent_path).reads_imagination  # the pose head: imagines
         recorded = _clone(first, torch.device("cpu"))
         for dst, src in zip(_tensors(recorded), _tensors(second), strict=True):
             if dst is not None:

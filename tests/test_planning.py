@@ -513,3 +513,37 @@ def test_relative_mpc_executes_targets_within_the_step_of_the_last_action():
     for b in (2, 4):
         assert np.all(np.abs(acts[b] - acts[b - 1]) <= tol)  # later blocks: from the last executed action
     assert np.abs(np.stack(acts) - acts[0]).max() > 1.0  # and the plan does move
+
+
+def test_mpc_does_not_imagine_for_a_cost_that_reads_the_actions_alone(monkeypatch):
+    """A cost with reads_imagination False gets PlannedActions and the world model rolls nothing; the plan is
+    the one the same cost gives on imagined trajectories (it reads only their actions)."""
+    from hclsm.planners.costs import PlannedActions
+    from hclsm.planners.mpc import WorldModelMPC
+
+    model = _tiny("cpu")
+    target = torch.tensor([0.3, -0.2])
+
+    class ActionCost:  # the mean squared distance of the planned targets to `target`
+        def __init__(self, reads):
+            self.reads_imagination, self.seen = reads, []
+
+        def __call__(self, traj):
+            self.seen.append(type(traj))
+            return ((traj.actions - target) ** 2).sum(-1).mean(-1)
+
+    obs = {"pixels": np.full((96, 96, 3), 255, np.uint8), "agent_pos": np.array([100.0, 200.0], np.float32)}
+    cfg = PlannerConfig(samples=16, iterations=2, elites=4, horizon=2, frameskip=2, seed=0)
+    acts, costs = [], []
+    for reads in (True, False):
+        cost = ActionCost(reads)
+        agent = WorldModelMPC(model, CEM(cfg), lambda state, c=cost: c, relative_step_px=20.0)
+        calls = []
+        rollout = model.rollout
+        monkeypatch.setattr(model, "rollout", lambda *a, _c=calls, _r=rollout, **k: _c.append(1) or _r(*a, **k))
+        acts.append(agent.act(obs))
+        costs.append(cost)
+        assert (len(calls) > 0) == reads  # imagined only for the cost that reads it
+        monkeypatch.undo()
+    assert set(costs[1].seen) == {PlannedActions} and PlannedActions not in costs[0].seen
+    np.testing.assert_allclose(acts[0], acts[1], atol=1e-5)

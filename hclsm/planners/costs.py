@@ -153,6 +153,14 @@ def imagined_pose(cost, traj, path: torch.Tensor | None) -> torch.Tensor:
     return pose
 
 
+@dataclass
+class PlannedActions:
+    """The planned actions alone, (K, H, 2) normalised: the trajectory a cost gets in place of the world model's
+    imagined one when it reads nothing else (`reads_imagination` False), so the planner need not imagine."""
+
+    actions: torch.Tensor
+
+
 SUCCESS_COVERAGE = 0.95  # gym_pusht's success_threshold; its reward is coverage / 0.95 clipped to 1
 
 
@@ -188,6 +196,14 @@ class TaskCost:
     def __post_init__(self):
         if self.goal_pose is None:
             self.goal_pose = torch.tensor(GOAL_POSE, dtype=torch.float32)
+
+    @property
+    def reads_imagination(self) -> bool:
+        """False with both an agent path and a block path: then the cost reads only the trajectory's actions
+        (agent and block come from their own dynamics, coverage from the poses' geometry), and the planner can
+        give it PlannedActions instead of rolling the world model (CPU: 311 of a 16 x 25 replan iteration's
+        ~330 ms, 2026-12-15)."""
+        return self.block_path is None or self.agent_path is None
 
     def __call__(self, traj) -> torch.Tensor:
         path = agent_path_of(self, traj)

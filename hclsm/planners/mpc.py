@@ -2,7 +2,9 @@
 
 `WorldModelMPC` keeps the last few real frames + actions, re-encodes them with
 `model.observe` at each replan, and plans with CEM/MPPI on `model.imagine`; it executes
-`execute_blocks` blocks of the plan (frameskip env steps each) before replanning.
+`execute_blocks` blocks of the plan (frameskip env steps each) before replanning. A cost whose
+`reads_imagination` is False (P2's TaskCost with agent and block dynamics) gets the planned actions
+alone (`PlannedActions`), and the world model imagines nothing for it.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import numpy as np
 import torch
 
 from hclsm.planners.cem import CEM
+from hclsm.planners.costs import PlannedActions
 from hclsm.planners.cuda_graph import GraphedRolloutCost
 
 COMPILE_BACKEND = "inductor"  # torch.compile backend of compile_step (tests use "eager": tracing only, fast)
@@ -116,9 +119,13 @@ class WorldModelMPC:
             fs = self.planner.cfg.frameskip
             targets = self._targets(state)
 
+            imagine = getattr(cost, "reads_imagination", True)
+
             def rollout_cost(actions):  # the planner's samples are clamped to [-1, 1]: no per-call checks
                 if self.relative_step_px is not None:  # (K, H * fs, 2): each block repeated fs times
                     actions = targets(actions[:, ::fs]).repeat_interleave(fs, 1)
+                if not imagine:  # the cost reads the actions alone (TaskCost with agent and block dynamics)
+                    return cost(PlannedActions(actions))
                 if self.graphed is not None:
                     return self.graphed(rep, cost, actions)
                 return cost(self.model.rollout(rep, actions, self.step))

@@ -14,8 +14,8 @@ TEE_RECTS = np.array([
     [(-SCALE / 2, SCALE), (-SCALE / 2, LENGTH * SCALE), (SCALE / 2, LENGTH * SCALE), (SCALE / 2, SCALE)],
 ])
 GOAL_POSE = np.array([256.0, 256.0, np.pi / 4])
-# The T as two boxes in the block frame (centre, half size), px: the bar and the stem of TEE_RECTS
 TEE_AREA = 2 * LENGTH * SCALE * SCALE - SCALE * SCALE  # px^2: the bar (120 x 30) and the stem below it (30 x 90)
+# The T as two boxes in the block frame (centre, half size), px: the bar and the stem of TEE_RECTS
 _BOXES = ((0.0, SCALE / 2, LENGTH * SCALE / 2, SCALE / 2), (0.0, SCALE * (1 + LENGTH) / 2, SCALE / 2, SCALE * (LENGTH - 1) / 2))
 
 

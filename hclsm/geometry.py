@@ -15,6 +15,9 @@ TEE_RECTS = np.array([
 ])
 GOAL_POSE = np.array([256.0, 256.0, np.pi / 4])
 TEE_AREA = 2 * LENGTH * SCALE * SCALE - SCALE * SCALE  # px^2: the bar (120 x 30) and the stem below it (30 x 90)
+# +1 if TEE_RECTS' corners run counter-clockwise (x right, y up), else -1: both rectangles turn the same way
+_RECT_TURN = float(np.sign(np.sum(TEE_RECTS[0, :, 0] * np.roll(TEE_RECTS[0, :, 1], -1)
+                                  - np.roll(TEE_RECTS[0, :, 0], -1) * TEE_RECTS[0, :, 1])))
 # The T as two boxes in the block frame (centre, half size), px: the bar and the stem of TEE_RECTS
 _BOXES = ((0.0, SCALE / 2, LENGTH * SCALE / 2, SCALE / 2), (0.0, SCALE * (1 + LENGTH) / 2, SCALE / 2, SCALE * (LENGTH - 1) / 2))
 
@@ -120,7 +123,7 @@ def tee_coverage(pose: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
     mine = from_block_frame(pose, local.reshape(8, 2)).reshape(*pose.shape[:-1], 2, 4, 2)
     theirs = from_block_frame(goal.to(pose.dtype), local.reshape(8, 2)).reshape(*goal.shape[:-1], 2, 4, 2)
     theirs = theirs.expand(*mine.shape)
-    sign = 1.0 if _signed_area(local[0]) > 0 else -1.0  # both Ts' rectangles turn the same way
+    sign = _RECT_TURN  # a constant: no device sync in the planner's hot path
     area = torch.zeros(pose.shape[:-1], dtype=pose.dtype, device=pose.device)
     for i in range(2):
         for j in range(2):
@@ -129,9 +132,3 @@ def tee_coverage(pose: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
             b_edges = torch.stack([b, torch.roll(b, -1, -2)], -2)
             area = area + _clipped_edge_area(a_edges, b, sign, strict=False) + _clipped_edge_area(b_edges, a, sign, strict=True)
     return sign * area / TEE_AREA
-
-
-def _signed_area(poly: torch.Tensor) -> torch.Tensor:
-    """(4, 2) -> signed area (positive counter-clockwise in x-right, y-up axes)."""
-    q = torch.roll(poly, -1, 0)
-    return (poly[:, 0] * q[:, 1] - q[:, 0] * poly[:, 1]).sum() / 2

@@ -127,6 +127,15 @@ def read_columns(ds) -> dict:
     return arrays
 
 
+def episode_rows(arrays: dict, e: int) -> dict:
+    """Episode e of read_columns' arrays: action, state (L, 2), reward (L,), and env_state (L, 10) when present."""
+    lo, n = int(arrays["ep_from"][e]), int(arrays["ep_len"][e])
+    out = {k: arrays[k][lo:lo + n] for k in ("action", "state", "reward")}
+    if arrays["env_state"] is not None:
+        out["env_state"] = arrays["env_state"][lo:lo + n]
+    return out
+
+
 def episode_split(episodes: np.ndarray, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """Episode ids -> (training ids, validation ids), sorted, disjoint; at least one validation episode when
     there are >= 2 and val_fraction > 0."""
@@ -303,9 +312,4 @@ class PushTClips(torch.utils.data.Dataset):
     def episode(self, e: int) -> dict:
         """Whole episode e as arrays (frames (L,96,96,3) uint8, action/state in world units, env_state)."""
         lo, n = int(self.ep_from[e]), int(self.ep_len[e])
-        a = self.arrays
-        out = {"frames": np.asarray(self.frames[lo:lo + n]), "action": a["action"][lo:lo + n],
-               "state": a["state"][lo:lo + n], "reward": a["reward"][lo:lo + n]}
-        if a["env_state"] is not None:
-            out["env_state"] = a["env_state"][lo:lo + n]
-        return out
+        return {"frames": np.asarray(self.frames[lo:lo + n])} | episode_rows(self.arrays, e)

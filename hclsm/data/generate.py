@@ -149,8 +149,9 @@ def write_shard(task: tuple[Path, list, str]) -> dict:
     datasets.disable_progress_bars()
     root, episode_tasks, repo_id = task
     images = all(t[4] for t in episode_tasks)
+    features = PUSHT_FEATURES if images else STATE_FEATURES
     ds = LeRobotDataset.create(
-        repo_id, fps=PUSHT_FPS, features=PUSHT_FEATURES if images else STATE_FEATURES, root=root,
+        repo_id, fps=PUSHT_FPS, features=features, root=root,
         robot_type="pusht", use_videos=images, streaming_encoding=images, video_backend="pyav",
         # lerobot's streaming encoder drops frames (a warning, nothing more) when its queue of 30 fills, which
         # a busy CPU causes: the video then no longer lines up with the states. 0 is an unbounded queue; it
@@ -160,7 +161,7 @@ def write_shard(task: tuple[Path, list, str]) -> dict:
     stats = {"frames": 0, "contact_frames": 0, "coverage_sum": 0.0, "success_episodes": 0, "policies": {},
              "sim_s": 0.0}
     try:
-        _fill_shard(ds, episode_tasks, stats, PUSHT_FEATURES if images else STATE_FEATURES)
+        _fill_shard(ds, episode_tasks, stats, features)
     finally:
         ds.finalize()  # also on interruption: stops the encoder threads before the caller deletes the folder
     return stats

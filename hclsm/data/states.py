@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hclsm.data.clips import episode_split, open_lerobot, read_columns, validate_features
+from hclsm.data.clips import episode_rows, episode_split, open_lerobot, read_columns, validate_features
 
 
 class StateEpisodes:
@@ -42,8 +42,4 @@ class StateEpisodes:
 
     def episode(self, e: int) -> dict:
         """Episode e: action, state (L, 2) px float32, reward (L,), env_state (L, 10) float64 when present."""
-        lo, n = int(self.arrays["ep_from"][e]), int(self.arrays["ep_len"][e])
-        out = {k: self.arrays[k][lo:lo + n] for k in ("action", "state", "reward")}
-        if self.has_env_state:
-            out["env_state"] = self.arrays["env_state"][lo:lo + n]
-        return out
+        return episode_rows(self.arrays, e)

@@ -28,7 +28,7 @@ import torch  # noqa: E402
 
 from hclsm.eval import protocols  # noqa: E402
 from hclsm.planners import CEM, MPPI, PlannerConfig  # noqa: E402
-from hclsm.planners.costs import GoalCost, TaskCost, pose_distance, pose_to_world  # noqa: E402
+from hclsm.planners.costs import SUCCESS_COVERAGE, GoalCost, TaskCost, pose_distance, pose_to_world  # noqa: E402
 from hclsm.planners.mpc import WorldModelMPC  # noqa: E402
 from hclsm.world_model.agent_dynamics import AgentDynamics, AgentPath  # noqa: E402
 from hclsm.world_model.block_dynamics import BlockPath  # noqa: E402
@@ -63,11 +63,12 @@ CONTACT_PX = 45.0
 
 class RandomAgent:
     def __init__(self, seed: int = 0):
-        self.rng = np.random.default_rng(seed)
+        self.seed, self.rng = seed, np.random.default_rng(seed)
         self.latencies: list[float] = []
 
-    def reset(self, **_):
-        pass
+    def reset(self, episode: int | None = None, **_):
+        if episode is not None:  # each episode's actions depend on (seed, episode) alone, as the planners'
+            self.rng = np.random.default_rng([self.seed, episode])
 
     def act(self, obs, env):
         return self.rng.uniform(0, 512, 2).astype(np.float32)
@@ -86,11 +87,13 @@ class ModelAgent:
     def __init__(self, model, planner, protocol: str, device, compile_step: bool = False,
                  goal_weights: dict | None = None, relative_step_px: float | None = RELATIVE_STEP_PX,
                  correct_agent: bool = True, reader=None, agent_dynamics=None, contact_px: float | None = None,
-                 block_dynamics=None, fine_step: tuple[float, float] | None = None):
+                 block_dynamics=None, fine_step: tuple[float, float] | None = None,
+                 success_coverage: float = SUCCESS_COVERAGE):
         self.model, self.protocol, self.device, self.reader = model, protocol, device, reader
         # (step px, within px): plan moves of at most `step` px per block once the present block pose is within
         # `within` px (mean T-keypoint distance) of the goal pose, else relative_step_px
         self.relative_step_px, self.fine_step = relative_step_px, fine_step
+        self.success_coverage = success_coverage  # P2: TaskCost's success_coverage
         self.agent_dynamics = agent_dynamics  # hclsm.world_model.agent_dynamics: the costs' agent_path
         # hclsm.world_model.block_dynamics: the costs' block_path (needs the reader and agent dynamics)
         self.block_dynamics = block_dynamics
@@ -103,7 +106,7 @@ class ModelAgent:
 
     def _make_cost(self, state):
         offsets = self._offsets(state)
-        cost = (TaskCost(self.model, **offsets) if self.protocol == "p2"
+        cost = (TaskCost(self.model, **offsets, success_coverage=self.success_coverage) if self.protocol == "p2"
                 else GoalCost(self.model, **self.goal_cost_args, **self.goal_weights, **offsets))
         if self.fine_step is not None and self.relative_step_px is not None and cost.block_now is not None:
             # read by WorldModelMPC._targets after this call, at the same replan
@@ -150,8 +153,8 @@ class ModelAgent:
         return torch.from_numpy(np.ascontiguousarray(pixels)).permute(2, 0, 1)[None].to(self.device)
 
     @torch.no_grad()
-    def reset(self, goal_image=None, **_):
-        self.mpc.reset()
+    def reset(self, goal_image=None, episode: int | None = None, **_):
+        self.mpc.reset(episode)
         self.latencies = self.mpc.latencies
         if goal_image is not None:
             f = self._frame(goal_image)
@@ -245,7 +248,8 @@ def build_agent(args, device):
     return ModelAgent(model, planner, args.protocol, device, compile_step=args.compile,
                       goal_weights=args.goal_weights, relative_step_px=args.relative_step,
                       correct_agent=args.correct_agent, reader=reader, agent_dynamics=dyn,
-                      contact_px=args.contact_px, block_dynamics=blocks, fine_step=args.fine_step), model
+                      contact_px=args.contact_px, block_dynamics=blocks, fine_step=args.fine_step,
+                      success_coverage=args.success_coverage), model
 
 
 GOAL_WEIGHTS = ("w_slots", "w_agent", "w_pose")
@@ -285,6 +289,18 @@ def step_px(text: str) -> float | None:
 def contact_px(text: str) -> float | None:
     """--contact-px PX, or "none" (no contact gate)."""
     return px_or_none(text, "a distance", f"{CONTACT_PX:g} (the default)")
+
+
+def coverage_fraction(text: str) -> float:
+    """--success-coverage C: a number in [0.5, 1]."""
+    try:
+        v = float(text)
+    except ValueError:
+        v = float("nan")
+    if not 0.5 <= v <= 1.0:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a coverage in [0.5, 1]; P2's success is "
+                                         f"{SUCCESS_COVERAGE:g}, e.g. 0.97 asks the plan for a margin")
+    return v
 
 
 def fine_step(text: str) -> tuple[float, float]:
@@ -364,6 +380,12 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--fine-step", type=fine_step, default=None, metavar="PX,WITHIN_PX",
                    help="hclsm agent with --relative-step: moves of at most PX px per block once the present block "
                         "pose is within WITHIN_PX px (mean T-keypoint distance) of the goal; default off")
+    p.add_argument("--record", default=None, metavar="DIR",
+                   help="p2: write the episodes played (simulator states, actions, rewards) as a states-only LeRobot "
+                        "dataset in DIR (a new folder), which the dynamics fits read (--data DIR)")
+    p.add_argument("--success-coverage", type=coverage_fraction, default=SUCCESS_COVERAGE, metavar="C",
+                   help="p2, hclsm agent: the predicted coverage that the cost counts as success (its -10 bonus); "
+                        f"default {SUCCESS_COVERAGE:g}, P2's own threshold")
     p.add_argument("--no-agent-correction", dest="correct_agent", action="store_false",
                    help="hclsm agent: let the cost read the agent from the agent head alone, not shifted by the "
                         "head's error on the observed obs['agent_pos'] (the default shifts it)")
@@ -395,7 +417,12 @@ def make_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> dict:
-    args = make_parser().parse_args(argv)
+    parser = make_parser()
+    args = parser.parse_args(argv)
+    if args.record is not None and args.protocol != "p2":
+        parser.error("--record writes P2 episodes; P1's are 50-step goal reaches from dataset states: drop --record")
+    if args.record is not None and Path(args.record).exists():
+        parser.error(f"--record {args.record} already exists; name a new folder (nothing is overwritten)")
     device = torch.device(args.device)
     if device.type == "cpu" and "OMP_NUM_THREADS" not in os.environ:
         # Planning runs thousands of small ops: one imagine of 16 x 25 took 0.25 s on 1 thread and 3.1 s on
@@ -463,6 +490,7 @@ def main(argv=None) -> dict:
             "block_dynamics": args.block_dynamics if args.agent == "hclsm" else None,
             "pose_refiner": args.pose_refiner if args.agent == "hclsm" else None,
             "fine_step": args.fine_step if args.agent == "hclsm" else None,
+            "success_coverage": args.success_coverage if args.agent == "hclsm" else None,
             "wall_s": time.perf_counter() - t_start,
             "date": time.strftime("%Y-%m-%d")}
         (out / "results.json").write_text(json.dumps(
@@ -473,9 +501,15 @@ def main(argv=None) -> dict:
         bar.update(1)
         bar.set_postfix(success=f"{summary['success_rate']:.2f}", max_r=f"{summary['avg_max_reward']:.2f}")
 
+    recorder = None
+    if args.record is not None:
+        from hclsm.data.record import EpisodeRecorder
+
+        recorder = EpisodeRecorder(f"{args.agent}-{args.planner}")
     try:
         if args.protocol == "p2":
-            protocols.run_p2(agent, items, args.max_steps, on_episode, frame_hook)
+            protocols.run_p2(agent, items, args.max_steps, on_episode, frame_hook,
+                             on_step=recorder.step if recorder else None)
         else:
             protocols.run_p1(agent, items, on_episode, frame_hook)
     except KeyboardInterrupt:
@@ -483,6 +517,10 @@ def main(argv=None) -> dict:
     finally:
         bar.close()
         step_bar.close()
+    if recorder is not None and results:
+        path = recorder.write(args.record, finished=len(results))
+        print(f"recorded {len(results)} episodes, {sum(r.steps for r in results)} real env steps, as a states-only "
+              f"dataset in {path}")
     if results:
         plot_coverage(out / "coverage.png", results, f"{args.protocol.upper()} {args.agent} ({args.planner})")
         lat = summary["latency_mean_s"]

@@ -69,7 +69,7 @@ def exp_rate(numel: int = 64 * 2**20 // 4, iters: int = 64, device: str = "cuda"
 
 
 STEP_SHAPES = [(128, 256, 32), (512, 512, 64), (4096, 512, 64), (1800, 256, 16)]  # last: a small-preset CEM step
-BWD_CHUNKS = (8, 16)  # beside the default CHUNK = 4
+BWD_CHUNKS = (4, 8)  # beside the default ssm_triton.CHUNK (2 since 2026-12-17)
 # forward launch options beside the defaults (changes to ssm_triton.FWD): the defaults before 2026-12-15 (tl.exp,
 # 4 warps; the contended sweep that replaced them is to be confirmed on an idle card) and exp2 at 4 warps
 FWD_VARIANTS = {"ours": {}, "ours_until_2026_12_15": {"exp2": False, "num_warps": 4}, "ours_w4": {"num_warps": 4}}
@@ -119,6 +119,60 @@ def fwd_sweep(out: str | None) -> None:
         write_result("ssm_scan_fwd_sweep", result, md, out)  # after every shape, as the main run does
 
 
+BWD_SWEEP = {"block_d": (16, 32, 64), "num_warps": (2, 4, 8), "partials": (False, True), "chunk": (2, 4, 8)}
+
+
+def bwd_sweep(out: str | None) -> None:
+    """--bwd-sweep: forward + backward (``y.sum().backward()``, the forward's defaults) at every shape for each
+    backward launch option in BWD_SWEEP, beside the loop with autograd, with the worst relative error of the
+    gradients against the reference's; writes ssm_scan_bwd_sweep.{json,md}."""
+    import itertools
+
+    from triton.testing import do_bench
+
+    from hclsm.kernels import ssm_triton
+
+    default, chunk0 = dict(ssm_triton.BWD), ssm_triton.CHUNK
+    rows, result = [], {"sweep": BWD_SWEEP, "default": default | {"chunk": chunk0}, "shapes": []}
+    headline = (512, 16, 512, 64)
+    for n, T, D, S in [headline] + [s for s in SHAPES if s != headline]:
+        xg = inputs(n, T, D, S, grad=True)
+        selective_scan_ref(*xg).sum().backward()
+        g_ref = [t.grad.clone() for t in xg]
+        r = {"shape": [n, T, D, S], "configs": [],
+             "loop_fwdbwd_ms": do_bench(lambda a=xg: selective_scan_ref(*a).sum().backward())}
+        for bd, w, part, ck in itertools.product(*BWD_SWEEP.values()):
+            ssm_triton.BWD.update(block_d=bd, num_warps=w, partials=part)
+            ssm_triton.CHUNK = ck
+            try:
+                for t in xg:
+                    t.grad = None
+                selective_scan(*xg).sum().backward()
+                err = max(float((t.grad - g).abs().max() / g.abs().max()) for t, g in zip(xg, g_ref, strict=True))
+                t_ms = do_bench(lambda a=xg: selective_scan(*a).sum().backward())
+            except Exception as ex:  # a launch the card cannot fit is a row, not the end
+                print(f"{bd, w, part, ck} at {n, T, D, S} failed: {type(ex).__name__}: {str(ex)[:200]}", flush=True)
+                err, t_ms = float("nan"), float("nan")
+            r["configs"].append({"block_d": bd, "num_warps": w, "partials": part, "chunk": ck, "fwdbwd_ms": t_ms,
+                                 "max_rel_err": err})
+        ssm_triton.BWD.update(default)
+        ssm_triton.CHUNK = chunk0
+        r["default_fwdbwd_ms"] = do_bench(lambda a=xg: selective_scan(*a).sum().backward())
+        ok = [c for c in r["configs"] if c["fwdbwd_ms"] == c["fwdbwd_ms"]]
+        r["best"] = best = min(ok, key=lambda c: c["fwdbwd_ms"])
+        result["shapes"].append(r)
+        rows.append(f"| {n},{T},{D},{S} | {r['loop_fwdbwd_ms']:.3f} | {r['default_fwdbwd_ms']:.3f} "
+                    f"({r['loop_fwdbwd_ms'] / r['default_fwdbwd_ms']:.0f}x) | {best['fwdbwd_ms']:.3f} "
+                    f"({r['loop_fwdbwd_ms'] / best['fwdbwd_ms']:.0f}x) | block_d {best['block_d']}, {best['num_warps']} "
+                    f"warps, partials {best['partials']}, chunk {best['chunk']} | {best['max_rel_err']:.1e} | "
+                    + ", ".join(f"{c['block_d']}/{c['num_warps']}/{'p' if c['partials'] else 'a'}/{c['chunk']}: "
+                                f"{c['fwdbwd_ms']:.3f}" for c in sorted(ok, key=lambda c: c["fwdbwd_ms"])[:6]) + " |")
+        md = "\n".join([f"Forward + backward launch sweep (median ms, do_bench); default {result['default']}", "",
+                        "| tracks,T,D,S | loop fwd+bwd | default | best | best option | its max rel err (grads) | "
+                        "six fastest (block_d/warps/partials or atomics/chunk) |", "|---|---|---|---|---|---|---|", *rows])
+        write_result("ssm_scan_bwd_sweep", result, md, out)  # after every shape
+
+
 def load_mamba_state_update(src: str):
     """mamba-ssm's Triton `selective_state_update`, imported from its unpacked source release without
     building or importing its CUDA extensions (scripts/fetch_peer.sh): the package's __init__ (which
@@ -166,7 +220,7 @@ def markdown(result: dict) -> str:
         f"(exp floor = tracks*T*D*S exps at that rate). Scan: median ms of triton.testing.do_bench; forward variants "
         f"{FWD_VARIANTS}",
         "", "| tracks,T,D,S | floor | exp floor | loop fwd | compiled fwd | " + " | ".join(f"{v} fwd" for v in FWD_VARIANTS)
-        + " | best fwd | " + " | ".join(f"{v} fwd, check_finite=False" for v in FWD_VARIANTS) + " | loop fwd+bwd | compiled fwd+bwd | ours fwd+bwd (CHUNK 4) | "
+        + " | best fwd | " + " | ".join(f"{v} fwd, check_finite=False" for v in FWD_VARIANTS) + " | loop fwd+bwd | compiled fwd+bwd | ours fwd+bwd (default CHUNK) | "
         + " | ".join(f"CHUNK {c}" for c in BWD_CHUNKS) + " |",
         "|---" * (9 + 2 * len(FWD_VARIANTS) + len(BWD_CHUNKS)) + "|", *rows,
         "", "One recurrent step, `selective_state_update` (ms; mamba-ssm's updates its state in place):", "",
@@ -188,13 +242,16 @@ def main() -> None:
                         "(compiling the unrolled loop takes about a minute per shape)")
     p.add_argument("--mamba-src", default=None, help="unpacked mamba-ssm source release (scripts/fetch_peer.sh)")
     p.add_argument("--fwd-sweep", action="store_true", help="only time the forward's launch options (SWEEP)")
+    p.add_argument("--bwd-sweep", action="store_true", help="only time the backward's launch options (BWD_SWEEP)")
     p.add_argument("--out", default=None)
     args = p.parse_args()
     if not torch.cuda.is_available():
         raise SystemExit("benchmarks/ssm_scan.py measures GPU kernels: run it on a CUDA machine")
     if args.fwd_sweep:
         return fwd_sweep(args.out)
-    fwd_default = dict(ssm_triton.FWD)
+    if args.bwd_sweep:
+        return bwd_sweep(args.out)
+    fwd_default, chunk_default = dict(ssm_triton.FWD), ssm_triton.CHUNK
     bw = bandwidth()
     try:
         er = exp_rate()
@@ -239,7 +296,7 @@ def main() -> None:
                 for c in BWD_CHUNKS:
                     ssm_triton.CHUNK = c
                     r[f"ours_chunk{c}_fwdbwd_ms"] = ms(lambda f=fn, a=xg: f(*a).sum().backward(), f"chunk {c}")
-                ssm_triton.CHUNK = 4
+                ssm_triton.CHUNK = chunk_default
         result["shapes"].append(r)
         report()  # after every shape: a run cut short still leaves what it measured
 

@@ -278,3 +278,40 @@ def test_interrupted_generation_leaves_nothing_that_loads(tmp_path, monkeypatch)
     assert not (tmp_path / "ds.partial").exists()
     with pytest.raises(DatasetError):
         PushTClips.open(tmp_path / "ds")
+
+
+def test_played_episodes_are_recorded_as_a_states_only_dataset(tmp_path, capsys):
+    """plan_pusht --record: the states-only dataset holds each P2 episode from its reset state, one row per env
+    step, with the action taken from that state (restoring row t and stepping action t gives row t + 1), the
+    rewards the run scored, and refuses P1 or a folder that exists."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from agents import plan_pusht
+    from hclsm.data.states import StateEpisodes
+
+    rec = tmp_path / "rec"
+    summary = plan_pusht.main(["--agent", "random", "--episodes", "2", "--seeds", "1003", "--max-steps", "12",
+                               "--no-video", "--out", str(tmp_path / "out"), "--record", str(rec)])
+    data = StateEpisodes.open(rec)
+    assert list(data.episodes) == [0, 1] and data.has_env_state
+    results = json.loads((tmp_path / "out" / "p2_random_cem" / "results.json").read_text())["episodes"]
+    env = ps.make_env(obs_type="state", max_episode_steps=None)
+    for e, seed in zip(data.episodes, (1003, 1004), strict=True):
+        ep = data.episode(int(e))
+        assert ep["env_state"].shape == (12, 10) and ep["action"].shape == (12, 2)
+        env.reset(seed=seed)
+        np.testing.assert_allclose(ep["env_state"][0], ps.get_state(env), atol=1e-9)  # the reset state
+        np.testing.assert_allclose(ep["reward"].sum(), results[int(e)]["sum_reward"], rtol=1e-5)
+        for t in range(11):
+            ps.restore(env, ep["env_state"][t])
+            env.step(ep["action"][t])
+            np.testing.assert_allclose(ps.get_state(env)[6:8], ep["env_state"][t + 1, 6:8], atol=1e-3)
+    assert summary["episodes"] == 2
+    for argv, msg in ((["--record", str(rec)], "already exists"),
+                      (["--protocol", "p1", "--record", str(tmp_path / "new")], "P2 episodes")):
+        with pytest.raises(SystemExit):
+            plan_pusht.main(["--agent", "random", "--episodes", "1", "--no-video", "--out", str(tmp_path / "o2"), *argv])
+        assert msg in capsys.readouterr().err
+        assert not (tmp_path / "new").exists()

@@ -72,6 +72,70 @@ def test_p2_cost_scores_the_best_step_and_rewards_success():
     assert c2[1] < c2[0]
 
 
+def test_p2_cost_success_threshold_is_an_option_of_the_cost_and_the_cli(dream_checkpoint):
+    """A plan predicted at 0.96 coverage earns the success bonus at P2's 0.95 and not at 0.97; TaskCost passes
+    its success_coverage on, and plan_pusht's --success-coverage reaches the cost or is refused with the range."""
+    import argparse
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from agents.plan_pusht import ModelAgent, coverage_fraction
+    from hclsm.training.checkpoint import load_model
+
+    dist, cov = torch.tensor([[5.0, 5.0], [5.0, 5.0]]), torch.tensor([[0.96, 0.96], [0.94, 0.94]])
+    at95, at97 = p2_cost(dist, cov), p2_cost(dist, cov, success=0.97)
+    assert at95[1] - at95[0] > 10.0  # 0.96 passes 0.95: the bonus
+    assert at97[1] - at97[0] == pytest.approx(2.2 * 0.02, abs=1e-5)  # only the coverage terms differ
+    assert coverage_fraction("0.97") == 0.97
+    for bad in ("1.2", "0.1", "x", "nan"):
+        with pytest.raises(argparse.ArgumentTypeError, match=r"not a coverage in \[0.5, 1\]"):
+            coverage_fraction(bad)
+    agent = ModelAgent(load_model(dream_checkpoint), CEM(PlannerConfig(samples=8, iterations=1, elites=2)), "p2",
+                       torch.device("cpu"), success_coverage=0.97)
+    assert agent._make_cost(None).success_coverage == 0.97
+
+
+def test_an_episode_plans_the_same_whatever_ran_before_it():
+    """The planners' noise is reseeded from (planner seed, episode) at each reset: P2 seed 1001 plays the same
+    actions after seed 1000 in one process as alone (so runs split over processes equal one run), and CEM plans
+    the same after other plans; a different episode gets different noise."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from agents.plan_pusht import RandomAgent
+    from hclsm.eval import protocols
+
+    both = protocols.run_p2(RandomAgent(3), [1000, 1001], max_steps=8)
+    alone = protocols.run_p2(RandomAgent(3), [1001], max_steps=8)
+    assert both[1].coverage == alone[0].coverage and both[1].sum_reward == alone[0].sum_reward
+
+    def cost(a):
+        return ((a - 0.3) ** 2).sum((1, 2))
+
+    cem = CEM(PlannerConfig(samples=16, iterations=2, elites=4, horizon=3))
+    cem.reset(episode=7)
+    first = cem.plan(cost)
+    cem.plan(cost)  # more draws from the stream
+    cem.reset(episode=7)
+    assert torch.equal(cem.plan(cost), first)
+    cem.reset(episode=8)
+    assert not torch.equal(cem.plan(cost), first)
+
+
+def test_p2_seeds_splits_the_seeds_into_consecutive_ranges():
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from p2_seeds import ranges
+
+    assert ranges(1000, 20, 3) == [(1000, 7), (1007, 7), (1014, 6)]
+    assert ranges(1000, 2, 16) == [(1000, 1), (1001, 1)]  # never an empty range
+    assert sum(n for _, n in ranges(5, 41, 16)) == 41
+
+
 def test_contact_gate_keeps_an_untouched_block_where_it_is():
     from shapely.geometry import Point, Polygon
 
@@ -139,7 +203,9 @@ def test_oracle_solves_the_p1_pairs_it_is_given(tiny_dataset):
     pairs = protocols.p1_pairs(PushTClips.open(tiny_dataset[0]), 5, seed=0)
     from hclsm.envs.oracle import OracleMPC
 
-    res = protocols.run_p1(OracleMPC(CEM(PlannerConfig(samples=64, iterations=3, elites=8)), mode="goal"), pairs)
+    # 128 x 4: at 64 x 3 the oracle solved 2, 5 and 5 of these 5 pairs with planner seeds 0, 1 and 2 (each pair's
+    # noise seeded from the pair since 2026-12-17); 128 x 4 solved 5 of 5 with seeds 0 and 1
+    res = protocols.run_p1(OracleMPC(CEM(PlannerConfig(samples=128, iterations=4, elites=16)), mode="goal"), pairs)
     assert sum(r.success for r in res) / len(res) >= 0.8, [(r.success, r.steps) for r in res]
     for r in res:  # the recorded errors agree with the success test
         inside = r.extra["final_position_error_px"] < 20 and r.extra["final_angle_error_deg"] < 20

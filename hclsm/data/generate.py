@@ -143,12 +143,21 @@ def write_shard(task: tuple[Path, list, str]) -> dict:
     Each worker encodes its own videos, so writing scales with workers; the shards are
     merged in episode order by lerobot's `aggregate_datasets`.
     """
+    root, episode_tasks, repo_id = task
+    return _write_dataset(root, repo_id, all(t[4] for t in episode_tasks), map(_timed_rollout, episode_tasks))
+
+
+def _timed_rollout(task) -> dict:
+    t0 = time.perf_counter()
+    return rollout(task) | {"sim_s": time.perf_counter() - t0}
+
+
+def _write_dataset(root: Path, repo_id: str, images: bool, episodes) -> dict:
+    """Write `episodes` (an iterable of dicts as `rollout` returns) as one LeRobot dataset at `root`."""
     import datasets
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     datasets.disable_progress_bars()
-    root, episode_tasks, repo_id = task
-    images = all(t[4] for t in episode_tasks)
     features = PUSHT_FEATURES if images else STATE_FEATURES
     ds = LeRobotDataset.create(
         repo_id, fps=PUSHT_FPS, features=features, root=root,
@@ -161,17 +170,35 @@ def write_shard(task: tuple[Path, list, str]) -> dict:
     stats = {"frames": 0, "contact_frames": 0, "coverage_sum": 0.0, "success_episodes": 0, "policies": {},
              "sim_s": 0.0}
     try:
-        _fill_shard(ds, episode_tasks, stats, features)
+        _fill_shard(ds, episodes, stats, features)
     finally:
         ds.finalize()  # also on interruption: stops the encoder threads before the caller deletes the folder
     return stats
 
 
-def _fill_shard(ds, episode_tasks, stats, features) -> None:
-    for ep_task in episode_tasks:
-        t0 = time.perf_counter()
-        ep = rollout(ep_task)
-        stats["sim_s"] += time.perf_counter() - t0
+def write_episodes(out: str | Path, episodes: list[dict], repo_id: str = "local/pusht_recorded",
+                   overwrite: bool = False) -> Path:
+    """Write episodes played elsewhere (dicts as `rollout` returns, without frames: hclsm.data.record) as a
+    states-only LeRobot dataset at `out`, through a .partial folder renamed at the end (nothing half-written)."""
+    if not episodes:
+        raise ValueError("no episodes to write")
+    out = check_out_dir(Path(out), overwrite)
+    partial = out.with_name(out.name + ".partial")
+    shutil.rmtree(partial, ignore_errors=True)
+    try:
+        _write_dataset(partial, repo_id, False, episodes)
+    except BaseException:
+        shutil.rmtree(partial, ignore_errors=True)
+        raise
+    if out.exists():
+        shutil.rmtree(out)
+    partial.rename(out)
+    return out
+
+
+def _fill_shard(ds, episodes, stats, features) -> None:
+    for ep in episodes:
+        stats["sim_s"] += ep.get("sim_s", 0.0)
         for t in range(len(ep["action"])):
             ds.add_frame({k: ep[k][t] for k in features} | {"task": TASK})
         ds.save_episode()

@@ -71,11 +71,11 @@ class OracleMPC:
         self.sim.reset(seed=0)
         self.reset()
 
-    def reset(self, goal_state: np.ndarray | None = None, **_) -> None:
+    def reset(self, goal_state: np.ndarray | None = None, episode: int | None = None, **_) -> None:
         if goal_state is not None:
             self.goal = np.asarray(goal_state, dtype=np.float64)
         self.queue: list[np.ndarray] = []
-        self.planner.reset()
+        self.planner.reset(episode)
         self.latencies: list[float] = []
 
     def _costs(self, start: np.ndarray, actions_world: np.ndarray) -> np.ndarray:

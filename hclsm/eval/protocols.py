@@ -97,7 +97,8 @@ def run_p1(agent, pairs: list[P1Pair], on_episode: Callable | None = None, frame
         # render_goal_image restores the current state by value; replay again for the exact contact state
         pusht_sim.restore_by_replay(env, pair.first_state, pair.actions)
         obs = pusht_sim.observe(env)
-        agent.reset(goal_image=goal_img, goal_state=pair.goal_state)
+        # the planner's noise from the pair itself (its episode and start frame), not its place in this list
+        agent.reset(goal_image=goal_img, goal_state=pair.goal_state, episode=pair.episode * 100_000 + pair.start)
         start_distance = p1_distance(pusht_sim.get_state(env), pair.goal_state)  # what doing nothing scores
         ok, t, covs = p1_success(pusht_sim.get_state(env), pair.goal_state), 0, []
         while not ok and t < P1_BUDGET:
@@ -120,18 +121,24 @@ def run_p1(agent, pairs: list[P1Pair], on_episode: Callable | None = None, frame
 
 
 def run_p2(agent, seeds: list[int], max_steps: int = 300, on_episode: Callable | None = None,
-           frame_hook: Callable | None = None):
+           frame_hook: Callable | None = None, on_step: Callable | None = None):
+    """on_step(k, env state before the step (10,), action, reward, info, done) after every env step of episode
+    k (hclsm.data.record.EpisodeRecorder.step)."""
     env = pusht_sim.make_env(obs_type="pixels_agent_pos", max_episode_steps=max_steps)
     results = []
     for k, seed in enumerate(seeds):
         obs, _ = env.reset(seed=seed)
-        agent.reset()
+        agent.reset(episode=seed)  # the planner's noise from (its seed, this reset seed): no carry-over
         rewards, covs, success = [], [], False
         for _ in range(max_steps):
-            obs, r, terminated, truncated, info = env.step(agent.act(obs, env))
+            before = pusht_sim.get_state(env) if on_step else None
+            action = agent.act(obs, env)
+            obs, r, terminated, truncated, info = env.step(action)
             rewards.append(float(r))
             covs.append(float(info["coverage"]))
             success |= bool(info["is_success"])
+            if on_step:
+                on_step(k, before, action, float(r), info, bool(terminated or truncated))
             if frame_hook:
                 frame_hook(k, obs, agent)
             if terminated or truncated:

@@ -4,8 +4,9 @@ Forward: one program per (track, BLOCK_D channels) holds h (BLOCK_D, S) in fp32 
 T; it stores y, the last state, and the state at the start of every CHUNK steps (T / CHUNK states,
 never one per step). Backward: the same programs walk the chunks in reverse; inside a chunk the
 states h_{t-1} are recomputed from the chunk's stored start (O(T * CHUNK) work, no per-step
-states in HBM). Gradients that sum over channels (dB, dC) or over tracks (dA, dD) are combined
-with atomic adds into fp32 buffers.
+states in HBM). Gradients that sum over channels (dB, dC) or over tracks (dA, dD) are either written
+as per-program partials that PyTorch sums afterwards (BWD["partials"], the default: no two programs
+write one address) or combined with atomic adds into fp32 buffers.
 
 `_update` is one recurrent step (imagination and planning call it once per imagined step).
 
@@ -26,7 +27,17 @@ import triton.language as tl
 # benchmarks/results/h100/ssm_scan_fwd_sweep_contended.md) had exp2 faster for all 12 (block_d, warps) pairs
 # at (512,16,512,64), 0.150 ms at 2 warps vs 0.243 for the former {"num_warps": 4, "exp2": False}, same error.
 FWD = {"prefetch": True, "num_warps": 2, "block_d": None, "exp2": True}
-CHUNK = 4
+# CHUNK 2 since 2026-12-17: fastest forward + backward at 3 of the 4 benchmark shapes in the one sweep so far (H200,
+# benchmarks/results/h200/2026-12-17_session14/ssm_scan_bwd_sweep.md), 1.34 ms against 1.45 with CHUNK 4 at
+# (512,16,512,64); it stores T / 2 states for the backward (537 MB there, fp32), CHUNK 4 half that.
+CHUNK = 2
+# Backward launch options. block_d None: _blocks' choice, capped at 2048 // S channels: the backward holds about
+# seven (BLOCK_D, S) fp32 tiles (state, adjoint, recomputed state, decay, A, dA, products) where the forward holds
+# three, so at the forward's 4096 // S they no longer fit in registers. partials: dA, dD, dB, dC as per-program
+# partial sums (summed by PyTorch after the launch) instead of atomic adds: at (512,16,512,64) every element of dA
+# is otherwise added to by all 512 tracks. benchmarks/ssm_scan.py --bwd-sweep times the options; in its H200 run
+# (2026-12-17) block_d 32 (this choice at S = 64), 2 warps and partials were fastest at 3 of 4 shapes.
+BWD = {"block_d": None, "num_warps": 2, "partials": True, "exp2": True}
 POISON = False  # tests set this: outputs start as NaN, so any element a kernel fails to write shows up
 
 
@@ -77,11 +88,17 @@ def _advance(h, A, x, dt, Bt):
 
 
 @triton.jit
-def _advance_fwd(h, A, x, dt, Bt, EXP2: tl.constexpr):
-    """_advance for the forward; EXP2: A arrives already scaled by log2(e)."""
+def _decay(A, dt, EXP2: tl.constexpr):
+    """exp(dt_t A) on a (BLOCK_D, BLOCK_S) tile; EXP2: A arrives already scaled by log2(e)."""
     if EXP2:
-        return tl.exp2(dt[:, None] * A) * h + (dt * x)[:, None] * Bt[None, :]
-    return _advance(h, A, x, dt, Bt)
+        return tl.exp2(dt[:, None] * A)
+    return tl.exp(dt[:, None] * A)
+
+
+@triton.jit
+def _advance_fwd(h, A, x, dt, Bt, EXP2: tl.constexpr):
+    """_advance, with A scaled by log2(e) where EXP2."""
+    return _decay(A, dt, EXP2) * h + (dt * x)[:, None] * Bt[None, :]
 
 
 @triton.jit
@@ -126,9 +143,15 @@ def _fwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, y_ptr, hlast_ptr, hc
 def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, hck_ptr, dy_ptr, dhlast_ptr,
          dx_ptr, ddt_ptr, dA_ptr, dB_ptr, dC_ptr, dD_ptr, dh0_ptr,
          T, Dm, S, NCK,
-         HAS_D: tl.constexpr, HAS_DHLAST: tl.constexpr, CHUNK: tl.constexpr,
-         BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr):
+         HAS_D: tl.constexpr, HAS_DHLAST: tl.constexpr, CHUNK: tl.constexpr, PARTIALS: tl.constexpr,
+         EXP2: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr):
+    """PARTIALS: dA_ptr is (tracks, D, S), dD_ptr (tracks, D), dB_ptr and dC_ptr (tracks, T, NBLK, S), one
+    slice per program, written with plain stores; else dA (D, S), dD (D,), dB, dC (tracks, T, S), atomic adds."""
     n, offs_d, offs_s, md, ms, m2, A, Dv, hoff = _tile(A_ptr, D_ptr, Dm, S, HAS_D, BLOCK_D, BLOCK_S)
+    if EXP2:
+        A = A * 1.4426950408889634  # log2(e); ddt below multiplies back by ln(2)
+    blk = tl.program_id(1)
+    nblk = tl.num_programs(1)
     g = _state_or_zero(dhlast_ptr, hoff, m2, HAS_DHLAST, BLOCK_D, BLOCK_S)  # dL/dh_T from the last state
     dA_acc = tl.zeros((BLOCK_D, BLOCK_S), dtype=tl.float32)
     dD_acc = tl.zeros((BLOCK_D,), dtype=tl.float32)
@@ -140,15 +163,15 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, hck_ptr, dy_ptr, dhlast_ptr,
                      mask=m2, other=0.0)
         for u in range(c0, t):
             xu, dtu, Bu = _inputs_at(x_ptr, dt_ptr, B_ptr, n * T + u, Dm, S, offs_d, md, offs_s, ms)
-            hp = _advance(hp, A, xu, dtu, Bu)
+            hp = _advance_fwd(hp, A, xu, dtu, Bu, EXP2)
         row = n * T + t
         x, dt, Bt = _inputs_at(x_ptr, dt_ptr, B_ptr, row, Dm, S, offs_d, md, offs_s, ms)
         Ct = tl.load(C_ptr + row * S + offs_s, mask=ms, other=0.0).to(tl.float32)
         dy = tl.load(dy_ptr + row * Dm + offs_d, mask=md, other=0.0).to(tl.float32)
-        dAt = tl.exp(dt[:, None] * A)
+        dAt = _decay(A, dt, EXP2)
         h = dAt * hp + (dt * x)[:, None] * Bt[None, :]
         g += dy[:, None] * Ct[None, :]  # dL/dh_t
-        tl.atomic_add(dC_ptr + row * S + offs_s, tl.sum(h * dy[:, None], axis=0), mask=ms)
+        dCt = tl.sum(h * dy[:, None], axis=0)
         gB = tl.sum(g * Bt[None, :], axis=1)
         dx = dt * gB
         if HAS_D:
@@ -156,15 +179,28 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, hck_ptr, dy_ptr, dhlast_ptr,
             dD_acc += dy * x
         tl.store(dx_ptr + row * Dm + offs_d, dx, mask=md)
         gdA = g * dAt * hp
-        ddt = tl.sum(gdA * A, axis=1) + x * gB
-        tl.store(ddt_ptr + row * Dm + offs_d, ddt, mask=md)
+        ddt = tl.sum(gdA * A, axis=1)
+        if EXP2:
+            ddt = ddt * 0.6931471805599453  # A here is A log2(e)
+        tl.store(ddt_ptr + row * Dm + offs_d, ddt + x * gB, mask=md)
         dA_acc += gdA * dt[:, None]
-        tl.atomic_add(dB_ptr + row * S + offs_s, tl.sum(g * (dt * x)[:, None], axis=0), mask=ms)
+        dBt = tl.sum(g * (dt * x)[:, None], axis=0)
+        if PARTIALS:
+            tl.store(dC_ptr + (row * nblk + blk) * S + offs_s, dCt, mask=ms)
+            tl.store(dB_ptr + (row * nblk + blk) * S + offs_s, dBt, mask=ms)
+        else:
+            tl.atomic_add(dC_ptr + row * S + offs_s, dCt, mask=ms)
+            tl.atomic_add(dB_ptr + row * S + offs_s, dBt, mask=ms)
         g = g * dAt  # dL/dh_{t-1}
     tl.store(dh0_ptr + hoff, g, mask=m2)
-    tl.atomic_add(dA_ptr + offs_d[:, None] * S + offs_s[None, :], dA_acc, mask=m2)
-    if HAS_D:
-        tl.atomic_add(dD_ptr + offs_d, dD_acc, mask=md)
+    if PARTIALS:
+        tl.store(dA_ptr + hoff, dA_acc, mask=m2)
+        if HAS_D:
+            tl.store(dD_ptr + n * Dm + offs_d, dD_acc, mask=md)
+    else:
+        tl.atomic_add(dA_ptr + offs_d[:, None] * S + offs_s[None, :], dA_acc, mask=m2)
+        if HAS_D:
+            tl.atomic_add(dD_ptr + offs_d, dD_acc, mask=md)
 
 
 @triton.jit
@@ -180,9 +216,10 @@ def _update(h_ptr, x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, y_ptr, hout_ptr, D
     tl.store(hout_ptr + hoff, h, mask=m2)
 
 
-def _blocks(Dm: int, S: int) -> tuple[int, int]:
+def _blocks(Dm: int, S: int, tile: int = 4096) -> tuple[int, int]:
+    """(BLOCK_D, BLOCK_S): all of S in one block, and about `tile` state elements per program."""
     bs = triton.next_power_of_2(S)
-    bd = max(1, min(triton.next_power_of_2(Dm), max(16, 4096 // bs)))
+    bd = max(1, min(triton.next_power_of_2(Dm), max(16, tile // bs)))
     return bd, bs
 
 
@@ -199,21 +236,35 @@ class _TritonScan(torch.autograd.Function):
     @staticmethod
     def backward(ctx, dy, dhlast):
         x, dt, A, B, C, D, hck = ctx.saved_tensors
-        n, T, Dm = x.shape
-        S = A.shape[1]
-        f32 = dict(device=x.device, dtype=torch.float32)
-        dx, ddt = _out(n, T, Dm, device=x.device), _out(n, T, Dm, device=x.device)
-        dA, dB, dC = torch.zeros(Dm, S, **f32), torch.zeros(n, T, S, **f32), torch.zeros(n, T, S, **f32)
-        dD, dh0 = torch.zeros(Dm, **f32), _out(n, Dm, S, device=x.device)
-        bd, bs = _blocks(Dm, S)
-        grid = (n, triton.cdiv(Dm, bd))
-        dyc = dy.contiguous().float()
-        dhl = dhlast.contiguous().float() if dhlast is not None else dyc
-        _bwd[grid](x, dt, A, B, C, D if ctx.has_d else x, hck, dyc, dhl, dx, ddt, dA, dB, dC, dD, dh0,
-                   T, Dm, S, hck.shape[1], HAS_D=ctx.has_d, HAS_DHLAST=dhlast is not None, CHUNK=ctx.chunk,
-                   BLOCK_D=bd, BLOCK_S=bs)
-        return (dx.to(x.dtype), ddt.to(dt.dtype), dA.to(A.dtype), dB.to(B.dtype), dC.to(C.dtype),
-                dD.to(D.dtype) if ctx.has_d else None, dh0 if ctx.has_h0 else None)
+        return _backward(x, dt, A, B, C, D if ctx.has_d else None, hck, dy, dhlast, ctx.chunk, ctx.has_h0)
+
+
+def _backward(x, dt, A, B, C, D, hck, dy, dhlast, chunk: int, has_h0: bool):
+    """Launch the backward -> the gradients of (x, dt, A, B, C, D, h0), each None where its input was None."""
+    n, T, Dm = x.shape
+    S = A.shape[1]
+    f32 = dict(device=x.device, dtype=torch.float32)
+    bd, bs = _blocks(Dm, S, tile=2048)
+    bd = BWD["block_d"] or bd
+    grid = (n, triton.cdiv(Dm, bd))
+    nblk = grid[1]
+    dx, ddt = _out(n, T, Dm, device=x.device), _out(n, T, Dm, device=x.device)
+    dh0 = _out(n, Dm, S, device=x.device)
+    if BWD["partials"]:  # every element written by exactly one program: no zero-fill needed
+        dA, dD = _out(n, Dm, S, device=x.device), _out(n, Dm, device=x.device)
+        dB, dC = _out(n, T, nblk, S, device=x.device), _out(n, T, nblk, S, device=x.device)
+    else:
+        dA, dD = torch.zeros(Dm, S, **f32), torch.zeros(Dm, **f32)
+        dB, dC = torch.zeros(n, T, S, **f32), torch.zeros(n, T, S, **f32)
+    dyc = dy.contiguous().float()
+    dhl = dhlast.contiguous().float() if dhlast is not None else dyc
+    _bwd[grid](x, dt, A, B, C, D if D is not None else x, hck, dyc, dhl, dx, ddt, dA, dB, dC, dD, dh0,
+               T, Dm, S, hck.shape[1], HAS_D=D is not None, HAS_DHLAST=dhlast is not None, CHUNK=chunk,
+               PARTIALS=BWD["partials"], EXP2=BWD["exp2"], BLOCK_D=bd, BLOCK_S=bs, num_warps=BWD["num_warps"])
+    if BWD["partials"]:
+        dA, dD, dB, dC = dA.sum(0), dD.sum(0), dB.sum(2), dC.sum(2)
+    return (dx.to(x.dtype), ddt.to(dt.dtype), dA.to(A.dtype), dB.to(B.dtype), dC.to(C.dtype),
+            dD.to(D.dtype) if D is not None else None, dh0 if has_h0 else None)
 
 
 def _forward(x, dt, A, B, C, D, h0, chunk: int | None):

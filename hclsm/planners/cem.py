@@ -10,6 +10,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 Cost = Callable[[torch.Tensor], torch.Tensor]
@@ -37,6 +38,11 @@ class PlannerConfig:
             raise ValueError(f"elites must be in [1, samples={self.samples}], got {self.elites}")
 
 
+def episode_seed(seed: int, episode: int) -> int:
+    """A 63-bit seed mixed from (planner seed, episode): distinct episodes get unrelated streams."""
+    return int(np.random.SeedSequence([seed, episode]).generate_state(2, np.uint64)[0] >> np.uint64(1))
+
+
 def expand_blocks(blocks: torch.Tensor, frameskip: int) -> torch.Tensor:
     """(K, H, 2) blocks -> (K, H * frameskip, 2) per-step actions."""
     return blocks.repeat_interleave(frameskip, dim=1)
@@ -51,8 +57,13 @@ class CEM:
         self.gen = torch.Generator(device=self.device).manual_seed(self.cfg.seed)
         self.mean: torch.Tensor | None = None
 
-    def reset(self) -> None:
+    def reset(self, episode: int | None = None) -> None:
+        """Forget the warm start. episode: also reseed the sampling noise from (cfg.seed, episode), so an
+        episode plans the same whatever ran before it in this process (P2 split over processes, a rerun of
+        one seed)."""
         self.mean = None
+        if episode is not None:
+            self.gen.manual_seed(episode_seed(self.cfg.seed, episode))
 
     def warm_start(self, executed_blocks: int = 1) -> torch.Tensor:
         """Previous mean shifted by the executed blocks, the tail repeated (TD-MPC2 style)."""

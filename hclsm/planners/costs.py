@@ -164,16 +164,17 @@ class PlannedActions:
 SUCCESS_COVERAGE = 0.95  # gym_pusht's success_threshold; its reward is coverage / 0.95 clipped to 1
 
 
-def p2_cost(kp_dist: torch.Tensor, coverage: torch.Tensor) -> torch.Tensor:
+def p2_cost(kp_dist: torch.Tensor, coverage: torch.Tensor, success: float = SUCCESS_COVERAGE) -> torch.Tensor:
     """(K, L) mean keypoint distance to the goal (px) and coverage -> (K,) cost of each trajectory.
 
-    Per step: distance per 50 px, minus twice the coverage, minus 10 once coverage passes success.
+    Per step: distance per 50 px, minus twice the coverage, minus 10 once coverage passes `success` (P2's
+    0.95; a planner on a model that is not exact may ask its predictions for more).
     A trajectory scores its *best* step, since P2 succeeds at the first step past 0.95 and a plan
     that gets there and drifts off has done its job; its last step adds a tenth so that, among plans
     that peak alike, the one that stays near the goal wins. With exact simulator copies this and a
     horizon-mean cost both solve P2 seeds 1000-1003 (benchmarks/results/oracle_p2.md).
     """
-    step = kp_dist / 50.0 - 2.0 * coverage - 10.0 * (coverage > SUCCESS_COVERAGE).to(kp_dist.dtype)
+    step = kp_dist / 50.0 - 2.0 * coverage - 10.0 * (coverage > success).to(kp_dist.dtype)
     return step.min(1).values + 0.1 * step[:, -1]
 
 
@@ -192,6 +193,8 @@ class TaskCost:
     block_now: torch.Tensor | None = None
     contact_px: float | None = None
     block_path: Callable | None = None
+    # the predicted coverage that earns p2_cost's success bonus: P2's 0.95, or more as a margin for the model's error
+    success_coverage: float = SUCCESS_COVERAGE
 
     def __post_init__(self):
         if self.goal_pose is None:
@@ -216,4 +219,4 @@ class TaskCost:
             coverage = SUCCESS_COVERAGE * self.model.reward(traj)
         agent = imagined_agent(self, traj, path)
         approach = (self.model.normalizer.unnormalize(agent) - pose[:, -1, :2]).norm(dim=-1) / 256.0  # px / 256
-        return p2_cost(dist, coverage) + self.w_approach * approach
+        return p2_cost(dist, coverage, self.success_coverage) + self.w_approach * approach

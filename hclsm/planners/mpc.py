@@ -65,11 +65,12 @@ class WorldModelMPC:
         self.graphed = GraphedRolloutCost(model, step=self.step) if use_graph else None
         self.reset()
 
-    def reset(self) -> None:
+    def reset(self, episode: int | None = None) -> None:
+        """A new episode; episode (its reset seed or pair index) reseeds the planner's noise (CEM.reset)."""
         self.frames: deque = deque(maxlen=self.context)
         self.actions: deque = deque(maxlen=self.context)
         self.queue: list[np.ndarray] = []
-        self.planner.reset()
+        self.planner.reset(episode)
         self.latencies: list[float] = []
         self.last_plan: torch.Tensor | None = None
         self.last_state = None

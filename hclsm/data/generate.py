@@ -70,39 +70,43 @@ def rollout(task: tuple[int, np.random.SeedSequence, int, dict[str, float], bool
     # contacts that a later restore cannot rebuild, so episodes would not replay exactly.
     pusht_sim.restore(env, pusht_sim.get_state(env))
     obs = pusht_sim.observe(env) if images else None
-    frames, states, env_states, actions, rewards, successes, dones, contacts, covers = ([] for _ in range(9))
+    frames, env_states, actions, rewards, infos, dones = ([] for _ in range(6))
     for t in range(length):
         s = pusht_sim.get_state(env)
         a = policy(s)
         if images:
             frames.append(obs["pixels"])
-        states.append(s[6:8].astype(np.float32))  # = obs["agent_pos"]: both read the agent body's position
         env_states.append(s)
         actions.append(a)
         obs, r, terminated, _, info = env.step(a)
         rewards.append(r)
-        successes.append(bool(info["is_success"]))
-        contacts.append(int(info["n_contacts"]))
-        covers.append(float(info["coverage"]))
+        infos.append(info)
         done = bool(terminated) or t == length - 1
         dones.append(done)
         if done:
             break
-    out = {
-        "index": index,
-        "policy": policy.kind,
-        "observation.state": np.stack(states),
-        "observation.environment_state": np.stack(env_states),
-        "action": np.stack(actions).astype(np.float32),
-        "next.reward": np.asarray(rewards, dtype=np.float32)[:, None],
-        "next.success": np.asarray(successes, dtype=bool)[:, None],
-        "next.done": np.asarray(dones, dtype=bool)[:, None],
-        "contacts": np.asarray(contacts),
-        "coverage": np.asarray(covers),
-    }
+    out = episode_arrays(index, policy.kind, env_states, actions, rewards, infos, dones)
     if images:
         out[IMAGE_KEY] = np.stack(frames)
     return out
+
+
+def episode_arrays(index: int, policy: str, env_states, actions, rewards, infos, dones) -> dict:
+    """One episode's per-step lists (env state before each step (10,), action, reward, gym_pusht's info, done)
+    -> the arrays of every feature but the frames, plus contact counts and coverage (what `_fill_shard` writes)."""
+    states = np.stack(env_states)
+    return {
+        "index": index,
+        "policy": policy,
+        "observation.state": states[:, 6:8].astype(np.float32),  # = obs["agent_pos"]: the agent body's position
+        "observation.environment_state": states,
+        "action": np.stack(actions).astype(np.float32),
+        "next.reward": np.asarray(rewards, dtype=np.float32)[:, None],
+        "next.success": np.asarray([bool(i["is_success"]) for i in infos], dtype=bool)[:, None],
+        "next.done": np.asarray(dones, dtype=bool)[:, None],
+        "contacts": np.asarray([int(i["n_contacts"]) for i in infos]),
+        "coverage": np.asarray([float(i["coverage"]) for i in infos]),
+    }
 
 
 _ENVS: dict = {}  # one simulator per worker process and observation type, reused across its episodes

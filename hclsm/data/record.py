@@ -36,31 +36,16 @@ class EpisodeRecorder:
             raise ValueError(f"action must be 2 finite numbers (px); got {action!r}")
         self._steps.setdefault(episode, []).append((env_state, a, float(reward), dict(info), bool(done)))
 
-    @property
-    def steps(self) -> int:
-        return sum(len(v) for v in self._steps.values())
-
     def episodes(self, finished: int | None = None) -> list[dict]:
         """Per recorded episode, in index order, the arrays `hclsm.data.generate.rollout` returns (no frames);
         the last step of each is marked done, as the generator marks an episode's end. finished: keep only
         episodes 0 .. finished - 1 (an interrupted run's last episode is not whole)."""
+        from hclsm.data.generate import episode_arrays
+
         out = []
         for k in sorted(k for k in self._steps if finished is None or k < finished):
-            st, act, rew, info, done = zip(*self._steps[k], strict=True)
-            done = np.asarray(done, dtype=bool)
-            done[-1] = True
-            states = np.stack(st)
-            out.append({
-                "index": k, "policy": self.policy,
-                "observation.state": states[:, 6:8].astype(np.float32),
-                "observation.environment_state": states,
-                "action": np.stack(act),
-                "next.reward": np.asarray(rew, dtype=np.float32)[:, None],
-                "next.success": np.asarray([bool(i.get("is_success", False)) for i in info])[:, None],
-                "next.done": done[:, None],
-                "contacts": np.asarray([int(i.get("n_contacts", 0)) for i in info]),
-                "coverage": np.asarray([float(i.get("coverage", 0.0)) for i in info]),
-            })
+            states, actions, rewards, infos, dones = zip(*self._steps[k], strict=True)
+            out.append(episode_arrays(k, self.policy, states, actions, rewards, infos, dones[:-1] + (True,)))
         return out
 
     def write(self, out: str | Path, overwrite: bool = False, finished: int | None = None) -> Path:

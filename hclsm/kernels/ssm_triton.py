@@ -251,18 +251,20 @@ def _backward(x, dt, A, B, C, D, hck, dy, dhlast, chunk: int, has_h0: bool):
     dx, ddt = _out(n, T, Dm, device=x.device), _out(n, T, Dm, device=x.device)
     dh0 = _out(n, Dm, S, device=x.device)
     if BWD["partials"]:  # every element written by exactly one program: no zero-fill needed
-        dA, dD = _out(n, Dm, S, device=x.device), _out(n, Dm, device=x.device)
+        dA, dD = _out(n, Dm, S, device=x.device), _out(n, Dm, device=x.device) if D is not None else None
         dB, dC = _out(n, T, nblk, S, device=x.device), _out(n, T, nblk, S, device=x.device)
     else:
         dA, dD = torch.zeros(Dm, S, **f32), torch.zeros(Dm, **f32)
         dB, dC = torch.zeros(n, T, S, **f32), torch.zeros(n, T, S, **f32)
     dyc = dy.contiguous().float()
     dhl = dhlast.contiguous().float() if dhlast is not None else dyc
-    _bwd[grid](x, dt, A, B, C, D if D is not None else x, hck, dyc, dhl, dx, ddt, dA, dB, dC, dD, dh0,
+    _bwd[grid](x, dt, A, B, C, D if D is not None else x, hck, dyc, dhl, dx, ddt, dA, dB, dC,
+               dD if dD is not None else dx, dh0,  # without D the kernel never touches dD
                T, Dm, S, hck.shape[1], HAS_D=D is not None, HAS_DHLAST=dhlast is not None, CHUNK=chunk,
                PARTIALS=BWD["partials"], EXP2=BWD["exp2"], BLOCK_D=bd, BLOCK_S=bs, num_warps=BWD["num_warps"])
     if BWD["partials"]:
-        dA, dD, dB, dC = dA.sum(0), dD.sum(0), dB.sum(2), dC.sum(2)
+        dA, dB, dC = dA.sum(0), dB.sum(2), dC.sum(2)
+        dD = dD.sum(0) if dD is not None else None
     return (dx.to(x.dtype), ddt.to(dt.dtype), dA.to(A.dtype), dB.to(B.dtype), dC.to(C.dtype),
             dD.to(D.dtype) if D is not None else None, dh0 if has_h0 else None)
 

@@ -30,10 +30,12 @@ from hclsm.eval import protocols  # noqa: E402
 from hclsm.planners import CEM, MPPI, PlannerConfig  # noqa: E402
 from hclsm.planners.costs import SUCCESS_COVERAGE, GoalCost, TaskCost, pose_distance, pose_to_world  # noqa: E402
 from hclsm.planners.mpc import WorldModelMPC  # noqa: E402
+from hclsm.planners.push_primitives import PushPrimitives  # noqa: E402
 from hclsm.world_model.agent_dynamics import AgentDynamics, AgentPath  # noqa: E402
-from hclsm.world_model.block_dynamics import BlockPath  # noqa: E402
+from hclsm.world_model.block_dynamics import BlockPath, EnsemblePath  # noqa: E402
 
 P2_SIZES = dict(samples=128, iterations=4, elites=16, horizon=8, frameskip=5)  # 40-step look-ahead
+# (session 15's push plans and block-dynamics ensemble are unmeasured at this size: every GPU call was refused)
 # Without a GPU one imagine of the small preset over 40 steps takes 0.7 / 1.5 / 5.7 s for 8 / 32 / 128
 # candidates (2026-12-13, 1 thread). With the agent and block dynamics the P2 cost needs no imagining
 # (TaskCost.reads_imagination), and 128 x 4 at horizon 8 replans in 0.28 s on this CPU (session 13), but it
@@ -88,7 +90,7 @@ class ModelAgent:
                  goal_weights: dict | None = None, relative_step_px: float | None = RELATIVE_STEP_PX,
                  correct_agent: bool = True, reader=None, agent_dynamics=None, contact_px: float | None = None,
                  block_dynamics=None, fine_step: tuple[float, float] | None = None,
-                 success_coverage: float = SUCCESS_COVERAGE):
+                 success_coverage: float = SUCCESS_COVERAGE, push_primitives: PushPrimitives | None = None):
         self.model, self.protocol, self.device, self.reader = model, protocol, device, reader
         # (step px, within px): plan moves of at most `step` px per block once the present block pose is within
         # `within` px (mean T-keypoint distance) of the goal pose, else relative_step_px
@@ -100,8 +102,11 @@ class ModelAgent:
         self.contact_px = contact_px  # the costs' contact gate (needs agent dynamics)
         self.correct_agent = correct_agent  # the costs' agent_offset from obs["agent_pos"]
         self.goal_cost_args, self.goal_weights = None, goal_weights or {}
+        # P2: push plans around the block's present pose, scored beside CEM's plan (hclsm.planners.push_primitives)
+        self.push_primitives = push_primitives
         self.mpc = WorldModelMPC(model, planner, self._make_cost, device=device, compile_step=compile_step,
-                                 relative_step_px=relative_step_px)
+                                 relative_step_px=relative_step_px,
+                                 proposals=self._push_plans if push_primitives is not None else None)
         self.latencies = self.mpc.latencies
 
     def _make_cost(self, state):
@@ -113,6 +118,13 @@ class ModelAgent:
             near = pose_distance(cost.block_now, cost.goal_pose.to(cost.block_now.device)).item() < self.fine_step[1]
             self.mpc.relative_step_px = self.fine_step[0] if near else self.relative_step_px
         return cost
+
+    def _push_plans(self, cost) -> torch.Tensor | None:
+        """(P, H, 2) normalised push plans around the cost's present block pose (P2 with a reader), else None."""
+        if self.protocol != "p2" or cost.block_now is None:
+            return None
+        px = self.push_primitives.plans(cost.block_now.float(), self.mpc.planner.cfg.horizon)
+        return self.model.normalizer.normalize(px).float()
 
     def _offsets(self, state) -> dict:
         """The heads' errors on the present: agent_offset from obs["agent_pos"] (if correct_agent), pose_offset
@@ -133,7 +145,9 @@ class ModelAgent:
         if self.agent_dynamics is not None and self.mpc.agent_px:
             path = self._agent_path()
             if self.block_dynamics is not None and self.reader is not None:
-                blocks = BlockPath(self.block_dynamics, block_now, path.p_prev, path.p_now)
+                dyn = self.block_dynamics
+                blocks = (EnsemblePath(dyn, block_now, path.p_prev, path.p_now) if isinstance(dyn, tuple)
+                          else BlockPath(dyn, block_now, path.p_prev, path.p_now))
         return {"agent_offset": agent, "pose_offset": pose, "agent_path": path, "block_now": block_now,
                 "contact_px": self.contact_px, "block_path": blocks}
 
@@ -167,6 +181,11 @@ class ModelAgent:
 
     def act(self, obs, env):
         return self.mpc.act(obs)
+
+    def episode_extra(self) -> dict:
+        """What run_p2 keeps in an episode's result beside its seed: with push primitives, how many of the
+        episode's replans executed one."""
+        return {"push_plans_executed": self.mpc.proposal_wins} if self.push_primitives is not None else {}
 
     @torch.no_grad()
     def views(self):
@@ -211,7 +230,6 @@ def build_agent(args, device):
     if args.agent != "hclsm":
         raise SystemExit(f"error: unknown --agent {args.agent!r}; use hclsm, random, oracle-cem or sb3:PATH")
     from hclsm.training.checkpoint import CheckpointError, load_model
-    from hclsm.world_model.block_dynamics import load_block_dynamics
     from hclsm.world_model.pose_refiner import RefinedReader, load_pose_refiner
     from hclsm.world_model.state_reader import load_reader
 
@@ -242,14 +260,31 @@ def build_agent(args, device):
         blocks = needs(chosen(args.block_dynamics), reader is not None and dyn is not None, "--block-dynamics",
                        "rolls the block from the reader's present pose along the agent dynamics' path; it needs "
                        "--reader and --agent-dynamics", "block dynamics off: they need the state reader and the agent dynamics")
-        blocks = load_block_dynamics(blocks, device) if blocks is not False else None
+        blocks = load_block_dynamics_option(blocks, args.protocol, device)
     except (CheckpointError, ValueError) as e:
         raise SystemExit(f"error: {e}") from None
     return ModelAgent(model, planner, args.protocol, device, compile_step=args.compile,
                       goal_weights=args.goal_weights, relative_step_px=args.relative_step,
                       correct_agent=args.correct_agent, reader=reader, agent_dynamics=dyn,
                       contact_px=args.contact_px, block_dynamics=blocks, fine_step=args.fine_step,
-                      success_coverage=args.success_coverage), model
+                      success_coverage=args.success_coverage,
+                      push_primitives=PushPrimitives() if args.push_primitives and args.protocol == "p2" else None), model
+
+
+def load_block_dynamics_option(value, protocol: str, device):
+    """--block-dynamics after chosen(): False -> None; None (shipped) -> P2: the shipped ensemble (three fits,
+    DEFAULT_ENSEMBLE), P1: the first fit alone (the setting P1 was measured with); "A,B,..." -> an ensemble
+    of those files ("shipped" among them: the first fit); one path -> that fit."""
+    from hclsm.world_model.block_dynamics import DEFAULT_ENSEMBLE, load_block_dynamics
+
+    if value is False:
+        return None
+    if value is None:
+        files = DEFAULT_ENSEMBLE if protocol == "p2" else (None,)
+    else:
+        files = tuple(None if f.strip().lower() == "shipped" else f.strip() for f in value.split(","))
+    fits = tuple(load_block_dynamics(f, device) for f in files)
+    return fits if len(fits) > 1 else fits[0]
 
 
 GOAL_WEIGHTS = ("w_slots", "w_agent", "w_pose")
@@ -386,6 +421,9 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--success-coverage", type=coverage_fraction, default=SUCCESS_COVERAGE, metavar="C",
                    help="p2, hclsm agent: the predicted coverage that the cost counts as success (its -10 bonus); "
                         f"default {SUCCESS_COVERAGE:g}, P2's own threshold")
+    p.add_argument("--push-primitives", action=argparse.BooleanOptionalAction, default=True,
+                   help="p2, hclsm agent (default on): also score push plans to points of the T's outline at each "
+                        "replan (hclsm.planners.push_primitives) and execute the best plan")
     p.add_argument("--no-agent-correction", dest="correct_agent", action="store_false",
                    help="hclsm agent: let the cost read the agent from the agent head alone, not shifted by the "
                         "head's error on the observed obs['agent_pos'] (the default shifts it)")
@@ -402,7 +440,9 @@ def make_parser() -> argparse.ArgumentParser:
                    help="hclsm agent with the reader and agent dynamics: the learned contact dynamics of the block "
                         "(python -m hclsm.training.fit_block_dynamics) that the costs roll the block with along the "
                         "predicted agent path, in place of the model's pose head; 'shipped' (default): "
-                        "checkpoints/block_dynamics.pt; 'none': the pose head (then --relative-step 20 suits it)")
+                        "checkpoints/block_dynamics.pt; 'none': the pose head (then --relative-step 20 suits it); "
+                        "several comma-separated files (e.g. shipped,runs/bd1.pt): an ensemble, P2 scoring each plan "
+                        "by its worst member")
     p.add_argument("--pose-refiner", default="shipped", metavar="PATH",
                    help="hclsm agent with the reader: the pose refiner (python -m hclsm.training.fit_pose_refiner) "
                         "that refines the reader's block pose on the present frame (and P1's goal image) in 3 steps; "
@@ -488,6 +528,7 @@ def main(argv=None) -> dict:
             "agent_dynamics": args.agent_dynamics if args.agent == "hclsm" else None,
             "contact_px": args.contact_px if args.agent == "hclsm" else None,
             "block_dynamics": args.block_dynamics if args.agent == "hclsm" else None,
+            "push_primitives": args.push_primitives if args.agent == "hclsm" and args.protocol == "p2" else None,
             "pose_refiner": args.pose_refiner if args.agent == "hclsm" else None,
             "fine_step": args.fine_step if args.agent == "hclsm" else None,
             "success_coverage": args.success_coverage if args.agent == "hclsm" else None,

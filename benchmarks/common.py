@@ -28,3 +28,41 @@ def write_result(name: str, result: dict, markdown: str, out_dir: Path | None = 
     (out_dir / f"{name}.md").write_text(md)
     print(md)
     return out_dir / f"{name}.json"
+
+
+class WatchedAgent:
+    """Wraps a plan_pusht ModelAgent for the P2 harness (hclsm.eval.protocols.run_p2): `state` is the real env's
+    state (hclsm.envs.pusht_sim.get_state) before each action, `watch_costs(fn)` passes each cost the MPC makes
+    (one per replan) through fn, and `before_act()` runs once `state` is set. What the agent reports passes
+    through (latencies, mpc, episode_extra)."""
+
+    def __init__(self, agent):
+        self.agent, self.state = agent, None
+
+    def watch_costs(self, fn) -> None:
+        make = self.agent.mpc.make_cost
+        self.agent.mpc.make_cost = lambda model_state: fn(make(model_state))
+
+    @property
+    def latencies(self):
+        return self.agent.latencies
+
+    @property
+    def mpc(self):
+        return self.agent.mpc
+
+    def episode_extra(self) -> dict:
+        return getattr(self.agent, "episode_extra", dict)()
+
+    def reset(self, **kw):
+        self.agent.reset(**kw)
+
+    def before_act(self) -> None:
+        pass
+
+    def act(self, obs, env):
+        from hclsm.envs import pusht_sim
+
+        self.state = pusht_sim.get_state(env)
+        self.before_act()
+        return self.agent.act(obs, env)

@@ -4,6 +4,7 @@
     python benchmarks/p2_seeds.py --episodes 40 --workers 16 --out $OUT/margin97 -- --success-coverage 0.97
 
     python benchmarks/p2_seeds.py --seeds 5000 --episodes 100 --workers 2 --out runs/rec --record
+    python benchmarks/p2_seeds.py --out runs/p2_50 --merge runs/a/results.json runs/b/results.json  # no run
 
 Seeds seeds .. seeds + episodes - 1 are split into `workers` consecutive ranges; each range is one
 `plan_pusht.py --protocol p2 --no-video --device cpu` process with one thread (P2's planner is thousands of
@@ -11,6 +12,8 @@ small ops: one thread per process is the fastest use of a core, agents/plan_push
 to every process. Each process writes its own results under OUT/part_<first seed>; this script then writes
 OUT/results.json (every episode in seed order, the summary of protocols.summarize) and prints the summary.
 A range that fails is reported and left out of the summary, which says how many episodes it holds.
+`--merge` runs nothing: it writes OUT/results.json from earlier results (of this script or of plan_pusht) on
+disjoint seeds, e.g. two ranges run at different times; each episode plays the same whatever ran beside it.
 """
 
 from __future__ import annotations
@@ -45,8 +48,12 @@ def main(argv=None) -> dict:
     p.add_argument("--record", action="store_true",
                    help="each process also records its episodes (plan_pusht --record) in OUT/part_<seed>/recorded, "
                         "a states-only dataset the dynamics fits read")
+    p.add_argument("--merge", nargs="+", metavar="RESULTS_JSON", default=None,
+                   help="run nothing: merge these results.json files (disjoint seeds) into OUT/results.json")
     p.add_argument("rest", nargs="*", help="after --: more agents/plan_pusht.py options")
     args = p.parse_args(argv)
+    if args.merge:
+        return merge(args.merge, Path(args.out))
     if args.episodes < 1 or args.workers < 1:
         p.error(f"--episodes and --workers must be >= 1; got {args.episodes} and {args.workers}")
     out = Path(args.out)
@@ -74,18 +81,46 @@ def main(argv=None) -> dict:
             episodes.append(e | {"index": len(episodes)})
     if not episodes:
         raise SystemExit(f"no range finished; logs in {out}")
+    return write(out, episodes, {"seeds": [args.seeds, args.seeds + args.episodes - 1], "workers": len(procs),
+                                 "failed_ranges": failed, "plan_pusht_options": args.rest}, " ".join(args.rest))
+
+
+def write(out: Path, episodes: list[dict], extra: dict, label: str) -> dict:
+    """OUT/results.json from episode dicts (results.json's), with protocols.summarize's summary plus `extra`;
+    prints the one-line summary."""
     results = [protocols.EpisodeResult(**e) for e in episodes]
-    summary = protocols.summarize(results, "p2") | {"seeds": [args.seeds, args.seeds + args.episodes - 1],
-                                                     "workers": len(procs), "failed_ranges": failed,
-                                                     "plan_pusht_options": args.rest}
+    summary = protocols.summarize(results, "p2") | extra
     (out / "results.json").write_text(json.dumps({"summary": summary, "episodes": episodes}, indent=1, default=float))
     lo, hi = summary["success_ci95"]
     lat = summary["latency_mean_s"]
-    print(f"P2 seeds {args.seeds}-{args.seeds + args.episodes - 1} {' '.join(args.rest)}: "
+    first, last = summary["seeds"]
+    print(f"P2 seeds {first}-{last} {label}: "
           f"{sum(r.success for r in results)}/{len(results)} = {summary['success_rate']:.2f} ({lo:.2f}-{hi:.2f}), "
           f"avg max reward {summary['avg_max_reward']:.3f}, replan {'-' if lat is None else f'{lat * 1e3:.0f} ms'}; "
           f"wrote {out / 'results.json'}")
     return summary
+
+
+def merge(files: list[str], out: Path) -> dict:
+    """Episodes of several results.json files on disjoint seeds -> OUT/results.json, in seed order."""
+    episodes, seen = [], {}
+    for f in files:
+        path = Path(f)
+        if not path.is_file():
+            raise SystemExit(f"error: --merge {f}: no such file (a results.json of this script or plan_pusht)")
+        for e in json.loads(path.read_text())["episodes"]:
+            seed = e.get("extra", {}).get("seed")
+            if seed is None:
+                raise SystemExit(f"error: an episode of {f} has no reset seed in its extra; not a P2 result")
+            if seed in seen:
+                raise SystemExit(f"error: seed {seed} is in both {seen[seed]} and {f}; merge disjoint seed ranges")
+            seen[seed] = f
+            episodes.append(e)
+    episodes.sort(key=lambda e: e["extra"]["seed"])
+    episodes = [e | {"index": i} for i, e in enumerate(episodes)]
+    out.mkdir(parents=True, exist_ok=True)
+    seeds = [episodes[0]["extra"]["seed"], episodes[-1]["extra"]["seed"]]
+    return write(out, episodes, {"seeds": seeds, "merged_from": list(files)}, f"(merged from {len(files)} files)")
 
 
 if __name__ == "__main__":

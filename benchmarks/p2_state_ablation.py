@@ -29,6 +29,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from agents import plan_pusht  # noqa: E402
+from benchmarks.common import WatchedAgent  # noqa: E402
 from hclsm.envs import pusht_sim  # noqa: E402
 
 
@@ -61,43 +62,27 @@ class TrueReader:
         return s[None, 6:8], s[None, :3]
 
 
-class AblatedAgent:
-    """Wraps a plan_pusht ModelAgent: before each action it notes the real env's state, and its costs take the
-    block's present pose and / or its imagined path from the simulator."""
+class AblatedAgent(WatchedAgent):
+    """Wraps a plan_pusht ModelAgent: its costs take the block's present pose and / or its imagined path from the
+    real env's state before each action."""
 
     def __init__(self, agent, true_reading: bool, true_blocks: bool):
-        self.agent, self.true_blocks = agent, true_blocks
-        self.state = None
+        super().__init__(agent)
         if true_reading:
             agent.reader = TrueReader()
         if true_blocks:
             self.sim = pusht_sim.make_env(obs_type="state", max_episode_steps=None)
             self.sim.reset(seed=0)
-            make = agent.mpc.make_cost
 
-            def make_cost(state):
-                cost = make(state)
+            def exact_blocks(cost):
                 cost.block_path = SimBlockPath(self.sim, self.state)
                 return cost
 
-            agent.mpc.make_cost = make_cost
+            self.watch_costs(exact_blocks)
 
-    @property
-    def latencies(self):
-        return self.agent.latencies
-
-    @property
-    def mpc(self):
-        return self.agent.mpc
-
-    def reset(self, **kw):
-        self.agent.reset(**kw)
-
-    def act(self, obs, env):
-        self.state = pusht_sim.get_state(env)
+    def before_act(self) -> None:
         if isinstance(self.agent.reader, TrueReader):
             self.agent.reader.state = self.state
-        return self.agent.act(obs, env)
 
 
 def main(argv=None) -> dict:

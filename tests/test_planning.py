@@ -136,6 +136,30 @@ def test_p2_seeds_splits_the_seeds_into_consecutive_ranges():
     assert sum(n for _, n in ranges(5, 41, 16)) == 41
 
 
+def test_p2_seeds_merges_disjoint_results_in_seed_order_and_refuses_overlaps(tmp_path):
+    import json
+    from dataclasses import asdict
+
+    from benchmarks.p2_seeds import main
+
+    def results(path, seeds, wins):
+        eps = [asdict(protocols.EpisodeResult(i, s in wins, 300, 1.0 if s in wins else 0.5, 10.0, [0.1], [0.2],
+                                              {"seed": s})) for i, s in enumerate(seeds)]
+        path.write_text(json.dumps({"episodes": eps}))
+        return str(path)
+
+    a, b = results(tmp_path / "a.json", [1002, 1003], {1003}), results(tmp_path / "b.json", [1000, 1001], {1000})
+    summary = main(["--out", str(tmp_path / "m"), "--merge", a, b])
+    merged = json.loads((tmp_path / "m" / "results.json").read_text())
+    assert [e["extra"]["seed"] for e in merged["episodes"]] == [1000, 1001, 1002, 1003]
+    assert [e["index"] for e in merged["episodes"]] == [0, 1, 2, 3]
+    assert summary["success_rate"] == 0.5 and summary["avg_max_reward"] == 0.75 and summary["seeds"] == [1000, 1003]
+    with pytest.raises(SystemExit, match="seed 1000 is in both"):
+        main(["--out", str(tmp_path / "m2"), "--merge", b, b])
+    with pytest.raises(SystemExit, match="no such file"):
+        main(["--out", str(tmp_path / "m3"), "--merge", str(tmp_path / "nope.json")])
+
+
 def test_contact_gate_keeps_an_untouched_block_where_it_is():
     from shapely.geometry import Point, Polygon
 
@@ -613,3 +637,15 @@ def test_mpc_does_not_imagine_for_a_cost_that_reads_the_actions_alone(monkeypatc
         monkeypatch.undo()
     assert set(costs[1].seen) == {PlannedActions} and PlannedActions not in costs[0].seen
     np.testing.assert_allclose(acts[0], acts[1], atol=1e-5)
+
+
+def test_p2_replan_log_records_the_reading_beside_the_truth(dream_checkpoint, tmp_path):
+    """One replan per 5-step block, each with the true and the read coverage; the shipped reader and refiner
+    read the first frames of seed 1000 within a few px (the log's own numbers, not the planner's)."""
+    from benchmarks import p2_replan_log
+
+    rows = p2_replan_log.main(["--seeds", "1000", "--out", str(tmp_path), "--", "--checkpoint", str(dream_checkpoint),
+                               "--max-steps", "10", "--samples", "2", "--iterations", "1", "--elites", "1"])
+    assert [r["step"] for r in rows] == [0, 5] and all(r["seed"] == 1000 for r in rows)
+    assert all(r["read_error_px"] < 5.0 and abs(r["read_coverage"] - r["true_coverage"]) < 0.1 for r in rows)
+    assert (tmp_path / "replans.json").exists()

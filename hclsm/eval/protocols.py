@@ -144,7 +144,8 @@ def run_p2(agent, seeds: list[int], max_steps: int = 300, on_episode: Callable |
             if terminated or truncated:
                 break
         res = EpisodeResult(k, success, len(rewards), max(rewards), sum(rewards), covs,
-                            list(getattr(agent, "latencies", [])), {"seed": seed})
+                            list(getattr(agent, "latencies", [])),
+                            {"seed": seed, **getattr(agent, "episode_extra", dict)()})
         results.append(res)
         if on_episode:
             on_episode(res)

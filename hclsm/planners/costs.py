@@ -118,8 +118,10 @@ class GoalCost:
         path = agent_path_of(self, traj)
         agent = imagined_agent(self, traj, path)
         c = c + self.w_agent * ((agent - self.goal_agent) ** 2).sum(-1)
-        pose = imagined_pose(self, traj, path)[:, -1]
-        return c + self.w_pose * pose_distance(pose, self.goal_pose)
+        pose = imagined_pose(self, traj, path)
+        if pose.dim() == 4:  # an ensemble's (M, K, H, 3): the members' mean pose
+            pose = pose.mean(0)
+        return c + self.w_pose * pose_distance(pose[:, -1], self.goal_pose)
 
 
 def agent_path_of(cost, traj) -> torch.Tensor | None:
@@ -138,7 +140,8 @@ def imagined_agent(cost, traj, path: torch.Tensor | None) -> torch.Tensor:
 
 
 def imagined_pose(cost, traj, path: torch.Tensor | None) -> torch.Tensor:
-    """(K, H, 3) px block poses along `traj`: cost.block_path's on the agent `path` when there are both, else the
+    """(K, H, 3) px block poses along `traj` ((M, K, H, 3) from an ensemble's block path, EnsemblePath):
+    cost.block_path's on the agent `path` when there are both, else the
     pose head's, shifted by cost.pose_offset (if any), and gated by contact (`contact_gate`) when the cost has
     contact_px and block_now and there is a `path`."""
     if cost.block_path is not None and path is not None:
@@ -218,5 +221,8 @@ class TaskCost:
         else:  # the reward head predicts coverage / 0.95 of the imagined slots
             coverage = SUCCESS_COVERAGE * self.model.reward(traj)
         agent = imagined_agent(self, traj, path)
-        approach = (self.model.normalizer.unnormalize(agent) - pose[:, -1, :2]).norm(dim=-1) / 256.0  # px / 256
-        return p2_cost(dist, coverage, self.success_coverage) + self.w_approach * approach
+        approach = (self.model.normalizer.unnormalize(agent) - pose[..., -1, :2]).norm(dim=-1) / 256.0  # px / 256
+        score = p2_cost(dist.flatten(0, -2), coverage.flatten(0, -2), self.success_coverage).view(dist.shape[:-1])
+        score = score + self.w_approach * approach
+        # an ensemble's (M, K): the worst member's score (hclsm.world_model.block_dynamics.EnsemblePath)
+        return score.amax(0) if score.dim() == 2 else score

@@ -4,7 +4,8 @@
 `model.observe` at each replan, and plans with CEM/MPPI on `model.imagine`; it executes
 `execute_blocks` blocks of the plan (frameskip env steps each) before replanning. A cost whose
 `reads_imagination` is False (P2's TaskCost with agent and block dynamics) gets the planned actions
-alone (`PlannedActions`), and the world model imagines nothing for it.
+alone (`PlannedActions`), and the world model imagines nothing for it. With `proposals` (P2: push plans,
+hclsm.planners.push_primitives) the plan executed is the best of CEM's and the proposed ones under the same cost.
 """
 
 from __future__ import annotations
@@ -44,7 +45,7 @@ def normalised_step(normalizer, px: float, device=None) -> torch.Tensor:
 class WorldModelMPC:
     def __init__(self, model, planner: CEM, make_cost: Callable, context: int = 3, execute_blocks: int = 1,
                  device: str | torch.device = "cpu", cuda_graph: bool | None = None, compile_step: bool = False,
-                 relative_step_px: float | None = None):
+                 relative_step_px: float | None = None, proposals: Callable | None = None):
         """cuda_graph: replay each planner iteration's rollout + cost as a CUDA graph (default: on a CUDA
         device; hclsm.planners.cuda_graph). compile_step: imagine with `model.compiled_step()` (fused
         kernels; the first replan compiles, ~1 min on a CPU), the start state's history padded to the
@@ -52,10 +53,12 @@ class WorldModelMPC:
         at most this many px from the previous block's (`chain_blocks`, anchored at the last executed action,
         before the first at obs["agent_pos"], else the agent head's reading), not anywhere on the table: the
         offline data never moves the target more than 40 px from the agent, so far targets are actions the
-        model never saw."""
+        model never saw. proposals: cost -> (P, H, 2) normalised absolute block targets or None, scored at each
+        replan in one batch with CEM's plan by the same cost; the best of them all is executed
+        (hclsm.planners.push_primitives). `proposal_wins` counts the replans a proposal won."""
         if relative_step_px is not None and not relative_step_px > 0:
             raise ValueError(f"relative_step_px must be > 0 px (or None for absolute targets), got {relative_step_px}")
-        self.relative_step_px = relative_step_px
+        self.relative_step_px, self.proposals = relative_step_px, proposals
         self.model, self.planner, self.make_cost = model, planner, make_cost
         self.context, self.execute_blocks, self.device = context, execute_blocks, torch.device(device)
         use_graph = self.device.type == "cuda" if cuda_graph is None else cuda_graph
@@ -76,6 +79,7 @@ class WorldModelMPC:
         self.last_state = None
         self.observed_agent_pos: torch.Tensor | None = None  # (2,) normalised obs["agent_pos"] at the last replan
         self.agent_px: deque = deque(maxlen=2)  # (2,) px obs["agent_pos"] of the last two steps (agent dynamics)
+        self.proposal_wins = 0
 
     def _state(self):
         f = torch.from_numpy(np.stack(self.frames)).permute(0, 3, 1, 2)[None].to(self.device)
@@ -96,6 +100,20 @@ class WorldModelMPC:
             anchor = self.model.agent_position(state)[0].float().clamp(-1.0, 1.0)
         step = normalised_step(self.model.normalizer, self.relative_step_px, self.device)
         return lambda blocks: chain_blocks(blocks, anchor, step)
+
+    def _best_of(self, plan: torch.Tensor, proposed: torch.Tensor, cost, state, imagine: bool) -> torch.Tensor:
+        """plan (H, 2) and proposed (P, H, 2) absolute normalised targets -> the (H, 2) of them that `cost` scores
+        lowest, all scored in one batch (the plan first, so it wins ties)."""
+        cand = torch.cat([plan[None], proposed]).clamp(-1.0, 1.0)
+        actions = cand.repeat_interleave(self.planner.cfg.frameskip, 1)
+        if imagine:
+            rep = state.index(torch.zeros(cand.shape[0], dtype=torch.long, device=self.device))
+            c = cost(self.model.rollout(rep, actions, None))
+        else:
+            c = cost(PlannedActions(actions))
+        i = int(torch.where(torch.isfinite(c), c, torch.full_like(c, float("inf"))).argmin())
+        self.proposal_wins += i > 0
+        return cand[i]
 
     @torch.no_grad()
     def act(self, obs: dict) -> np.ndarray:
@@ -132,6 +150,9 @@ class WorldModelMPC:
                 return cost(self.model.rollout(rep, actions, self.step))
 
             blocks = targets(self.planner.plan(rollout_cost, self.planner.warm_start(self.execute_blocks))[None])[0]
+            proposed = self.proposals(cost) if self.proposals is not None else None
+            if proposed is not None:
+                blocks = self._best_of(blocks, proposed.to(blocks), cost, state, imagine)
             if self.device.type == "cuda":
                 torch.cuda.synchronize()
             self.latencies.append(time.perf_counter() - t0)

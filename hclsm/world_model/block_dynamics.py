@@ -27,6 +27,9 @@ from hclsm.geometry import from_block_frame, tee_distance, tee_nearest, to_block
 
 FORMAT = "hclsm-block-dynamics-v1"
 DEFAULT_BLOCK_DYNAMICS = Path(__file__).resolve().parents[2] / "checkpoints" / "block_dynamics.pt"
+# P2's default: that fit and two more of the same recipe with seeds 1 and 2, scored by their worst (EnsemblePath)
+DEFAULT_ENSEMBLE = (DEFAULT_BLOCK_DYNAMICS, DEFAULT_BLOCK_DYNAMICS.with_name("block_dynamics_s1.pt"),
+                    DEFAULT_BLOCK_DYNAMICS.with_name("block_dynamics_s2.pt"))
 UNIT_PX = 60.0  # half the T's bar: positions and displacements are learned in these units, angles as arc at this radius
 
 
@@ -104,6 +107,22 @@ class BlockPath:
 
     def __call__(self, path: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         return self.dynamics.rollout(self.block_now, self.p_prev, self.p_now, path, actions)
+
+
+@dataclass
+class EnsemblePath:
+    """BlockPath over several fits of the block dynamics: agent path (K, H, 2) px and actions (K, H, 2) px ->
+    (M, K, H, 3) px block poses, one set per member, all rolled from the same present. TaskCost scores each
+    member's poses and keeps the worst (a plan counts as good only if every fit predicts it is), so that a
+    planner that searches many candidates is not drawn to one fit's errors."""
+
+    members: tuple[BlockDynamics, ...]
+    block_now: torch.Tensor
+    p_prev: torch.Tensor
+    p_now: torch.Tensor
+
+    def __call__(self, path: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        return torch.stack([m.rollout(self.block_now, self.p_prev, self.p_now, path, actions) for m in self.members])
 
 
 def save_block_dynamics(model: BlockDynamics, path: str | Path, record: dict) -> None:

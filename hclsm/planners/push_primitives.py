@@ -1,0 +1,107 @@
+"""Push primitives: candidate plans that walk the agent to a point of the T's outline and push it a set depth.
+
+Why: near the goal, P2's last few percent of coverage take a push of a few px at the right point of the T.
+CEM's random 60 px moves (16 samples x 3 iterations on the CPU) rarely contain one; in seeds 1000 and 1030
+the default agent held the T at 0.90-0.92 true coverage for over 100 steps while the agent wandered
+beside it without touching it (2026-12-17, reading within 1.4 px of the truth). These plans are
+proposals, not a policy: the MPC agent scores them with the same cost and models as CEM's candidates
+(`hclsm.planners.mpc.WorldModelMPC`, `proposals`) and executes whichever plan scores best.
+Searching this many plans finds the ones a learned model is most wrong about: P2 seeds 1000-1019 on this CPU
+(2026-12-17), 2/20 with one block-dynamics fit, 7/20 with each plan scored by the worst of three fits
+(hclsm.world_model.block_dynamics.EnsemblePath; session 14's agent: 3/20; README, session 15).
+
+Each plan has H blocks of absolute targets (px):
+    [approach, standoff, push, push, ...]
+approach: `approach_px` behind first touch along the push direction; standoff: 2 px behind first touch
+(the agent's centre where its disc meets the edge's line); push: the agent's centre `depth` px past it. Contact points lie every
+`spacing_px` along the T's outer outline (block frame, `hclsm.geometry.TEE_RECTS`), each pushed along
+its inward normal turned by each of `angles_deg`.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from hclsm.geometry import LENGTH, SCALE, from_block_frame, tee_distance
+
+AGENT_RADIUS_PX = 15.0  # gym_pusht's agent circle
+
+
+def _outline_edges() -> list[tuple[tuple[float, float], tuple[float, float], tuple[float, float]]]:
+    """The T's outer outline in the block frame as (start, end, outward normal) edges: the bar (y in 0..30,
+    x in -60..60) and the stem below it (x in -15..15, y in 30..120)."""
+    w, s, h = LENGTH * SCALE / 2, SCALE / 2, LENGTH * SCALE  # 60, 15, 120
+    return [((-w, 0.0), (w, 0.0), (0.0, -1.0)), ((w, 0.0), (w, SCALE), (1.0, 0.0)),
+            ((w, SCALE), (s, SCALE), (0.0, 1.0)), ((s, SCALE), (s, h), (1.0, 0.0)),
+            ((s, h), (-s, h), (0.0, 1.0)), ((-s, h), (-s, SCALE), (-1.0, 0.0)),
+            ((-s, SCALE), (-w, SCALE), (0.0, 1.0)), ((-w, SCALE), (-w, 0.0), (-1.0, 0.0))]
+
+
+@functools.lru_cache(maxsize=None)
+def outline_contacts(spacing_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """(C, 2) points along the T's outer outline, about spacing_px apart, half a spacing in from each corner,
+    and their (C, 2) outward unit normals, in the block frame."""
+    pts, nrm = [], []
+    for a, b, n in _outline_edges():
+        a, b = np.asarray(a), np.asarray(b)
+        length = float(np.linalg.norm(b - a))
+        k = max(1, int(round(length / spacing_px)))
+        for f in (np.arange(k) + 0.5) / k:
+            pts.append(a + f * (b - a))
+            nrm.append(n)
+    return np.asarray(pts), np.asarray(nrm, dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class PushPrimitives:
+    """push plans around a block pose; see the module docstring. depths_px: how far the agent's centre goes
+    past first touch; angles_deg: the push direction's turn from the inward normal."""
+
+    depths_px: tuple[float, ...] = (3.0, 8.0, 20.0)
+    angles_deg: tuple[float, ...] = (-30.0, 0.0, 30.0)
+    spacing_px: float = 15.0
+    approach_px: float = 30.0
+
+    def __post_init__(self):
+        if not self.depths_px or not all(d > 0 for d in self.depths_px):
+            raise ValueError(f"push depths must be > 0 px, got {self.depths_px}")
+        if not self.spacing_px > 0 or not self.approach_px >= 0:
+            raise ValueError(f"spacing_px must be > 0 and approach_px >= 0, got {self.spacing_px}, {self.approach_px}")
+
+    def __len__(self) -> int:
+        return len(self._local(3))
+
+    @functools.lru_cache(maxsize=8)  # noqa: B019 (frozen dataclass: hashable, a handful of instances)
+    def _local(self, horizon: int) -> np.ndarray:
+        """(P, horizon, 2) plans in the block frame: every contact x angle x depth whose approach and standoff
+        points leave the agent's disc clear of the T (a disc that starts inside the T is no push)."""
+        pts, nrm = outline_contacts(self.spacing_px)
+        ang = np.radians(np.asarray(self.angles_deg))
+        c, s = np.cos(ang)[None, :, None], np.sin(ang)[None, :, None]
+        inward = -nrm[:, None, :]  # (C, 1, 2)
+        # push direction: the inward normal turned by each angle, (C, A, 2)
+        u = np.concatenate([c * inward[..., :1] - s * inward[..., 1:], s * inward[..., :1] + c * inward[..., 1:]], -1)
+        p = pts[:, None, :]
+        d = np.asarray(self.depths_px)[None, None, :, None]  # (1, 1, D, 1)
+        r = AGENT_RADIUS_PX
+        # along a push turned by the angle the disc's centre first touches the edge's line r / cos(angle) from p
+        touch = (r / c)[..., 0][..., None]  # (1, A, 1)
+        approach = np.broadcast_to(p - u * (touch + self.approach_px), u.shape)[:, :, None].repeat(d.shape[2], 2)
+        standoff = np.broadcast_to(p - u * (touch + 2.0), u.shape)[:, :, None].repeat(d.shape[2], 2)
+        push = p[:, :, None] + u[:, :, None] * (d - touch[..., None])  # (C, A, D, 2)
+        local = np.stack([approach, standoff] + [push] * (horizon - 2), -2).reshape(-1, horizon, 2)
+        clear = tee_distance(torch.as_tensor(local[:, :2])).amin(1).numpy() >= r
+        return local[clear]
+
+    def plans(self, block: torch.Tensor, horizon: int) -> torch.Tensor:
+        """block (3,) px pose -> (P, horizon, 2) px absolute targets, P = len(self), clipped to the table
+        [0, 512]. horizon >= 3 (approach, standoff, push); further blocks hold the push target."""
+        if horizon < 3:
+            raise ValueError(f"push primitives need a horizon of >= 3 blocks (approach, standoff, push), got {horizon}")
+        local = torch.as_tensor(self._local(horizon), dtype=block.dtype, device=block.device)
+        world = from_block_frame(block, local.reshape(-1, 2)).reshape(local.shape)
+        return world.clamp(0.0, 512.0)

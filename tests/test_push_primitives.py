@@ -1,0 +1,130 @@
+"""Push primitives (hclsm.planners.push_primitives), the MPC's proposals, and the block dynamics ensemble."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from hclsm.geometry import tee_distance, to_block_frame
+from hclsm.planners.push_primitives import AGENT_RADIUS_PX, PushPrimitives, outline_contacts
+
+
+def test_contacts_lie_on_the_outline_with_outward_normals():
+    pts, nrm = outline_contacts(15.0)
+    assert len(pts) == 32  # 480 px of outline every 15 px
+    d = tee_distance(torch.as_tensor(pts)).numpy()
+    np.testing.assert_allclose(d, 0.0, atol=1e-9)  # on the T's boundary
+    out = tee_distance(torch.as_tensor(pts + 2.0 * nrm)).numpy()
+    np.testing.assert_allclose(out, 2.0, atol=1e-9)  # 2 px along the normal is 2 px outside
+
+
+def test_push_plans_approach_from_outside_and_end_pressed_into_the_tee():
+    prims = PushPrimitives()
+    block = torch.tensor([230.0, 280.0, 0.9], dtype=torch.float64)
+    plans = prims.plans(block, horizon=5)
+    assert plans.shape == (len(prims), 5, 2) and 0 < len(prims) <= 32 * 3 * 3
+    d = tee_distance(to_block_frame(block, plans.reshape(-1, 2))).reshape(plans.shape[:2])
+    assert (d[:, :2] >= AGENT_RADIUS_PX - 1e-6).all()  # approach and standoff: the agent's disc clear of the T
+    assert (d[:, 2:] < AGENT_RADIUS_PX).all()  # the push: the disc overlaps where the T was
+    assert (plans[:, 2:] == plans[:, 2:3]).all()  # later blocks hold the push target
+    with pytest.raises(ValueError, match="horizon of >= 3"):
+        prims.plans(block, horizon=2)
+    with pytest.raises(ValueError, match="depths must be > 0"):
+        PushPrimitives(depths_px=(0.0,))
+
+
+def test_a_push_plan_moves_the_block_in_the_simulator():
+    """The plan to the middle of the bar's underside, straight in, 20 px deep, pushes the T along the bar's
+    inward normal when gym_pusht plays it (5 env steps per block)."""
+    from hclsm.envs import pusht_sim
+
+    env = pusht_sim.make_env(obs_type="state", max_episode_steps=None)
+    env.reset(seed=0)
+    block = np.array([250.0, 250.0, 0.4])
+    state = np.zeros(10)
+    state[:3], state[6:8] = block, (420.0, 420.0)
+    pusht_sim.restore(env, state)
+    prims = PushPrimitives(depths_px=(20.0,), angles_deg=(0.0,))
+    plans = prims.plans(torch.tensor(block), horizon=5).numpy()
+    local = to_block_frame(torch.tensor(block), torch.as_tensor(plans[:, 1])).numpy()  # standoffs, block frame
+    i = int(np.argmin(np.linalg.norm(local - [0.0, -17.0], axis=1)))  # below the bar's middle
+    for target in plans[i]:
+        for _ in range(5):
+            env.step(target.astype(np.float32))
+    moved = pusht_sim.get_state(env)[:3] - block
+    inward = np.array([-math.sin(block[2]), math.cos(block[2])])  # the block frame's +y in the world
+    assert moved[:2] @ inward > 5.0, moved
+
+
+def test_mpc_executes_a_proposal_only_when_it_scores_lower():
+    from hclsm.planners import CEM, PlannerConfig
+    from hclsm.planners.mpc import WorldModelMPC
+    from tests.test_planning import _tiny
+
+    model = _tiny("cpu")
+    target = torch.tensor([0.6, -0.5])
+
+    class ActionCost:  # the mean squared distance of the executed targets to `target`
+        reads_imagination = False
+
+        def __call__(self, traj):
+            return ((traj.actions - target) ** 2).sum(-1).mean(-1)
+
+    obs = {"pixels": np.full((96, 96, 3), 255, np.uint8), "agent_pos": np.array([100.0, 200.0], np.float32)}
+    cfg = PlannerConfig(samples=8, iterations=1, elites=2, horizon=3, frameskip=2, seed=0)
+    good = target.expand(1, 3, 2).clone()
+    bad = -good
+    for proposal, wins in ((torch.cat([bad, good]), 1), (bad, 0)):
+        agent = WorldModelMPC(model, CEM(cfg), lambda s: ActionCost(), relative_step_px=10.0,
+                              proposals=lambda cost, p=proposal: p)
+        act = agent.act(obs)
+        assert agent.proposal_wins == wins
+        chosen = model.normalizer.normalize(act.astype(np.float64))
+        assert (np.abs(chosen - target.numpy()).max() < 1e-5) == bool(wins)
+
+
+def test_task_cost_scores_an_ensemble_by_its_worst_member(dream_checkpoint):
+    from hclsm.planners.costs import PlannedActions, TaskCost
+    from hclsm.training.checkpoint import load_model
+    from hclsm.world_model.block_dynamics import BlockDynamics, BlockDynamicsConfig, BlockPath, EnsemblePath
+
+    model = load_model(dream_checkpoint)
+    members = []
+    for seed in (1, 2):
+        torch.manual_seed(seed)
+        dyn = BlockDynamics(BlockDynamicsConfig(hidden=16, layers=1))
+        torch.nn.init.normal_(dyn.mlp[-1].weight, std=0.3)
+        members.append(dyn)
+    now, p = torch.tensor([250.0, 240.0, 0.6]), model.normalizer.unnormalize(torch.tensor([0.0, -0.1]))
+    actions = torch.tensor([[[0.0, -0.1]] * 4, [[0.05, 0.0]] * 4, [[-0.1, -0.05]] * 4])
+    path = lambda a: a  # noqa: E731  (the agent is at its target)
+    with torch.no_grad():
+        alone = [TaskCost(model, agent_path=path, block_path=BlockPath(m, now, p, p))(PlannedActions(actions))
+                 for m in members]
+        both = TaskCost(model, agent_path=path, block_path=EnsemblePath(tuple(members), now, p, p))
+        torch.testing.assert_close(both(PlannedActions(actions)), torch.maximum(*alone))
+        assert not torch.allclose(alone[0], alone[1])
+
+
+def test_plan_pusht_defaults_p2_to_the_ensemble_and_push_plans_and_p1_to_one_fit(dream_checkpoint, tmp_path):
+    from agents import plan_pusht
+    from hclsm.world_model.block_dynamics import BlockDynamics, BlockDynamicsConfig, save_block_dynamics
+
+    def agent(*extra):
+        args = plan_pusht.make_parser().parse_args(["--checkpoint", str(dream_checkpoint), "--device", "cpu", *extra])
+        return plan_pusht.build_agent(args, torch.device("cpu"))[0]
+
+    p2 = agent()
+    assert isinstance(p2.block_dynamics, tuple) and len(p2.block_dynamics) == 3
+    assert isinstance(p2.push_primitives, PushPrimitives) and p2.mpc.proposals is not None
+    assert p2.episode_extra() == {"push_plans_executed": 0}
+    p1 = agent("--protocol", "p1")
+    assert not isinstance(p1.block_dynamics, tuple) and p1.push_primitives is None and p1.mpc.proposals is None
+    assert agent("--no-push-primitives").push_primitives is None
+    bd = tmp_path / "bd.pt"
+    save_block_dynamics(BlockDynamics(BlockDynamicsConfig(hidden=8, layers=1)), bd, {})
+    two = agent("--block-dynamics", f"shipped,{bd}")
+    assert len(two.block_dynamics) == 2 and two.block_dynamics[1].cfg.hidden == 8
+    with pytest.raises(SystemExit, match="does not exist"):
+        agent("--block-dynamics", f"shipped,{tmp_path / 'nope.pt'}")

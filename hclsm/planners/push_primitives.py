@@ -1,9 +1,9 @@
 """Push primitives: candidate plans that walk the agent to a point of the T's outline and push it a set depth.
 
 Why: near the goal, P2's last few percent of coverage take a push of a few px at the right point of the T.
-CEM's random 60 px moves (16 samples x 3 iterations on the CPU) rarely contain one; in seeds 1000 and 1030
-the default agent held the T at 0.90-0.92 true coverage for over 100 steps while the agent wandered
-beside it without touching it (2026-12-17, reading within 1.4 px of the truth). These plans are
+CEM's random 60 px moves (16 samples x 3 iterations on the CPU) rarely contain one; in seed 1030 session
+14's agent held the T at 0.89-0.90 true coverage from step 140 to 295 while the agent wandered beside it
+without touching it, its reading within 1.2 px of the truth (2026-12-17, benchmarks/p2_replan_log.py). These plans are
 proposals, not a policy: the MPC agent scores them with the same cost and models as CEM's candidates
 (`hclsm.planners.mpc.WorldModelMPC`, `proposals`) and executes whichever plan scores best.
 Searching this many plans finds the ones a learned model is most wrong about: P2 seeds 1000-1019 on this CPU

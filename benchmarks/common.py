@@ -66,3 +66,23 @@ class WatchedAgent:
         self.state = pusht_sim.get_state(env)
         self.before_act()
         return self.agent.act(obs, env)
+
+
+def run_p2_wrapped(wrap, episodes: int, seeds: int, out: str, rest: list[str]) -> dict:
+    """agents/plan_pusht.py's P2 on CPU without GIFs (plan_pusht options `rest`), its agent passed through
+    wrap(agent) -> the agent to play (a WatchedAgent; wrap raises SystemExit for an agent it cannot watch).
+    Returns plan_pusht.main's summary."""
+    from agents import plan_pusht
+
+    build = plan_pusht.build_agent
+
+    def build_wrapped(a, device):
+        agent, model = build(a, device)
+        return wrap(agent), model
+
+    plan_pusht.build_agent = build_wrapped
+    try:
+        return plan_pusht.main(["--protocol", "p2", "--episodes", str(episodes), "--seeds", str(seeds),
+                                "--out", out, "--no-video", "--device", "cpu", *rest])
+    finally:
+        plan_pusht.build_agent = build

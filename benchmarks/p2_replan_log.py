@@ -22,7 +22,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from agents import plan_pusht  # noqa: E402
-from benchmarks.common import WatchedAgent  # noqa: E402
+from benchmarks.common import WatchedAgent, run_p2_wrapped  # noqa: E402
 from hclsm.geometry import GOAL_POSE, tee_coverage, wrap_angle  # noqa: E402
 from hclsm.planners.costs import pose_distance  # noqa: E402
 
@@ -66,20 +66,13 @@ def main(argv=None) -> list[dict]:
     p.add_argument("rest", nargs="*", help="after --: more agents/plan_pusht.py options")
     args = p.parse_args(argv)
     rows: list[dict] = []
-    build = plan_pusht.build_agent
 
-    def build_logged(a, device):
-        agent, model = build(a, device)
+    def logged(agent):
         if not isinstance(agent, plan_pusht.ModelAgent) or agent.reader is None:
             raise SystemExit("error: the log reads the hclsm agent's block reading; leave --agent and --reader as they are")
-        return LoggedAgent(agent, rows), model
+        return LoggedAgent(agent, rows)
 
-    plan_pusht.build_agent = build_logged
-    try:
-        plan_pusht.main(["--protocol", "p2", "--episodes", str(args.episodes), "--seeds", str(args.seeds),
-                         "--out", args.out, "--no-video", "--device", "cpu", *args.rest])
-    finally:
-        plan_pusht.build_agent = build
+    run_p2_wrapped(logged, args.episodes, args.seeds, args.out, args.rest)
     out = Path(args.out) / "replans.json"
     out.write_text(json.dumps(rows, indent=1))
     print("| seed | step | true coverage | read coverage | reading error px / deg | agent px |\n|---|---|---|---|---|---|")

@@ -29,7 +29,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from agents import plan_pusht  # noqa: E402
-from benchmarks.common import WatchedAgent  # noqa: E402
+from benchmarks.common import WatchedAgent, run_p2_wrapped  # noqa: E402
 from hclsm.envs import pusht_sim  # noqa: E402
 
 
@@ -96,21 +96,14 @@ def main(argv=None) -> dict:
     args = p.parse_args(argv)
     if not (args.true_reading or args.true_blocks):
         p.error("pass --true-reading and/or --true-blocks (without either this is plain agents/plan_pusht.py)")
-    build = plan_pusht.build_agent
 
-    def build_ablated(a, device):
-        agent, model = build(a, device)
+    def ablated(agent):
         if not isinstance(agent, plan_pusht.ModelAgent) or agent.block_dynamics is None:
             raise SystemExit("error: the ablation swaps parts of the default hclsm agent with block dynamics; "
                              "leave --agent, --reader, --agent-dynamics and --block-dynamics at their defaults")
-        return AblatedAgent(agent, args.true_reading, args.true_blocks), model
+        return AblatedAgent(agent, args.true_reading, args.true_blocks)
 
-    plan_pusht.build_agent = build_ablated
-    try:
-        return plan_pusht.main(["--protocol", "p2", "--episodes", str(args.episodes), "--seeds", str(args.seeds),
-                                "--out", args.out, "--no-video", "--device", "cpu", *args.rest])
-    finally:
-        plan_pusht.build_agent = build
+    return run_p2_wrapped(ablated, args.episodes, args.seeds, args.out, args.rest)
 
 
 if __name__ == "__main__":

@@ -90,12 +90,14 @@ class ModelAgent:
                  goal_weights: dict | None = None, relative_step_px: float | None = RELATIVE_STEP_PX,
                  correct_agent: bool = True, reader=None, agent_dynamics=None, contact_px: float | None = None,
                  block_dynamics=None, fine_step: tuple[float, float] | None = None,
-                 success_coverage: float = SUCCESS_COVERAGE, push_primitives: PushPrimitives | None = None):
+                 success_coverage: float = SUCCESS_COVERAGE, push_primitives: PushPrimitives | None = None,
+                 angle_px_per_rad: float = 0.0, proposal_blocks: int | None = None):
         self.model, self.protocol, self.device, self.reader = model, protocol, device, reader
         # (step px, within px): plan moves of at most `step` px per block once the present block pose is within
         # `within` px (mean T-keypoint distance) of the goal pose, else relative_step_px
         self.relative_step_px, self.fine_step = relative_step_px, fine_step
         self.success_coverage = success_coverage  # P2: TaskCost's success_coverage
+        self.angle_px_per_rad = angle_px_per_rad  # P2: TaskCost's angle_px_per_rad
         self.agent_dynamics = agent_dynamics  # hclsm.world_model.agent_dynamics: the costs' agent_path
         # hclsm.world_model.block_dynamics: the costs' block_path (needs the reader and agent dynamics)
         self.block_dynamics = block_dynamics
@@ -106,12 +108,14 @@ class ModelAgent:
         self.push_primitives = push_primitives
         self.mpc = WorldModelMPC(model, planner, self._make_cost, device=device, compile_step=compile_step,
                                  relative_step_px=relative_step_px,
-                                 proposals=self._push_plans if push_primitives is not None else None)
+                                 proposals=self._push_plans if push_primitives is not None else None,
+                                 proposal_blocks=proposal_blocks)
         self.latencies = self.mpc.latencies
 
     def _make_cost(self, state):
         offsets = self._offsets(state)
-        cost = (TaskCost(self.model, **offsets, success_coverage=self.success_coverage) if self.protocol == "p2"
+        cost = (TaskCost(self.model, **offsets, success_coverage=self.success_coverage,
+                         angle_px_per_rad=self.angle_px_per_rad) if self.protocol == "p2"
                 else GoalCost(self.model, **self.goal_cost_args, **self.goal_weights, **offsets))
         if self.fine_step is not None and self.relative_step_px is not None and cost.block_now is not None:
             # read by WorldModelMPC._targets after this call, at the same replan
@@ -267,7 +271,8 @@ def build_agent(args, device):
                       goal_weights=args.goal_weights, relative_step_px=args.relative_step,
                       correct_agent=args.correct_agent, reader=reader, agent_dynamics=dyn,
                       contact_px=args.contact_px, block_dynamics=blocks, fine_step=args.fine_step,
-                      success_coverage=args.success_coverage,
+                      success_coverage=args.success_coverage, angle_px_per_rad=args.angle_weight,
+                      proposal_blocks=args.push_commit,
                       push_primitives=PushPrimitives() if args.push_primitives and args.protocol == "p2" else None), model
 
 
@@ -335,6 +340,28 @@ def coverage_fraction(text: str) -> float:
     if not 0.5 <= v <= 1.0:
         raise argparse.ArgumentTypeError(f"{text!r} is not a coverage in [0.5, 1]; P2's success is "
                                          f"{SUCCESS_COVERAGE:g}, e.g. 0.97 asks the plan for a margin")
+    return v
+
+
+def angle_weight(text: str) -> float:
+    """--angle-weight PX_PER_RAD: a finite number >= 0."""
+    try:
+        v = float(text)
+    except ValueError:
+        v = float("nan")
+    if not (np.isfinite(v) and v >= 0):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a weight >= 0 in px per rad of angle error, e.g. 30")
+    return v
+
+
+def push_commit(text: str) -> int:
+    """--push-commit BLOCKS: a whole number >= 1."""
+    try:
+        v = int(text)
+    except ValueError:
+        v = 0
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of blocks >= 1, e.g. 3 (approach, standoff, push)")
     return v
 
 
@@ -421,9 +448,15 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--success-coverage", type=coverage_fraction, default=SUCCESS_COVERAGE, metavar="C",
                    help="p2, hclsm agent: the predicted coverage that the cost counts as success (its -10 bonus); "
                         f"default {SUCCESS_COVERAGE:g}, P2's own threshold")
+    p.add_argument("--angle-weight", type=angle_weight, default=0.0, metavar="PX_PER_RAD",
+                   help="p2, hclsm agent: add PX_PER_RAD px per rad of the T's angle error to the cost's keypoint "
+                        "distance, which is flat in the angle near 180 deg (TaskCost.angle_px_per_rad); default 0")
     p.add_argument("--push-primitives", action=argparse.BooleanOptionalAction, default=True,
                    help="p2, hclsm agent (default on): also score push plans to points of the T's outline at each "
                         "replan (hclsm.planners.push_primitives) and execute the best plan")
+    p.add_argument("--push-commit", type=push_commit, default=None, metavar="BLOCKS",
+                   help="p2, hclsm agent with push primitives: execute this many blocks of a winning push plan "
+                        "(3: approach, standoff, first push) before replanning; default: one block, as CEM's plan")
     p.add_argument("--no-agent-correction", dest="correct_agent", action="store_false",
                    help="hclsm agent: let the cost read the agent from the agent head alone, not shifted by the "
                         "head's error on the observed obs['agent_pos'] (the default shifts it)")
@@ -439,8 +472,8 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--block-dynamics", default="shipped", metavar="PATH",
                    help="hclsm agent with the reader and agent dynamics: the learned contact dynamics of the block "
                         "(python -m hclsm.training.fit_block_dynamics) that the costs roll the block with along the "
-                        "predicted agent path, in place of the model's pose head; 'shipped' (default): "
-                        "checkpoints/block_dynamics.pt; 'none': the pose head (then --relative-step 20 suits it); "
+                        "predicted agent path, in place of the model's pose head; 'shipped' (default): P2 the three "
+                        "checkpoints/block_dynamics_finepush_s*.pt, P1 checkpoints/block_dynamics.pt; 'none': the pose head (then --relative-step 20 suits it); "
                         "several comma-separated files (e.g. shipped,runs/bd1.pt): an ensemble, P2 scoring each plan "
                         "by its worst member")
     p.add_argument("--pose-refiner", default="shipped", metavar="PATH",
@@ -532,6 +565,8 @@ def main(argv=None) -> dict:
             "pose_refiner": args.pose_refiner if args.agent == "hclsm" else None,
             "fine_step": args.fine_step if args.agent == "hclsm" else None,
             "success_coverage": args.success_coverage if args.agent == "hclsm" else None,
+            "push_commit": args.push_commit if args.agent == "hclsm" and args.protocol == "p2" else None,
+            "angle_weight": args.angle_weight if args.agent == "hclsm" and args.protocol == "p2" else None,
             "wall_s": time.perf_counter() - t_start,
             "date": time.strftime("%Y-%m-%d")}
         (out / "results.json").write_text(json.dumps(

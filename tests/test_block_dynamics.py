@@ -19,6 +19,7 @@ from hclsm.geometry import (
 from hclsm.training.checkpoint import CheckpointError
 from hclsm.training.fit_block_dynamics import episodes_of, fit, held_out_errors, main, windows
 from hclsm.world_model.block_dynamics import (
+    DEFAULT_BLOCK_DYNAMICS,
     BlockDynamics,
     BlockDynamicsConfig,
     BlockPath,
@@ -215,3 +216,24 @@ def test_block_step_floor_benchmark_finds_the_simulator_nearly_deterministic(tin
     assert exact["median_px"] < 0.1 * copy["median_px"], rows
     assert rows["simulator, block velocity zeroed"]["mean_px"] >= exact["mean_px"] - 1e-9
     assert (tmp_path / "block_step_floor.md").exists()
+
+
+def test_near_goal_benchmark_bins_windows_and_scores_the_shipped_fit_above_copy_last(tiny_dataset, tmp_path):
+    """benchmarks/block_dynamics_near_goal.py: every moving window lands in one start-coverage bin, and the
+    shipped fit is nearer the true pose than copy-last and mostly gets the coverage change's sign right; a fit
+    file that is not one is refused by name."""
+    from benchmarks.block_dynamics_near_goal import main as near_goal
+
+    rows = near_goal(["--data", str(tiny_dataset[0]), "--fits", str(DEFAULT_BLOCK_DYNAMICS), "--out", str(tmp_path)])["rows"]
+    assert sum(r["windows"] for r in rows) > 0
+    n = sum(r["windows"] for r in rows)
+    model = sum(r["block_dynamics_px"] * r["windows"] for r in rows) / n
+    copy = sum(r["copy_px"] * r["windows"] for r in rows) / n
+    assert model < 0.6 * copy, rows
+    signs = [(r["block_dynamics_sign"], r["moved_windows"]) for r in rows if r["block_dynamics_sign"] is not None]
+    assert sum(s * m for s, m in signs) / sum(m for _, m in signs) > 0.7, rows
+    assert (tmp_path / "block_dynamics_near_goal.md").exists()
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(SystemExit, match="bad.pt"):
+        near_goal(["--data", str(tiny_dataset[0]), "--fits", str(bad), "--out", str(tmp_path)])

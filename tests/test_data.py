@@ -315,3 +315,31 @@ def test_played_episodes_are_recorded_as_a_states_only_dataset(tmp_path, capsys)
             plan_pusht.main(["--agent", "random", "--episodes", "1", "--no-video", "--out", str(tmp_path / "o2"), *argv])
         assert msg in capsys.readouterr().err
         assert not (tmp_path / "new").exists()
+
+
+def test_finepush_episodes_start_near_the_goal_and_push_the_block_a_little(tmp_path):
+    """`--policy-mix finepush=1`: each episode starts with the T near the goal and the agent clear of it, holds each
+    target BLOCK_STEPS steps, and moves the block by a few px per block, as the P2 planner does near the goal."""
+    from hclsm.data.policies import BLOCK_STEPS, Policy
+    from hclsm.data.states import StateEpisodes
+    from hclsm.geometry import GOAL_POSE, tee_distance, to_block_frame
+
+    gen.generate(tmp_path / "fp", episodes=6, seed=3, episode_len=30, images=False, policy_mix="finepush=1",
+                 progress=False)
+    eps = StateEpisodes.open(tmp_path / "fp")
+    moved = []
+    for e in eps.episodes:
+        ep = eps.episode(int(e))
+        s0 = ep["env_state"][0]
+        assert np.linalg.norm(s0[:2] - GOAL_POSE[:2]) < 100, s0
+        local = to_block_frame(torch.as_tensor(s0[:3]), torch.as_tensor(s0[6:8])[None])
+        assert float(tee_distance(local)[0]) > 15.0  # the agent's disc starts outside the T
+        a = ep["action"]
+        assert all(np.array_equal(a[t], a[t - 1]) for t in range(1, len(a)) if t % BLOCK_STEPS), a[:10]
+        b = ep["env_state"][:, :2]
+        moved += list(np.linalg.norm(b[BLOCK_STEPS::BLOCK_STEPS] - b[:-BLOCK_STEPS:BLOCK_STEPS], axis=1))
+    assert 0 < np.mean(moved) < 10, moved
+    p = Policy("finepush", 0.0, np.random.default_rng(0))
+    far = p.start_state(np.zeros(10))
+    assert far[3:6].tolist() == [0, 0, 0] and far[8:].tolist() == [0, 0]
+    assert Policy("pusher", 0.0, np.random.default_rng(0)).start_state(np.arange(10.0)).tolist() == list(range(10))

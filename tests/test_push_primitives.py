@@ -57,6 +57,18 @@ def test_a_push_plan_moves_the_block_in_the_simulator():
     assert moved[:2] @ inward > 5.0, moved
 
 
+class ActionCost:
+    """A cost on the planned actions alone: the mean squared distance of the executed targets to `target`."""
+
+    reads_imagination = False
+
+    def __init__(self, target: torch.Tensor):
+        self.target = target
+
+    def __call__(self, traj):
+        return ((traj.actions - self.target) ** 2).sum(-1).mean(-1)
+
+
 def test_mpc_executes_a_proposal_only_when_it_scores_lower():
     from hclsm.planners import CEM, PlannerConfig
     from hclsm.planners.mpc import WorldModelMPC
@@ -65,23 +77,73 @@ def test_mpc_executes_a_proposal_only_when_it_scores_lower():
     model = _tiny("cpu")
     target = torch.tensor([0.6, -0.5])
 
-    class ActionCost:  # the mean squared distance of the executed targets to `target`
-        reads_imagination = False
-
-        def __call__(self, traj):
-            return ((traj.actions - target) ** 2).sum(-1).mean(-1)
-
     obs = {"pixels": np.full((96, 96, 3), 255, np.uint8), "agent_pos": np.array([100.0, 200.0], np.float32)}
     cfg = PlannerConfig(samples=8, iterations=1, elites=2, horizon=3, frameskip=2, seed=0)
     good = target.expand(1, 3, 2).clone()
     bad = -good
     for proposal, wins in ((torch.cat([bad, good]), 1), (bad, 0)):
-        agent = WorldModelMPC(model, CEM(cfg), lambda s: ActionCost(), relative_step_px=10.0,
+        agent = WorldModelMPC(model, CEM(cfg), lambda s: ActionCost(target), relative_step_px=10.0,
                               proposals=lambda cost, p=proposal: p)
         act = agent.act(obs)
         assert agent.proposal_wins == wins
         chosen = model.normalizer.normalize(act.astype(np.float64))
         assert (np.abs(chosen - target.numpy()).max() < 1e-5) == bool(wins)
+
+
+def test_a_winning_proposal_runs_proposal_blocks_before_the_next_replan():
+    """proposal_blocks=3: a proposal that wins is executed for 3 blocks (its approach, standoff and first push),
+    CEM's plan for execute_blocks (1); the next replan comes after them, its warm start shifted by as many."""
+    from hclsm.planners import CEM, PlannerConfig
+    from hclsm.planners.mpc import WorldModelMPC
+    from tests.test_planning import _tiny
+
+    model = _tiny("cpu")
+    target = torch.tensor([0.6, -0.5])
+
+    obs = {"pixels": np.full((96, 96, 3), 255, np.uint8), "agent_pos": np.array([100.0, 200.0], np.float32)}
+    cfg = PlannerConfig(samples=8, iterations=1, elites=2, horizon=4, frameskip=2, seed=0)
+    good = torch.stack([torch.tensor([0.1 * h, -0.1 * h]) + target for h in range(4)])[None]
+    for proposal, steps in ((good, 3 * 2), (-good, 1 * 2)):
+        agent = WorldModelMPC(model, CEM(cfg), lambda s: ActionCost(target), relative_step_px=10.0,
+                              proposals=lambda cost, p=proposal: p, proposal_blocks=3)
+        agent.act(obs)
+        assert len(agent.latencies) == 1 and len(agent.queue) == steps - 1
+        assert agent.last_run == steps // 2
+    with pytest.raises(ValueError, match="proposal_blocks"):
+        WorldModelMPC(model, CEM(cfg), lambda s: ActionCost(target), proposal_blocks=0)
+
+
+def test_the_angle_term_gives_a_gradient_where_the_keypoint_distance_is_flat():
+    """pose_angle_distance: near 180 deg off, turning the T by 10 deg changes the mean keypoint distance by well
+    under 1 px, and with 30 px per rad by about 5 px more; with weight 0 it is pose_distance."""
+    from hclsm.geometry import GOAL_POSE
+    from hclsm.planners.costs import pose_angle_distance, pose_distance
+
+    goal = torch.tensor(GOAL_POSE, dtype=torch.float64)
+    flipped = goal + torch.tensor([0.0, 0.0, math.pi])
+    turned = goal + torch.tensor([0.0, 0.0, math.pi - math.radians(10)])
+    flat = float(pose_distance(flipped, goal) - pose_distance(turned, goal))
+    assert 0 <= flat < 1.0, flat
+    gain = float(pose_angle_distance(flipped, goal, 30.0) - pose_angle_distance(turned, goal, 30.0))
+    assert abs(gain - flat - 30.0 * math.radians(10)) < 1e-5
+    torch.testing.assert_close(pose_angle_distance(turned, goal, 0.0), pose_distance(turned, goal))
+
+
+def test_angle_weight_and_push_commit_reach_the_agent_and_bad_values_are_refused(dream_checkpoint):
+    import argparse
+
+    from agents import plan_pusht
+
+    args = plan_pusht.make_parser().parse_args(["--checkpoint", str(dream_checkpoint), "--device", "cpu",
+                                                "--angle-weight", "30", "--push-commit", "3"])
+    agent = plan_pusht.build_agent(args, torch.device("cpu"))[0]
+    assert agent.mpc.proposal_blocks == 3 and agent.angle_px_per_rad == 30.0
+    assert plan_pusht.build_agent(plan_pusht.make_parser().parse_args(
+        ["--checkpoint", str(dream_checkpoint), "--device", "cpu"]), torch.device("cpu"))[0].mpc.proposal_blocks is None
+    for parse, bad, msg in ((plan_pusht.angle_weight, "-1", "weight >= 0"), (plan_pusht.angle_weight, "inf", "weight"),
+                            (plan_pusht.push_commit, "0", "blocks >= 1"), (plan_pusht.push_commit, "2.5", "blocks")):
+        with pytest.raises(argparse.ArgumentTypeError, match=msg):
+            parse(bad)
 
 
 def test_task_cost_scores_an_ensemble_by_its_worst_member(dream_checkpoint):

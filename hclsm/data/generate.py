@@ -68,7 +68,7 @@ def rollout(task: tuple[int, np.random.SeedSequence, int, dict[str, float], bool
     env.reset(seed=int(rng.integers(2**31)))
     # Start from a clean restore of reset's state: reset's own physics step can leave cached
     # contacts that a later restore cannot rebuild, so episodes would not replay exactly.
-    pusht_sim.restore(env, pusht_sim.get_state(env))
+    pusht_sim.restore(env, policy.start_state(pusht_sim.get_state(env)))
     obs = pusht_sim.observe(env) if images else None
     frames, env_states, actions, rewards, infos, dones = ([] for _ in range(6))
     for t in range(length):

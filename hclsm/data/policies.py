@@ -15,6 +15,13 @@ planner asks it (2026-12-15: the shipped model's agent head on imagined states w
 25 steps of 20 px moves in which the agent moved 35, benchmarks/results/planner_actions.md). Not a
 default: on the tiny preset a quarter of "blocks" episodes did not lower that drift
 (benchmarks/results/blocks_policy_tiny/); the small preset is untried.
+
+"finepush" starts its episode with the T near the goal (`start_state`: a few px and degrees off, the agent
+clear of it) and plays the P2 planner's own push plans (hclsm.planners.push_primitives, with depths down to
+1 px), each block held BLOCK_STEPS steps, with a random move of up to 30 px now and then. Why: on 40 of the P2
+agent's own episodes the block dynamics were barely better than copy-last once coverage passed 0.8 (2.5-3.1 px
+against 2.8-3.8 after one 5-step block, benchmarks/block_dynamics_near_goal.py, 2026-12-18), and the other
+policies seldom push a T that is nearly in place.
 """
 
 from __future__ import annotations
@@ -25,7 +32,7 @@ import numpy as np
 
 from hclsm.geometry import GOAL_POSE, tee_keypoints
 
-POLICIES = ("explore", "pusher", "random", "blocks")
+POLICIES = ("explore", "pusher", "random", "blocks", "finepush")
 BLOCK_STEPS = 5  # the "blocks" policy holds each target this many steps: the planners' frameskip (P1: 5)
 
 
@@ -42,6 +49,7 @@ class Policy:
     _hold: int = 0
     block_step: float | None = None  # "blocks": max px per block (default: drawn per episode, 10-60)
     _target: np.ndarray | None = None
+    _queue: list | None = None  # "finepush": the targets still to play, one per env step
 
     def __post_init__(self):
         if self.kind not in POLICIES:
@@ -58,6 +66,8 @@ class Policy:
     def __call__(self, env_state: np.ndarray) -> np.ndarray:
         """env_state (10,) as in hclsm.envs.pusht_sim -> action (2,) float32 in [0, 512]."""
         block, agent_pos = env_state[:3], env_state[6:8]
+        if self.kind == "finepush":
+            return self._fine_push(agent_pos, block)
         if self.kind == "blocks":
             return self._block_target(agent_pos, block)
         if self.kind == "random":
@@ -72,6 +82,53 @@ class Policy:
         if n > self.max_step:
             step *= self.max_step / n
         return np.clip(agent_pos + step, 0.0, 512.0).astype(np.float32)
+
+    def start_state(self, env_state: np.ndarray) -> np.ndarray:
+        """The state an episode starts from, given reset's: reset's own, but for "finepush" the T near the goal
+        (offsets Gaussian, their scale log-uniform in 1-25 px and 1-25 deg) at rest, and the agent 20-100 px from
+        the T's centre where its disc is clear of the T."""
+        if self.kind != "finepush":
+            return env_state
+        import torch
+
+        from hclsm.geometry import tee_distance, to_block_frame
+
+        s = np.array(env_state, dtype=np.float64)
+        pos_scale, ang_scale = np.exp(self.rng.uniform(np.log(1.0), np.log(25.0), 2))
+        s[:2] = GOAL_POSE[:2] + self.rng.normal(0.0, pos_scale, 2)
+        s[2] = GOAL_POSE[2] + np.radians(self.rng.normal(0.0, ang_scale))
+        s[3:6] = 0.0
+        for _ in range(100):  # a point outside the T: rejection, a handful of tries
+            ang, r = self.rng.uniform(-np.pi, np.pi), self.rng.uniform(20.0, 100.0)
+            agent = s[:2] + r * np.array([np.cos(ang), np.sin(ang)])
+            local = to_block_frame(torch.as_tensor(s[:3]), torch.as_tensor(agent)[None])
+            if float(tee_distance(local)[0]) > 16.0 and (agent > 15).all() and (agent < 497).all():
+                break
+        s[6:8], s[8:10] = agent, 0.0
+        return s
+
+    def _fine_push(self, agent_pos, block) -> np.ndarray:
+        """Play the next target of a push plan around the present block (or of a random move), see above."""
+        if not self._queue:
+            import torch
+
+            from hclsm.planners.push_primitives import PushPrimitives
+
+            if self.rng.random() < 0.8:
+                pushes = int(self.rng.integers(1, 4))
+                plans = PushPrimitives(depths_px=(1.0, 2.0, 4.0, 8.0, 15.0), angles_deg=(-45.0, -20.0, 0.0, 20.0, 45.0),
+                                       spacing_px=7.5).plans(torch.as_tensor(block, dtype=torch.float64), 2 + pushes)
+                # a plan whose approach point is near the agent: walking to one across the table would sweep
+                # the T aside at speed (copy-last 17-21 px per block near the goal), and the planner walks few
+                near = torch.argsort((plans[:, 0] - torch.as_tensor(agent_pos)).norm(dim=-1))[:12]
+                plan = plans[int(near[self.rng.integers(len(near))])].numpy()
+            else:
+                ang = self.rng.uniform(-np.pi, np.pi)
+                plan = (agent_pos + self.rng.uniform(0.0, 30.0) * np.array([np.cos(ang), np.sin(ang)]))[None]
+            # a little noise, as a planner's targets are never exact
+            plan = plan + self.rng.normal(0.0, min(self.noise, 3.0), plan.shape)
+            self._queue = [t for t in np.clip(plan, 0.0, 512.0) for _ in range(BLOCK_STEPS)]
+        return self._queue.pop(0).astype(np.float32)
 
     def _block_target(self, agent_pos, block) -> np.ndarray:
         """Hold the target for BLOCK_STEPS steps, then move it at most block_step px (noise included)."""

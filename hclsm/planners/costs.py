@@ -2,7 +2,8 @@
 
 - `slot_set_distance`: goal distance between slot sets, invariant to slot order (exact minimum over
   permutations for N <= 7 slots, else a Sinkhorn soft matching), weighted by the goal's alive slots.
-- `pose_distance`: mean T-keypoint distance (px) between predicted and goal block poses.
+- `pose_distance`: mean T-keypoint distance (px) between predicted and goal block poses; `pose_angle_distance`
+  adds a term linear in the angle error, which the keypoint distance is flat in near 180 deg.
 - `GoalCost`: P1 (reach a goal image): slot-set + agent position + block keypoint terms at the final state.
 - `p2_cost`: the P2 score of a trajectory from its keypoint distances and coverages: its best step.
 - `TaskCost`: P2 (push the T onto its target) on the model: `p2_cost` of the predicted block pose and
@@ -76,6 +77,14 @@ def gated_pose(pose: torch.Tensor, block_now: torch.Tensor, gate: torch.Tensor) 
 def pose_distance(pose: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
     """Mean keypoint distance (px): pose (..., 3), goal (3,) or broadcastable -> (...)."""
     return (tee_keypoints(pose) - tee_keypoints(goal)).norm(dim=-1).mean(-1)
+
+
+def pose_angle_distance(pose: torch.Tensor, goal: torch.Tensor, px_per_rad: float) -> torch.Tensor:
+    """pose_distance plus px_per_rad times the angle error (rad, wrapped to [0, pi]): pose (..., 3), goal (3,)."""
+    d = pose_distance(pose, goal)
+    if px_per_rad:
+        d = d + px_per_rad * wrap_angle(pose[..., 2] - goal[..., 2]).abs()
+    return d
 
 
 @dataclass
@@ -198,6 +207,12 @@ class TaskCost:
     block_path: Callable | None = None
     # the predicted coverage that earns p2_cost's success bonus: P2's 0.95, or more as a margin for the model's error
     success_coverage: float = SUCCESS_COVERAGE
+    # px of distance per rad of the T's angle error, added to the mean keypoint distance (pose_angle_distance).
+    # Why: the keypoint distance is flat in the angle where the T is turned about 180 deg from the goal (each
+    # keypoint's distance goes as sin(error / 2)), so there no push looks like progress. In P2 seed 1017 the agent
+    # circled a T 70 px off for 90 steps while the best of its ~240 push plans was predicted to gain 1 px. Off in
+    # P2 by default: 30 solved 5 of seeds 1000-1019 against 7 with 0 (2026-12-18, README, session 16)
+    angle_px_per_rad: float = 0.0
 
     def __post_init__(self):
         if self.goal_pose is None:
@@ -215,7 +230,7 @@ class TaskCost:
         path = agent_path_of(self, traj)
         pose = imagined_pose(self, traj, path)  # (K, H, 3)
         goal = self.goal_pose.to(pose.device)
-        dist = pose_distance(pose, goal)  # (K, H)
+        dist = pose_angle_distance(pose, goal, self.angle_px_per_rad)  # (K, H)
         if self.block_path is not None and path is not None:  # the coverage of the poses the block path rolled
             coverage = tee_coverage(pose, goal)
         else:  # the reward head predicts coverage / 0.95 of the imagined slots

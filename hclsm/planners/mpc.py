@@ -45,7 +45,8 @@ def normalised_step(normalizer, px: float, device=None) -> torch.Tensor:
 class WorldModelMPC:
     def __init__(self, model, planner: CEM, make_cost: Callable, context: int = 3, execute_blocks: int = 1,
                  device: str | torch.device = "cpu", cuda_graph: bool | None = None, compile_step: bool = False,
-                 relative_step_px: float | None = None, proposals: Callable | None = None):
+                 relative_step_px: float | None = None, proposals: Callable | None = None,
+                 proposal_blocks: int | None = None):
         """cuda_graph: replay each planner iteration's rollout + cost as a CUDA graph (default: on a CUDA
         device; hclsm.planners.cuda_graph). compile_step: imagine with `model.compiled_step()` (fused
         kernels; the first replan compiles, ~1 min on a CPU), the start state's history padded to the
@@ -55,10 +56,16 @@ class WorldModelMPC:
         offline data never moves the target more than 40 px from the agent, so far targets are actions the
         model never saw. proposals: cost -> (P, H, 2) normalised absolute block targets or None, scored at each
         replan in one batch with CEM's plan by the same cost; the best of them all is executed
-        (hclsm.planners.push_primitives). `proposal_wins` counts the replans a proposal won."""
+        (hclsm.planners.push_primitives). `proposal_wins` counts the replans a proposal won. proposal_blocks: how
+        many blocks of a winning proposal to execute before the next replan (default execute_blocks): a push plan
+        is [approach, standoff, push, ...], and replanning after its approach alone let the next replan's best of
+        ~240 near-equal plans be another one, so the agent could walk from approach point to approach point. Not P2's
+        default: 3 solved 4 of P2 seeds 1000-1019 against 7 with 1 (2026-12-18, README, session 16)."""
         if relative_step_px is not None and not relative_step_px > 0:
             raise ValueError(f"relative_step_px must be > 0 px (or None for absolute targets), got {relative_step_px}")
-        self.relative_step_px, self.proposals = relative_step_px, proposals
+        if proposal_blocks is not None and proposal_blocks < 1:
+            raise ValueError(f"proposal_blocks must be >= 1 (or None for execute_blocks), got {proposal_blocks}")
+        self.relative_step_px, self.proposals, self.proposal_blocks = relative_step_px, proposals, proposal_blocks
         self.model, self.planner, self.make_cost = model, planner, make_cost
         self.context, self.execute_blocks, self.device = context, execute_blocks, torch.device(device)
         use_graph = self.device.type == "cuda" if cuda_graph is None else cuda_graph
@@ -80,6 +87,7 @@ class WorldModelMPC:
         self.observed_agent_pos: torch.Tensor | None = None  # (2,) normalised obs["agent_pos"] at the last replan
         self.agent_px: deque = deque(maxlen=2)  # (2,) px obs["agent_pos"] of the last two steps (agent dynamics)
         self.proposal_wins = 0
+        self.last_run = self.execute_blocks  # blocks of the last plan executed
 
     def _state(self):
         f = torch.from_numpy(np.stack(self.frames)).permute(0, 3, 1, 2)[None].to(self.device)
@@ -101,9 +109,9 @@ class WorldModelMPC:
         step = normalised_step(self.model.normalizer, self.relative_step_px, self.device)
         return lambda blocks: chain_blocks(blocks, anchor, step)
 
-    def _best_of(self, plan: torch.Tensor, proposed: torch.Tensor, cost, state, imagine: bool) -> torch.Tensor:
+    def _best_of(self, plan: torch.Tensor, proposed: torch.Tensor, cost, state, imagine: bool) -> tuple[torch.Tensor, bool]:
         """plan (H, 2) and proposed (P, H, 2) absolute normalised targets -> the (H, 2) of them that `cost` scores
-        lowest, all scored in one batch (the plan first, so it wins ties)."""
+        lowest, all scored in one batch (the plan first, so it wins ties), and whether a proposal won."""
         cand = torch.cat([plan[None], proposed]).clamp(-1.0, 1.0)
         actions = cand.repeat_interleave(self.planner.cfg.frameskip, 1)
         if imagine:
@@ -113,7 +121,7 @@ class WorldModelMPC:
             c = cost(PlannedActions(actions))
         i = int(torch.where(torch.isfinite(c), c, torch.full_like(c, float("inf"))).argmin())
         self.proposal_wins += i > 0
-        return cand[i]
+        return cand[i], i > 0
 
     @torch.no_grad()
     def act(self, obs: dict) -> np.ndarray:
@@ -149,15 +157,19 @@ class WorldModelMPC:
                     return self.graphed(rep, cost, actions)
                 return cost(self.model.rollout(rep, actions, self.step))
 
-            blocks = targets(self.planner.plan(rollout_cost, self.planner.warm_start(self.execute_blocks))[None])[0]
+            blocks = targets(self.planner.plan(rollout_cost, self.planner.warm_start(self.last_run))[None])[0]
             proposed = self.proposals(cost) if self.proposals is not None else None
+            run = self.execute_blocks
             if proposed is not None:
-                blocks = self._best_of(blocks, proposed.to(blocks), cost, state, imagine)
+                blocks, won = self._best_of(blocks, proposed.to(blocks), cost, state, imagine)
+                if won and self.proposal_blocks is not None:
+                    run = self.proposal_blocks
             if self.device.type == "cuda":
                 torch.cuda.synchronize()
             self.latencies.append(time.perf_counter() - t0)
             self.last_plan, self.last_state = blocks, state
-            steps = blocks[: self.execute_blocks].repeat_interleave(fs, 0)
+            self.last_run = run  # the next replan's warm start shifts CEM's mean by the blocks executed
+            steps = blocks[:run].repeat_interleave(fs, 0)
             self.queue = list(steps.cpu().numpy())
         a_norm = self.queue.pop(0)
         self.actions.append(a_norm)

@@ -27,9 +27,10 @@ from hclsm.geometry import from_block_frame, tee_distance, tee_nearest, to_block
 
 FORMAT = "hclsm-block-dynamics-v1"
 DEFAULT_BLOCK_DYNAMICS = Path(__file__).resolve().parents[2] / "checkpoints" / "block_dynamics.pt"
-# P2's default: that fit and two more of the same recipe with seeds 1 and 2, scored by their worst (EnsemblePath)
-DEFAULT_ENSEMBLE = (DEFAULT_BLOCK_DYNAMICS, DEFAULT_BLOCK_DYNAMICS.with_name("block_dynamics_s1.pt"),
-                    DEFAULT_BLOCK_DYNAMICS.with_name("block_dynamics_s2.pt"))
+# P2's default: three fits (seeds 0, 1, 2) on that fit's data plus P2 agent episodes and near-goal pushes, scored by
+# their worst (EnsemblePath; checkpoints/MODEL_CARD.md, session 16). Session 15's ensemble (that fit and two more of
+# its recipe) is kept beside its results in benchmarks/results/default_2026-12-17/p2_session15/
+DEFAULT_ENSEMBLE = tuple(DEFAULT_BLOCK_DYNAMICS.with_name(f"block_dynamics_finepush_s{i}.pt") for i in range(3))
 UNIT_PX = 60.0  # half the T's bar: positions and displacements are learned in these units, angles as arc at this radius
 
 

@@ -308,17 +308,22 @@ def goal_weights(text: str) -> dict:
     return dict(zip(GOAL_WEIGHTS, w, strict=True))
 
 
+def checked_number(text: str, ok, what: str, cast=float):
+    """cast(text) if it parses and ok(value), else an argparse error: "'TEXT' is not {what}"."""
+    try:
+        v = cast(text)
+    except ValueError:
+        v = None
+    if v is None or not ok(v):
+        raise argparse.ArgumentTypeError(f"{text!r} is not {what}")
+    return v
+
+
 def px_or_none(text: str, what: str, example: str) -> float | None:
     """A finite number of px > 0, or "none"; else an argparse error naming `what` and an `example`."""
     if text.strip().lower() == "none":
         return None
-    try:
-        v = float(text)
-    except ValueError:
-        v = float("nan")
-    if not (np.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"{text!r} is not {what} in px > 0 or 'none', e.g. {example}")
-    return v
+    return checked_number(text, lambda v: np.isfinite(v) and v > 0, f"{what} in px > 0 or 'none', e.g. {example}")
 
 
 def step_px(text: str) -> float | None:
@@ -333,36 +338,18 @@ def contact_px(text: str) -> float | None:
 
 def coverage_fraction(text: str) -> float:
     """--success-coverage C: a number in [0.5, 1]."""
-    try:
-        v = float(text)
-    except ValueError:
-        v = float("nan")
-    if not 0.5 <= v <= 1.0:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a coverage in [0.5, 1]; P2's success is "
-                                         f"{SUCCESS_COVERAGE:g}, e.g. 0.97 asks the plan for a margin")
-    return v
+    return checked_number(text, lambda v: 0.5 <= v <= 1.0, f"a coverage in [0.5, 1]; P2's success is "
+                          f"{SUCCESS_COVERAGE:g}, e.g. 0.97 asks the plan for a margin")
 
 
 def angle_weight(text: str) -> float:
     """--angle-weight PX_PER_RAD: a finite number >= 0."""
-    try:
-        v = float(text)
-    except ValueError:
-        v = float("nan")
-    if not (np.isfinite(v) and v >= 0):
-        raise argparse.ArgumentTypeError(f"{text!r} is not a weight >= 0 in px per rad of angle error, e.g. 30")
-    return v
+    return checked_number(text, lambda v: np.isfinite(v) and v >= 0, "a weight >= 0 in px per rad of angle error, e.g. 30")
 
 
 def push_commit(text: str) -> int:
     """--push-commit BLOCKS: a whole number >= 1."""
-    try:
-        v = int(text)
-    except ValueError:
-        v = 0
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number of blocks >= 1, e.g. 3 (approach, standoff, push)")
-    return v
+    return checked_number(text, lambda v: v >= 1, "a number of blocks >= 1, e.g. 3 (approach, standoff, push)", int)
 
 
 def fine_step(text: str) -> tuple[float, float]:

@@ -17,6 +17,7 @@ import json
 import os
 import sys
 import time
+from collections import deque
 from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -27,8 +28,16 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from hclsm.eval import protocols  # noqa: E402
+from hclsm.geometry import GOAL_POSE, tee_coverage  # noqa: E402
 from hclsm.planners import CEM, MPPI, PlannerConfig  # noqa: E402
-from hclsm.planners.costs import SUCCESS_COVERAGE, GoalCost, TaskCost, pose_distance, pose_to_world  # noqa: E402
+from hclsm.planners.costs import (  # noqa: E402
+    ENSEMBLE_SCORES,
+    SUCCESS_COVERAGE,
+    GoalCost,
+    TaskCost,
+    pose_distance,
+    pose_to_world,
+)
 from hclsm.planners.mpc import WorldModelMPC  # noqa: E402
 from hclsm.planners.push_primitives import PushPrimitives  # noqa: E402
 from hclsm.world_model.agent_dynamics import AgentDynamics, AgentPath  # noqa: E402
@@ -61,6 +70,16 @@ RELATIVE_STEP_PX = 60.0
 # T (hclsm.planners.costs.contact_gate). P1, 50 val20 pairs, CEM 64 x 3, horizon 3, shipped model, reader and
 # agent dynamics (2026-12-15, CPU): success 0.34 with the gate at 45 px, 0.24 without (README).
 CONTACT_PX = 45.0
+# A stall: the reading of the block pose has moved less than STALL_PX (mean T-keypoint distance) over the last
+# STALL_REPLANS replans while short of the goal (--stalled-ensemble). The guess behind it: scored by its worst fit,
+# a push near the goal looks worse than touching nothing. The stall probe later showed other causes (push plans
+# that hit the T on their way, and replans that drop a good plan; hclsm.planners.push_primitives.detours), and the
+# median while stalled solved 5 of P2 seeds 1000-1019 against 7 (CPU, 2026-12-18, README, session 17).
+STALL_PX, STALL_REPLANS = 2.0, 4
+# P2: blocks of a plan that every fit predicts to pass 0.95 coverage to execute before replanning (--success-commit).
+# With push detours, P2's 50 seeds on this CPU (2026-12-18): 37/50, 0.983 avg max reward; replanning after one
+# block: 20/50, 0.942 (README, session 17)
+SUCCESS_COMMIT_BLOCKS = 8
 
 
 class RandomAgent:
@@ -90,14 +109,17 @@ class ModelAgent:
                  goal_weights: dict | None = None, relative_step_px: float | None = RELATIVE_STEP_PX,
                  correct_agent: bool = True, reader=None, agent_dynamics=None, contact_px: float | None = None,
                  block_dynamics=None, fine_step: tuple[float, float] | None = None,
-                 success_coverage: float = SUCCESS_COVERAGE, push_primitives: PushPrimitives | None = None,
-                 angle_px_per_rad: float = 0.0, proposal_blocks: int | None = None):
+                 task_cost: dict | None = None, push_primitives: PushPrimitives | None = None,
+                 proposal_blocks: int | None = None, keep_plan: bool = False, stalled_ensemble: str | None = None,
+                 success_blocks: int | None = None):
+        # P2: TaskCost's settings (success_coverage, angle_px_per_rad, ensemble, ...), as goal_weights are P1's
+        self.task_cost = task_cost or {}
+        self.stalled_ensemble = stalled_ensemble  # P2: TaskCost's ensemble while the block stalls (_ensemble)
+        self.readings: deque = deque(maxlen=STALL_REPLANS + 1)  # the block poses read at the last replans
         self.model, self.protocol, self.device, self.reader = model, protocol, device, reader
         # (step px, within px): plan moves of at most `step` px per block once the present block pose is within
         # `within` px (mean T-keypoint distance) of the goal pose, else relative_step_px
         self.relative_step_px, self.fine_step = relative_step_px, fine_step
-        self.success_coverage = success_coverage  # P2: TaskCost's success_coverage
-        self.angle_px_per_rad = angle_px_per_rad  # P2: TaskCost's angle_px_per_rad
         self.agent_dynamics = agent_dynamics  # hclsm.world_model.agent_dynamics: the costs' agent_path
         # hclsm.world_model.block_dynamics: the costs' block_path (needs the reader and agent dynamics)
         self.block_dynamics = block_dynamics
@@ -109,13 +131,13 @@ class ModelAgent:
         self.mpc = WorldModelMPC(model, planner, self._make_cost, device=device, compile_step=compile_step,
                                  relative_step_px=relative_step_px,
                                  proposals=self._push_plans if push_primitives is not None else None,
-                                 proposal_blocks=proposal_blocks)
+                                 proposal_blocks=proposal_blocks, keep_plan=keep_plan, success_blocks=success_blocks)
         self.latencies = self.mpc.latencies
 
     def _make_cost(self, state):
         offsets = self._offsets(state)
-        cost = (TaskCost(self.model, **offsets, success_coverage=self.success_coverage,
-                         angle_px_per_rad=self.angle_px_per_rad) if self.protocol == "p2"
+        cost = (TaskCost(self.model, **offsets, **self.task_cost | self._ensemble(offsets["block_now"]))
+                if self.protocol == "p2"
                 else GoalCost(self.model, **self.goal_cost_args, **self.goal_weights, **offsets))
         if self.fine_step is not None and self.relative_step_px is not None and cost.block_now is not None:
             # read by WorldModelMPC._targets after this call, at the same replan
@@ -123,11 +145,25 @@ class ModelAgent:
             self.mpc.relative_step_px = self.fine_step[0] if near else self.relative_step_px
         return cost
 
+    def _ensemble(self, block_now: torch.Tensor | None) -> dict:
+        """{"ensemble": stalled_ensemble} while the block stalls short of the goal (STALL_PX, STALL_REPLANS), else
+        {} (task_cost's ensemble)."""
+        if self.stalled_ensemble is None or block_now is None:
+            return {}
+        self.readings.append(block_now.detach().double().cpu())
+        goal = torch.as_tensor(GOAL_POSE, dtype=torch.float64)
+        stalled = (len(self.readings) == self.readings.maxlen
+                   and float(pose_distance(self.readings[0], self.readings[-1])) < STALL_PX
+                   and float(tee_coverage(self.readings[-1], goal)) < self.task_cost.get("success_coverage",
+                                                                                           SUCCESS_COVERAGE))
+        return {"ensemble": self.stalled_ensemble} if stalled else {}
+
     def _push_plans(self, cost) -> torch.Tensor | None:
         """(P, H, 2) normalised push plans around the cost's present block pose (P2 with a reader), else None."""
         if self.protocol != "p2" or cost.block_now is None:
             return None
-        px = self.push_primitives.plans(cost.block_now.float(), self.mpc.planner.cfg.horizon)
+        agent = torch.as_tensor(self.mpc.agent_px[-1], dtype=torch.float32) if self.mpc.agent_px else None
+        px = self.push_primitives.plans(cost.block_now.float(), self.mpc.planner.cfg.horizon, agent)
         return self.model.normalizer.normalize(px).float()
 
     def _offsets(self, state) -> dict:
@@ -173,6 +209,7 @@ class ModelAgent:
     @torch.no_grad()
     def reset(self, goal_image=None, episode: int | None = None, **_):
         self.mpc.reset(episode)
+        self.readings.clear()
         self.latencies = self.mpc.latencies
         if goal_image is not None:
             f = self._frame(goal_image)
@@ -271,9 +308,12 @@ def build_agent(args, device):
                       goal_weights=args.goal_weights, relative_step_px=args.relative_step,
                       correct_agent=args.correct_agent, reader=reader, agent_dynamics=dyn,
                       contact_px=args.contact_px, block_dynamics=blocks, fine_step=args.fine_step,
-                      success_coverage=args.success_coverage, angle_px_per_rad=args.angle_weight,
-                      proposal_blocks=args.push_commit,
-                      push_primitives=PushPrimitives() if args.push_primitives and args.protocol == "p2" else None), model
+                      task_cost={"success_coverage": args.success_coverage, "angle_px_per_rad": args.angle_weight,
+                                 "ensemble": args.ensemble},
+                      proposal_blocks=args.push_commit, keep_plan=args.keep_plan, success_blocks=args.success_commit,
+                      stalled_ensemble=args.stalled_ensemble,
+                      push_primitives=(PushPrimitives(detour=args.push_detours)
+                                       if args.push_primitives and args.protocol == "p2" else None)), model
 
 
 def load_block_dynamics_option(value, protocol: str, device):
@@ -431,7 +471,9 @@ def make_parser() -> argparse.ArgumentParser:
                         "pose is within WITHIN_PX px (mean T-keypoint distance) of the goal; default off")
     p.add_argument("--record", default=None, metavar="DIR",
                    help="p2: write the episodes played (simulator states, actions, rewards) as a states-only LeRobot "
-                        "dataset in DIR (a new folder), which the dynamics fits read (--data DIR)")
+                        "dataset in DIR (a new folder), which the dynamics fits read (--data DIR); DIR ending in "
+                        ".npz: one file of the same arrays, without lerobot's writer (python -m hclsm.data.record "
+                        "turns such files into a dataset)")
     p.add_argument("--success-coverage", type=coverage_fraction, default=SUCCESS_COVERAGE, metavar="C",
                    help="p2, hclsm agent: the predicted coverage that the cost counts as success (its -10 bonus); "
                         f"default {SUCCESS_COVERAGE:g}, P2's own threshold")
@@ -441,9 +483,27 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--push-primitives", action=argparse.BooleanOptionalAction, default=True,
                    help="p2, hclsm agent (default on): also score push plans to points of the T's outline at each "
                         "replan (hclsm.planners.push_primitives) and execute the best plan")
+    p.add_argument("--success-commit", type=push_commit, default=SUCCESS_COMMIT_BLOCKS, metavar="BLOCKS",
+                   help="p2, hclsm agent with push primitives: when every fit predicts the best plan passes 0.95 "
+                        "coverage, execute up to this many of its blocks before replanning (WorldModelMPC "
+                        f"success_blocks); default {SUCCESS_COMMIT_BLOCKS}, the whole plan at the CPU's horizon (5) and "
+                        "the GPU's (8); 1: replan after one block, as before 2026-12-18")
+    p.add_argument("--push-detours", action=argparse.BooleanOptionalAction, default=True,
+                   help="p2, hclsm agent with push primitives (default on): a push plan whose straight walk to its "
+                        "start would hit the T walks round it first (hclsm.planners.push_primitives.detours)")
     p.add_argument("--push-commit", type=push_commit, default=None, metavar="BLOCKS",
                    help="p2, hclsm agent with push primitives: execute this many blocks of a winning push plan "
                         "(3: approach, standoff, first push) before replanning; default: one block, as CEM's plan")
+    p.add_argument("--keep-plan", action=argparse.BooleanOptionalAction, default=False,
+                   help="p2, hclsm agent with push primitives: also score the rest of the last plan executed, so a "
+                        "push goes on unless another plan scores better (WorldModelMPC keep_plan); default off "
+                        "(20 of P2's 50 seeds against 19 without, session 17)")
+    p.add_argument("--ensemble", choices=sorted(ENSEMBLE_SCORES), default="worst",
+                   help="p2, hclsm agent with several block-dynamics fits: score a plan by its worst fit's score "
+                        "(default), the median or the mean")
+    p.add_argument("--stalled-ensemble", choices=sorted(ENSEMBLE_SCORES), default=None,
+                   help=f"p2, as --ensemble, at the replans where the block reading has moved less than {STALL_PX:g} "
+                        f"px over the last {STALL_REPLANS} replans short of the goal; default: as --ensemble")
     p.add_argument("--no-agent-correction", dest="correct_agent", action="store_false",
                    help="hclsm agent: let the cost read the agent from the agent head alone, not shifted by the "
                         "head's error on the observed obs['agent_pos'] (the default shifts it)")
@@ -549,10 +609,15 @@ def main(argv=None) -> dict:
             "contact_px": args.contact_px if args.agent == "hclsm" else None,
             "block_dynamics": args.block_dynamics if args.agent == "hclsm" else None,
             "push_primitives": args.push_primitives if args.agent == "hclsm" and args.protocol == "p2" else None,
+            "push_detours": args.push_detours if args.agent == "hclsm" and args.protocol == "p2" else None,
+            "success_commit": args.success_commit if args.agent == "hclsm" and args.protocol == "p2" else None,
             "pose_refiner": args.pose_refiner if args.agent == "hclsm" else None,
             "fine_step": args.fine_step if args.agent == "hclsm" else None,
             "success_coverage": args.success_coverage if args.agent == "hclsm" else None,
             "push_commit": args.push_commit if args.agent == "hclsm" and args.protocol == "p2" else None,
+            "keep_plan": args.keep_plan if args.agent == "hclsm" and args.protocol == "p2" else None,
+            "ensemble": args.ensemble if args.agent == "hclsm" and args.protocol == "p2" else None,
+            "stalled_ensemble": args.stalled_ensemble if args.agent == "hclsm" and args.protocol == "p2" else None,
             "angle_weight": args.angle_weight if args.agent == "hclsm" and args.protocol == "p2" else None,
             "wall_s": time.perf_counter() - t_start,
             "date": time.strftime("%Y-%m-%d")}

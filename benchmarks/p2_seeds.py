@@ -48,6 +48,10 @@ def main(argv=None) -> dict:
     p.add_argument("--record", action="store_true",
                    help="each process also records its episodes (plan_pusht --record) in OUT/part_<seed>/recorded, "
                         "a states-only dataset the dynamics fits read")
+    p.add_argument("--record-npz", action="store_true",
+                   help="as --record, but into OUT/part_<seed>/recorded.npz, without lerobot's writer (for a "
+                        "machine without PyAV); python -m hclsm.data.record OUT/part_*/recorded.npz --out DIR "
+                        "joins them into one dataset")
     p.add_argument("--merge", nargs="+", metavar="RESULTS_JSON", default=None,
                    help="run nothing: merge these results.json files (disjoint seeds) into OUT/results.json")
     p.add_argument("rest", nargs="*", help="after --: more agents/plan_pusht.py options")
@@ -64,8 +68,8 @@ def main(argv=None) -> dict:
         part = out / f"part_{first}"
         cmd = [sys.executable, str(ROOT / "agents" / "plan_pusht.py"), "--protocol", "p2", "--seeds", str(first),
                "--episodes", str(n), "--no-video", "--device", "cpu", "--out", str(part), *args.rest]
-        if args.record:
-            cmd += ["--record", str(part / "recorded")]
+        if args.record or args.record_npz:
+            cmd += ["--record", str(part / ("recorded.npz" if args.record_npz else "recorded"))]
         log = open(out / f"part_{first}.log", "w")  # noqa: SIM115 (closed below, after the process ends)
         procs.append((first, part, log, subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)))
     episodes, failed = [], []
@@ -91,6 +95,7 @@ def write(out: Path, episodes: list[dict], extra: dict, label: str) -> dict:
     results = [protocols.EpisodeResult(**e) for e in episodes]
     summary = protocols.summarize(results, "p2") | extra
     (out / "results.json").write_text(json.dumps({"summary": summary, "episodes": episodes}, indent=1, default=float))
+    plot_solved(out / "solved.png", results, label)
     lo, hi = summary["success_ci95"]
     lat = summary["latency_mean_s"]
     first, last = summary["seeds"]
@@ -121,6 +126,35 @@ def merge(files: list[str], out: Path) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     seeds = [episodes[0]["extra"]["seed"], episodes[-1]["extra"]["seed"]]
     return write(out, episodes, {"seeds": seeds, "merged_from": list(files)}, f"(merged from {len(files)} files)")
+
+
+def plot_solved(path: Path, results: list, label: str) -> None:
+    """OUT/solved.png: the fraction of the episodes solved by each env step, and the episodes' median coverage."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    steps = max(len(r.coverage) for r in results)
+    solved = np.zeros(steps)
+    cov = np.full((len(results), steps), np.nan)
+    for i, r in enumerate(results):
+        c = np.asarray(r.coverage, dtype=float)
+        cov[i, :len(c)] = c
+        if r.success:
+            solved[len(c) - 1:] += 1.0 / len(results)  # a P2 episode ends at its first step past 0.95
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    ax.plot(np.arange(1, steps + 1), solved, lw=2, label=f"solved by step ({solved[-1]:.2f} at the end)")
+    ax.plot(np.arange(1, steps + 1), np.nanmedian(cov, 0), lw=1, label="median coverage of the episodes still running")
+    ax.axhline(0.95, color="k", ls="--", lw=0.8, label="success coverage (0.95)")
+    ax.set_xlabel("env step")
+    ax.set_ylim(0, 1)
+    ax.set_title(f"P2, {len(results)} episodes {label}"[:90], fontsize=9)
+    ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
 
 
 if __name__ == "__main__":

@@ -317,6 +317,39 @@ def test_played_episodes_are_recorded_as_a_states_only_dataset(tmp_path, capsys)
         assert not (tmp_path / "new").exists()
 
 
+def test_episodes_recorded_as_npz_join_into_the_same_dataset(tmp_path, capsys):
+    """plan_pusht --record FILE.npz (for a machine without lerobot's writer) keeps the arrays that --record DIR
+    writes; `python -m hclsm.data.record` joins such files into one dataset, episodes in file order, and refuses
+    a file that is not one."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from agents import plan_pusht
+    from hclsm.data import record
+    from hclsm.data.states import StateEpisodes
+
+    for name, seed in (("a", 1003), ("b", 1005)):
+        plan_pusht.main(["--agent", "random", "--episodes", "1", "--seeds", str(seed), "--max-steps", "8",
+                         "--no-video", "--out", str(tmp_path / f"out_{name}"), "--record", str(tmp_path / f"{name}.npz")])
+    assert not list(tmp_path.glob("*.partial*"))
+    record.main([str(tmp_path / "a.npz"), str(tmp_path / "b.npz"), "--out", str(tmp_path / "joined")])
+    data = StateEpisodes.open(tmp_path / "joined")
+    assert list(data.episodes) == [0, 1]
+    env = ps.make_env(obs_type="state", max_episode_steps=None)
+    for e, seed in zip(data.episodes, (1003, 1005), strict=True):
+        ep = data.episode(int(e))
+        assert ep["env_state"].shape == (8, 10)
+        env.reset(seed=seed)
+        np.testing.assert_allclose(ep["env_state"][0], ps.get_state(env), atol=1e-9)
+    np.testing.assert_array_equal(record.load_npz(tmp_path / "b.npz")[0]["action"], data.episode(1)["action"])
+    np.savez(tmp_path / "other.npz", x=np.zeros(3))
+    for bad, msg in (("other.npz", "not an episode file"), ("missing.npz", "no such file")):
+        with pytest.raises(SystemExit, match=msg):
+            record.main([str(tmp_path / bad), "--out", str(tmp_path / "bad")])
+        assert not (tmp_path / "bad").exists()
+
+
 def test_finepush_episodes_start_near_the_goal_and_push_the_block_a_little(tmp_path):
     """`--policy-mix finepush=1`: each episode starts with the T near the goal and the agent clear of it, holds each
     target BLOCK_STEPS steps, and moves the block by a few px per block, as the P2 planner does near the goal."""

@@ -92,7 +92,7 @@ def test_p2_cost_success_threshold_is_an_option_of_the_cost_and_the_cli(dream_ch
         with pytest.raises(argparse.ArgumentTypeError, match=r"not a coverage in \[0.5, 1\]"):
             coverage_fraction(bad)
     agent = ModelAgent(load_model(dream_checkpoint), CEM(PlannerConfig(samples=8, iterations=1, elites=2)), "p2",
-                       torch.device("cpu"), success_coverage=0.97)
+                       torch.device("cpu"), task_cost={"success_coverage": 0.97})
     assert agent._make_cost(None).success_coverage == 0.97
 
 
@@ -154,10 +154,39 @@ def test_p2_seeds_merges_disjoint_results_in_seed_order_and_refuses_overlaps(tmp
     assert [e["extra"]["seed"] for e in merged["episodes"]] == [1000, 1001, 1002, 1003]
     assert [e["index"] for e in merged["episodes"]] == [0, 1, 2, 3]
     assert summary["success_rate"] == 0.5 and summary["avg_max_reward"] == 0.75 and summary["seeds"] == [1000, 1003]
+    assert (tmp_path / "m" / "solved.png").stat().st_size > 0  # the solved-by-step plot
     with pytest.raises(SystemExit, match="seed 1000 is in both"):
         main(["--out", str(tmp_path / "m2"), "--merge", b, b])
     with pytest.raises(SystemExit, match="no such file"):
         main(["--out", str(tmp_path / "m3"), "--merge", str(tmp_path / "nope.json")])
+
+
+def test_p2_compare_pairs_seeds_and_tests_the_seeds_solved_by_one_run_alone(tmp_path, capsys):
+    import json
+    from dataclasses import asdict
+
+    from benchmarks.p2_compare import main, sign_test
+
+    def results(path, rewards):  # {seed: max reward}; solved at 1.0
+        eps = [asdict(protocols.EpisodeResult(i, r == 1.0, 300, r, 10.0, [0.1], [0.2], {"seed": s}))
+               for i, (s, r) in enumerate(rewards.items())]
+        path.write_text(json.dumps({"episodes": eps}))
+        return str(path)
+
+    a = results(tmp_path / "a.json", {1000: 1.0, 1001: 0.5, 1002: 0.5, 1003: 0.9, 1004: 1.0})
+    b = results(tmp_path / "b.json", {1001: 1.0, 1002: 1.0, 1003: 0.7, 1004: 1.0, 1000: 0.8, 1009: 1.0})
+    r = main([a, b])
+    assert (r["seeds"], r["left_out"], r["solved_a"], r["solved_b"]) == (5, 1, 2, 3)
+    assert r["b_only"] == [1001, 1002] and r["a_only"] == [1000]
+    assert r["sign_test_p"] == 1.0  # 2 against 1: P(X <= 1 | n = 3) * 2 = 1
+    assert abs(r["max_reward_diff"] - (-0.2 + 0.5 + 0.5 - 0.2 + 0.0) / 5) < 1e-12
+    assert "B alone: 2 [1001, 1002]" in capsys.readouterr().out
+    assert abs(sign_test(16, 8) - 0.1516) < 1e-4 and sign_test(5, 0) == 0.0625 and sign_test(0, 0) == 1.0
+    other = results(tmp_path / "c.json", {2000: 1.0})
+    with pytest.raises(SystemExit, match="share no seed"):
+        main([a, other])
+    with pytest.raises(SystemExit, match="no such file"):
+        main([a, str(tmp_path / "nope.json")])
 
 
 def test_contact_gate_keeps_an_untouched_block_where_it_is():
@@ -649,3 +678,29 @@ def test_p2_replan_log_records_the_reading_beside_the_truth(dream_checkpoint, tm
     assert [r["step"] for r in rows] == [0, 5] and all(r["seed"] == 1000 for r in rows)
     assert all(r["read_error_px"] < 5.0 and abs(r["read_coverage"] - r["true_coverage"]) < 0.1 for r in rows)
     assert (tmp_path / "replans.json").exists()
+
+
+def test_p2_stall_probe_plays_every_scored_plan_from_the_exact_state(dream_checkpoint, tmp_path):
+    """At the replan it is asked for, the probe scores CEM's plan and every push plan; the saved state and targets
+    replay to the true coverage it reports, and each fit's prediction is a coverage."""
+    from benchmarks import p2_stall_probe
+    from hclsm.envs import pusht_sim
+    from hclsm.planners.push_primitives import PushPrimitives
+
+    rows = p2_stall_probe.main(["--seeds", "1000", "--steps", "3", "--out", str(tmp_path), "--", "--checkpoint",
+                                str(dream_checkpoint), "--max-steps", "8", "--samples", "2", "--iterations", "1",
+                                "--elites", "1"])
+    assert len(rows) == 1 and rows[0]["step"] == 5  # the first replan at or after step 3
+    r = rows[0]
+    assert r["plans"] == 1 + len(PushPrimitives()) == len(r["agent_cost"]) == len(r["true_best_coverage"])
+    pred = np.asarray(r["predicted_best_coverage"])
+    assert pred.shape == (3, r["plans"]) and ((pred >= 0) & (pred <= 1)).all()  # the shipped ensemble's three fits
+    env = pusht_sim.make_env(obs_type="state", max_episode_steps=None)
+    env.reset(seed=0)
+    for k in (0, r["chosen"]["index"], r["really_best"]["index"]):
+        pusht_sim.restore(env, np.asarray(r["env_state"]))
+        covs = [env.step(np.asarray(t, np.float32))[4]["coverage"] for t in np.repeat(r["targets_px"][k], 5, 0)]
+        assert max(covs) == pytest.approx(r["true_best_coverage"][k], abs=1e-9)
+    assert r["really_best"]["true_best_coverage"] == max(r["true_best_coverage"])
+    with pytest.raises(SystemExit):
+        p2_stall_probe.main(["--steps", "a,b", "--out", str(tmp_path)])

@@ -34,6 +34,36 @@ def test_push_plans_approach_from_outside_and_end_pressed_into_the_tee():
         PushPrimitives(depths_px=(0.0,))
 
 
+def test_detours_walk_round_the_tee_and_leave_clear_plans_alone():
+    """An agent below the stem: plans that start on the bar's far side walk round the T on waypoints whose
+    straight legs keep the agent's disc off it, then run their own blocks; plans with a clear way are unchanged."""
+    from hclsm.planners.push_primitives import detours
+
+    prims = PushPrimitives()
+    local = torch.as_tensor(prims._local(8))
+    agent = torch.tensor([0.0, 160.0], dtype=torch.float64)  # 40 px below the stem's end
+    out = detours(local, agent)
+
+    def legs(plan):  # the straight walks agent -> block 0 -> block 1 -> ...
+        pts = torch.cat([agent[None], plan])
+        f = torch.linspace(0, 1, 32, dtype=pts.dtype)[None, :, None]
+        return pts[:-1, None] + f * (pts[1:, None] - pts[:-1, None])  # (H, 32, 2)
+
+    changed = [i for i in range(len(local)) if not torch.equal(out[i], local[i])]
+    assert 0 < len(changed) < len(local)
+    for i in range(len(local)):
+        first = legs(out[i])[0]
+        if i in changed:
+            n = int((out[i, :, None] != local[i, None]).any(-1).all(-1).sum())  # blocks that are waypoints
+            assert 1 <= n <= 3 and torch.equal(out[i, n:], local[i, : 8 - n])
+            walk = legs(out[i])[: n + 1]  # to each waypoint, then to the approach point
+            assert float(tee_distance(walk).amin()) >= AGENT_RADIUS_PX, i
+        else:
+            assert float(tee_distance(first).amin()) >= AGENT_RADIUS_PX  # the straight way was clear
+    bar_top = [i for i in range(len(local)) if local[i, 0, 1] < -20]  # approaches from above the bar
+    assert bar_top and all(i in changed for i in bar_top)
+
+
 def test_a_push_plan_moves_the_block_in_the_simulator():
     """The plan to the middle of the bar's underside, straight in, 20 px deep, pushes the T along the bar's
     inward normal when gym_pusht plays it (5 env steps per block)."""
@@ -113,6 +143,61 @@ def test_a_winning_proposal_runs_proposal_blocks_before_the_next_replan():
         WorldModelMPC(model, CEM(cfg), lambda s: ActionCost(target), proposal_blocks=0)
 
 
+def test_a_plan_predicted_to_succeed_runs_success_blocks_before_the_next_replan():
+    """success_blocks=4: a plan scored below SUCCESS_COST (every fit puts it past 0.95) runs 4 blocks, whether CEM's
+    or a proposal; one scored above it runs execute_blocks (1)."""
+    from hclsm.planners import CEM, PlannerConfig
+    from hclsm.planners.mpc import SUCCESS_COST, WorldModelMPC
+    from tests.test_planning import _tiny
+
+    class Shifted(ActionCost):  # ActionCost + shift: below SUCCESS_COST for every plan when shift is -20
+        def __init__(self, target, shift):
+            super().__init__(target)
+            self.shift = shift
+
+        def __call__(self, traj):
+            return super().__call__(traj) + self.shift
+
+    model = _tiny("cpu")
+    target = torch.tensor([0.6, -0.5])
+    obs = {"pixels": np.full((96, 96, 3), 255, np.uint8), "agent_pos": np.array([100.0, 200.0], np.float32)}
+    cfg = PlannerConfig(samples=8, iterations=1, elites=2, horizon=5, frameskip=2, seed=0)
+    good = target.expand(1, 5, 2).clone()
+    for proposal, shift, blocks in ((good, -20.0, 4), (-good, -20.0, 4), (good, 0.0, 1)):
+        agent = WorldModelMPC(model, CEM(cfg), lambda s, d=shift: Shifted(target, d), relative_step_px=10.0,
+                              proposals=lambda cost, p=proposal: p, success_blocks=4)
+        agent.act(obs)
+        assert agent.last_run == blocks and len(agent.queue) == blocks * 2 - 1
+    assert -20.0 < SUCCESS_COST < -2.5
+    with pytest.raises(ValueError, match="success_blocks"):
+        WorldModelMPC(model, CEM(cfg), lambda s: ActionCost(target), success_blocks=0)
+
+
+def test_keep_plan_goes_on_with_the_last_plan_unless_another_scores_lower():
+    """keep_plan: the second replan also scores the first's plan shifted by the block executed (shift_blocks), so
+    the push plan that won goes on when the new proposals are worse; without it, the new replan's best runs."""
+    from hclsm.planners import CEM, PlannerConfig
+    from hclsm.planners.cem import shift_blocks
+    from hclsm.planners.mpc import WorldModelMPC
+    from tests.test_planning import _tiny
+
+    model = _tiny("cpu")
+    target = torch.tensor([0.6, -0.5])
+    obs = {"pixels": np.full((96, 96, 3), 255, np.uint8), "agent_pos": np.array([100.0, 200.0], np.float32)}
+    cfg = PlannerConfig(samples=8, iterations=1, elites=2, horizon=3, frameskip=2, seed=0)
+    good = torch.stack([target + 0.01 * h for h in range(3)])[None]
+    for keep in (True, False):
+        calls = iter([good, -good])  # the first replan proposes the good plan, the second only a bad one
+        agent = WorldModelMPC(model, CEM(cfg), lambda s: ActionCost(target), relative_step_px=10.0,
+                              proposals=lambda cost, c=calls: next(c), keep_plan=keep)
+        acts = [model.normalizer.normalize(agent.act(obs).astype(np.float64)) for _ in range(3)]
+        assert len(agent.latencies) == 2
+        np.testing.assert_allclose(acts[0], good[0, 0].numpy(), atol=1e-5)
+        assert (np.abs(acts[2] - good[0, 1].numpy()).max() < 1e-5) == keep, acts[2]
+    torch.testing.assert_close(shift_blocks(good[0], 1), good[0, [1, 2, 2]])
+    torch.testing.assert_close(shift_blocks(good[0], 5), good[0, [2, 2, 2]])
+
+
 def test_the_angle_term_gives_a_gradient_where_the_keypoint_distance_is_flat():
     """pose_angle_distance: near 180 deg off, turning the T by 10 deg changes the mean keypoint distance by well
     under 1 px, and with 30 px per rad by about 5 px more; with weight 0 it is pose_distance."""
@@ -129,7 +214,7 @@ def test_the_angle_term_gives_a_gradient_where_the_keypoint_distance_is_flat():
     torch.testing.assert_close(pose_angle_distance(turned, goal, 0.0), pose_distance(turned, goal))
 
 
-def test_angle_weight_and_push_commit_reach_the_agent_and_bad_values_are_refused(dream_checkpoint):
+def test_p2_agent_options_reach_the_agent_and_bad_values_are_refused(dream_checkpoint):
     import argparse
 
     from agents import plan_pusht
@@ -137,9 +222,15 @@ def test_angle_weight_and_push_commit_reach_the_agent_and_bad_values_are_refused
     args = plan_pusht.make_parser().parse_args(["--checkpoint", str(dream_checkpoint), "--device", "cpu",
                                                 "--angle-weight", "30", "--push-commit", "3"])
     agent = plan_pusht.build_agent(args, torch.device("cpu"))[0]
-    assert agent.mpc.proposal_blocks == 3 and agent.angle_px_per_rad == 30.0
-    assert plan_pusht.build_agent(plan_pusht.make_parser().parse_args(
-        ["--checkpoint", str(dream_checkpoint), "--device", "cpu"]), torch.device("cpu"))[0].mpc.proposal_blocks is None
+    assert agent.mpc.proposal_blocks == 3 and agent.task_cost["angle_px_per_rad"] == 30.0
+    default = plan_pusht.build_agent(plan_pusht.make_parser().parse_args(
+        ["--checkpoint", str(dream_checkpoint), "--device", "cpu"]), torch.device("cpu"))[0]
+    assert default.mpc.proposal_blocks is None and default.mpc.success_blocks == plan_pusht.SUCCESS_COMMIT_BLOCKS
+    assert default.push_primitives.detour and not default.mpc.keep_plan
+    old = plan_pusht.build_agent(plan_pusht.make_parser().parse_args(
+        ["--checkpoint", str(dream_checkpoint), "--device", "cpu", "--success-commit", "1", "--no-push-detours",
+         "--keep-plan"]), torch.device("cpu"))[0]
+    assert old.mpc.success_blocks == 1 and not old.push_primitives.detour and old.mpc.keep_plan
     for parse, bad, msg in ((plan_pusht.angle_weight, "-1", "weight >= 0"), (plan_pusht.angle_weight, "inf", "weight"),
                             (plan_pusht.push_commit, "0", "blocks >= 1"), (plan_pusht.push_commit, "2.5", "blocks")):
         with pytest.raises(argparse.ArgumentTypeError, match=msg):
@@ -167,6 +258,36 @@ def test_task_cost_scores_an_ensemble_by_its_worst_member(dream_checkpoint):
         both = TaskCost(model, agent_path=path, block_path=EnsemblePath(tuple(members), now, p, p))
         torch.testing.assert_close(both(PlannedActions(actions)), torch.maximum(*alone))
         assert not torch.allclose(alone[0], alone[1])
+        for how, expect in (("mean", (alone[0] + alone[1]) / 2), ("median", torch.maximum(*alone))):
+            cost = TaskCost(model, agent_path=path, block_path=EnsemblePath(tuple(members), now, p, p), ensemble=how)
+            torch.testing.assert_close(cost(PlannedActions(actions)), expect)
+    with pytest.raises(ValueError, match="ensemble must be one of"):
+        TaskCost(model, ensemble="best")
+
+
+def test_the_stalled_ensemble_scores_only_replans_where_the_block_has_not_moved(dream_checkpoint):
+    """--stalled-ensemble median: the agent's TaskCost takes the median fit once the block reading has moved
+    under STALL_PX for STALL_REPLANS replans short of the goal; while it moves, at the goal, or after a reset, the
+    worst fit."""
+    from agents import plan_pusht
+    from hclsm.geometry import GOAL_POSE
+
+    args = plan_pusht.make_parser().parse_args(["--checkpoint", str(dream_checkpoint), "--device", "cpu",
+                                                "--stalled-ensemble", "median"])
+    agent = plan_pusht.build_agent(args, torch.device("cpu"))[0]
+    off = torch.tensor([200.0, 300.0, 0.3], dtype=torch.float64)
+    still = [agent._ensemble(off + torch.tensor([0.1 * k, 0.0, 0.0])) for k in range(plan_pusht.STALL_REPLANS + 2)]
+    assert still == [{}] * plan_pusht.STALL_REPLANS + [{"ensemble": "median"}] * 2
+    assert agent._ensemble(off + torch.tensor([30.0, 0.0, 0.0])) == {}  # it moved
+    agent.reset()
+    at_goal = torch.as_tensor(GOAL_POSE, dtype=torch.float64)
+    assert all(agent._ensemble(at_goal) == {} for _ in range(plan_pusht.STALL_REPLANS + 2))
+    default = plan_pusht.build_agent(plan_pusht.make_parser().parse_args(
+        ["--checkpoint", str(dream_checkpoint), "--device", "cpu"]), torch.device("cpu"))[0]
+    assert all(default._ensemble(off) == {} for _ in range(plan_pusht.STALL_REPLANS + 2))
+    assert default.task_cost == {"success_coverage": 0.95, "angle_px_per_rad": 0.0, "ensemble": "worst"}
+    with pytest.raises(SystemExit):
+        plan_pusht.make_parser().parse_args(["--stalled-ensemble", "best"])
 
 
 def test_plan_pusht_defaults_p2_to_the_ensemble_and_push_plans_and_p1_to_one_fit(dream_checkpoint, tmp_path):

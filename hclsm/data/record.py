@@ -8,10 +8,18 @@ round of data aggregation, each recorded step a real env step that the results m
     rec = EpisodeRecorder()
     protocols.run_p2(agent, seeds, on_step=rec.step)
     rec.write("runs/recorded")        # states, actions, rewards, as hclsm.data.generate --no-images writes
+    rec.write("runs/recorded.npz")    # the same arrays in one .npz, without lerobot (or PyAV) installed
+
+The .npz form is for machines without lerobot's writer (the GPU image has no PyAV to carry): turn the files
+into one dataset on a machine that has it,
+
+    python -m hclsm.data.record runs/a/recorded.npz runs/b/recorded.npz --out runs/recorded
 """
 
 from __future__ import annotations
 
+import argparse
+import os
 from pathlib import Path
 
 import numpy as np
@@ -49,7 +57,76 @@ class EpisodeRecorder:
         return out
 
     def write(self, out: str | Path, overwrite: bool = False, finished: int | None = None) -> Path:
-        """The recorded episodes as a states-only LeRobot dataset at `out` (hclsm.data.generate.write_episodes)."""
+        """The recorded episodes as a states-only LeRobot dataset at `out` (hclsm.data.generate.write_episodes),
+        or, where `out` ends in .npz, as one .npz file (save_npz) that `python -m hclsm.data.record` converts."""
+        if str(out).endswith(".npz"):
+            return save_npz(out, self.episodes(finished), overwrite=overwrite)
         from hclsm.data.generate import write_episodes
 
         return write_episodes(out, self.episodes(finished), overwrite=overwrite)
+
+
+def save_npz(out: str | Path, episodes: list[dict], overwrite: bool = False) -> Path:
+    """Episodes (dicts as hclsm.data.generate.episode_arrays returns) as one .npz, keys '<k>/<feature>' for the
+    k-th episode; written to a temporary name and renamed, so an interrupted write leaves no .npz behind."""
+    out = Path(out)
+    if not episodes:
+        raise ValueError("no episodes to write")
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"{out} already exists; name a new file (nothing is overwritten)")
+    arrays = {}
+    for k, ep in enumerate(episodes):
+        for name, value in ep.items():
+            arrays[f"{k}/{name}"] = np.asarray(value)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".partial.npz")
+    try:
+        np.savez_compressed(tmp, **arrays)
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return out
+
+
+def load_npz(path: str | Path) -> list[dict]:
+    """save_npz's episodes back, in order, each as the dict it was saved from ('index' and 'policy' as int, str)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file (an .npz that plan_pusht --record FILE.npz wrote)")
+    with np.load(path, allow_pickle=False) as z:
+        keys = list(z.keys())
+        if not keys or any("/" not in k for k in keys):
+            raise ValueError(f"{path} is not an episode file of hclsm.data.record.save_npz (keys {keys[:3]}...)")
+        episodes: dict[int, dict] = {}
+        for key in keys:
+            k, name = key.split("/", 1)
+            episodes.setdefault(int(k), {})[name] = z[key]
+    out = [episodes[k] for k in sorted(episodes)]
+    for ep in out:
+        ep["index"], ep["policy"] = int(ep["index"]), str(ep["policy"])
+    return out
+
+
+def main(argv: list[str] | None = None) -> Path:
+    p = argparse.ArgumentParser(prog="python -m hclsm.data.record",
+                                description="Join .npz episode files (plan_pusht --record FILE.npz) into one "
+                                            "states-only LeRobot dataset, which the dynamics fits read.")
+    p.add_argument("files", nargs="+", help=".npz files of plan_pusht --record FILE.npz (p2_seeds --record-npz)")
+    p.add_argument("--out", required=True, help="dataset folder to create")
+    args = p.parse_args(argv)
+    from hclsm.data.generate import write_episodes
+
+    try:
+        episodes = [ep for f in args.files for ep in load_npz(f)]
+    except (OSError, ValueError) as e:
+        raise SystemExit(f"error: {e}") from None
+    for i, ep in enumerate(episodes):  # one index per episode of the joined dataset
+        ep["index"] = i
+    out = write_episodes(args.out, episodes)
+    print(f"wrote {out}: {len(episodes)} episodes, {sum(len(e['action']) for e in episodes)} env steps "
+          f"from {len(args.files)} files")
+    return out
+
+
+if __name__ == "__main__":
+    main()

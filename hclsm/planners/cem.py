@@ -43,6 +43,14 @@ def episode_seed(seed: int, episode: int) -> int:
     return int(np.random.SeedSequence([seed, episode]).generate_state(2, np.uint64)[0] >> np.uint64(1))
 
 
+def shift_blocks(blocks: torch.Tensor, executed: int) -> torch.Tensor:
+    """(H, 2) plan -> the (H, 2) plan left after `executed` blocks ran, its last block repeated to fill H
+    (TD-MPC2's warm start); executed >= H: the last block held throughout."""
+    H = blocks.shape[0]
+    rest = blocks[min(executed, H - 1):]
+    return torch.cat([rest, rest[-1:].expand(H - rest.shape[0], *blocks.shape[1:])])
+
+
 def expand_blocks(blocks: torch.Tensor, frameskip: int) -> torch.Tensor:
     """(K, H, 2) blocks -> (K, H * frameskip, 2) per-step actions."""
     return blocks.repeat_interleave(frameskip, dim=1)
@@ -66,12 +74,11 @@ class CEM:
             self.gen.manual_seed(episode_seed(self.cfg.seed, episode))
 
     def warm_start(self, executed_blocks: int = 1) -> torch.Tensor:
-        """Previous mean shifted by the executed blocks, the tail repeated (TD-MPC2 style)."""
-        H = self.cfg.horizon
-        if self.mean is None:
-            return torch.zeros(H, 2, device=self.device)
-        m = self.mean[executed_blocks:]
-        return torch.cat([m, m[-1:].expand(H - m.shape[0], 2)]) if m.shape[0] else torch.zeros(H, 2, device=self.device)
+        """Previous mean shifted by the executed blocks, the tail repeated (TD-MPC2 style); zeros before the
+        first plan or once every block of it ran."""
+        if self.mean is None or executed_blocks >= self.cfg.horizon:
+            return torch.zeros(self.cfg.horizon, 2, device=self.device)
+        return shift_blocks(self.mean, executed_blocks)
 
     def _sample(self, mean: torch.Tensor, std: torch.Tensor, K: int) -> torch.Tensor:
         noise = torch.randn(K, *mean.shape, generator=self.gen, device=self.device)

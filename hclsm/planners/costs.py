@@ -190,6 +190,11 @@ def p2_cost(kp_dist: torch.Tensor, coverage: torch.Tensor, success: float = SUCC
     return step.min(1).values + 0.1 * step[:, -1]
 
 
+# (M, K) member scores -> (K,) plan scores. median: the middle member's (of an even count, the worse middle one)
+ENSEMBLE_SCORES = {"worst": lambda s: s.amax(0), "mean": lambda s: s.mean(0),
+                   "median": lambda s: s.sort(0).values[s.shape[0] // 2]}
+
+
 @dataclass
 class TaskCost:
     """P2 cost on imagined trajectories: `p2_cost` plus an approach term (agent to block, px / 256).
@@ -213,8 +218,13 @@ class TaskCost:
     # circled a T 70 px off for 90 steps while the best of its ~240 push plans was predicted to gain 1 px. Off in
     # P2 by default: 30 solved 5 of seeds 1000-1019 against 7 with 0 (2026-12-18, README, session 16)
     angle_px_per_rad: float = 0.0
+    # how an ensemble's members' scores (EnsemblePath) make a plan's: "worst" (a plan is good only if every fit
+    # says so), "median" or "mean" (ENSEMBLE_SCORES)
+    ensemble: str = "worst"
 
     def __post_init__(self):
+        if self.ensemble not in ENSEMBLE_SCORES:
+            raise ValueError(f"ensemble must be one of {sorted(ENSEMBLE_SCORES)}, got {self.ensemble!r}")
         if self.goal_pose is None:
             self.goal_pose = torch.tensor(GOAL_POSE, dtype=torch.float32)
 
@@ -239,5 +249,5 @@ class TaskCost:
         approach = (self.model.normalizer.unnormalize(agent) - pose[..., -1, :2]).norm(dim=-1) / 256.0  # px / 256
         score = p2_cost(dist.flatten(0, -2), coverage.flatten(0, -2), self.success_coverage).view(dist.shape[:-1])
         score = score + self.w_approach * approach
-        # an ensemble's (M, K): the worst member's score (hclsm.world_model.block_dynamics.EnsemblePath)
-        return score.amax(0) if score.dim() == 2 else score
+        # an ensemble's (M, K) (hclsm.world_model.block_dynamics.EnsemblePath): one score per plan
+        return ENSEMBLE_SCORES[self.ensemble](score) if score.dim() == 2 else score

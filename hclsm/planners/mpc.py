@@ -17,10 +17,13 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
-from hclsm.planners.cem import CEM
+from hclsm.planners.cem import CEM, shift_blocks
 from hclsm.planners.costs import PlannedActions
 from hclsm.planners.cuda_graph import GraphedRolloutCost
 
+# A plan cost below this has p2_cost's success bonus (-10) at its best step under every fit: without it a P2 cost is
+# above -2.5 (keypoint distance >= 0, -2 x coverage, a tenth more of that at the last step, the approach term >= 0)
+SUCCESS_COST = -5.0
 COMPILE_BACKEND = "inductor"  # torch.compile backend of compile_step (tests use "eager": tracing only, fast)
 
 
@@ -46,7 +49,7 @@ class WorldModelMPC:
     def __init__(self, model, planner: CEM, make_cost: Callable, context: int = 3, execute_blocks: int = 1,
                  device: str | torch.device = "cpu", cuda_graph: bool | None = None, compile_step: bool = False,
                  relative_step_px: float | None = None, proposals: Callable | None = None,
-                 proposal_blocks: int | None = None):
+                 proposal_blocks: int | None = None, keep_plan: bool = False, success_blocks: int | None = None):
         """cuda_graph: replay each planner iteration's rollout + cost as a CUDA graph (default: on a CUDA
         device; hclsm.planners.cuda_graph). compile_step: imagine with `model.compiled_step()` (fused
         kernels; the first replan compiles, ~1 min on a CPU), the start state's history padded to the
@@ -60,12 +63,24 @@ class WorldModelMPC:
         many blocks of a winning proposal to execute before the next replan (default execute_blocks): a push plan
         is [approach, standoff, push, ...], and replanning after its approach alone let the next replan's best of
         ~240 near-equal plans be another one, so the agent could walk from approach point to approach point. Not P2's
-        default: 3 solved 4 of P2 seeds 1000-1019 against 7 with 1 (2026-12-18, README, session 16)."""
+        default: 3 solved 4 of P2 seeds 1000-1019 against 7 with 1 (2026-12-18, README, session 16). keep_plan:
+        with proposals, also score the rest of the plan executed last (`shift_blocks`), so a push plan goes on
+        unless another plan scores better: without it, P2 seed 1002's agent circled the T at 0.905 coverage from
+        step 115 to 300, through the same approach points every 35 steps, never touching it (replan log,
+        2026-12-18). Not P2's default: 20 of its 50 seeds against 19 without (README, session 17). success_blocks:
+        with proposals, when the plan executed scores below SUCCESS_COST (P2's
+        TaskCost: every fit predicts it passes 0.95 coverage), execute this many of its blocks before replanning:
+        in P2 seed 1002 with push detours, the agent picked a plan that really reached 0.959 at steps 150, 200 and
+        250, and replanned after its first block each time (benchmarks/p2_stall_probe.py, 2026-12-18). With 8 (the
+        whole plan) P2's 50 seeds: 37/50 against 20/50 (CPU, README, session 17)."""
         if relative_step_px is not None and not relative_step_px > 0:
             raise ValueError(f"relative_step_px must be > 0 px (or None for absolute targets), got {relative_step_px}")
         if proposal_blocks is not None and proposal_blocks < 1:
             raise ValueError(f"proposal_blocks must be >= 1 (or None for execute_blocks), got {proposal_blocks}")
         self.relative_step_px, self.proposals, self.proposal_blocks = relative_step_px, proposals, proposal_blocks
+        if success_blocks is not None and success_blocks < 1:
+            raise ValueError(f"success_blocks must be >= 1 (or None), got {success_blocks}")
+        self.keep_plan, self.success_blocks = keep_plan, success_blocks
         self.model, self.planner, self.make_cost = model, planner, make_cost
         self.context, self.execute_blocks, self.device = context, execute_blocks, torch.device(device)
         use_graph = self.device.type == "cuda" if cuda_graph is None else cuda_graph
@@ -109,9 +124,10 @@ class WorldModelMPC:
         step = normalised_step(self.model.normalizer, self.relative_step_px, self.device)
         return lambda blocks: chain_blocks(blocks, anchor, step)
 
-    def _best_of(self, plan: torch.Tensor, proposed: torch.Tensor, cost, state, imagine: bool) -> tuple[torch.Tensor, bool]:
+    def _best_of(self, plan: torch.Tensor, proposed: torch.Tensor, cost, state,
+                 imagine: bool) -> tuple[torch.Tensor, bool, float]:
         """plan (H, 2) and proposed (P, H, 2) absolute normalised targets -> the (H, 2) of them that `cost` scores
-        lowest, all scored in one batch (the plan first, so it wins ties), and whether a proposal won."""
+        lowest, all scored in one batch (the plan first, so it wins ties), whether a proposal won, and its cost."""
         cand = torch.cat([plan[None], proposed]).clamp(-1.0, 1.0)
         actions = cand.repeat_interleave(self.planner.cfg.frameskip, 1)
         if imagine:
@@ -121,7 +137,7 @@ class WorldModelMPC:
             c = cost(PlannedActions(actions))
         i = int(torch.where(torch.isfinite(c), c, torch.full_like(c, float("inf"))).argmin())
         self.proposal_wins += i > 0
-        return cand[i], i > 0
+        return cand[i], i > 0, float(c[i])
 
     @torch.no_grad()
     def act(self, obs: dict) -> np.ndarray:
@@ -159,11 +175,15 @@ class WorldModelMPC:
 
             blocks = targets(self.planner.plan(rollout_cost, self.planner.warm_start(self.last_run))[None])[0]
             proposed = self.proposals(cost) if self.proposals is not None else None
+            if proposed is not None and self.keep_plan and self.last_plan is not None:
+                proposed = torch.cat([shift_blocks(self.last_plan, self.last_run)[None].to(proposed), proposed])
             run = self.execute_blocks
             if proposed is not None:
-                blocks, won = self._best_of(blocks, proposed.to(blocks), cost, state, imagine)
+                blocks, won, best = self._best_of(blocks, proposed.to(blocks), cost, state, imagine)
                 if won and self.proposal_blocks is not None:
                     run = self.proposal_blocks
+                if self.success_blocks is not None and best < SUCCESS_COST:
+                    run = max(run, self.success_blocks)
             if self.device.type == "cuda":
                 torch.cuda.synchronize()
             self.latencies.append(time.perf_counter() - t0)

@@ -15,7 +15,9 @@ Each plan has H blocks of absolute targets (px):
 approach: `approach_px` behind first touch along the push direction; standoff: 2 px behind first touch
 (the agent's centre where its disc meets the edge's line); push: the agent's centre `depth` px past it. Contact points lie every
 `spacing_px` along the T's outer outline (block frame, `hclsm.geometry.TEE_RECTS`), each pushed along
-its inward normal turned by each of `angles_deg`.
+its inward normal turned by each of `angles_deg`. Given the agent's position (`plans(..., agent=)`), a plan whose
+straight walk to its approach point would hit the T starts with up to three waypoints round it (`detours`):
+    [waypoint, ..., approach, standoff, push, ...], cut to H blocks.
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from hclsm.geometry import LENGTH, SCALE, from_block_frame, tee_distance
+from hclsm.geometry import LENGTH, SCALE, from_block_frame, tee_distance, to_block_frame
 
 AGENT_RADIUS_PX = 15.0  # gym_pusht's agent circle
 
@@ -65,6 +67,7 @@ class PushPrimitives:
     angles_deg: tuple[float, ...] = (-30.0, 0.0, 30.0)
     spacing_px: float = 15.0
     approach_px: float = 30.0
+    detour: bool = True  # plans(agent=...): walk round the T where the straight way to a plan's start hits it
 
     def __post_init__(self):
         if not self.depths_px or not all(d > 0 for d in self.depths_px):
@@ -97,11 +100,53 @@ class PushPrimitives:
         clear = tee_distance(torch.as_tensor(local[:, :2])).amin(1).numpy() >= r
         return local[clear]
 
-    def plans(self, block: torch.Tensor, horizon: int) -> torch.Tensor:
+    def plans(self, block: torch.Tensor, horizon: int, agent: torch.Tensor | None = None) -> torch.Tensor:
         """block (3,) px pose -> (P, horizon, 2) px absolute targets, P = len(self), clipped to the table
-        [0, 512]. horizon >= 3 (approach, standoff, push); further blocks hold the push target."""
+        [0, 512]. horizon >= 3 (approach, standoff, push); further blocks hold the push target. agent: (2,) px,
+        the agent's present position: with `detour`, a plan whose straight walk to its approach point would hit
+        the T walks round it (`detours`)."""
         if horizon < 3:
             raise ValueError(f"push primitives need a horizon of >= 3 blocks (approach, standoff, push), got {horizon}")
         local = torch.as_tensor(self._local(horizon), dtype=block.dtype, device=block.device)
+        if agent is not None and self.detour:
+            local = detours(local, to_block_frame(block, agent.to(block)[None])[0])
         world = from_block_frame(block, local.reshape(-1, 2)).reshape(local.shape)
         return world.clamp(0.0, 512.0)
+
+
+# The T's centre of mass in its frame (bar 120 x 30 at y 0..30, stem 30 x 90 below it), and the radius round it that
+# keeps the agent's disc off the T: its farthest point is 81 px away (the stem's bottom corners), plus the disc's
+# 15 px and some margin for the PD controller's overshoot.
+TEE_CENTROID = (0.0, (120 * 30 * 15 + 30 * 90 * 75) / (120 * 30 + 30 * 90))
+DETOUR_RADIUS_PX = 110.0
+DETOUR_STEP_DEG = 60.0  # the chord between two waypoints that far apart stays 95 px from the centre
+
+
+def detours(local: torch.Tensor, agent: torch.Tensor) -> torch.Tensor:
+    """(P, H, 2) plans and the agent's (2,) position, in the block frame -> the plans with each one whose straight
+    walk from the agent to its approach point passes within the agent's radius of the T walking round it first:
+    waypoints on a circle of DETOUR_RADIUS_PX about the T's centre, DETOUR_STEP_DEG apart, the short way round,
+    then the plan's own blocks, cut to H.
+
+    Why: in P2 seed 1002 (2026-12-18, benchmarks/p2_stall_probe.py) the agent stood on the far side of a T at
+    0.905 coverage; all 241 plans it scored either touched nothing or hit the T on the way, so none raised the
+    coverage, and it stayed there for the last 100 steps. P2's 50 seeds (CPU, README, session 17): 20/50 with
+    detours against 19/50 without; with WorldModelMPC's success_blocks as well, 37/50."""
+    P, H, _ = local.shape
+    f = torch.linspace(0.0, 1.0, 16, dtype=local.dtype, device=local.device)[:, None]
+    walk = agent + f[None] * (local[:, :1] - agent)  # (P, 16, 2) along the straight walk to the approach point
+    blocked = tee_distance(walk).amin(1) < AGENT_RADIUS_PX
+    if not blocked.any():
+        return local
+    c = torch.as_tensor(TEE_CENTROID, dtype=local.dtype, device=local.device)
+    start = torch.atan2(agent[1] - c[1], agent[0] - c[0])
+    goal = torch.atan2(local[:, 0, 1] - c[1], local[:, 0, 0] - c[0])
+    turn = torch.remainder(goal - start + torch.pi, 2 * torch.pi) - torch.pi  # (P,) the short way round
+    n = torch.ceil(turn.abs() / np.radians(DETOUR_STEP_DEG)).clamp(min=1).long()  # waypoints per plan
+    out = local.clone()
+    for i in torch.nonzero(blocked)[:, 0].tolist():
+        k = torch.arange(1, int(n[i]) + 1, dtype=local.dtype, device=local.device)
+        a = start + turn[i] * k / n[i]
+        way = c + DETOUR_RADIUS_PX * torch.stack([torch.cos(a), torch.sin(a)], -1)
+        out[i] = torch.cat([way, local[i]])[:H]
+    return out

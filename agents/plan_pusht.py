@@ -78,7 +78,7 @@ CONTACT_PX = 45.0
 STALL_PX, STALL_REPLANS = 2.0, 4
 # P2: blocks of a plan that every fit predicts to pass 0.95 coverage to execute before replanning (--success-commit).
 # With push detours, P2's 50 seeds on this CPU (2026-12-18): 37/50, 0.983 avg max reward; replanning after one
-# block: 20/50, 0.942 (README, session 17)
+# block: 20/50, 0.942; without detours 32/50, 0.961 (README, session 17)
 SUCCESS_COMMIT_BLOCKS = 8
 
 

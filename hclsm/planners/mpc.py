@@ -72,7 +72,8 @@ class WorldModelMPC:
         TaskCost: every fit predicts it passes 0.95 coverage), execute this many of its blocks before replanning:
         in P2 seed 1002 with push detours, the agent picked a plan that really reached 0.959 at steps 150, 200 and
         250, and replanned after its first block each time (benchmarks/p2_stall_probe.py, 2026-12-18). With 8 (the
-        whole plan) P2's 50 seeds: 37/50 against 20/50 (CPU, README, session 17)."""
+        whole plan) P2's 50 seeds: 37/50 against 20/50 with push detours, 32/50 against 19/50 without (CPU,
+        README, session 17)."""
         if relative_step_px is not None and not relative_step_px > 0:
             raise ValueError(f"relative_step_px must be > 0 px (or None for absolute targets), got {relative_step_px}")
         if proposal_blocks is not None and proposal_blocks < 1:

@@ -131,8 +131,9 @@ def detours(local: torch.Tensor, agent: torch.Tensor) -> torch.Tensor:
     Why: in P2 seed 1002 (2026-12-18, benchmarks/p2_stall_probe.py) the agent stood on the far side of a T at
     0.905 coverage; all 241 plans it scored either touched nothing or hit the T on the way, so none raised the
     coverage, and it stayed there for the last 100 steps. P2's 50 seeds (CPU, README, session 17): 20/50 with
-    detours against 19/50 without; with WorldModelMPC's success_blocks as well, 37/50."""
-    P, H, _ = local.shape
+    detours against 19/50 without; with WorldModelMPC's success_blocks as well, 37/50, against 32/50 for
+    success_blocks alone (14 seeds won, 9 lost: the detours' share is not established)."""
+    H = local.shape[1]
     f = torch.linspace(0.0, 1.0, 16, dtype=local.dtype, device=local.device)[:, None]
     walk = agent + f[None] * (local[:, :1] - agent)  # (P, 16, 2) along the straight walk to the approach point
     blocked = tee_distance(walk).amin(1) < AGENT_RADIUS_PX

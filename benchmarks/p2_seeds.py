@@ -95,7 +95,7 @@ def write(out: Path, episodes: list[dict], extra: dict, label: str) -> dict:
     results = [protocols.EpisodeResult(**e) for e in episodes]
     summary = protocols.summarize(results, "p2") | extra
     (out / "results.json").write_text(json.dumps({"summary": summary, "episodes": episodes}, indent=1, default=float))
-    plot_solved(out / "solved.png", results, label)
+    plot_solved(out / "solved.png", results, f"P2 seeds {summary['seeds'][0]}-{summary['seeds'][1]} {label}")
     lo, hi = summary["success_ci95"]
     lat = summary["latency_mean_s"]
     first, last = summary["seeds"]
@@ -125,10 +125,11 @@ def merge(files: list[str], out: Path) -> dict:
     episodes = [e | {"index": i} for i, e in enumerate(episodes)]
     out.mkdir(parents=True, exist_ok=True)
     seeds = [episodes[0]["extra"]["seed"], episodes[-1]["extra"]["seed"]]
-    return write(out, episodes, {"seeds": seeds, "merged_from": list(files)}, f"(merged from {len(files)} files)")
+    label = f"(merged from {len(files)} file{'s' if len(files) > 1 else ''})"
+    return write(out, episodes, {"seeds": seeds, "merged_from": list(files)}, label)
 
 
-def plot_solved(path: Path, results: list, label: str) -> None:
+def plot_solved(path: Path, results: list, title: str) -> None:
     """OUT/solved.png: the fraction of the episodes solved by each env step, and the episodes' median coverage."""
     import matplotlib
 
@@ -150,7 +151,7 @@ def plot_solved(path: Path, results: list, label: str) -> None:
     ax.axhline(0.95, color="k", ls="--", lw=0.8, label="success coverage (0.95)")
     ax.set_xlabel("env step")
     ax.set_ylim(0, 1)
-    ax.set_title(f"P2, {len(results)} episodes {label}"[:90], fontsize=9)
+    ax.set_title(title[:90], fontsize=9)
     ax.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
     fig.savefig(path, dpi=100)

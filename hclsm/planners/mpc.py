@@ -189,6 +189,7 @@ class WorldModelMPC:
                 torch.cuda.synchronize()
             self.latencies.append(time.perf_counter() - t0)
             self.last_plan, self.last_state = blocks, state
+            run = min(run, blocks.shape[0])  # success_blocks may ask for more blocks than the plan has
             self.last_run = run  # the next replan's warm start shifts CEM's mean by the blocks executed
             steps = blocks[:run].repeat_interleave(fs, 0)
             self.queue = list(steps.cpu().numpy())

@@ -23,6 +23,7 @@ straight walk to its approach point would hit the T starts with up to three wayp
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -137,17 +138,19 @@ def detours(local: torch.Tensor, agent: torch.Tensor) -> torch.Tensor:
     f = torch.linspace(0.0, 1.0, 16, dtype=local.dtype, device=local.device)[:, None]
     walk = agent + f[None] * (local[:, :1] - agent)  # (P, 16, 2) along the straight walk to the approach point
     blocked = tee_distance(walk).amin(1) < AGENT_RADIUS_PX
-    if not blocked.any():
-        return local
     c = torch.as_tensor(TEE_CENTROID, dtype=local.dtype, device=local.device)
     start = torch.atan2(agent[1] - c[1], agent[0] - c[0])
     goal = torch.atan2(local[:, 0, 1] - c[1], local[:, 0, 0] - c[0])
     turn = torch.remainder(goal - start + torch.pi, 2 * torch.pi) - torch.pi  # (P,) the short way round
-    n = torch.ceil(turn.abs() / np.radians(DETOUR_STEP_DEG)).clamp(min=1).long()  # waypoints per plan
-    out = local.clone()
-    for i in torch.nonzero(blocked)[:, 0].tolist():
-        k = torch.arange(1, int(n[i]) + 1, dtype=local.dtype, device=local.device)
-        a = start + turn[i] * k / n[i]
-        way = c + DETOUR_RADIUS_PX * torch.stack([torch.cos(a), torch.sin(a)], -1)
-        out[i] = torch.cat([way, local[i]])[:H]
-    return out
+    n = torch.ceil(turn.abs() / np.radians(DETOUR_STEP_DEG)).clamp(min=1).long()  # (P,) waypoints per plan
+    # every plan's waypoints at once (one replan scores ~240 plans, ~190 of them detoured from behind the T), as
+    # many as the longest way round needs: no read of n back from a GPU on the replan's path
+    k = torch.arange(1, math.ceil(180.0 / DETOUR_STEP_DEG) + 1, dtype=local.dtype, device=local.device)
+    a = start + turn[:, None] * k / n[:, None]  # (P, W) the waypoints' angles
+    way = c + DETOUR_RADIUS_PX * torch.stack([torch.cos(a), torch.sin(a)], -1)  # (P, W, 2)
+    # block j of a detoured plan: waypoint j while j < n, then the plan's own block j - n
+    j = torch.arange(H, device=local.device)[None].expand(len(local), H)
+    own = local.gather(1, (j - n[:, None]).clamp(min=0)[..., None].expand(-1, -1, 2))
+    ways = way.gather(1, j.clamp(max=way.shape[1] - 1)[..., None].expand(-1, -1, 2))
+    detoured = torch.where((j < n[:, None])[..., None], ways, own)
+    return torch.where(blocked[:, None, None], detoured, local)

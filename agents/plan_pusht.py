@@ -34,12 +34,13 @@ from hclsm.planners.costs import (  # noqa: E402
     ENSEMBLE_SCORES,
     SUCCESS_COVERAGE,
     GoalCost,
+    GoalStateCost,
     TaskCost,
     pose_distance,
     pose_to_world,
 )
 from hclsm.planners.mpc import WorldModelMPC  # noqa: E402
-from hclsm.planners.push_primitives import PushPrimitives  # noqa: E402
+from hclsm.planners.push_primitives import PushPrimitives, reach_plan  # noqa: E402
 from hclsm.world_model.agent_dynamics import AgentDynamics, AgentPath  # noqa: E402
 from hclsm.world_model.block_dynamics import BlockPath, EnsemblePath  # noqa: E402
 
@@ -82,6 +83,12 @@ STALL_PX, STALL_REPLANS = 2.0, 4
 SUCCESS_COMMIT_BLOCKS = 8
 
 
+# P1's state cost: the agent's share of the distance outside the success test (--goal-agent-weight). P1's 50 val20
+# pairs, CEM 16 x 3, horizon 5, CPU (2026-12-18, README, session 18): 30/50 at 1 (32 at 64 x 3), 35 at 0.3, 39 and 35
+# (planner seeds 0 and 1) at 0.1, 36 at 0
+GOAL_AGENT_WEIGHT = 0.1
+
+
 class RandomAgent:
     def __init__(self, seed: int = 0):
         self.seed, self.rng = seed, np.random.default_rng(seed)
@@ -111,7 +118,16 @@ class ModelAgent:
                  block_dynamics=None, fine_step: tuple[float, float] | None = None,
                  task_cost: dict | None = None, push_primitives: PushPrimitives | None = None,
                  proposal_blocks: int | None = None, keep_plan: bool = False, stalled_ensemble: str | None = None,
-                 success_blocks: int | None = None):
+                 success_blocks: int | None = None, goal_cost: str = "slots", goal_state_cost: dict | None = None):
+        # P1: "slots" (GoalCost: the world model's imagined final state) or "state" (GoalStateCost: P1's distance
+        # along the agent and block dynamics' paths, which needs both and the reader), and GoalStateCost's settings
+        if goal_cost not in ("slots", "state"):
+            raise ValueError(f"goal_cost must be 'slots' or 'state', got {goal_cost!r}")
+        if goal_cost == "state" and (reader is None or agent_dynamics is None or block_dynamics is None):
+            raise ValueError("goal_cost 'state' reads the goal with the state reader and rolls the agent and block "
+                             "dynamics: it needs all three")
+        self.goal_cost, self.goal_state_cost = goal_cost, goal_state_cost or {}
+        self.goal_agent_px: torch.Tensor | None = None  # P1: the goal image's agent position (px), as read
         # P2: TaskCost's settings (success_coverage, angle_px_per_rad, ensemble, ...), as goal_weights are P1's
         self.task_cost = task_cost or {}
         self.stalled_ensemble = stalled_ensemble  # P2: TaskCost's ensemble while the block stalls (_ensemble)
@@ -136,9 +152,13 @@ class ModelAgent:
 
     def _make_cost(self, state):
         offsets = self._offsets(state)
-        cost = (TaskCost(self.model, **offsets, **self.task_cost | self._ensemble(offsets["block_now"]))
-                if self.protocol == "p2"
-                else GoalCost(self.model, **self.goal_cost_args, **self.goal_weights, **offsets))
+        if self.protocol == "p2":
+            cost = TaskCost(self.model, **offsets, **self.task_cost | self._ensemble(offsets["block_now"]))
+        elif self.goal_cost == "state" and offsets["block_path"] is not None:
+            cost = GoalStateCost(self.model, self.goal_agent_px, self.goal_cost_args["goal_pose"], offsets["agent_path"],
+                                 offsets["block_path"], offsets["block_now"], **self.goal_state_cost)
+        else:  # (the state cost before the first observed agent position too: no agent path to roll yet)
+            cost = GoalCost(self.model, **self.goal_cost_args, **self.goal_weights, **offsets)
         if self.fine_step is not None and self.relative_step_px is not None and cost.block_now is not None:
             # read by WorldModelMPC._targets after this call, at the same replan
             near = pose_distance(cost.block_now, cost.goal_pose.to(cost.block_now.device)).item() < self.fine_step[1]
@@ -159,11 +179,15 @@ class ModelAgent:
         return {"ensemble": self.stalled_ensemble} if stalled else {}
 
     def _push_plans(self, cost) -> torch.Tensor | None:
-        """(P, H, 2) normalised push plans around the cost's present block pose (P2 with a reader), else None."""
-        if self.protocol != "p2" or cost.block_now is None:
+        """(P, H, 2) normalised push plans around the cost's present block pose (P2, or P1's state cost, with a
+        reader), else None; in P1 one more, the walk to the goal image's agent position (reach_plan)."""
+        if cost.block_now is None or not (self.protocol == "p2" or isinstance(cost, GoalStateCost)):
             return None
         agent = torch.as_tensor(self.mpc.agent_px[-1], dtype=torch.float32) if self.mpc.agent_px else None
-        px = self.push_primitives.plans(cost.block_now.float(), self.mpc.planner.cfg.horizon, agent)
+        block, H = cost.block_now.float(), self.mpc.planner.cfg.horizon
+        px = self.push_primitives.plans(block, H, agent)
+        if isinstance(cost, GoalStateCost) and agent is not None:
+            px = torch.cat([reach_plan(block, cost.goal_agent.float().cpu(), H, agent), px])
         return self.model.normalizer.normalize(px).float()
 
     def _offsets(self, state) -> dict:
@@ -219,6 +243,7 @@ class ModelAgent:
                 agent_px, pose = (v[0] for v in self.reader.read(f))
                 agent = self.model.normalizer.normalize(agent_px.double()).float()
             self.goal_cost_args = dict(goal_slots=g.slots[0], goal_alive=g.alive[0], goal_agent=agent, goal_pose=pose)
+            self.goal_agent_px = self.model.normalizer.unnormalize(agent.double()).float()
 
     def act(self, obs, env):
         return self.mpc.act(obs)
@@ -301,9 +326,19 @@ def build_agent(args, device):
         blocks = needs(chosen(args.block_dynamics), reader is not None and dyn is not None, "--block-dynamics",
                        "rolls the block from the reader's present pose along the agent dynamics' path; it needs "
                        "--reader and --agent-dynamics", "block dynamics off: they need the state reader and the agent dynamics")
-        blocks = load_block_dynamics_option(blocks, args.protocol, device)
+        # the shipped ensemble where the cost scores plans by their worst fit: P2, and P1's state cost (the default)
+        blocks = load_block_dynamics_option(blocks, args.protocol == "p2" or args.goal_cost != "slots", device)
     except (CheckpointError, ValueError) as e:
         raise SystemExit(f"error: {e}") from None
+    goal_cost = "slots"
+    if args.protocol == "p1":  # the state cost by default where its parts are there, else the slot cost with a note
+        goal_cost = args.goal_cost or ("state" if None not in (reader, dyn, blocks) else "slots")
+        if goal_cost == "state" and None in (reader, dyn, blocks):
+            raise SystemExit("error: --goal-cost state reads the goal image with the state reader and rolls the agent "
+                             "and block dynamics: drop --reader/--agent-dynamics/--block-dynamics none, or use "
+                             "--goal-cost slots")
+        if goal_cost == "slots" and args.goal_cost is None:
+            print("P1 cost: the slot cost (GoalCost); the state cost needs the reader and both dynamics", file=sys.stderr)
     return ModelAgent(model, planner, args.protocol, device, compile_step=args.compile,
                       goal_weights=args.goal_weights, relative_step_px=args.relative_step,
                       correct_agent=args.correct_agent, reader=reader, agent_dynamics=dyn,
@@ -312,20 +347,25 @@ def build_agent(args, device):
                                  "ensemble": args.ensemble},
                       proposal_blocks=args.push_commit, keep_plan=args.keep_plan, success_blocks=args.success_commit,
                       stalled_ensemble=args.stalled_ensemble,
-                      push_primitives=(PushPrimitives(detour=args.push_detours)
-                                       if args.push_primitives and args.protocol == "p2" else None)), model
+                      goal_cost=goal_cost,
+                      goal_state_cost={"success_margin": args.goal_margin, "agent_weight": args.goal_agent_weight,
+                                       "ensemble": args.ensemble},
+                      push_primitives=(PushPrimitives(depths_px=args.push_depths or PushPrimitives.depths_px,
+                                                      detour=args.push_detours)
+                                       if args.push_primitives and (args.protocol == "p2" or goal_cost == "state")
+                                       else None)), model
 
 
-def load_block_dynamics_option(value, protocol: str, device):
-    """--block-dynamics after chosen(): False -> None; None (shipped) -> P2: the shipped ensemble (three fits,
-    DEFAULT_ENSEMBLE), P1: the first fit alone (the setting P1 was measured with); "A,B,..." -> an ensemble
-    of those files ("shipped" among them: the first fit); one path -> that fit."""
+def load_block_dynamics_option(value, ensemble: bool, device):
+    """--block-dynamics after chosen(): False -> None; None (shipped) -> with `ensemble` (P2, P1's state cost) the
+    shipped ensemble (three fits, DEFAULT_ENSEMBLE), else (P1's slot cost) the first fit alone (the setting it was
+    measured with); "A,B,..." -> an ensemble of those files ("shipped" among them: the first fit); one path -> that fit."""
     from hclsm.world_model.block_dynamics import DEFAULT_ENSEMBLE, load_block_dynamics
 
     if value is False:
         return None
     if value is None:
-        files = DEFAULT_ENSEMBLE if protocol == "p2" else (None,)
+        files = DEFAULT_ENSEMBLE if ensemble else (None,)
     else:
         files = tuple(None if f.strip().lower() == "shipped" else f.strip() for f in value.split(","))
     fits = tuple(load_block_dynamics(f, device) for f in files)
@@ -385,6 +425,22 @@ def coverage_fraction(text: str) -> float:
 def angle_weight(text: str) -> float:
     """--angle-weight PX_PER_RAD: a finite number >= 0."""
     return checked_number(text, lambda v: np.isfinite(v) and v >= 0, "a weight >= 0 in px per rad of angle error, e.g. 30")
+
+
+def agent_weight(text: str) -> float:
+    """--goal-agent-weight W: a number in [0, 1]."""
+    return checked_number(text, lambda v: 0 <= v <= 1, "a weight in [0, 1], e.g. 0.3")
+
+
+def goal_margin(text: str) -> float:
+    """--goal-margin FRACTION: a number in (0, 2]."""
+    return checked_number(text, lambda v: 0 < v <= 2, "a fraction of P1's tolerances in (0, 2], e.g. 0.8")
+
+
+def push_depths(text: str) -> tuple[float, ...]:
+    """--push-depths "D1,D2,...": finite numbers of px > 0."""
+    return tuple(checked_number(v, lambda d: np.isfinite(d) and d > 0, "a push depth in px > 0, e.g. 3,8,20")
+                 for v in text.split(","))
 
 
 def push_commit(text: str) -> int:
@@ -459,8 +515,20 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="out/plan_pusht")
     p.add_argument("--no-video", action="store_true")
     p.add_argument("--goal-weights", type=goal_weights, default=None, metavar="W_SLOTS,W_AGENT,W_POSE",
-                   help="p1, hclsm agent: weights of GoalCost's three terms (slot-set distance to the goal image's "
+                   help="p1 with --goal-cost slots: weights of GoalCost's three terms (slot-set distance to the goal image's "
                         "slots, agent-head distance, block-pose keypoint distance per px); default 1,30,0.02")
+    p.add_argument("--goal-cost", choices=("slots", "state"), default=None,
+                   help="p1, hclsm agent: 'state' (default where the reader and both dynamics are on): GoalStateCost, "
+                        "P1's own distance at every step of the agent and block dynamics' paths, with push plans and "
+                        "--success-commit as in p2; 'slots' (the default before session 18): GoalCost, the world "
+                        "model's imagined final state against the goal image's slots, agent and block")
+    p.add_argument("--goal-margin", type=goal_margin, default=1.0, metavar="FRACTION",
+                   help="p1 with --goal-cost state: the fraction of P1's tolerances (20 px, 20 deg) that the "
+                        "predicted errors must be within to count as success (GoalStateCost.success_margin); default 1")
+    p.add_argument("--goal-agent-weight", type=agent_weight, default=GOAL_AGENT_WEIGHT, metavar="W",
+                   help="p1 with --goal-cost state: the agent's error's weight in the distance the cost minimises "
+                        f"outside the success test (GoalStateCost.agent_weight, in [0, 1]); default {GOAL_AGENT_WEIGHT:g}; "
+                        "1: P1's own distance")
     p.add_argument("--relative-step", type=step_px, default=RELATIVE_STEP_PX, metavar="PX",
                    help="hclsm agent: plan each action block as a move of at most PX px from the previous block's "
                         "target (the offline data's policies move the target at most 40 px from the agent per step); "
@@ -481,13 +549,18 @@ def make_parser() -> argparse.ArgumentParser:
                    help="p2, hclsm agent: add PX_PER_RAD px per rad of the T's angle error to the cost's keypoint "
                         "distance, which is flat in the angle near 180 deg (TaskCost.angle_px_per_rad); default 0")
     p.add_argument("--push-primitives", action=argparse.BooleanOptionalAction, default=True,
-                   help="p2, hclsm agent (default on): also score push plans to points of the T's outline at each "
-                        "replan (hclsm.planners.push_primitives) and execute the best plan")
+                   help="p2 and p1's state cost, hclsm agent (default on): also score push plans to points of the T's "
+                        "outline at each replan (hclsm.planners.push_primitives; p1: and a walk to the goal's agent "
+                        "position) and execute the best plan")
     p.add_argument("--success-commit", type=push_commit, default=SUCCESS_COMMIT_BLOCKS, metavar="BLOCKS",
-                   help="p2, hclsm agent with push primitives: when every fit predicts the best plan passes 0.95 "
-                        "coverage, execute up to this many of its blocks before replanning (WorldModelMPC "
+                   help="hclsm agent with push primitives: when every fit predicts the best plan passes 0.95 "
+                        "coverage (p2) or P1's test (p1), execute up to this many of its blocks before replanning (WorldModelMPC "
                         f"success_blocks); default {SUCCESS_COMMIT_BLOCKS}, the whole plan at the CPU's horizon (5) and "
                         "the GPU's (8); 1: replan after one block, as before 2026-12-18")
+    p.add_argument("--push-depths", type=push_depths, default=None, metavar="D1,D2,...",
+                   help="hclsm agent with push primitives: how far past first touch each push plan drives the agent's "
+                        "centre, px; default 3,8,20. P1's goals are often 50 px away or more, but 3,8,20,40,70 solved "
+                        "34 and 35 of its 50 pairs against 35 and 39 (CPU, 2026-12-18, README, session 18)")
     p.add_argument("--push-detours", action=argparse.BooleanOptionalAction, default=True,
                    help="p2, hclsm agent with push primitives (default on): a push plan whose straight walk to its "
                         "start would hit the T walks round it first (hclsm.planners.push_primitives.detours)")
@@ -499,7 +572,7 @@ def make_parser() -> argparse.ArgumentParser:
                         "push goes on unless another plan scores better (WorldModelMPC keep_plan); default off "
                         "(20 of P2's 50 seeds against 19 without, session 17)")
     p.add_argument("--ensemble", choices=sorted(ENSEMBLE_SCORES), default="worst",
-                   help="p2, hclsm agent with several block-dynamics fits: score a plan by its worst fit's score "
+                   help="p2 and p1's state cost, with several block-dynamics fits: score a plan by its worst fit's score "
                         "(default), the median or the mean")
     p.add_argument("--stalled-ensemble", choices=sorted(ENSEMBLE_SCORES), default=None,
                    help=f"p2, as --ensemble, at the replans where the block reading has moved less than {STALL_PX:g} "
@@ -519,10 +592,11 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--block-dynamics", default="shipped", metavar="PATH",
                    help="hclsm agent with the reader and agent dynamics: the learned contact dynamics of the block "
                         "(python -m hclsm.training.fit_block_dynamics) that the costs roll the block with along the "
-                        "predicted agent path, in place of the model's pose head; 'shipped' (default): P2 the three "
-                        "checkpoints/block_dynamics_finepush_s*.pt, P1 checkpoints/block_dynamics.pt; 'none': the pose head (then --relative-step 20 suits it); "
-                        "several comma-separated files (e.g. shipped,runs/bd1.pt): an ensemble, P2 scoring each plan "
-                        "by its worst member")
+                        "predicted agent path, in place of the model's pose head; 'shipped' (default): P2 and P1's state cost "
+                        "the three checkpoints/block_dynamics_finepush_s*.pt, P1's slot cost checkpoints/block_dynamics.pt; "
+                        "'none': the pose head (then --relative-step 20 suits it); "
+                        "several comma-separated files (e.g. shipped,runs/bd1.pt): an ensemble, P2 and P1's state cost "
+                        "scoring each plan by its worst member")
     p.add_argument("--pose-refiner", default="shipped", metavar="PATH",
                    help="hclsm agent with the reader: the pose refiner (python -m hclsm.training.fit_pose_refiner) "
                         "that refines the reader's block pose on the present frame (and P1's goal image) in 3 steps; "

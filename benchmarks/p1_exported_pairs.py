@@ -7,7 +7,10 @@
 `export` writes the protocol's pairs (`protocols.p1_pairs`, pair seed 0) as arrays; `run` rebuilds
 them and runs `protocols.run_p1` with the agent `agents/plan_pusht.py` builds from the arguments
 after `--` (its own command line, `--protocol p1` implied), printing one line per pair and writing
-the same summary + episodes JSON as plan_pusht.py.
+the same summary + episodes JSON as plan_pusht.py. `plot` draws several runs' fraction of pairs solved
+by each env step in one figure:
+
+    python benchmarks/p1_exported_pairs.py plot --out solved.png "old=a.json,b.json" "new=c.json"
 """
 
 from __future__ import annotations
@@ -74,6 +77,43 @@ def run(pairs_path: str, out: str, n: int | None, agent_args: list[str], skip: i
     return summary
 
 
+def plot_solved(runs: list[str], out: str) -> dict[str, list[float]]:
+    """runs: "LABEL=FILE[,FILE...]" (the files of one run joined) -> `out` (.png): the fraction of that run's pairs
+    solved by each of P1's 50 env steps, one line per run. Returns {label: fractions} (index 0: before any step)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    curves = {}
+    for run_arg in runs:
+        label, sep, files = run_arg.partition("=")
+        if not sep or not files:
+            raise SystemExit(f"error: {run_arg!r} is not LABEL=FILE[,FILE...]")
+        episodes = []
+        for f in files.split(","):
+            if not Path(f).is_file():
+                raise SystemExit(f"error: {f}: no such file (a results JSON of `run`)")
+            episodes += json.loads(Path(f).read_text())["episodes"]
+        solved = np.zeros(protocols.P1_BUDGET + 1)
+        for e in episodes:
+            if e["success"]:  # a P1 episode stops at the step it first passes
+                solved[e["steps"]:] += 1.0 / len(episodes)
+        curves[label] = solved.tolist()
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    for label, solved in curves.items():
+        ax.plot(np.arange(len(solved)), solved, lw=2, label=f"{label} ({solved[-1]:.2f})")
+    ax.set_xlabel("env step")
+    ax.set_ylabel("pairs solved")
+    ax.set_ylim(0, 1)
+    ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return curves
+
+
 def main(argv=None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
     agent_args = argv[argv.index("--") + 1:] if "--" in argv else []
@@ -89,9 +129,14 @@ def main(argv=None) -> None:
     r.add_argument("--out", required=True)
     r.add_argument("--first", type=int, default=None, help="only N pairs (from --skip on)")
     r.add_argument("--skip", type=int, default=0, help="leave out the first N pairs (to split a run over processes)")
+    g = sub.add_parser("plot")
+    g.add_argument("--out", required=True, help="the .png to write")
+    g.add_argument("runs", nargs="+", metavar="LABEL=FILE[,FILE...]")
     a = p.parse_args(argv)
     if a.cmd == "export":
         export(a.data, a.out, a.pairs)
+    elif a.cmd == "plot":
+        plot_solved(a.runs, a.out)
     else:
         run(a.pairs, a.out, a.first, agent_args, a.skip)
 

@@ -179,7 +179,7 @@ def test_p2_compare_pairs_seeds_and_tests_the_seeds_solved_by_one_run_alone(tmp_
     assert (r["seeds"], r["left_out"], r["solved_a"], r["solved_b"]) == (5, 1, 2, 3)
     assert r["b_only"] == [1001, 1002] and r["a_only"] == [1000]
     assert r["sign_test_p"] == 1.0  # 2 against 1: P(X <= 1 | n = 3) * 2 = 1
-    assert abs(r["max_reward_diff"] - (-0.2 + 0.5 + 0.5 - 0.2 + 0.0) / 5) < 1e-12
+    assert r["score"] == "max_reward" and abs(r["diff"] - (-0.2 + 0.5 + 0.5 - 0.2 + 0.0) / 5) < 1e-12
     assert "B alone: 2 [1001, 1002]" in capsys.readouterr().out
     assert abs(sign_test(16, 8) - 0.1516) < 1e-4 and sign_test(5, 0) == 0.0625 and sign_test(0, 0) == 1.0
     other = results(tmp_path / "c.json", {2000: 1.0})
@@ -187,6 +187,24 @@ def test_p2_compare_pairs_seeds_and_tests_the_seeds_solved_by_one_run_alone(tmp_
         main([a, other])
     with pytest.raises(SystemExit, match="no such file"):
         main([a, str(tmp_path / "nope.json")])
+    # P1: pairs keyed by (episode, start), a run given in parts, the final distance compared
+    def p1(path, finals):  # {(episode, start): final distance}; solved below 1
+        eps = [asdict(protocols.EpisodeResult(i, d < 1, 50, 0.0, 0.0, [], [], {"episode": k[0], "start": k[1],
+                                                                                "final_distance": d}))
+               for i, (k, d) in enumerate(finals.items())]
+        path.write_text(json.dumps({"episodes": eps}))
+        return str(path)
+
+    a1, a2 = p1(tmp_path / "p1a.json", {(0, 5): 2.0, (0, 9): 0.5}), p1(tmp_path / "p1b.json", {(3, 1): 3.0})
+    b1 = p1(tmp_path / "p1c.json", {(0, 5): 0.8, (0, 9): 0.7, (3, 1): 1.5})
+    r = main([f"{a1},{a2}", b1])
+    assert (r["seeds"], r["solved_a"], r["solved_b"], r["b_only"]) == (3, 1, 2, [(0, 5)]) and r["score"] == "final_distance"
+    assert abs(r["diff"] - (-1.2 + 0.2 - 1.5) / 3) < 1e-12
+    with pytest.raises(SystemExit, match="in the run twice"):
+        main([f"{a1},{a1}", b1])
+    (tmp_path / "bad.json").write_text(json.dumps({"episodes": [{"index": 0, "extra": {}}]}))
+    with pytest.raises(SystemExit, match="neither a reset seed"):
+        main([str(tmp_path / "bad.json"), b1])
 
 
 def test_contact_gate_keeps_an_untouched_block_where_it_is():
@@ -704,3 +722,34 @@ def test_p2_stall_probe_plays_every_scored_plan_from_the_exact_state(dream_check
     assert r["really_best"]["true_best_coverage"] == max(r["true_best_coverage"])
     with pytest.raises(SystemExit):
         p2_stall_probe.main(["--steps", "a,b", "--out", str(tmp_path)])
+
+
+def test_p1_exported_pairs_round_trip_and_the_solved_by_step_plot(tiny_dataset, tmp_path):
+    """export -> load_pairs gives back protocols.p1_pairs' pairs exactly; plot draws each run's solved-by-step curve
+    from the step each pair first passed, and names a bad run argument."""
+    import json
+
+    from benchmarks.p1_exported_pairs import export, load_pairs, plot_solved
+
+    npz = tmp_path / "pairs.npz"
+    export(str(tiny_dataset[0]), str(npz), 4)
+    want = protocols.p1_pairs(PushTClips.open(tiny_dataset[0]), 4, seed=0)
+    got = load_pairs(str(npz), None)
+    assert [(p.episode, p.start) for p in got] == [(p.episode, p.start) for p in want]
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_array_equal(g.goal_state, w.goal_state)
+        np.testing.assert_array_equal(g.actions, w.actions)
+    assert [(p.episode, p.start) for p in load_pairs(str(npz), 2, skip=1)] == [(p.episode, p.start) for p in want[1:3]]
+
+    def run_file(name, steps):  # steps: the step each pair was solved at, None for a failure
+        eps = [{"success": s is not None, "steps": 50 if s is None else s} for s in steps]
+        (tmp_path / name).write_text(json.dumps({"episodes": eps}))
+        return str(tmp_path / name)
+
+    a, b = run_file("a.json", [3, None]), run_file("b.json", [10, 50])
+    curves = plot_solved([f"two={a},{b}", f"one={a}"], str(tmp_path / "solved.png"))
+    assert (tmp_path / "solved.png").stat().st_size > 0
+    assert curves["two"][2] == 0.0 and curves["two"][3] == 0.25 and curves["two"][10] == 0.5 and curves["two"][50] == 0.75
+    assert curves["one"][-1] == 0.5
+    with pytest.raises(SystemExit, match="LABEL=FILE"):
+        plot_solved([a], str(tmp_path / "x.png"))

@@ -290,7 +290,7 @@ def test_the_stalled_ensemble_scores_only_replans_where_the_block_has_not_moved(
         plan_pusht.make_parser().parse_args(["--stalled-ensemble", "best"])
 
 
-def test_plan_pusht_defaults_p2_to_the_ensemble_and_push_plans_and_p1_to_one_fit(dream_checkpoint, tmp_path):
+def test_plan_pusht_defaults_p2_to_the_ensemble_and_push_plans_and_p1_slots_to_one_fit(dream_checkpoint, tmp_path):
     from agents import plan_pusht
     from hclsm.world_model.block_dynamics import BlockDynamics, BlockDynamicsConfig, save_block_dynamics
 
@@ -302,7 +302,7 @@ def test_plan_pusht_defaults_p2_to_the_ensemble_and_push_plans_and_p1_to_one_fit
     assert isinstance(p2.block_dynamics, tuple) and len(p2.block_dynamics) == 3
     assert isinstance(p2.push_primitives, PushPrimitives) and p2.mpc.proposals is not None
     assert p2.episode_extra() == {"push_plans_executed": 0}
-    p1 = agent("--protocol", "p1")
+    p1 = agent("--protocol", "p1", "--goal-cost", "slots")  # P1's slot cost (its default before session 18)
     assert not isinstance(p1.block_dynamics, tuple) and p1.push_primitives is None and p1.mpc.proposals is None
     assert agent("--no-push-primitives").push_primitives is None
     bd = tmp_path / "bd.pt"

@@ -5,6 +5,8 @@
 - `pose_distance`: mean T-keypoint distance (px) between predicted and goal block poses; `pose_angle_distance`
   adds a term linear in the angle error, which the keypoint distance is flat in near 180 deg.
 - `GoalCost`: P1 (reach a goal image): slot-set + agent position + block keypoint terms at the final state.
+- `p1_cost`, `GoalStateCost`: P1 on the agent and block dynamics alone: P1's own distance (position error per
+  20 px + angle error per pi/9) at every imagined step, the best step, a bonus where it passes P1's test.
 - `p2_cost`: the P2 score of a trajectory from its keypoint distances and coverages: its best step.
 - `TaskCost`: P2 (push the T onto its target) on the model: `p2_cost` of the predicted block pose and
   of the coverage the reward head implies, plus an approach term (reach the block before pushing it).
@@ -18,6 +20,7 @@ from __future__ import annotations
 
 import functools
 import itertools
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -250,4 +253,71 @@ class TaskCost:
         score = p2_cost(dist.flatten(0, -2), coverage.flatten(0, -2), self.success_coverage).view(dist.shape[:-1])
         score = score + self.w_approach * approach
         # an ensemble's (M, K) (hclsm.world_model.block_dynamics.EnsemblePath): one score per plan
+        return ENSEMBLE_SCORES[self.ensemble](score) if score.dim() == 2 else score
+
+
+# P1's success test (hclsm.eval.protocols.P1_POS_TOL, P1_ANGLE_TOL): the (agent xy, block xy) 4-vector within 20 px
+# of the goal's and the block's angle within pi/9; a test checks these match the protocol's
+P1_POS_PX, P1_ANGLE_RAD = 20.0, math.pi / 9
+
+
+def p1_cost(agent_px: torch.Tensor, block_px: torch.Tensor, angle: torch.Tensor, margin: float = 1.0,
+            agent_weight: float = 1.0) -> torch.Tensor:
+    """(K, L) agent and block position errors (px) and angle error (rad, >= 0) -> (K,) cost of each trajectory.
+
+    Per step: P1's distance (hclsm.eval.protocols.p1_distance: the (agent, block) 4-vector's norm / 20 px +
+    angle / (pi / 9)) with the agent's error weighed by `agent_weight`, minus 10 where P1's own test passes with
+    `margin` times its tolerances (a planner on a model that is not exact may ask for less than the test's 20 px
+    and 20 deg). The trajectory scores its best step plus a tenth of its last, as p2_cost: P1 succeeds at the first
+    step that passes, and among plans that get there alike the one that stays wins."""
+    pos = torch.hypot(agent_px, block_px)
+    ok = (pos < margin * P1_POS_PX) & (angle < margin * P1_ANGLE_RAD)
+    step = torch.hypot(agent_weight * agent_px, block_px) / P1_POS_PX + angle / P1_ANGLE_RAD - 10.0 * ok.to(pos.dtype)
+    return step.min(1).values + 0.1 * step[:, -1]
+
+
+@dataclass
+class GoalStateCost:
+    """P1 cost on the agent and block dynamics alone, no slots and no imagining: `p1_cost` of the agent path
+    (hclsm.world_model.agent_dynamics.AgentPath) and the block poses rolled along it (BlockPath, or an
+    EnsemblePath scored member by member and combined by `ensemble`, as TaskCost), against the goal image's
+    agent position and block pose as the state reader reads them.
+
+    Why: GoalCost scores the final imagined state only, so a plan that passes through the goal and drifts off
+    scores as badly as one that never got there, and its slot term needs the world model to imagine every
+    candidate (2.7 s per 64 x 3 replan on this CPU, session 14), which ruled out P2's push plans and larger searches."""
+
+    model: object
+    goal_agent: torch.Tensor  # (2,) px
+    goal_pose: torch.Tensor  # (3,) px
+    agent_path: Callable
+    block_path: Callable
+    block_now: torch.Tensor | None = None  # (3,) px, the block's present pose (push plans are built round it)
+    # what the imagined errors must be within, as a fraction of P1's tolerances, to earn the success bonus
+    success_margin: float = 1.0
+    # the agent's share of the distance outside the success test. Why below 1: the agent walks to its goal in a few
+    # blocks once the T is placed, but a plan that walks there first must come back to push; at 1, in pair 31 the
+    # agent stood at its goal 200 px from a T it had still to turn (CPU, 2026-12-18, README, session 18)
+    agent_weight: float = 1.0
+    ensemble: str = "worst"
+    reads_imagination = False  # the cost reads only the trajectory's actions: the planner gives it PlannedActions
+
+    def __post_init__(self):
+        if self.ensemble not in ENSEMBLE_SCORES:
+            raise ValueError(f"ensemble must be one of {sorted(ENSEMBLE_SCORES)}, got {self.ensemble!r}")
+        if not 0 < self.success_margin <= 2:
+            raise ValueError(f"success_margin must be in (0, 2], got {self.success_margin}")
+        if not 0 <= self.agent_weight <= 1:
+            raise ValueError(f"agent_weight must be in [0, 1], got {self.agent_weight}")
+
+    def __call__(self, traj) -> torch.Tensor:
+        n = self.model.normalizer
+        agent = n.unnormalize(self.agent_path(traj.actions))  # (K, H, 2) px
+        pose = self.block_path(agent, n.unnormalize(traj.actions))  # (K, H, 3) or (M, K, H, 3) px
+        goal_agent, goal = self.goal_agent.to(pose), self.goal_pose.to(pose)
+        agent_err = (agent - goal_agent).norm(dim=-1).expand(pose.shape[:-1])  # (K, H) or (M, K, H)
+        block_err = (pose[..., :2] - goal[:2]).norm(dim=-1)
+        angle = wrap_angle(pose[..., 2] - goal[2]).abs()
+        score = p1_cost(agent_err.flatten(0, -2), block_err.flatten(0, -2), angle.flatten(0, -2), self.success_margin,
+                        self.agent_weight).view(block_err.shape[:-1])
         return ENSEMBLE_SCORES[self.ensemble](score) if score.dim() == 2 else score

@@ -21,8 +21,9 @@ from hclsm.planners.cem import CEM, shift_blocks
 from hclsm.planners.costs import PlannedActions
 from hclsm.planners.cuda_graph import GraphedRolloutCost
 
-# A plan cost below this has p2_cost's success bonus (-10) at its best step under every fit: without it a P2 cost is
-# above -2.5 (keypoint distance >= 0, -2 x coverage, a tenth more of that at the last step, the approach term >= 0)
+# A plan cost below this has the success bonus (-10) at its best step under every fit: without it a P2 cost is above
+# -2.5 (keypoint distance >= 0, -2 x coverage, a tenth more of that at the last step, the approach term >= 0) and a P1
+# one (hclsm.planners.costs.p1_cost) >= 0; with it, a P1 cost is below -8
 SUCCESS_COST = -5.0
 COMPILE_BACKEND = "inductor"  # torch.compile backend of compile_step (tests use "eager": tracing only, fast)
 
@@ -69,11 +70,12 @@ class WorldModelMPC:
         step 115 to 300, through the same approach points every 35 steps, never touching it (replan log,
         2026-12-18). Not P2's default: 20 of its 50 seeds against 19 without (README, session 17). success_blocks:
         with proposals, when the plan executed scores below SUCCESS_COST (P2's
-        TaskCost: every fit predicts it passes 0.95 coverage), execute this many of its blocks before replanning:
+        TaskCost: every fit predicts it passes 0.95 coverage; P1's GoalStateCost: P1's test), execute this many of
+        its blocks before replanning:
         in P2 seed 1002 with push detours, the agent picked a plan that really reached 0.959 at steps 150, 200 and
         250, and replanned after its first block each time (benchmarks/p2_stall_probe.py, 2026-12-18). With 8 (the
         whole plan) P2's 50 seeds: 37/50 against 20/50 with push detours, 32/50 against 19/50 without (CPU,
-        README, session 17)."""
+        README, session 17); P1's 50 pairs with the state cost: 30/50 against 23/50 (README, session 18)."""
         if relative_step_px is not None and not relative_step_px > 0:
             raise ValueError(f"relative_step_px must be > 0 px (or None for absolute targets), got {relative_step_px}")
         if proposal_blocks is not None and proposal_blocks < 1:

@@ -154,3 +154,12 @@ def detours(local: torch.Tensor, agent: torch.Tensor) -> torch.Tensor:
     ways = way.gather(1, j.clamp(max=way.shape[1] - 1)[..., None].expand(-1, -1, 2))
     detoured = torch.where((j < n[:, None])[..., None], ways, own)
     return torch.where(blocked[:, None, None], detoured, local)
+
+
+def reach_plan(block: torch.Tensor, target: torch.Tensor, horizon: int, agent: torch.Tensor) -> torch.Tensor:
+    """block (3,) px pose, target and agent (2,) px -> (1, horizon, 2) px: every block's target `target`, with
+    `detours`' waypoints first where the straight walk there from `agent` would hit the T. P1's last move: its goal
+    puts the agent somewhere, often beside the T it has just pushed, and the push plans end inside the T's outline."""
+    local = to_block_frame(block, target.to(block)[None]).expand(horizon, 2)[None]
+    local = detours(local, to_block_frame(block, agent.to(block)[None])[0])
+    return from_block_frame(block, local.reshape(-1, 2)).reshape(local.shape).clamp(0.0, 512.0)

@@ -1,0 +1,156 @@
+"""P1's state cost (hclsm.planners.costs.p1_cost, GoalStateCost), its reach plan and its command line."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from hclsm.eval import protocols
+from hclsm.geometry import tee_distance, to_block_frame
+from hclsm.planners.costs import P1_ANGLE_RAD, P1_POS_PX, GoalStateCost, PlannedActions, p1_cost
+from hclsm.planners.push_primitives import AGENT_RADIUS_PX, reach_plan
+
+
+def test_p1_cost_is_the_protocols_distance_at_the_best_step_with_a_bonus_where_it_passes():
+    assert (P1_POS_PX, P1_ANGLE_RAD) == (protocols.P1_POS_TOL, protocols.P1_ANGLE_TOL)
+    pos = torch.tensor([[60.0, 30.0, 10.0, 40.0],  # passes at step 2, then drifts off
+                        [60.0, 50.0, 40.0, 30.0],  # never passes, ends closest
+                        [60.0, 15.0, 15.0, 15.0]])  # near enough in position, the angle never
+    agent, block = 0.6 * pos, 0.8 * pos  # the 4-vector's norm is pos
+    ang = torch.tensor([[0.3, 0.2, 0.1, 0.2], [0.3, 0.2, 0.1, 0.05], [0.5, 0.5, 0.5, 0.5]])
+    got = p1_cost(agent, block, ang)
+    step = pos / 20.0 + ang / (math.pi / 9)
+    ok = (pos < 20.0) & (ang < math.pi / 9)
+    want = (step - 10.0 * ok).min(1).values + 0.1 * (step - 10.0 * ok)[:, -1]
+    torch.testing.assert_close(got, want)
+    assert got[0] < -8 < got[1] and got.argsort().tolist() == [0, 1, 2]
+    # each step's distance is the protocol's own (p1_distance) for states with those errors
+    state, goal = np.zeros(10), np.zeros(10)
+    state[0], state[2], state[6] = 8.0, 0.1, 6.0  # block 8 px and 0.1 rad off, agent 6 px
+    one = float(p1_cost(torch.tensor([[6.0]]), torch.tensor([[8.0]]), torch.tensor([[0.1]])))
+    assert math.isclose(one + 10.0 * 1.1, 1.1 * protocols.p1_distance(state, goal), rel_tol=1e-6)
+    # a margin below 1 asks for more than the test: 15 px passes at 1, not at 0.5
+    zero = torch.zeros(1, 4)
+    assert p1_cost(agent[2:], block[2:], zero, 1.0) < -8 < p1_cost(agent[2:], block[2:], zero, 0.5)
+    # agent_weight: the agent's error counts less outside the test, and the test itself is unchanged
+    far_agent, placed = torch.tensor([[200.0, 200.0]]), torch.tensor([[5.0, 5.0]])
+    assert float(p1_cost(far_agent, placed, zero[:, :2], agent_weight=0.25)) == pytest.approx(1.1 * math.hypot(50, 5) / 20)
+    assert float(p1_cost(placed, placed, zero[:, :2], agent_weight=0.25)) < -8
+
+
+def test_goal_state_cost_scores_the_paths_it_rolls_and_an_ensemble_by_its_worst_member(dream_checkpoint):
+    from hclsm.training.checkpoint import load_model
+    from hclsm.world_model.block_dynamics import BlockDynamics, BlockDynamicsConfig, BlockPath, EnsemblePath
+
+    model = load_model(dream_checkpoint)
+    n = model.normalizer
+    members = []
+    for seed in (1, 2):
+        torch.manual_seed(seed)
+        dyn = BlockDynamics(BlockDynamicsConfig(hidden=16, layers=1))
+        torch.nn.init.normal_(dyn.mlp[-1].weight, std=0.3)
+        members.append(dyn)
+    now, p = torch.tensor([250.0, 240.0, 0.6]), n.unnormalize(torch.tensor([0.0, -0.1]))
+    actions = torch.tensor([[[0.0, -0.1]] * 4, [[0.05, 0.0]] * 4, [[-0.1, -0.05]] * 4])
+    path = lambda a: a  # noqa: E731  (the agent is at its target)
+    goal_agent, goal_pose = torch.tensor([260.0, 230.0]), torch.tensor([255.0, 250.0, 0.5])
+    with torch.no_grad():
+        alone = []
+        for m in members:
+            cost = GoalStateCost(model, goal_agent, goal_pose, path, BlockPath(m, now, p, p))
+            assert cost.reads_imagination is False
+            alone.append(cost(PlannedActions(actions)))
+            # by hand: P1's errors of the agent path and the rolled block poses, step by step
+            agent = n.unnormalize(actions)
+            pose = m.rollout(now, p, p, agent, agent)
+            a_err, b_err = (agent - goal_agent).norm(dim=-1), (pose[..., :2] - goal_pose[:2]).norm(dim=-1)
+            ang = (pose[..., 2] - goal_pose[2] + math.pi).remainder(2 * math.pi).sub(math.pi).abs()
+            torch.testing.assert_close(alone[-1], p1_cost(a_err, b_err, ang))
+        assert not torch.allclose(alone[0], alone[1])
+        both = GoalStateCost(model, goal_agent, goal_pose, path, EnsemblePath(tuple(members), now, p, p))
+        torch.testing.assert_close(both(PlannedActions(actions)), torch.maximum(*alone))
+    with pytest.raises(ValueError, match="ensemble must be one of"):
+        GoalStateCost(model, goal_agent, goal_pose, path, both.block_path, ensemble="best")
+    with pytest.raises(ValueError, match="success_margin must be in"):
+        GoalStateCost(model, goal_agent, goal_pose, path, both.block_path, success_margin=0.0)
+    with pytest.raises(ValueError, match="agent_weight must be in"):
+        GoalStateCost(model, goal_agent, goal_pose, path, both.block_path, agent_weight=1.5)
+
+
+def test_reach_plan_walks_straight_when_the_way_is_clear_and_round_the_tee_when_not():
+    block = torch.tensor([256.0, 256.0, 0.0], dtype=torch.float64)
+    target = torch.tensor([256.0, 150.0], dtype=torch.float64)  # above the bar
+    clear = reach_plan(block, target, 5, torch.tensor([100.0, 150.0], dtype=torch.float64))
+    assert clear.shape == (1, 5, 2) and torch.allclose(clear[0], target.expand(5, 2))
+    agent = torch.tensor([256.0, 420.0], dtype=torch.float64)  # below the stem: the straight way crosses the T
+    plan = reach_plan(block, target, 5, agent)[0]
+    assert torch.allclose(plan[-1], target) and not torch.allclose(plan[0], target)
+    pts = torch.cat([agent[None], plan])
+    f = torch.linspace(0, 1, 32, dtype=pts.dtype)[None, :, None]
+    legs = pts[:-1, None] + f * (pts[1:, None] - pts[:-1, None])
+    assert float(tee_distance(to_block_frame(block, legs.reshape(-1, 2))).amin()) >= AGENT_RADIUS_PX
+
+
+def test_p1_state_cost_options_build_its_agent_and_bad_values_are_refused(dream_checkpoint):
+    import argparse
+
+    from agents import plan_pusht
+
+    def agent(*extra):
+        args = plan_pusht.make_parser().parse_args(["--checkpoint", str(dream_checkpoint), "--device", "cpu",
+                                                    "--protocol", "p1", *extra])
+        return plan_pusht.build_agent(args, torch.device("cpu"))[0]
+
+    state = agent("--goal-cost", "state", "--goal-margin", "0.8", "--ensemble", "median", "--goal-agent-weight", "0.5")
+    assert state.goal_cost == "state"
+    assert state.goal_state_cost == {"success_margin": 0.8, "agent_weight": 0.5, "ensemble": "median"}
+    assert isinstance(state.block_dynamics, tuple) and len(state.block_dynamics) == 3  # the shipped ensemble
+    assert state.push_primitives is not None and state.mpc.proposals is not None
+    assert state.push_primitives.depths_px == (3.0, 8.0, 20.0)
+    assert agent("--goal-cost", "state", "--push-depths", "3,40").push_primitives.depths_px == (3.0, 40.0)
+    assert agent("--goal-cost", "state", "--no-push-primitives").push_primitives is None
+    default = agent()  # the state cost, its agent weight GOAL_AGENT_WEIGHT, the ensemble and push plans
+    assert default.goal_cost == "state" and default.goal_state_cost["agent_weight"] == plan_pusht.GOAL_AGENT_WEIGHT
+    assert isinstance(default.block_dynamics, tuple) and default.push_primitives is not None
+    slots = agent("--goal-cost", "slots")
+    assert slots.goal_cost == "slots" and slots.push_primitives is None and not isinstance(slots.block_dynamics, tuple)
+    assert agent("--reader", "none").goal_cost == "slots"  # the default falls back where its parts are off
+    with pytest.raises(SystemExit, match="--goal-cost state reads the goal image with the state reader"):
+        agent("--goal-cost", "state", "--block-dynamics", "none")
+    for bad in ("0", "2.5", "x"):
+        with pytest.raises(argparse.ArgumentTypeError, match="fraction of P1's tolerances"):
+            plan_pusht.goal_margin(bad)
+    for bad in ("3,0", "3,x", "inf"):
+        with pytest.raises(argparse.ArgumentTypeError, match="push depth in px > 0"):
+            plan_pusht.push_depths(bad)
+    for bad in ("-0.1", "1.5", "x"):
+        with pytest.raises(argparse.ArgumentTypeError, match=r"weight in \[0, 1\]"):
+            plan_pusht.agent_weight(bad)
+
+
+def test_the_state_cost_agent_plans_a_p1_pair_with_push_and_reach_plans(dream_checkpoint, tiny_dataset):
+    """One P1 pair in the simulator: every replan scores the reach plan and the push plans beside CEM's, on the
+    agent and block dynamics alone (no imagining), and the episode's result carries P1's distances."""
+    from agents import plan_pusht
+    from hclsm.data.clips import PushTClips
+
+    args = plan_pusht.make_parser().parse_args(["--checkpoint", str(dream_checkpoint), "--device", "cpu",
+                                                "--protocol", "p1", "--goal-cost", "state", "--samples", "8",
+                                                "--iterations", "1", "--elites", "2"])
+    agent = plan_pusht.build_agent(args, torch.device("cpu"))[0]
+    scored = []
+    make_cost = agent.mpc.make_cost
+
+    def spy(state):
+        cost = make_cost(state)
+        scored.append((type(cost).__name__, agent._push_plans(cost).shape))
+        return cost
+
+    agent.mpc.make_cost = spy
+    pair = protocols.p1_pairs(PushTClips.open(tiny_dataset[0]), 1, seed=0)
+    res = protocols.run_p1(agent, pair)[0]
+    assert res.steps == 50 or res.success
+    assert scored and all(name == "GoalStateCost" for name, _ in scored)
+    assert all(shape[0] == len(agent.push_primitives) + 1 and shape[1:] == (5, 2) for _, shape in scored)
+    assert np.isfinite(res.extra["final_distance"]) and agent.latencies

@@ -13,6 +13,7 @@ decoding of its current state | its imagined state at the end of the plan), and 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -103,7 +104,8 @@ class RandomAgent:
 
 
 class ModelAgent:
-    """WorldModelMPC with the protocol's cost: GoalCost from the goal image (P1) or TaskCost (P2).
+    """WorldModelMPC with the protocol's cost: from the goal image GoalStateCost or GoalCost (P1, `goal_cost`
+    "state" or "slots"), or TaskCost (P2).
 
     Both costs shift imagined agent readings by the agent head's error on the observed obs["agent_pos"]
     (correct_agent). With a `reader` (hclsm.world_model.state_reader, or a pose_refiner.RefinedReader) they also shift imagined block poses
@@ -118,7 +120,8 @@ class ModelAgent:
                  block_dynamics=None, fine_step: tuple[float, float] | None = None,
                  task_cost: dict | None = None, push_primitives: PushPrimitives | None = None,
                  proposal_blocks: int | None = None, keep_plan: bool = False, stalled_ensemble: str | None = None,
-                 success_blocks: int | None = None, goal_cost: str = "slots", goal_state_cost: dict | None = None):
+                 success_blocks: int | None = None, goal_cost: str = "slots", goal_state_cost: dict | None = None,
+                 search_one_fit: bool = False):
         # P1: "slots" (GoalCost: the world model's imagined final state) or "state" (GoalStateCost: P1's distance
         # along the agent and block dynamics' paths, which needs both and the reader), and GoalStateCost's settings
         if goal_cost not in ("slots", "state"):
@@ -147,7 +150,8 @@ class ModelAgent:
         self.mpc = WorldModelMPC(model, planner, self._make_cost, device=device, compile_step=compile_step,
                                  relative_step_px=relative_step_px,
                                  proposals=self._push_plans if push_primitives is not None else None,
-                                 proposal_blocks=proposal_blocks, keep_plan=keep_plan, success_blocks=success_blocks)
+                                 proposal_blocks=proposal_blocks, keep_plan=keep_plan, success_blocks=success_blocks,
+                                 search_cost=self._one_fit if search_one_fit else None)
         self.latencies = self.mpc.latencies
 
     def _make_cost(self, state):
@@ -164,6 +168,17 @@ class ModelAgent:
             near = pose_distance(cost.block_now, cost.goal_pose.to(cost.block_now.device)).item() < self.fine_step[1]
             self.mpc.relative_step_px = self.fine_step[0] if near else self.relative_step_px
         return cost
+
+    @staticmethod
+    def _one_fit(cost):
+        """The cost with an ensemble's block path (EnsemblePath) cut to its first fit (BlockPath), for CEM's search
+        (WorldModelMPC search_cost): a third of the block-dynamics work per candidate with three fits. Costs
+        without one are returned as they are."""
+        path = getattr(cost, "block_path", None)
+        if not isinstance(path, EnsemblePath):
+            return cost
+        one = BlockPath(path.members[0], path.block_now, path.p_prev, path.p_now)
+        return dataclasses.replace(cost, block_path=one)
 
     def _ensemble(self, block_now: torch.Tensor | None) -> dict:
         """{"ensemble": stalled_ensemble} while the block stalls short of the goal (STALL_PX, STALL_REPLANS), else
@@ -347,7 +362,7 @@ def build_agent(args, device):
                                  "ensemble": args.ensemble},
                       proposal_blocks=args.push_commit, keep_plan=args.keep_plan, success_blocks=args.success_commit,
                       stalled_ensemble=args.stalled_ensemble,
-                      goal_cost=goal_cost,
+                      goal_cost=goal_cost, search_one_fit=args.search_one_fit,
                       goal_state_cost={"success_margin": args.goal_margin, "agent_weight": args.goal_agent_weight,
                                        "ensemble": args.ensemble},
                       push_primitives=(PushPrimitives(depths_px=args.push_depths or PushPrimitives.depths_px,
@@ -574,6 +589,10 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--ensemble", choices=sorted(ENSEMBLE_SCORES), default="worst",
                    help="p2 and p1's state cost, with several block-dynamics fits: score a plan by its worst fit's score "
                         "(default), the median or the mean")
+    p.add_argument("--search-one-fit", action=argparse.BooleanOptionalAction, default=False,
+                   help="hclsm agent with several block-dynamics fits and push primitives: CEM's iterations score "
+                        "their candidates with the first fit alone, and the plan executed is the best of CEM's and "
+                        "the push plans under the whole ensemble (a third of the work per iteration); default off")
     p.add_argument("--stalled-ensemble", choices=sorted(ENSEMBLE_SCORES), default=None,
                    help=f"p2, as --ensemble, at the replans where the block reading has moved less than {STALL_PX:g} "
                         f"px over the last {STALL_REPLANS} replans short of the goal; default: as --ensemble")

@@ -51,3 +51,20 @@ def dream_checkpoint(tmp_path_factory):
     save_atomic({"format": FORMAT, "config": cfg.to_dict(), "normalizer": ActionNormalizer.world().to_dict(),
                  "model": m.state_dict()}, path)
     return path
+
+
+@pytest.fixture
+def two_block_fits():
+    """Two untrained block-dynamics fits whose last layers are scaled up so that they disagree: an ensemble to
+    score plans with (hclsm.world_model.block_dynamics.EnsemblePath)."""
+    import torch
+
+    from hclsm.world_model.block_dynamics import BlockDynamics, BlockDynamicsConfig
+
+    members = []
+    for seed in (1, 2):
+        torch.manual_seed(seed)
+        dyn = BlockDynamics(BlockDynamicsConfig(hidden=16, layers=1))
+        torch.nn.init.normal_(dyn.mlp[-1].weight, std=0.3)
+        members.append(dyn)
+    return members

@@ -39,18 +39,14 @@ def test_p1_cost_is_the_protocols_distance_at_the_best_step_with_a_bonus_where_i
     assert float(p1_cost(placed, placed, zero[:, :2], agent_weight=0.25)) < -8
 
 
-def test_goal_state_cost_scores_the_paths_it_rolls_and_an_ensemble_by_its_worst_member(dream_checkpoint):
+def test_goal_state_cost_scores_the_paths_it_rolls_and_an_ensemble_by_its_worst_member(dream_checkpoint,
+                                                                                         two_block_fits):
     from hclsm.training.checkpoint import load_model
-    from hclsm.world_model.block_dynamics import BlockDynamics, BlockDynamicsConfig, BlockPath, EnsemblePath
+    from hclsm.world_model.block_dynamics import BlockPath, EnsemblePath
 
     model = load_model(dream_checkpoint)
     n = model.normalizer
-    members = []
-    for seed in (1, 2):
-        torch.manual_seed(seed)
-        dyn = BlockDynamics(BlockDynamicsConfig(hidden=16, layers=1))
-        torch.nn.init.normal_(dyn.mlp[-1].weight, std=0.3)
-        members.append(dyn)
+    members = two_block_fits
     now, p = torch.tensor([250.0, 240.0, 0.6]), n.unnormalize(torch.tensor([0.0, -0.1]))
     actions = torch.tensor([[[0.0, -0.1]] * 4, [[0.05, 0.0]] * 4, [[-0.1, -0.05]] * 4])
     path = lambda a: a  # noqa: E731  (the agent is at its target)

@@ -120,6 +120,57 @@ def test_mpc_executes_a_proposal_only_when_it_scores_lower():
         assert (np.abs(chosen - target.numpy()).max() < 1e-5) == bool(wins)
 
 
+def test_search_cost_scores_cems_candidates_and_the_full_cost_the_final_choice():
+    """WorldModelMPC(search_cost=): CEM's iterations call the search cost only; the plan executed is the best of
+    CEM's and the proposals under the full cost, which here prefers the proposal the search cost would not."""
+    from hclsm.planners import CEM, PlannerConfig
+    from hclsm.planners.mpc import WorldModelMPC
+    from tests.test_planning import _tiny
+
+    model = _tiny("cpu")
+    full_target, search_target = torch.tensor([0.6, -0.5]), torch.tensor([-0.6, 0.5])
+    calls = {"search": 0, "full": 0}
+
+    class Counted(ActionCost):
+        def __init__(self, target, name):
+            super().__init__(target)
+            self.name = name
+
+        def __call__(self, traj):
+            calls[self.name] += len(traj.actions)
+            return super().__call__(traj)
+
+    obs = {"pixels": np.full((96, 96, 3), 255, np.uint8), "agent_pos": np.array([100.0, 200.0], np.float32)}
+    cfg = PlannerConfig(samples=8, iterations=2, elites=2, horizon=3, frameskip=2, seed=0)
+    proposal = torch.cat([full_target.expand(1, 3, 2), search_target.expand(1, 3, 2)])
+    agent = WorldModelMPC(model, CEM(cfg), lambda s: Counted(full_target, "full"), relative_step_px=10.0,
+                          proposals=lambda cost: proposal, search_cost=lambda cost: Counted(search_target, "search"))
+    act = agent.act(obs)
+    assert calls == {"search": 8 * 2, "full": 1 + 2}  # CEM's samples x iterations; its plan + the two proposals
+    np.testing.assert_allclose(model.normalizer.normalize(act.astype(np.float64)), full_target.numpy(), atol=1e-5)
+
+
+def test_one_fit_cuts_an_ensemble_cost_to_its_first_fit(dream_checkpoint, two_block_fits):
+    from agents import plan_pusht
+    from hclsm.planners.costs import PlannedActions, TaskCost
+    from hclsm.training.checkpoint import load_model
+    from hclsm.world_model.block_dynamics import BlockPath, EnsemblePath
+
+    model = load_model(dream_checkpoint)
+    now, p = torch.tensor([250.0, 240.0, 0.6]), model.normalizer.unnormalize(torch.tensor([0.0, -0.1]))
+    path = lambda a: a  # noqa: E731
+    cost = TaskCost(model, agent_path=path, block_path=EnsemblePath(tuple(two_block_fits), now, p, p))
+    one = plan_pusht.ModelAgent._one_fit(cost)
+    assert isinstance(one.block_path, BlockPath) and one.block_path.dynamics is two_block_fits[0]
+    actions = torch.tensor([[[0.0, -0.1]] * 4, [[0.05, 0.0]] * 4])
+    alone = TaskCost(model, agent_path=path, block_path=BlockPath(two_block_fits[0], now, p, p))
+    torch.testing.assert_close(one(PlannedActions(actions)), alone(PlannedActions(actions)))
+    assert plan_pusht.ModelAgent._one_fit(alone) is alone
+    args = plan_pusht.make_parser().parse_args(["--checkpoint", str(dream_checkpoint), "--device", "cpu",
+                                                "--search-one-fit"])
+    assert plan_pusht.build_agent(args, torch.device("cpu"))[0].mpc.search_cost is not None
+
+
 def test_a_winning_proposal_runs_proposal_blocks_before_the_next_replan():
     """proposal_blocks=3: a proposal that wins is executed for 3 blocks (its approach, standoff and first push),
     CEM's plan for execute_blocks (1); the next replan comes after them, its warm start shifted by as many."""
@@ -237,18 +288,13 @@ def test_p2_agent_options_reach_the_agent_and_bad_values_are_refused(dream_check
             parse(bad)
 
 
-def test_task_cost_scores_an_ensemble_by_its_worst_member(dream_checkpoint):
+def test_task_cost_scores_an_ensemble_by_its_worst_member(dream_checkpoint, two_block_fits):
     from hclsm.planners.costs import PlannedActions, TaskCost
     from hclsm.training.checkpoint import load_model
-    from hclsm.world_model.block_dynamics import BlockDynamics, BlockDynamicsConfig, BlockPath, EnsemblePath
+    from hclsm.world_model.block_dynamics import BlockPath, EnsemblePath
 
     model = load_model(dream_checkpoint)
-    members = []
-    for seed in (1, 2):
-        torch.manual_seed(seed)
-        dyn = BlockDynamics(BlockDynamicsConfig(hidden=16, layers=1))
-        torch.nn.init.normal_(dyn.mlp[-1].weight, std=0.3)
-        members.append(dyn)
+    members = two_block_fits
     now, p = torch.tensor([250.0, 240.0, 0.6]), model.normalizer.unnormalize(torch.tensor([0.0, -0.1]))
     actions = torch.tensor([[[0.0, -0.1]] * 4, [[0.05, 0.0]] * 4, [[-0.1, -0.05]] * 4])
     path = lambda a: a  # noqa: E731  (the agent is at its target)

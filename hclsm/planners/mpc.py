@@ -50,7 +50,8 @@ class WorldModelMPC:
     def __init__(self, model, planner: CEM, make_cost: Callable, context: int = 3, execute_blocks: int = 1,
                  device: str | torch.device = "cpu", cuda_graph: bool | None = None, compile_step: bool = False,
                  relative_step_px: float | None = None, proposals: Callable | None = None,
-                 proposal_blocks: int | None = None, keep_plan: bool = False, success_blocks: int | None = None):
+                 proposal_blocks: int | None = None, keep_plan: bool = False, success_blocks: int | None = None,
+                 search_cost: Callable | None = None):
         """cuda_graph: replay each planner iteration's rollout + cost as a CUDA graph (default: on a CUDA
         device; hclsm.planners.cuda_graph). compile_step: imagine with `model.compiled_step()` (fused
         kernels; the first replan compiles, ~1 min on a CPU), the start state's history padded to the
@@ -75,7 +76,9 @@ class WorldModelMPC:
         in P2 seed 1002 with push detours, the agent picked a plan that really reached 0.959 at steps 150, 200 and
         250, and replanned after its first block each time (benchmarks/p2_stall_probe.py, 2026-12-18). With 8 (the
         whole plan) P2's 50 seeds: 37/50 against 20/50 with push detours, 32/50 against 19/50 without (CPU,
-        README, session 17); P1's 50 pairs with the state cost: 30/50 against 23/50 (README, session 18)."""
+        README, session 17); P1's 50 pairs with the state cost: 30/50 against 23/50 (README, session 18).
+        search_cost: cost -> a cheaper cost that CEM's iterations score with (e.g. one block-dynamics fit of an
+        ensemble); the plan executed is still the best of CEM's and the proposals under `cost`."""
         if relative_step_px is not None and not relative_step_px > 0:
             raise ValueError(f"relative_step_px must be > 0 px (or None for absolute targets), got {relative_step_px}")
         if proposal_blocks is not None and proposal_blocks < 1:
@@ -83,7 +86,7 @@ class WorldModelMPC:
         self.relative_step_px, self.proposals, self.proposal_blocks = relative_step_px, proposals, proposal_blocks
         if success_blocks is not None and success_blocks < 1:
             raise ValueError(f"success_blocks must be >= 1 (or None), got {success_blocks}")
-        self.keep_plan, self.success_blocks = keep_plan, success_blocks
+        self.keep_plan, self.success_blocks, self.search_cost = keep_plan, success_blocks, search_cost
         self.model, self.planner, self.make_cost = model, planner, make_cost
         self.context, self.execute_blocks, self.device = context, execute_blocks, torch.device(device)
         use_graph = self.device.type == "cuda" if cuda_graph is None else cuda_graph
@@ -165,16 +168,17 @@ class WorldModelMPC:
             fs = self.planner.cfg.frameskip
             targets = self._targets(state)
 
-            imagine = getattr(cost, "reads_imagination", True)
+            search = cost if self.search_cost is None else self.search_cost(cost)
+            imagine = getattr(search, "reads_imagination", True)
 
             def rollout_cost(actions):  # the planner's samples are clamped to [-1, 1]: no per-call checks
                 if self.relative_step_px is not None:  # (K, H * fs, 2): each block repeated fs times
                     actions = targets(actions[:, ::fs]).repeat_interleave(fs, 1)
                 if not imagine:  # the cost reads the actions alone (TaskCost with agent and block dynamics)
-                    return cost(PlannedActions(actions))
+                    return search(PlannedActions(actions))
                 if self.graphed is not None:
-                    return self.graphed(rep, cost, actions)
-                return cost(self.model.rollout(rep, actions, self.step))
+                    return self.graphed(rep, search, actions)
+                return search(self.model.rollout(rep, actions, self.step))
 
             blocks = targets(self.planner.plan(rollout_cost, self.planner.warm_start(self.last_run))[None])[0]
             proposed = self.proposals(cost) if self.proposals is not None else None
@@ -182,7 +186,8 @@ class WorldModelMPC:
                 proposed = torch.cat([shift_blocks(self.last_plan, self.last_run)[None].to(proposed), proposed])
             run = self.execute_blocks
             if proposed is not None:
-                blocks, won, best = self._best_of(blocks, proposed.to(blocks), cost, state, imagine)
+                blocks, won, best = self._best_of(blocks, proposed.to(blocks), cost, state,
+                                                  getattr(cost, "reads_imagination", True))
                 if won and self.proposal_blocks is not None:
                     run = self.proposal_blocks
                 if self.success_blocks is not None and best < SUCCESS_COST:

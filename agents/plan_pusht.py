@@ -362,7 +362,8 @@ def build_agent(args, device):
                                  "ensemble": args.ensemble},
                       proposal_blocks=args.push_commit, keep_plan=args.keep_plan, success_blocks=args.success_commit,
                       stalled_ensemble=args.stalled_ensemble,
-                      goal_cost=goal_cost, search_one_fit=args.search_one_fit,
+                      goal_cost=goal_cost,
+                      search_one_fit=args.protocol == "p1" if args.search_one_fit is None else args.search_one_fit,
                       goal_state_cost={"success_margin": args.goal_margin, "agent_weight": args.goal_agent_weight,
                                        "ensemble": args.ensemble},
                       push_primitives=(PushPrimitives(depths_px=args.push_depths or PushPrimitives.depths_px,
@@ -589,10 +590,12 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--ensemble", choices=sorted(ENSEMBLE_SCORES), default="worst",
                    help="p2 and p1's state cost, with several block-dynamics fits: score a plan by its worst fit's score "
                         "(default), the median or the mean")
-    p.add_argument("--search-one-fit", action=argparse.BooleanOptionalAction, default=False,
+    p.add_argument("--search-one-fit", action=argparse.BooleanOptionalAction, default=None,
                    help="hclsm agent with several block-dynamics fits and push primitives: CEM's iterations score "
                         "their candidates with the first fit alone, and the plan executed is the best of CEM's and "
-                        "the push plans under the whole ensemble (a third of the work per iteration); default off")
+                        "the push plans under the whole ensemble (a third of the work per iteration); default on in "
+                        "p1 (at 300 x 30: 41/50 pairs and 2.1 s per replan on this CPU, against 40/50 and 5.4 s), off "
+                        "in p2 (not measured there)")
     p.add_argument("--stalled-ensemble", choices=sorted(ENSEMBLE_SCORES), default=None,
                    help=f"p2, as --ensemble, at the replans where the block reading has moved less than {STALL_PX:g} "
                         f"px over the last {STALL_REPLANS} replans short of the goal; default: as --ensemble")

@@ -753,3 +753,23 @@ def test_p1_exported_pairs_round_trip_and_the_solved_by_step_plot(tiny_dataset, 
     assert curves["one"][-1] == 0.5
     with pytest.raises(SystemExit, match="LABEL=FILE"):
         plot_solved([a], str(tmp_path / "x.png"))
+
+
+def test_p1_replan_latency_times_each_replan_of_the_pairs_it_plays(tiny_dataset, dream_checkpoint, tmp_path):
+    import json
+
+    from benchmarks.p1_exported_pairs import export
+    from benchmarks.p1_replan_latency import main
+
+    npz = tmp_path / "pairs.npz"
+    export(str(tiny_dataset[0]), str(npz), 3)
+    out = tmp_path / "lat.json"
+    res = main(["--pairs", str(npz), "--indices", "0,2", "--steps", "6", "--out", str(out), "--",
+                "--checkpoint", str(dream_checkpoint), "--device", "cpu", "--samples", "4", "--iterations", "1",
+                "--elites", "2", "--success-commit", "1"])
+    assert res["replans"] == 2 * 2  # 6 steps of 5-step blocks: a replan at steps 0 and 5, per pair
+    assert 0 < res["mean_s"] <= res["p95_s"] and json.loads(out.read_text())["replans"] == 4
+    with pytest.raises(SystemExit, match="no such file"):
+        main(["--pairs", str(tmp_path / "nope.npz")])
+    with pytest.raises(SystemExit, match="must be >= 1"):
+        main(["--pairs", str(npz), "--steps", "0"])

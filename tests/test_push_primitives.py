@@ -166,9 +166,14 @@ def test_one_fit_cuts_an_ensemble_cost_to_its_first_fit(dream_checkpoint, two_bl
     alone = TaskCost(model, agent_path=path, block_path=BlockPath(two_block_fits[0], now, p, p))
     torch.testing.assert_close(one(PlannedActions(actions)), alone(PlannedActions(actions)))
     assert plan_pusht.ModelAgent._one_fit(alone) is alone
-    args = plan_pusht.make_parser().parse_args(["--checkpoint", str(dream_checkpoint), "--device", "cpu",
-                                                "--search-one-fit"])
-    assert plan_pusht.build_agent(args, torch.device("cpu"))[0].mpc.search_cost is not None
+    def agent(*extra):
+        args = plan_pusht.make_parser().parse_args(["--checkpoint", str(dream_checkpoint), "--device", "cpu", *extra])
+        return plan_pusht.build_agent(args, torch.device("cpu"))[0]
+
+    assert agent("--search-one-fit").mpc.search_cost is not None
+    assert agent().mpc.search_cost is None  # P2's default: the ensemble throughout
+    assert agent("--protocol", "p1").mpc.search_cost is not None  # P1's default
+    assert agent("--protocol", "p1", "--no-search-one-fit").mpc.search_cost is None
 
 
 def test_a_winning_proposal_runs_proposal_blocks_before_the_next_replan():

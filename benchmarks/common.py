@@ -12,6 +12,15 @@ import torch
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
+def split_at_dashes(argv: list[str]) -> tuple[list[str], list[str]]:
+    """A command line "OWN... -- PASSED..." -> (OWN, PASSED): the script's own options and those it hands on
+    (to agents/plan_pusht.py's parser, say); no "--": all its own."""
+    if "--" not in argv:
+        return list(argv), []
+    i = argv.index("--")
+    return list(argv[:i]), list(argv[i + 1:])
+
+
 def device_name() -> str:
     if torch.cuda.is_available():
         return torch.cuda.get_device_name(0)

@@ -19,7 +19,7 @@ import sys
 import time
 from pathlib import Path
 
-from common import write_result
+from common import split_at_dashes, write_result
 
 # name -> config overrides. "base" is the preset; the others change one thing each, "all" combines them.
 VARIANTS: dict[str, list[str]] = {
@@ -56,9 +56,7 @@ VARIANTS: dict[str, list[str]] = {
 
 
 def main() -> None:
-    argv = sys.argv[1:]
-    extra = argv[argv.index("--") + 1:] if "--" in argv else []
-    argv = argv[: argv.index("--")] if "--" in argv else argv
+    argv, extra = split_at_dashes(sys.argv[1:])
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--data", required=True, help="training dataset (LeRobot folder)")
     p.add_argument("--val-data", required=True, help="held-out dataset with environment_state, for FG-ARI")

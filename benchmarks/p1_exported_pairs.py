@@ -27,6 +27,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from agents import plan_pusht  # noqa: E402
+from benchmarks.common import split_at_dashes  # noqa: E402
 from hclsm.eval import protocols  # noqa: E402
 
 
@@ -115,9 +116,7 @@ def plot_solved(runs: list[str], out: str) -> dict[str, list[float]]:
 
 
 def main(argv=None) -> None:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    agent_args = argv[argv.index("--") + 1:] if "--" in argv else []
-    argv = argv[:argv.index("--")] if "--" in argv else argv
+    argv, agent_args = split_at_dashes(sys.argv[1:] if argv is None else argv)
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="cmd", required=True)
     e = sub.add_parser("export")

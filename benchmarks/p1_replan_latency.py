@@ -24,6 +24,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from agents import plan_pusht  # noqa: E402
+from benchmarks.common import split_at_dashes  # noqa: E402
 from benchmarks.p1_exported_pairs import load_pairs  # noqa: E402
 from hclsm.envs import pusht_sim  # noqa: E402
 
@@ -49,9 +50,7 @@ def replan_latencies(pairs_path: str, indices: list[int], steps: int, agent_args
 
 
 def main(argv=None) -> dict:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    agent_args = argv[argv.index("--") + 1:] if "--" in argv else []
-    argv = argv[:argv.index("--")] if "--" in argv else argv
+    argv, agent_args = split_at_dashes(sys.argv[1:] if argv is None else argv)
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--pairs", required=True, help="the .npz of `benchmarks/p1_exported_pairs.py export`")
     p.add_argument("--indices", default="1,2,10", help="comma-separated pair indices (default 1,2,10)")

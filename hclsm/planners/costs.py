@@ -285,7 +285,9 @@ class GoalStateCost:
 
     Why: GoalCost scores the final imagined state only, so a plan that passes through the goal and drifts off
     scores as badly as one that never got there, and its slot term needs the world model to imagine every
-    candidate (2.7 s per 64 x 3 replan on this CPU, session 14), which ruled out P2's push plans and larger searches."""
+    candidate (2.7 s per 64 x 3 replan on this CPU, session 14), which ruled out P2's push plans and larger searches.
+    P1's 50 val20 pairs on this CPU (2026-12-18, README, session 18): 20/50 with GoalCost (64 x 3), 39/50 with this
+    cost (16 x 3), 41/50 at the protocol's 300 x 30; 38/50 on 50 held-out pairs, where GoalCost solves 22."""
 
     model: object
     goal_agent: torch.Tensor  # (2,) px

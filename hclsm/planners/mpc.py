@@ -4,8 +4,9 @@
 `model.observe` at each replan, and plans with CEM/MPPI on `model.imagine`; it executes
 `execute_blocks` blocks of the plan (frameskip env steps each) before replanning. A cost whose
 `reads_imagination` is False (P2's TaskCost with agent and block dynamics) gets the planned actions
-alone (`PlannedActions`), and the world model imagines nothing for it. With `proposals` (P2: push plans,
-hclsm.planners.push_primitives) the plan executed is the best of CEM's and the proposed ones under the same cost.
+alone (`PlannedActions`), and the world model imagines nothing for it. With `proposals` (push plans,
+hclsm.planners.push_primitives) the plan executed is the best of CEM's and the proposed ones under the same cost,
+and with `search_cost` CEM's own iterations may score with a cheaper one.
 """
 
 from __future__ import annotations

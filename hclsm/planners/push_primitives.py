@@ -18,6 +18,8 @@ approach: `approach_px` behind first touch along the push direction; standoff: 2
 its inward normal turned by each of `angles_deg`. Given the agent's position (`plans(..., agent=)`), a plan whose
 straight walk to its approach point would hit the T starts with up to three waypoints round it (`detours`):
     [waypoint, ..., approach, standoff, push, ...], cut to H blocks.
+P1 adds one plan to these (`reach_plan`): the walk to the goal image's agent position, round the T where it is in
+the way.
 """
 
 from __future__ import annotations

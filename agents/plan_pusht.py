@@ -202,7 +202,7 @@ class ModelAgent:
         block, H = cost.block_now.float(), self.mpc.planner.cfg.horizon
         px = self.push_primitives.plans(block, H, agent)
         if isinstance(cost, GoalStateCost) and agent is not None:
-            px = torch.cat([reach_plan(block, cost.goal_agent.float().cpu(), H, agent), px])
+            px = torch.cat([reach_plan(block, cost.goal_agent, H, agent), px])
         return self.model.normalizer.normalize(px).float()
 
     def _offsets(self, state) -> dict:

@@ -554,7 +554,7 @@ def make_parser() -> argparse.ArgumentParser:
                    help="hclsm agent with --relative-step: moves of at most PX px per block once the present block "
                         "pose is within WITHIN_PX px (mean T-keypoint distance) of the goal; default off")
     p.add_argument("--record", default=None, metavar="DIR",
-                   help="p2: write the episodes played (simulator states, actions, rewards) as a states-only LeRobot "
+                   help="write the episodes played (simulator states, actions, rewards; p1: from each pair's start) as a states-only LeRobot "
                         "dataset in DIR (a new folder), which the dynamics fits read (--data DIR); DIR ending in "
                         ".npz: one file of the same arrays, without lerobot's writer (python -m hclsm.data.record "
                         "turns such files into a dataset)")
@@ -635,8 +635,6 @@ def make_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> dict:
     parser = make_parser()
     args = parser.parse_args(argv)
-    if args.record is not None and args.protocol != "p2":
-        parser.error("--record writes P2 episodes; P1's are 50-step goal reaches from dataset states: drop --record")
     if args.record is not None and Path(args.record).exists():
         parser.error(f"--record {args.record} already exists; name a new folder (nothing is overwritten)")
     device = torch.device(args.device)
@@ -735,7 +733,7 @@ def main(argv=None) -> dict:
             protocols.run_p2(agent, items, args.max_steps, on_episode, frame_hook,
                              on_step=recorder.step if recorder else None)
         else:
-            protocols.run_p1(agent, items, on_episode, frame_hook)
+            protocols.run_p1(agent, items, on_episode, frame_hook, on_step=recorder.step if recorder else None)
     except KeyboardInterrupt:
         print(f"\ninterrupted: {len(results)} finished episodes kept in {out / 'results.json'}", file=sys.stderr)
     finally:

@@ -39,6 +39,12 @@ def write_result(name: str, result: dict, markdown: str, out_dir: Path | None = 
     return out_dir / f"{name}.json"
 
 
+def write_json(path: str | Path, obj) -> None:
+    """obj as indented JSON at path, its folder made first."""
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(json.dumps(obj, indent=1))
+
+
 class WatchedAgent:
     """Wraps a plan_pusht ModelAgent for the P2 harness (hclsm.eval.protocols.run_p2): `state` is the real env's
     state (hclsm.envs.pusht_sim.get_state) before each action, `watch_costs(fn)` passes each cost the MPC makes

@@ -52,10 +52,12 @@ def load_pairs(path: str, n: int | None, skip: int = 0) -> list[protocols.P1Pair
                              z[f"{k}_goal"]) for k in range(skip, stop)]
 
 
-def run(pairs_path: str, out: str, n: int | None, agent_args: list[str], skip: int = 0) -> dict:
+def run(pairs_path: str, out: str, n: int | None, agent_args: list[str], skip: int = 0, wrap=None) -> dict:
+    """wrap: agent -> the agent to play (benchmarks/p2_state_ablation.py's swaps), or None."""
     args = plan_pusht.make_parser().parse_args(["--protocol", "p1", *agent_args])
     device = torch.device(args.device)
     agent, _ = plan_pusht.build_agent(args, device)
+    agent = agent if wrap is None else wrap(agent)
     pairs = load_pairs(pairs_path, n, skip)
     t0 = time.time()
 

@@ -13,7 +13,6 @@ target is a replan at P1's planner size (300 x 30, horizon 5) within 2 s on this
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -24,7 +23,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from agents import plan_pusht  # noqa: E402
-from benchmarks.common import split_at_dashes  # noqa: E402
+from benchmarks.common import split_at_dashes, write_json  # noqa: E402
 from benchmarks.p1_exported_pairs import load_pairs  # noqa: E402
 from hclsm.envs import pusht_sim  # noqa: E402
 
@@ -69,8 +68,7 @@ def main(argv=None) -> dict:
            "date": time.strftime("%Y-%m-%d")}
     print(f"{res['replans']} replans: mean {res['mean_s']:.3f} s, p95 {res['p95_s']:.3f} s ({a.threads} threads)")
     if a.out:
-        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.out).write_text(json.dumps(res, indent=1))
+        write_json(a.out, res)
     return res
 
 

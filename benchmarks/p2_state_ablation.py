@@ -1,4 +1,4 @@
-"""Which of the planner's state models keeps P2 from being solved? Swap one for the simulator's truth.
+"""Which of the planner's state models keeps P2 (or P1) from being solved? Swap one for the simulator's truth.
 
 The default hclsm agent (agents/plan_pusht.py) reads the present block pose with the state reader and rolls
 the block with the learned block dynamics along the agent dynamics' path. This runs the same agent, the
@@ -14,7 +14,11 @@ CPU default size, 16 x 3, horizon 5) is the relative-step parametrisation and th
     python benchmarks/p2_state_ablation.py --true-reading --episodes 5 --seeds 1000 --out runs/abl_read
     python benchmarks/p2_state_ablation.py --true-blocks -- --samples 16   # after --, plan_pusht's options
 
-Writes plan_pusht's results.json / coverage.png under --out (GIFs off).
+Writes plan_pusht's results.json / coverage.png under --out (GIFs off). With `--pairs FILE` (an export of
+benchmarks/p1_exported_pairs.py) it runs P1's pairs instead and writes that script's JSON to --out (a .json
+file); --true-reading then also reads the goal image as the goal state itself:
+
+    python benchmarks/p2_state_ablation.py --true-reading --pairs p1_pairs_val20.npz --out runs/p1_read.json
 """
 
 from __future__ import annotations
@@ -80,6 +84,11 @@ class AblatedAgent(WatchedAgent):
 
             self.watch_costs(exact_blocks)
 
+    def reset(self, goal_state=None, **kw):
+        if isinstance(self.agent.reader, TrueReader) and goal_state is not None:
+            self.agent.reader.state = goal_state  # P1: the goal image is read as the goal state
+        self.agent.reset(goal_state=goal_state, **kw)
+
     def before_act(self) -> None:
         if isinstance(self.agent.reader, TrueReader):
             self.agent.reader.state = self.state
@@ -91,7 +100,12 @@ def main(argv=None) -> dict:
     p.add_argument("--true-blocks", action="store_true")
     p.add_argument("--episodes", type=int, default=5)
     p.add_argument("--seeds", type=int, default=1000)
-    p.add_argument("--out", default="out/p2_state_ablation")
+    p.add_argument("--out", default="out/p2_state_ablation", help="a folder (P2) or a .json file (P1, --pairs)")
+    p.add_argument("--pairs", default=None, metavar="FILE",
+                   help="P1 instead of P2: the pairs benchmarks/p1_exported_pairs.py exported (--episodes, "
+                        "--seeds unused; --first, --skip pick pairs)")
+    p.add_argument("--first", type=int, default=None, help="P1: only N pairs (from --skip on)")
+    p.add_argument("--skip", type=int, default=0, help="P1: leave out the first N pairs")
     p.add_argument("rest", nargs="*", help="after --: more agents/plan_pusht.py options")
     args = p.parse_args(argv)
     if not (args.true_reading or args.true_blocks):
@@ -103,6 +117,13 @@ def main(argv=None) -> dict:
                              "leave --agent, --reader, --agent-dynamics and --block-dynamics at their defaults")
         return AblatedAgent(agent, args.true_reading, args.true_blocks)
 
+    if args.pairs is not None:
+        from benchmarks import p1_exported_pairs
+
+        if not args.out.endswith(".json"):
+            p.error(f"--out {args.out!r}: with --pairs, name the results file (ending in .json)")
+        return p1_exported_pairs.run(args.pairs, args.out, args.first, ["--device", "cpu", "--no-video", *args.rest],
+                                     args.skip, wrap=ablated)
     return run_p2_wrapped(ablated, args.episodes, args.seeds, args.out, args.rest)
 
 

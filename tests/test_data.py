@@ -30,7 +30,7 @@ def test_writer_loader_round_trip(tiny_dataset):
         ep = gen.rollout((e, seqs[e], TINY_LEN, mix, True))
         got = clips.episode(e)
         np.testing.assert_array_equal(got["action"], ep["action"])
-        np.testing.assert_array_equal(got["env_state"], ep["observation.environment_state"])
+        np.testing.assert_array_equal(got["env_state"], ep["env_state"])
         np.testing.assert_array_equal(got["state"], ep["observation.state"])
         # video is lossy (AV1): decoded frames are close to the rendered ones, not equal
         diff = np.abs(got["frames"].astype(int) - ep["observation.image"].astype(int))
@@ -283,7 +283,7 @@ def test_interrupted_generation_leaves_nothing_that_loads(tmp_path, monkeypatch)
 def test_played_episodes_are_recorded_as_a_states_only_dataset(tmp_path, capsys):
     """plan_pusht --record: the states-only dataset holds each P2 episode from its reset state, one row per env
     step, with the action taken from that state (restoring row t and stepping action t gives row t + 1), the
-    rewards the run scored, and refuses P1 or a folder that exists."""
+    rewards the run scored, and refuses a folder that exists."""
     import sys
     from pathlib import Path
 
@@ -309,12 +309,42 @@ def test_played_episodes_are_recorded_as_a_states_only_dataset(tmp_path, capsys)
             env.step(ep["action"][t])
             np.testing.assert_allclose(ps.get_state(env)[6:8], ep["env_state"][t + 1, 6:8], atol=1e-3)
     assert summary["episodes"] == 2
-    for argv, msg in ((["--record", str(rec)], "already exists"),
-                      (["--protocol", "p1", "--record", str(tmp_path / "new")], "P2 episodes")):
-        with pytest.raises(SystemExit):
-            plan_pusht.main(["--agent", "random", "--episodes", "1", "--no-video", "--out", str(tmp_path / "o2"), *argv])
-        assert msg in capsys.readouterr().err
-        assert not (tmp_path / "new").exists()
+    with pytest.raises(SystemExit):
+        plan_pusht.main(["--agent", "random", "--episodes", "1", "--no-video", "--out", str(tmp_path / "o2"),
+                         "--record", str(rec)])
+    assert "already exists" in capsys.readouterr().err
+
+
+def test_p1_episodes_are_recorded_from_each_pairs_start(tiny_dataset, tmp_path):
+    """plan_pusht --protocol p1 --record: one episode per pair, from the pair's start state (the dataset's frame),
+    as many rows as the env steps the run counted, each row's action stepping it to the next row."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from agents import plan_pusht
+    from hclsm.data import record
+    from hclsm.eval import protocols
+
+    data_dir, _ = tiny_dataset
+    rec = tmp_path / "rec.npz"
+    plan_pusht.main(["--protocol", "p1", "--agent", "random", "--episodes", "2", "--data", str(data_dir),
+                     "--no-video", "--out", str(tmp_path / "out"), "--record", str(rec)])
+    episodes = record.load_npz(rec)
+    results = json.loads((tmp_path / "out" / "p1_random_cem" / "results.json").read_text())["episodes"]
+    pairs = protocols.p1_pairs(PushTClips.open(data_dir), n=2, seed=0)
+    assert len(episodes) == 2
+    STATE = "observation.environment_state"  # save_npz keeps the dataset's feature names
+    env = ps.make_env(obs_type="state", max_episode_steps=None)
+    env.reset(seed=0)
+    for ep, res, pair in zip(episodes, results, pairs, strict=True):
+        assert ep[STATE].shape == (res["steps"], 10) and ep["action"].shape == (res["steps"], 2)
+        ps.restore_by_replay(env, pair.first_state, pair.actions)
+        np.testing.assert_allclose(ep[STATE][0], ps.get_state(env), atol=1e-9)
+        for t in range(res["steps"] - 1):
+            ps.restore(env, ep[STATE][t])
+            env.step(ep["action"][t])
+            np.testing.assert_allclose(ps.get_state(env)[6:8], ep[STATE][t + 1, 6:8], atol=1e-3)
 
 
 def test_episodes_recorded_as_npz_join_into_the_same_dataset(tmp_path, capsys):

@@ -755,6 +755,71 @@ def test_p1_exported_pairs_round_trip_and_the_solved_by_step_plot(tiny_dataset, 
         plot_solved([a], str(tmp_path / "x.png"))
 
 
+def test_p1_state_ablation_reads_the_goal_and_the_present_as_the_simulator_has_them(tiny_dataset, dream_checkpoint,
+                                                                                   tmp_path):
+    """p2_state_ablation.py --true-reading --pairs: P1's goal image is read as the goal state itself (the cost's
+    goal agent position and block pose are the pair's goal_state) and the run writes P1's results JSON."""
+    import json
+
+    from agents import plan_pusht
+    from benchmarks.p1_exported_pairs import export
+    from benchmarks.p2_state_ablation import main
+
+    npz = tmp_path / "pairs.npz"
+    export(str(tiny_dataset[0]), str(npz), 2)
+    goals = []
+    build = plan_pusht.build_agent
+
+    def spy(args, device):  # the wrapped agent's goal reading after each reset
+        agent, model = build(args, device)
+        reset = agent.reset
+
+        def watched_reset(**kw):
+            reset(**kw)
+            goals.append((kw["goal_state"], agent.goal_agent_px.numpy(), agent.goal_cost_args["goal_pose"].numpy()))
+
+        agent.reset = watched_reset
+        return agent, model
+
+    plan_pusht.build_agent = spy
+    try:
+        main(["--true-reading", "--pairs", str(npz), "--first", "1", "--out", str(tmp_path / "abl.json"), "--",
+              "--checkpoint", str(dream_checkpoint), "--samples", "4", "--iterations", "1", "--elites", "2"])
+    finally:
+        plan_pusht.build_agent = build
+    (goal, agent_px, pose), = goals
+    np.testing.assert_allclose(agent_px, goal[6:8], atol=1e-3)
+    np.testing.assert_allclose(pose, goal[:3], atol=1e-4)
+    assert json.loads((tmp_path / "abl.json").read_text())["summary"]["episodes"] == 1
+    with pytest.raises(SystemExit):  # the P1 results are one file
+        main(["--true-reading", "--pairs", str(npz), "--out", str(tmp_path / "folder")])
+
+
+def test_p1_pair_trace_rows_are_the_true_errors_every_block(tiny_dataset, dream_checkpoint, tmp_path):
+    """p1_pair_trace.py: a row every 5 env steps, the first one the pair's start state against its goal, as many
+    rows as the steps played; bad indices name the file's range."""
+    import json
+
+    from benchmarks.p1_exported_pairs import export, load_pairs
+    from benchmarks.p1_pair_trace import goal_errors, main
+    from hclsm.envs import pusht_sim
+
+    npz = tmp_path / "pairs.npz"
+    export(str(tiny_dataset[0]), str(npz), 2)
+    out = main(["--pairs", str(npz), "--indices", "1", "--out", str(tmp_path / "t.json"), "--",
+                "--checkpoint", str(dream_checkpoint), "--samples", "4", "--iterations", "1", "--elites", "2"])
+    pair = load_pairs(str(npz), None)[1]
+    env = pusht_sim.make_env(max_episode_steps=None)
+    env.reset(seed=0)
+    pusht_sim.restore_by_replay(env, pair.first_state, pair.actions)
+    rows = out[1]["rows"]
+    np.testing.assert_allclose(rows[0][1:], goal_errors(pusht_sim.get_state(env), pair.goal_state), atol=1e-6)
+    assert [r[0] for r in rows] == list(range(0, out[1]["steps"], 5))
+    assert json.loads((tmp_path / "t.json").read_text())["1"]["steps"] == out[1]["steps"]
+    with pytest.raises(SystemExit, match="pairs 0-1"):
+        main(["--pairs", str(npz), "--indices", "2"])
+
+
 def test_p1_replan_latency_times_each_replan_of_the_pairs_it_plays(tiny_dataset, dream_checkpoint, tmp_path):
     import json
 

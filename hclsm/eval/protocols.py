@@ -87,7 +87,10 @@ class EpisodeResult:
     extra: dict = field(default_factory=dict)
 
 
-def run_p1(agent, pairs: list[P1Pair], on_episode: Callable | None = None, frame_hook: Callable | None = None):
+def run_p1(agent, pairs: list[P1Pair], on_episode: Callable | None = None, frame_hook: Callable | None = None,
+           on_step: Callable | None = None):
+    """on_step as run_p2's: (k, env state before the step (10,), action, reward, info, done) after every env step
+    of pair k, done at its success or at the budget's last step."""
     env = pusht_sim.make_env(max_episode_steps=None)
     env.reset(seed=0)
     results = []
@@ -102,10 +105,14 @@ def run_p1(agent, pairs: list[P1Pair], on_episode: Callable | None = None, frame
         start_distance = p1_distance(pusht_sim.get_state(env), pair.goal_state)  # what doing nothing scores
         ok, t, covs = p1_success(pusht_sim.get_state(env), pair.goal_state), 0, []
         while not ok and t < P1_BUDGET:
-            obs, r, _, _, info = env.step(agent.act(obs, env))
+            before = pusht_sim.get_state(env) if on_step else None
+            action = agent.act(obs, env)
+            obs, r, _, _, info = env.step(action)
             covs.append(float(info["coverage"]))
             t += 1
             ok = p1_success(pusht_sim.get_state(env), pair.goal_state)
+            if on_step:
+                on_step(k, before, action, float(r), info, ok or t == P1_BUDGET)
             if frame_hook:
                 frame_hook(k, obs, agent)
         final = pusht_sim.get_state(env)

@@ -30,7 +30,7 @@ def test_writer_loader_round_trip(tiny_dataset):
         ep = gen.rollout((e, seqs[e], TINY_LEN, mix, True))
         got = clips.episode(e)
         np.testing.assert_array_equal(got["action"], ep["action"])
-        np.testing.assert_array_equal(got["env_state"], ep["env_state"])
+        np.testing.assert_array_equal(got["env_state"], ep["observation.environment_state"])
         np.testing.assert_array_equal(got["state"], ep["observation.state"])
         # video is lossy (AV1): decoded frames are close to the rendered ones, not equal
         diff = np.abs(got["frames"].astype(int) - ep["observation.image"].astype(int))
@@ -334,17 +334,17 @@ def test_p1_episodes_are_recorded_from_each_pairs_start(tiny_dataset, tmp_path):
     results = json.loads((tmp_path / "out" / "p1_random_cem" / "results.json").read_text())["episodes"]
     pairs = protocols.p1_pairs(PushTClips.open(data_dir), n=2, seed=0)
     assert len(episodes) == 2
-    STATE = "observation.environment_state"  # save_npz keeps the dataset's feature names
+    state_key = "observation.environment_state"  # save_npz keeps the dataset's feature names
     env = ps.make_env(obs_type="state", max_episode_steps=None)
     env.reset(seed=0)
     for ep, res, pair in zip(episodes, results, pairs, strict=True):
-        assert ep[STATE].shape == (res["steps"], 10) and ep["action"].shape == (res["steps"], 2)
+        assert ep[state_key].shape == (res["steps"], 10) and ep["action"].shape == (res["steps"], 2)
         ps.restore_by_replay(env, pair.first_state, pair.actions)
-        np.testing.assert_allclose(ep[STATE][0], ps.get_state(env), atol=1e-9)
+        np.testing.assert_allclose(ep[state_key][0], ps.get_state(env), atol=1e-9)
         for t in range(res["steps"] - 1):
-            ps.restore(env, ep[STATE][t])
+            ps.restore(env, ep[state_key][t])
             env.step(ep["action"][t])
-            np.testing.assert_allclose(ps.get_state(env)[6:8], ep[STATE][t + 1, 6:8], atol=1e-3)
+            np.testing.assert_allclose(ps.get_state(env)[6:8], ep[state_key][t + 1, 6:8], atol=1e-3)
 
 
 def test_episodes_recorded_as_npz_join_into_the_same_dataset(tmp_path, capsys):

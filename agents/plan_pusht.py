@@ -363,7 +363,7 @@ def build_agent(args, device):
                       proposal_blocks=args.push_commit, keep_plan=args.keep_plan, success_blocks=args.success_commit,
                       stalled_ensemble=args.stalled_ensemble,
                       goal_cost=goal_cost,
-                      search_one_fit=args.protocol == "p1" if args.search_one_fit is None else args.search_one_fit,
+                      search_one_fit=args.search_one_fit,
                       goal_state_cost={"success_margin": args.goal_margin, "agent_weight": args.goal_agent_weight,
                                        "ensemble": args.ensemble},
                       push_primitives=(PushPrimitives(depths_px=args.push_depths or PushPrimitives.depths_px,
@@ -590,12 +590,12 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--ensemble", choices=sorted(ENSEMBLE_SCORES), default="worst",
                    help="p2 and p1's state cost, with several block-dynamics fits: score a plan by its worst fit's score "
                         "(default), the median or the mean")
-    p.add_argument("--search-one-fit", action=argparse.BooleanOptionalAction, default=None,
-                   help="hclsm agent with several block-dynamics fits and push primitives: CEM's iterations score "
-                        "their candidates with the first fit alone, and the plan executed is the best of CEM's and "
-                        "the push plans under the whole ensemble (a third of the work per iteration); default on in "
-                        "p1 (at 300 x 30: 41/50 pairs and 2.1 s per replan on this CPU, against 40/50 and 5.4 s), off "
-                        "in p2 (not measured there)")
+    p.add_argument("--search-one-fit", action=argparse.BooleanOptionalAction, default=True,
+                   help="hclsm agent with several block-dynamics fits and push primitives (default on): CEM's "
+                        "iterations score their candidates with the first fit alone, and the plan executed is the best "
+                        "of CEM's and the push plans under the whole ensemble (a third of the work per iteration). On "
+                        "this CPU: p1 at 300 x 30, 41/50 pairs and 2.1 s per replan against 40/50 and 5.4 s; p2, "
+                        "121 of 150 seeds against 103, 0.44 s per replan against 0.60 (README, sessions 18 and 19)")
     p.add_argument("--stalled-ensemble", choices=sorted(ENSEMBLE_SCORES), default=None,
                    help=f"p2, as --ensemble, at the replans where the block reading has moved less than {STALL_PX:g} "
                         f"px over the last {STALL_REPLANS} replans short of the goal; default: as --ensemble")
@@ -713,6 +713,7 @@ def main(argv=None) -> dict:
             "ensemble": args.ensemble if args.agent == "hclsm" and args.protocol == "p2" else None,
             "stalled_ensemble": args.stalled_ensemble if args.agent == "hclsm" and args.protocol == "p2" else None,
             "angle_weight": args.angle_weight if args.agent == "hclsm" and args.protocol == "p2" else None,
+            "search_one_fit": args.search_one_fit if args.agent == "hclsm" else None,
             "wall_s": time.perf_counter() - t_start,
             "date": time.strftime("%Y-%m-%d")}
         (out / "results.json").write_text(json.dumps(

@@ -170,9 +170,9 @@ def test_one_fit_cuts_an_ensemble_cost_to_its_first_fit(dream_checkpoint, two_bl
         args = plan_pusht.make_parser().parse_args(["--checkpoint", str(dream_checkpoint), "--device", "cpu", *extra])
         return plan_pusht.build_agent(args, torch.device("cpu"))[0]
 
-    assert agent("--search-one-fit").mpc.search_cost is not None
-    assert agent().mpc.search_cost is None  # P2's default: the ensemble throughout
-    assert agent("--protocol", "p1").mpc.search_cost is not None  # P1's default
+    assert agent().mpc.search_cost is not None  # the default in P2 (since session 19) and P1
+    assert agent("--no-search-one-fit").mpc.search_cost is None  # the ensemble throughout
+    assert agent("--protocol", "p1").mpc.search_cost is not None
     assert agent("--protocol", "p1", "--no-search-one-fit").mpc.search_cost is None
 
 

@@ -120,6 +120,8 @@ def main(argv=None) -> dict:
     if args.pairs is not None:
         from benchmarks import p1_exported_pairs
 
+        if not Path(args.pairs).is_file():
+            p.error(f"--pairs {args.pairs}: no such file (write it with benchmarks/p1_exported_pairs.py export)")
         if not args.out.endswith(".json"):
             p.error(f"--out {args.out!r}: with --pairs, name the results file (ending in .json)")
         return p1_exported_pairs.run(args.pairs, args.out, args.first, ["--device", "cpu", "--no-video", *args.rest],

@@ -756,7 +756,7 @@ def test_p1_exported_pairs_round_trip_and_the_solved_by_step_plot(tiny_dataset, 
 
 
 def test_p1_state_ablation_reads_the_goal_and_the_present_as_the_simulator_has_them(tiny_dataset, dream_checkpoint,
-                                                                                   tmp_path):
+                                                                                   tmp_path, capsys):
     """p2_state_ablation.py --true-reading --pairs: P1's goal image is read as the goal state itself (the cost's
     goal agent position and block pose are the pair's goal_state) and the run writes P1's results JSON."""
     import json
@@ -791,8 +791,12 @@ def test_p1_state_ablation_reads_the_goal_and_the_present_as_the_simulator_has_t
     np.testing.assert_allclose(agent_px, goal[6:8], atol=1e-3)
     np.testing.assert_allclose(pose, goal[:3], atol=1e-4)
     assert json.loads((tmp_path / "abl.json").read_text())["summary"]["episodes"] == 1
-    with pytest.raises(SystemExit):  # the P1 results are one file
-        main(["--true-reading", "--pairs", str(npz), "--out", str(tmp_path / "folder")])
+    for bad, msg in ((["--pairs", str(npz), "--out", str(tmp_path / "folder")], "ending in .json"),
+                     (["--pairs", str(tmp_path / "nope.npz"), "--out", str(tmp_path / "x.json")], "no such file")):
+        with pytest.raises(SystemExit):
+            main(["--true-reading", *bad])
+        assert msg in capsys.readouterr().err
+        assert not (tmp_path / "x.json").exists()
 
 
 def test_p1_pair_trace_rows_are_the_true_errors_every_block(tiny_dataset, dream_checkpoint, tmp_path):

@@ -48,11 +48,13 @@ def write_json(path: str | Path, obj) -> None:
 class WatchedAgent:
     """Wraps a plan_pusht ModelAgent for the P2 harness (hclsm.eval.protocols.run_p2): `state` is the real env's
     state (hclsm.envs.pusht_sim.get_state) before each action, `watch_costs(fn)` passes each cost the MPC makes
-    (one per replan) through fn, and `before_act()` runs once `state` is set. What the agent reports passes
+    (one per replan) through fn, and `before_act()` runs once `state` is set. At each reset `episode` is the reset's
+    planner-noise key and `goal_state` P1's goal state (None in P2), and `before_reset()` runs before the agent's
+    own reset. What the agent reports passes
     through (latencies, mpc, episode_extra)."""
 
     def __init__(self, agent):
-        self.agent, self.state = agent, None
+        self.agent, self.state, self.episode, self.goal_state = agent, None, None, None
 
     def watch_costs(self, fn) -> None:
         make = self.agent.mpc.make_cost
@@ -70,7 +72,12 @@ class WatchedAgent:
         return getattr(self.agent, "episode_extra", dict)()
 
     def reset(self, **kw):
+        self.episode, self.goal_state = kw.get("episode"), kw.get("goal_state")
+        self.before_reset()
         self.agent.reset(**kw)
+
+    def before_reset(self) -> None:
+        pass
 
     def before_act(self) -> None:
         pass

@@ -28,7 +28,7 @@ from hclsm.eval import protocols  # noqa: E402
 
 def goal_errors(state: np.ndarray, goal: np.ndarray) -> tuple[float, float, float]:
     """States (10,) -> (agent px, block px, block angle deg) from state to goal."""
-    angle = abs((state[2] - goal[2] + math.pi) % (2 * math.pi) - math.pi)
+    angle = protocols.p1_errors(state, goal)[1]
     return (float(np.linalg.norm(state[6:8] - goal[6:8])), float(np.linalg.norm(state[:2] - goal[:2])),
             math.degrees(angle))
 
@@ -38,15 +38,14 @@ class TracedAgent(WatchedAgent):
 
     def __init__(self, agent, every: int):
         super().__init__(agent)
-        self.every, self.goal, self.rows, self.t = every, None, [], 0
+        self.every, self.rows, self.t = every, [], 0
 
-    def reset(self, goal_state=None, **kw):
-        self.goal, self.rows, self.t = goal_state, [], 0
-        self.agent.reset(goal_state=goal_state, **kw)
+    def before_reset(self) -> None:
+        self.rows, self.t = [], 0
 
     def before_act(self) -> None:
         if self.t % self.every == 0:
-            self.rows.append([self.t, *goal_errors(self.state, self.goal)])
+            self.rows.append([self.t, *goal_errors(self.state, self.goal_state)])
         self.t += 1
 
 

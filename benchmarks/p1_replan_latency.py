@@ -26,6 +26,7 @@ from agents import plan_pusht  # noqa: E402
 from benchmarks.common import split_at_dashes, write_json  # noqa: E402
 from benchmarks.p1_exported_pairs import load_pairs  # noqa: E402
 from hclsm.envs import pusht_sim  # noqa: E402
+from hclsm.eval import protocols  # noqa: E402
 
 
 def replan_latencies(pairs_path: str, indices: list[int], steps: int, agent_args: list[str]) -> list[float]:
@@ -36,12 +37,7 @@ def replan_latencies(pairs_path: str, indices: list[int], steps: int, agent_args
     env.reset(seed=0)
     out = []
     for k in indices:
-        pair = load_pairs(pairs_path, 1, k)[0]
-        pusht_sim.restore_by_replay(env, pair.first_state, pair.actions)
-        goal = pusht_sim.render_goal_image(env, pair.goal_state)
-        pusht_sim.restore_by_replay(env, pair.first_state, pair.actions)
-        obs = pusht_sim.observe(env)
-        agent.reset(goal_image=goal, episode=pair.episode * 100_000 + pair.start)
+        obs = protocols.start_p1_pair(env, load_pairs(pairs_path, 1, k)[0], agent)
         for _ in range(steps):
             obs, *_ = env.step(agent.act(obs, env))
         out += list(agent.latencies)

@@ -48,9 +48,8 @@ class LoggedAgent(WatchedAgent):
                 "agent_px": [float(v) for v in self.state[6:8]]})
         return cost
 
-    def reset(self, episode=None, **kw):
-        self.seed, self.t = episode, 0
-        self.agent.reset(episode=episode, **kw)
+    def before_reset(self) -> None:
+        self.seed, self.t = self.episode, 0
 
     def act(self, obs, env):
         action = super().act(obs, env)

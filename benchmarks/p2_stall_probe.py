@@ -49,9 +49,8 @@ class ProbedAgent(WatchedAgent):
         agent.mpc._best_of = spy
         self.sim = pusht_sim.make_env(obs_type="state", max_episode_steps=None)
 
-    def reset(self, episode=None, **kw):
-        self.seed, self.t, self.todo = episode, 0, sorted(self.steps)
-        self.agent.reset(episode=episode, **kw)
+    def before_reset(self) -> None:
+        self.seed, self.t, self.todo = self.episode, 0, sorted(self.steps)
 
     def act(self, obs, env):
         replan = not self.agent.mpc.queue

@@ -84,10 +84,9 @@ class AblatedAgent(WatchedAgent):
 
             self.watch_costs(exact_blocks)
 
-    def reset(self, goal_state=None, **kw):
-        if isinstance(self.agent.reader, TrueReader) and goal_state is not None:
-            self.agent.reader.state = goal_state  # P1: the goal image is read as the goal state
-        self.agent.reset(goal_state=goal_state, **kw)
+    def before_reset(self) -> None:
+        if isinstance(self.agent.reader, TrueReader) and self.goal_state is not None:
+            self.agent.reader.state = self.goal_state  # P1: the goal image is read as the goal state
 
     def before_act(self) -> None:
         if isinstance(self.agent.reader, TrueReader):

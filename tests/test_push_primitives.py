@@ -166,6 +166,7 @@ def test_one_fit_cuts_an_ensemble_cost_to_its_first_fit(dream_checkpoint, two_bl
     alone = TaskCost(model, agent_path=path, block_path=BlockPath(two_block_fits[0], now, p, p))
     torch.testing.assert_close(one(PlannedActions(actions)), alone(PlannedActions(actions)))
     assert plan_pusht.ModelAgent._one_fit(alone) is alone
+
     def agent(*extra):
         args = plan_pusht.make_parser().parse_args(["--checkpoint", str(dream_checkpoint), "--device", "cpu", *extra])
         return plan_pusht.build_agent(args, torch.device("cpu"))[0]

@@ -87,6 +87,18 @@ class EpisodeResult:
     extra: dict = field(default_factory=dict)
 
 
+def start_p1_pair(env, pair: P1Pair, agent) -> dict:
+    """Put `env` at the pair's exact start state and reset `agent` with its goal image and goal state -> the first
+    observation."""
+    pusht_sim.restore_by_replay(env, pair.first_state, pair.actions)
+    goal_img = pusht_sim.render_goal_image(env, pair.goal_state)
+    # render_goal_image restores the current state by value; replay again for the exact contact state
+    pusht_sim.restore_by_replay(env, pair.first_state, pair.actions)
+    # the planner's noise from the pair itself (its episode and start frame), not its place in a list of pairs
+    agent.reset(goal_image=goal_img, goal_state=pair.goal_state, episode=pair.episode * 100_000 + pair.start)
+    return pusht_sim.observe(env)
+
+
 def run_p1(agent, pairs: list[P1Pair], on_episode: Callable | None = None, frame_hook: Callable | None = None,
            on_step: Callable | None = None):
     """on_step as run_p2's: (k, env state before the step (10,), action, reward, info, done) after every env step
@@ -95,13 +107,7 @@ def run_p1(agent, pairs: list[P1Pair], on_episode: Callable | None = None, frame
     env.reset(seed=0)
     results = []
     for k, pair in enumerate(pairs):
-        pusht_sim.restore_by_replay(env, pair.first_state, pair.actions)
-        goal_img = pusht_sim.render_goal_image(env, pair.goal_state)
-        # render_goal_image restores the current state by value; replay again for the exact contact state
-        pusht_sim.restore_by_replay(env, pair.first_state, pair.actions)
-        obs = pusht_sim.observe(env)
-        # the planner's noise from the pair itself (its episode and start frame), not its place in this list
-        agent.reset(goal_image=goal_img, goal_state=pair.goal_state, episode=pair.episode * 100_000 + pair.start)
+        obs = start_p1_pair(env, pair, agent)
         start_distance = p1_distance(pusht_sim.get_state(env), pair.goal_state)  # what doing nothing scores
         ok, t, covs = p1_success(pusht_sim.get_state(env), pair.goal_state), 0, []
         while not ok and t < P1_BUDGET:

@@ -121,6 +121,11 @@ def test_fit_cli_writes_a_file_that_loads_and_refuses_bad_input(tiny_dataset, tm
         main(["--data", str(tiny_dataset[0]), "--out", str(tmp_path / "x.pt"), "--unroll", "0"])
     with pytest.raises(SystemExit, match="use --unroll below the episode length"):
         main(["--data", str(tiny_dataset[0]), "--out", str(tmp_path / "x.pt"), "--unroll", "500"])
+    with pytest.raises(SystemExit, match="--device gpu0"):
+        main(["--data", str(tiny_dataset[0]), "--out", str(tmp_path / "x.pt"), "--device", "gpu0"])
+    if not torch.cuda.is_available():
+        with pytest.raises(SystemExit, match="no CUDA device here; use --device cpu"):
+            main(["--data", str(tiny_dataset[0]), "--out", str(tmp_path / "x.pt"), "--device", "cuda"])
     assert not (tmp_path / "x.pt").exists()  # nothing half-written
 
 

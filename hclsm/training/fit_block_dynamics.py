@@ -1,6 +1,7 @@
 """Fit the block's contact dynamics (hclsm.world_model.block_dynamics) to a dataset's simulator states.
 
     python -m hclsm.training.fit_block_dynamics --data data/states_4000 --val-data data/val20 --out runs/block_dynamics.pt --steps 20000
+    python -m hclsm.training.fit_block_dynamics --data ... --device cuda   # on a GPU (scripts/gpu_block_fits.sh)
 
 (data/states_4000 is `python -m hclsm.data.generate --out data/states_4000 --episodes 4000
 --episode-len 150 --seed 31337 --workers 2 --no-images --policy-mix explore=0.2,pusher=0.4,random=0.1,blocks=0.3`,
@@ -97,6 +98,7 @@ def fit(model: BlockDynamics, w: dict, steps: int, batch: int = 256, lr: float =
     """`fit_minibatches` on pose_error summed over each window's rollout; on_step(step, loss) after each step."""
 
     def loss_of(i):
+        i = i.to(w["block"].device)  # the indices come from a seeded CPU generator, the windows may be on a GPU
         sub = {k: v[i] for k, v in w.items()}
         return pose_error(rollout(model, sub), sub["block"][:, 1:]).mean()
 
@@ -121,8 +123,16 @@ def main(argv=None) -> dict:
     p.add_argument("--unroll", type=int, default=8, help="env steps per training rollout")
     p.add_argument("--hidden", type=int, default=BlockDynamicsConfig.hidden)
     p.add_argument("--layers", type=int, default=BlockDynamicsConfig.layers)
+    p.add_argument("--device", default="cpu", help="where to train (cuda: the windows and the model go there); "
+                   "the file written is the same either way, loaded on the CPU")
     args = p.parse_args(argv)
     check_at_least_one(args, "steps", "unroll", "batch", "eval_every", "hidden", "layers")
+    try:  # before the data are read: a bad device should not cost their loading
+        device = torch.device(args.device)
+    except RuntimeError as e:
+        raise SystemExit(f"error: --device {args.device}: {e}; use cpu or cuda") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise SystemExit(f"error: --device {args.device}: no CUDA device here; use --device cpu")
     t0 = time.time()
     try:
         train, val = train_and_val(args, StateEpisodes.open)
@@ -132,8 +142,9 @@ def main(argv=None) -> dict:
         one, long = windows(val_eps, 1), windows(val_eps, 25, stride=5)
     except (DatasetError, ValueError) as e:
         raise SystemExit(f"error: {e}") from None
+    w, one, long = ({k: v.to(device) for k, v in d.items()} for d in (w, one, long))
     torch.manual_seed(args.seed)
-    model = BlockDynamics(BlockDynamicsConfig(hidden=args.hidden, layers=args.layers))
+    model = BlockDynamics(BlockDynamicsConfig(hidden=args.hidden, layers=args.layers)).to(device)
     on_step, history, bar = evaluated_progress(
         model, args.steps, args.eval_every, lambda: held_out_errors(model, one, long), "fit_block_dynamics",
         lambda h, loss: {"loss": f"{loss:.4f}", "step1": f"{h['step1_px']:.2f}px", "step25": f"{h['step25_px']:.1f}px"})
@@ -143,10 +154,10 @@ def main(argv=None) -> dict:
     h = history[-1]
     record = {"data": [str(d) for d in args.data], "val_data": str(args.val_data or "10% of each --data's episodes"),
               "train_windows": len(w["block"]), "unroll": args.unroll, "steps": args.steps, "batch": args.batch,
-              "seed": args.seed, "held_out": h, "history": history, "wall_s": time.time() - t0,
+              "seed": args.seed, "device": str(device), "held_out": h, "history": history, "wall_s": time.time() - t0,
               "date": time.strftime("%Y-%m-%d")}
     out = Path(args.out)
-    save_block_dynamics(model, out, record)
+    save_block_dynamics(model.cpu(), out, record)
     plot_errors(out.with_suffix(".png"), history)
     print(f"held-out keypoint error: 1 pushed step {h['step1_px']:.2f} px (copy-last {h['step1_copy_px']:.2f}), "
           f"25 steps {h['step25_px']:.1f} px (copy-last {h['step25_copy_px']:.1f}); pushes the contact mask misses "

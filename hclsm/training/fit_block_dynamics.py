@@ -119,7 +119,9 @@ def main(argv=None) -> dict:
     # 8 stays the default. On 600k states-only steps (CPU, 2026-12-15) unroll 1 fits the one step better (held
     # out 2.07-2.09 px after 20k steps of training, 1.82 after 80k; unroll 8 after 20k, in a prototype fit on
     # equivalent data: 2.97) and 25 open-loop steps worse (36.7-41.3 px against 29.8). In P2 (seeds 1000-1019)
-    # the 80k-step unroll-1 fit solved 5/20, as the shipped unroll-8 fit (results/default_2026-12-15/p2_session13)
+    # the 80k-step unroll-1 fit solved 5/20, as the shipped unroll-8 fit (results/default_2026-12-15/p2_session13).
+    # Unroll 8 for 20k steps on 514k windows (session 20): 25 steps 30.3-32.4 px against the shipped 38.0-38.9, and
+    # P1 worse, 69 of 100 pairs against 77 (results/default_2026-12-18/p1_session20)
     p.add_argument("--unroll", type=int, default=8, help="env steps per training rollout")
     p.add_argument("--hidden", type=int, default=BlockDynamicsConfig.hidden)
     p.add_argument("--layers", type=int, default=BlockDynamicsConfig.layers)

@@ -5,6 +5,8 @@ export HF_HUB_OFFLINE := 1
 export SDL_AUDIODRIVER := dummy
 export SDL_VIDEODRIVER := dummy
 ARGS ?=
+# pytest-xdist workers: one per core this process may use (nproc, not the host's count), at most 8
+TEST_WORKERS ?= $(shell n=$$(nproc 2>/dev/null || echo 1); [ $$n -gt 8 ] && n=8; echo $$n)
 
 .PHONY: venv run test
 venv:
@@ -13,7 +15,8 @@ venv:
 run: venv
 	.venv/bin/python agents/plan_pusht.py $(ARGS)
 
-# pytest exits 5 when it collects no test: that is a failure of the suite, not a pass.
+# pytest exits 5 when it collects no test: that is a failure of the suite, not a pass. --dist loadgroup keeps
+# the tests of one expensive session fixture (xdist_group, tests/conftest.py) on one worker.
 test: venv
-	.venv/bin/python -m pytest -q $(ARGS); rc=$$?; \
+	.venv/bin/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup $(ARGS); rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "pytest collected no tests" >&2; exit 1; fi; exit $$rc

@@ -3,6 +3,10 @@ import os
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+# `make test` runs the suite in pytest-xdist workers, one per core: each computes with one thread (set before
+# torch is imported), since two workers of two threads each on CI's two cores run slower than one.
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import pytest  # noqa: E402
 
@@ -21,7 +25,10 @@ def tiny_dataset(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def tiny_run(tiny_dataset, tmp_path_factory):
-    """The tiny preset trained for 90 CPU steps on the tiny dataset: (validation before, TrainResult)."""
+    """The tiny preset trained for 90 CPU steps on the tiny dataset: (validation before, TrainResult).
+
+    The suite's most expensive fixture (about 2 min): its tests carry `pytest.mark.xdist_group("tiny_run")`, so
+    that `make test`'s workers (`--dist loadgroup`) train it once."""
     from hclsm.config import HCLSMConfig
     from hclsm.data.clips import PushTClips
     from hclsm.training.trainer import Trainer

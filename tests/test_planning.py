@@ -367,6 +367,7 @@ def test_vector_env_after_one_autoreset_continues_like_a_fresh_single_env(dream_
         np.testing.assert_allclose(vr[0], sr, atol=1e-5)
 
 
+@pytest.mark.xdist_group("tiny_run")
 @pytest.mark.xfail(strict=True, reason=(
     "known shortfall, measured 2026-12-13: CEM on CPU-trained tiny models ends farther from P1 goals than "
     "uniform random actions (checkpoints/hclsm_tiny_cpu.pt over 10 val20 pairs: 20.5 vs 12.5, "

@@ -18,6 +18,7 @@ def _splits(root, clip_len=CFG.clip_len):
     return PushTClips.open(root, clip_len=clip_len).split(0.34, seed=0)
 
 
+@pytest.mark.xdist_group("tiny_run")
 def test_tiny_preset_learns_on_generated_data(tiny_run):
     before, res, train = tiny_run
     after = res.val_log[-1]
@@ -138,6 +139,7 @@ def test_time_budget_ignores_one_off_startup_costs(tiny_dataset, tmp_path, monke
     assert tr.steps in (82, 83) and res.step == tr.steps, tr.steps  # 82: 5.3 / 0.1 rounds down in floats
 
 
+@pytest.mark.xdist_group("tiny_run")
 def test_fit_heads_lowers_head_errors_and_changes_only_the_heads(tiny_run, tiny_dataset, tmp_path):
     from hclsm.training import fit_heads
 

@@ -25,9 +25,10 @@ def tiny_dataset(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def tiny_run(tiny_dataset, tmp_path_factory):
-    """The tiny preset trained for 90 CPU steps on the tiny dataset: (validation before, TrainResult).
+    """The tiny preset trained for 45 CPU steps on the tiny dataset: (validation before, TrainResult).
 
-    The suite's most expensive fixture (about 2 min): its tests carry `pytest.mark.xdist_group("tiny_run")`, so
+    45 steps, not 90: held-out reconstruction and prediction stand at 0.16x their first values after 30 steps and
+    stay there to 90 (2026-12-19). Still the suite's most expensive fixture (about 1 min): its tests carry `pytest.mark.xdist_group("tiny_run")`, so
     that `make test`'s workers (`--dist loadgroup`) train it once."""
     from hclsm.config import HCLSMConfig
     from hclsm.data.clips import PushTClips
@@ -35,7 +36,7 @@ def tiny_run(tiny_dataset, tmp_path_factory):
 
     cfg = HCLSMConfig.preset("tiny")
     train, val = PushTClips.open(tiny_dataset[0], clip_len=cfg.clip_len).split(0.34, seed=0)
-    tr = Trainer(cfg, train, val, tmp_path_factory.mktemp("runs") / "tiny", steps=90, val_every=45, ckpt_every=90,
+    tr = Trainer(cfg, train, val, tmp_path_factory.mktemp("runs") / "tiny", steps=45, val_every=15, ckpt_every=45,
                  progress=False)
     before = tr.validate()
     return before, tr.fit(), train

@@ -275,9 +275,10 @@ def test_oracle_solves_the_p1_pairs_it_is_given(tiny_dataset):
     from hclsm.envs.oracle import OracleMPC
 
     # 128 x 4: at 64 x 3 the oracle solved 2, 5 and 5 of these 5 pairs with planner seeds 0, 1 and 2 (each pair's
-    # noise seeded from the pair since 2026-12-17); 128 x 4 solved 5 of 5 with seeds 0 and 1
+    # noise seeded from the pair since 2026-12-17); 128 x 4 solved 5 of 5 with each of seeds 0, 1 and 2 (2026-12-19).
+    # The bar is >= 0.9 on a small sample: on 5 pairs, all of them.
     res = protocols.run_p1(OracleMPC(CEM(PlannerConfig(samples=128, iterations=4, elites=16)), mode="goal"), pairs)
-    assert sum(r.success for r in res) / len(res) >= 0.8, [(r.success, r.steps) for r in res]
+    assert sum(r.success for r in res) / len(res) >= 0.9, [(r.success, r.steps) for r in res]
     for r in res:  # the recorded errors agree with the success test
         inside = r.extra["final_position_error_px"] < 20 and r.extra["final_angle_error_deg"] < 20
         assert inside == r.success, r.extra

@@ -22,7 +22,7 @@ def _splits(root, clip_len=CFG.clip_len):
 def test_tiny_preset_learns_on_generated_data(tiny_run):
     before, res, train = tiny_run
     after = res.val_log[-1]
-    # Held-out reconstruction and one-step prediction both fall by more than 3x in 90 CPU steps.
+    # Held-out reconstruction and one-step prediction both fall by more than 3x in 45 CPU steps (about 1 min).
     assert after["recon"] < before["recon"] / 3, (before, after)
     assert after["pred_recon"] < before["pred_recon"] / 3, (before, after)
     assert res.nonfinite_steps == 0

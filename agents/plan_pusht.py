@@ -121,7 +121,7 @@ class ModelAgent:
                  task_cost: dict | None = None, push_primitives: PushPrimitives | None = None,
                  proposal_blocks: int | None = None, keep_plan: bool = False, stalled_ensemble: str | None = None,
                  success_blocks: int | None = None, goal_cost: str = "slots", goal_state_cost: dict | None = None,
-                 search_one_fit: bool = False):
+                 search_one_fit: bool = False, verify_commit: bool = False):
         # P1: "slots" (GoalCost: the world model's imagined final state) or "state" (GoalStateCost: P1's distance
         # along the agent and block dynamics' paths, which needs both and the reader), and GoalStateCost's settings
         if goal_cost not in ("slots", "state"):
@@ -151,7 +151,8 @@ class ModelAgent:
                                  relative_step_px=relative_step_px,
                                  proposals=self._push_plans if push_primitives is not None else None,
                                  proposal_blocks=proposal_blocks, keep_plan=keep_plan, success_blocks=success_blocks,
-                                 search_cost=self._one_fit if search_one_fit else None)
+                                 search_cost=self._one_fit if search_one_fit else None,
+                                 verify_commit=verify_commit and success_blocks is not None)
         self.latencies = self.mpc.latencies
 
     def _make_cost(self, state):
@@ -264,9 +265,14 @@ class ModelAgent:
         return self.mpc.act(obs)
 
     def episode_extra(self) -> dict:
-        """What run_p2 keeps in an episode's result beside its seed: with push primitives, how many of the
-        episode's replans executed one."""
-        return {"push_plans_executed": self.mpc.proposal_wins} if self.push_primitives is not None else {}
+        """What run_p1 / run_p2 keep in an episode's result: with push primitives, how many of the episode's replans
+        executed one; with verify_commit, its commit checks, how many replanned, and their mean time (s)."""
+        extra = {"push_plans_executed": self.mpc.proposal_wins} if self.push_primitives is not None else {}
+        if self.mpc.verify_commit:
+            checks = self.mpc.check_latencies
+            extra |= {"commit_checks": self.mpc.commit_checks, "commit_aborts": self.mpc.commit_aborts,
+                      "commit_check_s": float(np.mean(checks)) if checks else None}
+        return extra
 
     @torch.no_grad()
     def views(self):
@@ -363,7 +369,7 @@ def build_agent(args, device):
                       proposal_blocks=args.push_commit, keep_plan=args.keep_plan, success_blocks=args.success_commit,
                       stalled_ensemble=args.stalled_ensemble,
                       goal_cost=goal_cost,
-                      search_one_fit=args.search_one_fit,
+                      search_one_fit=args.search_one_fit, verify_commit=args.verify_commit,
                       goal_state_cost={"success_margin": args.goal_margin, "agent_weight": args.goal_agent_weight,
                                        "ensemble": args.ensemble},
                       push_primitives=(PushPrimitives(depths_px=args.push_depths or PushPrimitives.depths_px,
@@ -573,6 +579,10 @@ def make_parser() -> argparse.ArgumentParser:
                         "coverage (p2) or P1's test (p1), execute up to this many of its blocks before replanning (WorldModelMPC "
                         f"success_blocks); default {SUCCESS_COMMIT_BLOCKS}, the whole plan at the CPU's horizon (5) and "
                         "the GPU's (8); 1: replan after one block, as before 2026-12-18")
+    p.add_argument("--verify-commit", action=argparse.BooleanOptionalAction, default=False,
+                   help="hclsm agent with --success-commit: at each block of a commitment, score the rest of the plan "
+                        "from the new frame and replan at once if it no longer passes (WorldModelMPC verify_commit); "
+                        "default off")
     p.add_argument("--push-depths", type=push_depths, default=None, metavar="D1,D2,...",
                    help="hclsm agent with push primitives: how far past first touch each push plan drives the agent's "
                         "centre, px; default 3,8,20. P1's goals are often 50 px away or more, but 3,8,20,40,70 solved "
@@ -714,6 +724,7 @@ def main(argv=None) -> dict:
             "stalled_ensemble": args.stalled_ensemble if args.agent == "hclsm" and args.protocol == "p2" else None,
             "angle_weight": args.angle_weight if args.agent == "hclsm" and args.protocol == "p2" else None,
             "search_one_fit": args.search_one_fit if args.agent == "hclsm" else None,
+            "verify_commit": args.verify_commit if args.agent == "hclsm" else None,
             "wall_s": time.perf_counter() - t_start,
             "date": time.strftime("%Y-%m-%d")}
         (out / "results.json").write_text(json.dumps(

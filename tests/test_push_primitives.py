@@ -230,6 +230,43 @@ def test_a_plan_predicted_to_succeed_runs_success_blocks_before_the_next_replan(
         WorldModelMPC(model, CEM(cfg), lambda s: ActionCost(target), success_blocks=0)
 
 
+def test_verify_commit_replans_as_soon_as_the_rest_of_a_commitment_no_longer_passes():
+    """verify_commit: at each block boundary of a success_blocks commitment the rest of the plan is scored from the
+    new observation; while it passes the commitment runs on (3 checks in 4 blocks, one replan), and the first check
+    that fails replans at once, its warm start shifted by the one block that ran."""
+    from hclsm.planners import CEM, PlannerConfig
+    from hclsm.planners.mpc import WorldModelMPC
+    from tests.test_planning import _tiny
+
+    model = _tiny("cpu")
+    target = torch.tensor([0.6, -0.5])
+    obs = {"pixels": np.full((96, 96, 3), 255, np.uint8), "agent_pos": np.array([100.0, 200.0], np.float32)}
+    cfg = PlannerConfig(samples=8, iterations=1, elites=2, horizon=5, frameskip=2, seed=0)
+    for passes in (True, False):
+        shift = [-20.0]  # the costs made from now on: below SUCCESS_COST (a predicted success) or not
+
+        def make_cost(state, shift=shift):
+            cost = ActionCost(target)
+            return lambda traj: cost(traj) + shift[0]
+
+        agent = WorldModelMPC(model, CEM(cfg), make_cost, relative_step_px=10.0,
+                              proposals=lambda cost: target.expand(1, 5, 2).clone(), success_blocks=4,
+                              verify_commit=True)
+        agent.act(obs)
+        assert agent.committed and len(agent.queue) == 7
+        shift[0] = -20.0 if passes else 0.0
+        for _ in range(7 if passes else 2):
+            agent.act(obs)
+        if passes:
+            assert (agent.commit_checks, agent.commit_aborts, len(agent.latencies), len(agent.queue)) == (3, 0, 1, 0)
+        else:  # the check at the first boundary failed: a replan (no commitment now: one block) in the same act
+            assert (agent.commit_checks, agent.commit_aborts, len(agent.latencies)) == (1, 1, 2)
+            assert not agent.committed and agent.last_run == 1 and len(agent.queue) == 1
+        assert len(agent.check_latencies) == agent.commit_checks
+    with pytest.raises(ValueError, match="verify_commit"):
+        WorldModelMPC(model, CEM(cfg), lambda s: ActionCost(target), verify_commit=True)
+
+
 def test_keep_plan_goes_on_with_the_last_plan_unless_another_scores_lower():
     """keep_plan: the second replan also scores the first's plan shifted by the block executed (shift_blocks), so
     the push plan that won goes on when the new proposals are worse; without it, the new replan's best runs."""
@@ -288,6 +325,11 @@ def test_p2_agent_options_reach_the_agent_and_bad_values_are_refused(dream_check
         ["--checkpoint", str(dream_checkpoint), "--device", "cpu", "--success-commit", "1", "--no-push-detours",
          "--keep-plan"]), torch.device("cpu"))[0]
     assert old.mpc.success_blocks == 1 and not old.push_primitives.detour and old.mpc.keep_plan
+    assert not default.mpc.verify_commit
+    verified = plan_pusht.build_agent(plan_pusht.make_parser().parse_args(
+        ["--checkpoint", str(dream_checkpoint), "--device", "cpu", "--verify-commit"]), torch.device("cpu"))[0]
+    assert verified.mpc.verify_commit and set(verified.episode_extra()) == {
+        "push_plans_executed", "commit_checks", "commit_aborts", "commit_check_s"}
     for parse, bad, msg in ((plan_pusht.angle_weight, "-1", "weight >= 0"), (plan_pusht.angle_weight, "inf", "weight"),
                             (plan_pusht.push_commit, "0", "blocks >= 1"), (plan_pusht.push_commit, "2.5", "blocks")):
         with pytest.raises(argparse.ArgumentTypeError, match=msg):

@@ -126,7 +126,8 @@ def run_p1(agent, pairs: list[P1Pair], on_episode: Callable | None = None, frame
         res = EpisodeResult(k, ok, t, max(covs, default=0.0), sum(covs), covs, list(getattr(agent, "latencies", [])),
                             {"episode": pair.episode, "start": pair.start, "start_distance": start_distance,
                              "final_distance": p1_distance(final, pair.goal_state),
-                             "final_position_error_px": pos, "final_angle_error_deg": math.degrees(ang)})
+                             "final_position_error_px": pos, "final_angle_error_deg": math.degrees(ang),
+                             **getattr(agent, "episode_extra", dict)()})
         results.append(res)
         if on_episode:
             on_episode(res)

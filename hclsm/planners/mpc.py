@@ -52,7 +52,7 @@ class WorldModelMPC:
                  device: str | torch.device = "cpu", cuda_graph: bool | None = None, compile_step: bool = False,
                  relative_step_px: float | None = None, proposals: Callable | None = None,
                  proposal_blocks: int | None = None, keep_plan: bool = False, success_blocks: int | None = None,
-                 search_cost: Callable | None = None):
+                 search_cost: Callable | None = None, verify_commit: bool = False):
         """cuda_graph: replay each planner iteration's rollout + cost as a CUDA graph (default: on a CUDA
         device; hclsm.planners.cuda_graph). compile_step: imagine with `model.compiled_step()` (fused
         kernels; the first replan compiles, ~1 min on a CPU), the start state's history padded to the
@@ -79,7 +79,12 @@ class WorldModelMPC:
         whole plan) P2's 50 seeds: 37/50 against 20/50 with push detours, 32/50 against 19/50 without (CPU,
         README, session 17); P1's 50 pairs with the state cost: 30/50 against 23/50 (README, session 18).
         search_cost: cost -> a cheaper cost that CEM's iterations score with (e.g. one block-dynamics fit of an
-        ensemble); the plan executed is still the best of CEM's and the proposals under `cost`."""
+        ensemble); the plan executed is still the best of CEM's and the proposals under `cost`. verify_commit: while
+        a success_blocks commitment runs, at each block boundary re-read the present (make_cost on the new frame)
+        and score the rest of the committed plan (`shift_blocks`); replan at once if it no longer scores below
+        SUCCESS_COST. The commitment's blocks were chosen from a prediction several blocks long: P1's misses
+        (session 19's trace) pushed the T to 26-58 px of its goal, then walked the rest of the plan, to the
+        agent's goal position, before the next replan. `commit_checks` / `commit_aborts` count them."""
         if relative_step_px is not None and not relative_step_px > 0:
             raise ValueError(f"relative_step_px must be > 0 px (or None for absolute targets), got {relative_step_px}")
         if proposal_blocks is not None and proposal_blocks < 1:
@@ -88,6 +93,9 @@ class WorldModelMPC:
         if success_blocks is not None and success_blocks < 1:
             raise ValueError(f"success_blocks must be >= 1 (or None), got {success_blocks}")
         self.keep_plan, self.success_blocks, self.search_cost = keep_plan, success_blocks, search_cost
+        if verify_commit and success_blocks is None:
+            raise ValueError("verify_commit checks a success_blocks commitment: set success_blocks too")
+        self.verify_commit = verify_commit
         self.model, self.planner, self.make_cost = model, planner, make_cost
         self.context, self.execute_blocks, self.device = context, execute_blocks, torch.device(device)
         use_graph = self.device.type == "cuda" if cuda_graph is None else cuda_graph
@@ -104,12 +112,15 @@ class WorldModelMPC:
         self.queue: list[np.ndarray] = []
         self.planner.reset(episode)
         self.latencies: list[float] = []
+        self.check_latencies: list[float] = []  # verify_commit's checks (not replans: not in latencies)
         self.last_plan: torch.Tensor | None = None
         self.last_state = None
         self.observed_agent_pos: torch.Tensor | None = None  # (2,) normalised obs["agent_pos"] at the last replan
         self.agent_px: deque = deque(maxlen=2)  # (2,) px obs["agent_pos"] of the last two steps (agent dynamics)
         self.proposal_wins = 0
         self.last_run = self.execute_blocks  # blocks of the last plan executed
+        self.committed = False  # the queue holds a success_blocks commitment (verify_commit checks it)
+        self.commit_checks = self.commit_aborts = 0
 
     def _state(self):
         f = torch.from_numpy(np.stack(self.frames)).permute(0, 3, 1, 2)[None].to(self.device)
@@ -146,6 +157,31 @@ class WorldModelMPC:
         self.proposal_wins += i > 0
         return cand[i], i > 0, float(c[i])
 
+    def _read_agent(self, obs: dict) -> None:
+        """observed_agent_pos from obs["agent_pos"]: read by _targets and by make_cost, both only where a cost is
+        made (a replan or a commit check)."""
+        if obs.get("agent_pos") is not None:
+            pos = self.model.normalizer.normalize(self.agent_px[-1])
+            self.observed_agent_pos = torch.as_tensor(pos, dtype=torch.float32, device=self.device)
+
+    def _commitment_holds(self, obs: dict) -> bool:
+        """verify_commit: whether the rest of the committed plan, scored from the present, still passes (see
+        __init__). Called at a block boundary of a commitment, after at least one of its blocks ran."""
+        t0 = time.perf_counter()
+        self._read_agent(obs)
+        state = self._state()
+        cost = self.make_cost(state)
+        done = self.last_run - len(self.queue) // self.planner.cfg.frameskip
+        rest = shift_blocks(self.last_plan, done)
+        _, _, c = self._best_of(rest, rest[None][:0], cost, state, getattr(cost, "reads_imagination", True))
+        self.commit_checks += 1
+        self.check_latencies.append(time.perf_counter() - t0)
+        if c < SUCCESS_COST:
+            return True
+        self.commit_aborts += 1
+        self.last_run = done  # the replan's warm start shifts CEM's mean by the blocks that did run
+        return False
+
     @torch.no_grad()
     def act(self, obs: dict) -> np.ndarray:
         pixels = obs["pixels"]
@@ -154,11 +190,13 @@ class WorldModelMPC:
         self.frames.append(pixels)
         if obs.get("agent_pos") is not None:
             self.agent_px.append(np.asarray(obs["agent_pos"], dtype=np.float64))
+        fs = self.planner.cfg.frameskip
+        if (self.verify_commit and self.committed and self.queue and len(self.queue) % fs == 0
+                and not self._commitment_holds(obs)):
+            self.queue = []
         if not self.queue:
             t0 = time.perf_counter()
-            if obs.get("agent_pos") is not None:  # read by _targets and by make_cost, both only at a replan
-                pos = self.model.normalizer.normalize(self.agent_px[-1])
-                self.observed_agent_pos = torch.as_tensor(pos, dtype=torch.float32, device=self.device)
+            self._read_agent(obs)
             state = self._state()
             cost = self.make_cost(state)
             K = self.planner.cfg.samples
@@ -166,7 +204,6 @@ class WorldModelMPC:
             if self.step is not None:
                 rep = rep.padded(self.model.cfg.history)
 
-            fs = self.planner.cfg.frameskip
             targets = self._targets(state)
 
             search = cost if self.search_cost is None else self.search_cost(cost)
@@ -185,14 +222,14 @@ class WorldModelMPC:
             proposed = self.proposals(cost) if self.proposals is not None else None
             if proposed is not None and self.keep_plan and self.last_plan is not None:
                 proposed = torch.cat([shift_blocks(self.last_plan, self.last_run)[None].to(proposed), proposed])
-            run = self.execute_blocks
+            run, self.committed = self.execute_blocks, False
             if proposed is not None:
                 blocks, won, best = self._best_of(blocks, proposed.to(blocks), cost, state,
                                                   getattr(cost, "reads_imagination", True))
                 if won and self.proposal_blocks is not None:
                     run = self.proposal_blocks
                 if self.success_blocks is not None and best < SUCCESS_COST:
-                    run = max(run, self.success_blocks)
+                    run, self.committed = max(run, self.success_blocks), True
             if self.device.type == "cuda":
                 torch.cuda.synchronize()
             self.latencies.append(time.perf_counter() - t0)

@@ -28,8 +28,8 @@ def tiny_run(tiny_dataset, tmp_path_factory):
     """The tiny preset trained for 45 CPU steps on the tiny dataset: (validation before, TrainResult).
 
     45 steps, not 90: held-out reconstruction and prediction stand at 0.16x their first values after 30 steps and
-    stay there to 90 (2026-12-19). Still the suite's most expensive fixture (about 1 min): its tests carry `pytest.mark.xdist_group("tiny_run")`, so
-    that `make test`'s workers (`--dist loadgroup`) train it once."""
+    stay there to 90 (2026-12-19). Still the suite's most expensive fixture (about 1 min): its tests carry
+    `pytest.mark.xdist_group("tiny_run")`, so that `make test`'s workers (`--dist loadgroup`) train it once."""
     from hclsm.config import HCLSMConfig
     from hclsm.data.clips import PushTClips
     from hclsm.training.trainer import Trainer

@@ -369,7 +369,7 @@ def build_agent(args, device):
                       proposal_blocks=args.push_commit, keep_plan=args.keep_plan, success_blocks=args.success_commit,
                       stalled_ensemble=args.stalled_ensemble,
                       goal_cost=goal_cost,
-                      search_one_fit=args.search_one_fit, verify_commit=args.verify_commit,
+                      search_one_fit=args.search_one_fit, verify_commit=verify_commit(args),
                       goal_state_cost={"success_margin": args.goal_margin, "agent_weight": args.goal_agent_weight,
                                        "ensemble": args.ensemble},
                       push_primitives=(PushPrimitives(depths_px=args.push_depths or PushPrimitives.depths_px,
@@ -468,6 +468,11 @@ def push_depths(text: str) -> tuple[float, ...]:
 def push_commit(text: str) -> int:
     """--push-commit BLOCKS: a whole number >= 1."""
     return checked_number(text, lambda v: v >= 1, "a number of blocks >= 1, e.g. 3 (approach, standoff, push)", int)
+
+
+def verify_commit(args) -> bool:
+    """--verify-commit as given, else P1's default (on) or P2's (off)."""
+    return args.protocol == "p1" if args.verify_commit is None else args.verify_commit
 
 
 def fine_step(text: str) -> tuple[float, float]:
@@ -579,10 +584,11 @@ def make_parser() -> argparse.ArgumentParser:
                         "coverage (p2) or P1's test (p1), execute up to this many of its blocks before replanning (WorldModelMPC "
                         f"success_blocks); default {SUCCESS_COMMIT_BLOCKS}, the whole plan at the CPU's horizon (5) and "
                         "the GPU's (8); 1: replan after one block, as before 2026-12-18")
-    p.add_argument("--verify-commit", action=argparse.BooleanOptionalAction, default=False,
+    p.add_argument("--verify-commit", action=argparse.BooleanOptionalAction, default=None,
                    help="hclsm agent with --success-commit: at each block of a commitment, score the rest of the plan "
                         "from the new frame and replan at once if it no longer passes (WorldModelMPC verify_commit); "
-                        "default off")
+                        "default on in p1 (at 300 x 30: 91 of 100 pairs against 79), off in p2 (121 of 150 seeds "
+                        "either way; README, session 21)")
     p.add_argument("--push-depths", type=push_depths, default=None, metavar="D1,D2,...",
                    help="hclsm agent with push primitives: how far past first touch each push plan drives the agent's "
                         "centre, px; default 3,8,20. P1's goals are often 50 px away or more, but 3,8,20,40,70 solved "
@@ -724,7 +730,7 @@ def main(argv=None) -> dict:
             "stalled_ensemble": args.stalled_ensemble if args.agent == "hclsm" and args.protocol == "p2" else None,
             "angle_weight": args.angle_weight if args.agent == "hclsm" and args.protocol == "p2" else None,
             "search_one_fit": args.search_one_fit if args.agent == "hclsm" else None,
-            "verify_commit": args.verify_commit if args.agent == "hclsm" else None,
+            "verify_commit": verify_commit(args) if args.agent == "hclsm" else None,
             "wall_s": time.perf_counter() - t_start,
             "date": time.strftime("%Y-%m-%d")}
         (out / "results.json").write_text(json.dumps(

@@ -109,6 +109,7 @@ def test_p1_state_cost_options_build_its_agent_and_bad_values_are_refused(dream_
     default = agent()  # the state cost, its agent weight GOAL_AGENT_WEIGHT, the ensemble and push plans
     assert default.goal_cost == "state" and default.goal_state_cost["agent_weight"] == plan_pusht.GOAL_AGENT_WEIGHT
     assert isinstance(default.block_dynamics, tuple) and default.push_primitives is not None
+    assert default.mpc.verify_commit and not agent("--no-verify-commit").mpc.verify_commit  # P1's default: on
     slots = agent("--goal-cost", "slots")
     assert slots.goal_cost == "slots" and slots.push_primitives is None and not isinstance(slots.block_dynamics, tuple)
     assert agent("--reader", "none").goal_cost == "slots"  # the default falls back where its parts are off

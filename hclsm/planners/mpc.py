@@ -84,7 +84,9 @@ class WorldModelMPC:
         and score the rest of the committed plan (`shift_blocks`); replan at once if it no longer scores below
         SUCCESS_COST. The commitment's blocks were chosen from a prediction several blocks long: P1's misses
         (session 19's trace) pushed the T to 26-58 px of its goal, then walked the rest of the plan, to the
-        agent's goal position, before the next replan. `commit_checks` / `commit_aborts` count them."""
+        agent's goal position, before the next replan. `commit_checks` / `commit_aborts` count them. P1's default
+        (agents/plan_pusht.py): at 300 x 30 it solved 91 of 100 pairs against 79, at 16 x 3 78 against 77; in P2 121
+        of 150 seeds either way (CPU, README, session 21)."""
         if relative_step_px is not None and not relative_step_px > 0:
             raise ValueError(f"relative_step_px must be > 0 px (or None for absolute targets), got {relative_step_px}")
         if proposal_blocks is not None and proposal_blocks < 1:

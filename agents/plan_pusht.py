@@ -152,7 +152,7 @@ class ModelAgent:
                                  proposals=self._push_plans if push_primitives is not None else None,
                                  proposal_blocks=proposal_blocks, keep_plan=keep_plan, success_blocks=success_blocks,
                                  search_cost=self._one_fit if search_one_fit else None,
-                                 verify_commit=verify_commit and success_blocks is not None)
+                                 verify_commit=verify_commit)
         self.latencies = self.mpc.latencies
 
     def _make_cost(self, state):

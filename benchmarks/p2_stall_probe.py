@@ -42,9 +42,9 @@ class ProbedAgent(WatchedAgent):
         self.steps, self.rows, self.seed, self.t, self.todo, self.scored = steps, rows, None, 0, [], None
         best_of = agent.mpc._best_of
 
-        def spy(plan, proposed, cost, state, imagine):  # keeps what the replan scored, changes nothing
+        def spy(plan, proposed, cost, state):  # keeps what the replan scored, changes nothing
             self.scored = (plan, proposed, cost)
-            return best_of(plan, proposed, cost, state, imagine)
+            return best_of(plan, proposed, cost, state)
 
         agent.mpc._best_of = spy
         self.sim = pusht_sim.make_env(obs_type="state", max_episode_steps=None)

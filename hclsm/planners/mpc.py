@@ -144,17 +144,20 @@ class WorldModelMPC:
         step = normalised_step(self.model.normalizer, self.relative_step_px, self.device)
         return lambda blocks: chain_blocks(blocks, anchor, step)
 
-    def _best_of(self, plan: torch.Tensor, proposed: torch.Tensor, cost, state,
-                 imagine: bool) -> tuple[torch.Tensor, bool, float]:
+    def _scores(self, cand: torch.Tensor, cost, state) -> torch.Tensor:
+        """(C, H, 2) absolute normalised block targets -> (C,) `cost` of each, in one batch: on the world model's
+        imagination from `state`, or on the planned actions alone where the cost reads no imagination."""
+        actions = cand.repeat_interleave(self.planner.cfg.frameskip, 1)
+        if getattr(cost, "reads_imagination", True):
+            rep = state.index(torch.zeros(cand.shape[0], dtype=torch.long, device=self.device))
+            return cost(self.model.rollout(rep, actions, None))
+        return cost(PlannedActions(actions))
+
+    def _best_of(self, plan: torch.Tensor, proposed: torch.Tensor, cost, state) -> tuple[torch.Tensor, bool, float]:
         """plan (H, 2) and proposed (P, H, 2) absolute normalised targets -> the (H, 2) of them that `cost` scores
         lowest, all scored in one batch (the plan first, so it wins ties), whether a proposal won, and its cost."""
         cand = torch.cat([plan[None], proposed]).clamp(-1.0, 1.0)
-        actions = cand.repeat_interleave(self.planner.cfg.frameskip, 1)
-        if imagine:
-            rep = state.index(torch.zeros(cand.shape[0], dtype=torch.long, device=self.device))
-            c = cost(self.model.rollout(rep, actions, None))
-        else:
-            c = cost(PlannedActions(actions))
+        c = self._scores(cand, cost, state)
         i = int(torch.where(torch.isfinite(c), c, torch.full_like(c, float("inf"))).argmin())
         self.proposal_wins += i > 0
         return cand[i], i > 0, float(c[i])
@@ -174,8 +177,7 @@ class WorldModelMPC:
         state = self._state()
         cost = self.make_cost(state)
         done = self.last_run - len(self.queue) // self.planner.cfg.frameskip
-        rest = shift_blocks(self.last_plan, done)
-        _, _, c = self._best_of(rest, rest[None][:0], cost, state, getattr(cost, "reads_imagination", True))
+        c = float(self._scores(shift_blocks(self.last_plan, done)[None], cost, state)[0])
         self.commit_checks += 1
         self.check_latencies.append(time.perf_counter() - t0)
         if c < SUCCESS_COST:
@@ -226,8 +228,7 @@ class WorldModelMPC:
                 proposed = torch.cat([shift_blocks(self.last_plan, self.last_run)[None].to(proposed), proposed])
             run, self.committed = self.execute_blocks, False
             if proposed is not None:
-                blocks, won, best = self._best_of(blocks, proposed.to(blocks), cost, state,
-                                                  getattr(cost, "reads_imagination", True))
+                blocks, won, best = self._best_of(blocks, proposed.to(blocks), cost, state)
                 if won and self.proposal_blocks is not None:
                     run = self.proposal_blocks
                 if self.success_blocks is not None and best < SUCCESS_COST:

@@ -4,7 +4,8 @@
 
 In one run: (1) one CEM replan at the P1 planner size (300 samples x 30 iterations, horizon 5
 blocks x frameskip 5 = 25 model steps), mean and p95 of --repeats; (2) steps/s of the single
-dream env with pixel observations vs gym_pusht's pixel env (same process, random actions);
+dream env with pixel observations, drawn by the fast frame decoder (the default with the shipped model) and by
+the model's broadcast decoder, vs gym_pusht's pixel env (same process, random actions);
 (3) steps/s of the vectorised dream env with latent observations.
 """
 
@@ -64,16 +65,24 @@ def main() -> None:
     p.add_argument("--vector-envs", type=int, default=256)
     p.add_argument("--compile", action="store_true",
                    help="also time the replan with the compiled model step (WorldModelMPC(compile_step=True))")
+    p.add_argument("--env-only", action="store_true", help="skip the replan timings (part 1)")
     p.add_argument("--out", default=None)
     args = p.parse_args()
     device = torch.device(args.device)
     model = load_model(args.checkpoint, device)
     sizes = dict(samples=300, iterations=30, elites=30, horizon=5, frameskip=5)
-    lat = np.array(replan_latency(model, device, args.repeats, sizes))  # CUDA graphs on a GPU (the default)
-    eager = np.array(replan_latency(model, device, args.repeats, sizes, False)) if device.type == "cuda" else None
-    comp = np.array(replan_latency(model, device, args.repeats, sizes, compile_step=True)) if args.compile else None
+    replan = not args.env_only
+    lat = np.array(replan_latency(model, device, args.repeats, sizes)) if replan else None  # CUDA graphs on a GPU
+    eager = np.array(replan_latency(model, device, args.repeats, sizes, False)) if replan and device.type == "cuda" \
+        else None
+    comp = np.array(replan_latency(model, device, args.repeats, sizes, compile_step=True)) if replan and args.compile \
+        else None
     sim = env_rate(pusht_sim.make_env(), args.env_steps)
-    dream = env_rate(gym.make("HCLSM-Dream-PushT", checkpoint=args.checkpoint, device=device), args.env_steps)
+    dream_env = gym.make("HCLSM-Dream-PushT", checkpoint=args.checkpoint, device=device)
+    decoder = dream_env.unwrapped.core.pixel_decoder  # "frame" where a frame decoder belongs to this model
+    dream = env_rate(dream_env, args.env_steps)
+    broadcast = env_rate(gym.make("HCLSM-Dream-PushT", checkpoint=args.checkpoint, device=device,
+                                  pixel_decoder="slots"), args.env_steps) if decoder == "frame" else dream
     venv = gym.make_vec("HCLSM-Dream-PushT", num_envs=args.vector_envs, vectorization_mode="vector_entry_point",
                         checkpoint=args.checkpoint, obs_type="latent", device=device)
     venv.reset(seed=0)
@@ -82,21 +91,27 @@ def main() -> None:
     for _ in range(n):
         venv.step(np.random.uniform(50, 450, (args.vector_envs, 2)).astype(np.float32))
     vec = n * args.vector_envs / (time.perf_counter() - t0)
-    res = {"preset": model.cfg.preset_name, "replan_s": lat.tolist(), "replan_mean_s": float(lat.mean()),
-           "replan_p95_s": float(np.percentile(lat, 95)), "cuda_graph": device.type == "cuda",
+    res = {"preset": model.cfg.preset_name, "threads": torch.get_num_threads(),
+           "replan_s": None if lat is None else lat.tolist(), "replan_mean_s": None if lat is None else float(lat.mean()),
+           "replan_p95_s": None if lat is None else float(np.percentile(lat, 95)), "cuda_graph": device.type == "cuda",
            "replan_eager_mean_s": None if eager is None else float(eager.mean()),
            "replan_compiled_mean_s": None if comp is None else float(comp.mean()), "planner": sizes, "gym_pusht_pixels_steps_per_s": sim,
-           "dream_pixels_steps_per_s": dream, "dream_vector_latent_steps_per_s": vec, "vector_envs": args.vector_envs}
+           "dream_pixels_steps_per_s": dream, "dream_pixel_decoder": decoder,
+           "dream_pixels_broadcast_decoder_steps_per_s": broadcast,
+           "dream_vector_latent_steps_per_s": vec, "vector_envs": args.vector_envs}
     md = "\n".join([
-        f"| measurement ({model.cfg.preset_name} preset) | value |", "|---|---|",
-        f"| CEM replan, 300 x 30, horizon 5 x frameskip 5 | mean {lat.mean() * 1000:.0f} ms, p95 "
-        f"{np.percentile(lat, 95) * 1000:.0f} ms{' (CUDA graphs)' if device.type == 'cuda' else ''} |",
+        f"| measurement ({model.cfg.preset_name} preset, {torch.get_num_threads()} torch threads) | value |", "|---|---|",
+        *([f"| CEM replan, 300 x 30, horizon 5 x frameskip 5 | mean {lat.mean() * 1000:.0f} ms, p95 "
+           f"{np.percentile(lat, 95) * 1000:.0f} ms{' (CUDA graphs)' if device.type == 'cuda' else ''} |"]
+          if lat is not None else []),
         *([f"| same, kernels launched one by one (no CUDA graph) | mean {eager.mean() * 1000:.0f} ms |"]
           if eager is not None else []),
         *([f"| same, compiled model step (torch.compile){' + CUDA graphs' if device.type == 'cuda' else ''} | "
            f"mean {comp.mean() * 1000:.0f} ms |"] if comp is not None else []),
         f"| gym_pusht pixel env, 1 process | {sim:.0f} steps/s |",
-        f"| HCLSM-Dream-PushT, pixels, single env | {dream:.0f} steps/s |",
+        f"| HCLSM-Dream-PushT, pixels ({decoder} decoder, the default), single env | {dream:.0f} steps/s |",
+        *([f"| same, pixels by the broadcast decoder (`pixel_decoder=\"slots\"`) | {broadcast:.0f} steps/s |"]
+          if decoder == "frame" else []),
         f"| HCLSM-Dream-PushT, latent, {args.vector_envs} envs vectorised | {vec:.0f} steps/s |"])
     write_result(f"planning_{device.type}", res, md, args.out)
 

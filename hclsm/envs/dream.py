@@ -11,6 +11,12 @@ the same seed (so it works out of the box), or a random frame of `dataset` (a Pu
 `model.step`; the reward is the reward head's (coverage/0.95, clipped); `terminated` when the
 predicted reward reaches `success_reward`; truncation at 300 steps (registration). Spaces are
 gym_pusht's: actions are absolute targets in [0, 512]^2.
+
+Pixels (`pixels_agent_pos` observations and `render`) come from `pixel_decoder`: "frame", the fast frame
+decoder distilled from the model's own decoder (hclsm.world_model.frame_decoder; `frame_decoder` = its file,
+default the shipped checkpoints/frame_decoder.pt, which belongs to the shipped model only), or "slots", the
+model's broadcast decoder (`model.render`, several times slower on a CPU). "auto" (the default) takes the
+shipped frame decoder when it was distilled from this model, else the broadcast decoder.
 """
 
 from __future__ import annotations
@@ -22,6 +28,46 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 
 OBS_TYPES = ("pixels_agent_pos", "latent")
+PIXEL_DECODERS = ("auto", "frame", "slots")
+
+
+def pixel_renderer(model, pixel_decoder: str = "auto", frame_decoder=None, device="cpu"):
+    """(state -> image (B, 3, 96, 96) float, name "frame" or "slots"): what the dream env draws its pixels with.
+
+    pixel_decoder "frame" with a frame decoder distilled from another world model (its fit record's
+    fingerprint) is a ValueError naming the fix; "auto" falls back to the broadcast decoder instead, unless
+    `frame_decoder` names a file, which is then used or refused as with "frame"."""
+    if pixel_decoder not in PIXEL_DECODERS:
+        raise ValueError(f"pixel_decoder must be one of {PIXEL_DECODERS}, got {pixel_decoder!r}")
+
+    def broadcast(state):
+        return model.render(state)
+
+    if pixel_decoder == "slots":
+        return broadcast, "slots"
+    from hclsm.training.checkpoint import CheckpointError, model_fingerprint
+    from hclsm.world_model.frame_decoder import DEFAULT_FRAME_DECODER, load_frame_decoder
+
+    lenient = pixel_decoder == "auto" and frame_decoder is None
+    try:
+        fd = load_frame_decoder(frame_decoder, device)
+    except CheckpointError:
+        if lenient:
+            return broadcast, "slots"
+        raise
+    theirs, ours = fd.fit_record.get("teacher_fingerprint"), model_fingerprint(model)
+    if theirs != ours:
+        if lenient:
+            return broadcast, "slots"
+        raise ValueError(f"frame decoder {frame_decoder or DEFAULT_FRAME_DECODER} was distilled from another world "
+                         f"model (fingerprint {theirs}, this model's {ours}); fit one for this model with `python -m "
+                         f"hclsm.training.fit_frame_decoder --checkpoint CKPT --data DIR --out FILE` and pass "
+                         f"frame_decoder=FILE, or use pixel_decoder='slots'")
+
+    def fast(state):
+        return fd(state.slots, state.alive)
+
+    return fast, "frame"
 
 
 def _spaces(model, obs_type: str):
@@ -40,13 +86,14 @@ class _DreamCore:
     """Batched dream dynamics shared by the single and the vector env."""
 
     def __init__(self, checkpoint=None, model=None, obs_type="pixels_agent_pos", device=None, dataset=None,
-                 success_reward: float = 0.98):
+                 success_reward: float = 0.98, pixel_decoder: str = "auto", frame_decoder=None):
         from hclsm.training.checkpoint import load_model
 
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         self.model = model.to(self.device).eval() if model is not None else load_model(checkpoint, self.device)
         self.obs_type, self.dataset, self.success_reward = obs_type, dataset, success_reward
         self.obs_space, self.act_space = _spaces(self.model, obs_type)
+        self.render_pixels, self.pixel_decoder = pixel_renderer(self.model, pixel_decoder, frame_decoder, self.device)
         self._sim = None
         self.state = None
 
@@ -110,7 +157,7 @@ class _DreamCore:
         st = state if state is not None else self.state
         if self.obs_type == "latent":
             return latent_observation(st).cpu().numpy()
-        img = (self.model.render(st).clamp(0, 1) * 255).round().to(torch.uint8).permute(0, 2, 3, 1).cpu().numpy()
+        img = (self.render_pixels(st).clamp(0, 1) * 255).round().to(torch.uint8).permute(0, 2, 3, 1).cpu().numpy()
         agent = self.model.normalizer.unnormalize(self.model.agent_position(st).double()).clamp(0, 512).cpu().numpy()
         return {"pixels": img, "agent_pos": agent}
 
@@ -128,9 +175,11 @@ class HCLSMDreamEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
     def __init__(self, checkpoint=None, model=None, obs_type: str = "pixels_agent_pos", device=None, dataset=None,
-                 render_mode: str | None = "rgb_array", success_reward: float = 0.98):
+                 render_mode: str | None = "rgb_array", success_reward: float = 0.98, pixel_decoder: str = "auto",
+                 frame_decoder=None):
         super().__init__()
-        self.core = _DreamCore(checkpoint, model, obs_type, device, dataset, success_reward)
+        self.core = _DreamCore(checkpoint, model, obs_type, device, dataset, success_reward, pixel_decoder,
+                               frame_decoder)
         self.observation_space, self.action_space = self.core.obs_space, self.core.act_space
         self.render_mode = render_mode
         self._obs = None
@@ -154,7 +203,7 @@ class HCLSMDreamEnv(gym.Env):
             return None
         if self.core.obs_type == "latent":
             with torch.no_grad():
-                img = self.core.model.render(self.core.state)[0].clamp(0, 1)
+                img = self.core.render_pixels(self.core.state)[0].clamp(0, 1)
             return (img * 255).round().byte().permute(1, 2, 0).cpu().numpy()
         return self._obs["pixels"][0]
 
@@ -165,8 +214,10 @@ class HCLSMDreamVectorEnv(VectorEnv):
     metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
 
     def __init__(self, num_envs: int = 8, checkpoint=None, model=None, obs_type: str = "pixels_agent_pos",
-                 device=None, dataset=None, max_episode_steps: int = 300, success_reward: float = 0.98, **_):
-        self.core = _DreamCore(checkpoint, model, obs_type, device, dataset, success_reward)
+                 device=None, dataset=None, max_episode_steps: int = 300, success_reward: float = 0.98,
+                 pixel_decoder: str = "auto", frame_decoder=None, **_):
+        self.core = _DreamCore(checkpoint, model, obs_type, device, dataset, success_reward, pixel_decoder,
+                               frame_decoder)
         self.num_envs, self.max_episode_steps = num_envs, max_episode_steps
         self.single_observation_space, self.single_action_space = self.core.obs_space, self.core.act_space
         self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, num_envs)

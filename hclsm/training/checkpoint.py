@@ -70,6 +70,19 @@ def load_fitted(path: str | Path, fmt: str, what: str, make_hint: str, build, de
     return model.train(False).requires_grad_(False).to(device)
 
 
+def model_fingerprint(model: torch.nn.Module) -> str:
+    """16 hex digits of a hash of every parameter and buffer (names, shapes, values): which trained model a
+    head fitted on its slots (the frame decoder) belongs to. Equal for the same weights on any device."""
+    import hashlib
+
+    h = hashlib.sha1()
+    for name, t in sorted(model.state_dict().items()):
+        h.update(name.encode())
+        h.update(str(tuple(t.shape)).encode())
+        h.update(t.detach().float().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
 def read(path: str | Path) -> dict:
     return load_tagged(Path(path), FORMAT, "HCLSM checkpoint", f"train one with `python -m hclsm.pretrain` or omit "
                        f"the path to use the shipped {DEFAULT_CHECKPOINT.name}")

@@ -29,6 +29,7 @@ from hclsm.training.minibatch_fit import (
     evaluated_progress,
     fit_minibatches,
     fit_parser,
+    fit_record,
     plot_history,
     train_and_val,
 )
@@ -154,10 +155,7 @@ def main(argv=None) -> dict:
     fit(model, w, args.steps, args.batch, args.lr, args.seed, on_step)
     bar.close()
     h = history[-1]
-    record = {"data": [str(d) for d in args.data], "val_data": str(args.val_data or "10% of each --data's episodes"),
-              "train_windows": len(w["block"]), "unroll": args.unroll, "steps": args.steps, "batch": args.batch,
-              "seed": args.seed, "device": str(device), "held_out": h, "history": history, "wall_s": time.time() - t0,
-              "date": time.strftime("%Y-%m-%d")}
+    record = fit_record(args, history, t0, train_windows=len(w["block"]), unroll=args.unroll, device=str(device))
     out = Path(args.out)
     save_block_dynamics(model.cpu(), out, record)
     plot_errors(out.with_suffix(".png"), history)

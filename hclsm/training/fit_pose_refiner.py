@@ -29,6 +29,7 @@ from hclsm.training.minibatch_fit import (
     evaluated_progress,
     fit_minibatches,
     fit_parser,
+    fit_record,
     plot_history,
     train_and_val,
 )
@@ -158,11 +159,8 @@ def main(argv=None) -> dict:
                          "deg": f"{h['angle_deg_0']:.2f}->{h[f'angle_deg_{last}']:.2f}"})
     fit(refiner, x, y, args.steps, args.batch, args.lr, args.noise_px, args.noise_deg, args.seed, on_step)
     bar.close()
-    record = {"data": [str(d) for d in args.data], "val_data": str(args.val_data or "10% of each --data's episodes"),
-              "reader": str(args.reader or "shipped"), "train_frames": len(x), "val_frames": len(xv),
-              "steps": args.steps, "batch": args.batch, "lr": args.lr, "noise_px": args.noise_px,
-              "noise_deg": args.noise_deg, "seed": args.seed, "held_out": history[-1], "history": history,
-              "wall_s": time.time() - t0, "date": time.strftime("%Y-%m-%d")}
+    record = fit_record(args, history, t0, reader=str(args.reader or "shipped"), train_frames=len(x),
+                        val_frames=len(xv), lr=args.lr, noise_px=args.noise_px, noise_deg=args.noise_deg)
     out = Path(args.out)
     save_pose_refiner(refiner, out, record)
     plot_errors(out.with_suffix(".png"), history)

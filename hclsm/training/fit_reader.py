@@ -22,6 +22,7 @@ from hclsm.training.minibatch_fit import (
     evaluated_progress,
     fit_minibatches,
     fit_parser,
+    fit_record,
     plot_history,
     train_and_val,
 )
@@ -89,10 +90,7 @@ def main(argv=None) -> dict:
 
     fit(reader, x, y, args.steps, args.batch, args.lr, args.seed, on_step)
     bar.close()
-    record = {"data": [str(d) for d in args.data], "val_data": str(args.val_data or "10% of each --data's episodes"),
-              "train_frames": len(x), "val_frames": len(xv), "steps": args.steps, "batch": args.batch,
-              "seed": args.seed, "held_out": history[-1], "history": history, "wall_s": time.time() - t0,
-              "date": time.strftime("%Y-%m-%d")}
+    record = fit_record(args, history, t0, train_frames=len(x), val_frames=len(xv))
     out = Path(args.out)
     save_reader(reader, out, record)
     plot_errors(out.with_suffix(".png"), history)

@@ -51,6 +51,17 @@ def fit_parser(description: str, out_example: str, batch: int, lr: float) -> arg
     return p
 
 
+def fit_record(args: argparse.Namespace, history: list[dict], t0: float, **fields) -> dict:
+    """The `fit` record such a fit stores in its file: the data (fit_parser's --data, --val-data), `fields` (what is
+    particular to the fit), --steps, --batch, --seed, the held-out errors (the last and the history), wall time since
+    t0 and the date."""
+    import time
+
+    return {"data": [str(d) for d in args.data], "val_data": str(args.val_data or "10% of each --data's episodes"),
+            **fields, "steps": args.steps, "batch": args.batch, "seed": args.seed, "held_out": history[-1],
+            "history": history, "wall_s": time.time() - t0, "date": time.strftime("%Y-%m-%d")}
+
+
 def check_at_least_one(args: argparse.Namespace, *names: str) -> None:
     """SystemExit naming every one of the integer options `names` (argparse dests) that is below 1."""
     bad = [f"--{n.replace('_', '-')} {getattr(args, n)}" for n in names if getattr(args, n) < 1]

@@ -9,6 +9,15 @@ from torch import nn
 LAGS = (1, 2, 4)
 
 
+def causal_taps(conv: nn.Conv1d, x: torch.Tensor, lag: int) -> torch.Tensor:
+    """A kernel-2 causal Conv1d with dilation `lag` on x (B, T, d) -> (B, T, d_out): W1 x_t + W0 x_{t-lag} + b,
+    zeros before the start. The same sum as conv1d over the left-padded (B, d, T) layout, as two matmuls:
+    on the CPU PyTorch runs a dilated conv1d through a slow path (about 1 ms of a 3 ms dream step, batch 1)."""
+    w = conv.weight
+    prev = torch.nn.functional.pad(x, (0, 0, lag, 0))[:, : x.shape[1]]
+    return torch.nn.functional.linear(x, w[:, :, 1], conv.bias) + torch.nn.functional.linear(prev, w[:, :, 0])
+
+
 def lagged_differences(p: torch.Tensor) -> torch.Tensor:
     """p (B, T, d) -> |p_t - p_{t-k}| for k in LAGS, (B, T, 3d); steps before the start compare to p_0."""
     outs = []
@@ -39,15 +48,15 @@ class EventDetector(nn.Module):
             first = valid.float().argmax(1)  # (B,) index of the first valid step
             p0 = pooled.gather(1, first[:, None, None].expand(-1, 1, pooled.shape[-1]))
             pooled = torch.where(valid[..., None], pooled, p0)
-            keep = valid[:, None, :].to(pooled.dtype)  # (B, 1, T) over the conv layout
+            keep = valid[..., None].to(pooled.dtype)  # (B, T, 1)
 
         def masked(x):
             return x if keep is None else x * keep
 
-        x = masked(torch.nn.functional.gelu(self.inp(lagged_differences(pooled))).transpose(1, 2))
-        x = masked(x + torch.nn.functional.gelu(self.conv1(torch.nn.functional.pad(x, (1, 0)))))  # left pad = causal
-        x = x + torch.nn.functional.gelu(self.conv2(torch.nn.functional.pad(x, (2, 0))))
-        return self.out(x.transpose(1, 2)).squeeze(-1)
+        x = masked(torch.nn.functional.gelu(self.inp(lagged_differences(pooled))))
+        x = masked(x + torch.nn.functional.gelu(causal_taps(self.conv1, x, 1)))
+        x = x + torch.nn.functional.gelu(causal_taps(self.conv2, x, 2))
+        return self.out(x).squeeze(-1)
 
 
 def causal_event_mask(event: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,81 @@
+"""A fast frame decoder for the dream env's pixels: slots (B, N, d) + alive (B, N) -> image (B, 3, 96, 96),
+distilled from the world model's broadcast decoder (hclsm.world_model.decoder, what `model.render` runs).
+
+Why a second decoder: the broadcast decoder paints every slot at every resolution up to 96 x 96, 93 M
+multiply-adds a slot and 560 M a frame for the small preset's 6 slots. That took 19-31 ms on one core of
+this project's CPU (2026-12-19), where gym_pusht steps its physics and renders a frame in about 4 ms, so the
+single dream env with pixels ran 6x slower than gym_pusht's. This decoder does the per-slot part at the
+12 x 12 grid only and composites there, in feature space (a softmax over slots of an alpha logit plus
+log p_alive, as the broadcast decoder composites colours, so dead slots add nothing), then upsamples the one
+composite map to 96 x 96: about 55 M multiply-adds a frame. It draws no per-slot masks; the decomposition
+figures and FG-ARI keep the broadcast decoder. Trained by `python -m hclsm.training.fit_frame_decoder` to
+reproduce the broadcast decoder's images on posterior and imagined slots.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from torch import nn
+
+FORMAT = "hclsm-frame-decoder-v1"
+DEFAULT_FRAME_DECODER = Path(__file__).resolve().parents[2] / "checkpoints" / "frame_decoder.pt"
+
+
+@dataclass
+class FrameDecoderConfig:
+    d_slot: int = 128  # the world model's slot width (HCLSMConfig.d_slot)
+    slot_channels: int = 64  # per-slot features at the grid
+    channels: int = 32  # the composite map and the shared upsampler
+    grid: int = 12  # 96 / 2^3: three x2 upsamplings to the image
+
+
+class FrameDecoder(nn.Module):
+    """slots (B, N, d), alive (B, N) -> image (B, 3, 96, 96), linear colours around 0.5 (as the broadcast
+    decoder's `dec_rgb="linear"`); clamp to [0, 1] for display. Invariant to the order of the slots."""
+
+    def __init__(self, cfg: FrameDecoderConfig | None = None):
+        super().__init__()
+        self.cfg = cfg = cfg or FrameDecoderConfig()
+        cs, c, g = cfg.slot_channels, cfg.channels, cfg.grid
+        ys, xs = torch.meshgrid(torch.linspace(-1, 1, g), torch.linspace(-1, 1, g), indexing="ij")
+        self.register_buffer("coords", torch.stack([xs, ys])[None], persistent=False)
+        self.slot_in = nn.Linear(cfg.d_slot, cs)
+        self.coord_in = nn.Conv2d(2, cs, 1)
+        self.pos_map = nn.Parameter(torch.zeros(1, cs, g, g))
+        # per slot: its features at each cell and one alpha logit (the last channel)
+        self.per_slot = nn.Sequential(nn.GELU(), nn.Conv2d(cs, cs, 3, padding=1), nn.GELU(), nn.Conv2d(cs, c + 1, 1))
+        self.up = nn.Sequential(
+            nn.ConvTranspose2d(c, c, 4, 2, 1), nn.GroupNorm(4, c), nn.GELU(),  # 12 -> 24
+            nn.Conv2d(c, c, 3, padding=1), nn.GroupNorm(4, c), nn.GELU(),
+            nn.ConvTranspose2d(c, c, 4, 2, 1), nn.GroupNorm(4, c), nn.GELU(),  # 24 -> 48
+            nn.ConvTranspose2d(c, 3, 4, 2, 1))  # 48 -> 96, straight to RGB: no c-channel layer at full size
+
+    def forward(self, slots: torch.Tensor, alive: torch.Tensor) -> torch.Tensor:
+        if slots.dim() != 3 or slots.shape[-1] != self.cfg.d_slot or tuple(alive.shape) != tuple(slots.shape[:2]):
+            raise ValueError(f"slots must be (B, N, {self.cfg.d_slot}) and alive (B, N); got {tuple(slots.shape)} "
+                             f"and {tuple(alive.shape)}")
+        B, N, d = slots.shape
+        c, g = self.cfg.channels, self.cfg.grid
+        pos = self.coord_in(self.coords.to(slots.dtype)) + self.pos_map.to(slots.dtype)
+        f = self.per_slot(self.slot_in(slots.reshape(B * N, d))[:, :, None, None] + pos).reshape(B, N, c + 1, g, g)
+        w = (f[:, :, c] + torch.log(alive.to(f.dtype).clamp_min(1e-4))[..., None, None]).softmax(1)  # (B, N, g, g)
+        return self.up((w[:, :, None] * f[:, :, :c]).sum(1)) + 0.5
+
+
+def save_frame_decoder(decoder: FrameDecoder, path: str | Path, record: dict) -> None:
+    from hclsm.training.checkpoint import save_fitted  # temp file, then rename
+
+    save_fitted(decoder, path, FORMAT, record, half=True)
+
+
+def load_frame_decoder(path: str | Path | None = None, device: str | torch.device = "cpu") -> FrameDecoder:
+    """The decoder a `fit_frame_decoder` file holds (default: the shipped checkpoints/frame_decoder.pt), in eval mode."""
+    from hclsm.training.checkpoint import load_fitted
+
+    return load_fitted(path or DEFAULT_FRAME_DECODER, FORMAT, "frame decoder",
+                       "train one with `python -m hclsm.training.fit_frame_decoder`",
+                       lambda **cfg: FrameDecoder(FrameDecoderConfig(**cfg)), device,
+                       "; an HCLSM checkpoint goes to --checkpoint")

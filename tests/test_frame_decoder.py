@@ -1,0 +1,146 @@
+"""The fast frame decoder (slots -> the dream env's pixels): shapes, slot-order invariance, learning on tiny data,
+its file and the fingerprint that ties it to one world model, its use in HCLSM-Dream-PushT."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import hclsm  # noqa: F401  (registers HCLSM-Dream-PushT)
+from hclsm.envs.dream import pixel_renderer
+from hclsm.training.checkpoint import CheckpointError, load_model, model_fingerprint
+from hclsm.training.fit_frame_decoder import decoder_errors, example_loss, main, slot_sets
+from hclsm.training.minibatch_fit import fit_minibatches
+from hclsm.world_model.frame_decoder import FrameDecoder, FrameDecoderConfig, load_frame_decoder
+
+
+def small_decoder(d_slot: int = 32) -> FrameDecoder:
+    return FrameDecoder(FrameDecoderConfig(d_slot=d_slot, slot_channels=16, channels=8))
+
+
+def test_frame_decoder_shapes_slot_order_and_dead_slots():
+    torch.manual_seed(0)
+    dec = small_decoder().eval()
+    slots, alive = torch.randn(2, 5, 32), torch.ones(2, 5)
+    with torch.no_grad():
+        img = dec(slots, alive)
+        assert img.shape == (2, 3, 96, 96)
+        perm = torch.tensor([3, 0, 4, 1, 2])
+        torch.testing.assert_close(dec(slots[:, perm], alive[:, perm]), img, atol=1e-5, rtol=0)
+        # a dead slot's contents do not matter (its alpha carries log 1e-4, as in the broadcast decoder)
+        alive[:, 2] = 0.0
+        other = slots.clone()
+        other[:, 2] = torch.randn(2, 32) * 5
+        a, b = dec(slots, alive), dec(other, alive)
+        assert (a - b).abs().max() < 0.05 * (a - dec(slots, torch.ones(2, 5))).abs().max() + 1e-3
+    with pytest.raises(ValueError, match=r"\(B, N, 32\)"):
+        dec(torch.randn(2, 5, 16), torch.ones(2, 5))
+    with pytest.raises(ValueError, match="alive"):
+        dec(slots, torch.ones(2, 4))
+
+
+def test_model_fingerprint_names_the_weights(dream_checkpoint):
+    a, b = load_model(dream_checkpoint), load_model(dream_checkpoint)
+    assert model_fingerprint(a) == model_fingerprint(b)
+    with torch.no_grad():
+        next(b.parameters()).add_(1e-3)
+    assert model_fingerprint(a) != model_fingerprint(b)
+
+
+@pytest.mark.xdist_group("tiny_run")
+def test_frame_decoder_learns_the_tiny_models_images(tiny_run, tiny_dataset):
+    """200 steps on 4 tiny episodes' slot sets: on the 2 held-out episodes' the error against the broadcast
+    decoder's images falls below 5% of the untrained decoder's, and against the real frames it is within 20% of
+    the broadcast decoder's own (measured 2026-12-19: 0.0042 from 0.196; 0.0223 against 0.0236). The tiny model's
+    images barely vary after its 45 training steps (their mean image is 0.0008 off), so the test does not ask
+    for more than the mean."""
+    from hclsm.data.clips import PushTClips
+
+    _, res, _ = tiny_run
+    model = load_model(res.run_dir / "model.pt")
+    train_clips, val_clips = PushTClips.open(tiny_dataset[0]).split(0.34, seed=0)
+    train = slot_sets(model, train_clips, horizon=10, start_every=10)
+    val = slot_sets(model, val_clips, horizon=10, start_every=10)
+    assert len(train["real"]) == sum(train_clips.ep_len[e] for e in train_clips.episodes)
+    assert len(train["slots"]) > len(train["real"])  # the imagined slot sets follow the posterior ones
+    background = train_clips.median_frame().float() / 255.0
+    torch.manual_seed(0)
+    dec = small_decoder(model.cfg.d_slot)
+    before = decoder_errors(dec, val, background)["mse"]
+    fit_minibatches(dec, len(train["slots"]), 32, lambda i: example_loss(dec, train, i, background, 10.0),
+                    steps=200, lr=3e-3)
+    after = decoder_errors(dec, val, background)
+    assert after["mse"] < 0.05 * before, (after, before)
+    assert after["real_mse_fast"] < 1.2 * after["real_mse_broadcast"], after
+
+
+def test_fit_cli_writes_a_file_the_env_uses_and_refuses_bad_input(tiny_dataset, tmp_path, dream_checkpoint):
+    out = tmp_path / "fd.pt"
+    argv = ["--checkpoint", str(dream_checkpoint), "--data", str(tiny_dataset[0]), "--out", str(out),
+            "--horizon", "10", "--start-every", "15"]
+    record = main(argv + ["--steps", "3", "--eval-every", "2"])
+    assert out.exists() and out.with_suffix(".png").exists() and (tmp_path / "fd_examples.png").exists()
+    fd = load_frame_decoder(out)
+    model = load_model(dream_checkpoint)
+    assert fd.fit_record["teacher_fingerprint"] == model_fingerprint(model) == record["teacher_fingerprint"]
+    assert [h["step"] for h in record["history"]] == [0, 2, 3]
+    # the env draws with it when asked, and its spaces and checks hold
+    env = gym.make("HCLSM-Dream-PushT", checkpoint=dream_checkpoint, device="cpu", pixel_decoder="frame",
+                   frame_decoder=out).unwrapped
+    assert env.core.pixel_decoder == "frame"
+    from gymnasium.utils.env_checker import check_env
+
+    check_env(env, skip_render_check=True)
+    obs, _ = env.reset(seed=1)
+    with torch.no_grad():
+        expected = fd(env.core.state.slots, env.core.state.alive).clamp(0, 1)
+    np.testing.assert_array_equal(obs["pixels"], (expected[0] * 255).round().byte().permute(1, 2, 0).numpy())
+    assert env.render().shape == (96, 96, 3)
+    # bad input: nothing written
+    for bad, match in ((["--steps", "0"], "--steps 0"), (["--horizon", "0"], "--horizon 0")):
+        with pytest.raises(SystemExit, match=match):
+            main(argv[:-4] + ["--out", str(tmp_path / "bad.pt")] + bad)
+    with pytest.raises(SystemExit, match="does not exist"):
+        main(["--checkpoint", str(tmp_path / "missing.pt"), "--data", str(tiny_dataset[0]),
+              "--out", str(tmp_path / "bad.pt")])
+    assert not (tmp_path / "bad.pt").exists()
+    with pytest.raises(CheckpointError, match="not a frame decoder"):
+        load_frame_decoder(dream_checkpoint)
+
+
+def test_dream_env_picks_its_pixel_decoder(dream_checkpoint, tmp_path):
+    model = load_model(dream_checkpoint)
+    # the shipped frame decoder belongs to the shipped model: "auto" falls back to the broadcast decoder ...
+    render, name = pixel_renderer(model, "auto")
+    assert name == "slots"
+    # ... and "frame" refuses it, naming the fix
+    with pytest.raises(ValueError, match="fit_frame_decoder"):
+        pixel_renderer(model, "frame")
+    with pytest.raises(ValueError, match="pixel_decoder must be one of"):
+        pixel_renderer(model, "fast")
+    with pytest.raises(CheckpointError, match="does not exist"):
+        pixel_renderer(model, "auto", tmp_path / "none.pt")
+    env = gym.make("HCLSM-Dream-PushT", checkpoint=dream_checkpoint, device="cpu").unwrapped
+    obs, _ = env.reset(seed=0)
+    with torch.no_grad():
+        expected = model.render(env.core.state).clamp(0, 1)
+    np.testing.assert_array_equal(obs["pixels"], (expected[0] * 255).round().byte().permute(1, 2, 0).numpy())
+
+
+def test_shipped_frame_decoder_matches_the_shipped_models_images():
+    """The shipped pair: the default env draws with the frame decoder, and over a 30-step dream from gym_pusht's
+    reset its images stay within the error the fit record reports against the broadcast decoder (x3)."""
+    env = gym.make("HCLSM-Dream-PushT", device="cpu").unwrapped
+    assert env.core.pixel_decoder == "frame"
+    model, fd = env.core.model, load_frame_decoder()
+    env.reset(seed=5)
+    rng = np.random.default_rng(0)
+    errs = []
+    with torch.no_grad():
+        for _ in range(30):
+            env.step(rng.uniform(50, 450, 2).astype(np.float32))
+            st = env.core.state
+            a = (model.render(st).clamp(0, 1) * 255).round() / 255
+            b = (fd(st.slots, st.alive).clamp(0, 1) * 255).round() / 255
+            errs.append(((a - b) ** 2).mean().item())
+    assert np.mean(errs) < 3 * fd.fit_record["held_out"]["mse"], (np.mean(errs), fd.fit_record["held_out"])

@@ -43,30 +43,34 @@ def to_uint8(images: torch.Tensor) -> torch.Tensor:
 
 
 @torch.no_grad()
-def slot_sets(model, clips, horizon: int = 40, start_every: int = 20, batch: int = 64) -> dict:
+def slot_sets(model, clips, horizon: int = 40, start_every: int = 20, batch: int = 64, progress: bool = False) -> dict:
     """The slot sets of `clips` the dream env would render, and what the broadcast decoder draws of them:
-    {"slots": (F, N, d), "alive": (F, N), "target": (F, 3, 96, 96) uint8, "real": (P, 3, 96, 96) uint8 for the
-    first P = number of posterior examples (None after them: imagined states have no real frame)}."""
-    slots, alive, real = [], [], []
-    imag_slots, imag_alive = [], []
-    for e in clips.episodes:
+    {"slots": (F, N, d), "alive": (F, N), "target": (F, 3, 96, 96) uint8, "real": (P, 3, 96, 96) uint8}: first every
+    episode's posterior sets, whose real frames are "real", then the imagined ones, which have none.
+    progress: a bar over the episodes (about 10 s each for the small preset on this project's CPU)."""
+    from tqdm import tqdm
+
+    def drawn(s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        return torch.cat([to_uint8(model.decoder(s[i:i + batch], a[i:i + batch])[0]) for i in range(0, len(s), batch)])
+
+    posterior, imagined, real = [], [], []  # lists of (slots, alive, target)
+    for e in tqdm(clips.episodes, desc=f"slot sets of {clips.root.name}", unit="episode", disable=not progress):
         ep = clips.episode(int(e))
         frames = torch.from_numpy(np.array(ep["frames"])).permute(0, 3, 1, 2)  # (L, 3, 96, 96) uint8
         acts = model.normalizer.normalize(torch.tensor(ep["action"], dtype=torch.float64)).float()
         enc = model.encode_sequence(model._frames(frames[None]), acts[None, :-1], need_state=False)
-        slots.append(enc["slots"][0])
-        alive.append(torch.sigmoid(enc["alive_logits"][0].float()))
+        s, a = enc["slots"][0], torch.sigmoid(enc["alive_logits"][0].float())
+        posterior.append((s, a, drawn(s, a)))
         real.append(frames)
         starts = list(range(0, len(frames) - horizon, start_every))
         if starts:
             state = model.observe(frames[starts][:, None])
-            steps = torch.stack([acts[t:t + horizon] for t in starts])  # (S, horizon, 2)
-            traj = model.rollout(state, steps)
-            imag_slots.append(traj.slots[:, 1::2].flatten(0, 1))
-            imag_alive.append(traj.alive[:, 1::2].flatten(0, 1))
-    s, a = torch.cat(slots + imag_slots), torch.cat(alive + imag_alive)
-    target = torch.cat([to_uint8(model.decoder(s[i:i + batch], a[i:i + batch])[0]) for i in range(0, len(s), batch)])
-    return {"slots": s, "alive": a, "target": target, "real": torch.cat(real)}
+            traj = model.rollout(state, torch.stack([acts[t:t + horizon] for t in starts]))  # (S, horizon, ...)
+            s, a = traj.slots[:, 1::2].flatten(0, 1), traj.alive[:, 1::2].flatten(0, 1)
+            imagined.append((s, a, drawn(s, a)))
+    sets = posterior + imagined
+    return {"slots": torch.cat([x[0] for x in sets]), "alive": torch.cat([x[1] for x in sets]),
+            "target": torch.cat([x[2] for x in sets]), "real": torch.cat(real)}
 
 
 def example_loss(decoder: FrameDecoder, data: dict, idx: torch.Tensor, background: torch.Tensor,
@@ -133,11 +137,9 @@ def main(argv=None) -> dict:
         train_clips, val_clips = train_and_val(args)
     except (DatasetError, CheckpointError, ValueError) as e:
         raise SystemExit(f"error: {e}") from None
-    print(f"encoding {sum(len(c.episodes) for c in train_clips + val_clips)} episodes and drawing their slots with "
-          f"the broadcast decoder ...", flush=True)
-    parts = [slot_sets(model, c, args.horizon, args.start_every) for c in train_clips]
+    parts = [slot_sets(model, c, args.horizon, args.start_every, progress=True) for c in train_clips]
     train = {k: torch.cat([d[k] for d in parts]) for k in parts[0]}
-    val = slot_sets(model, val_clips[0], args.horizon, args.start_every)
+    val = slot_sets(model, val_clips[0], args.horizon, args.start_every, progress=True)
     background = train_clips[0].median_frame().float() / 255.0
     torch.manual_seed(args.seed)
     decoder = FrameDecoder(FrameDecoderConfig(d_slot=model.cfg.d_slot))

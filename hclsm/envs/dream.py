@@ -27,6 +27,8 @@ import torch
 from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 
+from hclsm.world_model.decoder import to_uint8
+
 OBS_TYPES = ("pixels_agent_pos", "latent")
 PIXEL_DECODERS = ("auto", "frame", "slots")
 
@@ -40,11 +42,8 @@ def pixel_renderer(model, pixel_decoder: str = "auto", frame_decoder=None, devic
     if pixel_decoder not in PIXEL_DECODERS:
         raise ValueError(f"pixel_decoder must be one of {PIXEL_DECODERS}, got {pixel_decoder!r}")
 
-    def broadcast(state):
-        return model.render(state)
-
     if pixel_decoder == "slots":
-        return broadcast, "slots"
+        return model.render, "slots"
     from hclsm.training.checkpoint import CheckpointError, model_fingerprint
     from hclsm.world_model.frame_decoder import DEFAULT_FRAME_DECODER, load_frame_decoder
 
@@ -53,12 +52,12 @@ def pixel_renderer(model, pixel_decoder: str = "auto", frame_decoder=None, devic
         fd = load_frame_decoder(frame_decoder, device)
     except CheckpointError:
         if lenient:
-            return broadcast, "slots"
+            return model.render, "slots"
         raise
     theirs, ours = fd.fit_record.get("teacher_fingerprint"), model_fingerprint(model)
     if theirs != ours:
         if lenient:
-            return broadcast, "slots"
+            return model.render, "slots"
         raise ValueError(f"frame decoder {frame_decoder or DEFAULT_FRAME_DECODER} was distilled from another world "
                          f"model (fingerprint {theirs}, this model's {ours}); fit one for this model with `python -m "
                          f"hclsm.training.fit_frame_decoder --checkpoint CKPT --data DIR --out FILE` and pass "
@@ -157,7 +156,7 @@ class _DreamCore:
         st = state if state is not None else self.state
         if self.obs_type == "latent":
             return latent_observation(st).cpu().numpy()
-        img = (self.render_pixels(st).clamp(0, 1) * 255).round().to(torch.uint8).permute(0, 2, 3, 1).cpu().numpy()
+        img = to_uint8(self.render_pixels(st)).permute(0, 2, 3, 1).cpu().numpy()
         agent = self.model.normalizer.unnormalize(self.model.agent_position(st).double()).clamp(0, 512).cpu().numpy()
         return {"pixels": img, "agent_pos": agent}
 
@@ -203,8 +202,7 @@ class HCLSMDreamEnv(gym.Env):
             return None
         if self.core.obs_type == "latent":
             with torch.no_grad():
-                img = self.core.render_pixels(self.core.state)[0].clamp(0, 1)
-            return (img * 255).round().byte().permute(1, 2, 0).cpu().numpy()
+                return to_uint8(self.core.render_pixels(self.core.state)[0]).permute(1, 2, 0).cpu().numpy()
         return self._obs["pixels"][0]
 
 

@@ -33,13 +33,9 @@ from hclsm.training.minibatch_fit import (
     plot_history,
     train_and_val,
 )
+from hclsm.world_model.decoder import to_uint8
 from hclsm.world_model.frame_decoder import FrameDecoder, FrameDecoderConfig, save_frame_decoder
 from hclsm.world_model.losses import foreground_weights, weighted_mse
-
-
-def to_uint8(images: torch.Tensor) -> torch.Tensor:
-    """(B, 3, H, W) float, linear colours -> uint8, as the dream env shows them."""
-    return (images.clamp(0, 1) * 255).round().to(torch.uint8)
 
 
 @torch.no_grad()

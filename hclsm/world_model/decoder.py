@@ -68,3 +68,8 @@ class BroadcastDecoder(nn.Module):
         masks = logit.softmax(dim=1)
         image = (masks[:, :, None] * rgb).sum(1)
         return image, masks, rgb
+
+
+def to_uint8(images: torch.Tensor) -> torch.Tensor:
+    """(..., H, W) float images in linear colours -> uint8, clamped to [0, 1] first: how the dream env shows them."""
+    return (images.clamp(0, 1) * 255).round().to(torch.uint8)

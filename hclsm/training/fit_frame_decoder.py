@@ -85,7 +85,7 @@ def decoder_errors(decoder: FrameDecoder, data: dict, background: torch.Tensor, 
     out = torch.cat([to_uint8(decoder(data["slots"][i:i + batch], data["alive"][i:i + batch]))
                      for i in range(0, len(data["slots"]), batch)]).float() / 255.0
     target = data["target"].float() / 255.0
-    fg = ((target - background).abs().amax(1, keepdim=True) > 0.15).expand_as(target)
+    fg = (foreground_weights(target[:, None], 1.0, background)[:, 0] > 1.0).expand_as(target)  # the loss's foreground
     err = (out - target) ** 2
     P = len(data["real"])
     real = data["real"].float() / 255.0

@@ -121,7 +121,7 @@ class ModelAgent:
                  task_cost: dict | None = None, push_primitives: PushPrimitives | None = None,
                  proposal_blocks: int | None = None, keep_plan: bool = False, stalled_ensemble: str | None = None,
                  success_blocks: int | None = None, goal_cost: str = "slots", goal_state_cost: dict | None = None,
-                 search_one_fit: bool = False, verify_commit: bool = False):
+                 search_one_fit: bool = False, verify_commit: bool = False, cuda_graph: bool | None = None):
         # P1: "slots" (GoalCost: the world model's imagined final state) or "state" (GoalStateCost: P1's distance
         # along the agent and block dynamics' paths, which needs both and the reader), and GoalStateCost's settings
         if goal_cost not in ("slots", "state"):
@@ -152,7 +152,7 @@ class ModelAgent:
                                  proposals=self._push_plans if push_primitives is not None else None,
                                  proposal_blocks=proposal_blocks, keep_plan=keep_plan, success_blocks=success_blocks,
                                  search_cost=self._one_fit if search_one_fit else None,
-                                 verify_commit=verify_commit)
+                                 verify_commit=verify_commit, cuda_graph=cuda_graph)
         self.latencies = self.mpc.latencies
 
     def _make_cost(self, state):
@@ -303,6 +303,8 @@ def build_agent(args, device):
         pcfg = PlannerConfig(**sizes, seed=args.seed)
     except ValueError as e:  # --samples 0, --init-std -1, ...: the config's message names the value
         raise SystemExit(f"error: {e}") from None
+    if args.cuda_graph and device.type != "cuda":
+        raise SystemExit(f"error: --cuda-graph needs a CUDA device, got --device {device}")
     planner = (MPPI if args.planner == "mppi" else CEM)(pcfg, device=device)
     if args.agent == "random":
         return RandomAgent(args.seed), None
@@ -349,6 +351,9 @@ def build_agent(args, device):
                        "--reader and --agent-dynamics", "block dynamics off: they need the state reader and the agent dynamics")
         # the shipped ensemble where the cost scores plans by their worst fit: P2, and P1's state cost (the default)
         blocks = load_block_dynamics_option(blocks, args.protocol == "p2" or args.goal_cost != "slots", device)
+        if blocks is not None and compile_dynamics(args, device):
+            for fit in blocks if isinstance(blocks, tuple) else (blocks,):
+                fit.compile_step()
     except (CheckpointError, ValueError) as e:
         raise SystemExit(f"error: {e}") from None
     goal_cost = "slots"
@@ -370,6 +375,7 @@ def build_agent(args, device):
                       stalled_ensemble=args.stalled_ensemble,
                       goal_cost=goal_cost,
                       search_one_fit=args.search_one_fit, verify_commit=verify_commit(args),
+                      cuda_graph=args.cuda_graph,
                       goal_state_cost={"success_margin": args.goal_margin, "agent_weight": args.goal_agent_weight,
                                        "ensemble": args.ensemble},
                       push_primitives=(PushPrimitives(depths_px=args.push_depths or PushPrimitives.depths_px,
@@ -473,6 +479,13 @@ def push_commit(text: str) -> int:
 def verify_commit(args) -> bool:
     """--verify-commit as given, else P1's default (on) or P2's (off)."""
     return args.protocol == "p1" if args.verify_commit is None else args.verify_commit
+
+
+def compile_dynamics(args, device: torch.device) -> bool:
+    """--compile-dynamics as given, else on with CUDA (where an eager block-dynamics step waits on ~120 kernel
+    launches) and off on a CPU (compiled: 17.8 ms against 20.4 per 300 x 25 rollout, 2 threads, after ~19 s of
+    compiling, 2026-12-19)."""
+    return device.type == "cuda" if args.compile_dynamics is None else args.compile_dynamics
 
 
 def fine_step(text: str) -> tuple[float, float]:
@@ -645,6 +658,12 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--compile", action="store_true",
                    help="hclsm agent: imagine with torch.compile'd model steps (the first replan compiles, about "
                         "a minute on a CPU; `benchmarks/planning.py --compile` times both)")
+    p.add_argument("--cuda-graph", action=argparse.BooleanOptionalAction, default=None,
+                   help="hclsm agent on CUDA: replay every cost evaluation as a CUDA graph (hclsm.planners.cuda_graph; "
+                        "the first of each shape records one). Default: on with CUDA")
+    p.add_argument("--compile-dynamics", action=argparse.BooleanOptionalAction, default=None,
+                   help="hclsm agent with block dynamics: roll the block with torch.compile'd steps "
+                        "(BlockDynamics.compile_step; the first replan compiles). Default: on with CUDA, off on a CPU")
     return p
 
 

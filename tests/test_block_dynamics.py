@@ -77,6 +77,33 @@ def test_an_untouched_block_stays_exactly_where_it_is_whatever_the_weights():
     assert (out[1] - block[1]).abs().max() > 1e-3  # in contact: it moves
 
 
+def test_a_compiled_step_rolls_out_the_same_poses_and_compiles_twice_for_every_batch_size():
+    """BlockDynamics.compile_step (CUDA planning's default): the same rollout, and one compile serves every K > 1
+    (K = 1, a commitment check, is a second): slices of the agent path as step inputs would recompile at the first
+    steps and at each new K, up to torch's limit, after which it runs eagerly (the "eager"-like CompileCounter
+    backend here: tracing only)."""
+    from torch._dynamo.testing import CompileCounter
+
+    torch.manual_seed(0)
+    model = BlockDynamics(BlockDynamicsConfig(hidden=16, layers=2))
+    for p in model.parameters():
+        torch.nn.init.normal_(p, std=0.3)
+
+    def case(K, H=10):
+        g = torch.Generator().manual_seed(K)
+        path = 230.0 + 60.0 * torch.rand(K, H, 2, generator=g)  # round the T's bar: some steps touch it
+        return torch.tensor([256.0, 256.0, 0.3]), path[:, 0] - 2.0, path[:, 0] - 1.0, path, path + 3.0
+
+    with torch.no_grad():
+        eager = {K: model.rollout(*case(K)) for K in (6, 9, 300, 1)}
+        counter = CompileCounter()
+        model.compile_step(backend=counter)
+        for K, want in eager.items():
+            torch.testing.assert_close(model.rollout(*case(K)), want)
+        assert counter.frame_count == 2
+        assert (eager[300][:, -1] - eager[300][:, 0]).abs().amax() > 1.0  # some candidates really push
+
+
 def test_block_dynamics_learn_pushes_on_tiny_data(tiny_dataset):
     """On the 6-episode dataset, 400 steps take the one-step error of pushed steps well under copy-last's
     (the untrained model is copy-last exactly: its output layer starts at zero)."""

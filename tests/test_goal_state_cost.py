@@ -74,6 +74,56 @@ def test_goal_state_cost_scores_the_paths_it_rolls_and_an_ensemble_by_its_worst_
         GoalStateCost(model, goal_agent, goal_pose, path, both.block_path, agent_weight=1.5)
 
 
+def _state_cost(model, members, shift: float = 0.0, **kw):
+    """A GoalStateCost with an ensemble's block path, its present moved by `shift` px, on the model's device."""
+    from hclsm.world_model.agent_dynamics import AgentDynamics, AgentPath
+    from hclsm.world_model.block_dynamics import EnsemblePath
+
+    dev = next(model.parameters()).device
+    now = torch.tensor([250.0 + shift, 240.0, 0.6], device=dev)
+    p = torch.tensor([200.0 + shift, 235.0], device=dev)
+    path = AgentPath(AgentDynamics((0.7, 0.0, 0.3, 0.0, 0.0)), model.normalizer, p, p, p)
+    goal_agent, goal_pose = torch.tensor([260.0, 230.0], device=dev), torch.tensor([255.0, 250.0, 0.5], device=dev)
+    return GoalStateCost(model, goal_agent, goal_pose, path, EnsemblePath(tuple(members), now, p, p), now, **kw)
+
+
+def test_graphs_of_costs_that_differ_in_settings_or_fits_are_kept_apart(dream_checkpoint, two_block_fits):
+    """A CUDA graph bakes in a cost's plain values and the modules it calls (hclsm.planners.cuda_graph._settings): a
+    graph recorded with one success margin or fit must not replay for another. The present is a tensor, swapped in."""
+    from hclsm.planners.cuda_graph import _settings
+    from hclsm.training.checkpoint import load_model
+
+    model = load_model(dream_checkpoint)
+    base = _settings(_state_cost(model, two_block_fits))
+    assert _settings(_state_cost(model, two_block_fits, shift=30.0)) == base
+    assert _settings(_state_cost(model, two_block_fits, success_margin=0.5)) != base
+    assert _settings(_state_cost(model, two_block_fits[::-1])) != base
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a GPU (run on the device machine)")
+def test_a_graphed_state_cost_with_compiled_dynamics_equals_the_eager_one(dream_checkpoint, two_block_fits):
+    """P1's planner on a GPU: GoalStateCost replayed as a CUDA graph (WorldModelMPC's default there) around the
+    torch.compile'd block dynamics (plan_pusht's default there) scores what the eager cost does, follows each call's
+    present, and records one graph per batch size."""
+    import copy
+
+    from hclsm.planners.cuda_graph import GraphedRolloutCost
+    from hclsm.training.checkpoint import load_model
+
+    model = load_model(dream_checkpoint, device="cuda")
+    eager_fits = [copy.deepcopy(m).cuda() for m in two_block_fits]
+    fits = [copy.deepcopy(m).cuda().compile_step() for m in two_block_fits]
+    graphed = GraphedRolloutCost(model)
+    g = torch.Generator(device="cuda").manual_seed(0)
+    for K, shift in ((64, 0.0), (64, 30.0), (1, 10.0)):
+        actions = torch.rand(K, 25, 2, generator=g, device="cuda") * 0.6 - 0.3
+        with torch.no_grad():
+            want = _state_cost(model, eager_fits, shift)(PlannedActions(actions))
+            got = graphed(None, _state_cost(model, fits, shift), actions)
+        torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-3)
+    assert len(graphed.graphs) == 2 and None not in graphed.graphs.values()
+
+
 def test_reach_plan_walks_straight_when_the_way_is_clear_and_round_the_tee_when_not():
     block = torch.tensor([256.0, 256.0, 0.0], dtype=torch.float64)
     target = torch.tensor([256.0, 150.0], dtype=torch.float64)  # above the bar

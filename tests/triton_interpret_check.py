@@ -71,6 +71,11 @@ for k, (n, T, D, S) in enumerate(SHAPES):
             err = ((a.double() - b).abs().max() / b.abs().max()).item()
             if not err < 1e-5:
                 failures.append(f"no-grad forward check_finite={check} {(n, T, D, S)} {name}: rel err {err}")
+    with torch.no_grad():  # y alone: the last state is neither written nor returned (STORE_LAST off)
+        y = selective_scan(x, dt, A, B, C, Dv, h0, check_finite=False)
+    err = ((y.double() - yr).abs().max() / yr.abs().max()).item()
+    if not (isinstance(y, torch.Tensor) and err < 1e-5):
+        failures.append(f"no-grad forward without the last state {(n, T, D, S)} y: rel err {err}")
 # without D and h0 (the HAS_D / HAS_H0 = False paths), gradients of the remaining inputs
 g = torch.Generator().manual_seed(7)
 x, dt = torch.randn(2, 6, 5, generator=g), torch.nn.functional.softplus(torch.randn(2, 6, 5, generator=g))

@@ -114,7 +114,10 @@ def _readout(h, Ct, Dv, x, HAS_D: tl.constexpr):
 def _fwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, y_ptr, hlast_ptr, hck_ptr,
          T, Dm, S, NCK,
          HAS_D: tl.constexpr, HAS_H0: tl.constexpr, CHUNK: tl.constexpr, PREFETCH: tl.constexpr,
-         SAVE: tl.constexpr, EXP2: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr):
+         SAVE: tl.constexpr, STORE_LAST: tl.constexpr, EXP2: tl.constexpr, BLOCK_D: tl.constexpr,
+         BLOCK_S: tl.constexpr):
+    """STORE_LAST: write the last state; without it (no caller reads it) the forward writes y alone, which at
+    (512,16,512,64) is 17 MB against the state's 67 MB."""
     n, offs_d, offs_s, md, ms, m2, A, Dv, hoff = _tile(A_ptr, D_ptr, Dm, S, HAS_D, BLOCK_D, BLOCK_S)
     if EXP2:
         A = A * 1.4426950408889634  # log2(e): exp(dt A) = exp2(dt (A log2 e))
@@ -136,17 +139,19 @@ def _fwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, y_ptr, hlast_ptr, hc
         tl.store(y_ptr + row * Dm + offs_d, _readout(h, Ct, Dv, x, HAS_D), mask=md)
         if PREFETCH:
             x, dt, Bt, Ct = xn, dtn, Bn, Cn
-    tl.store(hlast_ptr + hoff, h, mask=m2)
+    if STORE_LAST:
+        tl.store(hlast_ptr + hoff, h, mask=m2)
 
 
 @triton.jit
 def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, hck_ptr, dy_ptr, dhlast_ptr,
          dx_ptr, ddt_ptr, dA_ptr, dB_ptr, dC_ptr, dD_ptr, dh0_ptr,
          T, Dm, S, NCK,
-         HAS_D: tl.constexpr, HAS_DHLAST: tl.constexpr, CHUNK: tl.constexpr, PARTIALS: tl.constexpr,
-         EXP2: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr):
+         HAS_D: tl.constexpr, HAS_DHLAST: tl.constexpr, HAS_H0: tl.constexpr, CHUNK: tl.constexpr,
+         PARTIALS: tl.constexpr, EXP2: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr):
     """PARTIALS: dA_ptr is (tracks, D, S), dD_ptr (tracks, D), dB_ptr and dC_ptr (tracks, T, NBLK, S), one
-    slice per program, written with plain stores; else dA (D, S), dD (D,), dB, dC (tracks, T, S), atomic adds."""
+    slice per program, written with plain stores; else dA (D, S), dD (D,), dB, dC (tracks, T, S), atomic adds.
+    HAS_H0: write dL/dh0 (a (tracks, D, S) state, as large as dA's partials); without an h0 nobody reads it."""
     n, offs_d, offs_s, md, ms, m2, A, Dv, hoff = _tile(A_ptr, D_ptr, Dm, S, HAS_D, BLOCK_D, BLOCK_S)
     if EXP2:
         A = A * 1.4426950408889634  # log2(e); ddt below multiplies back by ln(2)
@@ -192,7 +197,8 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, hck_ptr, dy_ptr, dhlast_ptr,
             tl.atomic_add(dC_ptr + row * S + offs_s, dCt, mask=ms)
             tl.atomic_add(dB_ptr + row * S + offs_s, dBt, mask=ms)
         g = g * dAt  # dL/dh_{t-1}
-    tl.store(dh0_ptr + hoff, g, mask=m2)
+    if HAS_H0:
+        tl.store(dh0_ptr + hoff, g, mask=m2)
     if PARTIALS:
         tl.store(dA_ptr + hoff, dA_acc, mask=m2)
         if HAS_D:
@@ -225,10 +231,11 @@ def _blocks(Dm: int, S: int, tile: int = 4096) -> tuple[int, int]:
 
 class _TritonScan(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, x, dt, A, B, C, D, h0):
+    def forward(ctx, x, dt, A, B, C, D, h0, last):
+        """last: the caller reads the last state (else the forward neither writes nor returns it: None)."""
         x, dt, A, B, C = (t.contiguous() for t in (x, dt, A, B, C))
         chunk = CHUNK
-        y, hlast, hck = _forward(x, dt, A, B, C, D, h0, chunk)
+        y, hlast, hck = _forward(x, dt, A, B, C, D, h0, chunk, last)
         ctx.save_for_backward(x, dt, A, B, C, D if D is not None else torch.empty(0, device=x.device), hck)
         ctx.has_d, ctx.has_h0, ctx.chunk = D is not None, h0 is not None, chunk
         return y.to(x.dtype), hlast
@@ -236,7 +243,7 @@ class _TritonScan(torch.autograd.Function):
     @staticmethod
     def backward(ctx, dy, dhlast):
         x, dt, A, B, C, D, hck = ctx.saved_tensors
-        return _backward(x, dt, A, B, C, D if ctx.has_d else None, hck, dy, dhlast, ctx.chunk, ctx.has_h0)
+        return *_backward(x, dt, A, B, C, D if ctx.has_d else None, hck, dy, dhlast, ctx.chunk, ctx.has_h0), None
 
 
 def _backward(x, dt, A, B, C, D, hck, dy, dhlast, chunk: int, has_h0: bool):
@@ -249,7 +256,7 @@ def _backward(x, dt, A, B, C, D, hck, dy, dhlast, chunk: int, has_h0: bool):
     grid = (n, triton.cdiv(Dm, bd))
     nblk = grid[1]
     dx, ddt = _out(n, T, Dm, device=x.device), _out(n, T, Dm, device=x.device)
-    dh0 = _out(n, Dm, S, device=x.device)
+    dh0 = _out(n, Dm, S, device=x.device) if has_h0 else None
     if BWD["partials"]:  # every element written by exactly one program: no zero-fill needed
         dA, dD = _out(n, Dm, S, device=x.device), _out(n, Dm, device=x.device) if D is not None else None
         dB, dC = _out(n, T, nblk, S, device=x.device), _out(n, T, nblk, S, device=x.device)
@@ -259,23 +266,24 @@ def _backward(x, dt, A, B, C, D, hck, dy, dhlast, chunk: int, has_h0: bool):
     dyc = dy.contiguous().float()
     dhl = dhlast.contiguous().float() if dhlast is not None else dyc
     _bwd[grid](x, dt, A, B, C, D if D is not None else x, hck, dyc, dhl, dx, ddt, dA, dB, dC,
-               dD if dD is not None else dx, dh0,  # without D the kernel never touches dD
-               T, Dm, S, hck.shape[1], HAS_D=D is not None, HAS_DHLAST=dhlast is not None, CHUNK=chunk,
+               dD if dD is not None else dx, dh0 if has_h0 else dx,  # the kernel touches neither without D or h0
+               T, Dm, S, hck.shape[1], HAS_D=D is not None, HAS_DHLAST=dhlast is not None, HAS_H0=has_h0, CHUNK=chunk,
                PARTIALS=BWD["partials"], EXP2=BWD["exp2"], BLOCK_D=bd, BLOCK_S=bs, num_warps=BWD["num_warps"])
     if BWD["partials"]:
         dA, dB, dC = dA.sum(0), dB.sum(2), dC.sum(2)
         dD = dD.sum(0) if dD is not None else None
     return (dx.to(x.dtype), ddt.to(dt.dtype), dA.to(A.dtype), dB.to(B.dtype), dC.to(C.dtype),
-            dD.to(D.dtype) if D is not None else None, dh0 if has_h0 else None)
+            dD.to(D.dtype) if D is not None else None, dh0)
 
 
-def _forward(x, dt, A, B, C, D, h0, chunk: int | None):
-    """Launch the forward on contiguous inputs -> (y fp32, last state, chunk-start states or None).
+def _forward(x, dt, A, B, C, D, h0, chunk: int | None, last: bool = True):
+    """Launch the forward on contiguous inputs -> (y fp32, last state or None, chunk-start states or None).
     chunk=None: no gradient will be taken, so the chunk starts are neither stored nor allocated (at
-    (512,16,512,64) with CHUNK 4 they are 67 MB, more than the forward's inputs and outputs together)."""
+    (512,16,512,64) with CHUNK 4 they are 67 MB, more than the forward's inputs and outputs together).
+    last=False: nobody reads the last state, so it is neither written nor allocated."""
     n, T, Dm = x.shape
     S = A.shape[1]
-    y, hlast = _out(n, T, Dm, device=x.device), _out(n, Dm, S, device=x.device)
+    y, hlast = _out(n, T, Dm, device=x.device), _out(n, Dm, S, device=x.device) if last else None
     nck = triton.cdiv(T, chunk) if chunk else 1
     hck = torch.empty(n, nck, Dm, S, device=x.device, dtype=torch.float32) if chunk else None
     bd, bs = _blocks(Dm, S)
@@ -283,9 +291,9 @@ def _forward(x, dt, A, B, C, D, h0, chunk: int | None):
     grid = (n, triton.cdiv(Dm, bd))
     Dc = D.contiguous() if D is not None else x
     h0c = h0.contiguous() if h0 is not None else x
-    _fwd[grid](x, dt, A, B, C, Dc, h0c, y, hlast, hck if chunk else x, T, Dm, S, nck,
+    _fwd[grid](x, dt, A, B, C, Dc, h0c, y, hlast if last else x, hck if chunk else x, T, Dm, S, nck,
                HAS_D=D is not None, HAS_H0=h0 is not None, CHUNK=chunk or 1, PREFETCH=FWD["prefetch"],
-               SAVE=bool(chunk), EXP2=FWD["exp2"], BLOCK_D=bd, BLOCK_S=bs, num_warps=FWD["num_warps"])
+               SAVE=bool(chunk), STORE_LAST=last, EXP2=FWD["exp2"], BLOCK_D=bd, BLOCK_S=bs, num_warps=FWD["num_warps"])
     return y, hlast, hck
 
 
@@ -295,9 +303,9 @@ def selective_scan_triton(x, dt, A, B, C, D=None, h0=None, return_last_state=Fal
     storing nothing for a backward."""
     inputs = (x, dt, A, B, C, D, h0)
     if torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in inputs):
-        y, h = _TritonScan.apply(*inputs)
+        y, h = _TritonScan.apply(*inputs, return_last_state)
     else:
-        y, h, _ = _forward(*(t.contiguous() for t in (x, dt, A, B, C)), D, h0, None)
+        y, h, _ = _forward(*(t.contiguous() for t in (x, dt, A, B, C)), D, h0, None, last=return_last_state)
         y = y.to(x.dtype)
     return (y, h) if return_last_state else y
 

@@ -8,6 +8,10 @@ in static buffers: the candidate actions and every tensor of the start state and
 slots, goal pose, ...) are copied into them before each replay. A call with new shapes (another
 history length, sample count, goal) records one more graph.
 
+A cost that reads no imagination (`reads_imagination` False: P1's GoalStateCost, P2's TaskCost with agent and block
+dynamics) is recorded as `cost(PlannedActions(actions))`, no state: one eager P1 iteration (300 candidates, 25 steps of
+the block dynamics' geometry and MLP) is about 3,000 kernel launches.
+
 Everything inside the call must stay on the device: no `.item()`, no host-to-device copies, no
 input checks that wait for the GPU (hence `model.rollout`, and the per-device constants in
 hclsm.geometry, hclsm.data.normalize and hclsm.planners.costs).
@@ -19,6 +23,8 @@ import dataclasses
 import warnings
 
 import torch
+
+from hclsm.planners.costs import PlannedActions
 
 
 def _clone(obj, device: torch.device):
@@ -42,11 +48,38 @@ def _tensors(obj) -> list[torch.Tensor | None]:
     return []
 
 
-class GraphedRolloutCost:
-    """`__call__(state, cost, actions) -> (K,) costs`, the same values as `cost(model.rollout(state, actions))`.
+def _settings(obj) -> tuple:
+    """What a graph bakes in besides its tensors, over a dataclass tree in field order: plain values (GoalStateCost's
+    success_margin, the agent dynamics' coefficients) and which modules it calls (their weights' addresses). Costs
+    that differ in them must not share one graph."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return tuple(_settings(getattr(obj, f.name)) for f in dataclasses.fields(obj) if f.init)
+    if isinstance(obj, (tuple, list)):
+        return tuple(_settings(v) for v in obj)
+    if isinstance(obj, torch.nn.Module):
+        return ("module", id(obj))
+    return obj if isinstance(obj, (bool, int, float, str)) else ()
 
-    state: LatentState with K rows; cost: a dataclass cost on a Trajectory (GoalCost, TaskCost), whose
-    tensor fields are what changes between calls; actions: (K, L, 2) CUDA tensor. One graph per
+
+def reads_imagination(cost) -> bool:
+    """Whether `cost` scores the world model's imagined trajectory (else PlannedActions: the actions alone)."""
+    return getattr(cost, "reads_imagination", True)
+
+
+def evaluate(model, state, cost, actions: torch.Tensor, step=None) -> torch.Tensor:
+    """(K,) `cost` of (K, L, 2) actions: on model.rollout from `state` (K rows), or on the actions alone where the
+    cost reads no imagination (then state may be None)."""
+    if reads_imagination(cost):
+        return cost(model.rollout(state, actions, step))
+    return cost(PlannedActions(actions))
+
+
+class GraphedRolloutCost:
+    """`__call__(state, cost, actions) -> (K,) costs`, the same values as `evaluate(model, state, cost, actions)`.
+
+    state: LatentState with K rows (None, or ignored, for a cost that reads no imagination); cost: a dataclass cost
+    (GoalCost, TaskCost, GoalStateCost), whose tensor fields are what changes between calls; actions: (K, L, 2) CUDA
+    tensor. One graph per
     distinct set of shapes, kept for the object's lifetime (each holds its own memory pool).
     """
 
@@ -61,8 +94,9 @@ class GraphedRolloutCost:
         if not dataclasses.is_dataclass(cost):
             # a graph bakes in the tensors it read; only a dataclass cost's tensors can be swapped per call
             raise TypeError(f"GraphedRolloutCost needs a dataclass cost (GoalCost, TaskCost); got {type(cost).__name__}")
+        state = state if reads_imagination(cost) else None
         live = _tensors(state) + _tensors(cost) + [actions]
-        key = (tuple(None if t is None else (tuple(t.shape), t.dtype) for t in live), type(cost))
+        key = (tuple(None if t is None else (tuple(t.shape), t.dtype) for t in live), type(cost), _settings(cost))
         if key not in self.graphs:
             try:
                 self.graphs[key] = self._record(state, cost, actions)
@@ -71,7 +105,7 @@ class GraphedRolloutCost:
                               stacklevel=2)
                 self.graphs[key] = None
         if self.graphs[key] is None:
-            return cost(self.model.rollout(state, actions, self.step))
+            return evaluate(self.model, state, cost, actions, self.step)
         graph, static, out = self.graphs[key]
         for dst, src in zip(static, live, strict=True):
             if dst is not None:
@@ -84,7 +118,7 @@ class GraphedRolloutCost:
         static = _tensors(st) + _tensors(co) + [a]
 
         def run():
-            return co(self.model.rollout(st, a, self.step))
+            return evaluate(self.model, st, co, a, self.step)
 
         side = torch.cuda.Stream()
         side.wait_stream(torch.cuda.current_stream())

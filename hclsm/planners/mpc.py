@@ -19,8 +19,7 @@ import numpy as np
 import torch
 
 from hclsm.planners.cem import CEM, shift_blocks
-from hclsm.planners.costs import PlannedActions
-from hclsm.planners.cuda_graph import GraphedRolloutCost
+from hclsm.planners.cuda_graph import GraphedRolloutCost, evaluate, reads_imagination
 
 # A plan cost below this has the success bonus (-10) at its best step under every fit: without it a P2 cost is above
 # -2.5 (keypoint distance >= 0, -2 x coverage, a tenth more of that at the last step, the approach term >= 0) and a P1
@@ -148,10 +147,18 @@ class WorldModelMPC:
         """(C, H, 2) absolute normalised block targets -> (C,) `cost` of each, in one batch: on the world model's
         imagination from `state`, or on the planned actions alone where the cost reads no imagination."""
         actions = cand.repeat_interleave(self.planner.cfg.frameskip, 1)
-        if getattr(cost, "reads_imagination", True):
+        rep = None
+        if reads_imagination(cost):
             rep = state.index(torch.zeros(cand.shape[0], dtype=torch.long, device=self.device))
-            return cost(self.model.rollout(rep, actions, None))
-        return cost(PlannedActions(actions))
+            if self.step is not None:  # the compiled step's one shape (as in act)
+                rep = rep.padded(self.model.cfg.history)
+        return self._evaluate(rep, cost, actions)
+
+    def _evaluate(self, rep, cost, actions: torch.Tensor) -> torch.Tensor:
+        """(K,) `cost` of (K, L, 2) actions from `rep` (K rows), replayed as a CUDA graph where there are graphs."""
+        if self.graphed is not None:
+            return self.graphed(rep, cost, actions)
+        return evaluate(self.model, rep, cost, actions, self.step)
 
     def _best_of(self, plan: torch.Tensor, proposed: torch.Tensor, cost, state) -> tuple[torch.Tensor, bool, float]:
         """plan (H, 2) and proposed (P, H, 2) absolute normalised targets -> the (H, 2) of them that `cost` scores
@@ -211,16 +218,11 @@ class WorldModelMPC:
             targets = self._targets(state)
 
             search = cost if self.search_cost is None else self.search_cost(cost)
-            imagine = getattr(search, "reads_imagination", True)
 
             def rollout_cost(actions):  # the planner's samples are clamped to [-1, 1]: no per-call checks
                 if self.relative_step_px is not None:  # (K, H * fs, 2): each block repeated fs times
                     actions = targets(actions[:, ::fs]).repeat_interleave(fs, 1)
-                if not imagine:  # the cost reads the actions alone (TaskCost with agent and block dynamics)
-                    return search(PlannedActions(actions))
-                if self.graphed is not None:
-                    return self.graphed(rep, search, actions)
-                return search(self.model.rollout(rep, actions, self.step))
+                return self._evaluate(rep, search, actions)
 
             blocks = targets(self.planner.plan(rollout_cost, self.planner.warm_start(self.last_run))[None])[0]
             proposed = self.proposals(cost) if self.proposals is not None else None

@@ -56,6 +56,14 @@ class BlockDynamics(nn.Module):
         self.mlp = nn.Sequential(*layers, nn.Linear(dims[-1], 3))
         nn.init.zeros_(self.mlp[-1].weight)  # starts as copy-last: the block stays where it is
         nn.init.zeros_(self.mlp[-1].bias)
+        self._step = self.forward  # what rollout calls per env step: forward, or its torch.compile (compile_step)
+
+    def compile_step(self, backend: str = "inductor") -> BlockDynamics:
+        """Roll out with a torch.compile'd step (the same function). Why: one eager step is about 120 small
+        kernels (the T geometry, then the MLP), so on a GPU a 300-candidate, 25-step rollout waits on launches;
+        compiled, the geometry fuses into a few kernels. The first call of each shape compiles (seconds)."""
+        self._step = torch.compile(self.forward, backend=backend, dynamic=True)  # one compile for every K
+        return self
 
     def _inputs(self, block, p_prev, p_now, p_next, action) -> tuple[torch.Tensor, torch.Tensor]:
         """(..., 3) block pose px; (..., 2) agent at t-1, t, t+1 and the action target at t, px -> the network's
@@ -86,10 +94,16 @@ class BlockDynamics(nn.Module):
         """block_now (3,) or (K, 3); p_prev, p_now (2,) px (the agent's last two positions); path (K, H, 2) px the
         agent after each action; actions (K, H, 2) px -> (K, H, 3) block poses after each action."""
         K = path.shape[0]
-        b, q, p, out = block_now.expand(K, 3), p_prev.expand(K, 2), p_now.expand(K, 2), []
+        # every step's inputs fresh contiguous (K, n) tensors, not views: a compiled step (compile_step) guards on
+        # strides and on a view's base, so slices of path would recompile it at the first steps and at every new K
+        def fresh(v):  # contiguous strides even where K = 1 (a plain clone keeps a size-1 row's stride)
+            return v.clone(memory_format=torch.contiguous_format)
+
+        b, q, p = (fresh(v.expand(K, v.shape[-1])) for v in (block_now, p_prev, p_now))
+        out = []
         for h in range(path.shape[1]):  # H is a few tens of env steps
-            nxt = path[:, h]
-            b = self(b, q, p, nxt, actions[:, h])
+            nxt = fresh(path[:, h])
+            b = self._step(b, q, p, nxt, fresh(actions[:, h]))
             q, p = p, nxt
             out.append(b)
         return torch.stack(out, 1)

@@ -122,6 +122,15 @@ def test_a_graphed_state_cost_with_compiled_dynamics_equals_the_eager_one(dream_
             got = graphed(None, _state_cost(model, fits, shift), actions)
         torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-3)
     assert len(graphed.graphs) == 2 and None not in graphed.graphs.values()
+    # the same cost object again (as CEM's iterations pass it) with its present moved in place: copied again
+    costs = _state_cost(model, fits), _state_cost(model, eager_fits)
+    with torch.no_grad():
+        before = graphed(None, costs[0], actions)
+        for c in costs:
+            c.block_now.add_(15.0)  # the block path's present too: one tensor
+        got, want = graphed(None, costs[0], actions), costs[1](PlannedActions(actions))
+    torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-3)
+    assert not torch.allclose(got, before)
 
 
 def test_reach_plan_walks_straight_when_the_way_is_clear_and_round_the_tee_when_not():

@@ -87,6 +87,7 @@ class GraphedRolloutCost:
         """step: the model step to record (`model.compiled_step()`), else the model's eager one."""
         self.model, self.warmup, self.step = model, warmup, step
         self.graphs: dict[tuple, tuple | None] = {}  # None: capture failed for these shapes, run eagerly
+        self.sources: dict[tuple, list] = {}  # per graph, the tensors its buffers last received (skip re-copies)
 
     def __call__(self, state, cost, actions: torch.Tensor) -> torch.Tensor:
         if actions.device.type != "cuda":
@@ -107,9 +108,13 @@ class GraphedRolloutCost:
         if self.graphs[key] is None:
             return evaluate(self.model, state, cost, actions, self.step)
         graph, static, out = self.graphs[key]
-        for dst, src in zip(static, live, strict=True):
-            if dst is not None:
+        # what each buffer last received, (tensor, its version): CEM's iterations pass one cost 30 times, and
+        # copying an unchanged tensor again is a kernel launch for nothing (an in-place change bumps the version)
+        last = self.sources.get(key, ())
+        for i, (dst, src) in enumerate(zip(static, live, strict=True)):
+            if dst is not None and not (i < len(last) and last[i][0] is src and last[i][1] == src._version):
                 dst.copy_(src)
+        self.sources[key] = [(t, None if t is None else t._version) for t in live]
         graph.replay()
         return out.clone()  # the next replay overwrites `out`
 

@@ -121,7 +121,8 @@ class ModelAgent:
                  task_cost: dict | None = None, push_primitives: PushPrimitives | None = None,
                  proposal_blocks: int | None = None, keep_plan: bool = False, stalled_ensemble: str | None = None,
                  success_blocks: int | None = None, goal_cost: str = "slots", goal_state_cost: dict | None = None,
-                 search_one_fit: bool = False, verify_commit: bool = False, cuda_graph: bool | None = None):
+                 search_one_fit: bool = False, verify_commit: bool = False, cuda_graph: bool | None = None,
+                 graph_plan: bool = False):
         # P1: "slots" (GoalCost: the world model's imagined final state) or "state" (GoalStateCost: P1's distance
         # along the agent and block dynamics' paths, which needs both and the reader), and GoalStateCost's settings
         if goal_cost not in ("slots", "state"):
@@ -152,7 +153,7 @@ class ModelAgent:
                                  proposals=self._push_plans if push_primitives is not None else None,
                                  proposal_blocks=proposal_blocks, keep_plan=keep_plan, success_blocks=success_blocks,
                                  search_cost=self._one_fit if search_one_fit else None,
-                                 verify_commit=verify_commit, cuda_graph=cuda_graph)
+                                 verify_commit=verify_commit, cuda_graph=cuda_graph, graph_plan=graph_plan)
         self.latencies = self.mpc.latencies
 
     def _make_cost(self, state):
@@ -303,8 +304,10 @@ def build_agent(args, device):
         pcfg = PlannerConfig(**sizes, seed=args.seed)
     except ValueError as e:  # --samples 0, --init-std -1, ...: the config's message names the value
         raise SystemExit(f"error: {e}") from None
-    if args.cuda_graph and device.type != "cuda":
-        raise SystemExit(f"error: --cuda-graph needs a CUDA device, got --device {device}")
+    if (args.cuda_graph or args.graph_plan) and device.type != "cuda":
+        raise SystemExit(f"error: --cuda-graph and --graph-plan need a CUDA device, got --device {device}")
+    if args.graph_plan and args.cuda_graph is False:
+        raise SystemExit("error: --graph-plan records the search as a CUDA graph; drop --no-cuda-graph")
     planner = (MPPI if args.planner == "mppi" else CEM)(pcfg, device=device)
     if args.agent == "random":
         return RandomAgent(args.seed), None
@@ -375,7 +378,7 @@ def build_agent(args, device):
                       stalled_ensemble=args.stalled_ensemble,
                       goal_cost=goal_cost,
                       search_one_fit=args.search_one_fit, verify_commit=verify_commit(args),
-                      cuda_graph=args.cuda_graph,
+                      cuda_graph=args.cuda_graph, graph_plan=args.graph_plan,
                       goal_state_cost={"success_margin": args.goal_margin, "agent_weight": args.goal_agent_weight,
                                        "ensemble": args.ensemble},
                       push_primitives=(PushPrimitives(depths_px=args.push_depths or PushPrimitives.depths_px,
@@ -661,6 +664,9 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--cuda-graph", action=argparse.BooleanOptionalAction, default=None,
                    help="hclsm agent on CUDA: replay every cost evaluation as a CUDA graph (hclsm.planners.cuda_graph; "
                         "the first of each shape records one). Default: on with CUDA")
+    p.add_argument("--graph-plan", action="store_true",
+                   help="hclsm agent on CUDA: replay each replan's whole CEM/MPPI search as one CUDA graph "
+                        "(hclsm.planners.cuda_graph.GraphedPlan; its noise drawn in one call)")
     p.add_argument("--compile-dynamics", action=argparse.BooleanOptionalAction, default=None,
                    help="hclsm agent with block dynamics: roll the block with torch.compile'd steps "
                         "(BlockDynamics.compile_step; the first replan compiles). Default: on with CUDA, off on a CPU")

@@ -133,6 +133,39 @@ def test_a_graphed_state_cost_with_compiled_dynamics_equals_the_eager_one(dream_
     assert not torch.allclose(got, before)
 
 
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a GPU (run on the device machine)")
+def test_a_graphed_search_plans_what_the_eager_search_does_with_the_same_noise(dream_checkpoint, two_block_fits):
+    """GraphedPlan (--graph-plan): CEM's whole search with relative targets as one CUDA graph returns the plan, final
+    mean and best cost of CEM.iterate on the same draws, and follows each replan's present and warm start."""
+    import copy
+
+    from hclsm.planners.cem import CEM, PlannerConfig, chain_blocks
+    from hclsm.planners.cuda_graph import GraphedPlan, evaluate
+    from hclsm.training.checkpoint import load_model
+
+    model = load_model(dream_checkpoint, device="cuda")
+    fits = [copy.deepcopy(m).cuda().compile_step() for m in two_block_fits]
+    planner = CEM(PlannerConfig(samples=64, iterations=4, elites=8, horizon=5), device="cuda")
+    graphed = GraphedPlan(model, planner)
+    anchor, step = torch.tensor([0.1, -0.2], device="cuda"), torch.tensor([0.08, 0.08], device="cuda")
+    for k, (shift, mean) in enumerate(((0.0, torch.zeros(5, 2)), (30.0, torch.full((5, 2), 0.3)))):
+        cost, mean = _state_cost(model, fits, shift), mean.cuda()
+        planner.gen.manual_seed(k)
+        noise = planner.noise((5, 2))
+
+        def rollout_cost(actions, cost=cost):
+            return evaluate(model, None, cost, chain_blocks(actions[:, ::5], anchor, step).repeat_interleave(5, 1))
+
+        with torch.no_grad():
+            want = planner.iterate(rollout_cost, mean, noise)
+        planner.gen.manual_seed(k)
+        got = graphed(None, cost, mean, anchor, step)
+        torch.testing.assert_close(got, want[0])
+        torch.testing.assert_close(planner.mean, want[2])
+        assert planner.last_cost == pytest.approx(float(want[1]), rel=1e-5)
+    assert len(graphed.graphs) == 1 and None not in graphed.graphs.values()
+
+
 def test_reach_plan_walks_straight_when_the_way_is_clear_and_round_the_tee_when_not():
     block = torch.tensor([256.0, 256.0, 0.0], dtype=torch.float64)
     target = torch.tensor([256.0, 150.0], dtype=torch.float64)  # above the bar

@@ -45,6 +45,23 @@ def test_cem_beats_random_shooting_on_the_same_budget():
     assert cem.last_cost < 0.5 * shoot.last_cost, (cem.last_cost, shoot.last_cost)
 
 
+def test_iterate_on_the_draws_plan_makes_is_plan():
+    """CEM.plan is CEM.iterate on one draw per iteration; GraphedPlan (CUDA) runs iterate on draws made in one call."""
+    cfg = PlannerConfig(samples=32, iterations=5, elites=4, horizon=3, frameskip=2)
+
+    def cost(a):
+        return ((a - 0.3) ** 2).sum((1, 2))
+
+    cem, again = CEM(cfg), CEM(cfg)
+    cem.reset(7)
+    best = cem.plan(cost)
+    again.reset(7)
+    b, c, m = again.iterate(cost, torch.zeros(3, 2), torch.stack(list(again._draws((3, 2)))))
+    assert torch.equal(best, b) and torch.equal(cem.mean, m) and cem.last_cost == float(c)
+    assert again.noise((3, 2)).shape == (5, 32, 3, 2)
+    assert (best - 0.3).abs().max() < (torch.zeros(3, 2) - 0.3).abs().max()  # it searched
+
+
 def test_warm_start_shifts_the_previous_plan():
     p = CEM(PlannerConfig(horizon=4))
     p.mean = torch.arange(8.0).reshape(4, 2)
@@ -562,6 +579,8 @@ def test_graphed_rollout_cost_rejects_what_it_cannot_replay():
         from hclsm.planners.mpc import WorldModelMPC
 
         WorldModelMPC(model, CEM(PlannerConfig(samples=8, iterations=1, elites=2)), lambda s: cost, cuda_graph=True)
+    with pytest.raises(ValueError, match="graph_plan records the search"):
+        WorldModelMPC(model, CEM(PlannerConfig(samples=8, iterations=1, elites=2)), lambda s: cost, graph_plan=True)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a GPU (run on the device machine)")

@@ -51,6 +51,18 @@ def shift_blocks(blocks: torch.Tensor, executed: int) -> torch.Tensor:
     return torch.cat([rest, rest[-1:].expand(H - rest.shape[0], *blocks.shape[1:])])
 
 
+def chain_blocks(deltas: torch.Tensor, anchor: torch.Tensor, step: torch.Tensor) -> torch.Tensor:
+    """Relative plans -> absolute targets: deltas (K, H, 2) in [-1, 1], anchor (2,) and step (2,) in normalised
+    action units -> (K, H, 2) targets, each block's = the previous one's + delta * step, kept on the table
+    ([-1, 1]) at every block, so a move back from the edge moves. Block h moves the target at most `step`
+    from block h-1's, as the data's policies do (hclsm.data.policies.max_step)."""
+    out, t = [], anchor.expand(deltas.shape[0], 2)
+    for h in range(deltas.shape[1]):  # H is a handful of blocks
+        t = (t + deltas[:, h] * step).clamp(-1.0, 1.0)
+        out.append(t)
+    return torch.stack(out, 1)
+
+
 def expand_blocks(blocks: torch.Tensor, frameskip: int) -> torch.Tensor:
     """(K, H, 2) blocks -> (K, H * frameskip, 2) per-step actions."""
     return blocks.repeat_interleave(frameskip, dim=1)
@@ -80,8 +92,8 @@ class CEM:
             return torch.zeros(self.cfg.horizon, 2, device=self.device)
         return shift_blocks(self.mean, executed_blocks)
 
-    def _sample(self, mean: torch.Tensor, std: torch.Tensor, K: int) -> torch.Tensor:
-        noise = torch.randn(K, *mean.shape, generator=self.gen, device=self.device)
+    def _candidates(self, mean: torch.Tensor, std: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        """(K, H, 2) candidates from (K, H, 2) standard-normal noise, clamped to the bounds."""
         a = (mean + std * noise).clamp(-1.0, 1.0)
         a[0] = mean.clamp(-1.0, 1.0)  # the current mean is always a candidate
         return a
@@ -90,22 +102,37 @@ class CEM:
         elite = a[costs.topk(self.cfg.elites, largest=False).indices]
         return elite.mean(0), elite.std(0, unbiased=False).clamp_min(self.cfg.min_std)
 
-    @torch.no_grad()
-    def plan(self, cost: Cost, mean: torch.Tensor | None = None) -> torch.Tensor:
-        cfg = self.cfg
-        mean = self.warm_start() if mean is None else mean.to(self.device)
-        std = torch.full_like(mean, cfg.init_std)
+    def iterate(self, cost: Cost, mean: torch.Tensor, noise) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The search from `mean` (H, 2): one iteration per item of `noise` ((K, H, 2) standard-normal draws) ->
+        (best candidate (H, 2), its cost (), the final mean (H, 2)). Everything stays on the device, with no
+        random draws inside: on a GPU the whole search can be recorded as one CUDA graph (cuda_graph.GraphedPlan)."""
+        std = torch.full_like(mean, self.cfg.init_std)
         # the best candidate so far stays on the device: no per-iteration wait for the GPU
-        best, best_cost = mean.clone(), torch.full((), float("inf"), device=self.device)
-        for _ in range(cfg.iterations):
-            a = self._sample(mean, std, cfg.samples)
-            c = cost(expand_blocks(a, cfg.frameskip)).float()
+        best, best_cost = mean.clone(), torch.full((), float("inf"), device=mean.device)
+        for eps in noise:
+            a = self._candidates(mean, std, eps)
+            c = cost(expand_blocks(a, self.cfg.frameskip)).float()
             c = torch.where(torch.isfinite(c), c, torch.full_like(c, float("inf")))
             i = c.argmin()
             better = c[i] < best_cost
             best = torch.where(better, a[i], best)
             best_cost = torch.where(better, c[i], best_cost)
             mean, std = self._update(a, c, mean, std)
-        self.mean = mean
+        return best, best_cost, mean
+
+    def noise(self, shape: tuple[int, ...], iterations: int | None = None) -> torch.Tensor:
+        """(iterations, samples, *shape) standard-normal draws from the planner's generator, in one call."""
+        n = self.cfg.iterations if iterations is None else iterations
+        return torch.randn(n, self.cfg.samples, *shape, generator=self.gen, device=self.device)
+
+    def _draws(self, shape: tuple[int, ...]):
+        """One (samples, *shape) draw per iteration, each made when the iteration comes (the CPU's stream)."""
+        for _ in range(self.cfg.iterations):
+            yield torch.randn(self.cfg.samples, *shape, generator=self.gen, device=self.device)
+
+    @torch.no_grad()
+    def plan(self, cost: Cost, mean: torch.Tensor | None = None) -> torch.Tensor:
+        mean = self.warm_start() if mean is None else mean.to(self.device)
+        best, best_cost, self.mean = self.iterate(cost, mean, self._draws(tuple(mean.shape)))
         self.last_cost = float(best_cost)
         return best

@@ -18,26 +18,14 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
-from hclsm.planners.cem import CEM, shift_blocks
-from hclsm.planners.cuda_graph import GraphedRolloutCost, evaluate, reads_imagination
+from hclsm.planners.cem import CEM, chain_blocks, shift_blocks  # noqa: F401  (chain_blocks: also imported from here)
+from hclsm.planners.cuda_graph import GraphedPlan, GraphedRolloutCost, evaluate, reads_imagination
 
 # A plan cost below this has the success bonus (-10) at its best step under every fit: without it a P2 cost is above
 # -2.5 (keypoint distance >= 0, -2 x coverage, a tenth more of that at the last step, the approach term >= 0) and a P1
 # one (hclsm.planners.costs.p1_cost) >= 0; with it, a P1 cost is below -8
 SUCCESS_COST = -5.0
 COMPILE_BACKEND = "inductor"  # torch.compile backend of compile_step (tests use "eager": tracing only, fast)
-
-
-def chain_blocks(deltas: torch.Tensor, anchor: torch.Tensor, step: torch.Tensor) -> torch.Tensor:
-    """Relative plans -> absolute targets: deltas (K, H, 2) in [-1, 1], anchor (2,) and step (2,) in normalised
-    action units -> (K, H, 2) targets, each block's = the previous one's + delta * step, kept on the table
-    ([-1, 1]) at every block, so a move back from the edge moves. Block h moves the target at most `step`
-    from block h-1's, as the data's policies do (hclsm.data.policies.max_step)."""
-    out, t = [], anchor.expand(deltas.shape[0], 2)
-    for h in range(deltas.shape[1]):  # H is a handful of blocks
-        t = (t + deltas[:, h] * step).clamp(-1.0, 1.0)
-        out.append(t)
-    return torch.stack(out, 1)
 
 
 def normalised_step(normalizer, px: float, device=None) -> torch.Tensor:
@@ -51,9 +39,11 @@ class WorldModelMPC:
                  device: str | torch.device = "cpu", cuda_graph: bool | None = None, compile_step: bool = False,
                  relative_step_px: float | None = None, proposals: Callable | None = None,
                  proposal_blocks: int | None = None, keep_plan: bool = False, success_blocks: int | None = None,
-                 search_cost: Callable | None = None, verify_commit: bool = False):
-        """cuda_graph: replay each planner iteration's rollout + cost as a CUDA graph (default: on a CUDA
-        device; hclsm.planners.cuda_graph). compile_step: imagine with `model.compiled_step()` (fused
+                 search_cost: Callable | None = None, verify_commit: bool = False, graph_plan: bool = False):
+        """cuda_graph: replay each cost evaluation (a planner iteration's rollout + cost, the proposals' scoring, a
+        commitment check) as a CUDA graph (default: on a CUDA device; hclsm.planners.cuda_graph). graph_plan: with
+        cuda_graph, replay each replan's whole search as one graph instead (cuda_graph.GraphedPlan: the same
+        search, its noise drawn in one call, so not the same draws as the per-iteration ones). compile_step: imagine with `model.compiled_step()` (fused
         kernels; the first replan compiles, ~1 min on a CPU), the start state's history padded to the
         model's window so every step has one shape. relative_step_px: plan each block's target as a move of
         at most this many px from the previous block's (`chain_blocks`, anchored at the last executed action,
@@ -104,6 +94,9 @@ class WorldModelMPC:
             raise ValueError(f"cuda_graph=True needs a CUDA device, got {self.device}")
         self.step = model.compiled_step(COMPILE_BACKEND) if compile_step else None
         self.graphed = GraphedRolloutCost(model, step=self.step) if use_graph else None
+        if graph_plan and not use_graph:
+            raise ValueError("graph_plan records the search as a CUDA graph: it needs cuda_graph on a CUDA device")
+        self.graph_plan = GraphedPlan(model, planner, step=self.step) if graph_plan else None
         self.reset()
 
     def reset(self, episode: int | None = None) -> None:
@@ -129,18 +122,24 @@ class WorldModelMPC:
         a = torch.tensor(np.array(acts), dtype=torch.float32).reshape(1, -1, 2).to(self.device)
         return self.model.observe(f, a if len(acts) else None)
 
-    def _targets(self, state) -> Callable[[torch.Tensor], torch.Tensor]:
-        """The map from the planner's (K, H, 2) blocks to the targets executed and imagined: the identity
-        (absolute targets) or `chain_blocks` from this replan's anchor."""
+    def _anchor_step(self, state) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """(anchor (2,), step (2,)) of this replan's relative targets (`chain_blocks`), normalised; (None, None) for
+        absolute targets."""
         if self.relative_step_px is None:
-            return lambda blocks: blocks
+            return None, None
         if self.actions:
             anchor = torch.as_tensor(np.asarray(self.actions[-1]), dtype=torch.float32, device=self.device)
         elif self.observed_agent_pos is not None:  # no action yet: where the agent is
             anchor = self.observed_agent_pos.clamp(-1.0, 1.0)
         else:  # nor an observed position: where the agent head puts it (normalised action units)
             anchor = self.model.agent_position(state)[0].float().clamp(-1.0, 1.0)
-        step = normalised_step(self.model.normalizer, self.relative_step_px, self.device)
+        return anchor, normalised_step(self.model.normalizer, self.relative_step_px, self.device)
+
+    def _targets(self, anchor: torch.Tensor | None, step: torch.Tensor | None) -> Callable[[torch.Tensor], torch.Tensor]:
+        """The map from the planner's (K, H, 2) blocks to the targets executed and imagined: the identity
+        (absolute targets) or `chain_blocks` from this replan's anchor (_anchor_step)."""
+        if anchor is None:
+            return lambda blocks: blocks
         return lambda blocks: chain_blocks(blocks, anchor, step)
 
     def _scores(self, cand: torch.Tensor, cost, state) -> torch.Tensor:
@@ -215,7 +214,8 @@ class WorldModelMPC:
             if self.step is not None:
                 rep = rep.padded(self.model.cfg.history)
 
-            targets = self._targets(state)
+            anchor, step_size = self._anchor_step(state)
+            targets = self._targets(anchor, step_size)
 
             search = cost if self.search_cost is None else self.search_cost(cost)
 
@@ -224,7 +224,12 @@ class WorldModelMPC:
                     actions = targets(actions[:, ::fs]).repeat_interleave(fs, 1)
                 return self._evaluate(rep, search, actions)
 
-            blocks = targets(self.planner.plan(rollout_cost, self.planner.warm_start(self.last_run))[None])[0]
+            mean = self.planner.warm_start(self.last_run)
+            if self.graph_plan is not None:  # the whole search as one CUDA graph (same search, noise drawn at once)
+                best = self.graph_plan(rep, search, mean, anchor, step_size)
+            else:
+                best = self.planner.plan(rollout_cost, mean)
+            blocks = targets(best[None])[0]
             proposed = self.proposals(cost) if self.proposals is not None else None
             if proposed is not None and self.keep_plan and self.last_plan is not None:
                 proposed = torch.cat([shift_blocks(self.last_plan, self.last_run)[None].to(proposed), proposed])

@@ -485,9 +485,9 @@ def verify_commit(args) -> bool:
 
 
 def compile_dynamics(args, device: torch.device) -> bool:
-    """--compile-dynamics as given, else on with CUDA (where an eager block-dynamics step waits on ~120 kernel
-    launches) and off on a CPU (compiled: 17.8 ms against 20.4 per 300 x 25 rollout, 2 threads, after ~19 s of
-    compiling, 2026-12-19)."""
+    """--compile-dynamics as given, else on with CUDA (an eager block-dynamics step is ~120 kernel launches; P1's
+    replan on an H200 with CUDA graphs: 82 ms compiled against 191 ms eager, 2026-12-20) and off on a CPU (a 300 x 25
+    rollout took 19.3 ms compiled against 18.6 ms eager on 2 threads, after ~19 s of compiling, 2026-12-19)."""
     return device.type == "cuda" if args.compile_dynamics is None else args.compile_dynamics
 
 

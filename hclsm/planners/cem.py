@@ -113,10 +113,13 @@ class CEM:
             a = self._candidates(mean, std, eps)
             c = cost(expand_blocks(a, self.cfg.frameskip)).float()
             c = torch.where(torch.isfinite(c), c, torch.full_like(c, float("inf")))
-            i = c.argmin()
-            better = c[i] < best_cost
-            best = torch.where(better, a[i], best)
-            best_cost = torch.where(better, c[i], best_cost)
+            # index_select, not c[i]: indexing with a 0-d tensor reads it on the host (a GPU sync per iteration,
+            # and no CUDA graph can record it)
+            i = c.argmin().view(1)
+            c_best, a_best = c.index_select(0, i)[0], a.index_select(0, i)[0]
+            better = c_best < best_cost
+            best = torch.where(better, a_best, best)
+            best_cost = torch.where(better, c_best, best_cost)
             mean, std = self._update(a, c, mean, std)
         return best, best_cost, mean
 

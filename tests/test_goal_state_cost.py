@@ -133,6 +133,28 @@ def test_a_graphed_state_cost_with_compiled_dynamics_equals_the_eager_one(dream_
     assert not torch.allclose(got, before)
 
 
+def test_the_search_a_graph_records_is_cems_search_on_relative_targets(dream_checkpoint, two_block_fits):
+    """What GraphedPlan records (its _search, run eagerly here on the CPU): CEM.iterate over the candidates mapped by
+    chain_blocks from the anchor, scored on the actions alone; the same as WorldModelMPC's per-iteration search."""
+    from hclsm.planners.cem import CEM, PlannerConfig, chain_blocks
+    from hclsm.planners.cuda_graph import GraphedPlan
+    from hclsm.training.checkpoint import load_model
+
+    model = load_model(dream_checkpoint)
+    planner = CEM(PlannerConfig(samples=32, iterations=3, elites=4, horizon=5))
+    cost = _state_cost(model, two_block_fits)
+    anchor, step, mean = torch.tensor([0.1, -0.2]), torch.tensor([0.08, 0.08]), torch.zeros(5, 2)
+    noise = planner.noise((5, 2))
+    with torch.no_grad():
+        got = GraphedPlan(model, planner)._search(None, cost, mean, noise, anchor, step)
+        want = planner.iterate(lambda a: cost(PlannedActions(chain_blocks(a[:, ::5], anchor, step)
+                                                             .repeat_interleave(5, 1))), mean, noise)
+        absolute = GraphedPlan(model, planner)._search(None, cost, mean, noise, None, None)
+    for g, w in zip(got, want, strict=True):
+        torch.testing.assert_close(g, w)
+    assert not torch.equal(absolute[0], got[0])  # the anchor and step were used
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a GPU (run on the device machine)")
 def test_a_graphed_search_plans_what_the_eager_search_does_with_the_same_noise(dream_checkpoint, two_block_fits):
     """GraphedPlan (--graph-plan): CEM's whole search with relative targets as one CUDA graph returns the plan, final

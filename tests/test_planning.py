@@ -266,7 +266,9 @@ def test_plan_pusht_refuses_bad_planner_sizes_with_the_value(dream_checkpoint):
     from agents import plan_pusht
 
     for extra, msg in ((["--init-std", "-1"], "init_std and min_std must be > 0, got -1.0"),
-                       (["--samples", "0"], "planner samples must be >= 1, got 0")):
+                       (["--samples", "0"], "planner samples must be >= 1, got 0"),
+                       (["--cuda-graph"], "--cuda-graph and --graph-plan need a CUDA device, got --device cpu"),
+                       (["--graph-plan"], "--cuda-graph and --graph-plan need a CUDA device, got --device cpu")):
         args = plan_pusht.make_parser().parse_args(["--checkpoint", str(dream_checkpoint), "--device", "cpu", *extra])
         with pytest.raises(SystemExit, match=msg):
             plan_pusht.build_agent(args, torch.device("cpu"))

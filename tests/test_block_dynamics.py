@@ -103,6 +103,14 @@ def test_a_compiled_step_rolls_out_the_same_poses_and_compiles_twice_for_every_b
         assert counter.frame_count == 2
         assert (eager[300][:, -1] - eager[300][:, 0]).abs().amax() > 1.0  # some candidates really push
 
+        def broken(gm, example_inputs):  # a machine whose compiler does not work
+            raise RuntimeError("no C compiler")
+
+        model.compile_step(backend=broken)
+        with pytest.warns(UserWarning, match="rolling out eagerly"):
+            torch.testing.assert_close(model.rollout(*case(9)), eager[9])
+        torch.testing.assert_close(model.rollout(*case(6)), eager[6])  # eager from then on, no second warning
+
 
 def test_block_dynamics_learn_pushes_on_tiny_data(tiny_dataset):
     """On the 6-episode dataset, 400 steps take the one-step error of pushed steps well under copy-last's

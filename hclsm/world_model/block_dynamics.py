@@ -17,6 +17,7 @@ It stands beside the slot world model, whose imagined pushes it replaces in the 
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -61,8 +62,20 @@ class BlockDynamics(nn.Module):
     def compile_step(self, backend: str = "inductor") -> BlockDynamics:
         """Roll out with a torch.compile'd step (the same function). Why: one eager step is about 120 small
         kernels (the T geometry, then the MLP), so on a GPU a 300-candidate, 25-step rollout waits on launches;
-        compiled, the geometry fuses into a few kernels. The first call of each shape compiles (seconds)."""
-        self._step = torch.compile(self.forward, backend=backend, dynamic=True)  # one compile for every K
+        compiled, the geometry fuses into a few kernels. The first call of each shape compiles (seconds); where compiling
+        fails (no C compiler, no working Triton), the rollout warns once and runs eagerly."""
+        compiled = torch.compile(self.forward, backend=backend, dynamic=True)  # one compile for every K > 1
+
+        def step(*args):
+            try:
+                return compiled(*args)
+            except Exception as e:  # no working compiler here (inductor needs a C compiler, Triton on a GPU)
+                warnings.warn(f"torch.compile of the block dynamics' step failed ({type(e).__name__}: "
+                              f"{str(e).splitlines()[0][:200] if str(e) else ''}); rolling out eagerly", stacklevel=2)
+                self._step = self.forward  # an error of the step itself is raised again here
+                return self.forward(*args)
+
+        self._step = step
         return self
 
     def _inputs(self, block, p_prev, p_now, p_next, action) -> tuple[torch.Tensor, torch.Tensor]:

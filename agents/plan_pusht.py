@@ -788,15 +788,15 @@ def main(argv=None) -> dict:
               f"dataset in {path}")
     if results:
         plot_coverage(out / "coverage.png", results, f"{args.protocol.upper()} {args.agent} ({args.planner})")
-        lat = summary["latency_mean_s"]
-        lat95 = summary["latency_p95_s"]
+        lat, lat50, lat95 = summary["latency_mean_s"], summary["latency_median_s"], summary["latency_p95_s"]
         lo, hi = summary["success_ci95"]
         print(f"\n| protocol | agent | planner | episodes | success (95% CI) | avg max reward | avg sum reward | "
-              f"replan mean / p95 | device |\n|---|---|---|---|---|---|---|---|---|\n"
+              f"replan mean / median / p95 | device |\n|---|---|---|---|---|---|---|---|---|\n"
               f"| {args.protocol} | {args.agent} | {args.planner} | {summary['episodes']} | "
               f"{summary['success_rate']:.2f} ({lo:.2f}-{hi:.2f}) | {summary['avg_max_reward']:.3f} | "
               f"{summary['avg_sum_reward']:.2f} | "
-              f"{'-' if lat is None else f'{lat * 1000:.0f} / {lat95 * 1000:.0f} ms'} | {summary['device_name']} |")
+              f"{'-' if lat is None else f'{lat * 1000:.0f} / {lat50 * 1000:.0f} / {lat95 * 1000:.0f} ms'} | "
+              f"{summary['device_name']} |")
         if "mean_final_distance" in summary:
             print(f"P1 distance (success units; < 1 in position and angle = success): start "
                   f"{summary.get('mean_start_distance', float('nan')):.2f} -> final {summary['mean_final_distance']:.2f}; "

@@ -76,7 +76,7 @@ def run(pairs_path: str, out: str, n: int | None, agent_args: list[str], skip: i
     Path(out).write_text(json.dumps({"summary": summary, "episodes": [vars(r) for r in results]}, indent=1,
                                     default=float))
     print(json.dumps({k: summary[k] for k in ("success_rate", "success_ci95", "mean_final_distance",
-                                              "latency_mean_s", "latency_p95_s")}))
+                                              "latency_mean_s", "latency_median_s", "latency_p95_s")}))
     return summary
 
 

@@ -303,6 +303,8 @@ def test_oracle_solves_the_p1_pairs_it_is_given(tiny_dataset):
         assert inside == r.success, r.extra
     s = protocols.summarize(res, "p1")
     assert s["mean_final_distance"] < s["mean_start_distance"], s
+    lat = [x for r in res for x in r.latencies]
+    assert s["latency_median_s"] == pytest.approx(float(np.median(lat))) and len(lat) > 1
 
 
 def test_oracle_solves_a_p2_episode_and_commits_to_the_successful_plan():

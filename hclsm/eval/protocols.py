@@ -175,6 +175,8 @@ def summarize(results: list[EpisodeResult], protocol: str) -> dict:
            "avg_max_reward": float(np.mean([r.max_reward for r in results])) if n else float("nan"),
            "avg_sum_reward": float(np.mean([r.sum_reward for r in results])) if n else float("nan"),
            "latency_mean_s": float(lat.mean()) if lat.size else None,
+           # beside the mean: on a GPU the first replan compiles the block dynamics and records CUDA graphs (seconds)
+           "latency_median_s": float(np.median(lat)) if lat.size else None,
            "latency_p95_s": float(np.percentile(lat, 95)) if lat.size else None}
     if protocol == "p2":
         out["pc_success"] = 100.0 * out["success_rate"]

@@ -68,6 +68,16 @@ def expand_blocks(blocks: torch.Tensor, frameskip: int) -> torch.Tensor:
     return blocks.repeat_interleave(frameskip, dim=1)
 
 
+def chain_steps(actions: torch.Tensor, anchor: torch.Tensor | None, step: torch.Tensor | None,
+                frameskip: int) -> torch.Tensor:
+    """(K, H * frameskip, 2) per-step actions whose blocks are relative moves -> the absolute per-step targets
+    (`chain_blocks` of each block from `anchor`, repeated frameskip times); the actions as they are without an anchor
+    (absolute targets)."""
+    if anchor is None:
+        return actions
+    return expand_blocks(chain_blocks(actions[:, ::frameskip], anchor, step), frameskip)
+
+
 class CEM:
     """plan(cost, mean) -> (H, 2) best block sequence; keeps its last mean for warm starts."""
 

@@ -29,7 +29,7 @@ import warnings
 
 import torch
 
-from hclsm.planners.cem import chain_blocks
+from hclsm.planners.cem import chain_steps
 from hclsm.planners.costs import PlannedActions
 
 
@@ -167,7 +167,7 @@ class GraphedPlan:
     """`__call__(state, cost, mean, anchor=None, step_size=None) -> (H, 2) best blocks`: the planner's whole search
     (CEM.iterate over planner.cfg.iterations draws of its generator, made in one call before the replay) as one CUDA
     graph, scoring each iteration's candidates by `evaluate(model, state, cost, actions)`. With anchor and step_size
-    ((2,) normalised) the candidates are relative moves, mapped by `chain_blocks` before the rollout and returned as
+    ((2,) normalised) the candidates are relative moves, mapped by `chain_steps` before the rollout and returned as
     drawn (as WorldModelMPC's relative targets). Sets planner.mean and planner.last_cost as planner.plan does."""
 
     def __init__(self, model, planner, warmup: int = 2, step=None):
@@ -182,9 +182,7 @@ class GraphedPlan:
         fs = self.planner.cfg.frameskip
 
         def rollout_cost(actions):  # (K, H * fs, 2), each block repeated fs times
-            if anchor is not None:
-                actions = chain_blocks(actions[:, ::fs], anchor, step_size).repeat_interleave(fs, 1)
-            return evaluate(self.model, state, cost, actions, self.step)
+            return evaluate(self.model, state, cost, chain_steps(actions, anchor, step_size, fs), self.step)
 
         return self.planner.iterate(rollout_cost, mean, noise)
 

@@ -18,7 +18,7 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
-from hclsm.planners.cem import CEM, chain_blocks, shift_blocks  # noqa: F401  (chain_blocks: also imported from here)
+from hclsm.planners.cem import CEM, chain_blocks, chain_steps, shift_blocks
 from hclsm.planners.cuda_graph import GraphedPlan, GraphedRolloutCost, evaluate, reads_imagination
 
 # A plan cost below this has the success bonus (-10) at its best step under every fit: without it a P2 cost is above
@@ -146,12 +146,15 @@ class WorldModelMPC:
         """(C, H, 2) absolute normalised block targets -> (C,) `cost` of each, in one batch: on the world model's
         imagination from `state`, or on the planned actions alone where the cost reads no imagination."""
         actions = cand.repeat_interleave(self.planner.cfg.frameskip, 1)
-        rep = None
-        if reads_imagination(cost):
-            rep = state.index(torch.zeros(cand.shape[0], dtype=torch.long, device=self.device))
-            if self.step is not None:  # the compiled step's one shape (as in act)
-                rep = rep.padded(self.model.cfg.history)
-        return self._evaluate(rep, cost, actions)
+        return self._evaluate(self._rows(state, cand.shape[0], cost), cost, actions)
+
+    def _rows(self, state, n: int, cost):
+        """`state` repeated to n rows for the world model's rollout, its history padded to the model's window where
+        the step is compiled (one shape for every step); None where `cost` reads no imagination."""
+        if not reads_imagination(cost):
+            return None
+        rep = state.index(torch.zeros(n, dtype=torch.long, device=self.device))
+        return rep.padded(self.model.cfg.history) if self.step is not None else rep
 
     def _evaluate(self, rep, cost, actions: torch.Tensor) -> torch.Tensor:
         """(K,) `cost` of (K, L, 2) actions from `rep` (K rows), replayed as a CUDA graph where there are graphs."""
@@ -209,20 +212,14 @@ class WorldModelMPC:
             self._read_agent(obs)
             state = self._state()
             cost = self.make_cost(state)
-            K = self.planner.cfg.samples
-            rep = state.index(torch.zeros(K, dtype=torch.long, device=self.device))
-            if self.step is not None:
-                rep = rep.padded(self.model.cfg.history)
-
             anchor, step_size = self._anchor_step(state)
             targets = self._targets(anchor, step_size)
 
             search = cost if self.search_cost is None else self.search_cost(cost)
+            rep = self._rows(state, self.planner.cfg.samples, search)
 
             def rollout_cost(actions):  # the planner's samples are clamped to [-1, 1]: no per-call checks
-                if self.relative_step_px is not None:  # (K, H * fs, 2): each block repeated fs times
-                    actions = targets(actions[:, ::fs]).repeat_interleave(fs, 1)
-                return self._evaluate(rep, search, actions)
+                return self._evaluate(rep, search, chain_steps(actions, anchor, step_size, fs))
 
             mean = self.planner.warm_start(self.last_run)
             if self.graph_plan is not None:  # the whole search as one CUDA graph (same search, noise drawn at once)

@@ -5,7 +5,8 @@
 In one run: (1) one CEM replan at the P1 planner size (300 samples x 30 iterations, horizon 5
 blocks x frameskip 5 = 25 model steps), mean and p95 of --repeats; (2) steps/s of the single
 dream env with pixel observations, drawn by the fast frame decoder (the default with the shipped model) and by
-the model's broadcast decoder, vs gym_pusht's pixel env (same process, random actions);
+the model's broadcast decoder, and with `compile=True`, vs gym_pusht's pixel env (same process, random
+actions, 5 untimed steps first: the compiled env compiles in its first);
 (3) steps/s of the vectorised dream env with latent observations.
 """
 
@@ -45,9 +46,11 @@ def replan_latency(model, device, repeats: int, sizes: dict, cuda_graph: bool | 
     return out[1:]  # the first includes one-time allocation, compilation, and on a GPU the graph recording
 
 
-def env_rate(env, steps: int) -> float:
+def env_rate(env, steps: int, warmup: int = 5) -> float:
     env.reset(seed=0)
     rng = np.random.default_rng(0)
+    for _ in range(warmup):
+        env.step(rng.uniform(50, 450, 2).astype(np.float32))
     t0 = time.perf_counter()
     for _ in range(steps):
         _, _, term, trunc, _ = env.step(rng.uniform(50, 450, 2).astype(np.float32))
@@ -83,6 +86,8 @@ def main() -> None:
     dream = env_rate(dream_env, args.env_steps)
     broadcast = env_rate(gym.make("HCLSM-Dream-PushT", checkpoint=args.checkpoint, device=device,
                                   pixel_decoder="slots"), args.env_steps) if decoder == "frame" else dream
+    dream_compiled = env_rate(gym.make("HCLSM-Dream-PushT", checkpoint=args.checkpoint, device=device, compile=True),
+                              args.env_steps)
     venv = gym.make_vec("HCLSM-Dream-PushT", num_envs=args.vector_envs, vectorization_mode="vector_entry_point",
                         checkpoint=args.checkpoint, obs_type="latent", device=device)
     venv.reset(seed=0)
@@ -97,7 +102,7 @@ def main() -> None:
            "replan_eager_mean_s": None if eager is None else float(eager.mean()),
            "replan_compiled_mean_s": None if comp is None else float(comp.mean()), "planner": sizes, "gym_pusht_pixels_steps_per_s": sim,
            "dream_pixels_steps_per_s": dream, "dream_pixel_decoder": decoder,
-           "dream_pixels_broadcast_decoder_steps_per_s": broadcast,
+           "dream_pixels_broadcast_decoder_steps_per_s": broadcast, "dream_pixels_compiled_steps_per_s": dream_compiled,
            "dream_vector_latent_steps_per_s": vec, "vector_envs": args.vector_envs}
     md = "\n".join([
         f"| measurement ({model.cfg.preset_name} preset, {torch.get_num_threads()} torch threads) | value |", "|---|---|",
@@ -112,6 +117,7 @@ def main() -> None:
         f"| HCLSM-Dream-PushT, pixels ({decoder} decoder, the default), single env | {dream:.0f} steps/s |",
         *([f"| same, pixels by the broadcast decoder (`pixel_decoder=\"slots\"`) | {broadcast:.0f} steps/s |"]
           if decoder == "frame" else []),
+        f"| same, `compile=True` ({decoder} decoder) | {dream_compiled:.0f} steps/s |",
         f"| HCLSM-Dream-PushT, latent, {args.vector_envs} envs vectorised | {vec:.0f} steps/s |"])
     write_result(f"planning_{device.type}", res, md, args.out)
 

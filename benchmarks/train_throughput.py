@@ -1,9 +1,12 @@
 """Training throughput (frames/s = steps x batch x clip_len / s) of a preset on synthetic clips.
 
-    python benchmarks/train_throughput.py --preset small [--steps 30] [--device cuda]
+    python benchmarks/train_throughput.py --preset small [--steps 30] [--batch-size B] [--compile]
+        [--profile TABLE.txt] [--device cuda]
 
 Synthetic uint8 clips isolate the model + optimiser from data loading (measured separately in
-benchmarks/data_throughput.py). Stage-2 steps (all losses), bf16 autocast on CUDA.
+benchmarks/data_throughput.py). Stage-2 steps (all losses), bf16 autocast on CUDA, each with the trainer's
+EMA update. --compile: `HCLSM.compile_pixels` (`pretrain --compile`); the warm-up steps
+absorb its compile time. --profile: torch.profiler's op table of 3 more steps, by device time.
 """
 
 from __future__ import annotations
@@ -28,6 +31,9 @@ def main() -> None:
     p.add_argument("--preset", default="small")
     p.add_argument("--steps", type=int, default=30)
     p.add_argument("--batch-size", type=int)
+    p.add_argument("--compile", action="store_true", help="HCLSM.compile_pixels, as `pretrain --compile`")
+    p.add_argument("--warmup", type=int, default=3, help="untimed steps first (compiling, autotuning)")
+    p.add_argument("--profile", metavar="TXT", help="write torch.profiler's op table of 3 steps here")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--out", default=None)
     args = p.parse_args()
@@ -35,6 +41,9 @@ def main() -> None:
     dev = torch.device(args.device)
     model = HCLSM(cfg).to(dev)
     target = copy.deepcopy(model).requires_grad_(False)
+    if args.compile:
+        model.compile_pixels()
+        target.compile_pixels()
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
     B, T = cfg.batch_size, cfg.clip_len
     g = torch.Generator(device=dev).manual_seed(0)
@@ -50,8 +59,10 @@ def main() -> None:
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
+        with torch.no_grad():
+            torch._foreach_lerp_(list(target.parameters()), list(model.parameters()), 1.0 - cfg.ema)
 
-    for _ in range(3):
+    for _ in range(args.warmup):
         step()
     if dev.type == "cuda":
         torch.cuda.synchronize()
@@ -61,13 +72,29 @@ def main() -> None:
     if dev.type == "cuda":
         torch.cuda.synchronize()
     dt = time.perf_counter() - t0
+    if args.profile:
+        from torch.profiler import ProfilerActivity, profile
+
+        acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if dev.type == "cuda" else [])
+        with profile(activities=acts) as prof:
+            for _ in range(3):
+                step()
+            if dev.type == "cuda":
+                torch.cuda.synchronize()
+        key = "self_cuda_time_total" if dev.type == "cuda" else "self_cpu_time_total"
+        Path(args.profile).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.profile).write_text(prof.key_averages().table(sort_by=key, row_limit=60)
+                                      + "\n\nby CPU time:\n"
+                                      + prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=30))
     fps = args.steps * B * T / dt
     params = sum(q.numel() for q in model.parameters())
-    res = {"preset": args.preset, "batch_size": B, "clip_len": T, "steps_per_s": args.steps / dt,
-           "frames_per_s": fps, "params": params}
-    md = (f"| preset | params | batch x T | steps/s | training frames/s |\n|---|---|---|---|---|\n"
-          f"| {args.preset} | {params / 1e6:.2f}M | {B} x {T} | {args.steps / dt:.2f} | {fps:.0f} |")
-    write_result(f"train_throughput_{args.preset}_{dev.type}", res, md, args.out)
+    res = {"preset": args.preset, "batch_size": B, "clip_len": T, "compile": args.compile,
+           "steps_per_s": args.steps / dt, "frames_per_s": fps, "params": params}
+    md = (f"| preset | params | batch x T | compiled | steps/s | training frames/s |\n|---|---|---|---|---|---|\n"
+          f"| {args.preset} | {params / 1e6:.2f}M | {B} x {T} | {'yes' if args.compile else 'no'} "
+          f"| {args.steps / dt:.2f} | {fps:.0f} |")
+    name = f"train_throughput_{args.preset}_{dev.type}_b{B}" + ("_compiled" if args.compile else "")
+    write_result(name, res, md, args.out)
 
 
 if __name__ == "__main__":

@@ -62,6 +62,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--val-fraction", type=float, default=0.1)
     p.add_argument("--val-every", type=int, default=200)
     p.add_argument("--ckpt-every", type=int, default=500)
+    p.add_argument("--compile", action="store_true",
+                   help="torch.compile perception, slot attention and decoder (GPU throughput; same checkpoints)")
     p.add_argument("--fsdp", action="store_true", help="under torchrun: FSDP instead of DDP (larger presets)")
     p.add_argument("--shard", choices=("episodes", "batch"), default="episodes",
                    help="under torchrun: per-rank episode shards, or slices of one shared global batch")
@@ -84,7 +86,7 @@ def main(argv: list[str] | None = None) -> None:
         if cuda:
             torch.cuda.set_device(local)
             args.device = f"cuda:{local}"
-    dist_kw = dict(shard=args.shard, fsdp=args.fsdp)
+    run_kw = dict(shard=args.shard, fsdp=args.fsdp, compile="inductor" if args.compile else None)
     try:
         if args.resume:
             ck = read(f"{args.resume}/last.pt")
@@ -92,7 +94,7 @@ def main(argv: list[str] | None = None) -> None:
             data = args.data or json.loads(open(f"{args.resume}/run.json").read())["data"]
             clips = PushTClips.open(data, clip_len=cfg.clip_len)
             tr = Trainer.resume(args.resume, clips, clips, steps=args.steps, device=args.device,
-                                val_every=args.val_every, ckpt_every=args.ckpt_every, **dist_kw)
+                                val_every=args.val_every, ckpt_every=args.ckpt_every, **run_kw)
         else:
             if not args.data or not args.out:
                 p.error("--data and --out are required (or --resume RUN_DIR)")
@@ -108,7 +110,7 @@ def main(argv: list[str] | None = None) -> None:
             train, val = clips.split(args.val_fraction, seed=args.seed)
             tr = Trainer(cfg, train, val, args.out, args.steps or 2000, device=args.device, seed=args.seed,
                          val_every=args.val_every, ckpt_every=args.ckpt_every, time_budget_s=args.time_budget_s,
-                         **dist_kw)
+                         **run_kw)
             if init:
                 tr.init_weights(init["model"])
             if tr.rank == 0:

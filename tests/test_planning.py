@@ -389,6 +389,26 @@ def test_vector_env_after_one_autoreset_continues_like_a_fresh_single_env(dream_
         np.testing.assert_allclose(vr[0], sr, atol=1e-5)
 
 
+def test_compiled_dream_env_steps_like_the_eager_one_with_one_compile_per_function(dream_checkpoint):
+    """HCLSM-Dream-PushT(compile=...): the same pixels, agent positions and rewards as the eager env for more steps
+    than the model's history window (12; the padded history and the sliding one both covered), the step compiled
+    once (its history padded from the first step) and the pixels once (they read slots alone)."""
+    from torch._dynamo.testing import CompileCounterWithBackend
+
+    counter = CompileCounterWithBackend("aot_eager")
+    eager = gym.make("HCLSM-Dream-PushT", checkpoint=dream_checkpoint, device="cpu")
+    compiled = gym.make("HCLSM-Dream-PushT", checkpoint=dream_checkpoint, device="cpu", compile=counter)
+    eo, co = eager.reset(seed=3)[0], compiled.reset(seed=3)[0]
+    rng = np.random.default_rng(0)
+    for _ in range(HCLSMConfig.preset("tiny").history + 4):
+        a = rng.uniform(0, 512, 2).astype(np.float32)
+        (eo, er, *_), (co, cr, *_) = eager.step(a), compiled.step(a)
+        assert np.abs(eo["pixels"].astype(int) - co["pixels"].astype(int)).max() <= 1  # uint8 rounding
+        np.testing.assert_allclose(co["agent_pos"], eo["agent_pos"], atol=1e-3)
+        assert cr == pytest.approx(er, abs=1e-5)
+    assert counter.frame_count == 2
+
+
 @pytest.mark.xdist_group("tiny_run")
 @pytest.mark.xfail(strict=True, reason=(
     "known shortfall, measured 2026-12-13: CEM on CPU-trained tiny models ends farther from P1 goals than "

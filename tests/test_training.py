@@ -159,3 +159,24 @@ def test_fit_heads_lowers_head_errors_and_changes_only_the_heads(tiny_run, tiny_
     for k in ("agent_px", "block_px"):
         assert np.mean(fit["fit_after"][k]) < 0.95 * np.mean(fit["fit_before"][k]), (k, fit)
     assert len(fit["held_out_after"]["agent_px"]) == 6
+
+
+def test_compiled_pixel_layers_train_like_eager_ones_and_save_the_same_checkpoint(tiny_dataset, tmp_path):
+    """`pretrain --compile` (Trainer(compile=backend), HCLSM.compile_pixels): the same losses step for step as an
+    eager run from the same seed, the compiler really called, and a checkpoint with the eager run's keys (in place,
+    so a compiled run resumes and exports like any other)."""
+    from torch._dynamo.testing import CompileCounterWithBackend
+
+    root, _ = tiny_dataset
+    train, val = _splits(root)
+    kw = dict(steps=3, val_every=100, ckpt_every=100, progress=False)
+    eager = Trainer(CFG, train, val, tmp_path / "eager", **kw)
+    rows = [eager.train_step() for _ in range(3)]  # before the second Trainer re-seeds torch's global RNG
+    counter = CompileCounterWithBackend("aot_eager")
+    compiled = Trainer(CFG, train, val, tmp_path / "compiled", compile=counter, **kw)
+    for a in rows:
+        b = compiled.train_step()
+        assert b["total"] == pytest.approx(a["total"], rel=1e-4), (a, b)
+    assert counter.frame_count >= 3  # perception, slot attention and decoder each traced
+    assert list(compiled.state_dict()["model"]) == list(eager.state_dict()["model"])
+    assert not any("_orig_mod" in k for k in compiled.state_dict()["target"])

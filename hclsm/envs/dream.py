@@ -17,6 +17,11 @@ decoder distilled from the model's own decoder (hclsm.world_model.frame_decoder;
 default the shipped checkpoints/frame_decoder.pt, which belongs to the shipped model only), or "slots", the
 model's broadcast decoder (`model.render`, several times slower on a CPU). "auto" (the default) takes the
 shipped frame decoder when it was distilled from this model, else the broadcast decoder.
+
+`compile=True` (or a torch.compile backend's name) compiles the step (dynamics + reward head) and the pixel
+observation (decoder + agent head) once each, the state's history padded to the model's window so every step
+has one shape. The first step then takes a while (about 20 s on a CPU); later ones skip the Python and
+per-op overhead that dominates a single env's step. Off by default, so `gym.make` returns at once.
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 
 from hclsm.world_model.decoder import to_uint8
+from hclsm.world_model.model import LatentState
 
 OBS_TYPES = ("pixels_agent_pos", "latent")
 PIXEL_DECODERS = ("auto", "frame", "slots")
@@ -85,7 +91,8 @@ class _DreamCore:
     """Batched dream dynamics shared by the single and the vector env."""
 
     def __init__(self, checkpoint=None, model=None, obs_type="pixels_agent_pos", device=None, dataset=None,
-                 success_reward: float = 0.98, pixel_decoder: str = "auto", frame_decoder=None):
+                 success_reward: float = 0.98, pixel_decoder: str = "auto", frame_decoder=None,
+                 compile: bool | str = False):
         from hclsm.training.checkpoint import load_model
 
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
@@ -95,6 +102,12 @@ class _DreamCore:
         self.render_pixels, self.pixel_decoder = pixel_renderer(self.model, pixel_decoder, frame_decoder, self.device)
         self._sim = None
         self.state = None
+        self._compiled = bool(compile)
+        self._next, self._draw = self._advance, self._pixels
+        if compile:
+            backend = "inductor" if compile is True else compile
+            self._next = torch.compile(self._advance, backend=backend, dynamic=False)
+            self._draw = torch.compile(self._pixels, backend=backend, dynamic=False)
 
     def context(self, rng: np.random.Generator, seed, options) -> tuple[np.ndarray, np.ndarray]:
         """One env's real context: frames (T,96,96,3) uint8, actions (T-1,2) world units."""
@@ -143,12 +156,24 @@ class _DreamCore:
                              "gymnasium.wrappers.ClipAction to clip instead")
         return a
 
+    def _advance(self, state, actions: torch.Tensor):
+        """(B, 2) normalised actions (checked by check_actions) -> the next state and its reward (B,) in [0, 1]."""
+        # the compiled step skips the NaN check, which waits on its value; the checked actions keep it finite
+        nxt = self.model._step(state, actions, check_finite=not self._compiled)
+        return nxt, self.model.reward(nxt).clamp(0, 1)
+
+    def _pixels(self, slots: torch.Tensor, alive: torch.Tensor):
+        """Slots (B, N, d) and alive (B, N) -> the pixel observation: (B, 96, 96, 3) uint8 and the agent head's
+        (B, 2) in normalised units. Slots, not the state: pixels do not read the dynamics' history, whose length
+        changes from reset to the first step, and a compiled function would compile again for it."""
+        state = LatentState(slots, alive, None)
+        return to_uint8(self.render_pixels(state)).permute(0, 2, 3, 1), self.model.agent_position(state)
+
     @torch.no_grad()
     def step(self, actions: np.ndarray):
-        a = torch.from_numpy(actions).to(self.device)
-        a = self.model.normalizer.normalize(a.double()).float()
-        self.state = self.model.step(self.state, a)
-        reward = self.model.reward(self.state).clamp(0, 1)
+        state = self.state.padded(self.model.cfg.history) if self._compiled else self.state
+        a = self.model.normalizer.normalize(torch.from_numpy(actions).to(self.device).double()).float()
+        self.state, reward = self._next(state, a)
         return reward.cpu().numpy().astype(np.float64)
 
     @torch.no_grad()
@@ -156,9 +181,9 @@ class _DreamCore:
         st = state if state is not None else self.state
         if self.obs_type == "latent":
             return latent_observation(st).cpu().numpy()
-        img = to_uint8(self.render_pixels(st)).permute(0, 2, 3, 1).cpu().numpy()
-        agent = self.model.normalizer.unnormalize(self.model.agent_position(st).double()).clamp(0, 512).cpu().numpy()
-        return {"pixels": img, "agent_pos": agent}
+        img, agent = self._draw(st.slots, st.alive)
+        agent = self.model.normalizer.unnormalize(agent.double()).clamp(0, 512)
+        return {"pixels": img.cpu().numpy(), "agent_pos": agent.cpu().numpy()}
 
 
 def latent_observation(state) -> torch.Tensor:
@@ -175,10 +200,10 @@ class HCLSMDreamEnv(gym.Env):
 
     def __init__(self, checkpoint=None, model=None, obs_type: str = "pixels_agent_pos", device=None, dataset=None,
                  render_mode: str | None = "rgb_array", success_reward: float = 0.98, pixel_decoder: str = "auto",
-                 frame_decoder=None):
+                 frame_decoder=None, compile: bool | str = False):
         super().__init__()
         self.core = _DreamCore(checkpoint, model, obs_type, device, dataset, success_reward, pixel_decoder,
-                               frame_decoder)
+                               frame_decoder, compile)
         self.observation_space, self.action_space = self.core.obs_space, self.core.act_space
         self.render_mode = render_mode
         self._obs = None
@@ -213,9 +238,9 @@ class HCLSMDreamVectorEnv(VectorEnv):
 
     def __init__(self, num_envs: int = 8, checkpoint=None, model=None, obs_type: str = "pixels_agent_pos",
                  device=None, dataset=None, max_episode_steps: int = 300, success_reward: float = 0.98,
-                 pixel_decoder: str = "auto", frame_decoder=None, **_):
+                 pixel_decoder: str = "auto", frame_decoder=None, compile: bool | str = False, **_):
         self.core = _DreamCore(checkpoint, model, obs_type, device, dataset, success_reward, pixel_decoder,
-                               frame_decoder)
+                               frame_decoder, compile)
         self.num_envs, self.max_episode_steps = num_envs, max_episode_steps
         self.single_observation_space, self.single_action_space = self.core.obs_space, self.core.act_space
         self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, num_envs)

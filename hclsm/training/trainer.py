@@ -54,11 +54,14 @@ class Trainer:
     def __init__(self, cfg: HCLSMConfig, train: PushTClips, val: PushTClips, run_dir: str | Path, steps: int,
                  device: str = "cpu", seed: int = 0, val_every: int = 200, ckpt_every: int = 500,
                  val_batches: int = 4, progress: bool = True, bf16: bool | None = None,
-                 time_budget_s: float | None = None, shard: str = "episodes", fsdp: bool = False):
+                 time_budget_s: float | None = None, shard: str = "episodes", fsdp: bool = False,
+                 compile: str | None = None):
         """Under torchrun (torch.distributed initialised) each rank takes batch_size / world clips:
         shard="episodes" samples them from the rank's own slice of the training episodes;
         shard="batch" takes the rank's slice of one global batch drawn from a shared RNG (so K
-        ranks see exactly the clips one process would). Only rank 0 logs and writes files."""
+        ranks see exactly the clips one process would). Only rank 0 logs and writes files.
+        compile: a torch.compile backend ("inductor": `pretrain --compile`) for `HCLSM.compile_pixels` on the
+        model and its EMA target; None: eager. Checkpoints are the same either way."""
         self.world = dist.get_world_size() if dist.is_initialized() else 1
         self.rank = dist.get_rank() if dist.is_initialized() else 0
         if cfg.batch_size % self.world:
@@ -84,6 +87,9 @@ class Trainer:
         # the static scene for the foreground-weighted reconstruction: identical on every rank
         self.background = self.full_train.median_frame().to(self.device)
         self.target = copy.deepcopy(self.model).requires_grad_(False)
+        if compile:  # after the copy: a compiled module's wrapper is not what the target should copy
+            self.model.compile_pixels(compile)
+            self.target.compile_pixels(compile)
         self.engine = self.model  # what the loss is computed through: the model, or its DDP/FSDP wrapper
         if self.world > 1:
             ids = [self.device.index] if self.device.type == "cuda" else None
@@ -208,8 +214,8 @@ class Trainer:
                 self.nonfinite += 1
             out["grad_norm"] = gnorm
         with torch.no_grad():
-            for pt, po in zip(self.target.parameters(), self.model.parameters(), strict=True):
-                pt.lerp_(po, 1.0 - cfg.ema)
+            # one fused launch per dtype/device group, not one per parameter (~200 on the small preset)
+            torch._foreach_lerp_(list(self.target.parameters()), list(self.model.parameters()), 1.0 - cfg.ema)
             for bt, bo in zip(self.target.buffers(), self.model.buffers(), strict=True):
                 bt.copy_(bo)
         if stage == 2 and "notears" in out:

@@ -205,6 +205,15 @@ class HCLSM(nn.Module):
         replan with the same shapes once the state's history is padded (`LatentState.padded`)."""
         return torch.compile(functools.partial(self._step, check_finite=False), dynamic=False, backend=backend)
 
+    def compile_pixels(self, backend: str = "inductor") -> HCLSM:
+        """`torch.compile` the pixel layers in place: perception, slot attention and decoder, the bulk of a
+        training step's GPU time and of its kernel launches. The dynamics stay eager (their Triton scan
+        is a custom autograd function), and so do births (a data-dependent number of slots). In place
+        (`nn.Module.compile`), so state_dict keys, checkpoints and the EMA target's pairing are unchanged."""
+        for m in (self.perception, self.slot_attention, self.decoder):
+            m.compile(backend=backend)
+        return self
+
     def forward(self, batch: dict, target: HCLSM, stage: int) -> dict:
         """The training losses (hclsm.world_model.losses); DDP/FSDP call this."""
         from hclsm.world_model.losses import compute_losses

@@ -20,8 +20,9 @@ shipped frame decoder when it was distilled from this model, else the broadcast 
 
 `compile=True` (or a torch.compile backend's name) compiles the step (dynamics + reward head) and the pixel
 observation (decoder + agent head) once each, the state's history padded to the model's window so every step
-has one shape. The first step then takes a while (about 20 s on a CPU); later ones skip the Python and
-per-op overhead that dominates a single env's step. Off by default, so `gym.make` returns at once.
+has one shape. The first step then compiles (13-20 s on this project's 2-core CPU); later ones skip the Python
+and per-op overhead of the eager step (1.8x the single env's pixel steps/s there, README). Off by default, so
+`gym.make` returns at once.
 """
 
 from __future__ import annotations

@@ -214,7 +214,7 @@ class Trainer:
                 self.nonfinite += 1
             out["grad_norm"] = gnorm
         with torch.no_grad():
-            # one fused launch per dtype/device group, not one per parameter (~200 on the small preset)
+            # one fused launch per dtype/device group, not one per parameter (190 on the small preset)
             torch._foreach_lerp_(list(self.target.parameters()), list(self.model.parameters()), 1.0 - cfg.ema)
             for bt, bo in zip(self.target.buffers(), self.model.buffers(), strict=True):
                 bt.copy_(bo)

@@ -206,8 +206,8 @@ class HCLSM(nn.Module):
         return torch.compile(functools.partial(self._step, check_finite=False), dynamic=False, backend=backend)
 
     def compile_pixels(self, backend: str = "inductor") -> HCLSM:
-        """`torch.compile` the pixel layers in place: perception, slot attention and decoder, the bulk of a
-        training step's GPU time and of its kernel launches. The dynamics stay eager (their Triton scan
+        """`torch.compile` the pixel layers in place: perception, slot attention and decoder, which run on every
+        frame of a clip (B x T images). The dynamics stay eager (their Triton scan
         is a custom autograd function), and so do births (a data-dependent number of slots). In place
         (`nn.Module.compile`), so state_dict keys, checkpoints and the EMA target's pairing are unchanged."""
         for m in (self.perception, self.slot_attention, self.decoder):

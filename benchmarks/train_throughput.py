@@ -23,6 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import write_result  # noqa: E402
 
 from hclsm.config import HCLSMConfig  # noqa: E402
+from hclsm.training.trainer import ema_update  # noqa: E402
 from hclsm.world_model.model import HCLSM  # noqa: E402
 
 
@@ -59,8 +60,7 @@ def main() -> None:
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        with torch.no_grad():
-            torch._foreach_lerp_(list(target.parameters()), list(model.parameters()), 1.0 - cfg.ema)
+        ema_update(target, model, cfg.ema)
 
     for _ in range(args.warmup):
         step()

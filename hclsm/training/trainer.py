@@ -46,6 +46,15 @@ def stage_at(step: int, total: int, cfg: HCLSMConfig) -> int:
     return 1 if step < int(cfg.stage1_fraction * total) else 2
 
 
+@torch.no_grad()
+def ema_update(target: torch.nn.Module, model: torch.nn.Module, ema: float) -> None:
+    """target <- ema * target + (1 - ema) * model, parameter by parameter; buffers copied."""
+    # one fused launch per dtype/device group, not one per parameter (190 on the small preset)
+    torch._foreach_lerp_(list(target.parameters()), list(model.parameters()), 1.0 - ema)
+    for bt, bo in zip(target.buffers(), model.buffers(), strict=True):
+        bt.copy_(bo)
+
+
 def to_device(batch: dict, device) -> dict:
     return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
 
@@ -213,11 +222,7 @@ class Trainer:
             else:
                 self.nonfinite += 1
             out["grad_norm"] = gnorm
-        with torch.no_grad():
-            # one fused launch per dtype/device group, not one per parameter (190 on the small preset)
-            torch._foreach_lerp_(list(self.target.parameters()), list(self.model.parameters()), 1.0 - cfg.ema)
-            for bt, bo in zip(self.target.buffers(), self.model.buffers(), strict=True):
-                bt.copy_(bo)
+        ema_update(self.target, self.model, cfg.ema)
         if stage == 2 and "notears" in out:
             self.model.dynamics.causal.update_multiplier(float(out["notears"]))
         self.step += 1

@@ -6,7 +6,10 @@ Plays the pairs (of an export of benchmarks/p1_exported_pairs.py) with the agent
 from OPTIONS (`--protocol p1` implied, CPU) and prints, every `--every` env steps, the agent's and the block's
 distance to their goal (px) and the block's angle error (deg), from the simulator's own state, then the result.
 With --out, the same rows as JSON: {pair index: {"rows": [[step, agent px, block px, angle deg], ...],
-"success": bool, "steps": int}}.
+"success": bool, "steps": int, "readings": [[step, px, deg], ...], "goal_reading": [px, deg], "extra": {...}}}:
+"readings" are the errors of the block pose each replan starts from (the reader's, for the hclsm agent with a
+reader) against the simulator's at that step, "goal_reading" the error of the goal image's reading against the goal
+state, "extra" the episode's scalar results (final errors, the agent's counts).
 """
 
 from __future__ import annotations
@@ -33,15 +36,31 @@ def goal_errors(state: np.ndarray, goal: np.ndarray) -> tuple[float, float, floa
             math.degrees(angle))
 
 
+def pose_errors(pose, true_pose) -> tuple[float, float]:
+    """(x, y, angle) read against (x, y, angle) true (env-state convention, as the reader's) -> (px, deg)."""
+    pose, true_pose = np.asarray(pose, dtype=np.float64), np.asarray(true_pose, dtype=np.float64)
+    angle = abs((pose[2] - true_pose[2] + math.pi) % (2 * math.pi) - math.pi)
+    return float(np.linalg.norm(pose[:2] - true_pose[:2])), math.degrees(angle)
+
+
 class TracedAgent(WatchedAgent):
-    """Keeps [step, *goal_errors] of the real env's state before every `every`-th action of the episode."""
+    """Keeps [step, *goal_errors] of the real env's state before every `every`-th action of the episode, and
+    [step, px, deg]: the error of the block pose each replan's cost starts from (the reader's reading of the present
+    frame, `block_now`) against the simulator's pose at that step."""
 
     def __init__(self, agent, every: int):
         super().__init__(agent)
-        self.every, self.rows, self.t = every, [], 0
+        self.every, self.rows, self.readings, self.t = every, [], [], 0
+        self.watch_costs(self._note_reading)
+
+    def _note_reading(self, cost):
+        now = getattr(cost, "block_now", None)
+        if now is not None:
+            self.readings.append([self.t - 1, *pose_errors(now.detach().double().cpu().numpy(), self.state[:3])])
+        return cost
 
     def before_reset(self) -> None:
-        self.rows, self.t = [], 0
+        self.rows, self.readings, self.t = [], [], 0
 
     def before_act(self) -> None:
         if self.t % self.every == 0:
@@ -78,7 +97,18 @@ def main(argv=None) -> dict:
         for step, agent, block, angle in traced.rows:
             print(f"  step {step:2d}: agent {agent:6.1f} px, block {block:6.1f} px, angle {angle:6.1f} deg")
         print(f"  success {res.success} after {res.steps} steps, final distance {res.extra['final_distance']:.2f}")
-        out[i] = {"rows": traced.rows, "success": res.success, "steps": res.steps}
+        # (numpy scalars, such as a success flag that is a numpy bool, as Python ones: json writes no numpy types)
+        out[i] = {"rows": traced.rows, "success": bool(res.success), "steps": int(res.steps),
+                  "readings": traced.readings,
+                  "extra": {k: getattr(v, "item", lambda v=v: v)() for k, v in res.extra.items() if np.isscalar(v)}}
+        goal = (getattr(traced.agent, "goal_cost_args", None) or {}).get("goal_pose")
+        if goal is not None:  # the goal image as the agent read it
+            out[i]["goal_reading"] = pose_errors(goal.detach().double().cpu().numpy(), pairs[i].goal_state[:3])
+            print(f"  goal image read {out[i]['goal_reading'][0]:.1f} px, {out[i]['goal_reading'][1]:.1f} deg off")
+        if traced.readings:
+            r = np.array(traced.readings)[:, 1:]
+            print(f"  present pose read at {len(r)} replans: block {r[:, 0].mean():.1f} px mean ({r[:, 0].max():.1f} "
+                  f"max), angle {r[:, 1].mean():.1f} deg mean ({r[:, 1].max():.1f} max)")
     if args.out:
         write_json(args.out, out)
     return out

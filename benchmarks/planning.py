@@ -6,7 +6,8 @@ In one run: (1) one CEM replan at the P1 planner size (300 samples x 30 iteratio
 blocks x frameskip 5 = 25 model steps), mean and p95 of --repeats; (2) steps/s of the single
 dream env with pixel observations, drawn by the fast frame decoder (the default with the shipped model) and by
 the model's broadcast decoder, and with `compile=True`, vs gym_pusht's pixel env (same process, random
-actions, 5 untimed steps first: the compiled env compiles in its first);
+actions, 5 untimed steps first: the compiled env compiles in its first), the envs taking turns for --rounds
+rounds, each reporting its median;
 (3) steps/s of the vectorised dream env with latent observations.
 """
 
@@ -66,11 +67,18 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--env-steps", type=int, default=300)
     p.add_argument("--vector-envs", type=int, default=256)
+    p.add_argument("--compare-frame-decoder", default=None, metavar="FILE",
+                   help="also time the compiled env drawing with this frame decoder file (e.g. an earlier "
+                        "checkpoints/frame_decoder.pt, `git show REV:checkpoints/frame_decoder.pt > FILE`)")
+    p.add_argument("--rounds", type=int, default=3,
+                   help="the pixel envs take turns for this many rounds of --env-steps each; each reports its median")
     p.add_argument("--compile", action="store_true",
                    help="also time the replan with the compiled model step (WorldModelMPC(compile_step=True))")
     p.add_argument("--env-only", action="store_true", help="skip the replan timings (part 1)")
     p.add_argument("--out", default=None)
     args = p.parse_args()
+    if args.rounds < 1 or args.env_steps < 1:
+        p.error(f"--rounds and --env-steps must be >= 1, got {args.rounds} and {args.env_steps}")
     device = torch.device(args.device)
     model = load_model(args.checkpoint, device)
     sizes = dict(samples=300, iterations=30, elites=30, horizon=5, frameskip=5)
@@ -80,14 +88,25 @@ def main() -> None:
         else None
     comp = np.array(replan_latency(model, device, args.repeats, sizes, compile_step=True)) if replan and args.compile \
         else None
-    sim = env_rate(pusht_sim.make_env(), args.env_steps)
-    dream_env = gym.make("HCLSM-Dream-PushT", checkpoint=args.checkpoint, device=device)
-    decoder = dream_env.unwrapped.core.pixel_decoder  # "frame" where a frame decoder belongs to this model
-    dream = env_rate(dream_env, args.env_steps)
-    broadcast = env_rate(gym.make("HCLSM-Dream-PushT", checkpoint=args.checkpoint, device=device,
-                                  pixel_decoder="slots"), args.env_steps) if decoder == "frame" else dream
-    dream_compiled = env_rate(gym.make("HCLSM-Dream-PushT", checkpoint=args.checkpoint, device=device, compile=True),
-                              args.env_steps)
+    pixel_envs = {"gym_pusht": pusht_sim.make_env(),
+                  "dream": gym.make("HCLSM-Dream-PushT", checkpoint=args.checkpoint, device=device)}
+    decoder = pixel_envs["dream"].unwrapped.core.pixel_decoder  # "frame" where a frame decoder belongs to this model
+    if decoder == "frame":
+        pixel_envs["broadcast"] = gym.make("HCLSM-Dream-PushT", checkpoint=args.checkpoint, device=device,
+                                           pixel_decoder="slots")
+    pixel_envs["compiled"] = gym.make("HCLSM-Dream-PushT", checkpoint=args.checkpoint, device=device, compile=True)
+    if args.compare_frame_decoder:
+        pixel_envs["compiled_other_decoder"] = gym.make("HCLSM-Dream-PushT", checkpoint=args.checkpoint, device=device,
+                                                        compile=True, frame_decoder=args.compare_frame_decoder)
+    # the envs take turns, round after round, and each reports its median round: this machine's speed drifts by
+    # up to 2x within minutes (gym_pusht 342-661 steps/s in one session), which one pass each would mistake for a
+    # difference between the envs
+    rounds = {k: [] for k in pixel_envs}
+    for _ in range(args.rounds):
+        for k, env in pixel_envs.items():
+            rounds[k].append(env_rate(env, args.env_steps))
+    sim, dream, dream_compiled = (float(np.median(rounds[k])) for k in ("gym_pusht", "dream", "compiled"))
+    broadcast = float(np.median(rounds["broadcast"])) if decoder == "frame" else dream
     venv = gym.make_vec("HCLSM-Dream-PushT", num_envs=args.vector_envs, vectorization_mode="vector_entry_point",
                         checkpoint=args.checkpoint, obs_type="latent", device=device)
     venv.reset(seed=0)
@@ -103,7 +122,9 @@ def main() -> None:
            "replan_compiled_mean_s": None if comp is None else float(comp.mean()), "planner": sizes, "gym_pusht_pixels_steps_per_s": sim,
            "dream_pixels_steps_per_s": dream, "dream_pixel_decoder": decoder,
            "dream_pixels_broadcast_decoder_steps_per_s": broadcast, "dream_pixels_compiled_steps_per_s": dream_compiled,
-           "dream_vector_latent_steps_per_s": vec, "vector_envs": args.vector_envs}
+           "dream_vector_latent_steps_per_s": vec, "vector_envs": args.vector_envs,
+           "pixel_env_rounds_steps_per_s": rounds, "env_steps_per_round": args.env_steps,
+           "compare_frame_decoder": args.compare_frame_decoder}
     md = "\n".join([
         f"| measurement ({model.cfg.preset_name} preset, {torch.get_num_threads()} torch threads) | value |", "|---|---|",
         *([f"| CEM replan, 300 x 30, horizon 5 x frameskip 5 | mean {lat.mean() * 1000:.0f} ms, p95 "
@@ -113,11 +134,14 @@ def main() -> None:
           if eager is not None else []),
         *([f"| same, compiled model step (torch.compile){' + CUDA graphs' if device.type == 'cuda' else ''} | "
            f"mean {comp.mean() * 1000:.0f} ms |"] if comp is not None else []),
-        f"| gym_pusht pixel env, 1 process | {sim:.0f} steps/s |",
+        f"| gym_pusht pixel env, 1 process (median of {args.rounds} rounds, taking turns with the dream envs) | "
+        f"{sim:.0f} steps/s |",
         f"| HCLSM-Dream-PushT, pixels ({decoder} decoder, the default), single env | {dream:.0f} steps/s |",
         *([f"| same, pixels by the broadcast decoder (`pixel_decoder=\"slots\"`) | {broadcast:.0f} steps/s |"]
           if decoder == "frame" else []),
         f"| same, `compile=True` ({decoder} decoder) | {dream_compiled:.0f} steps/s |",
+        *([f"| same, `compile=True`, frame decoder `{args.compare_frame_decoder}` | "
+           f"{np.median(rounds['compiled_other_decoder']):.0f} steps/s |"] if args.compare_frame_decoder else []),
         f"| HCLSM-Dream-PushT, latent, {args.vector_envs} envs vectorised | {vec:.0f} steps/s |"])
     write_result(f"planning_{device.type}", res, md, args.out)
 

@@ -9,18 +9,24 @@ import torch
 import hclsm  # noqa: F401  (registers HCLSM-Dream-PushT)
 from hclsm.envs.dream import pixel_renderer
 from hclsm.training.checkpoint import CheckpointError, load_model, model_fingerprint
-from hclsm.training.fit_frame_decoder import decoder_errors, example_loss, main, slot_sets
+from hclsm.training.fit_frame_decoder import LAYOUTS, decoder_errors, example_loss, main, slot_sets
 from hclsm.training.minibatch_fit import fit_minibatches
-from hclsm.world_model.frame_decoder import FrameDecoder, FrameDecoderConfig, load_frame_decoder
+from hclsm.world_model.frame_decoder import (
+    FrameDecoder,
+    FrameDecoderConfig,
+    load_frame_decoder,
+    save_frame_decoder,
+)
 
 
-def small_decoder(d_slot: int = 32) -> FrameDecoder:
-    return FrameDecoder(FrameDecoderConfig(d_slot=d_slot, slot_channels=16, channels=8))
+def small_decoder(d_slot: int = 32, layout: str = "lite") -> FrameDecoder:
+    return FrameDecoder(FrameDecoderConfig(d_slot=d_slot, slot_channels=16, channels=8, **LAYOUTS[layout]))
 
 
-def test_frame_decoder_shapes_slot_order_and_dead_slots():
+@pytest.mark.parametrize("layout", ["lite", "v1"])
+def test_frame_decoder_shapes_slot_order_and_dead_slots(layout):
     torch.manual_seed(0)
-    dec = small_decoder().eval()
+    dec = small_decoder(layout=layout).eval()
     slots, alive = torch.randn(2, 5, 32), torch.ones(2, 5)
     with torch.no_grad():
         img = dec(slots, alive)
@@ -37,6 +43,25 @@ def test_frame_decoder_shapes_slot_order_and_dead_slots():
         dec(torch.randn(2, 5, 16), torch.ones(2, 5))
     with pytest.raises(ValueError, match="alive"):
         dec(slots, torch.ones(2, 4))
+    with pytest.raises(ValueError, match="slot_kernel must be 1 or 3, got 5"):
+        FrameDecoder(FrameDecoderConfig(slot_kernel=5))
+
+
+def test_a_file_saved_before_the_lite_layout_loads_as_the_v1_layout(tmp_path):
+    """Session 22's file has no slot_kernel / subpixel_out in its config: it must load as the layout it was
+    trained in (3x3 per-slot convolution, transposed last layer) with its weights, not as the lite one."""
+    torch.manual_seed(0)
+    v1 = small_decoder(layout="v1").eval()
+    save_frame_decoder(v1, tmp_path / "v1.pt", {"teacher_fingerprint": "x"})
+    blob = torch.load(tmp_path / "v1.pt", weights_only=False)
+    for k in ("slot_kernel", "subpixel_out"):
+        del blob["config"][k]
+    torch.save(blob, tmp_path / "v1.pt")
+    back = load_frame_decoder(tmp_path / "v1.pt")
+    assert back.per_slot[1].kernel_size == (3, 3) and isinstance(back.up[-1], torch.nn.ConvTranspose2d)
+    slots, alive = torch.randn(1, 5, 32), torch.ones(1, 5)
+    with torch.no_grad():  # the file stores fp16 weights
+        torch.testing.assert_close(back(slots, alive), v1.half().float()(slots, alive), atol=1e-4, rtol=0)
 
 
 def test_model_fingerprint_names_the_weights(dream_checkpoint):
@@ -144,3 +169,26 @@ def test_shipped_frame_decoder_matches_the_shipped_models_images():
             b = (fd(st.slots, st.alive).clamp(0, 1) * 255).round() / 255
             errs.append(((a - b) ** 2).mean().item())
     assert np.mean(errs) < 3 * fd.fit_record["held_out"]["mse"], (np.mean(errs), fd.fit_record["held_out"])
+
+
+def test_frame_decoder_speed_times_each_file_and_refuses_a_missing_one(tmp_path):
+    """benchmarks/frame_decoder_speed.py: one median per file and kind, bf16 images compared with fp32 ones on the same
+    slots (a decoder whose images are far apart in bf16 would show it), bad input named."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from frame_decoder_speed import main as speed
+
+    torch.manual_seed(0)
+    f = tmp_path / "fd.pt"
+    save_frame_decoder(small_decoder(128).eval(), f, {"teacher_fingerprint": "x"})
+    res = speed(["--files", str(f), "--bf16", "--no-compile", "--rounds", "2", "--calls", "2", "--out", str(tmp_path)])
+    assert set(res["median_ms"]) == {f"{f} fp32", f"{f} bf16"} and all(v > 0 for v in res["median_ms"].values())
+    assert all(len(v) == 2 for v in res["rounds_ms"].values())
+    assert 0 <= res["bf16_max_uint8_diff"][str(f)] <= 8, res["bf16_max_uint8_diff"]
+    assert (tmp_path / "frame_decoder_speed_cpu_eager.md").exists()
+    with pytest.raises(SystemExit):
+        speed(["--files", str(tmp_path / "none.pt")])
+    with pytest.raises(SystemExit):
+        speed(["--files", str(f), "--rounds", "0"])

@@ -848,9 +848,10 @@ def test_p1_pair_trace_rows_are_the_true_errors_every_block(tiny_dataset, dream_
     """p1_pair_trace.py: a row every 5 env steps, the first one the pair's start state against its goal, as many
     rows as the steps played; bad indices name the file's range."""
     import json
+    import math
 
     from benchmarks.p1_exported_pairs import export, load_pairs
-    from benchmarks.p1_pair_trace import goal_errors, main
+    from benchmarks.p1_pair_trace import goal_errors, main, pose_errors
     from hclsm.envs import pusht_sim
 
     npz = tmp_path / "pairs.npz"
@@ -865,6 +866,12 @@ def test_p1_pair_trace_rows_are_the_true_errors_every_block(tiny_dataset, dream_
     np.testing.assert_allclose(rows[0][1:], goal_errors(pusht_sim.get_state(env), pair.goal_state), atol=1e-6)
     assert [r[0] for r in rows] == list(range(0, out[1]["steps"], 5))
     assert json.loads((tmp_path / "t.json").read_text())["1"]["steps"] == out[1]["steps"]
+    # the block pose each replan started from (the shipped reader's, here on the tiny model's agent), against the
+    # simulator's: one row per cost made, at block boundaries; and the goal image's reading
+    readings = out[1]["readings"]
+    assert readings and all(r[0] % 5 == 0 and r[1] >= 0 and 0 <= r[2] <= 180 for r in readings), readings
+    assert len(out[1]["goal_reading"]) == 2
+    assert pose_errors([0.0, 0.0, math.pi - 0.1], [3.0, 4.0, -math.pi + 0.1]) == pytest.approx((5.0, math.degrees(0.2)))
     with pytest.raises(SystemExit, match="pairs 0-1"):
         main(["--pairs", str(npz), "--indices", "2"])
 

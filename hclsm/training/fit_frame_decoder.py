@@ -37,6 +37,8 @@ from hclsm.world_model.decoder import to_uint8
 from hclsm.world_model.frame_decoder import FrameDecoder, FrameDecoderConfig, save_frame_decoder
 from hclsm.world_model.losses import foreground_weights, weighted_mse
 
+LAYOUTS = {"v1": {}, "lite": {"slot_kernel": 1, "subpixel_out": True}}  # FrameDecoderConfig fields
+
 
 @torch.no_grad()
 def slot_sets(model, clips, horizon: int = 40, start_every: int = 20, batch: int = 64, progress: bool = False) -> dict:
@@ -125,6 +127,9 @@ def main(argv=None) -> dict:
     p.add_argument("--checkpoint", default=None, help="the world model whose decoder is copied (default: the shipped)")
     p.add_argument("--horizon", type=int, default=40, help="imagined steps from each one-frame context (default 40)")
     p.add_argument("--start-every", type=int, default=20, help="frames between imagined rollouts' starts (default 20)")
+    p.add_argument("--layout", choices=("lite", "v1"), default="lite",
+                   help="lite (default): pointwise per-slot stage and a sub-pixel last layer, about half the CPU "
+                        "time of v1; v1: the session-22 layout (3x3 per-slot convolution, transposed last layer)")
     args = p.parse_args(argv)
     check_at_least_one(args, "steps", "batch", "eval_every", "horizon", "start_every")
     t0 = time.time()
@@ -138,7 +143,7 @@ def main(argv=None) -> dict:
     val = slot_sets(model, val_clips[0], args.horizon, args.start_every, progress=True)
     background = train_clips[0].median_frame().float() / 255.0
     torch.manual_seed(args.seed)
-    decoder = FrameDecoder(FrameDecoderConfig(d_slot=model.cfg.d_slot))
+    decoder = FrameDecoder(FrameDecoderConfig(d_slot=model.cfg.d_slot, **LAYOUTS[args.layout]))
     on_step, history, bar = evaluated_progress(
         decoder, args.steps, args.eval_every, lambda: decoder_errors(decoder, val, background), "fit_frame_decoder",
         lambda h, loss: {"loss": f"{loss:.5f}", "mse": f"{h['mse']:.5f}", "fg": f"{h['mse_fg']:.4f}"})

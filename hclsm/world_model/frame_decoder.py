@@ -30,6 +30,12 @@ class FrameDecoderConfig:
     slot_channels: int = 64  # per-slot features at the grid
     channels: int = 32  # the composite map and the shared upsampler
     grid: int = 12  # 96 / 2^3: three x2 upsamplings to the image
+    # The cheaper "lite" layout (session 25): a pointwise per-slot stage (slot_kernel 1, not a 3x3 convolution) and a
+    # sub-pixel last layer (a 1x1 convolution to 2 x 2 x 3 colours per 48 x 48 cell, then PixelShuffle) in place of
+    # the transposed convolution to 96 x 96, which was the slowest layer on a CPU. The defaults are the session-22
+    # layout, which files saved without these fields hold.
+    slot_kernel: int = 3
+    subpixel_out: bool = False
 
 
 class FrameDecoder(nn.Module):
@@ -46,12 +52,18 @@ class FrameDecoder(nn.Module):
         self.coord_in = nn.Conv2d(2, cs, 1)
         self.pos_map = nn.Parameter(torch.zeros(1, cs, g, g))
         # per slot: its features at each cell and one alpha logit (the last channel)
-        self.per_slot = nn.Sequential(nn.GELU(), nn.Conv2d(cs, cs, 3, padding=1), nn.GELU(), nn.Conv2d(cs, c + 1, 1))
+        if cfg.slot_kernel not in (1, 3):
+            raise ValueError(f"slot_kernel must be 1 or 3, got {cfg.slot_kernel}")
+        k = cfg.slot_kernel
+        self.per_slot = nn.Sequential(nn.GELU(), nn.Conv2d(cs, cs, k, padding=k // 2), nn.GELU(),
+                                      nn.Conv2d(cs, c + 1, 1))
+        # 48 -> 96 straight to RGB: no c-channel layer at full size
+        out = [nn.Conv2d(c, 12, 1), nn.PixelShuffle(2)] if cfg.subpixel_out else [nn.ConvTranspose2d(c, 3, 4, 2, 1)]
         self.up = nn.Sequential(
             nn.ConvTranspose2d(c, c, 4, 2, 1), nn.GroupNorm(4, c), nn.GELU(),  # 12 -> 24
             nn.Conv2d(c, c, 3, padding=1), nn.GroupNorm(4, c), nn.GELU(),
             nn.ConvTranspose2d(c, c, 4, 2, 1), nn.GroupNorm(4, c), nn.GELU(),  # 24 -> 48
-            nn.ConvTranspose2d(c, 3, 4, 2, 1))  # 48 -> 96, straight to RGB: no c-channel layer at full size
+            *out)
 
     def forward(self, slots: torch.Tensor, alive: torch.Tensor) -> torch.Tensor:
         if slots.dim() != 3 or slots.shape[-1] != self.cfg.d_slot or tuple(alive.shape) != tuple(slots.shape[:2]):

@@ -68,6 +68,12 @@ P1_SIZES = dict(samples=300, iterations=30, elites=30, horizon=5, frameskip=5)  
 # horizon 3) 0.36 at 20 px, 0.40 at 60, 0.34 at 100; P2 (3 episodes, the CPU default) avg max reward 0.042
 # at 20 px, 0.660 (1 of 3 solved) at 60.
 RELATIVE_STEP_PX = 60.0
+# --pose-turns N: the pose refiner also starts from the reader's pose turned by 360/N deg, 2 x that, ...
+# (RefinedReader turns). With 4: P1's 100 pairs at 300 x 30 on this CPU (2026-12-20, session 25) 91/100 as with 1
+# (held-out pair 41, whose corner goal was misread, now solved; val20 pair 0 lost, read as well as before, its plan
+# diverging from step 20); frames read over 20 deg off in val20 + val20b 7 of 960 against 18. Off by default: no
+# closed-loop gain yet, and P2 (which shares the reader) was not re-run with it.
+POSE_TURNS = 1
 # The costs count imagined block motion only once the agent path (agent dynamics) has come this close to the
 # T (hclsm.planners.costs.contact_gate). P1, 50 val20 pairs, CEM 64 x 3, horizon 3, shipped model, reader and
 # agent dynamics (2026-12-15, CPU): success 0.34 with the gate at 45 px, 0.24 without (README).
@@ -345,7 +351,7 @@ def build_agent(args, device):
         refiner = needs(chosen(args.pose_refiner), reader is not None, "--pose-refiner",
                         "refines the reader's reading of the block; it needs --reader", "pose refiner off: it needs the state reader")
         if refiner is not False:
-            reader = RefinedReader(reader, load_pose_refiner(refiner, device))
+            reader = RefinedReader(reader, load_pose_refiner(refiner, device), turns=args.pose_turns)
         dyn = chosen(args.agent_dynamics)
         dyn = AgentDynamics.load(dyn) if dyn is not False else None
         # the block is rolled from the reader's present pose along the agent dynamics' path
@@ -440,6 +446,11 @@ def px_or_none(text: str, what: str, example: str) -> float | None:
 def step_px(text: str) -> float | None:
     """--relative-step PX, or "none" (absolute targets)."""
     return px_or_none(text, "a step", f"{RELATIVE_STEP_PX:g} (the default)")
+
+
+def pose_turns(text: str) -> int:
+    """--pose-turns N: a whole number >= 1."""
+    return checked_number(text, lambda v: v >= 1, "a whole number >= 1, e.g. 4", cast=int)
 
 
 def contact_px(text: str) -> float | None:
@@ -655,6 +666,10 @@ def make_parser() -> argparse.ArgumentParser:
                    help="hclsm agent with the reader: the pose refiner (python -m hclsm.training.fit_pose_refiner) "
                         "that refines the reader's block pose on the present frame (and P1's goal image) in 3 steps; "
                         "'shipped' (default): checkpoints/pose_refiner.pt; 'none': the reader alone")
+    p.add_argument("--pose-turns", type=pose_turns, default=POSE_TURNS, metavar="N",
+                   help="hclsm agent with the pose refiner: also refine from the reader's pose turned by 360/N deg, "
+                        "2 x that, ... about the T's centroid and keep the refined pose the refiner would move least "
+                        f"(RefinedReader turns); 1: the reader's pose only. Default {POSE_TURNS}")
     p.add_argument("--contact-px", type=contact_px, default=CONTACT_PX, metavar="PX",
                    help="hclsm agent with agent dynamics: count imagined block motion only once the predicted agent "
                         f"path has come within PX px of the T's outline; 'none': off. Default {CONTACT_PX:g}")
@@ -747,6 +762,7 @@ def main(argv=None) -> dict:
             "push_detours": args.push_detours if args.agent == "hclsm" and args.protocol == "p2" else None,
             "success_commit": args.success_commit if args.agent == "hclsm" and args.protocol == "p2" else None,
             "pose_refiner": args.pose_refiner if args.agent == "hclsm" else None,
+            "pose_turns": args.pose_turns if args.agent == "hclsm" and args.pose_refiner != "none" else None,
             "fine_step": args.fine_step if args.agent == "hclsm" else None,
             "success_coverage": args.success_coverage if args.agent == "hclsm" else None,
             "push_commit": args.push_commit if args.agent == "hclsm" and args.protocol == "p2" else None,

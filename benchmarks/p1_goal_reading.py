@@ -1,6 +1,7 @@
 """How well are P1's goal images read? And how many P1 goals, as read, would pass P1's own success test?
 
-    python benchmarks/p1_goal_reading.py --data data/val20 [--checkpoint PATH] [--reader PATH] [--pairs 50]
+    python benchmarks/p1_goal_reading.py --data data/val20 [--checkpoint PATH] [--reader PATH] [--refiner PATH]
+        [--turns 4] [--pairs 50]
 
 For the protocol's (start, goal) pairs (`hclsm.eval.protocols.p1_pairs`, pair seed 0), the goal image is
 rendered exactly as `run_p1` renders it and read two ways: by the world model's heads on its posterior
@@ -28,6 +29,7 @@ from hclsm.envs import pusht_sim  # noqa: E402
 from hclsm.eval import protocols  # noqa: E402
 from hclsm.planners.costs import pose_to_world  # noqa: E402
 from hclsm.training.checkpoint import load_model  # noqa: E402
+from hclsm.world_model.pose_refiner import RefinedReader, load_pose_refiner  # noqa: E402
 from hclsm.world_model.state_reader import load_reader  # noqa: E402
 
 
@@ -54,14 +56,24 @@ def main() -> None:
     p.add_argument("--data", required=True, help="held-out dataset with observation.environment_state")
     p.add_argument("--checkpoint", default=None, help="default: the shipped checkpoint")
     p.add_argument("--reader", default=None, help="default: the shipped checkpoints/state_reader.pt")
+    p.add_argument("--refiner", default=None, help="pose refiner file for the refined rows (default: the shipped "
+                                                    "checkpoints/pose_refiner.pt, which P1's agent uses)")
+    p.add_argument("--turns", type=int, default=4,
+                   help="the last row refines from the reader's pose turned this many ways (RefinedReader turns); "
+                        "default 4")
     p.add_argument("--pairs", type=int, default=50)
     p.add_argument("--out", default=None)
     args = p.parse_args()
+    if args.turns < 2:
+        p.error(f"--turns must be >= 2 (the row with 1 is 'reader + refiner'), got {args.turns}")
     model, reader = load_model(args.checkpoint), load_reader(args.reader)
+    refiner = load_pose_refiner(args.refiner)
+    refined = {"reader + refiner": RefinedReader(reader, refiner),
+               f"reader + refiner, {args.turns} turns": RefinedReader(reader, refiner, turns=args.turns)}
     pairs = protocols.p1_pairs(PushTClips.open(args.data), n=args.pairs, seed=0)
     env = pusht_sim.make_env(max_episode_steps=None)
     env.reset(seed=0)
-    rows = {"heads": [], "reader": []}
+    rows = {"heads": [], "reader": []} | {k: [] for k in refined}
     for pair in pairs:
         pusht_sim.restore_by_replay(env, pair.first_state, pair.actions)
         f = torch.from_numpy(pusht_sim.render_goal_image(env, pair.goal_state)).permute(2, 0, 1)[None]
@@ -69,12 +81,13 @@ def main() -> None:
         head_agent = model.normalizer.unnormalize(model.agent_position(g)[0].double()).numpy()
         rows["heads"].append(reading_errors(head_agent, pose_to_world(model.block_pose(g)[0]).double().numpy(),
                                             pair.goal_state))
-        agent, pose = reader.read(f)
-        rows["reader"].append(reading_errors(agent[0].double().numpy(), pose[0].double().numpy(), pair.goal_state))
+        for k, r in [("reader", reader), *refined.items()]:
+            agent, pose = r.read(f)
+            rows[k].append(reading_errors(agent[0].double().numpy(), pose[0].double().numpy(), pair.goal_state))
     r = {"data": args.data, "checkpoint": args.checkpoint or "shipped", "reader": args.reader or "shipped",
-         "pairs": len(pairs)} | {k: summary(v) for k, v in rows.items()} | {"per_pair": rows}
-    md = [f"P1 goal images of {len(pairs)} {args.data} pairs (pair seed 0), read by the model's heads and by the "
-          f"state reader. `passes`: the reading itself is within P1's success tolerance of the true goal.", "",
+         "refiner": args.refiner or "shipped", "turns": args.turns, "pairs": len(pairs)} | {k: summary(v) for k, v in rows.items()} | {"per_pair": rows}
+    md = [f"P1 goal images of {len(pairs)} {args.data} pairs (pair seed 0), read by the model's heads, by the "
+          f"state reader, and by the reader + pose refiner (P1's agent). `passes`: the reading itself is within P1's success tolerance of the true goal.", "",
           "| reader | agent (px) | block (px) | angle (deg, mean / median) | read goal passes |", "|---|---|---|---|---|"]
     for k in rows:
         s = r[k]

@@ -15,6 +15,9 @@ TEE_RECTS = np.array([
 ])
 GOAL_POSE = np.array([256.0, 256.0, np.pi / 4])
 TEE_AREA = 2 * LENGTH * SCALE * SCALE - SCALE * SCALE  # px^2: the bar (120 x 30) and the stem below it (30 x 90)
+# The T's centroid in the block frame, px: the bar's 3,600 px^2 at y = 15 and the stem's 2,700 at y = 75
+TEE_CENTROID = (0.0, (LENGTH * SCALE * SCALE * SCALE / 2 + (LENGTH - 1) * SCALE * SCALE * SCALE * (1 + LENGTH) / 2)
+                / TEE_AREA)
 # +1 if TEE_RECTS' corners run counter-clockwise (x right, y up), else -1: both rectangles turn the same way
 _RECT_TURN = float(np.sign(np.sum(TEE_RECTS[0, :, 0] * np.roll(TEE_RECTS[0, :, 1], -1)
                                   - np.roll(TEE_RECTS[0, :, 0], -1) * TEE_RECTS[0, :, 1])))
@@ -52,6 +55,16 @@ def tee_polygons(pose) -> list[np.ndarray]:
     """World-frame vertices of the two rectangles, [(4, 2), (4, 2)] (numpy)."""
     k = tee_keypoints(np.asarray(pose, dtype=np.float64))
     return [k[:4], k[4:]]
+
+
+def turned_about_centroid(pose: torch.Tensor, angle: torch.Tensor | float) -> torch.Tensor:
+    """pose (..., 3) = (x, y, angle) px/rad -> the pose of the same T turned by `angle` rad about its centroid (the
+    centroid stays where it is; the block frame's origin moves)."""
+    c = torch.tensor([TEE_CENTROID], dtype=pose.dtype, device=pose.device)  # (1, 2)
+    centre = from_block_frame(pose, c)[..., 0, :]
+    theta = pose[..., 2:] + angle
+    offset = from_block_frame(torch.cat([torch.zeros_like(centre), theta], -1), c)[..., 0, :]
+    return torch.cat([centre - offset, theta], -1)
 
 
 def wrap_angle(angle: torch.Tensor) -> torch.Tensor:

@@ -133,6 +133,71 @@ def test_plan_pusht_refines_the_readers_pose_by_default_and_needs_the_reader_for
         agent("--pose-refiner", str(tmp_path / "nope.pt"))
     assert agent("--pose-refiner", str(pr)).reader.refiner.cfg.width == 8
     assert isinstance(agent().reader, RefinedReader)  # the shipped file, on by default
+    assert agent().reader.turns == plan_pusht.POSE_TURNS and agent("--pose-turns", "4").reader.turns == 4
+    with pytest.raises(SystemExit):
+        plan_pusht.make_parser().parse_args(["--pose-turns", "0"])
     assert not isinstance(agent("--pose-refiner", "none").reader, RefinedReader)
     assert agent("--reader", "none").reader is None  # the default switches itself off, with a note
     assert "pose refiner off: it needs the state reader" in capsys.readouterr().err
+
+
+def test_turning_about_the_centroid_keeps_the_centroid_where_shapely_puts_it():
+    import shapely.geometry as sg
+
+    from hclsm.geometry import TEE_CENTROID, from_block_frame, tee_polygons, turned_about_centroid
+
+    pose = torch.tensor([[200.0, 300.0, 0.4]], dtype=torch.float64)
+    union = sg.Polygon(tee_polygons(pose[0].numpy())[0]).union(sg.Polygon(tee_polygons(pose[0].numpy())[1]))
+    centre = from_block_frame(pose, torch.tensor([TEE_CENTROID], dtype=torch.float64))[0, 0]
+    np.testing.assert_allclose(centre.numpy(), np.array(union.centroid.coords[0]), atol=1e-6)
+    for angle in (0.7, -2.0, np.pi / 2):
+        q = turned_about_centroid(pose, angle)
+        torch.testing.assert_close(from_block_frame(q, torch.tensor([TEE_CENTROID], dtype=torch.float64))[0, 0], centre)
+        assert abs(float(q[0, 2] - pose[0, 2]) - angle) < 1e-9
+    torch.testing.assert_close(turned_about_centroid(pose, 2 * np.pi)[:, :2], pose[:, :2])
+
+
+def test_refining_from_four_turns_recovers_a_quarter_turn_misreading_in_a_corner():
+    """P1 held-out pair 41's goal: the T in the top-right corner, which the state reader reads a quarter turn off.
+    From that guess the shipped refiner alone stays over 20 deg off; with turns=4 it lands within 3 px and 2 deg
+    (measured 2026-12-20: 0.9 px, 0.2 deg from the reader's own reading). Bad turns are refused."""
+    from hclsm.envs import pusht_sim
+    from hclsm.geometry import turned_about_centroid
+
+    goal = np.array([534.15, 21.05, 1.5694, 0, 0, 0, 492.79, 32.38, 0, 0])
+    env = pusht_sim.make_env()
+    env.reset(seed=0)
+    frame = torch.from_numpy(pusht_sim.render_goal_image(env, goal)).permute(2, 0, 1)[None]
+    true = torch.tensor(goal[None, :3], dtype=torch.float32)
+
+    class QuarterOff:  # the reader's misreading: the right T, turned a quarter about its centroid, a little off
+        def read(self, frames):
+            return torch.zeros(1, 2), turned_about_centroid(true, np.pi / 2) + torch.tensor([[4.0, -3.0, 0.05]])
+
+    refiner = load_pose_refiner()
+
+    def off(pose):
+        return float((pose[0, :2] - true[0, :2]).norm()), float(wrap_angle(pose[0, 2] - true[0, 2]).abs().rad2deg())
+
+    assert off(RefinedReader(QuarterOff(), refiner).read(frame)[1])[1] > 20
+    px, deg = off(RefinedReader(QuarterOff(), refiner, turns=4).read(frame)[1])
+    assert px < 3 and deg < 2, (px, deg)
+    with pytest.raises(ValueError, match="turns must be >= 1"):
+        RefinedReader(QuarterOff(), refiner, turns=0)
+
+
+def test_pose_reading_turns_reads_every_nth_frame_both_ways(tiny_dataset, tmp_path):
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from pose_reading_turns import main as turns
+
+    clips = PushTClips.open(tiny_dataset[0])
+    res = turns(["--data", str(tiny_dataset[0]), "--every", "10", "--out", str(tmp_path)])
+    assert res["frames"] == sum(-(-int(clips.ep_len[e]) // 10) for e in clips.episodes)
+    for k in ("turns 1", "turns 4"):  # the shipped reader and refiner read the tiny data's T to a few px
+        assert res[k]["px_median"] < 5 and 0 <= res[k]["over_20_deg"] <= res["frames"], res[k]
+    assert all(b["px"][0] != b["px"][1] or b["deg"][0] != b["deg"][1] for b in res["better"] + res["worse"])
+    with pytest.raises(SystemExit):
+        turns(["--data", str(tiny_dataset[0]), "--turns", "1"])

@@ -25,7 +25,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from hclsm.geometry import from_block_frame, to_block_frame, wrap_angle
+from hclsm.geometry import from_block_frame, to_block_frame, turned_about_centroid, wrap_angle
 from hclsm.world_model.state_reader import conv_stage, frames_in_unit_range
 
 FORMAT = "hclsm-pose-refiner-v1"
@@ -102,15 +102,34 @@ def correction_target(guess: torch.Tensor, true: torch.Tensor) -> torch.Tensor:
 
 class RefinedReader:
     """A state reader whose block pose is refined: `read` has StateReader.read's signature and returns the
-    reader's agent position and the refiner's pose, started from the reader's."""
+    reader's agent position and the refiner's pose, started from the reader's.
 
-    def __init__(self, reader, refiner: PoseRefiner, iterations: int | None = None):
-        self.reader, self.refiner, self.iterations = reader, refiner, iterations
+    turns > 1: the refinement also starts from the reader's pose turned by 360 / turns deg, 2 x that, ... about the
+    T's centroid, and the refined pose kept is the one the refiner would then move least (the norm of its next
+    correction, in its output units: 10 px, 0.1 rad). Why: with the T in a corner of the table the reader can be a
+    quarter turn off (P1 held-out pair 41's goal image: 62 px and 109 deg after refining), which the refiner, trained
+    on guesses up to about 15 deg off, cannot undo; started from the right quarter it settles there (0.9 px, 0.2 deg),
+    and from a wrong one it keeps asking to move (`benchmarks/p1_goal_reading.py`, `benchmarks/pose_reading_turns.py`).
+    It does not always pick right: a T at a wall can still be read a quarter turn off (pose_reading_turns.py)."""
+
+    def __init__(self, reader, refiner: PoseRefiner, iterations: int | None = None, turns: int = 1):
+        if turns < 1:
+            raise ValueError(f"turns must be >= 1 (1: the reader's pose only), got {turns}")
+        self.reader, self.refiner, self.iterations, self.turns = reader, refiner, iterations, turns
 
     @torch.no_grad()
     def read(self, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         agent, pose = self.reader.read(frames)
-        return agent, self.refiner.refine(frames, pose, self.iterations)
+        if self.turns == 1:
+            return agent, self.refiner.refine(frames, pose, self.iterations)
+        B, K = pose.shape[0], self.turns
+        turns = torch.arange(K, dtype=pose.dtype, device=pose.device) * (2 * torch.pi / K)  # (K,)
+        guesses = turned_about_centroid(pose[:, None].expand(B, K, 3), turns[None, :, None]).reshape(B * K, 3)
+        many = frames.repeat_interleave(K, 0)
+        refined = self.refiner.refine(many, guesses, self.iterations)
+        residual = self.refiner(many, refined).norm(dim=-1).reshape(B, K)
+        best = residual.argmin(1)
+        return agent, refined.reshape(B, K, 3)[torch.arange(B, device=pose.device), best]
 
 
 def save_pose_refiner(model: PoseRefiner, path: str | Path, record: dict) -> None:

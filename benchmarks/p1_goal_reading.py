@@ -4,8 +4,9 @@
         [--turns 4] [--pairs 50]
 
 For the protocol's (start, goal) pairs (`hclsm.eval.protocols.p1_pairs`, pair seed 0), the goal image is
-rendered exactly as `run_p1` renders it and read two ways: by the world model's heads on its posterior
-(`agent_position`, `block_pose`), and by the state reader (`hclsm.world_model.state_reader`). A planner
+rendered exactly as `run_p1` renders it and read four ways: by the world model's heads on its posterior
+(`agent_position`, `block_pose`), by the state reader (`hclsm.world_model.state_reader`), and by the reader with
+the pose refiner (`RefinedReader`, P1's agent), from the reader's pose and from --turns turns of it. A planner
 whose cost aims at a read goal can at best reach that reading, so "read goal passes" (the read state
 itself within 20 px on the 4-vector and pi/9 in angle of the true goal) bounds P1 success from above
 for a cost built on that reading, however good the model's dynamics.
@@ -85,9 +86,11 @@ def main() -> None:
             agent, pose = r.read(f)
             rows[k].append(reading_errors(agent[0].double().numpy(), pose[0].double().numpy(), pair.goal_state))
     r = {"data": args.data, "checkpoint": args.checkpoint or "shipped", "reader": args.reader or "shipped",
-         "refiner": args.refiner or "shipped", "turns": args.turns, "pairs": len(pairs)} | {k: summary(v) for k, v in rows.items()} | {"per_pair": rows}
+         "refiner": args.refiner or "shipped", "turns": args.turns, "pairs": len(pairs)} \
+        | {k: summary(v) for k, v in rows.items()} | {"per_pair": rows}
     md = [f"P1 goal images of {len(pairs)} {args.data} pairs (pair seed 0), read by the model's heads, by the "
-          f"state reader, and by the reader + pose refiner (P1's agent). `passes`: the reading itself is within P1's success tolerance of the true goal.", "",
+          f"state reader, and by the reader + pose refiner (P1's agent). `passes`: the reading itself is within "
+          f"P1's success tolerance of the true goal.", "",
           "| reader | agent (px) | block (px) | angle (deg, mean / median) | read goal passes |", "|---|---|---|---|---|"]
     for k in rows:
         s = r[k]

@@ -27,6 +27,7 @@ from agents import plan_pusht  # noqa: E402
 from benchmarks.common import WatchedAgent, split_at_dashes, write_json  # noqa: E402
 from benchmarks.p1_exported_pairs import load_pairs  # noqa: E402
 from hclsm.eval import protocols  # noqa: E402
+from hclsm.training.fit_pose_refiner import pose_errors_px_deg  # noqa: E402
 
 
 def goal_errors(state: np.ndarray, goal: np.ndarray) -> tuple[float, float, float]:
@@ -38,9 +39,9 @@ def goal_errors(state: np.ndarray, goal: np.ndarray) -> tuple[float, float, floa
 
 def pose_errors(pose, true_pose) -> tuple[float, float]:
     """(x, y, angle) read against (x, y, angle) true (env-state convention, as the reader's) -> (px, deg)."""
-    pose, true_pose = np.asarray(pose, dtype=np.float64), np.asarray(true_pose, dtype=np.float64)
-    angle = abs((pose[2] - true_pose[2] + math.pi) % (2 * math.pi) - math.pi)
-    return float(np.linalg.norm(pose[:2] - true_pose[:2])), math.degrees(angle)
+    px, deg = pose_errors_px_deg(torch.as_tensor(np.asarray(pose, dtype=np.float64))[None],
+                                 torch.as_tensor(np.asarray(true_pose, dtype=np.float64)[:3])[None])
+    return float(px[0]), float(deg[0])
 
 
 class TracedAgent(WatchedAgent):

@@ -12,7 +12,6 @@ tolerance), and which frames the turns make better or worse by more than 10 px o
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from pathlib import Path
 
@@ -23,15 +22,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import write_result  # noqa: E402
 
 from hclsm.data.clips import PushTClips  # noqa: E402
+from hclsm.training.fit_pose_refiner import pose_errors_px_deg  # noqa: E402
 from hclsm.world_model.pose_refiner import RefinedReader, load_pose_refiner  # noqa: E402
 from hclsm.world_model.state_reader import load_reader  # noqa: E402
-
-
-def errors(pose: torch.Tensor, true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(F, 3) read, (F, 3) recorded (x, y, angle) -> position errors (F,) px and wrapped angle errors (F,) deg."""
-    pose = pose.double().numpy()
-    ang = np.abs((pose[:, 2] - true[:, 2] + math.pi) % (2 * math.pi) - math.pi)
-    return np.linalg.norm(pose[:, :2] - true[:, :2], axis=1), np.degrees(ang)
 
 
 @torch.no_grad()
@@ -64,7 +57,7 @@ def main(argv=None) -> dict:
     errs = {}
     for name, r in readers.items():
         read = torch.cat([r.read(frames_t[i:i + 64])[1] for i in range(0, len(frames_t), 64)])
-        errs[name] = px, deg = errors(read, true)
+        errs[name] = px, deg = tuple(e.numpy() for e in pose_errors_px_deg(read.double(), torch.from_numpy(true)))
         res[name] = {"px_mean": float(px.mean()), "px_median": float(np.median(px)), "px_max": float(px.max()),
                      "deg_mean": float(deg.mean()), "deg_median": float(np.median(deg)), "deg_max": float(deg.max()),
                      "over_20_deg": int((deg > 20).sum())}

@@ -7,7 +7,9 @@ this project's CPU (2026-12-19), where gym_pusht steps its physics and renders a
 single dream env with pixels ran 6x slower than gym_pusht's. This decoder does the per-slot part at the
 12 x 12 grid only and composites there, in feature space (a softmax over slots of an alpha logit plus
 log p_alive, as the broadcast decoder composites colours, so dead slots add nothing), then upsamples the one
-composite map to 96 x 96: about 55 M multiply-adds a frame. It draws no per-slot masks; the decomposition
+composite map to 96 x 96: about 55 M multiply-adds a frame in session 22's layout, about 24 M in the lite one
+(FrameDecoderConfig), which is shipped since session 25: 0.89 against 1.37 ms a frame on one core here
+(benchmarks/frame_decoder_speed.py, 2026-12-20). It draws no per-slot masks; the decomposition
 figures and FG-ARI keep the broadcast decoder. Trained by `python -m hclsm.training.fit_frame_decoder` to
 reproduce the broadcast decoder's images on posterior and imagined slots.
 """

@@ -681,7 +681,8 @@ def make_parser() -> argparse.ArgumentParser:
                         "the first of each shape records one). Default: on with CUDA")
     p.add_argument("--graph-plan", action="store_true",
                    help="hclsm agent on CUDA: replay each replan's whole CEM/MPPI search as one CUDA graph "
-                        "(hclsm.planners.cuda_graph.GraphedPlan; its noise drawn in one call)")
+                        "(hclsm.planners.cuda_graph.GraphedPlan; its noise drawn in one call). Off by default: on an "
+                        "H200 P1's replan took 85 ms with it, 78 ms without (2026-12-20, README)")
     p.add_argument("--compile-dynamics", action=argparse.BooleanOptionalAction, default=None,
                    help="hclsm agent with block dynamics: roll the block with torch.compile'd steps "
                         "(BlockDynamics.compile_step; the first replan compiles). Default: on with CUDA, off on a CPU")

@@ -15,14 +15,14 @@ TEE_RECTS = np.array([
 ])
 GOAL_POSE = np.array([256.0, 256.0, np.pi / 4])
 TEE_AREA = 2 * LENGTH * SCALE * SCALE - SCALE * SCALE  # px^2: the bar (120 x 30) and the stem below it (30 x 90)
-# The T's centroid in the block frame, px: the bar's 3,600 px^2 at y = 15 and the stem's 2,700 at y = 75
-TEE_CENTROID = (0.0, (LENGTH * SCALE * SCALE * SCALE / 2 + (LENGTH - 1) * SCALE * SCALE * SCALE * (1 + LENGTH) / 2)
-                / TEE_AREA)
 # +1 if TEE_RECTS' corners run counter-clockwise (x right, y up), else -1: both rectangles turn the same way
 _RECT_TURN = float(np.sign(np.sum(TEE_RECTS[0, :, 0] * np.roll(TEE_RECTS[0, :, 1], -1)
                                   - np.roll(TEE_RECTS[0, :, 0], -1) * TEE_RECTS[0, :, 1])))
 # The T as two boxes in the block frame (centre, half size), px: the bar and the stem of TEE_RECTS
 _BOXES = ((0.0, SCALE / 2, LENGTH * SCALE / 2, SCALE / 2), (0.0, SCALE * (1 + LENGTH) / 2, SCALE / 2, SCALE * (LENGTH - 1) / 2))
+# The T's centroid in the block frame, px: its two boxes' centres weighted by their areas (the bar's 3,600 px^2 at
+# y = 15, the stem's 2,700 at y = 75)
+TEE_CENTROID = (0.0, sum(4 * hx * hy * cy for _, cy, hx, hy in _BOXES) / TEE_AREA)
 
 
 @functools.lru_cache(maxsize=None)

@@ -13,6 +13,7 @@ fp32 ones (in uint8 steps) on the same slots.
 from __future__ import annotations
 
 import argparse
+import copy
 import sys
 import time
 from pathlib import Path
@@ -54,7 +55,7 @@ def main(argv=None) -> dict:
     for f in args.files:
         dec = load_frame_decoder(f)
         slots, alive = torch.randn(1, args.slots, dec.cfg.d_slot), torch.ones(1, args.slots)
-        variants = [("fp32", dec, torch.float32)] + ([("bf16", load_frame_decoder(f).to(torch.bfloat16),
+        variants = [("fp32", dec, torch.float32)] + ([("bf16", copy.deepcopy(dec).to(torch.bfloat16),
                                                        torch.bfloat16)] if args.bf16 else [])
         for kind, m, dtype in variants:
             fn = torch.compile(m, dynamic=False) if args.compile else m

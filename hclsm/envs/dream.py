@@ -21,8 +21,8 @@ shipped frame decoder when it was distilled from this model, else the broadcast 
 `compile=True` (or a torch.compile backend's name) compiles the step (dynamics + reward head) and the pixel
 observation (decoder + agent head) once each, the state's history padded to the model's window so every step
 has one shape. The first step then compiles (13-20 s on this project's 2-core CPU); later ones skip the Python
-and per-op overhead of the eager step (1.8x the single env's pixel steps/s there, README). Off by default, so
-`gym.make` returns at once.
+and per-op overhead of the eager step (1.5-2.1x the single env's pixel steps/s there in session 25, README). Off
+by default, so `gym.make` returns at once.
 """
 
 from __future__ import annotations

@@ -71,8 +71,9 @@ RELATIVE_STEP_PX = 60.0
 # --pose-turns N: the pose refiner also starts from the reader's pose turned by 360/N deg, 2 x that, ...
 # (RefinedReader turns). With 4: P1's 100 pairs at 300 x 30 on this CPU (2026-12-20, session 25) 91/100 as with 1
 # (held-out pair 41, whose corner goal was misread, now solved; val20 pair 0 lost, read as well as before, its plan
-# diverging from step 20); frames read over 20 deg off in val20 + val20b 7 of 960 against 18. Off by default: no
-# closed-loop gain yet, and P2 (which shares the reader) was not re-run with it.
+# diverging from step 20); frames read over 20 deg off in val20 + val20b 7 of 960 against 18. P2's 50 seeds with 4
+# (CPU, session 26): 38/50, 0.986, every seed as without it. Off by default: no closed-loop gain in either protocol,
+# for three more refiner passes per reading.
 POSE_TURNS = 1
 # The costs count imagined block motion only once the agent path (agent dynamics) has come this close to the
 # T (hclsm.planners.costs.contact_gate). P1, 50 val20 pairs, CEM 64 x 3, horizon 3, shipped model, reader and

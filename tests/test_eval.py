@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from hclsm.eval.decomposition import ari, mean_best_overlap
+from hclsm.eval.decomposition import ari, mean_best_overlap, shared_slots
 
 
 def test_ari_reference_values():
@@ -20,6 +20,16 @@ def test_mean_best_overlap():
     p = np.array([3, 3, 3, 4, 4, 4])
     # object 1: best IoU 2/3 (segment 3); object 2: IoU 1/4 with segment 4 and 1/4 with 3 -> 0.25
     assert mean_best_overlap(t, p, (1, 2)) == pytest.approx((2 / 3 + 0.25) / 2)
+
+
+def test_shared_slots_names_the_objects_whose_majority_segment_is_the_same():
+    names = {1: "goal", 2: "block", 3: "agent"}
+    t = np.array([1, 1, 1, 2, 2, 2, 3, 3, 0])
+    # the block's pixels go mostly to segment 7, as the goal's do; the agent has its own (9)
+    assert shared_slots(t, np.array([7, 7, 8, 7, 7, 9, 9, 9, 9]), names) == ["goal+block"]
+    assert shared_slots(t, np.array([7, 7, 7, 8, 8, 8, 8, 8, 7]), names) == ["block+agent"]
+    assert shared_slots(t, np.array([1, 1, 1, 2, 2, 2, 3, 3, 3]), names) == []
+    assert shared_slots(t[:6], np.full(6, 4), names) == ["goal+block"]  # an absent agent is left out
 
 
 def test_prediction_probe_and_pose_errors_against_hand_values():
@@ -51,3 +61,18 @@ def test_latent_errors_match_slots_and_count_scale():
     assert r["latent_norm_ratio"] == 1.0
     r = _latent_errors(2 * post, post, post)
     assert abs(r["latent_norm_ratio"] - 2.0) < 1e-6 and abs(r["latent_err"] - 1.0) < 1e-6
+
+
+def test_decomposition_reports_its_spread_and_the_frames_where_objects_share_a_slot(dream_checkpoint, tiny_dataset):
+    """An untrained model's masks do not separate the objects: every frame scores below 0.5 and has two objects
+    in one slot, so the mean over frames without sharing is NaN, not a number from no frames."""
+    from hclsm.data.clips import PushTClips
+    from hclsm.eval.decomposition import evaluate
+    from hclsm.training.checkpoint import load_model
+
+    res = evaluate(load_model(dream_checkpoint), PushTClips.open(tiny_dataset[0]), frames=8)
+    assert res["frames"] == 8 and res["frames_fg_ari_below_0.5"] == 8
+    assert res["fg_ari_median"] < 0.5 and res["frames_not_sharing"] == 0
+    assert np.isnan(res["fg_ari_frames_not_sharing"])
+    assert set(res["frames_sharing_a_slot"]) == {"goal+block", "goal+agent", "block+agent"}
+    assert max(res["frames_sharing_a_slot"].values()) <= 8 and sum(res["frames_sharing_a_slot"].values()) >= 8

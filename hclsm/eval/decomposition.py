@@ -3,7 +3,10 @@
     python -m hclsm.eval.decomposition --data DIR [--checkpoint PATH] [--frames 200]
 
 Ground truth comes from `hclsm.envs.pusht_sim.object_masks` (background, goal, block, agent) of
-each frame's exact simulator state, so the dataset needs observation.environment_state.
+each frame's exact simulator state, so the dataset needs observation.environment_state. Beside the means it
+reports the median FG-ARI, the frames below 0.5, and in how many frames two objects share a slot (each
+object's slot: the one most of its pixels go to), which is what pulls the mean down: a merged pair of
+objects scores near 0 on those frames.
 """
 
 from __future__ import annotations
@@ -48,6 +51,19 @@ def mean_best_overlap(true: np.ndarray, pred: np.ndarray, labels) -> float:
     return float(np.mean(ious)) if ious else float("nan")
 
 
+def shared_slots(true: np.ndarray, pred: np.ndarray, labels: dict) -> list[str]:
+    """The pairs of objects ("a+b", names from `labels`: {label: name}, in that order) whose majority segment in
+    `pred` is the same one; objects absent from `true` are left out."""
+    major = {}
+    for lab, name in labels.items():
+        seg = pred[true == lab]
+        if seg.size:
+            vals, counts = np.unique(seg, return_counts=True)
+            major[name] = vals[counts.argmax()]
+    names = list(major)
+    return [f"{a}+{b}" for i, a in enumerate(names) for b in names[i + 1:] if major[a] == major[b]]
+
+
 @torch.no_grad()
 def evaluate(model, clips, frames: int = 200, seed: int = 0) -> dict:
     from hclsm.envs import pusht_sim
@@ -56,19 +72,31 @@ def evaluate(model, clips, frames: int = 200, seed: int = 0) -> dict:
         raise ValueError("decomposition needs observation.environment_state (ground-truth masks)")
     rng = np.random.default_rng(seed)
     rows = rng.choice(len(clips.arrays["env_state"]), size=min(frames, len(clips.arrays["env_state"])), replace=False)
-    aris, mbos, alive_counts = [], [], []
+    aris, mbos, alive_counts, merged = [], [], [], []
+    names = {pusht_sim.GOAL: "goal", pusht_sim.BLOCK: "block", pusht_sim.AGENT: "agent"}
+    shared = {f"{a}+{b}": 0 for i, a in enumerate(names.values()) for b in list(names.values())[i + 1:]}
     dev = next(model.parameters()).device
     for r in rows:
-        f = torch.from_numpy(np.asarray(clips.frames[r])).permute(2, 0, 1)[None, None].to(dev)
+        f = torch.from_numpy(np.array(clips.frames[r])).permute(2, 0, 1)[None, None].to(dev)  # a writable copy
         st = model.observe(f)
         _, masks, _ = model.decoder(st.slots, st.alive)
         pred = masks[0].argmax(0).cpu().numpy().ravel()
         gt = pusht_sim.object_masks(clips.arrays["env_state"][r]).ravel()
         fg = gt != pusht_sim.BACKGROUND
         aris.append(ari(gt[fg], pred[fg]))
-        mbos.append(mean_best_overlap(gt, pred, (pusht_sim.GOAL, pusht_sim.BLOCK, pusht_sim.AGENT)))
+        mbos.append(mean_best_overlap(gt, pred, tuple(names)))
+        pairs = shared_slots(gt, pred, names)
+        for pair in pairs:
+            shared[pair] += 1
+        merged.append(bool(pairs))
         alive_counts.append(int((st.alive[0] > model.cfg.alive_threshold).sum()))
-    return {"frames": len(rows), "fg_ari": float(np.nanmean(aris)), "mbo": float(np.nanmean(mbos)),
+    aris, merged = np.array(aris), np.array(merged)
+    return {"frames": len(rows), "fg_ari": float(np.nanmean(aris)), "fg_ari_median": float(np.nanmedian(aris)),
+            "frames_fg_ari_below_0.5": int((aris < 0.5).sum()), "frames_sharing_a_slot": shared,
+            # what the mean would be without the merges: NaN when every frame has one
+            "frames_not_sharing": int((~merged).sum()),
+            "fg_ari_frames_not_sharing": float(np.nanmean(aris[~merged])) if (~merged).any() else float("nan"),
+            "mbo": float(np.nanmean(mbos)),
             "alive_slots_mean": float(np.mean(alive_counts)), "n_slots": model.cfg.n_slots,
             "true_regions": 4, "true_objects": 3}
 

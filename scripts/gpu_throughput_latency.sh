@@ -5,7 +5,7 @@
 # throughput, batch-256 eager, the SSM kernel benchmark, the dream envs' rates (1,024 vectorised latent envs; single
 # pixel envs beside gym_pusht), batch-512 compiled, P1 latency with --graph-plan, batch 32 eager (with a profile), the
 # graphed CUDA tests.
-#   BUDGET=SECONDS bash scripts/gpu_throughput_latency.sh
+#   BUDGET=SECONDS [STEPS="lat_default tt_b512_compiled ..."] bash scripts/gpu_throughput_latency.sh  (STEPS: only these)
 set -uo pipefail
 WHEELS=.whl_min source scripts/gpu_setup.sh
 export OMP_NUM_THREADS=1
@@ -15,7 +15,8 @@ log() { echo "[$(( $(date +%s) - t0 ))s] $*" | tee -a $R/timeline.txt; }
 pack() { tar -czf $OUT/r.tgz -C $OUT r && rm -rf $R; }
 trap pack EXIT
 # step NEED_S LIMIT_S NAME CMD...: run CMD (output to NAME.log) under LIMIT_S if NEED_S seconds are left
-step() { local need=$1 lim=$2 name=$3; shift 3; [ "$(left)" -ge "$need" ] || { log "skip $name"; return; }
+step() { local need=$1 lim=$2 name=$3; shift 3; [ -z "${STEPS:-}" ] || [[ " $STEPS " == *" $name "* ]] || return 0
+         [ "$(left)" -ge "$need" ] || { log "skip $name"; return; }
          timeout $lim "$@" > $R/$name.log 2>&1; log "$name rc=$?: $(grep -E '^\| small|mean|passed|failed' $R/$name.log | tail -2 | tr '\n' ' ')"; }
 log start
 TT="python3 benchmarks/train_throughput.py --preset small --out $R"

@@ -51,6 +51,10 @@ def mean_best_overlap(true: np.ndarray, pred: np.ndarray, labels) -> float:
     return float(np.mean(ious)) if ious else float("nan")
 
 
+def _pairs(names: list[str]) -> list[tuple[str, str]]:
+    return [(a, b) for i, a in enumerate(names) for b in names[i + 1:]]
+
+
 def shared_slots(true: np.ndarray, pred: np.ndarray, labels: dict) -> list[str]:
     """The pairs of objects ("a+b", names from `labels`: {label: name}, in that order) whose majority segment in
     `pred` is the same one; objects absent from `true` are left out."""
@@ -60,8 +64,7 @@ def shared_slots(true: np.ndarray, pred: np.ndarray, labels: dict) -> list[str]:
         if seg.size:
             vals, counts = np.unique(seg, return_counts=True)
             major[name] = vals[counts.argmax()]
-    names = list(major)
-    return [f"{a}+{b}" for i, a in enumerate(names) for b in names[i + 1:] if major[a] == major[b]]
+    return [f"{a}+{b}" for a, b in _pairs(list(major)) if major[a] == major[b]]
 
 
 @torch.no_grad()
@@ -74,7 +77,7 @@ def evaluate(model, clips, frames: int = 200, seed: int = 0) -> dict:
     rows = rng.choice(len(clips.arrays["env_state"]), size=min(frames, len(clips.arrays["env_state"])), replace=False)
     aris, mbos, alive_counts, merged = [], [], [], []
     names = {pusht_sim.GOAL: "goal", pusht_sim.BLOCK: "block", pusht_sim.AGENT: "agent"}
-    shared = {f"{a}+{b}": 0 for i, a in enumerate(names.values()) for b in list(names.values())[i + 1:]}
+    shared = {f"{a}+{b}": 0 for a, b in _pairs(list(names.values()))}
     dev = next(model.parameters()).device
     for r in rows:
         f = torch.from_numpy(np.array(clips.frames[r])).permute(2, 0, 1)[None, None].to(dev)  # a writable copy
@@ -93,8 +96,8 @@ def evaluate(model, clips, frames: int = 200, seed: int = 0) -> dict:
     aris, merged = np.array(aris), np.array(merged)
     return {"frames": len(rows), "fg_ari": float(np.nanmean(aris)), "fg_ari_median": float(np.nanmedian(aris)),
             "frames_fg_ari_below_0.5": int((aris < 0.5).sum()), "frames_sharing_a_slot": shared,
-            # what the mean would be without the merges: NaN when every frame has one
             "frames_not_sharing": int((~merged).sum()),
+            # what the mean would be without the merges: NaN when every frame has one
             "fg_ari_frames_not_sharing": float(np.nanmean(aris[~merged])) if (~merged).any() else float("nan"),
             "mbo": float(np.nanmean(mbos)),
             "alive_slots_mean": float(np.mean(alive_counts)), "n_slots": model.cfg.n_slots,

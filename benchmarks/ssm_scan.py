@@ -229,6 +229,17 @@ def markdown(result: dict) -> str:
     return md
 
 
+def shape_arg(text: str) -> tuple[int, int, int, int]:
+    """A command-line shape "TRACKS,T,D,S": four positive integers (--once; ssm_kernel_resources.py --shape)."""
+    try:
+        vals = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        vals = ()
+    if len(vals) != 4 or min(vals) < 1:
+        raise argparse.ArgumentTypeError(f"a shape is four positive integers TRACKS,T,D,S, got {text!r}")
+    return vals
+
+
 def main() -> None:
     from triton.testing import do_bench
 
@@ -243,10 +254,19 @@ def main() -> None:
     p.add_argument("--mamba-src", default=None, help="unpacked mamba-ssm source release (scripts/fetch_peer.sh)")
     p.add_argument("--fwd-sweep", action="store_true", help="only time the forward's launch options (SWEEP)")
     p.add_argument("--bwd-sweep", action="store_true", help="only time the backward's launch options (BWD_SWEEP)")
+    p.add_argument("--once", type=shape_arg, default=None, metavar="TRACKS,T,D,S",
+                   help="only run forward + backward 3 times at this shape, untimed: a target for a profiler "
+                        "(ncu --launch-skip 2 --launch-count 2 -k regex:'^_(fwd|bwd)$' catches the second round)")
     p.add_argument("--out", default=None)
     args = p.parse_args()
     if not torch.cuda.is_available():
         raise SystemExit("benchmarks/ssm_scan.py measures GPU kernels: run it on a CUDA machine")
+    if args.once:
+        xg = inputs(*args.once, grad=True)
+        for _ in range(3):
+            selective_scan(*xg, check_finite=False).sum().backward()
+        torch.cuda.synchronize()
+        return None
     if args.fwd_sweep:
         return fwd_sweep(args.out)
     if args.bwd_sweep:

@@ -3,7 +3,8 @@
 # replan latency, each step under a time limit and skipped once BUDGET (default 400) seconds are used up; the results
 # come back packed in $OUT/r.tgz (a call returns only a few files). Order: P1 latency (defaults), batch-256 compiled
 # throughput, batch-256 eager, the SSM kernel benchmark, the dream envs' rates (1,024 vectorised latent envs; single
-# pixel envs beside gym_pusht), batch-512 compiled, P1 latency with --graph-plan, batch 32 eager (with a profile), the
+# pixel envs beside gym_pusht), batch-512 compiled, an Nsight Compute profile of the scan's forward and backward at
+# (512,16,512,64) (stall reasons, occupancy), P1 latency with --graph-plan, batch 32 eager (with a profile), the
 # graphed CUDA tests.
 #   BUDGET=SECONDS [STEPS="lat_default tt_b512_compiled ..."] bash scripts/gpu_throughput_latency.sh  (STEPS: only these)
 set -uo pipefail
@@ -27,6 +28,9 @@ step 35 45 tt_b256 $TT --steps 8 --batch-size 256
 step 90 150 ssm python3 benchmarks/ssm_scan.py --no-compile --out $R/ssm
 step 60 100 planning_env python3 benchmarks/planning.py --device cuda --env-only --env-steps 200 --rounds 1 --vector-envs 1024 --out $R/planning
 step 150 170 tt_b512_compiled $TT --steps 8 --batch-size 512 --compile
+step 60 120 ssm_ncu ncu --clock-control none -k "regex:^_(fwd|bwd)$" --launch-skip 2 --launch-count 2 \
+     --section SpeedOfLight --section Occupancy --section LaunchStats --section WarpStateStats --section SchedulerStats \
+     --section ComputeWorkloadAnalysis --section MemoryWorkloadAnalysis python3 benchmarks/ssm_scan.py --once 512,16,512,64
 step 60 70 lat_graph_plan $L --out $R/lat_graph_plan.json -- --graph-plan
 step 30 45 tt_b32 $TT --steps 20 --profile $R/train_profile_b32.txt
 step 40 60 gpu_tests python3 -m pytest -q -p no:cacheprovider tests/test_goal_state_cost.py tests/test_planning.py -k "graphed or iterate"

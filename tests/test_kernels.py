@@ -108,3 +108,26 @@ def test_triton_kernels_match_reference_under_the_interpreter():
     env = dict(os.environ, TRITON_INTERPRET="1")
     r = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stdout + r.stderr[-3000:]
+
+
+def test_kernels_compile_for_hopper_without_a_gpu():
+    """benchmarks/ssm_kernel_resources.py compiles the launch each kernel would get at the benchmark's headline shape
+    for sm_90 on this CPU. The forwards (inference and training) keep their state tile in registers: no stack
+    frame (spilled registers), each with as many MUFU (exp2) instructions per step as elements per thread."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import ssm_kernel_resources as skr
+
+    rows = {name: (launch, skr.compile_kernel(fn, sizes, launch))
+            for name, fn, sizes, launch in skr.configs((512, 16, 512, 64), sweep=False)}
+    assert len(rows) == 4
+    for name, (launch, r) in rows.items():
+        assert 0 < r["registers"] <= 255, (name, r)
+        if name.startswith("forward"):
+            assert r["stack_bytes"] == 0, (name, r)
+            per_thread = launch["BLOCK_D"] * launch["BLOCK_S"] // (32 * r["num_warps"])
+            assert r["MUFU"] == per_thread, (name, r)
+    with pytest.raises(Exception, match="four positive integers"):
+        skr.shape_arg("512,16,512")

@@ -246,13 +246,21 @@ class _TritonScan(torch.autograd.Function):
         return *_backward(x, dt, A, B, C, D if ctx.has_d else None, hck, dy, dhlast, ctx.chunk, ctx.has_h0), None
 
 
+def bwd_launch(Dm: int, S: int, chunk: int, has_d: bool, has_dhlast: bool, has_h0: bool) -> tuple[int, dict]:
+    """The backward's channel block and its launch options (constexprs + num_warps) under BWD, for D = Dm, S;
+    `_backward` launches with them and benchmarks/ssm_kernel_resources.py compiles them."""
+    bd, bs = _blocks(Dm, S, tile=2048)
+    bd = BWD["block_d"] or bd
+    return bd, dict(HAS_D=has_d, HAS_DHLAST=has_dhlast, HAS_H0=has_h0, CHUNK=chunk, PARTIALS=BWD["partials"],
+                    EXP2=BWD["exp2"], BLOCK_D=bd, BLOCK_S=bs, num_warps=BWD["num_warps"])
+
+
 def _backward(x, dt, A, B, C, D, hck, dy, dhlast, chunk: int, has_h0: bool):
     """Launch the backward -> the gradients of (x, dt, A, B, C, D, h0), each None where its input was None."""
     n, T, Dm = x.shape
     S = A.shape[1]
     f32 = dict(device=x.device, dtype=torch.float32)
-    bd, bs = _blocks(Dm, S, tile=2048)
-    bd = BWD["block_d"] or bd
+    bd, launch = bwd_launch(Dm, S, chunk, D is not None, dhlast is not None, has_h0)
     grid = (n, triton.cdiv(Dm, bd))
     nblk = grid[1]
     dx, ddt = _out(n, T, Dm, device=x.device), _out(n, T, Dm, device=x.device)
@@ -267,13 +275,22 @@ def _backward(x, dt, A, B, C, D, hck, dy, dhlast, chunk: int, has_h0: bool):
     dhl = dhlast.contiguous().float() if dhlast is not None else dyc
     _bwd[grid](x, dt, A, B, C, D if D is not None else x, hck, dyc, dhl, dx, ddt, dA, dB, dC,
                dD if dD is not None else dx, dh0 if has_h0 else dx,  # the kernel touches neither without D or h0
-               T, Dm, S, hck.shape[1], HAS_D=D is not None, HAS_DHLAST=dhlast is not None, HAS_H0=has_h0, CHUNK=chunk,
-               PARTIALS=BWD["partials"], EXP2=BWD["exp2"], BLOCK_D=bd, BLOCK_S=bs, num_warps=BWD["num_warps"])
+               T, Dm, S, hck.shape[1], **launch)
     if BWD["partials"]:
         dA, dB, dC = dA.sum(0), dB.sum(2), dC.sum(2)
         dD = dD.sum(0) if dD is not None else None
     return (dx.to(x.dtype), ddt.to(dt.dtype), dA.to(A.dtype), dB.to(B.dtype), dC.to(C.dtype),
             dD.to(D.dtype) if D is not None else None, dh0)
+
+
+def fwd_launch(Dm: int, S: int, chunk: int | None, has_d: bool, has_h0: bool, last: bool) -> tuple[int, dict]:
+    """The forward's channel block and its launch options (constexprs + num_warps) under FWD, for D = Dm, S;
+    chunk None: no chunk-start states stored (no gradient). `_forward` launches with them and
+    benchmarks/ssm_kernel_resources.py compiles them."""
+    bd, bs = _blocks(Dm, S)
+    bd = FWD["block_d"] or bd
+    return bd, dict(HAS_D=has_d, HAS_H0=has_h0, CHUNK=chunk or 1, PREFETCH=FWD["prefetch"], SAVE=bool(chunk),
+                    STORE_LAST=last, EXP2=FWD["exp2"], BLOCK_D=bd, BLOCK_S=bs, num_warps=FWD["num_warps"])
 
 
 def _forward(x, dt, A, B, C, D, h0, chunk: int | None, last: bool = True):
@@ -286,14 +303,11 @@ def _forward(x, dt, A, B, C, D, h0, chunk: int | None, last: bool = True):
     y, hlast = _out(n, T, Dm, device=x.device), _out(n, Dm, S, device=x.device) if last else None
     nck = triton.cdiv(T, chunk) if chunk else 1
     hck = torch.empty(n, nck, Dm, S, device=x.device, dtype=torch.float32) if chunk else None
-    bd, bs = _blocks(Dm, S)
-    bd = FWD["block_d"] or bd
+    bd, launch = fwd_launch(Dm, S, chunk, D is not None, h0 is not None, last)
     grid = (n, triton.cdiv(Dm, bd))
     Dc = D.contiguous() if D is not None else x
     h0c = h0.contiguous() if h0 is not None else x
-    _fwd[grid](x, dt, A, B, C, Dc, h0c, y, hlast if last else x, hck if chunk else x, T, Dm, S, nck,
-               HAS_D=D is not None, HAS_H0=h0 is not None, CHUNK=chunk or 1, PREFETCH=FWD["prefetch"],
-               SAVE=bool(chunk), STORE_LAST=last, EXP2=FWD["exp2"], BLOCK_D=bd, BLOCK_S=bs, num_warps=FWD["num_warps"])
+    _fwd[grid](x, dt, A, B, C, Dc, h0c, y, hlast if last else x, hck if chunk else x, T, Dm, S, nck, **launch)
     return y, hlast, hck
 
 
@@ -317,7 +331,13 @@ def selective_state_update_triton(h, x, dt, A, B, C, D=None):
     S = A.shape[1]
     h, x, dt, A, B, C = (t.contiguous() for t in (h, x, dt, A, B, C))
     y, h_next = _out(n, Dm, device=x.device), _out(n, Dm, S, device=x.device)
-    bd, bs = _blocks(Dm, S)
+    bd, launch = update_launch(Dm, S, D is not None)
     _update[(n, triton.cdiv(Dm, bd))](h, x, dt, A, B, C, D.contiguous() if D is not None else x, y, h_next, Dm, S,
-                                      HAS_D=D is not None, BLOCK_D=bd, BLOCK_S=bs)
+                                      **launch)
     return y.to(x.dtype), h_next
+
+
+def update_launch(Dm: int, S: int, has_d: bool) -> tuple[int, dict]:
+    """The one-step kernel's channel block and constexprs (Triton's default num_warps) for D = Dm, S."""
+    bd, bs = _blocks(Dm, S)
+    return bd, dict(HAS_D=has_d, BLOCK_D=bd, BLOCK_S=bs)

@@ -1,0 +1,123 @@
+"""What the SSM scan's Triton kernels cost per thread on a Hopper card, read from their compiled code; no GPU needed.
+
+    python benchmarks/ssm_kernel_resources.py [--shape 512,16,512,64] [--arch 90] [--sweep] [--out DIR]
+
+Triton compiles each kernel of `hclsm.kernels.ssm_triton` for sm_ARCH (its bundled ptxas; no card, no driver) with
+the launch options the scan would use at --shape = (tracks, T, D, S) (`fwd_launch`, `bwd_launch`, `update_launch`:
+the module's FWD / BWD / CHUNK) and the argument specialisation a launch there gets (pointers and the sizes that
+are multiples of 16 marked as such). Per kernel it reports, from `cuobjdump -res-usage` and the SASS:
+
+- registers per thread and stack bytes (a stack frame in a kernel with no calls is spilled registers);
+- layout conversions in Triton's GPU IR (each moves a vector through shared memory) and barriers (BAR.SYNC);
+- static instruction counts (the code, not how often it runs): MUFU (exp2, on the multifunction unit), SHFL
+  (warp shuffles: reductions), FP32 arithmetic (FFMA / FMUL / FADD), global loads / stores, local (spill) traffic.
+
+Why: GPU time is scarce here, and registers, spills and barriers explain much of a kernel's speed before it runs.
+--sweep adds the channel-block x warp options of benchmarks/ssm_scan.py's launch sweeps. Writes
+ssm_kernel_resources.{json,md} under --out (default benchmarks/results).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import triton
+from triton.backends.compiler import GPUTarget
+from triton.compiler import ASTSource
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import write_result  # noqa: E402
+from ssm_scan import shape_arg  # noqa: E402
+
+from hclsm.kernels import ssm_triton  # noqa: E402
+
+TOOLS = Path(triton.__file__).parent / "backends" / "nvidia" / "bin"
+SASS_CLASSES = {"MUFU": r"MUFU\.", "SHFL": r"SHFL\.", "FP32 arith": r"\b(FFMA|FMUL|FADD)\b", "LDG": r"\bLDG\.",
+                "STG": r"\bSTG\.", "LDL/STL (spills)": r"\b(LDL|STL)\b", "BAR.SYNC": r"\bBAR\.SYNC"}
+
+
+def compile_kernel(fn, sizes: dict[str, int], launch: dict, arch: int = 90) -> dict:
+    """Compile the @triton.jit `fn` for sm_`arch` with constexprs + num_warps `launch`; sizes: its integer
+    arguments (their values decide the multiple-of-16 specialisation a launch would get). Every other
+    non-constexpr argument is a float32 pointer. -> registers, stack, conversions and SASS instruction counts."""
+    launch = dict(launch)
+    warps = launch.pop("num_warps", 4)
+    names = [p.name for p in fn.params if not p.is_constexpr]
+    missing = [n for n in names if not n.endswith("_ptr") and n not in sizes]
+    if missing:
+        raise ValueError(f"{fn.__name__} takes integer arguments {missing}: give them in sizes")
+    sig = {n: "*fp32" if n.endswith("_ptr") else "i32" for n in names}
+    div16 = [n for n in names if n.endswith("_ptr") or sizes[n] % 16 == 0]
+    attrs = {(fn.arg_names.index(n),): [["tt.divisibility", 16]] for n in div16}
+    k = triton.compile(ASTSource(fn=fn, signature=sig, constexprs=launch, attrs=attrs),
+                       target=GPUTarget("cuda", arch, 32), options={"num_warps": warps})
+    with tempfile.TemporaryDirectory() as tmp:
+        cubin = os.path.join(tmp, "k.cubin")
+        Path(cubin).write_bytes(k.asm["cubin"])
+        res = subprocess.run([str(TOOLS / "cuobjdump"), "-res-usage", cubin], capture_output=True, text=True,
+                             check=True).stdout
+        sass = subprocess.run([str(TOOLS / "cuobjdump"), "-sass", cubin], capture_output=True, text=True,
+                              check=True).stdout
+    m = re.search(r"REG:(\d+) STACK:(\d+) SHARED:(\d+)", res)
+    if m is None:
+        raise RuntimeError(f"cuobjdump -res-usage gave no REG/STACK line for {fn.__name__}: {res[-300:]}")
+    return {"num_warps": warps, "registers": int(m.group(1)), "stack_bytes": int(m.group(2)),
+            "shared_bytes": int(m.group(3)), "layout_conversions": k.asm["ttgir"].count("ttg.convert_layout"),
+            **{c: len(re.findall(p, sass)) for c, p in SASS_CLASSES.items()}}
+
+
+def configs(shape, sweep: bool) -> list[tuple[str, object, dict, dict]]:
+    """(name, kernel, integer sizes, launch) for the scan's kernels at `shape`: the forward without gradients (the
+    inference path), the training forward (chunk starts stored), the backward and the one-step update, as the
+    module would launch them; with sweep, also the channel-block x warp options."""
+    n, T, D, S = shape
+    chunk = ssm_triton.CHUNK
+    nck = triton.cdiv(T, chunk)
+    fsize = {"T": T, "Dm": D, "S": S, "NCK": 1}
+    _, inf = ssm_triton.fwd_launch(D, S, None, True, False, False)
+    _, train = ssm_triton.fwd_launch(D, S, chunk, True, False, False)
+    _, bwd = ssm_triton.bwd_launch(D, S, chunk, True, False, False)
+    _, upd = ssm_triton.update_launch(D, S, True)
+    out = [("forward, no gradient", ssm_triton._fwd, fsize, inf),
+           (f"forward, training (CHUNK {chunk})", ssm_triton._fwd, fsize | {"NCK": nck}, train),
+           (f"backward (CHUNK {chunk})", ssm_triton._bwd, fsize | {"NCK": nck}, bwd),
+           ("one-step update", ssm_triton._update, {"Dm": D, "S": S}, upd)]
+    if sweep:
+        for bd in (16, 32, 64):
+            for w in (2, 4, 8):
+                out.append((f"sweep: forward, training, block_d {bd}, {w} warps", ssm_triton._fwd,
+                            fsize | {"NCK": nck}, train | {"BLOCK_D": bd, "num_warps": w}))
+                out.append((f"sweep: backward, block_d {bd}, {w} warps", ssm_triton._bwd, fsize | {"NCK": nck},
+                            bwd | {"BLOCK_D": bd, "num_warps": w}))
+    return out
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--shape", type=shape_arg, default=(512, 16, 512, 64), help="TRACKS,T,D,S (default 512,16,512,64)")
+    p.add_argument("--arch", type=int, default=90, help="compute capability x 10 (default 90: H100 / H200)")
+    p.add_argument("--sweep", action="store_true", help="also the block_d x warp options of the launch sweeps")
+    p.add_argument("--out", default=None)
+    args = p.parse_args()
+    rows = []
+    for name, fn, sizes, launch in configs(args.shape, args.sweep):
+        r = compile_kernel(fn, sizes, launch, args.arch)
+        rows.append({"kernel": name, "block_d": launch["BLOCK_D"], **r})
+        print(f"{name}: {r['registers']} registers, {r['stack_bytes']} B stack", flush=True)
+    cols = ["block_d", "num_warps", "registers", "stack_bytes", "layout_conversions", *SASS_CLASSES]
+    md = [f"SSM scan kernels compiled for sm_{args.arch} at (tracks, T, D, S) = {args.shape} "
+          f"(`python benchmarks/ssm_kernel_resources.py`; static counts of the compiled code)", "",
+          "| kernel | " + " | ".join(c.replace("_", " ") for c in cols) + " |", "|---" * (len(cols) + 1) + "|"]
+    md += ["| " + " | ".join([r["kernel"]] + [str(r[c]) for c in cols]) + " |" for r in rows]
+    write_result("ssm_kernel_resources", {"shape": list(args.shape), "arch": args.arch, "rows": rows}, "\n".join(md),
+                 Path(args.out) if args.out else None)
+
+
+if __name__ == "__main__":
+    main()

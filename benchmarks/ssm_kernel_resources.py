@@ -10,7 +10,12 @@ are multiples of 16 marked as such). Per kernel it reports, from `cuobjdump -res
 - registers per thread and stack bytes (a stack frame in a kernel with no calls is spilled registers);
 - layout conversions in Triton's GPU IR (each moves a vector through shared memory) and barriers (BAR.SYNC);
 - static instruction counts (the code, not how often it runs): MUFU (exp2, on the multifunction unit), SHFL
-  (warp shuffles: reductions), FP32 arithmetic (FFMA / FMUL / FADD), global loads / stores, local (spill) traffic.
+  (warp shuffles: reductions), FP32 arithmetic (FFMA / FMUL / FADD), global loads / stores, local (spill) traffic;
+- the instructions in the body of its loop over T (the outermost backward branch of the SASS; the backward's body
+  holds its recompute loop once, which runs CHUNK - 1 times every CHUNK steps) and, for the scan kernels, the issue
+  floor: body x T x the launch's warps / (4 schedulers x --sms x --ghz), the time the warp schedulers need to
+  issue the loop once per step at one instruction per clock each, stalls not counted. Against a measured time it
+  says whether a kernel is short of issue slots or stalled (benchmarks/ssm_scan.py times them on a GPU).
 
 Why: GPU time is scarce here, and registers, spills and barriers explain much of a kernel's speed before it runs.
 --sweep adds the channel-block x warp options of benchmarks/ssm_scan.py's launch sweeps. Writes
@@ -42,6 +47,18 @@ SASS_CLASSES = {"MUFU": r"MUFU\.", "SHFL": r"SHFL\.", "FP32 arith": r"\b(FFMA|FM
                 "STG": r"\bSTG\.", "LDL/STL (spills)": r"\b(LDL|STL)\b", "BAR.SYNC": r"\bBAR\.SYNC"}
 
 
+def loop_body(sass: str) -> int:
+    """Instructions in the outermost loop of a SASS listing: the span of its longest backward branch (0: no loop)."""
+    body = 0
+    for m in re.finditer(r"/\*([0-9a-f]{4,})\*/\s+(?:@!?U?P\w+\s+)?BRA(?:\.\w+)*\s+(?:`\(\.L_x_\d+\)|0x([0-9a-f]+))", sass):
+        if m.group(2) is None:
+            continue
+        at, to = int(m.group(1), 16), int(m.group(2), 16)
+        if to < at:
+            body = max(body, (at - to) // 16 + 1)  # sm_90 instructions are 16 bytes
+    return body
+
+
 def compile_kernel(fn, sizes: dict[str, int], launch: dict, arch: int = 90) -> dict:
     """Compile the @triton.jit `fn` for sm_`arch` with constexprs + num_warps `launch`; sizes: its integer
     arguments (their values decide the multiple-of-16 specialisation a launch would get). Every other
@@ -69,7 +86,17 @@ def compile_kernel(fn, sizes: dict[str, int], launch: dict, arch: int = 90) -> d
         raise RuntimeError(f"cuobjdump -res-usage gave no REG/STACK line for {fn.__name__}: {res[-300:]}")
     return {"num_warps": warps, "registers": int(m.group(1)), "stack_bytes": int(m.group(2)),
             "shared_bytes": int(m.group(3)), "layout_conversions": k.asm["ttgir"].count("ttg.convert_layout"),
-            **{c: len(re.findall(p, sass)) for c, p in SASS_CLASSES.items()}}
+            **{c: len(re.findall(p, sass)) for c, p in SASS_CLASSES.items()}, "loop_body": loop_body(sass)}
+
+
+def issue_floor_us(row: dict, shape, sms: int, ghz: float) -> float | None:
+    """The issue floor of a scan kernel's loop at shape (see the module docstring), in microseconds; None for a
+    kernel without a loop over T (the one-step update)."""
+    n, T, D, _ = shape
+    if not row["loop_body"] or row["kernel"].startswith("one-step"):
+        return None
+    warps = n * triton.cdiv(D, row["block_d"]) * row["num_warps"]
+    return row["loop_body"] * T * warps / (4 * sms * ghz * 1e3)
 
 
 def configs(shape, sweep: bool) -> list[tuple[str, object, dict, dict]]:
@@ -103,19 +130,28 @@ def main() -> None:
     p.add_argument("--shape", type=shape_arg, default=(512, 16, 512, 64), help="TRACKS,T,D,S (default 512,16,512,64)")
     p.add_argument("--arch", type=int, default=90, help="compute capability x 10 (default 90: H100 / H200)")
     p.add_argument("--sweep", action="store_true", help="also the block_d x warp options of the launch sweeps")
+    p.add_argument("--sms", type=int, default=132, help="multiprocessors, for the issue floor (default 132: H100 SXM, H200)")
+    p.add_argument("--ghz", type=float, default=1.98, help="SM clock in GHz, for the issue floor (default 1.98: their boost)")
     p.add_argument("--out", default=None)
     args = p.parse_args()
     rows = []
     for name, fn, sizes, launch in configs(args.shape, args.sweep):
         r = compile_kernel(fn, sizes, launch, args.arch)
-        rows.append({"kernel": name, "block_d": launch["BLOCK_D"], **r})
-        print(f"{name}: {r['registers']} registers, {r['stack_bytes']} B stack", flush=True)
-    cols = ["block_d", "num_warps", "registers", "stack_bytes", "layout_conversions", *SASS_CLASSES]
+        row = {"kernel": name, "block_d": launch["BLOCK_D"], **r}
+        floor = issue_floor_us(row, args.shape, args.sms, args.ghz)
+        row["issue_floor_us"] = None if floor is None else round(floor, 1)
+        rows.append(row)
+        print(f"{name}: {r['registers']} registers, {r['stack_bytes']} B stack, issue floor {row['issue_floor_us']} us",
+              flush=True)
+    cols = ["block_d", "num_warps", "registers", "stack_bytes", "layout_conversions", *SASS_CLASSES, "loop_body",
+            "issue_floor_us"]
     md = [f"SSM scan kernels compiled for sm_{args.arch} at (tracks, T, D, S) = {args.shape} "
-          f"(`python benchmarks/ssm_kernel_resources.py`; static counts of the compiled code)", "",
+          f"(`python benchmarks/ssm_kernel_resources.py`; static counts of the compiled code; issue floor at "
+          f"{args.sms} SMs x {args.ghz} GHz)", "",
           "| kernel | " + " | ".join(c.replace("_", " ") for c in cols) + " |", "|---" * (len(cols) + 1) + "|"]
-    md += ["| " + " | ".join([r["kernel"]] + [str(r[c]) for c in cols]) + " |" for r in rows]
-    write_result("ssm_kernel_resources", {"shape": list(args.shape), "arch": args.arch, "rows": rows}, "\n".join(md),
+    md += ["| " + " | ".join([r["kernel"]] + ["-" if r[c] is None else str(r[c]) for c in cols]) + " |" for r in rows]
+    write_result("ssm_kernel_resources", {"shape": list(args.shape), "arch": args.arch, "sms": args.sms, "ghz": args.ghz,
+                                          "rows": rows}, "\n".join(md),
                  Path(args.out) if args.out else None)
 
 

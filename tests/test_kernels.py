@@ -125,6 +125,7 @@ def test_kernels_compile_for_hopper_without_a_gpu():
     assert len(rows) == 4
     for name, (launch, r) in rows.items():
         assert 0 < r["registers"] <= 255, (name, r)
+        assert (r["loop_body"] > 0) == (not name.startswith("one-step")), (name, r)  # the T loop; the update has none
         if name.startswith("forward"):
             assert r["stack_bytes"] == 0, (name, r)
             per_thread = launch["BLOCK_D"] * launch["BLOCK_S"] // (32 * r["num_warps"])

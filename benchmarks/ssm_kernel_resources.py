@@ -12,8 +12,9 @@ are multiples of 16 marked as such). Per kernel it reports, from `cuobjdump -res
 - static instruction counts (the code, not how often it runs): MUFU (exp2, on the multifunction unit), SHFL
   (warp shuffles: reductions), FP32 arithmetic (FFMA / FMUL / FADD), global loads / stores, local (spill) traffic;
 - the instructions in the body of its loop over T (the outermost backward branch of the SASS; the backward's body
-  holds its recompute loop once, which runs CHUNK - 1 times every CHUNK steps) and, for the scan kernels, the issue
-  floor: body x T x the launch's warps / (4 schedulers x --sms x --ghz), the time the warp schedulers need to
+  holds its recompute loop once, which runs CHUNK - 1 times every CHUNK steps; the paired backward's loop walks
+  chunks of 2 steps) and, for the scan kernels, the issue floor: body x trips x the launch's warps / (4 schedulers
+  x --sms x --ghz), the time the warp schedulers need to
   issue the loop once per step at one instruction per clock each, stalls not counted. Against a measured time it
   says whether a kernel is short of issue slots or stalled (benchmarks/ssm_scan.py times them on a GPU).
 
@@ -89,20 +90,21 @@ def compile_kernel(fn, sizes: dict[str, int], launch: dict, arch: int = 90) -> d
             **{c: len(re.findall(p, sass)) for c, p in SASS_CLASSES.items()}, "loop_body": loop_body(sass)}
 
 
-def issue_floor_us(row: dict, shape, sms: int, ghz: float) -> float | None:
+def issue_floor_us(row: dict, shape, sms: int, ghz: float, paired: bool = False) -> float | None:
     """The issue floor of a scan kernel's loop at shape (see the module docstring), in microseconds; None for a
-    kernel without a loop over T (the one-step update)."""
+    kernel without a loop over T (the one-step update). paired: the loop walks chunks of 2 steps (PAIRED)."""
     n, T, D, _ = shape
     if not row["loop_body"] or row["kernel"].startswith("one-step"):
         return None
     warps = n * triton.cdiv(D, row["block_d"]) * row["num_warps"]
-    return row["loop_body"] * T * warps / (4 * sms * ghz * 1e3)
+    trips = triton.cdiv(T, 2) if paired else T
+    return row["loop_body"] * trips * warps / (4 * sms * ghz * 1e3)
 
 
 def configs(shape, sweep: bool) -> list[tuple[str, object, dict, dict]]:
     """(name, kernel, integer sizes, launch) for the scan's kernels at `shape`: the forward without gradients (the
-    inference path), the training forward (chunk starts stored), the backward and the one-step update, as the
-    module would launch them; with sweep, also the channel-block x warp options."""
+    inference path), the training forward (chunk starts stored), the backward (and, at CHUNK 2, its paired walk) and
+    the one-step update, as the module would launch them; with sweep, also the channel-block x warp options."""
     n, T, D, S = shape
     chunk = ssm_triton.CHUNK
     nck = triton.cdiv(T, chunk)
@@ -115,13 +117,17 @@ def configs(shape, sweep: bool) -> list[tuple[str, object, dict, dict]]:
            (f"forward, training (CHUNK {chunk})", ssm_triton._fwd, fsize | {"NCK": nck}, train),
            (f"backward (CHUNK {chunk})", ssm_triton._bwd, fsize | {"NCK": nck}, bwd),
            ("one-step update", ssm_triton._update, {"Dm": D, "S": S}, upd)]
+    if chunk == 2 and not bwd["PAIRED"]:  # the paired backward (BWD["paired"]), beside the default
+        out.insert(3, ("backward, paired (CHUNK 2)", ssm_triton._bwd, fsize | {"NCK": nck}, bwd | {"PAIRED": True}))
     if sweep:
         for bd in (16, 32, 64):
             for w in (2, 4, 8):
                 out.append((f"sweep: forward, training, block_d {bd}, {w} warps", ssm_triton._fwd,
                             fsize | {"NCK": nck}, train | {"BLOCK_D": bd, "num_warps": w}))
-                out.append((f"sweep: backward, block_d {bd}, {w} warps", ssm_triton._bwd, fsize | {"NCK": nck},
-                            bwd | {"BLOCK_D": bd, "num_warps": w}))
+                for paired in (False, True) if chunk == 2 else (False,):
+                    out.append((f"sweep: backward{', paired' if paired else ''}, block_d {bd}, {w} warps",
+                                ssm_triton._bwd, fsize | {"NCK": nck},
+                                bwd | {"BLOCK_D": bd, "num_warps": w, "PAIRED": paired}))
     return out
 
 
@@ -138,7 +144,7 @@ def main() -> None:
     for name, fn, sizes, launch in configs(args.shape, args.sweep):
         r = compile_kernel(fn, sizes, launch, args.arch)
         row = {"kernel": name, "block_d": launch["BLOCK_D"], **r}
-        floor = issue_floor_us(row, args.shape, args.sms, args.ghz)
+        floor = issue_floor_us(row, args.shape, args.sms, args.ghz, bool(launch.get("PAIRED")))
         row["issue_floor_us"] = None if floor is None else round(floor, 1)
         rows.append(row)
         print(f"{name}: {r['registers']} registers, {r['stack_bytes']} B stack, issue floor {row['issue_floor_us']} us",

@@ -70,6 +70,10 @@ def exp_rate(numel: int = 64 * 2**20 // 4, iters: int = 64, device: str = "cuda"
 
 STEP_SHAPES = [(128, 256, 32), (512, 512, 64), (4096, 512, 64), (1800, 256, 16)]  # last: a small-preset CEM step
 BWD_CHUNKS = (4, 8)  # beside the default ssm_triton.CHUNK (2 since 2026-12-17)
+# backward launch options beside the default (changes to ssm_triton.BWD, at the default CHUNK): the paired walk
+# (session 27; benchmarks/ssm_kernel_resources.py: fewer instructions per step, no spills at block_d 16) and the
+# step-by-step walk at block_d 16 beside it
+BWD_VARIANTS = {"paired": {"paired": True}, "paired_bd16": {"paired": True, "block_d": 16}, "bd16": {"block_d": 16}}
 # forward launch options beside the defaults (changes to ssm_triton.FWD): the defaults before 2026-12-15 (tl.exp,
 # 4 warps; the contended sweep that replaced them is to be confirmed on an idle card) and exp2 at 4 warps
 FWD_VARIANTS = {"ours": {}, "ours_until_2026_12_15": {"exp2": False, "num_warps": 4}, "ours_w4": {"num_warps": 4}}
@@ -211,7 +215,9 @@ def markdown(result: dict) -> str:
                     + " | ".join(f"{r.get(f'{v}_unchecked_fwd_ms', float('nan')):.4f}" for v in FWD_VARIANTS) + " | "
                     f"{r['loop_fwdbwd_ms']:.3f} | {r.get('compiled_fwdbwd_ms', float('nan')):.3f} | "
                     f"{r['ours_fwdbwd_ms']:.3f} ({r['loop_fwdbwd_ms'] / r['ours_fwdbwd_ms']:.0f}x loop) | "
-                    + " | ".join(f"{r.get(f'ours_chunk{c}_fwdbwd_ms', float('nan')):.3f}" for c in BWD_CHUNKS) + " |")
+                    + " | ".join(f"{r.get(f'ours_chunk{c}_fwdbwd_ms', float('nan')):.3f}" for c in BWD_CHUNKS) + " | "
+                    + " | ".join(f"{r.get(k, float('nan')):.3f}" for k in ["ours_unchecked_fwdbwd_ms"]
+                                 + [f"ours_{v}_unchecked_fwdbwd_ms" for v in BWD_VARIANTS]) + " |")
     srows = [f"| {n},{D},{S} | {r['floor_ms']:.4f} | {r['ref_ms']:.4f} | {r['ours_ms']:.4f} "
              f"({r['ref_ms'] / r['ours_ms']:.1f}x) | {r.get('mamba_ms', float('nan')):.4f} |"
              for r in result["step_shapes"] for n, D, S in [r["shape"]]]
@@ -221,8 +227,9 @@ def markdown(result: dict) -> str:
         f"{FWD_VARIANTS}",
         "", "| tracks,T,D,S | floor | exp floor | loop fwd | compiled fwd | " + " | ".join(f"{v} fwd" for v in FWD_VARIANTS)
         + " | best fwd | " + " | ".join(f"{v} fwd, check_finite=False" for v in FWD_VARIANTS) + " | loop fwd+bwd | compiled fwd+bwd | ours fwd+bwd (default CHUNK) | "
-        + " | ".join(f"CHUNK {c}" for c in BWD_CHUNKS) + " |",
-        "|---" * (9 + 2 * len(FWD_VARIANTS) + len(BWD_CHUNKS)) + "|", *rows,
+        + " | ".join(f"CHUNK {c}" for c in BWD_CHUNKS) + " | ours fwd+bwd, check_finite=False | "
+        + " | ".join(f"{v} fwd+bwd, check_finite=False" for v in BWD_VARIANTS) + " |",
+        "|---" * (10 + 2 * len(FWD_VARIANTS) + len(BWD_CHUNKS) + len(BWD_VARIANTS)) + "|", *rows,
         "", "One recurrent step, `selective_state_update` (ms; mamba-ssm's updates its state in place):", "",
         "| tracks,D,S | floor | PyTorch reference | ours (Triton) | mamba-ssm Triton |", "|---|---|---|---|---|",
         *srows])
@@ -271,7 +278,7 @@ def main() -> None:
         return fwd_sweep(args.out)
     if args.bwd_sweep:
         return bwd_sweep(args.out)
-    fwd_default, chunk_default = dict(ssm_triton.FWD), ssm_triton.CHUNK
+    fwd_default, chunk_default, bwd_default = dict(ssm_triton.FWD), ssm_triton.CHUNK, dict(ssm_triton.BWD)
     bw = bandwidth()
     try:
         er = exp_rate()
@@ -312,11 +319,18 @@ def main() -> None:
                 r[f"{name}_fwd_ms"] = ms(lambda f=fn, a=xs: f(*a), f"{name} fwd {r['shape']}")
             xg = inputs(n, T, D, S, grad=True)
             r[f"{name}_fwdbwd_ms"] = ms(lambda f=fn, a=xg: f(*a).sum().backward(), f"{name} fwd+bwd {r['shape']}")
-            if name == "ours":  # the backward's recompute span
+            if name == "ours":  # the backward's recompute span, its launch variants, and the kernels without the dt check
                 for c in BWD_CHUNKS:
                     ssm_triton.CHUNK = c
                     r[f"ours_chunk{c}_fwdbwd_ms"] = ms(lambda f=fn, a=xg: f(*a).sum().backward(), f"chunk {c}")
                 ssm_triton.CHUNK = chunk_default
+                r["ours_unchecked_fwdbwd_ms"] = ms(lambda f=fn, a=xg: f(*a, check_finite=False).sum().backward(),
+                                                   "unchecked fwd+bwd")
+                for v, opts in BWD_VARIANTS.items():
+                    ssm_triton.BWD.update({**bwd_default, **opts})
+                    r[f"ours_{v}_unchecked_fwdbwd_ms"] = ms(
+                        lambda f=fn, a=xg: f(*a, check_finite=False).sum().backward(), f"{v} fwd+bwd")
+                ssm_triton.BWD.update(bwd_default)
         result["shapes"].append(r)
         report()  # after every shape: a run cut short still leaves what it measured
 

@@ -37,7 +37,10 @@ CHUNK = 2
 # partial sums (summed by PyTorch after the launch) instead of atomic adds: at (512,16,512,64) every element of dA
 # is otherwise added to by all 512 tracks. benchmarks/ssm_scan.py --bwd-sweep times the options; in its H200 run
 # (2026-12-17) block_d 32 (this choice at S = 64), 2 warps and partials were fastest at 3 of 4 shapes.
-BWD = {"block_d": None, "num_warps": 2, "partials": True, "exp2": True}
+# paired: with CHUNK 2, the backward walks chunks and keeps each chunk's first state in registers (_bwd, PAIRED); off
+# until a GPU times it (benchmarks/ssm_scan.py --bwd-sweep): compiled for sm_90 it needs more registers
+# (benchmarks/ssm_kernel_resources.py).
+BWD = {"block_d": None, "num_warps": 2, "partials": True, "exp2": True, "paired": False}
 POISON = False  # tests set this: outputs start as NaN, so any element a kernel fails to write shows up
 
 
@@ -144,59 +147,94 @@ def _fwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, y_ptr, hlast_ptr, hc
 
 
 @triton.jit
+def _grad_step(g, dA_acc, dD_acc, hp, dAt, h, x, dt, Bt, row, A, Dv, C_ptr, dy_ptr, dx_ptr, ddt_ptr, dB_ptr, dC_ptr,
+               Dm, S, offs_d, md, offs_s, ms, blk, nblk, HAS_D: tl.constexpr, PARTIALS: tl.constexpr,
+               EXP2: tl.constexpr):
+    """One step t of the backward, given h_{t-1} (hp), exp(dt_t A) (dAt) and h_t (h) as (BLOCK_D, BLOCK_S) tiles and
+    dL/dh_t from the steps after t (g): writes dx_t, ddt_t and this program's dB_t, dC_t (partials or atomic adds),
+    adds to the dA and dD accumulators, and returns (dL/dh_{t-1}, dA_acc, dD_acc)."""
+    Ct = tl.load(C_ptr + row * S + offs_s, mask=ms, other=0.0).to(tl.float32)
+    dy = tl.load(dy_ptr + row * Dm + offs_d, mask=md, other=0.0).to(tl.float32)
+    g += dy[:, None] * Ct[None, :]  # dL/dh_t
+    dCt = tl.sum(h * dy[:, None], axis=0)
+    gB = tl.sum(g * Bt[None, :], axis=1)
+    dx = dt * gB
+    if HAS_D:
+        dx += Dv * dy
+        dD_acc += dy * x
+    tl.store(dx_ptr + row * Dm + offs_d, dx, mask=md)
+    gdA = g * dAt * hp
+    ddt = tl.sum(gdA * A, axis=1)
+    if EXP2:
+        ddt = ddt * 0.6931471805599453  # A here is A log2(e)
+    tl.store(ddt_ptr + row * Dm + offs_d, ddt + x * gB, mask=md)
+    dA_acc += gdA * dt[:, None]
+    dBt = tl.sum(g * (dt * x)[:, None], axis=0)
+    if PARTIALS:
+        tl.store(dC_ptr + (row * nblk + blk) * S + offs_s, dCt, mask=ms)
+        tl.store(dB_ptr + (row * nblk + blk) * S + offs_s, dBt, mask=ms)
+    else:
+        tl.atomic_add(dC_ptr + row * S + offs_s, dCt, mask=ms)
+        tl.atomic_add(dB_ptr + row * S + offs_s, dBt, mask=ms)
+    return g * dAt, dA_acc, dD_acc  # dL/dh_{t-1}
+
+
+@triton.jit
 def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, hck_ptr, dy_ptr, dhlast_ptr,
          dx_ptr, ddt_ptr, dA_ptr, dB_ptr, dC_ptr, dD_ptr, dh0_ptr,
          T, Dm, S, NCK,
          HAS_D: tl.constexpr, HAS_DHLAST: tl.constexpr, HAS_H0: tl.constexpr, CHUNK: tl.constexpr,
-         PARTIALS: tl.constexpr, EXP2: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr):
+         PARTIALS: tl.constexpr, EXP2: tl.constexpr, PAIRED: tl.constexpr, BLOCK_D: tl.constexpr,
+         BLOCK_S: tl.constexpr):
     """PARTIALS: dA_ptr is (tracks, D, S), dD_ptr (tracks, D), dB_ptr and dC_ptr (tracks, T, NBLK, S), one
     slice per program, written with plain stores; else dA (D, S), dD (D,), dB, dC (tracks, T, S), atomic adds.
-    HAS_H0: write dL/dh0 (a (tracks, D, S) state, as large as dA's partials); without an h0 nobody reads it."""
+    HAS_H0: write dL/dh0 (a (tracks, D, S) state, as large as dA's partials); without an h0 nobody reads it.
+    PAIRED (CHUNK 2 only): walk the chunks, not the steps: each chunk's start state is loaded once, its first step's
+    state and decay are computed once and kept in registers for both of its steps, so the backward computes one exp
+    per element and step (the step-by-step walk: 1.5) and loads one state per two steps (there: one per step)."""
     n, offs_d, offs_s, md, ms, m2, A, Dv, hoff = _tile(A_ptr, D_ptr, Dm, S, HAS_D, BLOCK_D, BLOCK_S)
     if EXP2:
-        A = A * 1.4426950408889634  # log2(e); ddt below multiplies back by ln(2)
+        A = A * 1.4426950408889634  # log2(e); _grad_step multiplies ddt back by ln(2)
     blk = tl.program_id(1)
     nblk = tl.num_programs(1)
     g = _state_or_zero(dhlast_ptr, hoff, m2, HAS_DHLAST, BLOCK_D, BLOCK_S)  # dL/dh_T from the last state
     dA_acc = tl.zeros((BLOCK_D, BLOCK_S), dtype=tl.float32)
     dD_acc = tl.zeros((BLOCK_D,), dtype=tl.float32)
-    for i in range(0, T):
-        t = T - 1 - i
-        c0 = (t // CHUNK) * CHUNK
-        # recompute h_{t-1}: from the chunk's stored start state, forward to t-1
-        hp = tl.load(hck_ptr + (n * NCK + t // CHUNK) * Dm * S + offs_d[:, None] * S + offs_s[None, :],
-                     mask=m2, other=0.0)
-        for u in range(c0, t):
-            xu, dtu, Bu = _inputs_at(x_ptr, dt_ptr, B_ptr, n * T + u, Dm, S, offs_d, md, offs_s, ms)
-            hp = _advance_fwd(hp, A, xu, dtu, Bu, EXP2)
-        row = n * T + t
-        x, dt, Bt = _inputs_at(x_ptr, dt_ptr, B_ptr, row, Dm, S, offs_d, md, offs_s, ms)
-        Ct = tl.load(C_ptr + row * S + offs_s, mask=ms, other=0.0).to(tl.float32)
-        dy = tl.load(dy_ptr + row * Dm + offs_d, mask=md, other=0.0).to(tl.float32)
-        dAt = _decay(A, dt, EXP2)
-        h = dAt * hp + (dt * x)[:, None] * Bt[None, :]
-        g += dy[:, None] * Ct[None, :]  # dL/dh_t
-        dCt = tl.sum(h * dy[:, None], axis=0)
-        gB = tl.sum(g * Bt[None, :], axis=1)
-        dx = dt * gB
-        if HAS_D:
-            dx += Dv * dy
-            dD_acc += dy * x
-        tl.store(dx_ptr + row * Dm + offs_d, dx, mask=md)
-        gdA = g * dAt * hp
-        ddt = tl.sum(gdA * A, axis=1)
-        if EXP2:
-            ddt = ddt * 0.6931471805599453  # A here is A log2(e)
-        tl.store(ddt_ptr + row * Dm + offs_d, ddt + x * gB, mask=md)
-        dA_acc += gdA * dt[:, None]
-        dBt = tl.sum(g * (dt * x)[:, None], axis=0)
-        if PARTIALS:
-            tl.store(dC_ptr + (row * nblk + blk) * S + offs_s, dCt, mask=ms)
-            tl.store(dB_ptr + (row * nblk + blk) * S + offs_s, dBt, mask=ms)
-        else:
-            tl.atomic_add(dC_ptr + row * S + offs_s, dCt, mask=ms)
-            tl.atomic_add(dB_ptr + row * S + offs_s, dBt, mask=ms)
-        g = g * dAt  # dL/dh_{t-1}
+    if PAIRED:
+        for ci in range(0, NCK):
+            c = NCK - 1 - ci
+            row0 = n * T + 2 * c
+            hs = tl.load(hck_ptr + (n * NCK + c) * Dm * S + offs_d[:, None] * S + offs_s[None, :], mask=m2, other=0.0)
+            x0, dt0, B0 = _inputs_at(x_ptr, dt_ptr, B_ptr, row0, Dm, S, offs_d, md, offs_s, ms)
+            d0 = _decay(A, dt0, EXP2)
+            h0 = d0 * hs + (dt0 * x0)[:, None] * B0[None, :]
+            if 2 * c + 1 < T:  # the chunk's second step (the last chunk of an odd T has none)
+                x1, dt1, B1 = _inputs_at(x_ptr, dt_ptr, B_ptr, row0 + 1, Dm, S, offs_d, md, offs_s, ms)
+                d1 = _decay(A, dt1, EXP2)
+                h1 = d1 * h0 + (dt1 * x1)[:, None] * B1[None, :]
+                g, dA_acc, dD_acc = _grad_step(g, dA_acc, dD_acc, h0, d1, h1, x1, dt1, B1, row0 + 1, A, Dv, C_ptr,
+                                               dy_ptr, dx_ptr, ddt_ptr, dB_ptr, dC_ptr, Dm, S, offs_d, md, offs_s, ms,
+                                               blk, nblk, HAS_D, PARTIALS, EXP2)
+            g, dA_acc, dD_acc = _grad_step(g, dA_acc, dD_acc, hs, d0, h0, x0, dt0, B0, row0, A, Dv, C_ptr, dy_ptr,
+                                           dx_ptr, ddt_ptr, dB_ptr, dC_ptr, Dm, S, offs_d, md, offs_s, ms, blk, nblk,
+                                           HAS_D, PARTIALS, EXP2)
+    else:
+        for i in range(0, T):
+            t = T - 1 - i
+            c0 = (t // CHUNK) * CHUNK
+            # recompute h_{t-1}: from the chunk's stored start state, forward to t-1
+            hp = tl.load(hck_ptr + (n * NCK + t // CHUNK) * Dm * S + offs_d[:, None] * S + offs_s[None, :],
+                         mask=m2, other=0.0)
+            for u in range(c0, t):
+                xu, dtu, Bu = _inputs_at(x_ptr, dt_ptr, B_ptr, n * T + u, Dm, S, offs_d, md, offs_s, ms)
+                hp = _advance_fwd(hp, A, xu, dtu, Bu, EXP2)
+            row = n * T + t
+            x, dt, Bt = _inputs_at(x_ptr, dt_ptr, B_ptr, row, Dm, S, offs_d, md, offs_s, ms)
+            dAt = _decay(A, dt, EXP2)
+            h = dAt * hp + (dt * x)[:, None] * Bt[None, :]
+            g, dA_acc, dD_acc = _grad_step(g, dA_acc, dD_acc, hp, dAt, h, x, dt, Bt, row, A, Dv, C_ptr, dy_ptr,
+                                           dx_ptr, ddt_ptr, dB_ptr, dC_ptr, Dm, S, offs_d, md, offs_s, ms, blk, nblk,
+                                           HAS_D, PARTIALS, EXP2)
     if HAS_H0:
         tl.store(dh0_ptr + hoff, g, mask=m2)
     if PARTIALS:
@@ -252,7 +290,8 @@ def bwd_launch(Dm: int, S: int, chunk: int, has_d: bool, has_dhlast: bool, has_h
     bd, bs = _blocks(Dm, S, tile=2048)
     bd = BWD["block_d"] or bd
     return bd, dict(HAS_D=has_d, HAS_DHLAST=has_dhlast, HAS_H0=has_h0, CHUNK=chunk, PARTIALS=BWD["partials"],
-                    EXP2=BWD["exp2"], BLOCK_D=bd, BLOCK_S=bs, num_warps=BWD["num_warps"])
+                    EXP2=BWD["exp2"], PAIRED=bool(BWD["paired"]) and chunk == 2, BLOCK_D=bd, BLOCK_S=bs,
+                    num_warps=BWD["num_warps"])
 
 
 def _backward(x, dt, A, B, C, D, hck, dy, dhlast, chunk: int, has_h0: bool):

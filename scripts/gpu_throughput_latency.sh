@@ -25,7 +25,7 @@ L="python3 benchmarks/p1_replan_latency.py --pairs runs/p1_pairs_val20.npz"
 step 50 60 lat_default $L --out $R/lat_default.json
 step 140 150 tt_b256_compiled $TT --steps 8 --batch-size 256 --compile
 step 35 45 tt_b256 $TT --steps 8 --batch-size 256
-step 90 150 ssm python3 benchmarks/ssm_scan.py --no-compile --out $R/ssm
+step 100 180 ssm python3 benchmarks/ssm_scan.py --no-compile --out $R/ssm
 step 60 100 planning_env python3 benchmarks/planning.py --device cuda --env-only --env-steps 200 --rounds 1 --vector-envs 1024 --out $R/planning
 step 150 170 tt_b512_compiled $TT --steps 8 --batch-size 512 --compile
 step 60 120 ssm_ncu ncu --clock-control none -k "regex:^_(fwd|bwd)$" --launch-skip 2 --launch-count 2 \

@@ -38,8 +38,9 @@ CHUNK = 2
 # is otherwise added to by all 512 tracks. benchmarks/ssm_scan.py --bwd-sweep times the options; in its H200 run
 # (2026-12-17) block_d 32 (this choice at S = 64), 2 warps and partials were fastest at 3 of 4 shapes.
 # paired: with CHUNK 2, the backward walks chunks and keeps each chunk's first state in registers (_bwd, PAIRED); off
-# until a GPU times it (benchmarks/ssm_scan.py --bwd-sweep): compiled for sm_90 it needs more registers
-# (benchmarks/ssm_kernel_resources.py).
+# until a GPU times it (benchmarks/ssm_scan.py's paired columns). Built for sm_90 (benchmarks/ssm_kernel_resources.py,
+# 2026-12-20) it spills at this block_d (456 B of stack); at block_d 16 it does not, and issues its loop in about
+# 222 us at (512,16,512,64) against about 245 us for the step-by-step walk here.
 BWD = {"block_d": None, "num_warps": 2, "partials": True, "exp2": True, "paired": False}
 POISON = False  # tests set this: outputs start as NaN, so any element a kernel fails to write shows up
 

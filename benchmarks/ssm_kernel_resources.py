@@ -14,9 +14,9 @@ are multiples of 16 marked as such). Per kernel it reports, from `cuobjdump -res
 - the instructions in the body of its loop over T (the outermost backward branch of the SASS; the backward's body
   holds its recompute loop once, which runs CHUNK - 1 times every CHUNK steps; the paired backward's loop walks
   chunks of 2 steps) and, for the scan kernels, the issue floor: body x trips x the launch's warps / (4 schedulers
-  x --sms x --ghz), the time the warp schedulers need to
-  issue the loop once per step at one instruction per clock each, stalls not counted. Against a measured time it
-  says whether a kernel is short of issue slots or stalled (benchmarks/ssm_scan.py times them on a GPU).
+  x --sms x --ghz), the time the warp schedulers need to issue the loop at one instruction per clock each, stalls
+  not counted. Against a measured time it says whether a kernel is short of issue slots or stalled
+  (benchmarks/ssm_scan.py times them on a GPU).
 
 Why: GPU time is scarce here, and registers, spills and barriers explain much of a kernel's speed before it runs.
 --sweep adds the channel-block x warp options of benchmarks/ssm_scan.py's launch sweeps. Writes
@@ -92,9 +92,9 @@ def compile_kernel(fn, sizes: dict[str, int], launch: dict, arch: int = 90) -> d
 
 def issue_floor_us(row: dict, shape, sms: int, ghz: float, paired: bool = False) -> float | None:
     """The issue floor of a scan kernel's loop at shape (see the module docstring), in microseconds; None for a
-    kernel without a loop over T (the one-step update). paired: the loop walks chunks of 2 steps (PAIRED)."""
+    kernel without a loop (the one-step update). paired: the loop walks chunks of 2 steps (PAIRED)."""
     n, T, D, _ = shape
-    if not row["loop_body"] or row["kernel"].startswith("one-step"):
+    if not row["loop_body"]:
         return None
     warps = n * triton.cdiv(D, row["block_d"]) * row["num_warps"]
     trips = triton.cdiv(T, 2) if paired else T

@@ -13,13 +13,14 @@ export OMP_NUM_THREADS=1
 t0=$(date +%s); R=$OUT/r; mkdir -p $R
 left() { echo $(( ${BUDGET:-400} - ($(date +%s) - t0) )); }
 log() { echo "[$(( $(date +%s) - t0 ))s] $*" | tee -a $R/timeline.txt; }
-pack() { tar -czf $OUT/r.tgz -C $OUT r && rm -rf $R; }
+snapshot() { tar -czf $OUT/r.tgz -C $OUT r; }
+pack() { snapshot && rm -rf $R; }
 trap pack EXIT
 # step NEED_S LIMIT_S NAME CMD...: run CMD (output to NAME.log) under LIMIT_S if NEED_S seconds are left
 step() { local need=$1 lim=$2 name=$3; shift 3; [ -z "${STEPS:-}" ] || [[ " $STEPS " == *" $name "* ]] || return 0
          [ "$(left)" -ge "$need" ] || { log "skip $name"; return; }
          timeout $lim "$@" > $R/$name.log 2>&1; log "$name rc=$?: $(grep -E '^\| small|mean|passed|failed' $R/$name.log | tail -2 | tr '\n' ' ')"
-         tar -czf $OUT/r.tgz -C $OUT r; }  # packed after every step: a call cut off at the device's limit keeps them
+         snapshot; }  # packed after every step: a call cut off at the device's limit keeps them
 log start
 TT="python3 benchmarks/train_throughput.py --preset small --out $R"
 L="python3 benchmarks/p1_replan_latency.py --pairs runs/p1_pairs_val20.npz"

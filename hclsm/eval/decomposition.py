@@ -12,6 +12,7 @@ objects scores near 0 on those frames.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 
 import numpy as np
@@ -51,10 +52,6 @@ def mean_best_overlap(true: np.ndarray, pred: np.ndarray, labels) -> float:
     return float(np.mean(ious)) if ious else float("nan")
 
 
-def _pairs(names: list[str]) -> list[tuple[str, str]]:
-    return [(a, b) for i, a in enumerate(names) for b in names[i + 1:]]
-
-
 def shared_slots(true: np.ndarray, pred: np.ndarray, labels: dict) -> list[str]:
     """The pairs of objects ("a+b", names from `labels`: {label: name}, in that order) whose majority segment in
     `pred` is the same one; objects absent from `true` are left out."""
@@ -64,7 +61,7 @@ def shared_slots(true: np.ndarray, pred: np.ndarray, labels: dict) -> list[str]:
         if seg.size:
             vals, counts = np.unique(seg, return_counts=True)
             major[name] = vals[counts.argmax()]
-    return [f"{a}+{b}" for a, b in _pairs(list(major)) if major[a] == major[b]]
+    return [f"{a}+{b}" for a, b in itertools.combinations(major, 2) if major[a] == major[b]]
 
 
 @torch.no_grad()
@@ -77,7 +74,7 @@ def evaluate(model, clips, frames: int = 200, seed: int = 0) -> dict:
     rows = rng.choice(len(clips.arrays["env_state"]), size=min(frames, len(clips.arrays["env_state"])), replace=False)
     aris, mbos, alive_counts, merged = [], [], [], []
     names = {pusht_sim.GOAL: "goal", pusht_sim.BLOCK: "block", pusht_sim.AGENT: "agent"}
-    shared = {f"{a}+{b}": 0 for a, b in _pairs(list(names.values()))}
+    shared = {f"{a}+{b}": 0 for a, b in itertools.combinations(names.values(), 2)}
     dev = next(model.parameters()).device
     for r in rows:
         f = torch.from_numpy(np.array(clips.frames[r])).permute(2, 0, 1)[None, None].to(dev)  # a writable copy

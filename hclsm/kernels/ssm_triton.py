@@ -100,9 +100,16 @@ def _decay(A, dt, EXP2: tl.constexpr):
 
 
 @triton.jit
+def _advance_decay(h, A, x, dt, Bt, EXP2: tl.constexpr):
+    """(h_t, exp(dt_t A)): _advance with A scaled by log2(e) where EXP2, and the decay it used (the backward's)."""
+    d = _decay(A, dt, EXP2)
+    return d * h + (dt * x)[:, None] * Bt[None, :], d
+
+
+@triton.jit
 def _advance_fwd(h, A, x, dt, Bt, EXP2: tl.constexpr):
     """_advance, with A scaled by log2(e) where EXP2."""
-    return _decay(A, dt, EXP2) * h + (dt * x)[:, None] * Bt[None, :]
+    return _advance_decay(h, A, x, dt, Bt, EXP2)[0]
 
 
 @triton.jit
@@ -207,12 +214,10 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, hck_ptr, dy_ptr, dhlast_ptr,
             row0 = n * T + 2 * c
             hs = tl.load(hck_ptr + (n * NCK + c) * Dm * S + offs_d[:, None] * S + offs_s[None, :], mask=m2, other=0.0)
             x0, dt0, B0 = _inputs_at(x_ptr, dt_ptr, B_ptr, row0, Dm, S, offs_d, md, offs_s, ms)
-            d0 = _decay(A, dt0, EXP2)
-            h0 = d0 * hs + (dt0 * x0)[:, None] * B0[None, :]
+            h0, d0 = _advance_decay(hs, A, x0, dt0, B0, EXP2)
             if 2 * c + 1 < T:  # the chunk's second step (the last chunk of an odd T has none)
                 x1, dt1, B1 = _inputs_at(x_ptr, dt_ptr, B_ptr, row0 + 1, Dm, S, offs_d, md, offs_s, ms)
-                d1 = _decay(A, dt1, EXP2)
-                h1 = d1 * h0 + (dt1 * x1)[:, None] * B1[None, :]
+                h1, d1 = _advance_decay(h0, A, x1, dt1, B1, EXP2)
                 g, dA_acc, dD_acc = _grad_step(g, dA_acc, dD_acc, h0, d1, h1, x1, dt1, B1, row0 + 1, A, Dv, C_ptr,
                                                dy_ptr, dx_ptr, ddt_ptr, dB_ptr, dC_ptr, Dm, S, offs_d, md, offs_s, ms,
                                                blk, nblk, HAS_D, PARTIALS, EXP2)
@@ -231,8 +236,7 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, hck_ptr, dy_ptr, dhlast_ptr,
                 hp = _advance_fwd(hp, A, xu, dtu, Bu, EXP2)
             row = n * T + t
             x, dt, Bt = _inputs_at(x_ptr, dt_ptr, B_ptr, row, Dm, S, offs_d, md, offs_s, ms)
-            dAt = _decay(A, dt, EXP2)
-            h = dAt * hp + (dt * x)[:, None] * Bt[None, :]
+            h, dAt = _advance_decay(hp, A, x, dt, Bt, EXP2)
             g, dA_acc, dD_acc = _grad_step(g, dA_acc, dD_acc, hp, dAt, h, x, dt, Bt, row, A, Dv, C_ptr, dy_ptr,
                                            dx_ptr, ddt_ptr, dB_ptr, dC_ptr, Dm, S, offs_d, md, offs_s, ms, blk, nblk,
                                            HAS_D, PARTIALS, EXP2)

@@ -20,11 +20,15 @@ from hclsm.training.checkpoint import CheckpointError
 from hclsm.training.fit_block_dynamics import episodes_of, fit, held_out_errors, main, windows
 from hclsm.world_model.block_dynamics import (
     DEFAULT_BLOCK_DYNAMICS,
+    WALL_HIGH,
+    WALL_LOW,
     BlockDynamics,
     BlockDynamicsConfig,
     BlockPath,
     load_block_dynamics,
     save_block_dynamics,
+    wall_clearance,
+    wall_inputs,
 )
 
 
@@ -112,6 +116,31 @@ def test_a_compiled_step_rolls_out_the_same_poses_and_compiles_twice_for_every_b
         torch.testing.assert_close(model.rollout(*case(6)), eager[6])  # eager from then on, no second warning
 
 
+def test_wall_inputs_see_the_nearest_walls_the_same_way_from_every_side():
+    """gym_pusht's table is square and its walls symmetric, so a pose turned a quarter about the table's centre
+    faces the same walls: the block-frame wall inputs do not change. Clearances by hand: the T flat (bar up, stem
+    down its y axis) at x = 80 has its bar's left end 60 px right of x = 20, 13 px from the left wall's face."""
+    centre = (WALL_LOW + WALL_HIGH) / 2
+    rng = np.random.default_rng(3)
+    poses = torch.tensor(np.c_[rng.uniform(0, 512, (50, 2)), rng.uniform(-np.pi, np.pi, 50)], dtype=torch.float64)
+    turned = poses.clone()  # (x, y) -> (c - (y - c), c + (x - c)), angle + pi / 2: the world turned a quarter
+    turned[:, 0], turned[:, 1] = centre - (poses[:, 1] - centre), centre + (poses[:, 0] - centre)
+    turned[:, 2] += math.pi / 2
+    torch.testing.assert_close(wall_inputs(turned), wall_inputs(poses))
+    torch.testing.assert_close(wall_clearance(turned), wall_clearance(poses))
+    flat = torch.tensor([80.0, 256.0, 0.0], dtype=torch.float64)
+    assert wall_clearance(flat).item() == pytest.approx(80.0 - 60.0 - WALL_LOW)
+    through = torch.tensor([500.0, 256.0, 0.0], dtype=torch.float64)
+    assert wall_clearance(through).item() == pytest.approx(WALL_HIGH - 560.0)  # the bar's end 56 px through
+    x = wall_inputs(flat)
+    # the left wall's normal, +x, at 13 of the 90 px over which it fades; the bottom wall's too far to show
+    torch.testing.assert_close(x[:4], torch.tensor([1.0 - 13.0 / 90.0, 0.0, 0.0, 0.0], dtype=torch.float64))
+    assert (wall_inputs(torch.tensor([256.0, 200.0, 0.7], dtype=torch.float64))[:4] == 0).all()  # mid-table
+    # a wall-blind file keeps its 14 inputs; the wall-aware network takes 34
+    assert BlockDynamics(BlockDynamicsConfig(hidden=8, layers=1)).mlp[0].in_features == 14
+    assert BlockDynamics(BlockDynamicsConfig(hidden=8, layers=1, walls=True)).mlp[0].in_features == 34
+
+
 def test_block_dynamics_learn_pushes_on_tiny_data(tiny_dataset):
     """On the 6-episode dataset, 400 steps take the one-step error of pushed steps well under copy-last's
     (the untrained model is copy-last exactly: its output layer starts at zero)."""
@@ -138,10 +167,11 @@ def test_fit_cli_reads_a_states_only_dataset(tmp_path):
               "--no-images", "--policy-mix", "pusher=1"])
     out = tmp_path / "bd.pt"
     record = main(["--data", str(data), "--out", str(out), "--steps", "10", "--hidden", "16", "--layers", "1",
-                   "--eval-every", "10"])
+                   "--eval-every", "10", "--walls"])
     assert record["train_windows"] > 0
     assert not (data / "hclsm_cache").exists()  # nothing decoded
-    assert load_block_dynamics(out).fit_record["steps"] == 10
+    model = load_block_dynamics(out)
+    assert model.fit_record["steps"] == 10 and model.cfg.walls
 
 
 def test_fit_cli_writes_a_file_that_loads_and_refuses_bad_input(tiny_dataset, tmp_path):

@@ -76,3 +76,21 @@ def test_decomposition_reports_its_spread_and_the_frames_where_objects_share_a_s
     assert np.isnan(res["fg_ari_frames_not_sharing"])
     assert set(res["frames_sharing_a_slot"]) == {"goal+block", "goal+agent", "block+agent"}
     assert max(res["frames_sharing_a_slot"].values()) <= 8 and sum(res["frames_sharing_a_slot"].values()) >= 8
+
+
+def test_prediction_probe_fit_on_imagined_states_runs_beside_the_posterior_probe(dream_checkpoint, tiny_dataset):
+    """Both probe fits give finite errors at every horizon on the same starts (the copy-last column is the same
+    for both), and an unknown fit is refused by name."""
+    from hclsm.data.clips import PushTClips
+    from hclsm.eval.prediction import HORIZONS, evaluate
+    from hclsm.training.checkpoint import load_model
+
+    model, clips = load_model(dream_checkpoint), PushTClips.open(tiny_dataset[0])
+    train, val = clips.split(0.34, seed=0)
+    runs = {fit: evaluate(model, train, val, starts=4, probe_frames=52, probe_fit=fit) for fit in ("posterior", "imagined")}
+    for h in ("0", *map(str, HORIZONS)):
+        assert all(np.isfinite(r[h]["model_pos"]) for r in runs.values())
+    assert runs["posterior"]["25"]["copy_pos"] == runs["imagined"]["25"]["copy_pos"]  # the same starts
+    assert runs["posterior"]["25"]["model_pos"] != runs["imagined"]["25"]["model_pos"]  # a different probe
+    with pytest.raises(ValueError, match="probe_fit must be 'posterior' or 'imagined', got 'slots'"):
+        evaluate(model, train, val, probe_fit="slots")

@@ -48,6 +48,25 @@ def _context_features(model, clips, picks, context: int) -> tuple[np.ndarray, np
     return np.stack(feats), np.stack(states)
 
 
+@torch.no_grad()
+def _imagined_features(model, clips, picks, context: int, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+    """Features of the posterior after `context` frames and of the `horizon` states imagined from it under the
+    recorded actions, at each (episode, start), with the true env_state of each: (P * (horizon + 1), f), (.., 10)."""
+    feats, states = [], []
+    dev = next(model.parameters()).device
+    for e, s in picks:
+        ep = clips.episode(e)
+        f = torch.from_numpy(ep["frames"][s:s + context]).permute(0, 3, 1, 2)[None].to(dev)
+        acts = model.normalizer.normalize(torch.from_numpy(ep["action"][s:s + context + horizon - 1]).double())
+        acts = acts.float()[None].to(dev)
+        st = model.observe(f, acts[:, : context - 1])
+        traj = model.imagine(st, acts[:, context - 1:])
+        feats += [model._features(st.slots, st.alive).float().cpu().numpy(),
+                  model._features(traj.slots[0], traj.alive[0]).float().cpu().numpy()]
+        states.append(ep["env_state"][s + context - 1:s + context + horizon])
+    return np.concatenate(feats), np.concatenate(states)
+
+
 def fit_ridge(x: np.ndarray, y: np.ndarray, lam: float = 1e-2):
     mu, sd = x.mean(0), x.std(0)
     sd = np.maximum(sd, 0.05 * sd.mean() + 1e-8)  # near-constant features must not blow up off-distribution
@@ -77,13 +96,25 @@ def _latent_errors(imagined: torch.Tensor, copy: torch.Tensor, post: torch.Tenso
 
 
 @torch.no_grad()
-def evaluate(model, train, val, context: int = 3, starts: int = 100, probe_frames: int = 600, seed: int = 0) -> dict:
+def evaluate(model, train, val, context: int = 3, starts: int = 100, probe_frames: int = 600, seed: int = 0,
+             probe_fit: str = "posterior") -> dict:
+    """probe_fit: "posterior" fits the probe on training posteriors only (the protocol's probe); "imagined" on
+    training posteriors and the states imagined from them over 1..25 steps (probe_frames // 26 starts), so that the
+    probe is not asked to read slots unlike any it was fit on."""
+    if probe_fit not in ("posterior", "imagined"):
+        raise ValueError(f"probe_fit must be 'posterior' or 'imagined', got {probe_fit!r}")
     rng = np.random.default_rng(seed)
+    H = max(HORIZONS)
     train_picks = [(int(e), st) for e in train.episodes for st in range(int(train.ep_len[e]) - context + 1)]
     train_picks = [train_picks[i] for i in rng.choice(len(train_picks), min(probe_frames, len(train_picks)), False)]
-    x, states = _context_features(model, train, train_picks, context)
+    if probe_fit == "posterior":
+        x, states = _context_features(model, train, train_picks, context)
+    else:  # its own draw, so that the validation starts below are the posterior probe's
+        fit_rng = np.random.default_rng([seed, 1])
+        long = [(int(e), st) for e in train.episodes for st in range(int(train.ep_len[e]) - context - H + 1)]
+        n = min(max(1, probe_frames // (H + 1)), len(long))
+        x, states = _imagined_features(model, train, [long[i] for i in fit_rng.choice(len(long), n, False)], context, H)
     probe = fit_ridge(x, _target(states))
-    H = max(HORIZONS)
     cands = [(int(e), s) for e in val.episodes for s in range(int(val.ep_len[e]) - context - H + 1)]
     if not cands:
         raise ValueError(f"validation episodes are shorter than context + {H} steps")
@@ -139,12 +170,16 @@ def main(argv=None) -> None:
     p.add_argument("--data", required=True, help="dataset with observation.environment_state")
     p.add_argument("--checkpoint", default=None)
     p.add_argument("--starts", type=int, default=100)
+    p.add_argument("--probe-fit", choices=("posterior", "imagined"), default="posterior",
+                   help="what the ridge probe is fit on: training posteriors (default), or those and the states "
+                        "imagined from them over 1..25 steps")
     p.add_argument("--val-fraction", type=float, default=0.1)
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     args = p.parse_args(argv)
     clips = PushTClips.open(args.data)
     train, val = clips.split(args.val_fraction, seed=0)
-    print(json.dumps(evaluate(load_model(args.checkpoint, args.device), train, val, starts=args.starts), indent=2))
+    print(json.dumps(evaluate(load_model(args.checkpoint, args.device), train, val, starts=args.starts,
+                                     probe_fit=args.probe_fit), indent=2))
 
 
 if __name__ == "__main__":

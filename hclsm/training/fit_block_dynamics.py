@@ -33,7 +33,12 @@ from hclsm.training.minibatch_fit import (
     plot_history,
     train_and_val,
 )
-from hclsm.world_model.block_dynamics import BlockDynamics, BlockDynamicsConfig, save_block_dynamics
+from hclsm.world_model.block_dynamics import (
+    BlockDynamics,
+    BlockDynamicsConfig,
+    save_block_dynamics,
+    wall_clearance,
+)
 
 
 def episodes_of(clips) -> list[dict[str, torch.Tensor]]:
@@ -83,10 +88,14 @@ def held_out_errors(model: BlockDynamics, one: dict, long: dict) -> dict:
     p1 = rollout(model, one)[:, 0]
     true1, start1 = one["block"][:, 1], one["block"][:, 0]
     pushed = (true1 - start1).abs().amax(-1) > 1e-3
+    at_wall = pushed & (torch.minimum(wall_clearance(start1), wall_clearance(true1)) < 3.0)
     p25 = rollout(model, long)[:, -1]
     true25, start25 = long["block"][:, -1], long["block"][:, 0]
     return {"step1_px": pose_distance(p1[pushed], true1[pushed]).mean().item(),
             "step1_copy_px": pose_distance(start1[pushed], true1[pushed]).mean().item(),
+            # pushed steps that start or end with the T within 3 px of a wall or through it
+            "step1_wall_px": pose_distance(p1[at_wall], true1[at_wall]).mean().item() if at_wall.any() else float("nan"),
+            "step1_wall_frac": at_wall.float().sum().item() / max(int(pushed.sum()), 1),
             "step25_px": pose_distance(p25, true25).mean().item(),
             "step25_copy_px": pose_distance(start25, true25).mean().item(),
             # steps the contact mask holds still although the block moved (the model cannot mend these)
@@ -107,7 +116,8 @@ def fit(model: BlockDynamics, w: dict, steps: int, batch: int = 256, lr: float =
 
 
 def plot_errors(path: Path, history: list[dict]) -> None:
-    curves = [("step1_px", "1 step", "-o", "step1_copy_px"), ("step25_px", "25 steps", "-s", "step25_copy_px")]
+    curves = [("step1_px", "1 step", "-o", "step1_copy_px"), ("step1_wall_px", "1 step, T at a wall", "-^", None),
+              ("step25_px", "25 steps", "-s", "step25_copy_px")]
     plot_history(path, history, curves, "block dynamics under the recorded agent, held-out episodes",
                  "held-out keypoint error (px)")
 
@@ -126,6 +136,7 @@ def main(argv=None) -> dict:
     p.add_argument("--unroll", type=int, default=8, help="env steps per training rollout")
     p.add_argument("--hidden", type=int, default=BlockDynamicsConfig.hidden)
     p.add_argument("--layers", type=int, default=BlockDynamicsConfig.layers)
+    p.add_argument("--walls", action="store_true", help="give the network the two nearest walls (BlockDynamicsConfig.walls)")
     p.add_argument("--device", default="cpu", help="where to train (cuda: the windows and the model go there); "
                    "the file written is the same either way, loaded on the CPU")
     args = p.parse_args(argv)
@@ -147,7 +158,7 @@ def main(argv=None) -> dict:
         raise SystemExit(f"error: {e}") from None
     w, one, long = ({k: v.to(device) for k, v in d.items()} for d in (w, one, long))
     torch.manual_seed(args.seed)
-    model = BlockDynamics(BlockDynamicsConfig(hidden=args.hidden, layers=args.layers)).to(device)
+    model = BlockDynamics(BlockDynamicsConfig(hidden=args.hidden, layers=args.layers, walls=args.walls)).to(device)
     on_step, history, bar = evaluated_progress(
         model, args.steps, args.eval_every, lambda: held_out_errors(model, one, long), "fit_block_dynamics",
         lambda h, loss: {"loss": f"{loss:.4f}", "step1": f"{h['step1_px']:.2f}px", "step25": f"{h['step25_px']:.1f}px"})
@@ -160,7 +171,7 @@ def main(argv=None) -> dict:
     save_block_dynamics(model.cpu(), out, record)
     plot_errors(out.with_suffix(".png"), history)
     print(f"held-out keypoint error: 1 pushed step {h['step1_px']:.2f} px (copy-last {h['step1_copy_px']:.2f}), "
-          f"25 steps {h['step25_px']:.1f} px (copy-last {h['step25_copy_px']:.1f}); pushes the contact mask misses "
+          f"at a wall {h['step1_wall_px']:.2f} px, 25 steps {h['step25_px']:.1f} px (copy-last {h['step25_copy_px']:.1f}); pushes the contact mask misses "
           f"{100 * h['missed_push_frac']:.1f}%; wrote {out} and {out.with_suffix('.png')} in {time.time() - t0:.0f} s")
     return record
 

@@ -7,7 +7,10 @@ steps), and its next pose is a function of its pose and of the agent's motion ov
 This module learns that function. An MLP in the block's own frame maps the agent's positions at t-1, t,
 t+1, its action target at t, and the T's points nearest the agent, to the block's displacement over the
 step. The displacement is zero unless the agent comes within `contact_px` of the T: it cannot move a block
-it does not touch. In the block frame one push is the same function wherever on the table it happens.
+it does not touch. In the block frame one push is the same function wherever on the table it happens, except
+against a wall: gym_pusht's walls stop the T, and the kinematic agent can also push it through them (P1 goals
+with the block beyond the table's edge exist). With `walls=True` the network also sees the two nearest walls in
+the block frame (`wall_inputs`).
 
 Planners pair it with the agent dynamics (hclsm.world_model.agent_dynamics: the agent's exact path under
 the imagined actions) and the state reader (the present block pose): `BlockPath` is what the costs call.
@@ -24,7 +27,7 @@ from pathlib import Path
 import torch
 import torch.nn as nn
 
-from hclsm.geometry import from_block_frame, tee_distance, tee_nearest, to_block_frame
+from hclsm.geometry import from_block_frame, tee_distance, tee_keypoints, tee_nearest, to_block_frame
 
 FORMAT = "hclsm-block-dynamics-v1"
 DEFAULT_BLOCK_DYNAMICS = Path(__file__).resolve().parents[2] / "checkpoints" / "block_dynamics.pt"
@@ -33,6 +36,10 @@ DEFAULT_BLOCK_DYNAMICS = Path(__file__).resolve().parents[2] / "checkpoints" / "
 # its recipe) is kept beside its results in benchmarks/results/default_2026-12-17/p2_session15/
 DEFAULT_ENSEMBLE = tuple(DEFAULT_BLOCK_DYNAMICS.with_name(f"block_dynamics_finepush_s{i}.pt") for i in range(3))
 UNIT_PX = 60.0  # half the T's bar: positions and displacements are learned in these units, angles as arc at this radius
+# gym_pusht's walls are segments of radius 2 at x, y = 5 and 506 px: their faces on the table's side
+WALL_LOW, WALL_HIGH = 7.0, 504.0
+# clearances beyond this (px) say nothing more: a wall farther than the T is long cannot be touched in one step
+WALL_CLIP_PX = 90.0
 
 
 @dataclass
@@ -42,6 +49,10 @@ class BlockDynamicsConfig:
     # the agent's centre within this of the T's surface at t, t+1 or between them: the step may move the block.
     # The agent's radius is 15 px; the margin covers a corner the segment p_t -> p_t+1 cuts
     contact_px: float = 22.0
+    # the two nearest walls as inputs (their normals and the T's corners' clearances to them, in the block frame).
+    # Why: 30% of val20 / val20b's pushed steps have the T within 3 px of a wall or through it, and there the
+    # wall-blind fit was 5.6 px off against 2.1 elsewhere (session 28). False: files fitted before keep 14 inputs
+    walls: bool = False
 
 
 class BlockDynamics(nn.Module):
@@ -50,7 +61,8 @@ class BlockDynamics(nn.Module):
     def __init__(self, cfg: BlockDynamicsConfig | None = None):
         super().__init__()
         self.cfg = cfg = cfg or BlockDynamicsConfig()
-        dims = [14] + [cfg.hidden] * cfg.layers  # 4 points, 2 nearest T points and distances (displacement)
+        # 4 points, 2 nearest T points and distances; with walls, 2 x (normal + 8 corner clearances)
+        dims = [14 + 20 * cfg.walls] + [cfg.hidden] * cfg.layers
         layers: list[nn.Module] = []
         for i, o in zip(dims[:-1], dims[1:], strict=True):
             layers += [nn.Linear(i, o), nn.SiLU()]
@@ -86,7 +98,8 @@ class BlockDynamics(nn.Module):
         # where the agent meets the T decides the push; the network gets it, not only raw coordinates
         near, dist = tee_nearest(local[..., 1:3, :])  # (..., 2, 2), (..., 2) at t and t+1
         touching = torch.minimum(dist.amin(-1), tee_distance(local[..., 4, :])) < self.cfg.contact_px
-        return torch.cat([local[..., :4, :].flatten(-2), near.flatten(-2), dist], -1) / UNIT_PX, touching
+        x = torch.cat([local[..., :4, :].flatten(-2), near.flatten(-2), dist], -1) / UNIT_PX
+        return (torch.cat([x, wall_inputs(block)], -1) if self.cfg.walls else x), touching
 
     def contact(self, block, p_prev, p_now, p_next, action) -> torch.Tensor:
         """(...,) bool: the step may move the block (arguments as forward's)."""
@@ -120,6 +133,38 @@ class BlockDynamics(nn.Module):
             q, p = p, nxt
             out.append(b)
         return torch.stack(out, 1)
+
+
+def _corner_clearances(block: torch.Tensor) -> torch.Tensor:
+    """(..., 3) block pose px -> (..., 4, 8): each T corner's distance (px) to the face of the walls x = low,
+    x = high, y = low, y = high; negative where the corner is through the wall."""
+    kp = tee_keypoints(block)  # (..., 8, 2) world px
+    return torch.stack([kp[..., 0] - WALL_LOW, WALL_HIGH - kp[..., 0], kp[..., 1] - WALL_LOW, WALL_HIGH - kp[..., 1]], -2)
+
+
+def wall_clearance(block: torch.Tensor) -> torch.Tensor:
+    """(..., 3) block pose px -> (...,) the T's clearance to the nearest wall, px (negative: through it)."""
+    return _corner_clearances(block).amin((-2, -1))
+
+
+def wall_inputs(block: torch.Tensor) -> torch.Tensor:
+    """(..., 3) block pose px -> (..., 20): for the two walls nearest the T, nearest first, the wall's inward normal
+    in the block frame (2), scaled from 1 at the wall to 0 at WALL_CLIP_PX from it, and the clearance of each of the
+    T's 8 corners to its face (8; negative: through it), in UNIT_PX, clipped to WALL_CLIP_PX. In the block frame, like the other inputs, so that one push against a
+    wall is the same function whichever wall it is."""
+    clear = _corner_clearances(block)  # (..., 4 walls, 8 corners)
+    near_clear, nearest = clear.amin(-1).topk(2, dim=-1, largest=False)  # (..., 2) each
+    clear = clear.gather(-2, nearest[..., None].expand(*nearest.shape, 8)).clamp(-WALL_CLIP_PX, WALL_CLIP_PX)
+    # a wall's normal fades to 0 as the T moves WALL_CLIP_PX away from it: far from every wall the inputs are
+    # constant, so the network's function there is the wall-blind one (with bare normals, which wall is "nearest"
+    # jumps about mid-table, and the fit was 10% worse on pushes away from the walls; session 28)
+    weight = (1.0 - near_clear / WALL_CLIP_PX).clamp(0.0, 1.0)[..., None]  # (..., 2, 1)
+    # inward normals of the walls x = low, x = high, y = low, y = high, turned into the block frame
+    c, s = torch.cos(block[..., 2:3]), torch.sin(block[..., 2:3])
+    normals = torch.stack([torch.cat([c, -s], -1), torch.cat([-c, s], -1),
+                           torch.cat([s, c], -1), torch.cat([-s, -c], -1)], -2)  # (..., 4, 2)
+    normals = normals.gather(-2, nearest[..., None].expand(*nearest.shape, 2)) * weight
+    return torch.cat([normals.flatten(-2), clear.flatten(-2) / UNIT_PX], -1)
 
 
 @dataclass

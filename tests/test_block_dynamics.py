@@ -136,6 +136,8 @@ def test_wall_inputs_see_the_nearest_walls_the_same_way_from_every_side():
     # the left wall's normal, +x, at 13 of the 90 px over which it fades; the bottom wall's too far to show
     torch.testing.assert_close(x[:4], torch.tensor([1.0 - 13.0 / 90.0, 0.0, 0.0, 0.0], dtype=torch.float64))
     assert (wall_inputs(torch.tensor([256.0, 200.0, 0.7], dtype=torch.float64))[:4] == 0).all()  # mid-table
+    near = wall_inputs(flat, range_px=10.0)  # 13 px is out of a 10 px range: no normal, clearances clipped at 10
+    assert (near[:4] == 0).all() and near[4:].max().item() == pytest.approx(10.0 / 60.0)
     # a wall-blind file keeps its 14 inputs; the wall-aware network takes 34
     assert BlockDynamics(BlockDynamicsConfig(hidden=8, layers=1)).mlp[0].in_features == 14
     assert BlockDynamics(BlockDynamicsConfig(hidden=8, layers=1, walls=True)).mlp[0].in_features == 34
@@ -186,6 +188,8 @@ def test_fit_cli_writes_a_file_that_loads_and_refuses_bad_input(tiny_dataset, tm
         main(["--data", str(tiny_dataset[0]), "--out", str(tmp_path / "x.pt"), "--unroll", "0"])
     with pytest.raises(SystemExit, match="use --unroll below the episode length"):
         main(["--data", str(tiny_dataset[0]), "--out", str(tmp_path / "x.pt"), "--unroll", "500"])
+    with pytest.raises(SystemExit, match="--wall-range-px 0.0: must be > 0"):
+        main(["--data", str(tiny_dataset[0]), "--out", str(tmp_path / "x.pt"), "--walls", "--wall-range-px", "0"])
     with pytest.raises(SystemExit, match="--device gpu0"):
         main(["--data", str(tiny_dataset[0]), "--out", str(tmp_path / "x.pt"), "--device", "gpu0"])
     if not torch.cuda.is_available():

@@ -137,10 +137,14 @@ def main(argv=None) -> dict:
     p.add_argument("--hidden", type=int, default=BlockDynamicsConfig.hidden)
     p.add_argument("--layers", type=int, default=BlockDynamicsConfig.layers)
     p.add_argument("--walls", action="store_true", help="give the network the two nearest walls (BlockDynamicsConfig.walls)")
+    p.add_argument("--wall-range-px", type=float, default=BlockDynamicsConfig.wall_range_px,
+                   help="with --walls: how near a wall must come to show in the inputs")
     p.add_argument("--device", default="cpu", help="where to train (cuda: the windows and the model go there); "
                    "the file written is the same either way, loaded on the CPU")
     args = p.parse_args(argv)
     check_at_least_one(args, "steps", "unroll", "batch", "eval_every", "hidden", "layers")
+    if args.wall_range_px <= 0:
+        raise SystemExit(f"error: --wall-range-px {args.wall_range_px}: must be > 0 (px)")
     try:  # before the data are read: a bad device should not cost their loading
         device = torch.device(args.device)
     except RuntimeError as e:
@@ -158,7 +162,8 @@ def main(argv=None) -> dict:
         raise SystemExit(f"error: {e}") from None
     w, one, long = ({k: v.to(device) for k, v in d.items()} for d in (w, one, long))
     torch.manual_seed(args.seed)
-    model = BlockDynamics(BlockDynamicsConfig(hidden=args.hidden, layers=args.layers, walls=args.walls)).to(device)
+    model = BlockDynamics(BlockDynamicsConfig(hidden=args.hidden, layers=args.layers, walls=args.walls,
+                                              wall_range_px=args.wall_range_px)).to(device)
     on_step, history, bar = evaluated_progress(
         model, args.steps, args.eval_every, lambda: held_out_errors(model, one, long), "fit_block_dynamics",
         lambda h, loss: {"loss": f"{loss:.4f}", "step1": f"{h['step1_px']:.2f}px", "step25": f"{h['step25_px']:.1f}px"})

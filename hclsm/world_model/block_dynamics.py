@@ -38,8 +38,6 @@ DEFAULT_ENSEMBLE = tuple(DEFAULT_BLOCK_DYNAMICS.with_name(f"block_dynamics_finep
 UNIT_PX = 60.0  # half the T's bar: positions and displacements are learned in these units, angles as arc at this radius
 # gym_pusht's walls are segments of radius 2 at x, y = 5 and 506 px: their faces on the table's side
 WALL_LOW, WALL_HIGH = 7.0, 504.0
-# clearances beyond this (px) say nothing more: a wall farther than the T is long cannot be touched in one step
-WALL_CLIP_PX = 90.0
 
 
 @dataclass
@@ -53,6 +51,9 @@ class BlockDynamicsConfig:
     # Why: 30% of val20 / val20b's pushed steps have the T within 3 px of a wall or through it, and there the
     # wall-blind fit was 5.6 px off against 2.1 elsewhere (session 28). False: files fitted before keep 14 inputs
     walls: bool = False
+    # how near (px) a wall must come to show in the inputs: beyond it a wall's normal is 0 and the clearances are
+    # clipped, so there the network sees what it sees mid-table (session 28 measured 90; see MODEL_CARD.md)
+    wall_range_px: float = 90.0
 
 
 class BlockDynamics(nn.Module):
@@ -99,7 +100,7 @@ class BlockDynamics(nn.Module):
         near, dist = tee_nearest(local[..., 1:3, :])  # (..., 2, 2), (..., 2) at t and t+1
         touching = torch.minimum(dist.amin(-1), tee_distance(local[..., 4, :])) < self.cfg.contact_px
         x = torch.cat([local[..., :4, :].flatten(-2), near.flatten(-2), dist], -1) / UNIT_PX
-        return (torch.cat([x, wall_inputs(block)], -1) if self.cfg.walls else x), touching
+        return (torch.cat([x, wall_inputs(block, self.cfg.wall_range_px)], -1) if self.cfg.walls else x), touching
 
     def contact(self, block, p_prev, p_now, p_next, action) -> torch.Tensor:
         """(...,) bool: the step may move the block (arguments as forward's)."""
@@ -147,18 +148,17 @@ def wall_clearance(block: torch.Tensor) -> torch.Tensor:
     return _corner_clearances(block).amin((-2, -1))
 
 
-def wall_inputs(block: torch.Tensor) -> torch.Tensor:
+def wall_inputs(block: torch.Tensor, range_px: float = 90.0) -> torch.Tensor:
     """(..., 3) block pose px -> (..., 20): for the two walls nearest the T, nearest first, the wall's inward normal
-    in the block frame (2), scaled from 1 at the wall to 0 at WALL_CLIP_PX from it, and the clearance of each of the
-    T's 8 corners to its face (8; negative: through it), in UNIT_PX, clipped to WALL_CLIP_PX. In the block frame, like the other inputs, so that one push against a
-    wall is the same function whichever wall it is."""
+    in the block frame (2), scaled from 1 at the wall to 0 at range_px from it, and the clearance of each of the T's 8
+    corners to its face (8; negative: through it), in UNIT_PX, clipped to +-range_px. In the block frame, like the
+    other inputs, so that one push against a wall is the same function whichever wall it is."""
     clear = _corner_clearances(block)  # (..., 4 walls, 8 corners)
     near_clear, nearest = clear.amin(-1).topk(2, dim=-1, largest=False)  # (..., 2) each
-    clear = clear.gather(-2, nearest[..., None].expand(*nearest.shape, 8)).clamp(-WALL_CLIP_PX, WALL_CLIP_PX)
-    # a wall's normal fades to 0 as the T moves WALL_CLIP_PX away from it: far from every wall the inputs are
-    # constant, so the network's function there is the wall-blind one (with bare normals, which wall is "nearest"
-    # jumps about mid-table, and the fit was 10% worse on pushes away from the walls; session 28)
-    weight = (1.0 - near_clear / WALL_CLIP_PX).clamp(0.0, 1.0)[..., None]  # (..., 2, 1)
+    clear = clear.gather(-2, nearest[..., None].expand(*nearest.shape, 8)).clamp(-range_px, range_px)
+    # a wall's normal fades to 0 as the T moves range_px away from it: far from every wall the inputs are constant
+    # (without the fade, which wall is "nearest" would jump about mid-table)
+    weight = (1.0 - near_clear / range_px).clamp(0.0, 1.0)[..., None]  # (..., 2, 1)
     # inward normals of the walls x = low, x = high, y = low, y = high, turned into the block frame
     c, s = torch.cos(block[..., 2:3]), torch.sin(block[..., 2:3])
     normals = torch.stack([torch.cat([c, -s], -1), torch.cat([-c, s], -1),

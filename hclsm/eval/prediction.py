@@ -48,19 +48,26 @@ def _context_features(model, clips, picks, context: int) -> tuple[np.ndarray, np
     return np.stack(feats), np.stack(states)
 
 
+def _open_loop(model, ep: dict, s: int, context: int, horizon: int):
+    """Observe frames s .. s+context-1 of an episode with their actions, then imagine `horizon` steps under the
+    recorded actions -> (state after the context, imagined trajectory, (1, context + horizon - 1, 2) normalised
+    actions on the model's device)."""
+    dev = next(model.parameters()).device
+    f = torch.from_numpy(ep["frames"][s:s + context]).permute(0, 3, 1, 2)[None].to(dev)
+    acts = model.normalizer.normalize(torch.from_numpy(ep["action"][s:s + context + horizon - 1]).double())
+    acts = acts.float()[None].to(dev)
+    st = model.observe(f, acts[:, : context - 1])
+    return st, model.imagine(st, acts[:, context - 1:]), acts
+
+
 @torch.no_grad()
 def _imagined_features(model, clips, picks, context: int, horizon: int) -> tuple[np.ndarray, np.ndarray]:
     """Features of the posterior after `context` frames and of the `horizon` states imagined from it under the
     recorded actions, at each (episode, start), with the true env_state of each: (P * (horizon + 1), f), (.., 10)."""
     feats, states = [], []
-    dev = next(model.parameters()).device
     for e, s in picks:
         ep = clips.episode(e)
-        f = torch.from_numpy(ep["frames"][s:s + context]).permute(0, 3, 1, 2)[None].to(dev)
-        acts = model.normalizer.normalize(torch.from_numpy(ep["action"][s:s + context + horizon - 1]).double())
-        acts = acts.float()[None].to(dev)
-        st = model.observe(f, acts[:, : context - 1])
-        traj = model.imagine(st, acts[:, context - 1:])
+        st, traj, _ = _open_loop(model, ep, s, context, horizon)
         feats += [model._features(st.slots, st.alive).float().cpu().numpy(),
                   model._features(traj.slots[0], traj.alive[0]).float().cpu().numpy()]
         states.append(ep["env_state"][s + context - 1:s + context + horizon])
@@ -125,11 +132,7 @@ def evaluate(model, train, val, context: int = 3, starts: int = 100, probe_frame
                                                 "latent_norm_ratio")} for h in (0, *HORIZONS)}
     for e, s in pick:
         ep = val.episode(e)
-        f = torch.from_numpy(ep["frames"][s:s + context]).permute(0, 3, 1, 2)[None].to(dev)
-        acts = model.normalizer.normalize(torch.from_numpy(ep["action"][s:s + context + H - 1]).double()).float()[None]
-        acts = acts.to(dev)
-        st = model.observe(f, acts[:, : context - 1])
-        traj = model.imagine(st, acts[:, context - 1:])
+        st, traj, acts = _open_loop(model, ep, s, context, H)
         feats = model._features(traj.slots[0], traj.alive[0]).float().cpu().numpy()  # (H, 2d)
         post = model._features(st.slots, st.alive).float().cpu().numpy()  # (1, 2d): h = 0
         pred = np.concatenate([probe(post), probe(feats)])  # row h = h steps ahead

@@ -148,7 +148,7 @@ def wall_clearance(block: torch.Tensor) -> torch.Tensor:
     return _corner_clearances(block).amin((-2, -1))
 
 
-def wall_inputs(block: torch.Tensor, range_px: float = 90.0) -> torch.Tensor:
+def wall_inputs(block: torch.Tensor, range_px: float = BlockDynamicsConfig.wall_range_px) -> torch.Tensor:
     """(..., 3) block pose px -> (..., 20): for the two walls nearest the T, nearest first, the wall's inward normal
     in the block frame (2), scaled from 1 at the wall to 0 at range_px from it, and the clearance of each of the T's 8
     corners to its face (8; negative: through it), in UNIT_PX, clipped to +-range_px. In the block frame, like the

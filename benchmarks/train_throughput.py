@@ -1,12 +1,14 @@
 """Training throughput (frames/s = steps x batch x clip_len / s) of a preset on synthetic clips.
 
     python benchmarks/train_throughput.py --preset small [--steps 30] [--batch-size B] [--compile]
-        [--profile TABLE.txt] [--device cuda]
+        [--channels-last] [--profile TABLE.txt] [--device cuda]
 
 Synthetic uint8 clips isolate the model + optimiser from data loading (measured separately in
 benchmarks/data_throughput.py). Stage-2 steps (all losses), bf16 autocast on CUDA, each with the trainer's
 EMA update. --compile: `HCLSM.compile_pixels` (`pretrain --compile`); the warm-up steps
-absorb its compile time. --profile: torch.profiler's op table of 3 more steps, by device time.
+absorb its compile time. --channels-last: the convolution weights in channels-last layout, which cuDNN's
+convolutions then keep (an eager batch-32 profile on an H100, 2026-12-22, spent 16% of its device time in
+cuDNN's NCHW <-> NHWC conversions). --profile: torch.profiler's op table of 3 more steps, by device time.
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=30)
     p.add_argument("--batch-size", type=int)
     p.add_argument("--compile", action="store_true", help="HCLSM.compile_pixels, as `pretrain --compile`")
+    p.add_argument("--channels-last", action="store_true", help="convolution weights in channels-last layout")
     p.add_argument("--warmup", type=int, default=3, help="untimed steps first (compiling, autotuning)")
     p.add_argument("--profile", metavar="TXT", help="write torch.profiler's op table of 3 steps here")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -41,6 +44,8 @@ def main() -> None:
     cfg = HCLSMConfig.preset(args.preset, **({"batch_size": args.batch_size} if args.batch_size else {}))
     dev = torch.device(args.device)
     model = HCLSM(cfg).to(dev)
+    if args.channels_last:
+        model = model.to(memory_format=torch.channels_last)
     target = copy.deepcopy(model).requires_grad_(False)
     if args.compile:
         model.compile_pixels()
@@ -89,11 +94,12 @@ def main() -> None:
     fps = args.steps * B * T / dt
     params = sum(q.numel() for q in model.parameters())
     res = {"preset": args.preset, "batch_size": B, "clip_len": T, "compile": args.compile,
-           "steps_per_s": args.steps / dt, "frames_per_s": fps, "params": params}
+           "channels_last": args.channels_last, "steps_per_s": args.steps / dt, "frames_per_s": fps, "params": params}
     md = (f"| preset | params | batch x T | compiled | steps/s | training frames/s |\n|---|---|---|---|---|---|\n"
           f"| {args.preset} | {params / 1e6:.2f}M | {B} x {T} | {'yes' if args.compile else 'no'} "
           f"| {args.steps / dt:.2f} | {fps:.0f} |")
-    name = f"train_throughput_{args.preset}_{dev.type}_b{B}" + ("_compiled" if args.compile else "")
+    name = (f"train_throughput_{args.preset}_{dev.type}_b{B}" + ("_compiled" if args.compile else "")
+            + ("_channels_last" if args.channels_last else ""))
     write_result(name, res, md, args.out)
 
 

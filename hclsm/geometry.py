@@ -14,6 +14,8 @@ TEE_RECTS = np.array([
     [(-SCALE / 2, SCALE), (-SCALE / 2, LENGTH * SCALE), (SCALE / 2, LENGTH * SCALE), (SCALE / 2, SCALE)],
 ])
 GOAL_POSE = np.array([256.0, 256.0, np.pi / 4])
+# gym_pusht's walls are segments of radius 2 at x, y = 5 and 506 px: their faces on the table's side
+WALL_LOW, WALL_HIGH = 7.0, 504.0
 TEE_AREA = 2 * LENGTH * SCALE * SCALE - SCALE * SCALE  # px^2: the bar (120 x 30) and the stem below it (30 x 90)
 # +1 if TEE_RECTS' corners run counter-clockwise (x right, y up), else -1: both rectangles turn the same way
 _RECT_TURN = float(np.sign(np.sum(TEE_RECTS[0, :, 0] * np.roll(TEE_RECTS[0, :, 1], -1)

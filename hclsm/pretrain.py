@@ -64,6 +64,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--ckpt-every", type=int, default=500)
     p.add_argument("--compile", action="store_true",
                    help="torch.compile perception, slot attention and decoder (GPU throughput; same checkpoints)")
+    p.add_argument("--channels-last", action=argparse.BooleanOptionalAction, default=None,
+                   help="convolution weights in channels-last layout (default: on CUDA without --fsdp; faster cuDNN "
+                        "convolutions)")
     p.add_argument("--fsdp", action="store_true", help="under torchrun: FSDP instead of DDP (larger presets)")
     p.add_argument("--shard", choices=("episodes", "batch"), default="episodes",
                    help="under torchrun: per-rank episode shards, or slices of one shared global batch")
@@ -86,7 +89,8 @@ def main(argv: list[str] | None = None) -> None:
         if cuda:
             torch.cuda.set_device(local)
             args.device = f"cuda:{local}"
-    run_kw = dict(shard=args.shard, fsdp=args.fsdp, compile="inductor" if args.compile else None)
+    run_kw = dict(shard=args.shard, fsdp=args.fsdp, compile="inductor" if args.compile else None,
+                  channels_last=args.channels_last)
     try:
         if args.resume:
             ck = read(f"{args.resume}/last.pt")

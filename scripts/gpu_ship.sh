@@ -19,15 +19,17 @@ EPISODES=${1:-400}; STEPS=${2:-2400}; CHUNK=${3:-150}; shift 3 || true; [ "${1:-
 t0=$(date +%s)
 RUN=runs/gpu_ship
 mkdir -p runs  # ignored by git, so a fresh machine's copy has none (the first 2026-12-15 call lost its chunk so)
-if [ ! -f data/gpu/meta/info.json ] || [ ! -f data/val20/meta/info.json ]; then
+# The data as .npz files (hclsm.data.generate --out X.npz): lerobot's writer needs PyAV, which the wheel set that fits
+# the carry beside this repository (.whl_min) leaves out (2026-12-22)
+if [ ! -f data/gpu.npz ] || [ ! -f data/val20.npz ]; then
   if [ -d .peer ]; then  # the GPU is idle while the CPU cores generate
     bash "$(dirname "$0")/gpu_bench.sh" > "$OUT/gpu_bench.log" 2>&1 &
     BENCH=$!
   fi
-  python3 -m hclsm.data.generate --out data/val20 --episodes 20 --episode-len 120 --seed 424242 --workers 3 \
+  python3 -m hclsm.data.generate --out data/val20.npz --episodes 20 --episode-len 120 --seed 424242 --workers 3 \
     --overwrite 2>&1 | generation_summary 1 &
   VAL=$!
-  python3 -m hclsm.data.generate --out data/gpu --episodes "$EPISODES" --episode-len 200 --workers 13 \
+  python3 -m hclsm.data.generate --out data/gpu.npz --episodes "$EPISODES" --episode-len 200 --workers 13 \
     ${MIX:+--policy-mix "$MIX"} --overwrite 2>&1 | generation_summary 2
   wait "$VAL"
   echo "generation done at $(( $(date +%s) - t0 ))s"
@@ -49,7 +51,7 @@ fi
 # one chunk of run $1 (extra first-call pretrain args after it), its model returned as $OUT/$2
 train_chunk() {
   local run=$1 name=$2; shift 2
-  local args=(--data data/gpu --preset small --steps "$STEPS" --out "$run" "$@")
+  local args=(--data data/gpu.npz --preset small --steps "$STEPS" --out "$run" "$@")
   [ -f "$run/last.pt" ] && args=(--resume "$run")
   python3 -m hclsm.pretrain "${args[@]}" --val-every 250 --ckpt-every 100000 --pause-after-s "$CHUNK" 2>&1 \
     | tr '\r' '\n' | grep -v "step/s" > "$run.log"
@@ -91,14 +93,14 @@ if [ "${EVAL:-1}" = 1 ]; then  # EVAL=0: evaluate the returned models elsewhere 
 for run in "$RUN" runs/gpu_ship_?; do
   [ -f "$run/model.pt" ] || continue
   e=$OUT/eval_$(basename "$run"); mkdir -p "$e"
-  { python3 -m hclsm.eval.decomposition --data data/val20 --checkpoint "$run/model.pt" --frames 200 > "$e/decomposition.json" 2>/dev/null &
-    python3 -m hclsm.eval.prediction --data data/val20 --checkpoint "$run/model.pt" --starts 60 --val-fraction 0.5 \
+  { python3 -m hclsm.eval.decomposition --data data/val20.npz --checkpoint "$run/model.pt" --frames 200 > "$e/decomposition.json" 2>/dev/null &
+    python3 -m hclsm.eval.prediction --data data/val20.npz --checkpoint "$run/model.pt" --starts 60 --val-fraction 0.5 \
       > "$e/prediction.json" 2>/dev/null &
-    timeout 200 python3 agents/plan_pusht.py --protocol p1 --episodes 10 --data data/val20 --agent hclsm \
+    timeout 200 python3 agents/plan_pusht.py --protocol p1 --episodes 10 --data data/val20.npz --agent hclsm \
       --checkpoint "$run/model.pt" --out "$e/p1" --no-video 2>/dev/null | tail -3 > "$e/p1.txt"; wait; } &
 done
 wait
-python3 benchmarks/slot_similarity.py --data data/val20 --checkpoints "$RUN/model.pt" runs/gpu_ship_?/model.pt \
+python3 benchmarks/slot_similarity.py --data data/val20.npz --checkpoints "$RUN/model.pt" runs/gpu_ship_?/model.pt \
   --out "$OUT/slot_similarity" 2>/dev/null | tail -8
 python3 - <<'PY'
 import glob, json, os

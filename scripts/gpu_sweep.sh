@@ -7,12 +7,12 @@ set -uo pipefail
 source "$(dirname "$0")/gpu_setup.sh"
 EPISODES=${1:-300}; SECS=${2:-270}; VARIANTS=${3:-base,fast_lr,init_noise,grid24,exist_stage2,vit1,all,all_vit1}
 t0=$(date +%s)
-python3 -m hclsm.data.generate --out data/sweep_val --episodes 16 --episode-len 200 --seed 777 --workers 8 --overwrite 2>&1 | generation_summary 2 &
-python3 -m hclsm.data.generate --out data/gpu --episodes "$EPISODES" --episode-len 200 --workers 15 --overwrite 2>&1 | generation_summary 2
+python3 -m hclsm.data.generate --out data/sweep_val.npz --episodes 16 --episode-len 200 --seed 777 --workers 8 --overwrite 2>&1 | generation_summary 2 &
+python3 -m hclsm.data.generate --out data/gpu.npz --episodes "$EPISODES" --episode-len 200 --workers 15 --overwrite 2>&1 | generation_summary 2
 wait
 echo "generation done at $(( $(date +%s) - t0 ))s"
 rm -rf runs/sweep
-python3 benchmarks/decomposition_sweep.py --data data/gpu --val-data data/sweep_val --seconds "$SECS" --frames 100 \
+python3 benchmarks/decomposition_sweep.py --data data/gpu.npz --val-data data/sweep_val.npz --seconds "$SECS" --frames 100 \
   --variants "$VARIANTS" --out runs/sweep --results "$OUT" 2>&1 | grep -v -i warn | grep -E "^\{|^\||started|finished|error" | cut -c1-400
 tar -cf "$OUT/run.tar" --exclude='*.pt' --exclude='*.tmp' -C runs sweep
 python3 - <<'PY'
@@ -26,7 +26,7 @@ PY
 # every variant's open-loop prediction on the held-out episodes (all at once on the GPU)
 for d in runs/sweep/*/; do
   v=$(basename "$d")
-  [ -f "$d/model.pt" ] && timeout 150 python3 -m hclsm.eval.prediction --data data/sweep_val --checkpoint "$d/model.pt" \
+  [ -f "$d/model.pt" ] && timeout 150 python3 -m hclsm.eval.prediction --data data/sweep_val.npz --checkpoint "$d/model.pt" \
     --starts 60 --val-fraction 0.5 > "$OUT/prediction_$v.json" 2>/dev/null &
 done
 wait

@@ -15,11 +15,11 @@ if ! timeout 90 python3 benchmarks/train_throughput.py --preset small --steps 20
 fi
 timeout 100 python3 benchmarks/ssm_scan.py --no-compile --out "$OUT/bench" 2>&1 | tail -8
 echo "benchmarks took $(( $(date +%s) - t0 ))s"
-python3 -m hclsm.data.generate --out data/gpu --episodes "$EPISODES" --episode-len "$LEN" --workers 15 --overwrite 2>&1 \
+python3 -m hclsm.data.generate --out data/gpu.npz --episodes "$EPISODES" --episode-len "$LEN" --workers 15 --overwrite 2>&1 \
   | generation_summary 3
 echo "generation done at $(( $(date +%s) - t0 ))s"
 rm -rf runs/gpu_small
-python3 -m hclsm.pretrain --data data/gpu --preset small --steps 100000 --time-budget-s "$SECS" --out runs/gpu_small \
+python3 -m hclsm.pretrain --data data/gpu.npz --preset small --steps 100000 --time-budget-s "$SECS" --out runs/gpu_small \
   --val-every 250 --ckpt-every 1000 $REF 2>&1 | tr '\r' '\n' | grep -E "done|error|Error|pretrain:.*(00|50)/" | tail -12
 tar -cf "$OUT/run.tar" --exclude=last.pt --exclude='*.tmp' -C runs gpu_small
 echo "total $(( $(date +%s) - t0 ))s"

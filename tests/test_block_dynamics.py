@@ -10,6 +10,8 @@ from hclsm.data.clips import PushTClips
 from hclsm.geometry import (
     GOAL_POSE,
     TEE_RECTS,
+    WALL_HIGH,
+    WALL_LOW,
     tee_coverage,
     tee_distance,
     tee_keypoints,
@@ -20,8 +22,6 @@ from hclsm.training.checkpoint import CheckpointError
 from hclsm.training.fit_block_dynamics import episodes_of, fit, held_out_errors, main, windows
 from hclsm.world_model.block_dynamics import (
     DEFAULT_BLOCK_DYNAMICS,
-    WALL_HIGH,
-    WALL_LOW,
     BlockDynamics,
     BlockDynamicsConfig,
     BlockPath,
@@ -158,6 +158,24 @@ def test_block_dynamics_learn_pushes_on_tiny_data(tiny_dataset):
     after = held_out_errors(model, windows(val, 1), windows(val, 25, stride=5))
     assert after["step1_px"] < 0.7 * after["step1_copy_px"], after
     assert after["missed_push_frac"] < 0.05
+
+
+def test_held_out_errors_single_out_windows_through_a_wall():
+    """`step25_through_px`: the 25-step error over the windows whose T goes 15 px or more through a wall, here for
+    the untrained model (copy-last exactly) on one window mid-table (30 px of motion) and one that carries the T's
+    bar 47 px through the wall x = 7 (100 px)."""
+    t = torch.linspace(0.0, 1.0, 26)[:, None]
+    mid = torch.tensor([256.0, 256.0, 0.0]) + t * torch.tensor([30.0, 0.0, 0.0])
+    wall = torch.tensor([120.0, 256.0, 0.0]) + t * torch.tensor([-100.0, 0.0, 0.0])
+    block = torch.stack([mid, wall])
+    agent, action = torch.full((2, 27, 2), 450.0), torch.full((2, 25, 2), 450.0)
+    assert wall_clearance(wall).amin().item() == pytest.approx(20.0 - 60.0 - WALL_LOW)
+    long = {"block": block, "agent": agent, "action": action}
+    one = {"block": block[:, :2], "agent": agent[:, :3], "action": action[:, :1]}
+    h = held_out_errors(BlockDynamics(BlockDynamicsConfig(hidden=8, layers=1)), one, long)
+    assert h["step25_through_windows"] == 1
+    assert h["step25_through_px"] == pytest.approx(100.0, rel=1e-4)
+    assert h["step25_px"] == pytest.approx(65.0, rel=1e-4)
 
 
 def test_fit_cli_reads_a_states_only_dataset(tmp_path):
@@ -311,3 +329,20 @@ def test_near_goal_benchmark_bins_windows_and_scores_the_shipped_fit_above_copy_
     bad.write_bytes(b"not a checkpoint")
     with pytest.raises(SystemExit, match="bad.pt"):
         near_goal(["--data", str(tiny_dataset[0]), "--fits", str(bad), "--out", str(tmp_path)])
+
+
+def test_held_out_benchmark_tables_each_fit_on_each_dataset(tiny_dataset, tmp_path):
+    """benchmarks/block_dynamics_held_out.py: one row per (dataset, fit), the shipped fit under copy-last at one
+    step, the numbers fit_block_dynamics' held_out_errors gives; a file that is not a fit is refused by name."""
+    from benchmarks.block_dynamics_held_out import main as held_out
+
+    rows = held_out(["--data", str(tiny_dataset[0]), "--fits", str(DEFAULT_BLOCK_DYNAMICS), "--out", str(tmp_path)])
+    assert len(rows) == 1 and rows[0]["step1_px"] < 0.6 * rows[0]["step1_copy_px"], rows
+    eps = episodes_of(PushTClips.open(tiny_dataset[0]))
+    direct = held_out_errors(load_block_dynamics(DEFAULT_BLOCK_DYNAMICS), windows(eps, 1), windows(eps, 25, stride=5))
+    assert rows[0]["step25_px"] == pytest.approx(direct["step25_px"])
+    assert (tmp_path / "block_dynamics_held_out.md").exists()
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(SystemExit, match="bad.pt"):
+        held_out(["--data", str(tiny_dataset[0]), "--fits", str(bad), "--out", str(tmp_path)])

@@ -406,3 +406,67 @@ def test_finepush_episodes_start_near_the_goal_and_push_the_block_a_little(tmp_p
     far = p.start_state(np.zeros(10))
     assert far[3:6].tolist() == [0, 0, 0] and far[8:].tolist() == [0, 0]
     assert Policy("pusher", 0.0, np.random.default_rng(0)).start_state(np.arange(10.0)).tolist() == list(range(10))
+
+
+def test_wallpush_episodes_start_near_a_wall_and_push_toward_it(tmp_path):
+    """`--policy-mix wallpush=1`: each episode starts with the T at rest 2-60 px from a wall (its nearest corner) and
+    through none, the agent outside it on the side away from that wall; targets are held BLOCK_STEPS steps, and most
+    blocks move the target toward the wall nearest the T."""
+    from hclsm.data.policies import BLOCK_STEPS, Policy, nearest_wall_normal
+    from hclsm.data.states import StateEpisodes
+    from hclsm.geometry import WALL_HIGH, WALL_LOW, tee_distance, to_block_frame
+    from hclsm.world_model.block_dynamics import wall_clearance
+
+    gen.generate(tmp_path / "wp", episodes=6, seed=3, episode_len=20, images=False, policy_mix="wallpush=1",
+                 progress=False)
+    eps = StateEpisodes.open(tmp_path / "wp")
+    for e in eps.episodes:
+        ep = eps.episode(int(e))
+        s0 = np.array(ep["env_state"][0])
+        assert 1.5 < float(wall_clearance(torch.as_tensor(s0[:3]))) < 60.5, s0
+        local = to_block_frame(torch.as_tensor(s0[:3]), torch.as_tensor(s0[6:8])[None])
+        assert float(tee_distance(local)[0]) > 15.0
+        assert (nearest_wall_normal(s0[:2]) @ (s0[6:8] - s0[:2])) < 0  # the agent on the far side
+        a = ep["action"]
+        assert all(np.array_equal(a[t], a[t - 1]) for t in range(1, len(a)) if t % BLOCK_STEPS), a[:10]
+    assert nearest_wall_normal(np.array([WALL_LOW + 3, 200.0])).tolist() == [-1, 0]
+    assert nearest_wall_normal(np.array([250.0, WALL_HIGH - 3])).tolist() == [0, 1]
+    # the T near the top wall (y = 60), the agent beside it: wallpush's first blocks mostly move up, toward the wall,
+    # where "blocks" (aimed at the T) goes up as often as down
+    state = np.array([250.0, 60.0, 0.3, 0, 0, 0, 350.0, 60.0, 0, 0])
+    up = {kind: np.mean([Policy(kind, 0.0, np.random.default_rng(i))(state)[1] < 60.0 for i in range(300)])
+          for kind in ("wallpush", "blocks")}
+    assert up["wallpush"] > 0.7 and abs(up["blocks"] - 0.5) < 0.1, up
+
+
+def test_npz_episodes_match_the_dataset_folder_and_train(tiny_dataset, tmp_path):
+    """`generate --out X.npz` (no lerobot): the same episodes as the dataset folder for the same seed (states and
+    actions exactly; frames within the folder's video coding), read by PushTClips.open into the same clips and
+    normaliser, and trained on by the Trainer; a file without frames, or no file, is a DatasetError naming it."""
+    from hclsm.config import HCLSMConfig
+    from hclsm.training.trainer import Trainer
+
+    root, report = tiny_dataset
+    out = tmp_path / "tiny.npz"
+    gen.main(["--out", str(out), "--episodes", str(TINY_EPISODES), "--seed", str(TINY_SEED), "--workers", "1",
+              "--episode-len", str(TINY_LEN)])
+    assert json.loads(out.with_suffix(".json").read_text())["frames"] == report["frames"]
+    with pytest.raises(SystemExit, match="already exists"):  # nothing replaced without --overwrite
+        gen.main(["--out", str(out), "--episodes", "1"])
+    a, b = PushTClips.open(root, clip_len=4), PushTClips.open(out, clip_len=4)
+    for k in ("action", "state", "reward", "env_state", "ep_from", "ep_len"):
+        np.testing.assert_array_equal(a.arrays[k], b.arrays[k], err_msg=k)
+    assert a.normalizer.to_dict() == b.normalizer.to_dict()
+    fa, fb = a.get_batch([0, 5]), b.get_batch([0, 5])
+    assert fa["frames"].shape == fb["frames"].shape and torch.equal(fa["actions"], fb["actions"])
+    assert (fa["frames"].float() - fb["frames"].float()).abs().mean() < 3.0  # the folder's frames went through AV1
+    cfg = HCLSMConfig.preset("tiny", batch_size=2, clip_len=4)
+    train, val = b.split(0.34, seed=0)
+    row = Trainer(cfg, train, val, tmp_path / "run", steps=2, val_every=100, ckpt_every=100,
+                  progress=False).train_step()
+    assert np.isfinite(row["total"])
+    gen.generate(tmp_path / "states.npz", episodes=1, episode_len=5, images=False, progress=False)
+    for bad, msg in ((tmp_path / "states.npz", "lacks.*observation.image.*without --no-images"),
+                     (tmp_path / "none.npz", "no such file")):
+        with pytest.raises(DatasetError, match=msg):
+            PushTClips.open(bad)

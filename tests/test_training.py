@@ -180,3 +180,28 @@ def test_compiled_pixel_layers_train_like_eager_ones_and_save_the_same_checkpoin
     assert counter.frame_count >= 3  # perception, slot attention and decoder each traced
     assert list(compiled.state_dict()["model"]) == list(eager.state_dict()["model"])
     assert not any("_orig_mod" in k for k in compiled.state_dict()["target"])
+
+
+def test_channels_last_weights_train_like_contiguous_ones_and_save_plain_checkpoints(tiny_dataset, tmp_path):
+    """Trainer(channels_last=True) (`pretrain --channels-last`, the default on CUDA): the convolution weights of the
+    model and its EMA target in channels-last layout, the same losses step for step as the default layout on this
+    CPU, and a checkpoint that loads into a model built the usual way."""
+    from hclsm.world_model.model import HCLSM
+
+    root, _ = tiny_dataset
+    train, val = _splits(root)
+    kw = dict(steps=3, val_every=100, ckpt_every=100, progress=False)
+    plain = Trainer(CFG, train, val, tmp_path / "plain", **kw)
+    assert not any(p.dim() == 4 and not p.is_contiguous() for p in plain.model.parameters())  # CPU default: off
+    rows = [plain.train_step() for _ in range(3)]
+    cl = Trainer(CFG, train, val, tmp_path / "cl", channels_last=True, **kw)
+    convs = [p for m in (cl.model, cl.target) for p in m.parameters() if p.dim() == 4]
+    assert all(p.is_contiguous(memory_format=torch.channels_last) for p in convs)
+    assert any(not p.is_contiguous() for p in convs)  # (1 x 1 kernels are both layouts at once)
+    for a in rows:
+        b = cl.train_step()
+        assert b["total"] == pytest.approx(a["total"], rel=1e-4), (a, b)
+    fresh = HCLSM(CFG, train.normalizer)
+    fresh.load_state_dict(cl.state_dict()["model"])
+    for (k, p), q in zip(cl.model.state_dict().items(), fresh.state_dict().values(), strict=True):
+        assert torch.equal(p, q), k

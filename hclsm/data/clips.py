@@ -2,6 +2,7 @@
 
     ds = PushTClips.open("data/pusht_sim")              # local root
     ds = PushTClips.open("lerobot/pusht")               # hub repo id (when the hub is reachable)
+    ds = PushTClips.open("data/pusht_sim.npz")          # episodes as arrays (generate --out X.npz; no lerobot)
     train, val = ds.split(val_fraction=0.1, seed=0)     # episode-level split
     clip = train[0]   # frames (T,3,96,96) uint8, actions (T,2) in [-1,1], mask (T,), ...
 
@@ -248,6 +249,8 @@ class PushTClips(torch.utils.data.Dataset):
     @classmethod
     def open(cls, data: str | Path, clip_len: int = 16, root: str | Path | None = None,
              cache_dir: str | Path | None = None, stride: int = 1) -> PushTClips:
+        if str(data).endswith(".npz"):
+            return cls.from_npz(data, clip_len, stride)
         ds = open_lerobot(data, root)
         validate_features(ds.meta)
         meta = ds.meta
@@ -256,6 +259,38 @@ class PushTClips(torch.utils.data.Dataset):
         cache = Path(cache_dir) if cache_dir is not None else Path(meta.root) / "hclsm_cache"
         frames = build_frame_cache(ds, cache)
         return cls(arrays, frames, np.arange(meta.total_episodes), clip_len, normalizer, Path(meta.root), stride)
+
+    @classmethod
+    def from_npz(cls, path: str | Path, clip_len: int = 16, stride: int = 1) -> PushTClips:
+        """Episodes that `python -m hclsm.data.generate --out X.npz` wrote (frames included), all in memory; the
+        action normaliser from their actions' min / max, as lerobot's stats give it for a dataset folder."""
+        from hclsm.data.record import load_npz
+
+        path = Path(path)
+        try:
+            eps = load_npz(path)
+        except (FileNotFoundError, ValueError) as e:
+            raise DatasetError(str(e)) from None
+        missing = sorted({k for e in eps for k in (IMAGE_KEY, STATE_KEY, ACTION_KEY, "next.reward") if k not in e})
+        if missing:
+            raise DatasetError(f"{path} lacks {missing}: write it with `python -m hclsm.data.generate --out {path}` "
+                               f"(without --no-images: the world model trains on frames)")
+        frames = np.concatenate([e[IMAGE_KEY] for e in eps])
+        if frames.shape[1:] != IMAGE_SHAPE or frames.dtype != np.uint8:
+            raise DatasetError(f"{path}: frames are {frames.dtype} {frames.shape[1:]}, not uint8 {IMAGE_SHAPE}")
+        lens = np.array([len(e[ACTION_KEY]) for e in eps], dtype=np.int64)
+        arrays = {"action": np.concatenate([e[ACTION_KEY] for e in eps]).astype(np.float32),
+                  "state": np.concatenate([e[STATE_KEY] for e in eps]).astype(np.float32),
+                  "reward": np.concatenate([e["next.reward"] for e in eps]).astype(np.float32).reshape(-1),
+                  "env_state": (np.concatenate([e[ENV_STATE_KEY] for e in eps]).astype(np.float64)
+                                if all(ENV_STATE_KEY in e for e in eps) else None),
+                  "ep_from": np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64), "ep_len": lens}
+        if len(frames) != int(lens.sum()):
+            raise DatasetError(f"{path} has {len(frames)} frames for {int(lens.sum())} steps; regenerate it")
+        if not np.isfinite(arrays["action"]).all():
+            raise DatasetError(f"{path} has non-finite actions; regenerate or clean it.")
+        normalizer = ActionNormalizer.from_stats({"min": arrays["action"].min(0), "max": arrays["action"].max(0)})
+        return cls(arrays, frames, np.arange(len(eps)), clip_len, normalizer, path, stride)
 
     def subset(self, episodes, clip_len: int | None = None, stride: int = 1) -> PushTClips:
         return PushTClips(self.arrays, self.frames, episodes, clip_len or self.clip_len, self.normalizer,

@@ -22,6 +22,15 @@ clear of it) and plays the P2 planner's own push plans (hclsm.planners.push_prim
 agent's own episodes the block dynamics were barely better than copy-last once coverage passed 0.8 (2.5-3.1 px
 against 2.8-3.8 after one 5-step block, benchmarks/block_dynamics_near_goal.py, 2026-12-18), and the other
 policies seldom push a T that is nearly in place.
+
+"wallpush" starts its episode with the T 2-60 px from a wall's face (at rest, any angle) and the agent on the T's
+far side, then moves like "blocks" with larger moves (30-100 px a block), 75% of them aimed through the T toward
+the nearest wall, 20-120 px past the T's position. gym_pusht's agent is kinematic, so it drives the T into the wall.
+Why: the P1 pairs every planner version misses have their goal T 32-86 px through a wall, and our planner solves
+them with exact block motion but not with the learned one (2026-12-22, session 28). Not a default: in 1,200 such
+episodes the T sits at a wall in a third of the steps but goes 30 px or more through one in only 22 episodes (the
+T tunnels when squeezed at speed, which the other policies' 40 px steps do as often), and wall-aware fits with them
+planned worse in P1, 88/100 against 93 (benchmarks/results/default_2026-12-22/session29/).
 """
 
 from __future__ import annotations
@@ -30,9 +39,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hclsm.geometry import GOAL_POSE, tee_keypoints
+from hclsm.geometry import GOAL_POSE, WALL_HIGH, WALL_LOW, tee_keypoints
 
-POLICIES = ("explore", "pusher", "random", "blocks", "finepush")
+POLICIES = ("explore", "pusher", "random", "blocks", "finepush", "wallpush")
 BLOCK_STEPS = 5  # the "blocks" policy holds each target this many steps: the planners' frameskip (P1: 5)
 
 
@@ -47,7 +56,7 @@ class Policy:
     target_pose: np.ndarray | None = None
     _waypoint: np.ndarray | None = None
     _hold: int = 0
-    block_step: float | None = None  # "blocks": max px per block (default: drawn per episode, 10-60)
+    block_step: float | None = None  # max px per block (default: drawn per episode, "blocks" 10-60, "wallpush" 30-100)
     _target: np.ndarray | None = None
     _queue: list | None = None  # "finepush": the targets still to play, one per env step
 
@@ -60,8 +69,10 @@ class Policy:
                 self.target_pose = GOAL_POSE.copy()
             else:
                 self.target_pose = np.array([*self.rng.uniform(120, 392, 2), self.rng.uniform(-np.pi, np.pi)])
-        if self.kind == "blocks" and self.block_step is None:
-            self.block_step = float(self.rng.uniform(10.0, 60.0))
+        if self.kind in ("blocks", "wallpush") and self.block_step is None:
+            # "wallpush" moves faster: a T tips through a wall's thin segment only when it hits it at speed
+            low, high = (10.0, 60.0) if self.kind == "blocks" else (30.0, 100.0)
+            self.block_step = float(self.rng.uniform(low, high))
 
     def __call__(self, env_state: np.ndarray) -> np.ndarray:
         """env_state (10,) as in hclsm.envs.pusht_sim -> action (2,) float32 in [0, 512]."""
@@ -70,6 +81,8 @@ class Policy:
             return self._fine_push(agent_pos, block)
         if self.kind == "blocks":
             return self._block_target(agent_pos, block)
+        if self.kind == "wallpush":
+            return self._block_target(agent_pos, block, toward_wall=True)
         if self.kind == "random":
             desired = self._random_waypoint(agent_pos, spread=None)
         elif self.kind == "explore":
@@ -86,21 +99,37 @@ class Policy:
     def start_state(self, env_state: np.ndarray) -> np.ndarray:
         """The state an episode starts from, given reset's: reset's own, but for "finepush" the T near the goal
         (offsets Gaussian, their scale log-uniform in 1-25 px and 1-25 deg) at rest, and the agent 20-100 px from
-        the T's centre where its disc is clear of the T."""
-        if self.kind != "finepush":
+        the T's centre where its disc is clear of the T; for "wallpush" the T 2-60 px from a random wall's
+        face (its nearest corner; any angle, at rest) and the agent 40-110 px from its position, away from that wall."""
+        if self.kind not in ("finepush", "wallpush"):
             return env_state
         import torch
 
         from hclsm.geometry import tee_distance, to_block_frame
 
         s = np.array(env_state, dtype=np.float64)
-        pos_scale, ang_scale = np.exp(self.rng.uniform(np.log(1.0), np.log(25.0), 2))
-        s[:2] = GOAL_POSE[:2] + self.rng.normal(0.0, pos_scale, 2)
-        s[2] = GOAL_POSE[2] + np.radians(self.rng.normal(0.0, ang_scale))
+        if self.kind == "finepush":
+            pos_scale, ang_scale = np.exp(self.rng.uniform(np.log(1.0), np.log(25.0), 2))
+            s[:2] = GOAL_POSE[:2] + self.rng.normal(0.0, pos_scale, 2)
+            s[2] = GOAL_POSE[2] + np.radians(self.rng.normal(0.0, ang_scale))
+            radii, away = (20.0, 100.0), None
+        else:
+            axis, side = int(self.rng.integers(2)), int(self.rng.integers(2))
+            s[:2], s[2] = self.rng.uniform(150.0, 362.0, 2), self.rng.uniform(-np.pi, np.pi)
+            kp = tee_keypoints(s[:3])
+            # the T's own gap to the chosen wall (its corners, not its position), and none through another wall
+            low, high = kp.min(0) - WALL_LOW, WALL_HIGH - kp.max(0)
+            gap = self.rng.uniform(2.0, 60.0)
+            s[:2] += np.maximum(2.0 - low, 0.0) - np.maximum(2.0 - high, 0.0)
+            s[axis] += gap - low[axis] if side == 0 else high[axis] - gap
+            radii, away = (40.0, 110.0), np.eye(2)[axis] * (1.0 if side == 0 else -1.0)  # points from the wall inward
         s[3:6] = 0.0
         for _ in range(100):  # a point outside the T: rejection, a handful of tries
-            ang, r = self.rng.uniform(-np.pi, np.pi), self.rng.uniform(20.0, 100.0)
-            agent = s[:2] + r * np.array([np.cos(ang), np.sin(ang)])
+            ang, r = self.rng.uniform(-np.pi, np.pi), self.rng.uniform(*radii)
+            u = np.array([np.cos(ang), np.sin(ang)])
+            if away is not None and u @ away < 0.3:
+                continue
+            agent = s[:2] + r * u
             local = to_block_frame(torch.as_tensor(s[:3]), torch.as_tensor(agent)[None])
             if float(tee_distance(local)[0]) > 16.0 and (agent > 15).all() and (agent < 497).all():
                 break
@@ -130,12 +159,17 @@ class Policy:
             self._queue = [t for t in np.clip(plan, 0.0, 512.0) for _ in range(BLOCK_STEPS)]
         return self._queue.pop(0).astype(np.float32)
 
-    def _block_target(self, agent_pos, block) -> np.ndarray:
-        """Hold the target for BLOCK_STEPS steps, then move it at most block_step px (noise included)."""
+    def _block_target(self, agent_pos, block, toward_wall: bool = False) -> np.ndarray:
+        """Hold the target for BLOCK_STEPS steps, then move it at most block_step px (noise included); with
+        `toward_wall`, mostly toward a point past the block on the side of its nearest wall ("wallpush")."""
         if self._target is None:
             self._target, self._hold = agent_pos.astype(np.float64), 0
         if self._hold <= 0:
-            if self.rng.random() < 0.7:  # toward a point near the block, so blocks of moves push it too
+            if toward_wall and self.rng.random() < 0.75:
+                aim = block[:2] + nearest_wall_normal(block[:2]) * self.rng.uniform(20.0, 120.0)
+                aim = aim + self.rng.normal(0.0, 25.0, 2) - self._target
+                u = aim / max(np.linalg.norm(aim), 1e-6)
+            elif not toward_wall and self.rng.random() < 0.7:  # toward a point near the block, so moves push it
                 aim = block[:2] + self.rng.normal(0.0, 40.0, 2) - self._target
                 u = aim / max(np.linalg.norm(aim), 1e-6)
             else:
@@ -176,3 +210,9 @@ class Policy:
         if np.linalg.norm(approach - agent_pos) > 12:
             return approach
         return now[i] + min(dist, 30.0) * u
+
+
+def nearest_wall_normal(point: np.ndarray) -> np.ndarray:
+    """(2,) world px -> (2,) the unit vector from the point toward the nearest wall's face (outward)."""
+    dists = np.array([point[0] - WALL_LOW, WALL_HIGH - point[0], point[1] - WALL_LOW, WALL_HIGH - point[1]])
+    return np.array([[-1.0, 0.0], [1.0, 0.0], [0.0, -1.0], [0.0, 1.0]])[int(np.argmin(dists))]

@@ -1,7 +1,7 @@
 """Fit the block's contact dynamics (hclsm.world_model.block_dynamics) to a dataset's simulator states.
 
     python -m hclsm.training.fit_block_dynamics --data data/states_4000 --val-data data/val20 --out runs/block_dynamics.pt --steps 20000
-    python -m hclsm.training.fit_block_dynamics --data ... --device cuda   # on a GPU (scripts/gpu_block_fits.sh)
+    python -m hclsm.training.fit_block_dynamics --data ... --device cuda   # on a GPU
 
 (data/states_4000 is `python -m hclsm.data.generate --out data/states_4000 --episodes 4000
 --episode-len 150 --seed 31337 --workers 2 --no-images --policy-mix explore=0.2,pusher=0.4,random=0.1,blocks=0.3`,
@@ -91,6 +91,9 @@ def held_out_errors(model: BlockDynamics, one: dict, long: dict) -> dict:
     at_wall = pushed & (torch.minimum(wall_clearance(start1), wall_clearance(true1)) < 3.0)
     p25 = rollout(model, long)[:, -1]
     true25, start25 = long["block"][:, -1], long["block"][:, 0]
+    # 25-step windows in which the T goes 15 px or more through a wall at some step (P1's goals that every
+    # planner version misses lie so, session 28)
+    through = wall_clearance(long["block"]).amin(-1) < -15.0
     return {"step1_px": pose_distance(p1[pushed], true1[pushed]).mean().item(),
             "step1_copy_px": pose_distance(start1[pushed], true1[pushed]).mean().item(),
             # pushed steps that start or end with the T within 3 px of a wall or through it
@@ -98,6 +101,9 @@ def held_out_errors(model: BlockDynamics, one: dict, long: dict) -> dict:
             "step1_wall_frac": at_wall.float().sum().item() / max(int(pushed.sum()), 1),
             "step25_px": pose_distance(p25, true25).mean().item(),
             "step25_copy_px": pose_distance(start25, true25).mean().item(),
+            "step25_through_px": (pose_distance(p25[through], true25[through]).mean().item() if through.any()
+                                  else float("nan")),
+            "step25_through_windows": int(through.sum()),
             # steps the contact mask holds still although the block moved (the model cannot mend these)
             "missed_push_frac": (~model.contact(start1, *one["agent"].unbind(1), one["action"][:, 0]) & pushed)
             .float().sum().item() / max(int(pushed.sum()), 1)}

@@ -64,13 +64,17 @@ class Trainer:
                  device: str = "cpu", seed: int = 0, val_every: int = 200, ckpt_every: int = 500,
                  val_batches: int = 4, progress: bool = True, bf16: bool | None = None,
                  time_budget_s: float | None = None, shard: str = "episodes", fsdp: bool = False,
-                 compile: str | None = None):
+                 compile: str | None = None, channels_last: bool | None = None):
         """Under torchrun (torch.distributed initialised) each rank takes batch_size / world clips:
         shard="episodes" samples them from the rank's own slice of the training episodes;
         shard="batch" takes the rank's slice of one global batch drawn from a shared RNG (so K
         ranks see exactly the clips one process would). Only rank 0 logs and writes files.
         compile: a torch.compile backend ("inductor": `pretrain --compile`) for `HCLSM.compile_pixels` on the
-        model and its EMA target; None: eager. Checkpoints are the same either way."""
+        model and its EMA target; None: eager. channels_last (default: on CUDA without FSDP): the convolution
+        weights in channels-last layout, which cuDNN's convolutions keep, so they skip their NCHW <-> NHWC
+        conversions (small preset, H100, bf16, compiled: 4,212 training frames/s against 3,748 at batch 256,
+        2026-12-22, benchmarks/NOTES.md). Checkpoints are the same either way: layout is not part of a state_dict's
+        values."""
         self.world = dist.get_world_size() if dist.is_initialized() else 1
         self.rank = dist.get_rank() if dist.is_initialized() else 0
         if cfg.batch_size % self.world:
@@ -93,6 +97,10 @@ class Trainer:
         torch.set_flush_denormal(True)
         torch.manual_seed(seed)
         self.model = HCLSM(cfg, train.normalizer).to(self.device)
+        if channels_last is None:  # not under FSDP, which flattens the parameters into one buffer (untried there)
+            channels_last = self.device.type == "cuda" and not fsdp
+        if channels_last:
+            self.model.to(memory_format=torch.channels_last)
         # the static scene for the foreground-weighted reconstruction: identical on every rank
         self.background = self.full_train.median_frame().to(self.device)
         self.target = copy.deepcopy(self.model).requires_grad_(False)

@@ -27,7 +27,15 @@ from pathlib import Path
 import torch
 import torch.nn as nn
 
-from hclsm.geometry import from_block_frame, tee_distance, tee_keypoints, tee_nearest, to_block_frame
+from hclsm.geometry import (
+    WALL_HIGH,
+    WALL_LOW,
+    from_block_frame,
+    tee_distance,
+    tee_keypoints,
+    tee_nearest,
+    to_block_frame,
+)
 
 FORMAT = "hclsm-block-dynamics-v1"
 DEFAULT_BLOCK_DYNAMICS = Path(__file__).resolve().parents[2] / "checkpoints" / "block_dynamics.pt"
@@ -36,8 +44,6 @@ DEFAULT_BLOCK_DYNAMICS = Path(__file__).resolve().parents[2] / "checkpoints" / "
 # its recipe) is kept beside its results in benchmarks/results/default_2026-12-17/p2_session15/
 DEFAULT_ENSEMBLE = tuple(DEFAULT_BLOCK_DYNAMICS.with_name(f"block_dynamics_finepush_s{i}.pt") for i in range(3))
 UNIT_PX = 60.0  # half the T's bar: positions and displacements are learned in these units, angles as arc at this radius
-# gym_pusht's walls are segments of radius 2 at x, y = 5 and 506 px: their faces on the table's side
-WALL_LOW, WALL_HIGH = 7.0, 504.0
 
 
 @dataclass

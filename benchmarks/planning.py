@@ -5,9 +5,9 @@
 In one run: (1) one CEM replan at the P1 planner size (300 samples x 30 iterations, horizon 5
 blocks x frameskip 5 = 25 model steps), mean and p95 of --repeats; (2) steps/s of the single
 dream env with pixel observations, drawn by the fast frame decoder (the default with the shipped model) and by
-the model's broadcast decoder, and with `compile=True`, vs gym_pusht's pixel env (same process, random
-actions, 5 untimed steps first: the compiled env compiles in its first), the envs taking turns for --rounds
-rounds, each reporting its median;
+the model's broadcast decoder, with `compile=True` and with `compile="aoti"`, vs gym_pusht's pixel env (same
+process, random actions, 5 untimed steps first: the compiled envs compile or load in their first), the envs taking
+turns for --rounds rounds, each reporting its median;
 (3) steps/s of the vectorised dream env with latent observations.
 """
 
@@ -68,13 +68,16 @@ def main() -> None:
     p.add_argument("--env-steps", type=int, default=300)
     p.add_argument("--vector-envs", type=int, default=256)
     p.add_argument("--compare-frame-decoder", default=None, metavar="FILE",
-                   help="also time the compiled env drawing with this frame decoder file (e.g. an earlier "
+                   help="also time the AOTInductor env drawing with this frame decoder file (e.g. an earlier "
                         "checkpoints/frame_decoder.pt, `git show REV:checkpoints/frame_decoder.pt > FILE`)")
     p.add_argument("--rounds", type=int, default=3,
                    help="the pixel envs take turns for this many rounds of --env-steps each; each reports its median")
     p.add_argument("--compile", action="store_true",
                    help="also time the replan with the compiled model step (WorldModelMPC(compile_step=True))")
     p.add_argument("--env-only", action="store_true", help="skip the replan timings (part 1)")
+    p.add_argument("--aoti", action=argparse.BooleanOptionalAction, default=None,
+                   help="also time the env with compile=\"aoti\" (default: on a CPU only; its first build takes about a "
+                        "minute there, then it loads from the cache)")
     p.add_argument("--out", default=None)
     args = p.parse_args()
     if args.rounds < 1 or args.env_steps < 1:
@@ -95,9 +98,13 @@ def main() -> None:
         pixel_envs["broadcast"] = gym.make("HCLSM-Dream-PushT", checkpoint=args.checkpoint, device=device,
                                            pixel_decoder="slots")
     pixel_envs["compiled"] = gym.make("HCLSM-Dream-PushT", checkpoint=args.checkpoint, device=device, compile=True)
+    aoti = device.type == "cpu" if args.aoti is None else args.aoti
+    if aoti:
+        pixel_envs["aoti"] = gym.make("HCLSM-Dream-PushT", checkpoint=args.checkpoint, device=device, compile="aoti")
+    other = "aoti_other_decoder" if aoti else "compiled_other_decoder"  # the fastest env, drawing with another file
     if args.compare_frame_decoder:
-        pixel_envs["compiled_other_decoder"] = gym.make("HCLSM-Dream-PushT", checkpoint=args.checkpoint, device=device,
-                                                        compile=True, frame_decoder=args.compare_frame_decoder)
+        pixel_envs[other] = gym.make("HCLSM-Dream-PushT", checkpoint=args.checkpoint, device=device,
+                                     compile="aoti" if aoti else True, frame_decoder=args.compare_frame_decoder)
     # the envs take turns, round after round, and each reports its median round: this machine's speed drifts by
     # up to 2x within minutes (gym_pusht 342-661 steps/s in one session), which one pass each would mistake for a
     # difference between the envs
@@ -105,8 +112,9 @@ def main() -> None:
     for _ in range(args.rounds):
         for k, env in pixel_envs.items():
             rounds[k].append(env_rate(env, args.env_steps))
-    sim, dream, dream_compiled = (float(np.median(rounds[k])) for k in ("gym_pusht", "dream", "compiled"))
-    broadcast = float(np.median(rounds["broadcast"])) if decoder == "frame" else dream
+    median = {k: float(np.median(v)) for k, v in rounds.items()}
+    sim, dream, dream_compiled, dream_aoti = (median.get(k) for k in ("gym_pusht", "dream", "compiled", "aoti"))
+    broadcast = median["broadcast"] if decoder == "frame" else dream
     venv = gym.make_vec("HCLSM-Dream-PushT", num_envs=args.vector_envs, vectorization_mode="vector_entry_point",
                         checkpoint=args.checkpoint, obs_type="latent", device=device)
     venv.reset(seed=0)
@@ -119,9 +127,11 @@ def main() -> None:
            "replan_s": None if lat is None else lat.tolist(), "replan_mean_s": None if lat is None else float(lat.mean()),
            "replan_p95_s": None if lat is None else float(np.percentile(lat, 95)), "cuda_graph": device.type == "cuda",
            "replan_eager_mean_s": None if eager is None else float(eager.mean()),
-           "replan_compiled_mean_s": None if comp is None else float(comp.mean()), "planner": sizes, "gym_pusht_pixels_steps_per_s": sim,
+           "replan_compiled_mean_s": None if comp is None else float(comp.mean()), "planner": sizes,
+           "gym_pusht_pixels_steps_per_s": sim,
            "dream_pixels_steps_per_s": dream, "dream_pixel_decoder": decoder,
            "dream_pixels_broadcast_decoder_steps_per_s": broadcast, "dream_pixels_compiled_steps_per_s": dream_compiled,
+           "dream_pixels_aoti_steps_per_s": dream_aoti,
            "dream_vector_latent_steps_per_s": vec, "vector_envs": args.vector_envs,
            "pixel_env_rounds_steps_per_s": rounds, "env_steps_per_round": args.env_steps,
            "compare_frame_decoder": args.compare_frame_decoder}
@@ -140,8 +150,11 @@ def main() -> None:
         *([f"| same, pixels by the broadcast decoder (`pixel_decoder=\"slots\"`) | {broadcast:.0f} steps/s |"]
           if decoder == "frame" else []),
         f"| same, `compile=True` ({decoder} decoder) | {dream_compiled:.0f} steps/s |",
-        *([f"| same, `compile=True`, frame decoder `{args.compare_frame_decoder}` | "
-           f"{np.median(rounds['compiled_other_decoder']):.0f} steps/s |"] if args.compare_frame_decoder else []),
+        *([f"| same, `compile=\"aoti\"` (AOTInductor packages, {decoder} decoder) | {dream_aoti:.0f} steps/s |"]
+          if aoti else []),
+        *([f"| same, `compile={'\"aoti\"' if aoti else 'True'}`, frame decoder `{args.compare_frame_decoder}` | "
+           f"{median[other]:.0f} steps/s |"]
+          if args.compare_frame_decoder else []),
         f"| HCLSM-Dream-PushT, latent, {args.vector_envs} envs vectorised | {vec:.0f} steps/s |"])
     write_result(f"planning_{device.type}", res, md, args.out)
 

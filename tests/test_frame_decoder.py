@@ -23,7 +23,7 @@ def small_decoder(d_slot: int = 32, layout: str = "lite") -> FrameDecoder:
     return FrameDecoder(FrameDecoderConfig(d_slot=d_slot, slot_channels=16, channels=8, **LAYOUTS[layout]))
 
 
-@pytest.mark.parametrize("layout", ["lite", "v1"])
+@pytest.mark.parametrize("layout", ["lite", "v1", "patch"])
 def test_frame_decoder_shapes_slot_order_and_dead_slots(layout):
     torch.manual_seed(0)
     dec = small_decoder(layout=layout).eval()
@@ -45,6 +45,11 @@ def test_frame_decoder_shapes_slot_order_and_dead_slots(layout):
         dec(slots, torch.ones(2, 4))
     with pytest.raises(ValueError, match="slot_kernel must be 1 or 3, got 5"):
         FrameDecoder(FrameDecoderConfig(slot_kernel=5))
+    with pytest.raises(ValueError, match="subpixel_scale must be 2, or 4 with subpixel_out=True; got 4"):
+        FrameDecoder(FrameDecoderConfig(subpixel_scale=4))
+    if layout == "patch":  # no 48 x 48 stage: two upsamplings by layers, the last x4 by the pixel shuffle
+        assert sum(isinstance(m, torch.nn.ConvTranspose2d) for m in dec.up) == 1
+        assert dec.up[-1].upscale_factor == 4 and dec.up[-2].out_channels == 48
 
 
 def test_a_file_saved_before_the_lite_layout_loads_as_the_v1_layout(tmp_path):
@@ -54,7 +59,7 @@ def test_a_file_saved_before_the_lite_layout_loads_as_the_v1_layout(tmp_path):
     v1 = small_decoder(layout="v1").eval()
     save_frame_decoder(v1, tmp_path / "v1.pt", {"teacher_fingerprint": "x"})
     blob = torch.load(tmp_path / "v1.pt", weights_only=False)
-    for k in ("slot_kernel", "subpixel_out"):
+    for k in ("slot_kernel", "subpixel_out", "subpixel_scale"):
         del blob["config"][k]
     torch.save(blob, tmp_path / "v1.pt")
     back = load_frame_decoder(tmp_path / "v1.pt")
@@ -62,6 +67,21 @@ def test_a_file_saved_before_the_lite_layout_loads_as_the_v1_layout(tmp_path):
     slots, alive = torch.randn(1, 5, 32), torch.ones(1, 5)
     with torch.no_grad():  # the file stores fp16 weights
         torch.testing.assert_close(back(slots, alive), v1.half().float()(slots, alive), atol=1e-4, rtol=0)
+
+
+def test_a_lite_file_saved_before_the_patch_layout_loads_as_the_lite_layout(tmp_path):
+    """Session 25's shipped file has no subpixel_scale: it is the lite layout (x2 from 48 x 48), weights and all."""
+    torch.manual_seed(0)
+    lite = small_decoder(layout="lite").eval()
+    save_frame_decoder(lite, tmp_path / "lite.pt", {"teacher_fingerprint": "x"})
+    blob = torch.load(tmp_path / "lite.pt", weights_only=False)
+    del blob["config"]["subpixel_scale"]
+    torch.save(blob, tmp_path / "lite.pt")
+    back = load_frame_decoder(tmp_path / "lite.pt")
+    assert back.cfg.subpixel_scale == 2 and back.up[-1].upscale_factor == 2
+    slots, alive = torch.randn(1, 5, 32), torch.ones(1, 5)
+    with torch.no_grad():  # the file stores fp16 weights: equal within their rounding
+        torch.testing.assert_close(back(slots, alive), lite.half().float()(slots, alive), atol=1e-3, rtol=0)
 
 
 def test_model_fingerprint_names_the_weights(dream_checkpoint):

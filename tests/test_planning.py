@@ -398,15 +398,53 @@ def test_compiled_dream_env_steps_like_the_eager_one_with_one_compile_per_functi
     counter = CompileCounterWithBackend("aot_eager")
     eager = gym.make("HCLSM-Dream-PushT", checkpoint=dream_checkpoint, device="cpu")
     compiled = gym.make("HCLSM-Dream-PushT", checkpoint=dream_checkpoint, device="cpu", compile=counter)
-    eo, co = eager.reset(seed=3)[0], compiled.reset(seed=3)[0]
-    rng = np.random.default_rng(0)
-    for _ in range(HCLSMConfig.preset("tiny").history + 4):
-        a = rng.uniform(0, 512, 2).astype(np.float32)
-        (eo, er, *_), (co, cr, *_) = eager.step(a), compiled.step(a)
-        assert np.abs(eo["pixels"].astype(int) - co["pixels"].astype(int)).max() <= 1  # uint8 rounding
-        np.testing.assert_allclose(co["agent_pos"], eo["agent_pos"], atol=1e-3)
-        assert cr == pytest.approx(er, abs=1e-5)
+    assert_steps_like(eager, compiled, HCLSMConfig.preset("tiny").history + 4)
     assert counter.frame_count == 2
+
+
+def assert_steps_like(eager, other, steps: int) -> None:
+    """Both envs, reset with one seed and stepped with the same random actions, give the same observations and
+    rewards (pixels to within uint8 rounding)."""
+    eager.reset(seed=3)
+    other.reset(seed=3)
+    rng = np.random.default_rng(0)
+    for _ in range(steps):
+        a = rng.uniform(0, 512, 2).astype(np.float32)
+        (eo, er, *_), (oo, orew, *_) = eager.step(a), other.step(a)
+        assert np.abs(eo["pixels"].astype(int) - oo["pixels"].astype(int)).max() <= 1
+        np.testing.assert_allclose(oo["agent_pos"], eo["agent_pos"], atol=1e-3)
+        assert orew == pytest.approx(er, abs=1e-5)
+
+
+def test_aoti_dream_env_steps_like_the_eager_one_and_a_second_env_loads_its_packages(dream_checkpoint, tmp_path):
+    """compile="aoti": the step and the pixel observation built by AOTInductor give the eager env's pixels, agent
+    positions and rewards past the history window; a second env with the same weights and batch loads the cached
+    packages (the files are not rebuilt), and a build that fails leaves no file in the cache."""
+    import os
+
+    from hclsm.envs import dream
+
+    cache = tmp_path / "aoti"
+    eager = gym.make("HCLSM-Dream-PushT", checkpoint=dream_checkpoint, device="cpu")
+    built = gym.make("HCLSM-Dream-PushT", checkpoint=dream_checkpoint, device="cpu", compile="aoti", aoti_cache=cache)
+    assert_steps_like(eager, built, HCLSMConfig.preset("tiny").history + 4)
+    files = sorted(cache.iterdir())
+    assert [f.name.split("_")[0] for f in files] == ["pixels", "step"]
+    stamps = [os.stat(f).st_mtime_ns for f in files]
+    again = gym.make("HCLSM-Dream-PushT", checkpoint=dream_checkpoint, device="cpu", compile="aoti", aoti_cache=cache)
+    again.reset(seed=3)
+    assert np.isfinite(again.step(np.full(2, 256, np.float32))[1])
+    assert sorted(cache.iterdir()) == files and [os.stat(f).st_mtime_ns for f in files] == stamps
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("build failed")
+
+    other = tmp_path / "broken"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(torch._inductor, "aoti_compile_and_package", broken)
+        with pytest.raises(RuntimeError, match="build failed"):
+            dream.aoti_package(torch.nn.Linear(2, 2), (torch.zeros(1, 2),), other, "linear")
+    assert list(other.iterdir()) == []
 
 
 @pytest.mark.xdist_group("tiny_run")

@@ -21,19 +21,30 @@ shipped frame decoder when it was distilled from this model, else the broadcast 
 `compile=True` (or a torch.compile backend's name) compiles the step (dynamics + reward head) and the pixel
 observation (decoder + agent head) once each, the state's history padded to the model's window so every step
 has one shape. The first step then compiles (13-20 s on this project's 2-core CPU); later ones skip the Python
-and per-op overhead of the eager step (1.5-2.1x the single env's pixel steps/s there in session 25, README). Off
-by default, so `gym.make` returns at once.
+and per-op overhead of the eager step (1.5-2.1x the single env's pixel steps/s there in session 25, README).
+`compile="aoti"` exports the same two functions with torch.export and builds each into an AOTInductor package
+(weights frozen into the code, small matmuls as autotuned C++ micro-GEMMs: AOTI_CONFIGS), which a step then calls
+with no Dynamo guards and no Python wrapper around the kernels: the fastest env on a CPU (README). Its first step
+builds for about 3 minutes on that CPU, so the packages are kept in `aoti_cache` (default $HCLSM_CACHE/aoti, else
+~/.cache/hclsm/aoti), keyed by the weights, the batch, the build options and the torch version, and a later env with
+the same ones loads them in under a second. Off by default, so `gym.make` returns at once.
 """
 
 from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import torch
 from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
+from torch import nn
 
 from hclsm.world_model.decoder import to_uint8
+from hclsm.world_model.dynamics.hierarchy import DynState
 from hclsm.world_model.model import LatentState
 
 OBS_TYPES = ("pixels_agent_pos", "latent")
@@ -70,10 +81,97 @@ def pixel_renderer(model, pixel_decoder: str = "auto", frame_decoder=None, devic
                          f"hclsm.training.fit_frame_decoder --checkpoint CKPT --data DIR --out FILE` and pass "
                          f"frame_decoder=FILE, or use pixel_decoder='slots'")
 
-    def fast(state):
-        return fd(state.slots, state.alive)
+    return _FrameRenderer(fd), "frame"
 
-    return fast, "frame"
+
+class _FrameRenderer(nn.Module):
+    """state -> the frame decoder's image (B, 3, 96, 96): a module, so an exported pixel graph holds its weights."""
+
+    def __init__(self, decoder):
+        super().__init__()
+        self.decoder = decoder
+
+    def forward(self, state):
+        return self.decoder(state.slots, state.alive)
+
+
+class PixelObservation(nn.Module):
+    """Slots (B, N, d) and alive (B, N) -> the pixel observation: (B, 96, 96, 3) uint8 and the agent head's (B, 2) in
+    normalised units. Slots, not the state: pixels do not read the dynamics' history, whose length changes from reset
+    to the first step, and a compiled function would compile again for it."""
+
+    def __init__(self, model, render):
+        super().__init__()
+        self.model = model
+        self.render = render  # the frame decoder (a module, exported with this one) or model.render
+
+    def forward(self, slots: torch.Tensor, alive: torch.Tensor):
+        state = LatentState(slots, alive, None)
+        return to_uint8(self.render(state)).permute(0, 2, 3, 1), self.model.agent_position(state)
+
+
+class FlatStep(nn.Module):
+    """The env's step on flat tensors, for torch.export (which takes tensors, not a LatentState): slots (B, N, d),
+    alive (B, N), the DynState's h_obj, h_glob, hist (B, L, d), hist_ev (B, L), hist_valid (B, L) bool, and normalised
+    actions (B, 2) -> the next state's same eight tensors, then the reward (B,) in [0, 1]."""
+
+    def __init__(self, model):
+        super().__init__()
+        self.model = model
+
+    def forward(self, slots, alive, h_obj, h_glob, hist, hist_ev, hist_valid, actions):
+        state = LatentState(slots, alive, DynState(h_obj, h_glob, hist, hist_ev, hist_valid))
+        nxt = self.model._step(state, actions, check_finite=False)
+        d = nxt.dyn
+        return nxt.slots, nxt.alive, d.h_obj, d.h_glob, d.hist, d.hist_ev, d.hist_valid, \
+            self.model.reward(nxt).clamp(0, 1)
+
+    @staticmethod
+    def flat(state: LatentState) -> tuple:
+        d = state.dyn
+        return state.slots, state.alive, d.h_obj, d.h_glob, d.hist, d.hist_ev, d.valid()
+
+    @staticmethod
+    def unflat(out: tuple) -> tuple[LatentState, torch.Tensor]:
+        return LatentState(out[0], out[1], DynState(*out[2:7])), out[7]
+
+
+def default_aoti_cache() -> Path:
+    return Path(os.environ.get("HCLSM_CACHE", Path.home() / ".cache" / "hclsm")) / "aoti"
+
+
+# Frozen weights (constants in the code, prepacked for oneDNN), and inductor's own C++ micro-GEMMs where its
+# autotuning times them faster than the library's: at the dream env's batch of one the step's ~40 small matmuls
+# (6 slots x 128 wide) took 40-100 us each through oneDNN and 2-50 us as micro-GEMMs, 0.71 against 1.71 ms for the
+# whole step on this project's CPU (session 30). The autotuning makes a build take minutes there, once per cache.
+AOTI_CONFIGS = {"freezing": True, "max_autotune": True, "max_autotune_gemm_backends": "CPP,ATEN"}
+
+
+def aoti_package(module: nn.Module, args: tuple, cache: Path, name: str):
+    """`module` at `args`' shapes, exported and built by AOTInductor (AOTI_CONFIGS), loaded from `cache` when an
+    identical build is there (same weights, shapes, dtypes, build options, torch version), else built and stored
+    (temp file, then rename, so an interrupted build leaves nothing). -> a callable on tensors shaped as `args`."""
+    import hashlib
+
+    from hclsm.training.checkpoint import model_fingerprint
+
+    key = hashlib.sha1(repr((model_fingerprint(module), [(tuple(a.shape), str(a.dtype), str(a.device)) for a in args],
+                             sorted(AOTI_CONFIGS.items()), torch.__version__)).encode()).hexdigest()[:16]
+    path = Path(cache) / f"{name}_{key}.pt2"
+    if not path.is_file():
+        print(f"HCLSM-Dream-PushT: building the AOTInductor package {path} (minutes, once per weights and batch)",
+              file=sys.stderr, flush=True)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.pt2")
+        try:
+            with torch.no_grad():
+                exported = torch.export.export(module.eval(), args)
+                torch._inductor.aoti_compile_and_package(exported, package_path=str(tmp),
+                                                         inductor_configs=dict(AOTI_CONFIGS))  # it adds to the dict
+            os.replace(tmp, path)
+        finally:
+            tmp.unlink(missing_ok=True)
+    return torch._inductor.aoti_load_package(str(path))
 
 
 def _spaces(model, obs_type: str):
@@ -93,7 +191,7 @@ class _DreamCore:
 
     def __init__(self, checkpoint=None, model=None, obs_type="pixels_agent_pos", device=None, dataset=None,
                  success_reward: float = 0.98, pixel_decoder: str = "auto", frame_decoder=None,
-                 compile: bool | str = False):
+                 compile: bool | str = False, aoti_cache=None):
         from hclsm.training.checkpoint import load_model
 
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
@@ -101,11 +199,14 @@ class _DreamCore:
         self.obs_type, self.dataset, self.success_reward = obs_type, dataset, success_reward
         self.obs_space, self.act_space = _spaces(self.model, obs_type)
         self.render_pixels, self.pixel_decoder = pixel_renderer(self.model, pixel_decoder, frame_decoder, self.device)
+        self._pixels = PixelObservation(self.model, self.render_pixels)
         self._sim = None
         self.state = None
         self._compiled = bool(compile)
+        self._aoti_pending = compile == "aoti"  # built at the first step, which knows the state's shapes
+        self.aoti_cache = Path(aoti_cache) if aoti_cache is not None else default_aoti_cache()
         self._next, self._draw = self._advance, self._pixels
-        if compile:
+        if compile and not self._aoti_pending:
             backend = "inductor" if compile is True else compile
             self._next = torch.compile(self._advance, backend=backend, dynamic=False)
             self._draw = torch.compile(self._pixels, backend=backend, dynamic=False)
@@ -163,17 +264,20 @@ class _DreamCore:
         nxt = self.model._step(state, actions, check_finite=not self._compiled)
         return nxt, self.model.reward(nxt).clamp(0, 1)
 
-    def _pixels(self, slots: torch.Tensor, alive: torch.Tensor):
-        """Slots (B, N, d) and alive (B, N) -> the pixel observation: (B, 96, 96, 3) uint8 and the agent head's
-        (B, 2) in normalised units. Slots, not the state: pixels do not read the dynamics' history, whose length
-        changes from reset to the first step, and a compiled function would compile again for it."""
-        state = LatentState(slots, alive, None)
-        return to_uint8(self.render_pixels(state)).permute(0, 2, 3, 1), self.model.agent_position(state)
+    def _build_aoti(self, state: LatentState, actions: torch.Tensor) -> None:
+        """Replace the step and the pixel observation by AOTInductor packages at these shapes (compile="aoti")."""
+        step = aoti_package(FlatStep(self.model), (*FlatStep.flat(state), actions), self.aoti_cache, "step")
+        self._next = lambda st, a: FlatStep.unflat(step(*FlatStep.flat(st), a))
+        if self.obs_type != "latent":
+            self._draw = aoti_package(self._pixels, (state.slots, state.alive), self.aoti_cache, "pixels")
 
     @torch.no_grad()
     def step(self, actions: np.ndarray):
         state = self.state.padded(self.model.cfg.history) if self._compiled else self.state
         a = self.model.normalizer.normalize(torch.from_numpy(actions).to(self.device).double()).float()
+        if self._aoti_pending:
+            self._build_aoti(state, a)
+            self._aoti_pending = False
         self.state, reward = self._next(state, a)
         return reward.cpu().numpy().astype(np.float64)
 
@@ -201,10 +305,10 @@ class HCLSMDreamEnv(gym.Env):
 
     def __init__(self, checkpoint=None, model=None, obs_type: str = "pixels_agent_pos", device=None, dataset=None,
                  render_mode: str | None = "rgb_array", success_reward: float = 0.98, pixel_decoder: str = "auto",
-                 frame_decoder=None, compile: bool | str = False):
+                 frame_decoder=None, compile: bool | str = False, aoti_cache=None):
         super().__init__()
         self.core = _DreamCore(checkpoint, model, obs_type, device, dataset, success_reward, pixel_decoder,
-                               frame_decoder, compile)
+                               frame_decoder, compile, aoti_cache)
         self.observation_space, self.action_space = self.core.obs_space, self.core.act_space
         self.render_mode = render_mode
         self._obs = None
@@ -239,9 +343,10 @@ class HCLSMDreamVectorEnv(VectorEnv):
 
     def __init__(self, num_envs: int = 8, checkpoint=None, model=None, obs_type: str = "pixels_agent_pos",
                  device=None, dataset=None, max_episode_steps: int = 300, success_reward: float = 0.98,
-                 pixel_decoder: str = "auto", frame_decoder=None, compile: bool | str = False, **_):
+                 pixel_decoder: str = "auto", frame_decoder=None, compile: bool | str = False, aoti_cache=None,
+                 **_):
         self.core = _DreamCore(checkpoint, model, obs_type, device, dataset, success_reward, pixel_decoder,
-                               frame_decoder, compile)
+                               frame_decoder, compile, aoti_cache)
         self.num_envs, self.max_episode_steps = num_envs, max_episode_steps
         self.single_observation_space, self.single_action_space = self.core.obs_space, self.core.act_space
         self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, num_envs)

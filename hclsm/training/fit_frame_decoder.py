@@ -37,7 +37,8 @@ from hclsm.world_model.decoder import to_uint8
 from hclsm.world_model.frame_decoder import FrameDecoder, FrameDecoderConfig, save_frame_decoder
 from hclsm.world_model.losses import foreground_weights, weighted_mse
 
-LAYOUTS = {"v1": {}, "lite": {"slot_kernel": 1, "subpixel_out": True}}  # FrameDecoderConfig fields
+LAYOUTS = {"v1": {}, "lite": {"slot_kernel": 1, "subpixel_out": True},  # FrameDecoderConfig fields
+           "patch": {"slot_kernel": 1, "subpixel_out": True, "subpixel_scale": 4}}
 
 
 @torch.no_grad()
@@ -127,9 +128,11 @@ def main(argv=None) -> dict:
     p.add_argument("--checkpoint", default=None, help="the world model whose decoder is copied (default: the shipped)")
     p.add_argument("--horizon", type=int, default=40, help="imagined steps from each one-frame context (default 40)")
     p.add_argument("--start-every", type=int, default=20, help="frames between imagined rollouts' starts (default 20)")
-    p.add_argument("--layout", choices=("lite", "v1"), default="lite",
-                   help="lite (default): pointwise per-slot stage and a sub-pixel last layer, about half the CPU "
-                        "time of v1; v1: the session-22 layout (3x3 per-slot convolution, transposed last layer)")
+    p.add_argument("--layout", choices=tuple(LAYOUTS), default="patch",
+                   help="patch (default, shipped since session 30): the lite layout without its 48 x 48 stage, x4 "
+                        "sub-pixel colours from 24 x 24, 0.64x lite's CPU time; lite (session 25): pointwise per-slot "
+                        "stage and a x2 sub-pixel last layer; v1: the session-22 layout (3x3 per-slot convolution, "
+                        "transposed last layer)")
     args = p.parse_args(argv)
     check_at_least_one(args, "steps", "batch", "eval_every", "horizon", "start_every")
     t0 = time.time()

@@ -8,8 +8,9 @@ single dream env with pixels ran 6x slower than gym_pusht's. This decoder does t
 12 x 12 grid only and composites there, in feature space (a softmax over slots of an alpha logit plus
 log p_alive, as the broadcast decoder composites colours, so dead slots add nothing), then upsamples the one
 composite map to 96 x 96: about 55 M multiply-adds a frame in session 22's layout, about 24 M in the lite one
-(FrameDecoderConfig), which is shipped since session 25: 0.89 against 1.37 ms a frame on one core here
-(benchmarks/frame_decoder_speed.py, 2026-12-20). It draws no per-slot masks; the decomposition
+(FrameDecoderConfig; 0.89 against 1.37 ms a frame on one core here, benchmarks/frame_decoder_speed.py, 2026-12-20),
+about 14 M in the patch one, shipped since session 30 (1.09 against lite's 1.71 ms in one run on a slower day,
+2026-12-22), which paints each 4 x 4 pixel patch from the 24 x 24 map. It draws no per-slot masks; the decomposition
 figures and FG-ARI keep the broadcast decoder. Trained by `python -m hclsm.training.fit_frame_decoder` to
 reproduce the broadcast decoder's images on posterior and imagined slots.
 """
@@ -38,6 +39,9 @@ class FrameDecoderConfig:
     # layout, which files saved without these fields hold.
     slot_kernel: int = 3
     subpixel_out: bool = False
+    # The "patch" layout (session 30): the sub-pixel last layer upscales x4 from the 24 x 24 map (4 x 4 x 3 colours per
+    # cell), with no 48 x 48 stage, whose transposed convolution was 40% of the lite layout's multiply-adds.
+    subpixel_scale: int = 2
 
 
 class FrameDecoder(nn.Module):
@@ -59,13 +63,18 @@ class FrameDecoder(nn.Module):
         k = cfg.slot_kernel
         self.per_slot = nn.Sequential(nn.GELU(), nn.Conv2d(cs, cs, k, padding=k // 2), nn.GELU(),
                                       nn.Conv2d(cs, c + 1, 1))
-        # 48 -> 96 straight to RGB: no c-channel layer at full size
-        out = [nn.Conv2d(c, 12, 1), nn.PixelShuffle(2)] if cfg.subpixel_out else [nn.ConvTranspose2d(c, 3, 4, 2, 1)]
-        self.up = nn.Sequential(
-            nn.ConvTranspose2d(c, c, 4, 2, 1), nn.GroupNorm(4, c), nn.GELU(),  # 12 -> 24
-            nn.Conv2d(c, c, 3, padding=1), nn.GroupNorm(4, c), nn.GELU(),
-            nn.ConvTranspose2d(c, c, 4, 2, 1), nn.GroupNorm(4, c), nn.GELU(),  # 24 -> 48
-            *out)
+        if cfg.subpixel_scale not in (2, 4) or (cfg.subpixel_scale == 4 and not cfg.subpixel_out):
+            raise ValueError(f"subpixel_scale must be 2, or 4 with subpixel_out=True; got {cfg.subpixel_scale} "
+                             f"(subpixel_out={cfg.subpixel_out})")
+        # straight to RGB at the last map: no c-channel layer at full size. Built first, as before the patch layout,
+        # so a seed gives the lite and v1 layouts the weights it gave them then
+        r = cfg.subpixel_scale
+        out = [nn.Conv2d(c, 3 * r * r, 1), nn.PixelShuffle(r)] if cfg.subpixel_out else [nn.ConvTranspose2d(c, 3, 4, 2, 1)]
+        up = [nn.ConvTranspose2d(c, c, 4, 2, 1), nn.GroupNorm(4, c), nn.GELU(),  # 12 -> 24
+              nn.Conv2d(c, c, 3, padding=1), nn.GroupNorm(4, c), nn.GELU()]
+        if r == 2:
+            up += [nn.ConvTranspose2d(c, c, 4, 2, 1), nn.GroupNorm(4, c), nn.GELU()]  # 24 -> 48
+        self.up = nn.Sequential(*up, *out)
 
     def forward(self, slots: torch.Tensor, alive: torch.Tensor) -> torch.Tensor:
         if slots.dim() != 3 or slots.shape[-1] != self.cfg.d_slot or tuple(alive.shape) != tuple(slots.shape[:2]):

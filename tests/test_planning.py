@@ -416,14 +416,18 @@ def assert_steps_like(eager, other, steps: int) -> None:
         assert orew == pytest.approx(er, abs=1e-5)
 
 
-def test_aoti_dream_env_steps_like_the_eager_one_and_a_second_env_loads_its_packages(dream_checkpoint, tmp_path):
+def test_aoti_dream_env_steps_like_the_eager_one_and_a_second_env_loads_its_packages(dream_checkpoint, tmp_path,
+                                                                                     monkeypatch):
     """compile="aoti": the step and the pixel observation built by AOTInductor give the eager env's pixels, agent
     positions and rewards past the history window; a second env with the same weights and batch loads the cached
-    packages (the files are not rebuilt), and a build that fails leaves no file in the cache."""
+    packages (the files are not rebuilt), and a build that fails leaves no file in the cache. Built with frozen
+    weights only: the autotuned micro-GEMMs of the shipped options took this test from about 1 to 2-4 minutes on
+    the project's 2-core CPU (session 30; their outputs on the small model were within 4e-6 of the eager step)."""
     import os
 
     from hclsm.envs import dream
 
+    monkeypatch.setattr(dream, "AOTI_CONFIGS", {"freezing": True})
     cache = tmp_path / "aoti"
     eager = gym.make("HCLSM-Dream-PushT", checkpoint=dream_checkpoint, device="cpu")
     built = gym.make("HCLSM-Dream-PushT", checkpoint=dream_checkpoint, device="cpu", compile="aoti", aoti_cache=cache)

@@ -26,8 +26,9 @@ and per-op overhead of the eager step (1.5-2.1x the single env's pixel steps/s t
 (weights frozen into the code, small matmuls as autotuned C++ micro-GEMMs: AOTI_CONFIGS), which a step then calls
 with no Dynamo guards and no Python wrapper around the kernels: the fastest env on a CPU (README). Its first step
 builds for about 3 minutes on that CPU, so the packages are kept in `aoti_cache` (default $HCLSM_CACHE/aoti, else
-~/.cache/hclsm/aoti), keyed by the weights, the batch, the build options and the torch version, and a later env with
-the same ones loads them in under a second. Off by default, so `gym.make` returns at once.
+~/.cache/hclsm/aoti), keyed by the exported graph, the weights, the build options and the torch version, and a later
+env with the same ones loads them instead: its first step took 18 s on that CPU, 14 s of it torch's one-time set-up
+for the first package a process loads. Off by default, so `gym.make` returns at once.
 """
 
 from __future__ import annotations
@@ -84,6 +85,13 @@ def pixel_renderer(model, pixel_decoder: str = "auto", frame_decoder=None, devic
     return _FrameRenderer(fd), "frame"
 
 
+def step_with_reward(model, state: LatentState, actions: torch.Tensor, check_finite: bool):
+    """The dream env's step: (B, 2) normalised actions (checked by check_actions) -> the next state and its reward
+    (B,) in [0, 1]."""
+    nxt = model._step(state, actions, check_finite=check_finite)
+    return nxt, model.reward(nxt).clamp(0, 1)
+
+
 class _FrameRenderer(nn.Module):
     """state -> the frame decoder's image (B, 3, 96, 96): a module, so an exported pixel graph holds its weights."""
 
@@ -121,10 +129,8 @@ class FlatStep(nn.Module):
 
     def forward(self, slots, alive, h_obj, h_glob, hist, hist_ev, hist_valid, actions):
         state = LatentState(slots, alive, DynState(h_obj, h_glob, hist, hist_ev, hist_valid))
-        nxt = self.model._step(state, actions, check_finite=False)
-        d = nxt.dyn
-        return nxt.slots, nxt.alive, d.h_obj, d.h_glob, d.hist, d.hist_ev, d.hist_valid, \
-            self.model.reward(nxt).clamp(0, 1)
+        nxt, reward = step_with_reward(self.model, state, actions, check_finite=False)
+        return (*FlatStep.flat(nxt), reward)
 
     @staticmethod
     def flat(state: LatentState) -> tuple:
@@ -149,14 +155,17 @@ AOTI_CONFIGS = {"freezing": True, "max_autotune": True, "max_autotune_gemm_backe
 
 def aoti_package(module: nn.Module, args: tuple, cache: Path, name: str):
     """`module` at `args`' shapes, exported and built by AOTInductor (AOTI_CONFIGS), loaded from `cache` when an
-    identical build is there (same weights, shapes, dtypes, build options, torch version), else built and stored
-    (temp file, then rename, so an interrupted build leaves nothing). -> a callable on tensors shaped as `args`."""
+    identical build is there, else built and stored (temp file, then rename, so an interrupted build leaves nothing).
+    Identical: the same exported graph (so a change to the code it traces builds anew), weights, build options and
+    torch version. -> a callable on tensors shaped as `args`."""
     import hashlib
 
     from hclsm.training.checkpoint import model_fingerprint
 
-    key = hashlib.sha1(repr((model_fingerprint(module), [(tuple(a.shape), str(a.dtype), str(a.device)) for a in args],
-                             sorted(AOTI_CONFIGS.items()), torch.__version__)).encode()).hexdigest()[:16]
+    with torch.no_grad():
+        exported = torch.export.export(module.eval(), args)  # seconds; the build is minutes
+    key = hashlib.sha1(repr((exported.graph_module.code, model_fingerprint(module), sorted(AOTI_CONFIGS.items()),
+                             torch.__version__)).encode()).hexdigest()[:16]
     path = Path(cache) / f"{name}_{key}.pt2"
     if not path.is_file():
         print(f"HCLSM-Dream-PushT: building the AOTInductor package {path} (minutes, once per weights and batch)",
@@ -165,7 +174,6 @@ def aoti_package(module: nn.Module, args: tuple, cache: Path, name: str):
         tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.pt2")
         try:
             with torch.no_grad():
-                exported = torch.export.export(module.eval(), args)
                 torch._inductor.aoti_compile_and_package(exported, package_path=str(tmp),
                                                          inductor_configs=dict(AOTI_CONFIGS))  # it adds to the dict
             os.replace(tmp, path)
@@ -259,10 +267,8 @@ class _DreamCore:
         return a
 
     def _advance(self, state, actions: torch.Tensor):
-        """(B, 2) normalised actions (checked by check_actions) -> the next state and its reward (B,) in [0, 1]."""
         # the compiled step skips the NaN check, which waits on its value; the checked actions keep it finite
-        nxt = self.model._step(state, actions, check_finite=not self._compiled)
-        return nxt, self.model.reward(nxt).clamp(0, 1)
+        return step_with_reward(self.model, state, actions, check_finite=not self._compiled)
 
     def _build_aoti(self, state: LatentState, actions: torch.Tensor) -> None:
         """Replace the step and the pixel observation by AOTInductor packages at these shapes (compile="aoti")."""

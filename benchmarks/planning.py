@@ -76,8 +76,8 @@ def main() -> None:
                    help="also time the replan with the compiled model step (WorldModelMPC(compile_step=True))")
     p.add_argument("--env-only", action="store_true", help="skip the replan timings (part 1)")
     p.add_argument("--aoti", action=argparse.BooleanOptionalAction, default=None,
-                   help="also time the env with compile=\"aoti\" (default: on a CPU only; its first build takes about a "
-                        "minute there, then it loads from the cache)")
+                   help="also time the env with compile=\"aoti\" (default: on a CPU only; its first build takes about 3 "
+                        "minutes there, then it loads from the cache)")
     p.add_argument("--out", default=None)
     args = p.parse_args()
     if args.rounds < 1 or args.env_steps < 1:

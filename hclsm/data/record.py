@@ -19,11 +19,11 @@ into one dataset on a machine that has it,
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
 
 import numpy as np
 
+from hclsm.atomic import written_atomically
 from hclsm.envs.pusht_sim import ENV_STATE_DIM
 
 
@@ -78,13 +78,8 @@ def save_npz(out: str | Path, episodes: list[dict], overwrite: bool = False) -> 
     for k, ep in enumerate(episodes):
         for name, value in ep.items():
             arrays[f"{k}/{name}"] = np.asarray(value)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".partial.npz")
-    try:
+    with written_atomically(out, out.name + ".partial.npz") as tmp:
         np.savez_compressed(tmp, **arrays)
-        os.replace(tmp, out)
-    finally:
-        tmp.unlink(missing_ok=True)
     return out
 
 

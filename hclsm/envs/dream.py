@@ -44,6 +44,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from torch import nn
 
+from hclsm.atomic import written_atomically
 from hclsm.world_model.decoder import to_uint8
 from hclsm.world_model.dynamics.hierarchy import DynState
 from hclsm.world_model.model import LatentState
@@ -170,15 +171,10 @@ def aoti_package(module: nn.Module, args: tuple, cache: Path, name: str):
     if not path.is_file():
         print(f"HCLSM-Dream-PushT: building the AOTInductor package {path} (minutes, once per weights and batch)",
               file=sys.stderr, flush=True)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.pt2")
-        try:
-            with torch.no_grad():
-                torch._inductor.aoti_compile_and_package(exported, package_path=str(tmp),
-                                                         inductor_configs=dict(AOTI_CONFIGS))  # it adds to the dict
-            os.replace(tmp, path)
-        finally:
-            tmp.unlink(missing_ok=True)
+        # AOTInductor wants a package name ending in .pt2
+        with written_atomically(path, f".{path.stem}.{os.getpid()}.tmp.pt2") as tmp, torch.no_grad():
+            torch._inductor.aoti_compile_and_package(exported, package_path=str(tmp),
+                                                     inductor_configs=dict(AOTI_CONFIGS))  # it adds to the dict
     return torch._inductor.aoti_load_package(str(path))
 
 

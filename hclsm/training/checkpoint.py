@@ -7,6 +7,7 @@ from pathlib import Path
 
 import torch
 
+from hclsm.atomic import written_atomically
 from hclsm.config import HCLSMConfig
 from hclsm.data.normalize import ActionNormalizer
 
@@ -21,17 +22,10 @@ class CheckpointError(ValueError):
 def save_atomic(obj: dict, path: str | Path) -> None:
     """torch.save to <path>.tmp, fsync, rename: a failed save never replaces a good checkpoint."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        with open(tmp, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    with written_atomically(path, path.name + ".tmp") as tmp, open(tmp, "wb") as f:
+        torch.save(obj, f)
+        f.flush()
+        os.fsync(f.fileno())
 
 
 def load_tagged(path: Path, fmt: str, what: str, make_hint: str, wrong_hint: str = "") -> dict:

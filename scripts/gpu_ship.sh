@@ -67,7 +67,7 @@ train_chunk() {
 OTHERS=()
 if [ -n "${ALSO:-}" ]; then
   IFS=';' read -ra SETTINGS <<< "$ALSO"
-  letters=(b c d e f)
+  letters=(b c d e f g h)
   for i in "${!SETTINGS[@]}"; do
     l=${letters[$i]}
     # shellcheck disable=SC2086
@@ -96,8 +96,11 @@ for run in "$RUN" runs/gpu_ship_?; do
   { python3 -m hclsm.eval.decomposition --data data/val20.npz --checkpoint "$run/model.pt" --frames 200 > "$e/decomposition.json" 2>/dev/null &
     python3 -m hclsm.eval.prediction --data data/val20.npz --checkpoint "$run/model.pt" --starts 60 --val-fraction 0.5 \
       > "$e/prediction.json" 2>/dev/null &
-    timeout 200 python3 agents/plan_pusht.py --protocol p1 --episodes 10 --data data/val20.npz --agent hclsm \
-      --checkpoint "$run/model.pt" --out "$e/p1" --no-video 2>/dev/null | tail -3 > "$e/p1.txt"; wait; } &
+    # P1_EVAL=0: no P1 (its default agent plans with the state reader and block dynamics, not this model)
+    if [ "${P1_EVAL:-1}" = 1 ]; then
+      timeout 200 python3 agents/plan_pusht.py --protocol p1 --episodes 10 --data data/val20.npz --agent hclsm \
+        --checkpoint "$run/model.pt" --out "$e/p1" --no-video 2>/dev/null | tail -3 > "$e/p1.txt"
+    else echo "skipped (P1_EVAL=0)" > "$e/p1.txt"; fi; wait; } &
 done
 wait
 python3 benchmarks/slot_similarity.py --data data/val20.npz --checkpoints "$RUN/model.pt" runs/gpu_ship_?/model.pt \
@@ -116,6 +119,7 @@ for e in sorted(glob.glob(os.environ["OUT"] + "/eval_*")):
     print(os.path.basename(e), "p1", open(f"{e}/p1.txt").read().strip()[-300:])
 PY
 fi
-[ -f "$CK" ] && timeout 200 python3 benchmarks/planning.py --checkpoint $CK --repeats 3 --env-steps 300 --vector-envs 256 --compile \
+# PLAN_BENCH=0: no planning benchmark (evaluate elsewhere)
+[ -f "$CK" ] && [ "${PLAN_BENCH:-1}" = 1 ] && timeout 200 python3 benchmarks/planning.py --checkpoint $CK --repeats 3 --env-steps 300 --vector-envs 256 --compile \
   --out "$OUT/bench" 2>&1 | grep -v -i warn | tail -12
 echo "total $(( $(date +%s) - t0 ))s"

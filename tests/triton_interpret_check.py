@@ -78,6 +78,28 @@ for k, (n, T, D, S) in enumerate(SHAPES):
     err = ((y.double() - yr).abs().max() / yr.abs().max()).item()
     if not (isinstance(y, torch.Tensor) and err < 1e-5):
         failures.append(f"no-grad forward without the last state {(n, T, D, S)} y: rel err {err}")
+# the dt check inside the forward kernel (CHECK): one NaN or inf anywhere in dt, in the last channel block
+# (block_d 2, D = 5) or at the last step, raises in both forwards; check_finite=False lets it through
+ssm_triton.FWD.update(block_d=2)
+for where, value in (((0, 0, 0), float("nan")), ((1, 5, 4), float("inf")), ((1, 2, 3), -float("inf"))):
+    g = torch.Generator().manual_seed(400)
+    x, dt = torch.randn(2, 6, 5, generator=g), torch.nn.functional.softplus(torch.randn(2, 6, 5, generator=g))
+    A = -torch.rand(5, 3, generator=g) - 0.1
+    B, C = torch.randn(2, 6, 3, generator=g), torch.randn(2, 6, 3, generator=g)
+    dt[where] = value
+    for grad in (False, True):
+        xs = [t.clone().requires_grad_(grad) for t in (x, dt, A, B, C)]
+        try:
+            selective_scan(*xs)
+            failures.append(f"dt[{where}] = {value}, grad={grad}: no error")
+        except ValueError as e:
+            if "NaN or inf" not in str(e):
+                failures.append(f"dt[{where}] = {value}, grad={grad}: wrong message {e}")
+        with torch.no_grad():
+            y = selective_scan(*xs, check_finite=False)
+        if torch.isfinite(y).all():
+            failures.append(f"dt[{where}] = {value}: check_finite=False output is finite")
+ssm_triton.FWD.update(DEFAULTS[0])
 # without D and h0 (the HAS_D / HAS_H0 = False paths), gradients of the remaining inputs
 g = torch.Generator().manual_seed(7)
 x, dt = torch.randn(2, 6, 5, generator=g), torch.nn.functional.softplus(torch.randn(2, 6, 5, generator=g))

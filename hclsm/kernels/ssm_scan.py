@@ -20,6 +20,9 @@ import os
 import torch
 
 
+DT_NOT_FINITE = "dt contains NaN or inf: the step sizes must be finite (softplus of a finite input)"
+
+
 def _check(x, dt, A, B, C, D, h0, check_finite: bool = True):
     if x.dim() != 3 or dt.shape != x.shape:
         raise ValueError(f"x and dt must both be (tracks, T, D); got x {tuple(x.shape)}, dt {tuple(dt.shape)}")
@@ -35,7 +38,7 @@ def _check(x, dt, A, B, C, D, h0, check_finite: bool = True):
     if h0 is not None and h0.shape != (n, d, s):
         raise ValueError(f"h0 must be (tracks, D, S) = {(n, d, s)}; got {tuple(h0.shape)}")
     if check_finite and not torch.isfinite(dt).all():
-        raise ValueError("dt contains NaN or inf: the step sizes must be finite (softplus of a finite input)")
+        raise ValueError(DT_NOT_FINITE)
 
 
 def selective_scan_ref(x, dt, A, B, C, D=None, h0=None, return_last_state=False, check_finite=True):
@@ -82,12 +85,14 @@ def _use_triton(x: torch.Tensor) -> bool:
 
 def selective_scan(x, dt, A, B, C, D=None, h0=None, return_last_state=False, check_finite=True):
     """Same signature and result as `selective_scan_ref`. On CUDA tensors: the Triton kernels
-    (`ssm_triton`, forward + backward); elsewhere a log2(T)-step parallel scan in PyTorch. fp32 state."""
-    _check(x, dt, A, B, C, D, h0, check_finite)
+    (`ssm_triton`, forward + backward), whose forward kernel also does the dt check on the values it loads;
+    elsewhere a log2(T)-step parallel scan in PyTorch. fp32 state."""
     if _use_triton(x):
         from hclsm.kernels.ssm_triton import selective_scan_triton
 
-        return selective_scan_triton(x, dt, A, B, C, D, h0, return_last_state)
+        _check(x, dt, A, B, C, D, h0, check_finite=False)  # the shapes here, dt inside the kernel
+        return selective_scan_triton(x, dt, A, B, C, D, h0, return_last_state, check_finite)
+    _check(x, dt, A, B, C, D, h0, check_finite)
     return selective_scan_torch(x, dt, A, B, C, D, h0, return_last_state)
 
 

@@ -19,6 +19,8 @@ import torch
 import triton
 import triton.language as tl
 
+from hclsm.kernels.ssm_scan import DT_NOT_FINITE
+
 # Forward launch options, and CHUNK (steps between stored states: the backward recomputes up to CHUNK - 1
 # steps per step, the forward stores T / CHUNK states); benchmarks/ssm_scan.py times the variants side by side.
 # block_d None: _blocks' choice (4096 // S channels per program); exp2: tl.exp2 on A * log2(e), scaled once per
@@ -122,19 +124,22 @@ def _readout(h, Ct, Dv, x, HAS_D: tl.constexpr):
 
 
 @triton.jit
-def _fwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, y_ptr, hlast_ptr, hck_ptr,
+def _fwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, y_ptr, hlast_ptr, hck_ptr, bad_ptr,
          T, Dm, S, NCK,
          HAS_D: tl.constexpr, HAS_H0: tl.constexpr, CHUNK: tl.constexpr, PREFETCH: tl.constexpr,
-         SAVE: tl.constexpr, STORE_LAST: tl.constexpr, EXP2: tl.constexpr, BLOCK_D: tl.constexpr,
-         BLOCK_S: tl.constexpr):
+         SAVE: tl.constexpr, STORE_LAST: tl.constexpr, EXP2: tl.constexpr, CHECK: tl.constexpr,
+         BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr):
     """STORE_LAST: write the last state; without it (no caller reads it) the forward writes y alone, which at
-    (512,16,512,64) is 17 MB against the state's 67 MB."""
+    (512,16,512,64) is 17 MB against the state's 67 MB. CHECK: raise bad_ptr[0] (zeroed by the caller) to 1 if
+    any dt this program reads is NaN or +-inf: the dt check on values already in registers, where a separate
+    torch.isfinite(dt).all() reads dt again and must finish before this kernel is launched."""
     n, offs_d, offs_s, md, ms, m2, A, Dv, hoff = _tile(A_ptr, D_ptr, Dm, S, HAS_D, BLOCK_D, BLOCK_S)
     if EXP2:
         A = A * 1.4426950408889634  # log2(e): exp(dt A) = exp2(dt (A log2 e))
     h = _state_or_zero(h0_ptr, hoff, m2, HAS_H0, BLOCK_D, BLOCK_S)
     x, dt, Bt = _inputs_at(x_ptr, dt_ptr, B_ptr, n * T, Dm, S, offs_d, md, offs_s, ms)
     Ct = tl.load(C_ptr + n * T * S + offs_s, mask=ms, other=0.0).to(tl.float32)
+    nbad = tl.zeros([BLOCK_D], dtype=tl.float32)
     for t in range(0, T):
         if SAVE and t % CHUNK == 0:  # the backward's chunk starts; a forward without gradients skips them
             tl.store(hck_ptr + (n * NCK + t // CHUNK) * Dm * S + offs_d[:, None] * S + offs_s[None, :], h, mask=m2)
@@ -146,12 +151,16 @@ def _fwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, y_ptr, hlast_ptr, hc
         else:
             x, dt, Bt = _inputs_at(x_ptr, dt_ptr, B_ptr, row, Dm, S, offs_d, md, offs_s, ms)
             Ct = tl.load(C_ptr + row * S + offs_s, mask=ms, other=0.0).to(tl.float32)
+        if CHECK:  # NaN and +-inf both fail |dt| <= FLT_MAX (masked channels load 0)
+            nbad = tl.maximum(nbad, tl.where(tl.abs(dt) <= 3.4028234663852886e38, 0.0, 1.0))
         h = _advance_fwd(h, A, x, dt, Bt, EXP2)
         tl.store(y_ptr + row * Dm + offs_d, _readout(h, Ct, Dv, x, HAS_D), mask=md)
         if PREFETCH:
             x, dt, Bt, Ct = xn, dtn, Bn, Cn
     if STORE_LAST:
         tl.store(hlast_ptr + hoff, h, mask=m2)
+    if CHECK:
+        tl.atomic_max(bad_ptr, tl.max(nbad, axis=0))
 
 
 @triton.jit
@@ -274,11 +283,12 @@ def _blocks(Dm: int, S: int, tile: int = 4096) -> tuple[int, int]:
 
 class _TritonScan(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, x, dt, A, B, C, D, h0, last):
-        """last: the caller reads the last state (else the forward neither writes nor returns it: None)."""
+    def forward(ctx, x, dt, A, B, C, D, h0, last, check):
+        """last: the caller reads the last state (else the forward neither writes nor returns it: None);
+        check: ValueError if dt holds NaN or inf (tested inside the forward kernel)."""
         x, dt, A, B, C = (t.contiguous() for t in (x, dt, A, B, C))
         chunk = CHUNK
-        y, hlast, hck = _forward(x, dt, A, B, C, D, h0, chunk, last)
+        y, hlast, hck = _forward(x, dt, A, B, C, D, h0, chunk, last, check)
         ctx.save_for_backward(x, dt, A, B, C, D if D is not None else torch.empty(0, device=x.device), hck)
         ctx.has_d, ctx.has_h0, ctx.chunk = D is not None, h0 is not None, chunk
         return y.to(x.dtype), hlast
@@ -286,7 +296,7 @@ class _TritonScan(torch.autograd.Function):
     @staticmethod
     def backward(ctx, dy, dhlast):
         x, dt, A, B, C, D, hck = ctx.saved_tensors
-        return *_backward(x, dt, A, B, C, D if ctx.has_d else None, hck, dy, dhlast, ctx.chunk, ctx.has_h0), None
+        return *_backward(x, dt, A, B, C, D if ctx.has_d else None, hck, dy, dhlast, ctx.chunk, ctx.has_h0), None, None
 
 
 def bwd_launch(Dm: int, S: int, chunk: int, has_d: bool, has_dhlast: bool, has_h0: bool) -> tuple[int, dict]:
@@ -327,43 +337,52 @@ def _backward(x, dt, A, B, C, D, hck, dy, dhlast, chunk: int, has_h0: bool):
             dD.to(D.dtype) if D is not None else None, dh0)
 
 
-def fwd_launch(Dm: int, S: int, chunk: int | None, has_d: bool, has_h0: bool, last: bool) -> tuple[int, dict]:
+def fwd_launch(Dm: int, S: int, chunk: int | None, has_d: bool, has_h0: bool, last: bool,
+               check: bool = True) -> tuple[int, dict]:
     """The forward's channel block and its launch options (constexprs + num_warps) under FWD, for D = Dm, S;
-    chunk None: no chunk-start states stored (no gradient). `_forward` launches with them and
-    benchmarks/ssm_kernel_resources.py compiles them."""
+    chunk None: no chunk-start states stored (no gradient); check: the in-kernel dt check. `_forward` launches
+    with them and benchmarks/ssm_kernel_resources.py compiles them."""
     bd, bs = _blocks(Dm, S)
     bd = FWD["block_d"] or bd
     return bd, dict(HAS_D=has_d, HAS_H0=has_h0, CHUNK=chunk or 1, PREFETCH=FWD["prefetch"], SAVE=bool(chunk),
-                    STORE_LAST=last, EXP2=FWD["exp2"], BLOCK_D=bd, BLOCK_S=bs, num_warps=FWD["num_warps"])
+                    STORE_LAST=last, EXP2=FWD["exp2"], CHECK=check, BLOCK_D=bd, BLOCK_S=bs,
+                    num_warps=FWD["num_warps"])
 
 
-def _forward(x, dt, A, B, C, D, h0, chunk: int | None, last: bool = True):
+def _forward(x, dt, A, B, C, D, h0, chunk: int | None, last: bool = True, check: bool = False):
     """Launch the forward on contiguous inputs -> (y fp32, last state or None, chunk-start states or None).
     chunk=None: no gradient will be taken, so the chunk starts are neither stored nor allocated (at
     (512,16,512,64) with CHUNK 4 they are 67 MB, more than the forward's inputs and outputs together).
-    last=False: nobody reads the last state, so it is neither written nor allocated."""
+    last=False: nobody reads the last state, so it is neither written nor allocated.
+    check: ValueError if dt holds NaN or inf. The kernel flags it, and reading the flag waits for the kernel:
+    one host sync after the launch, where a separate check's sync came before it."""
     n, T, Dm = x.shape
     S = A.shape[1]
     y, hlast = _out(n, T, Dm, device=x.device), _out(n, Dm, S, device=x.device) if last else None
     nck = triton.cdiv(T, chunk) if chunk else 1
     hck = torch.empty(n, nck, Dm, S, device=x.device, dtype=torch.float32) if chunk else None
-    bd, launch = fwd_launch(Dm, S, chunk, D is not None, h0 is not None, last)
+    bd, launch = fwd_launch(Dm, S, chunk, D is not None, h0 is not None, last, check)
     grid = (n, triton.cdiv(Dm, bd))
     Dc = D.contiguous() if D is not None else x
     h0c = h0.contiguous() if h0 is not None else x
-    _fwd[grid](x, dt, A, B, C, Dc, h0c, y, hlast if last else x, hck if chunk else x, T, Dm, S, nck, **launch)
+    bad = torch.zeros(1, device=x.device, dtype=torch.float32) if check else x
+    _fwd[grid](x, dt, A, B, C, Dc, h0c, y, hlast if last else x, hck if chunk else x, bad, T, Dm, S, nck,
+               **launch)
+    if check and bad.item() > 0:
+        raise ValueError(DT_NOT_FINITE)
     return y, hlast, hck
 
 
-def selective_scan_triton(x, dt, A, B, C, D=None, h0=None, return_last_state=False):
+def selective_scan_triton(x, dt, A, B, C, D=None, h0=None, return_last_state=False, check_finite=False):
     """Triton forward + backward; the signature and result of `selective_scan_ref` (fp32 state).
     Without a gradient to take (no input requires one, or grad mode is off) the forward alone runs,
-    storing nothing for a backward."""
+    storing nothing for a backward. check_finite: ValueError if dt holds NaN or inf, tested in the forward."""
     inputs = (x, dt, A, B, C, D, h0)
     if torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in inputs):
-        y, h = _TritonScan.apply(*inputs, return_last_state)
+        y, h = _TritonScan.apply(*inputs, return_last_state, check_finite)
     else:
-        y, h, _ = _forward(*(t.contiguous() for t in (x, dt, A, B, C)), D, h0, None, last=return_last_state)
+        y, h, _ = _forward(*(t.contiguous() for t in (x, dt, A, B, C)), D, h0, None, last=return_last_state,
+                           check=check_finite)
         y = y.to(x.dtype)
     return (y, h) if return_last_state else y
 

@@ -19,7 +19,6 @@ import os
 
 import torch
 
-
 DT_NOT_FINITE = "dt contains NaN or inf: the step sizes must be finite (softplus of a finite input)"
 
 

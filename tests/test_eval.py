@@ -78,6 +78,25 @@ def test_decomposition_reports_its_spread_and_the_frames_where_objects_share_a_s
     assert max(res["frames_sharing_a_slot"].values()) <= 8 and sum(res["frames_sharing_a_slot"].values()) >= 8
 
 
+def test_decomposition_cli_takes_more_slot_iterations_and_refuses_none(dream_checkpoint, tiny_dataset, capsys):
+    """--slot-iters overrides the checkpoint's iterations (the alive slots after 6 iterations differ from those
+    after the trained count on the same frames); 0 is refused by name before anything loads."""
+    import json
+
+    from hclsm.eval import decomposition
+
+    runs = {}
+    for it in (None, 6):
+        decomposition.main(["--data", str(tiny_dataset[0]), "--checkpoint", str(dream_checkpoint), "--frames", "6",
+                            "--device", "cpu", *(["--slot-iters", str(it)] if it else [])])
+        runs[it] = json.loads(capsys.readouterr().out)
+    assert runs[None]["frames"] == runs[6]["frames"] == 6
+    assert runs[None]["fg_ari"] != runs[6]["fg_ari"] or runs[None]["mbo"] != runs[6]["mbo"]
+    with pytest.raises(SystemExit):
+        decomposition.main(["--data", "nowhere", "--slot-iters", "0"])
+    assert "--slot-iters must be >= 1, got 0" in capsys.readouterr().err
+
+
 def test_prediction_probe_fit_on_imagined_states_runs_beside_the_posterior_probe(dream_checkpoint, tiny_dataset):
     """Both probe fits give finite errors at every horizon on the same starts (the copy-last column is the same
     for both), and an unknown fit is refused by name."""

@@ -1,6 +1,6 @@
 """Decomposition quality: FG-ARI and mBO of the decoder's alpha masks against the simulator's object masks.
 
-    python -m hclsm.eval.decomposition --data DIR [--checkpoint PATH] [--frames 200]
+    python -m hclsm.eval.decomposition --data DIR [--checkpoint PATH] [--frames 200] [--slot-iters N]
 
 Ground truth comes from `hclsm.envs.pusht_sim.object_masks` (background, goal, block, agent) of
 each frame's exact simulator state, so the dataset needs observation.environment_state. Beside the means it
@@ -111,8 +111,16 @@ def main(argv=None) -> None:
     p.add_argument("--frames", type=int, default=200)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--slot-iters", type=int, default=None,
+                   help="slot-attention iterations on each frame (default: the checkpoint's slot_iters); "
+                        "more than it was trained with tells whether a poor decomposition is unconverged attention")
     args = p.parse_args(argv)
-    res = evaluate(load_model(args.checkpoint, args.device), PushTClips.open(args.data), args.frames, args.seed)
+    if args.slot_iters is not None and args.slot_iters < 1:
+        p.error(f"--slot-iters must be >= 1, got {args.slot_iters}")
+    model = load_model(args.checkpoint, args.device)
+    if args.slot_iters is not None:
+        model.cfg.slot_iters = args.slot_iters
+    res = evaluate(model, PushTClips.open(args.data), args.frames, args.seed)
     print(json.dumps(res, indent=2))
 
 

@@ -361,7 +361,10 @@ def build_agent(args, device):
                        "--reader and --agent-dynamics", "block dynamics off: they need the state reader and the agent dynamics")
         # the shipped ensemble where the cost scores plans by their worst fit: P2, and P1's state cost (the default)
         blocks = load_block_dynamics_option(blocks, args.protocol == "p2" or args.goal_cost != "slots", device)
-        if blocks is not None and compile_dynamics(args, device):
+        if blocks is not None and args.aoti_dynamics:
+            for fit in blocks if isinstance(blocks, tuple) else (blocks,):
+                fit.aoti_step(pcfg.samples)  # the search's batch; the final choice's smaller ones step eagerly
+        elif blocks is not None and compile_dynamics(args, device):
             for fit in blocks if isinstance(blocks, tuple) else (blocks,):
                 fit.compile_step()
     except (CheckpointError, ValueError) as e:
@@ -687,6 +690,11 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--compile-dynamics", action=argparse.BooleanOptionalAction, default=None,
                    help="hclsm agent with block dynamics: roll the block with torch.compile'd steps "
                         "(BlockDynamics.compile_step; the first replan compiles). Default: on with CUDA, off on a CPU")
+    p.add_argument("--aoti-dynamics", action=argparse.BooleanOptionalAction, default=False,
+                   help="hclsm agent with block dynamics: roll the planner's candidates with an AOTInductor package "
+                        "of the block step (BlockDynamics.aoti_step; built at the first replan, about 40 s on a 2-core "
+                        "CPU, then cached in $HCLSM_CACHE/aoti or ~/.cache/hclsm/aoti). For CPUs; replaces "
+                        "--compile-dynamics")
     return p
 
 

@@ -116,6 +116,54 @@ def test_a_compiled_step_rolls_out_the_same_poses_and_compiles_twice_for_every_b
         torch.testing.assert_close(model.rollout(*case(6)), eager[6])  # eager from then on, no second warning
 
 
+def test_an_aoti_step_rolls_out_the_same_poses_at_its_batch_and_steps_eagerly_at_others(tmp_path, monkeypatch):
+    """BlockDynamics.aoti_step (CPU planning's --aoti-dynamics): at its batch the AOTInductor package gives the
+    eager rollout's poses (to float rounding); other batch sizes (the final choice's few plans) step eagerly and
+    build nothing; a second model with the same weights loads the cached package instead of building it; a failed
+    build warns and rolls out eagerly, leaving no file; a batch below 1 is refused by name. Built with frozen weights only (the autotuned micro-GEMMs add a minute)."""
+    from hclsm import aoti
+
+    monkeypatch.setattr(aoti, "AOTI_CONFIGS", {"freezing": True})
+    torch.manual_seed(0)
+    model = BlockDynamics(BlockDynamicsConfig(hidden=16, layers=2))
+    for p in model.parameters():
+        torch.nn.init.normal_(p, std=0.3)
+
+    def case(K, H=8):
+        g = torch.Generator().manual_seed(K)
+        path = 230.0 + 60.0 * torch.rand(K, H, 2, generator=g)  # round the T's bar: some steps touch it
+        return torch.tensor([256.0, 256.0, 0.3]), path[:, 0] - 2.0, path[:, 0] - 1.0, path, path + 3.0
+
+    with torch.no_grad():
+        eager = {K: model.rollout(*case(K)) for K in (12, 3)}
+        assert (eager[12][:, -1] - eager[12][:, 0]).abs().amax() > 1.0  # some candidates really push
+        model.aoti_step(12, cache=tmp_path)
+        torch.testing.assert_close(model.rollout(*case(3)), eager[3], rtol=0, atol=0)  # eager: bit for bit
+        assert list(tmp_path.iterdir()) == []
+        torch.testing.assert_close(model.rollout(*case(12)), eager[12], rtol=1e-5, atol=1e-3)
+        files = list(tmp_path.iterdir())
+        assert [f.name.split("_")[:2] for f in files] == [["block", "dynamics"]] and files[0].name.startswith(
+            "block_dynamics_12_")
+        stamp = files[0].stat().st_mtime_ns
+        twin = BlockDynamics(model.cfg)
+        twin.load_state_dict(model.state_dict())
+        twin.aoti_step(12, cache=tmp_path)
+        torch.testing.assert_close(twin.rollout(*case(12)), eager[12], rtol=1e-5, atol=1e-3)
+        assert list(tmp_path.iterdir()) == files and files[0].stat().st_mtime_ns == stamp
+        def broken(*args, **kwargs):  # a machine without a working C++ compiler
+            raise RuntimeError("no C++ compiler")
+
+        monkeypatch.setattr(torch._inductor, "aoti_compile_and_package", broken)
+        other = BlockDynamics(model.cfg)
+        other.load_state_dict(model.state_dict())
+        other.aoti_step(12, cache=tmp_path / "elsewhere")
+        with pytest.warns(UserWarning, match="rolling out eagerly"):
+            torch.testing.assert_close(other.rollout(*case(12)), eager[12], rtol=0, atol=0)
+        assert not (tmp_path / "elsewhere").exists() or list((tmp_path / "elsewhere").iterdir()) == []
+    with pytest.raises(ValueError, match="batch must be >= 1 .* got 0"):
+        model.aoti_step(0)
+
+
 def test_wall_inputs_see_the_nearest_walls_the_same_way_from_every_side():
     """gym_pusht's table is square and its walls symmetric, so a pose turned a quarter about the table's centre
     faces the same walls: the block-frame wall inputs do not change. Clearances by hand: the T flat (bar up, stem

@@ -274,6 +274,26 @@ def test_plan_pusht_refuses_bad_planner_sizes_with_the_value(dream_checkpoint):
             plan_pusht.build_agent(args, torch.device("cpu"))
 
 
+def test_plan_pusht_aoti_dynamics_gives_each_block_fit_a_packaged_step_at_the_search_batch(dream_checkpoint):
+    """--aoti-dynamics (CPU): every block-dynamics fit of the P1 agent rolls out through BlockDynamics.aoti_step at
+    the planner's sample count (built lazily, so nothing is built here); without it, on a CPU, they step eagerly."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from agents import plan_pusht
+
+    for extra, packaged in ((["--aoti-dynamics"], True), ([], False)):
+        args = plan_pusht.make_parser().parse_args(["--checkpoint", str(dream_checkpoint), "--device", "cpu",
+                                                    "--protocol", "p1", "--samples", "7", "--elites", "3", *extra])
+        agent, _ = plan_pusht.build_agent(args, torch.device("cpu"))
+        fits = agent.block_dynamics if isinstance(agent.block_dynamics, tuple) else (agent.block_dynamics,)
+        assert fits and all(f is not None for f in fits)
+        for fit in fits:
+            assert fit._step.__qualname__.startswith("BlockDynamics.aoti_step") == packaged
+            assert (fit._step == fit.forward) == (not packaged)
+
+
 def test_p1_pairs_are_deterministic_for_a_seed(tiny_dataset):
     clips = PushTClips.open(tiny_dataset[0])
     a, b = protocols.p1_pairs(clips, 5, seed=3), protocols.p1_pairs(clips, 5, seed=3)
@@ -425,9 +445,9 @@ def test_aoti_dream_env_steps_like_the_eager_one_and_a_second_env_loads_its_pack
     the project's 2-core CPU (session 30; their outputs on the small model were within 4e-6 of the eager step)."""
     import os
 
-    from hclsm.envs import dream
+    from hclsm import aoti
 
-    monkeypatch.setattr(dream, "AOTI_CONFIGS", {"freezing": True})
+    monkeypatch.setattr(aoti, "AOTI_CONFIGS", {"freezing": True})
     cache = tmp_path / "aoti"
     eager = gym.make("HCLSM-Dream-PushT", checkpoint=dream_checkpoint, device="cpu")
     built = gym.make("HCLSM-Dream-PushT", checkpoint=dream_checkpoint, device="cpu", compile="aoti", aoti_cache=cache)
@@ -447,7 +467,7 @@ def test_aoti_dream_env_steps_like_the_eager_one_and_a_second_env_loads_its_pack
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(torch._inductor, "aoti_compile_and_package", broken)
         with pytest.raises(RuntimeError, match="build failed"):
-            dream.aoti_package(torch.nn.Linear(2, 2), (torch.zeros(1, 2),), other, "linear")
+            aoti.aoti_package(torch.nn.Linear(2, 2), (torch.zeros(1, 2),), other, "linear")
     assert list(other.iterdir()) == []
 
 

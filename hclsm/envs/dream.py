@@ -23,7 +23,7 @@ observation (decoder + agent head) once each, the state's history padded to the 
 has one shape. The first step then compiles (13-20 s on this project's 2-core CPU); later ones skip the Python
 and per-op overhead of the eager step (1.5-2.1x the single env's pixel steps/s there in session 25, README).
 `compile="aoti"` exports the same two functions with torch.export and builds each into an AOTInductor package
-(weights frozen into the code, small matmuls as autotuned C++ micro-GEMMs: AOTI_CONFIGS), which a step then calls
+(weights frozen into the code, small matmuls as autotuned C++ micro-GEMMs: hclsm.aoti), which a step then calls
 with no Dynamo guards and no Python wrapper around the kernels: the fastest env on a CPU (README). Its first step
 builds for about 3 minutes on that CPU, so the packages are kept in `aoti_cache` (default $HCLSM_CACHE/aoti, else
 ~/.cache/hclsm/aoti), keyed by the exported graph, the weights, the build options and the torch version, and a later
@@ -33,8 +33,6 @@ for the first package a process loads. Off by default, so `gym.make` returns at 
 
 from __future__ import annotations
 
-import os
-import sys
 from pathlib import Path
 
 import gymnasium as gym
@@ -44,7 +42,8 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from torch import nn
 
-from hclsm.atomic import written_atomically
+from hclsm import aoti
+from hclsm.aoti import default_aoti_cache
 from hclsm.world_model.decoder import to_uint8
 from hclsm.world_model.dynamics.hierarchy import DynState
 from hclsm.world_model.model import LatentState
@@ -143,41 +142,6 @@ class FlatStep(nn.Module):
         return LatentState(out[0], out[1], DynState(*out[2:7])), out[7]
 
 
-def default_aoti_cache() -> Path:
-    return Path(os.environ.get("HCLSM_CACHE", Path.home() / ".cache" / "hclsm")) / "aoti"
-
-
-# Frozen weights (constants in the code, prepacked for oneDNN), and inductor's own C++ micro-GEMMs where its
-# autotuning times them faster than the library's: at the dream env's batch of one the step's ~40 small matmuls
-# (6 slots x 128 wide) took 40-100 us each through oneDNN and 2-50 us as micro-GEMMs, 0.71 against 1.71 ms for the
-# whole step on this project's CPU (session 30). The autotuning makes a build take minutes there, once per cache.
-AOTI_CONFIGS = {"freezing": True, "max_autotune": True, "max_autotune_gemm_backends": "CPP,ATEN"}
-
-
-def aoti_package(module: nn.Module, args: tuple, cache: Path, name: str):
-    """`module` at `args`' shapes, exported and built by AOTInductor (AOTI_CONFIGS), loaded from `cache` when an
-    identical build is there, else built and stored (temp file, then rename, so an interrupted build leaves nothing).
-    Identical: the same exported graph (so a change to the code it traces builds anew), weights, build options and
-    torch version. -> a callable on tensors shaped as `args`."""
-    import hashlib
-
-    from hclsm.training.checkpoint import model_fingerprint
-
-    with torch.no_grad():
-        exported = torch.export.export(module.eval(), args)  # seconds; the build is minutes
-    key = hashlib.sha1(repr((exported.graph_module.code, model_fingerprint(module), sorted(AOTI_CONFIGS.items()),
-                             torch.__version__)).encode()).hexdigest()[:16]
-    path = Path(cache) / f"{name}_{key}.pt2"
-    if not path.is_file():
-        print(f"HCLSM-Dream-PushT: building the AOTInductor package {path} (minutes, once per weights and batch)",
-              file=sys.stderr, flush=True)
-        # AOTInductor wants a package name ending in .pt2
-        with written_atomically(path, f".{path.stem}.{os.getpid()}.tmp.pt2") as tmp, torch.no_grad():
-            torch._inductor.aoti_compile_and_package(exported, package_path=str(tmp),
-                                                     inductor_configs=dict(AOTI_CONFIGS))  # it adds to the dict
-    return torch._inductor.aoti_load_package(str(path))
-
-
 def _spaces(model, obs_type: str):
     if obs_type not in OBS_TYPES:
         raise ValueError(f"obs_type must be one of {OBS_TYPES}, got {obs_type!r}")
@@ -268,10 +232,10 @@ class _DreamCore:
 
     def _build_aoti(self, state: LatentState, actions: torch.Tensor) -> None:
         """Replace the step and the pixel observation by AOTInductor packages at these shapes (compile="aoti")."""
-        step = aoti_package(FlatStep(self.model), (*FlatStep.flat(state), actions), self.aoti_cache, "step")
+        step = aoti.aoti_package(FlatStep(self.model), (*FlatStep.flat(state), actions), self.aoti_cache, "step")
         self._next = lambda st, a: FlatStep.unflat(step(*FlatStep.flat(st), a))
         if self.obs_type != "latent":
-            self._draw = aoti_package(self._pixels, (state.slots, state.alive), self.aoti_cache, "pixels")
+            self._draw = aoti.aoti_package(self._pixels, (state.slots, state.alive), self.aoti_cache, "pixels")
 
     @torch.no_grad()
     def step(self, actions: np.ndarray):

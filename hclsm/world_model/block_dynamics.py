@@ -97,6 +97,38 @@ class BlockDynamics(nn.Module):
         self._step = step
         return self
 
+    def aoti_step(self, batch: int, cache: str | Path | None = None) -> BlockDynamics:
+        """Roll out batches of `batch` rows with an AOTInductor package of the step (`hclsm.aoti`; rows of any other
+        batch size step eagerly). Why, on a CPU: at the P1 planner's 300 candidates one eager step is about 2.5 ms
+        of small ops, the package about 1.0 ms, and torch.compile's guards leave it 1.0-2.0 ms (session 31, this
+        project's CPU). Built at the first step of that size (about 40 s there), then cached in `cache` (default
+        `hclsm.aoti.default_aoti_cache()`), so later processes load it. Where the build fails (no C++ compiler),
+        the rollout warns once and steps eagerly."""
+        from hclsm import aoti
+
+        if batch < 1:
+            raise ValueError(f"aoti_step batch must be >= 1 (the planner's sample count), got {batch}")
+        where = Path(cache) if cache is not None else aoti.default_aoti_cache()
+        package = None
+
+        def step(*args):
+            nonlocal package
+            if args[0].shape[0] != batch:
+                return self.forward(*args)
+            if package is None:
+                try:
+                    package = aoti.aoti_package(self, args, where, f"block_dynamics_{batch}")
+                except Exception as e:  # no working C++ compiler here: the step itself is not at fault
+                    warnings.warn(f"AOTInductor build of the block dynamics' step failed ({type(e).__name__}: "
+                                  f"{str(e).splitlines()[0][:200] if str(e) else ''}); rolling out eagerly",
+                                  stacklevel=2)
+                    self._step = self.forward
+                    return self.forward(*args)
+            return package(*args)
+
+        self._step = step
+        return self
+
     def _inputs(self, block, p_prev, p_now, p_next, action) -> tuple[torch.Tensor, torch.Tensor]:
         """(..., 3) block pose px; (..., 2) agent at t-1, t, t+1 and the action target at t, px -> the network's
         input (..., 14) and (...,) bool: the agent comes within contact_px of the T at t, t+1 or half-way."""

@@ -18,6 +18,14 @@ source "$(dirname "$0")/gpu_setup.sh"
 EPISODES=${1:-400}; STEPS=${2:-2400}; CHUNK=${3:-150}; shift 3 || true; [ "${1:-}" = "--" ] && shift
 t0=$(date +%s)
 RUN=runs/gpu_ship
+# A device call returns at most 8 files (2026-12-22: five runs' folders came back without their contents), so on
+# exit the runs' folders, evaluations and logs go back packed as $OUT/runs.tgz; the models stay beside it
+pack() {
+  cp runs/gpu_ship*.log "$OUT"/ 2>/dev/null
+  (cd "$OUT" && tar czf runs.tgz hclsm_small*/ eval_*/ slot_similarity/ ./*.log 2>/dev/null
+   rm -rf hclsm_small*/ eval_*/ slot_similarity/ ./*.log)
+}
+trap pack EXIT
 mkdir -p runs  # ignored by git, so a fresh machine's copy has none (the first 2026-12-15 call lost its chunk so)
 # The data as .npz files (hclsm.data.generate --out X.npz): lerobot's writer needs PyAV, which the wheel set that fits
 # the carry beside this repository (.whl_min) leaves out (2026-12-22)

@@ -81,6 +81,22 @@ def test_an_untouched_block_stays_exactly_where_it_is_whatever_the_weights():
     assert (out[1] - block[1]).abs().max() > 1e-3  # in contact: it moves
 
 
+def _noisy_fit() -> BlockDynamics:
+    """A small fit with random weights whose steps move the block (a trained fit's last layer starts at 0)."""
+    torch.manual_seed(0)
+    model = BlockDynamics(BlockDynamicsConfig(hidden=16, layers=2))
+    for p in model.parameters():
+        torch.nn.init.normal_(p, std=0.3)
+    return model
+
+
+def _round_the_bar(K: int, H: int):
+    """rollout's arguments for K agent paths of H steps round the T's bar at (256, 256): some steps touch it."""
+    g = torch.Generator().manual_seed(K)
+    path = 230.0 + 60.0 * torch.rand(K, H, 2, generator=g)
+    return torch.tensor([256.0, 256.0, 0.3]), path[:, 0] - 2.0, path[:, 0] - 1.0, path, path + 3.0
+
+
 def test_a_compiled_step_rolls_out_the_same_poses_and_compiles_twice_for_every_batch_size():
     """BlockDynamics.compile_step (CUDA planning's default): the same rollout, and one compile serves every K > 1
     (K = 1, a commitment check, is a second): slices of the agent path as step inputs would recompile at the first
@@ -88,15 +104,10 @@ def test_a_compiled_step_rolls_out_the_same_poses_and_compiles_twice_for_every_b
     backend here: tracing only)."""
     from torch._dynamo.testing import CompileCounter
 
-    torch.manual_seed(0)
-    model = BlockDynamics(BlockDynamicsConfig(hidden=16, layers=2))
-    for p in model.parameters():
-        torch.nn.init.normal_(p, std=0.3)
+    model = _noisy_fit()
 
-    def case(K, H=10):
-        g = torch.Generator().manual_seed(K)
-        path = 230.0 + 60.0 * torch.rand(K, H, 2, generator=g)  # round the T's bar: some steps touch it
-        return torch.tensor([256.0, 256.0, 0.3]), path[:, 0] - 2.0, path[:, 0] - 1.0, path, path + 3.0
+    def case(K):
+        return _round_the_bar(K, 10)
 
     with torch.no_grad():
         eager = {K: model.rollout(*case(K)) for K in (6, 9, 300, 1)}
@@ -120,19 +131,15 @@ def test_an_aoti_step_rolls_out_the_same_poses_at_its_batch_and_steps_eagerly_at
     """BlockDynamics.aoti_step (CPU planning's --aoti-dynamics): at its batch the AOTInductor package gives the
     eager rollout's poses (to float rounding); other batch sizes (the final choice's few plans) step eagerly and
     build nothing; a second model with the same weights loads the cached package instead of building it; a failed
-    build warns and rolls out eagerly, leaving no file; a batch below 1 is refused by name. Built with frozen weights only (the autotuned micro-GEMMs add a minute)."""
+    build warns and rolls out eagerly, leaving no file; a batch below 1 is refused by name. Built with frozen
+    weights only (the autotuned micro-GEMMs add a minute)."""
     from hclsm import aoti
 
     monkeypatch.setattr(aoti, "AOTI_CONFIGS", {"freezing": True})
-    torch.manual_seed(0)
-    model = BlockDynamics(BlockDynamicsConfig(hidden=16, layers=2))
-    for p in model.parameters():
-        torch.nn.init.normal_(p, std=0.3)
+    model = _noisy_fit()
 
-    def case(K, H=8):
-        g = torch.Generator().manual_seed(K)
-        path = 230.0 + 60.0 * torch.rand(K, H, 2, generator=g)  # round the T's bar: some steps touch it
-        return torch.tensor([256.0, 256.0, 0.3]), path[:, 0] - 2.0, path[:, 0] - 1.0, path, path + 3.0
+    def case(K):
+        return _round_the_bar(K, 8)
 
     with torch.no_grad():
         eager = {K: model.rollout(*case(K)) for K in (12, 3)}

@@ -42,8 +42,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from torch import nn
 
-from hclsm import aoti
-from hclsm.aoti import default_aoti_cache
+from hclsm.aoti import aoti_package, default_aoti_cache
 from hclsm.world_model.decoder import to_uint8
 from hclsm.world_model.dynamics.hierarchy import DynState
 from hclsm.world_model.model import LatentState
@@ -232,10 +231,10 @@ class _DreamCore:
 
     def _build_aoti(self, state: LatentState, actions: torch.Tensor) -> None:
         """Replace the step and the pixel observation by AOTInductor packages at these shapes (compile="aoti")."""
-        step = aoti.aoti_package(FlatStep(self.model), (*FlatStep.flat(state), actions), self.aoti_cache, "step")
+        step = aoti_package(FlatStep(self.model), (*FlatStep.flat(state), actions), self.aoti_cache, "step")
         self._next = lambda st, a: FlatStep.unflat(step(*FlatStep.flat(st), a))
         if self.obs_type != "latent":
-            self._draw = aoti.aoti_package(self._pixels, (state.slots, state.alive), self.aoti_cache, "pixels")
+            self._draw = aoti_package(self._pixels, (state.slots, state.alive), self.aoti_cache, "pixels")
 
     @torch.no_grad()
     def step(self, actions: np.ndarray):

@@ -27,6 +27,7 @@ from pathlib import Path
 import torch
 import torch.nn as nn
 
+from hclsm import aoti
 from hclsm.geometry import (
     WALL_HIGH,
     WALL_LOW,
@@ -62,6 +63,11 @@ class BlockDynamicsConfig:
     wall_range_px: float = 90.0
 
 
+def _first_line(e: Exception) -> str:
+    """"Type: the first line of the message" (at most 200 characters), for a one-line warning."""
+    return f"{type(e).__name__}: {str(e).splitlines()[0][:200] if str(e) else ''}"
+
+
 class BlockDynamics(nn.Module):
     """next block pose = block + R(angle) * mlp(agent motion in the block frame) * contact, per env step."""
 
@@ -89,8 +95,8 @@ class BlockDynamics(nn.Module):
             try:
                 return compiled(*args)
             except Exception as e:  # no working compiler here (inductor needs a C compiler, Triton on a GPU)
-                warnings.warn(f"torch.compile of the block dynamics' step failed ({type(e).__name__}: "
-                              f"{str(e).splitlines()[0][:200] if str(e) else ''}); rolling out eagerly", stacklevel=2)
+                warnings.warn(f"torch.compile of the block dynamics' step failed ({_first_line(e)}); rolling out "
+                              "eagerly", stacklevel=2)
                 self._step = self.forward  # an error of the step itself is raised again here
                 return self.forward(*args)
 
@@ -104,8 +110,6 @@ class BlockDynamics(nn.Module):
         project's CPU). Built at the first step of that size (about 40 s there), then cached in `cache` (default
         `hclsm.aoti.default_aoti_cache()`), so later processes load it. Where the build fails (no C++ compiler),
         the rollout warns once and steps eagerly."""
-        from hclsm import aoti
-
         if batch < 1:
             raise ValueError(f"aoti_step batch must be >= 1 (the planner's sample count), got {batch}")
         where = Path(cache) if cache is not None else aoti.default_aoti_cache()
@@ -119,9 +123,8 @@ class BlockDynamics(nn.Module):
                 try:
                     package = aoti.aoti_package(self, args, where, f"block_dynamics_{batch}")
                 except Exception as e:  # no working C++ compiler here: the step itself is not at fault
-                    warnings.warn(f"AOTInductor build of the block dynamics' step failed ({type(e).__name__}: "
-                                  f"{str(e).splitlines()[0][:200] if str(e) else ''}); rolling out eagerly",
-                                  stacklevel=2)
+                    warnings.warn(f"AOTInductor build of the block dynamics' step failed ({_first_line(e)}); "
+                                  "rolling out eagerly", stacklevel=2)
                     self._step = self.forward
                     return self.forward(*args)
             return package(*args)

@@ -141,6 +141,11 @@ def test_an_aoti_step_rolls_out_the_same_poses_at_its_batch_and_steps_eagerly_at
     def case(K):
         return _round_the_bar(K, 8)
 
+    def same_weights():  # a fresh model (its own _step), not a copy of this one's packaged step
+        twin = BlockDynamics(model.cfg)
+        twin.load_state_dict(model.state_dict())
+        return twin
+
     with torch.no_grad():
         eager = {K: model.rollout(*case(K)) for K in (12, 3)}
         assert (eager[12][:, -1] - eager[12][:, 0]).abs().amax() > 1.0  # some candidates really push
@@ -152,18 +157,15 @@ def test_an_aoti_step_rolls_out_the_same_poses_at_its_batch_and_steps_eagerly_at
         assert [f.name.split("_")[:2] for f in files] == [["block", "dynamics"]] and files[0].name.startswith(
             "block_dynamics_12_")
         stamp = files[0].stat().st_mtime_ns
-        twin = BlockDynamics(model.cfg)
-        twin.load_state_dict(model.state_dict())
-        twin.aoti_step(12, cache=tmp_path)
+        twin = same_weights().aoti_step(12, cache=tmp_path)
         torch.testing.assert_close(twin.rollout(*case(12)), eager[12], rtol=1e-5, atol=1e-3)
         assert list(tmp_path.iterdir()) == files and files[0].stat().st_mtime_ns == stamp
+
         def broken(*args, **kwargs):  # a machine without a working C++ compiler
             raise RuntimeError("no C++ compiler")
 
         monkeypatch.setattr(torch._inductor, "aoti_compile_and_package", broken)
-        other = BlockDynamics(model.cfg)
-        other.load_state_dict(model.state_dict())
-        other.aoti_step(12, cache=tmp_path / "elsewhere")
+        other = same_weights().aoti_step(12, cache=tmp_path / "elsewhere")
         with pytest.warns(UserWarning, match="rolling out eagerly"):
             torch.testing.assert_close(other.rollout(*case(12)), eager[12], rtol=0, atol=0)
         assert not (tmp_path / "elsewhere").exists() or list((tmp_path / "elsewhere").iterdir()) == []

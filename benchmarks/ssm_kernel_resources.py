@@ -13,10 +13,11 @@ are multiples of 16 marked as such). Per kernel it reports, from `cuobjdump -res
   (warp shuffles: reductions), FP32 arithmetic (FFMA / FMUL / FADD), global loads / stores, local (spill) traffic;
 - the instructions in the body of its loop over T (the outermost backward branch of the SASS; the backward's body
   holds its recompute loop once, which runs CHUNK - 1 times every CHUNK steps; the paired backward's loop walks
-  chunks of 2 steps) and, for the scan kernels, the issue floor: body x trips x the launch's warps / (4 schedulers
-  x --sms x --ghz), the time the warp schedulers need to issue the loop at one instruction per clock each, stalls
-  not counted. Against a measured time it says whether a kernel is short of issue slots or stalled
-  (benchmarks/ssm_scan.py times them on a GPU).
+  chunks of 2 steps; the time-parallel backward's loops over its channel sub-blocks) and the issue floor: body x
+  trips x the launch's warps / (4 schedulers x --sms x --ghz), the time the warp schedulers need to issue the loop at
+  one instruction per clock each, stalls not counted (for a kernel without a loop: all of its instructions once).
+  Against a measured time it says whether a kernel is short of issue slots or stalled (benchmarks/ssm_scan.py times
+  them on a GPU).
 
 Why: GPU time is scarce here, and registers, spills and barriers explain much of a kernel's speed before it runs.
 --sweep adds the channel-block x warp options of benchmarks/ssm_scan.py's launch sweeps. Writes
@@ -87,17 +88,21 @@ def compile_kernel(fn, sizes: dict[str, int], launch: dict, arch: int = 90) -> d
         raise RuntimeError(f"cuobjdump -res-usage gave no REG/STACK line for {fn.__name__}: {res[-300:]}")
     return {"num_warps": warps, "registers": int(m.group(1)), "stack_bytes": int(m.group(2)),
             "shared_bytes": int(m.group(3)), "layout_conversions": k.asm["ttgir"].count("ttg.convert_layout"),
-            **{c: len(re.findall(p, sass)) for c, p in SASS_CLASSES.items()}, "loop_body": loop_body(sass)}
+            **{c: len(re.findall(p, sass)) for c, p in SASS_CLASSES.items()}, "loop_body": loop_body(sass),
+            "instructions": len(re.findall(r"/\*[0-9a-f]{4,}\*/\s+\S", sass))}
 
 
-def issue_floor_us(row: dict, shape, sms: int, ghz: float, paired: bool = False) -> float | None:
-    """The issue floor of a scan kernel's loop at shape (see the module docstring), in microseconds; None for a
-    kernel without a loop (the one-step update). paired: the loop walks chunks of 2 steps (PAIRED)."""
+def issue_floor_us(row: dict, shape, sms: int, ghz: float, launch: dict) -> float:
+    """The issue floor of a kernel at shape (see the module docstring), in microseconds: its loop's body times the
+    loop's trips (T steps; T / 2 for the paired walk, PAIRED; NSUB channel sub-blocks for the time-parallel
+    backward), or, for a kernel without a loop (the time-parallel forward, the one-step update), all of its code
+    once, for every warp of the launch."""
     n, T, D, _ = shape
+    channels = row["block_d"] * launch.get("NSUB", 1)
+    warps = n * triton.cdiv(D, channels) * row["num_warps"]
     if not row["loop_body"]:
-        return None
-    warps = n * triton.cdiv(D, row["block_d"]) * row["num_warps"]
-    trips = triton.cdiv(T, 2) if paired else T
+        return row["instructions"] * warps / (4 * sms * ghz * 1e3)
+    trips = launch["NSUB"] if "NSUB" in launch else triton.cdiv(T, 2) if launch.get("PAIRED") else T
     return row["loop_body"] * trips * warps / (4 * sms * ghz * 1e3)
 
 
@@ -117,6 +122,12 @@ def configs(shape, sweep: bool) -> list[tuple[str, object, dict, dict]]:
            (f"forward, training (CHUNK {chunk})", ssm_triton._fwd, fsize | {"NCK": nck}, train),
            (f"backward (CHUNK {chunk})", ssm_triton._bwd, fsize | {"NCK": nck}, bwd),
            ("one-step update", ssm_triton._update, {"Dm": D, "S": S}, upd)]
+    if T <= ssm_triton.TPAR["max_t"]:  # the time-parallel kernels (TPAR), whether or not they are enabled
+        tsize = {"T": T, "Dm": D, "S": S}
+        out.insert(3, ("forward, time-parallel", ssm_triton._fwd_tpar, tsize,
+                       ssm_triton.tpar_fwd_launch(T, D, S, True, False, False, False)[1]))
+        out.insert(4, ("backward, time-parallel", ssm_triton._bwd_tpar, tsize,
+                       ssm_triton.tpar_bwd_launch(T, D, S, True, False, False)[1]))
     if chunk == 2 and not bwd["PAIRED"]:  # the paired backward (BWD["paired"]), beside the default
         out.insert(3, ("backward, paired (CHUNK 2)", ssm_triton._bwd, fsize | {"NCK": nck}, bwd | {"PAIRED": True}))
     if sweep:
@@ -144,13 +155,12 @@ def main() -> None:
     for name, fn, sizes, launch in configs(args.shape, args.sweep):
         r = compile_kernel(fn, sizes, launch, args.arch)
         row = {"kernel": name, "block_d": launch["BLOCK_D"], **r}
-        floor = issue_floor_us(row, args.shape, args.sms, args.ghz, bool(launch.get("PAIRED")))
-        row["issue_floor_us"] = None if floor is None else round(floor, 1)
+        row["issue_floor_us"] = round(issue_floor_us(row, args.shape, args.sms, args.ghz, launch), 1)
         rows.append(row)
         print(f"{name}: {r['registers']} registers, {r['stack_bytes']} B stack, issue floor {row['issue_floor_us']} us",
               flush=True)
     cols = ["block_d", "num_warps", "registers", "stack_bytes", "layout_conversions", *SASS_CLASSES, "loop_body",
-            "issue_floor_us"]
+            "instructions", "issue_floor_us"]
     md = [f"SSM scan kernels compiled for sm_{args.arch} at (tracks, T, D, S) = {args.shape} "
           f"(`python benchmarks/ssm_kernel_resources.py`; static counts of the compiled code; issue floor at "
           f"{args.sms} SMs x {args.ghz} GHz)", "",

@@ -8,8 +8,8 @@
 # With .peer carried (scripts/fetch_peer.sh), the first call also runs benchmarks/ssm_scan.py and the
 # CUDA-only tests on the GPU while the CPU cores generate (the GPU is idle then); the call that finishes
 # the run also times planning with the new model (benchmarks/planning.py --compile); without it, the first
-# call times the scan forward's launch options after generating (benchmarks/ssm_scan.py --fwd-sweep), and with
-# FULL_S=SECONDS the whole scan benchmark after that (benchmarks/ssm_scan.py --no-compile).
+# call times the scan forward's launch options after generating (benchmarks/ssm_scan.py --fwd-sweep; SWEEP_S=0: not), and
+# with FULL_S=SECONDS the whole scan benchmark after that (benchmarks/ssm_scan.py --no-compile).
 # MIX=... sets the training data's --policy-mix (hclsm.data.generate; default its own).
 #   bash scripts/gpu_ship.sh EPISODES STEPS CHUNK_SECONDS [-- EXTRA PRETRAIN ARGS (first call only)]
 set -uo pipefail
@@ -47,10 +47,11 @@ if [ ! -f data/gpu.npz ] || [ ! -f data/val20.npz ]; then
     mkdir -p "$OUT/bench"
     timeout "${SWEEP_S:-110}" python3 benchmarks/ssm_scan.py --fwd-sweep --out "$OUT/bench" > "$OUT/fwd_sweep.log" 2>&1
     tail -7 "$OUT/fwd_sweep.log"
-    if [ -n "${FULL_S:-}" ]; then  # and, when asked, the whole scan benchmark (every shape, fwd+bwd, one step)
-      timeout "$FULL_S" python3 benchmarks/ssm_scan.py --no-compile --out "$OUT/bench_full" > "$OUT/scan_full.log" 2>&1
-      tail -12 "$OUT/scan_full.log"
-    fi
+  fi
+  # FULL_S=SECONDS: the whole scan benchmark (every shape, fwd+bwd, one step), with or without the sweep
+  if [ ! -d .peer ] && [ -n "${FULL_S:-}" ]; then
+    timeout "$FULL_S" python3 benchmarks/ssm_scan.py --no-compile --out "$OUT/bench_full" > "$OUT/scan_full.log" 2>&1
+    tail -12 "$OUT/scan_full.log"
   fi
   [ -n "${BENCH:-}" ] && { wait "$BENCH"; echo "benchmarks done at $(( $(date +%s) - t0 ))s"
                             tail -4 "$OUT"/gpu_bench.log; }

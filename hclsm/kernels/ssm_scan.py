@@ -75,6 +75,11 @@ def _associative_scan(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 def _use_triton(x: torch.Tensor) -> bool:
     if not x.is_cuda and os.environ.get("TRITON_INTERPRET") != "1":
         return False
+    # torch.export (the dream env's and block dynamics' AOTInductor packages) traces with fake tensors, which a raw
+    # Triton launch cannot take ("Cannot access data pointer", seen on an H100 2026-12-22); there the reference is
+    # traced and Inductor generates its own fused kernel. torch.compile's Dynamo traces raw launches, so it keeps ours
+    if torch.compiler.is_exporting():
+        return False
     try:
         import triton  # noqa: F401
     except ImportError:

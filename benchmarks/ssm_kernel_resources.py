@@ -13,7 +13,7 @@ are multiples of 16 marked as such). Per kernel it reports, from `cuobjdump -res
   (warp shuffles: reductions), FP32 arithmetic (FFMA / FMUL / FADD), global loads / stores, local (spill) traffic;
 - the instructions in the body of its loop over T (the outermost backward branch of the SASS; the backward's body
   holds its recompute loop once, which runs CHUNK - 1 times every CHUNK steps; the paired backward's loop walks
-  chunks of 2 steps; the time-parallel backward's loops over its channel sub-blocks) and the issue floor: body x
+  chunks of 2 steps) and the issue floor: body x
   trips x the launch's warps / (4 schedulers x --sms x --ghz), the time the warp schedulers need to issue the loop at
   one instruction per clock each, stalls not counted (for a kernel without a loop: all of its instructions once).
   Against a measured time it says whether a kernel is short of issue slots or stalled (benchmarks/ssm_scan.py times
@@ -94,15 +94,13 @@ def compile_kernel(fn, sizes: dict[str, int], launch: dict, arch: int = 90) -> d
 
 def issue_floor_us(row: dict, shape, sms: int, ghz: float, launch: dict) -> float:
     """The issue floor of a kernel at shape (see the module docstring), in microseconds: its loop's body times the
-    loop's trips (T steps; T / 2 for the paired walk, PAIRED; NSUB channel sub-blocks for the time-parallel
-    backward), or, for a kernel without a loop (the time-parallel forward, the one-step update), all of its code
-    once, for every warp of the launch."""
+    loop's trips (T steps; T / 2 for the paired walk, PAIRED), or, for a kernel without a loop (the one-step
+    update), all of its code once, for every warp of the launch."""
     n, T, D, _ = shape
-    channels = row["block_d"] * launch.get("NSUB", 1)
-    warps = n * triton.cdiv(D, channels) * row["num_warps"]
+    warps = n * triton.cdiv(D, row["block_d"]) * row["num_warps"]
     if not row["loop_body"]:
         return row["instructions"] * warps / (4 * sms * ghz * 1e3)
-    trips = launch["NSUB"] if "NSUB" in launch else triton.cdiv(T, 2) if launch.get("PAIRED") else T
+    trips = triton.cdiv(T, 2) if launch.get("PAIRED") else T
     return row["loop_body"] * trips * warps / (4 * sms * ghz * 1e3)
 
 
@@ -122,12 +120,6 @@ def configs(shape, sweep: bool) -> list[tuple[str, object, dict, dict]]:
            (f"forward, training (CHUNK {chunk})", ssm_triton._fwd, fsize | {"NCK": nck}, train),
            (f"backward (CHUNK {chunk})", ssm_triton._bwd, fsize | {"NCK": nck}, bwd),
            ("one-step update", ssm_triton._update, {"Dm": D, "S": S}, upd)]
-    if T <= ssm_triton.TPAR["max_t"]:  # the time-parallel kernels (TPAR), whether or not they are enabled
-        tsize = {"T": T, "Dm": D, "S": S}
-        out.insert(3, ("forward, time-parallel", ssm_triton._fwd_tpar, tsize,
-                       ssm_triton.tpar_fwd_launch(T, D, S, True, False, False, False)[1]))
-        out.insert(4, ("backward, time-parallel", ssm_triton._bwd_tpar, tsize,
-                       ssm_triton.tpar_bwd_launch(T, D, S, True, False, False)[1]))
     if chunk == 2 and not bwd["PAIRED"]:  # the paired backward (BWD["paired"]), beside the default
         out.insert(3, ("backward, paired (CHUNK 2)", ssm_triton._bwd, fsize | {"NCK": nck}, bwd | {"PAIRED": True}))
     if sweep:

@@ -1,6 +1,6 @@
 """Selective-scan speed on one GPU: sequential loop, its torch.compile, our Triton kernel, the memory floor.
 
-    python benchmarks/ssm_scan.py [--no-compile | --fwd-sweep | --bwd-sweep | --tpar] [--mamba-src DIR] [--out benchmarks/results]
+    python benchmarks/ssm_scan.py [--no-compile | --fwd-sweep | --bwd-sweep] [--mamba-src DIR] [--out benchmarks/results]
 
 In one run on one card: device copy bandwidth; then for (tracks, T, D, S) in SHAPES, forward and
 forward+backward times (triton.testing.do_bench, median ms) of `selective_scan_ref` (the loop),
@@ -121,50 +121,6 @@ def fwd_sweep(out: str | None) -> None:
                         "| tracks,T,D,S | default | best | best option | its max abs err | six fastest (block_d/warps/exp) |",
                         "|---|---|---|---|---|---|", *rows])
         write_result("ssm_scan_fwd_sweep", result, md, out)  # after every shape, as the main run does
-
-
-def tpar_compare(out: str | None) -> None:
-    """--tpar: the time-parallel kernels (ssm_triton.TPAR) against the default sequential ones at every shape with
-    T <= TPAR["max_t"]: forward (no gradient) and forward + backward, check_finite=False, with the worst error of
-    each against the reference (y, and the gradients of x and A); writes ssm_scan_tpar.{json,md}."""
-    from triton.testing import do_bench
-
-    from hclsm.kernels import ssm_triton
-
-    enabled = ssm_triton.TPAR["enabled"]
-    rows, result = [], {"tpar": dict(ssm_triton.TPAR), "shapes": []}
-    for n, T, D, S in [s for s in SHAPES if s[1] <= ssm_triton.TPAR["max_t"]]:
-        xs, xg = inputs(n, T, D, S), inputs(n, T, D, S, grad=True)
-        y_ref = selective_scan_ref(*xs, check_finite=False)
-        selective_scan_ref(*xg, check_finite=False).sum().backward()
-        g_ref = [xg[0].grad.clone(), xg[2].grad.clone()]
-        r = {"shape": [n, T, D, S]}
-        for name, on in (("sequential", False), ("tpar", True)):
-            ssm_triton.TPAR["enabled"] = on
-            try:
-                for t in xg:
-                    t.grad = None
-                selective_scan(*xg, check_finite=False).sum().backward()
-                r[f"{name}_max_abs_err"] = max(float((selective_scan(*xs, check_finite=False) - y_ref).abs().max()),
-                                               *(float((t.grad - g).abs().max() / g.abs().max())
-                                                 for t, g in zip((xg[0], xg[2]), g_ref, strict=True)))
-                r[f"{name}_fwd_ms"] = do_bench(lambda a=xs: selective_scan(*a, check_finite=False))
-                r[f"{name}_fwdbwd_ms"] = do_bench(lambda a=xg: selective_scan(*a, check_finite=False).sum().backward(),
-                                                  grad_to_none=xg)
-            except Exception as ex:  # a launch the card cannot fit is a row, not the end
-                print(f"{name} at {n, T, D, S} failed: {type(ex).__name__}: {str(ex)[:200]}", flush=True)
-        ssm_triton.TPAR["enabled"] = enabled
-        result["shapes"].append(r)
-        nan = float("nan")
-        rows.append(f"| {n},{T},{D},{S} | " + " | ".join(f"{r.get(k, nan):.4f}" for k in (
-            "sequential_fwd_ms", "tpar_fwd_ms", "sequential_fwdbwd_ms", "tpar_fwdbwd_ms")) + " | "
-            f"{r.get('sequential_max_abs_err', nan):.1e} / {r.get('tpar_max_abs_err', nan):.1e} |")
-        md = "\n".join([f"Time-parallel scan kernels vs the sequential ones (median ms, do_bench, check_finite=False, "
-                        f"gradients set to None between runs); TPAR {result['tpar']}", "",
-                        "| tracks,T,D,S | sequential fwd | tpar fwd | sequential fwd+bwd | tpar fwd+bwd | "
-                        "worst error (y abs; dx, dA relative): sequential / tpar |",
-                        "|---|---|---|---|---|---|", *rows])
-        write_result("ssm_scan_tpar", result, md, out)  # after every shape
 
 
 BWD_SWEEP = {"block_d": (16, 32, 64), "num_warps": (2, 4, 8), "partials": (False, True), "chunk": (2, 4, 8)}
@@ -305,7 +261,6 @@ def main() -> None:
     p.add_argument("--mamba-src", default=None, help="unpacked mamba-ssm source release (scripts/fetch_peer.sh)")
     p.add_argument("--fwd-sweep", action="store_true", help="only time the forward's launch options (SWEEP)")
     p.add_argument("--bwd-sweep", action="store_true", help="only time the backward's launch options (BWD_SWEEP)")
-    p.add_argument("--tpar", action="store_true", help="only time the time-parallel kernels against the sequential")
     p.add_argument("--once", type=shape_arg, default=None, metavar="TRACKS,T,D,S",
                    help="only run forward + backward 3 times at this shape, untimed: a target for a profiler "
                         "(ncu --launch-skip 2 --launch-count 2 -k regex:'^_(fwd|bwd)$' catches the second round)")
@@ -323,8 +278,6 @@ def main() -> None:
         return fwd_sweep(args.out)
     if args.bwd_sweep:
         return bwd_sweep(args.out)
-    if args.tpar:
-        return tpar_compare(args.out)
     fwd_default, chunk_default, bwd_default = dict(ssm_triton.FWD), ssm_triton.CHUNK, dict(ssm_triton.BWD)
     bw = bandwidth()
     try:

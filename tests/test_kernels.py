@@ -122,12 +122,11 @@ def test_kernels_compile_for_hopper_without_a_gpu():
 
     rows = {name: (launch, skr.compile_kernel(fn, sizes, launch))
             for name, fn, sizes, launch in skr.configs((512, 16, 512, 64), sweep=False)}
-    assert len(rows) == 7  # forward x 2, backward, its paired walk, one-step update, time-parallel forward + backward
+    assert len(rows) == 5  # forward x 2, backward, its paired walk, one-step update
     for name, (launch, r) in rows.items():
         assert 0 < r["registers"] <= 255, (name, r)
-        loopless = name.startswith("one-step") or name == "forward, time-parallel"
-        assert (r["loop_body"] > 0) == (not loopless), (name, r)  # the T loop; the update has none
-        if name.startswith("forward") and "time-parallel" not in name:
+        assert (r["loop_body"] > 0) == (not name.startswith("one-step")), (name, r)  # the T loop; the update has none
+        if name.startswith("forward"):
             assert r["stack_bytes"] == 0, (name, r)
             per_thread = launch["BLOCK_D"] * launch["BLOCK_S"] // (32 * r["num_warps"])
             assert r["MUFU"] == per_thread, (name, r)

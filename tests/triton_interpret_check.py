@@ -20,10 +20,7 @@ DEFAULTS = dict(ssm_triton.FWD), ssm_triton.CHUNK, dict(ssm_triton.BWD)
 # the variants the benchmark compares (the last two: benchmarks/ssm_scan.py --fwd-sweep's exp2 and block_d options,
 # block_d 2 so that D = 3..33 spans several blocks with a partial last one, and --bwd-sweep's: atomics or partials,
 # exp or exp2, block_d 2 in the backward; the paired backward, CHUNK 2, with odd T)
-# the time-parallel kernels (ssm_triton.TPAR: the whole sequence at once) on the same shapes, fp32 and bf16; T = 17
-# pads to BLOCK_T 32, and D = 33 spans several of its backward's channel sub-blocks
-TPAR_VARIANTS = ((torch.float32, 1e-5, True, 2, {"tpar": True}, {}), (torch.bfloat16, 1e-2, True, 2, {"tpar": True}, {}))
-for dtype, tol, prefetch, chunk, launch, bwd in TPAR_VARIANTS + (
+for dtype, tol, prefetch, chunk, launch, bwd in (
         (torch.float32, 1e-5, False, 8, {}, {}), (torch.bfloat16, 1e-2, False, 8, {}, {}),
         (torch.float32, 1e-5, True, 4, {}, {}), (torch.float32, 1e-5, False, 16, {}, {}),
         (torch.float32, 1e-5, True, 4, {"exp2": True, "block_d": 2}, {"partials": False, "exp2": False}),
@@ -31,7 +28,6 @@ for dtype, tol, prefetch, chunk, launch, bwd in TPAR_VARIANTS + (
         (torch.float32, 1e-5, True, 2, {}, {"paired": True}), (torch.bfloat16, 1e-2, True, 2, {}, {"paired": True}),
         (torch.float32, 1e-5, True, 2, {}, {"paired": True, "partials": False, "block_d": 2})):
     ssm_triton.FWD.update(prefetch=prefetch, exp2=launch.get("exp2", False), block_d=launch.get("block_d"))
-    ssm_triton.TPAR["enabled"] = launch.get("tpar", False)
     ssm_triton.BWD.update({**DEFAULTS[2], **bwd})
     ssm_triton.CHUNK = chunk
     for k, (n, T, D, S) in enumerate(SHAPES):
@@ -62,11 +58,8 @@ for dtype, tol, prefetch, chunk, launch, bwd in TPAR_VARIANTS + (
 ssm_triton.FWD.update(DEFAULTS[0])  # back to the defaults for the checks below
 ssm_triton.CHUNK = DEFAULTS[1]
 ssm_triton.BWD.update(DEFAULTS[2])
-ssm_triton.TPAR["enabled"] = False
-# the forward without gradients (no chunk-start states stored), with and without the dt check; sequential and
-# time-parallel
-for tpar, k, (n, T, D, S) in [(tpar, k, s) for tpar in (False, True) for k, s in enumerate(SHAPES)]:
-    ssm_triton.TPAR["enabled"] = tpar
+# the forward without gradients (no chunk-start states stored), with and without the dt check
+for k, (n, T, D, S) in enumerate(SHAPES):
     g = torch.Generator().manual_seed(200 + k)
     x, dt = torch.randn(n, T, D, generator=g), torch.nn.functional.softplus(torch.randn(n, T, D, generator=g))
     A = -torch.rand(D, S, generator=g) - 0.1
@@ -79,18 +72,16 @@ for tpar, k, (n, T, D, S) in [(tpar, k, s) for tpar in (False, True) for k, s in
         for name, a, b in (("y", y, yr), ("h", h, hr)):
             err = ((a.double() - b).abs().max() / b.abs().max()).item()
             if not err < 1e-5:
-                failures.append(f"no-grad forward tpar={tpar} check_finite={check} {(n, T, D, S)} {name}: rel err {err}")
+                failures.append(f"no-grad forward check_finite={check} {(n, T, D, S)} {name}: rel err {err}")
     with torch.no_grad():  # y alone: the last state is neither written nor returned (STORE_LAST off)
         y = selective_scan(x, dt, A, B, C, Dv, h0, check_finite=False)
     err = ((y.double() - yr).abs().max() / yr.abs().max()).item()
     if not (isinstance(y, torch.Tensor) and err < 1e-5):
-        failures.append(f"no-grad forward tpar={tpar} without the last state {(n, T, D, S)} y: rel err {err}")
+        failures.append(f"no-grad forward without the last state {(n, T, D, S)} y: rel err {err}")
 # the dt check inside the forward kernel (CHECK): one NaN or inf anywhere in dt, in the last channel block
 # (block_d 2, D = 5) or at the last step, raises in both forwards; check_finite=False lets it through
 ssm_triton.FWD.update(block_d=2)
-for tpar, where, value in [(tpar, w, v) for tpar in (False, True)
-                           for w, v in (((0, 0, 0), float("nan")), ((1, 5, 4), float("inf")), ((1, 2, 3), -float("inf")))]:
-    ssm_triton.TPAR["enabled"] = tpar
+for where, value in (((0, 0, 0), float("nan")), ((1, 5, 4), float("inf")), ((1, 2, 3), -float("inf"))):
     g = torch.Generator().manual_seed(400)
     x, dt = torch.randn(2, 6, 5, generator=g), torch.nn.functional.softplus(torch.randn(2, 6, 5, generator=g))
     A = -torch.rand(5, 3, generator=g) - 0.1
@@ -100,31 +91,28 @@ for tpar, where, value in [(tpar, w, v) for tpar in (False, True)
         xs = [t.clone().requires_grad_(grad) for t in (x, dt, A, B, C)]
         try:
             selective_scan(*xs)
-            failures.append(f"tpar={tpar} dt[{where}] = {value}, grad={grad}: no error")
+            failures.append(f"dt[{where}] = {value}, grad={grad}: no error")
         except ValueError as e:
             if "NaN or inf" not in str(e):
-                failures.append(f"tpar={tpar} dt[{where}] = {value}, grad={grad}: wrong message {e}")
+                failures.append(f"dt[{where}] = {value}, grad={grad}: wrong message {e}")
         with torch.no_grad():
             y = selective_scan(*xs, check_finite=False)
         if torch.isfinite(y).all():
-            failures.append(f"tpar={tpar} dt[{where}] = {value}: check_finite=False output is finite")
+            failures.append(f"dt[{where}] = {value}: check_finite=False output is finite")
 ssm_triton.FWD.update(DEFAULTS[0])
-# without D and h0 (the HAS_D / HAS_H0 = False paths), gradients of the remaining inputs; sequential and time-parallel
-for tpar in (False, True):
-    ssm_triton.TPAR["enabled"] = tpar
-    g = torch.Generator().manual_seed(7)
-    x, dt = torch.randn(2, 6, 5, generator=g), torch.nn.functional.softplus(torch.randn(2, 6, 5, generator=g))
-    A = -torch.rand(5, 3, generator=g) - 0.1
-    B, C = torch.randn(2, 6, 3, generator=g), torch.randn(2, 6, 3, generator=g)
-    args = [t.requires_grad_(True) for t in (x, dt, A, B, C)]
-    ref_args = [t.detach().double().requires_grad_(True) for t in args]
-    selective_scan(*args).square().sum().backward()
-    selective_scan_ref(*ref_args).square().sum().backward()
-    for name, a, b in zip("x dt A B C".split(), args, ref_args, strict=True):
-        err = ((a.grad.double() - b.grad).abs().max() / b.grad.abs().max()).item()
-        if not err < 1e-5:
-            failures.append(f"tpar={tpar} no D/h0: d{name} rel err {err}")
-ssm_triton.TPAR["enabled"] = False
+# without D and h0 (the HAS_D / HAS_H0 = False paths), gradients of the remaining inputs
+g = torch.Generator().manual_seed(7)
+x, dt = torch.randn(2, 6, 5, generator=g), torch.nn.functional.softplus(torch.randn(2, 6, 5, generator=g))
+A = -torch.rand(5, 3, generator=g) - 0.1
+B, C = torch.randn(2, 6, 3, generator=g), torch.randn(2, 6, 3, generator=g)
+args = [t.requires_grad_(True) for t in (x, dt, A, B, C)]
+ref_args = [t.detach().double().requires_grad_(True) for t in args]
+selective_scan(*args).square().sum().backward()
+selective_scan_ref(*ref_args).square().sum().backward()
+for name, a, b in zip("x dt A B C".split(), args, ref_args, strict=True):
+    err = ((a.grad.double() - b.grad).abs().max() / b.grad.abs().max()).item()
+    if not err < 1e-5:
+        failures.append(f"no D/h0: d{name} rel err {err}")
 # the fused one-step update (no autograd: it is only dispatched to when no input needs a gradient)
 for dtype, tol in ((torch.float32, 1e-5), (torch.bfloat16, 1e-2)):
     for k, (n, D, S) in enumerate([(3, 6, 4), (2, 33, 1), (1, 5, 16)]):

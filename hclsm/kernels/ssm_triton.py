@@ -44,18 +44,6 @@ CHUNK = 2
 # 2026-12-20) it spills at this block_d (456 B of stack); at block_d 16 it does not, and issues its loop in about
 # 222 us at (512,16,512,64) against about 245 us for the step-by-step walk here.
 BWD = {"block_d": None, "num_warps": 2, "partials": True, "exp2": True, "paired": False}
-# The time-parallel kernels (_fwd_tpar, _bwd_tpar), used where T <= max_t when enabled: a program holds a track's
-# whole sequence as a (T, BLOCK_D, S) tile and computes every state at once with tl.associative_scan (the adjoints
-# with a reverse one), so the backward recomputes the states instead of reading stored chunk starts: at
-# (512,16,512,64) with CHUNK 2 those are 537 MB written by the forward and read by the backward, about 0.36 ms of an
-# H100's bandwidth. fwd_tile / bwd_tile: state elements per program (BLOCK_T * BLOCK_D * BLOCK_S); bwd_channels:
-# channels per backward program (it loops over them BLOCK_D at a time, summing dB and dC over them in registers, so
-# their per-program partials stay as small as the sequential backward's). Off until a GPU times it against the
-# sequential kernels (benchmarks/ssm_scan.py --tpar). Built for sm_90 at (512,16,512,64)
-# (benchmarks/ssm_kernel_resources.py, 2026-12-22), bwd_tile 1024 at 4 warps is the option without spills (2048 at 4
-# warps spills 152 B), but the scans' shuffles and barriers make both kernels long: issue floors of about 250 us
-# forward and 840 us backward against 64 and 268 us for the sequential ones.
-TPAR = {"enabled": False, "max_t": 64, "fwd_tile": 4096, "bwd_tile": 1024, "bwd_channels": 32, "num_warps": 4}
 POISON = False  # tests set this: outputs start as NaN, so any element a kernel fails to write shows up
 
 
@@ -274,114 +262,6 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, hck_ptr, dy_ptr, dhlast_ptr,
 
 
 @triton.jit
-def _affine_combine(a1, b1, a2, b2):
-    """Two steps h -> a h + b composed, (a1, b1) applied first: the scan operator of h_t = a_t h_{t-1} + b_t, and,
-    scanned in reverse, of the adjoint g_t = alpha_t g_{t+1} + c_t."""
-    return a1 * a2, a2 * b1 + b2
-
-
-@triton.jit
-def _seq_rows(ptr, n, T, width, offs_t, offs_c, mc):
-    """Rows t = offs_t of track n of a (tracks, T, width) tensor at columns offs_c, fp32, 0 outside T or mc."""
-    m = (offs_t < T)[:, None] & mc[None, :]
-    return tl.load(ptr + (n * T + offs_t)[:, None] * width + offs_c[None, :], mask=m, other=0.0).to(tl.float32)
-
-
-@triton.jit
-def _states_tpar(x, dt, Bt, A, h0_ptr, hoff, m2, HAS_H0: tl.constexpr):
-    """Every state of the sequence at once: x, dt (BLOCK_T, BLOCK_D), B (BLOCK_T, BLOCK_S), A (BLOCK_D, BLOCK_S) ->
-    h, a = exp(dt A) and b = dt x B, each (BLOCK_T, BLOCK_D, BLOCK_S). Steps past T (dt 0) have a = 1, b = 0."""
-    a = tl.exp2(dt[:, :, None] * (A * 1.4426950408889634)[None, :, :])  # exp(dt A) = exp2(dt A log2(e))
-    b = (dt * x)[:, :, None] * Bt[:, None, :]
-    acum, h = tl.associative_scan((a, b), 0, _affine_combine)
-    if HAS_H0:  # h_t = (scan from zero) + (a_t ... a_0) h0
-        h += acum * tl.load(h0_ptr + hoff, mask=m2, other=0.0).to(tl.float32)[None, :, :]
-    return h, a, b
-
-
-@triton.jit
-def _fwd_tpar(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, y_ptr, hlast_ptr, bad_ptr, T, Dm, S,
-              HAS_D: tl.constexpr, HAS_H0: tl.constexpr, STORE_LAST: tl.constexpr, CHECK: tl.constexpr,
-              BLOCK_T: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr):
-    """The forward of a whole sequence (T <= BLOCK_T) in one program per (track, BLOCK_D channels): the states by
-    one associative scan over t, y = h C (+ D x) for all t; STORE_LAST and CHECK as in _fwd. Stores no states."""
-    n, offs_d, offs_s, md, ms, m2, A, Dv, hoff = _tile(A_ptr, D_ptr, Dm, S, HAS_D, BLOCK_D, BLOCK_S)
-    offs_t = tl.arange(0, BLOCK_T)
-    x, dt = _seq_rows(x_ptr, n, T, Dm, offs_t, offs_d, md), _seq_rows(dt_ptr, n, T, Dm, offs_t, offs_d, md)
-    Bt, Ct = _seq_rows(B_ptr, n, T, S, offs_t, offs_s, ms), _seq_rows(C_ptr, n, T, S, offs_t, offs_s, ms)
-    h, _, _ = _states_tpar(x, dt, Bt, A, h0_ptr, hoff, m2, HAS_H0)
-    y = tl.sum(h * Ct[:, None, :], axis=2)
-    if HAS_D:
-        y += Dv[None, :] * x
-    m_td = (offs_t < T)[:, None] & md[None, :]
-    tl.store(y_ptr + (n * T + offs_t)[:, None] * Dm + offs_d[None, :], y, mask=m_td)
-    if STORE_LAST:
-        tl.store(hlast_ptr + hoff, tl.sum(tl.where((offs_t == T - 1)[:, None, None], h, 0.0), axis=0), mask=m2)
-    if CHECK:  # NaN and +-inf both fail |dt| <= FLT_MAX (masked elements load 0)
-        nbad = tl.where(tl.abs(dt) <= 3.4028234663852886e38, 0.0, 1.0)
-        tl.atomic_max(bad_ptr, tl.max(tl.max(nbad, axis=1), axis=0))
-
-
-@triton.jit
-def _bwd_tpar(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, dy_ptr, dhlast_ptr,
-              dx_ptr, ddt_ptr, dA_ptr, dB_ptr, dC_ptr, dD_ptr, dh0_ptr, T, Dm, S,
-              HAS_D: tl.constexpr, HAS_DHLAST: tl.constexpr, HAS_H0: tl.constexpr, NSUB: tl.constexpr,
-              BLOCK_T: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr):
-    """The backward of a whole sequence (T <= BLOCK_T), one program per (track, NSUB * BLOCK_D channels), BLOCK_D
-    at a time: the states again by a forward scan (nothing was stored), then the adjoints g_t = dL/dh_t =
-    dy_t C_t + a_{t+1} g_{t+1} (+ dL/dh_T at the last step) by a reverse scan, and from them every gradient.
-    a_t h_{t-1}, which dA and ddt need, is h_t - b_t. Writes partials as _bwd's PARTIALS: dA (tracks, D, S), dD
-    (tracks, D), and dB, dC (tracks, T, nblk, S) summed over this program's channels."""
-    n = tl.program_id(0)
-    blk = tl.program_id(1)
-    nblk = tl.num_programs(1)
-    offs_t = tl.arange(0, BLOCK_T)
-    offs_s = tl.arange(0, BLOCK_S)
-    ms = offs_s < S
-    Bt, Ct = _seq_rows(B_ptr, n, T, S, offs_t, offs_s, ms), _seq_rows(C_ptr, n, T, S, offs_t, offs_s, ms)
-    dB_acc = tl.zeros((BLOCK_T, BLOCK_S), dtype=tl.float32)
-    dC_acc = tl.zeros((BLOCK_T, BLOCK_S), dtype=tl.float32)
-    has_next = (offs_t + 1 < T)[:, None, None]
-    for j in range(0, NSUB):
-        offs_d = (blk * NSUB + j) * BLOCK_D + tl.arange(0, BLOCK_D)
-        md = offs_d < Dm
-        m2 = md[:, None] & ms[None, :]
-        hoff = n * Dm * S + offs_d[:, None] * S + offs_s[None, :]
-        A = tl.load(A_ptr + offs_d[:, None] * S + offs_s[None, :], mask=m2, other=0.0).to(tl.float32)
-        x, dt = _seq_rows(x_ptr, n, T, Dm, offs_t, offs_d, md), _seq_rows(dt_ptr, n, T, Dm, offs_t, offs_d, md)
-        dy = _seq_rows(dy_ptr, n, T, Dm, offs_t, offs_d, md)
-        dt_next = _seq_rows(dt_ptr, n, T, Dm, offs_t + 1, offs_d, md)  # 0 at t = T - 1 (row T is outside T)
-        h, a, b = _states_tpar(x, dt, Bt, A, h0_ptr, hoff, m2, HAS_H0)
-        alpha = tl.where(has_next, tl.exp2(dt_next[:, :, None] * (A * 1.4426950408889634)[None, :, :]), 0.0)
-        c = dy[:, :, None] * Ct[:, None, :]
-        if HAS_DHLAST:
-            c += tl.where((offs_t == T - 1)[:, None, None],
-                          tl.load(dhlast_ptr + hoff, mask=m2, other=0.0).to(tl.float32)[None, :, :], 0.0)
-        _, g = tl.associative_scan((alpha, c), 0, _affine_combine, reverse=True)
-        ah = h - b  # a_t h_{t-1}
-        gB = tl.sum(g * Bt[:, None, :], axis=2)
-        dx = dt * gB
-        if HAS_D:
-            Dv = tl.load(D_ptr + offs_d, mask=md, other=0.0).to(tl.float32)
-            dx += Dv[None, :] * dy
-            tl.store(dD_ptr + n * Dm + offs_d, tl.sum(dy * x, axis=0), mask=md)
-        m_td = (offs_t < T)[:, None] & md[None, :]
-        rows_d = (n * T + offs_t)[:, None] * Dm + offs_d[None, :]
-        tl.store(dx_ptr + rows_d, dx, mask=m_td)
-        gah = g * ah
-        tl.store(ddt_ptr + rows_d, tl.sum(gah * A[None, :, :], axis=2) + x * gB, mask=m_td)
-        tl.store(dA_ptr + hoff, tl.sum(gah * dt[:, :, None], axis=0), mask=m2)
-        dB_acc += tl.sum(g * (dt * x)[:, :, None], axis=1)
-        dC_acc += tl.sum(h * dy[:, :, None], axis=1)
-        if HAS_H0:  # h_0 = a_0 h0 + b_0
-            tl.store(dh0_ptr + hoff, tl.sum(tl.where((offs_t == 0)[:, None, None], a * g, 0.0), axis=0), mask=m2)
-    m_ts = (offs_t < T)[:, None] & ms[None, :]
-    part = ((n * T + offs_t)[:, None] * nblk + blk) * S + offs_s[None, :]
-    tl.store(dB_ptr + part, dB_acc, mask=m_ts)
-    tl.store(dC_ptr + part, dC_acc, mask=m_ts)
-
-
-@triton.jit
 def _update(h_ptr, x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, y_ptr, hout_ptr, Dm, S,
             HAS_D: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr):
     """One recurrent step of the scan: each program reads its (BLOCK_D, S) state tile once, writes h_next and y."""
@@ -408,24 +288,15 @@ class _TritonScan(torch.autograd.Function):
         check: ValueError if dt holds NaN or inf (tested inside the forward kernel)."""
         x, dt, A, B, C = (t.contiguous() for t in (x, dt, A, B, C))
         chunk = CHUNK
-        h0 = h0.contiguous() if h0 is not None else None
         y, hlast, hck = _forward(x, dt, A, B, C, D, h0, chunk, last, check)
-        # hck None: the time-parallel forward ran, and its backward recomputes every state from h0
-        empty = torch.empty(0, device=x.device)
-        ctx.save_for_backward(x, dt, A, B, C, D if D is not None else empty, hck if hck is not None else empty,
-                              h0 if h0 is not None else empty)
-        ctx.has_d, ctx.has_h0, ctx.chunk, ctx.tpar = D is not None, h0 is not None, chunk, hck is None
+        ctx.save_for_backward(x, dt, A, B, C, D if D is not None else torch.empty(0, device=x.device), hck)
+        ctx.has_d, ctx.has_h0, ctx.chunk = D is not None, h0 is not None, chunk
         return y.to(x.dtype), hlast
 
     @staticmethod
     def backward(ctx, dy, dhlast):
-        x, dt, A, B, C, D, hck, h0 = ctx.saved_tensors
-        D = D if ctx.has_d else None
-        if ctx.tpar:
-            grads = _backward_tpar(x, dt, A, B, C, D, h0 if ctx.has_h0 else None, dy, dhlast)
-        else:
-            grads = _backward(x, dt, A, B, C, D, hck, dy, dhlast, ctx.chunk, ctx.has_h0)
-        return *grads, None, None
+        x, dt, A, B, C, D, hck = ctx.saved_tensors
+        return *_backward(x, dt, A, B, C, D if ctx.has_d else None, hck, dy, dhlast, ctx.chunk, ctx.has_h0), None, None
 
 
 def bwd_launch(Dm: int, S: int, chunk: int, has_d: bool, has_dhlast: bool, has_h0: bool) -> tuple[int, dict]:
@@ -462,61 +333,8 @@ def _backward(x, dt, A, B, C, D, hck, dy, dhlast, chunk: int, has_h0: bool):
     if BWD["partials"]:
         dA, dB, dC = dA.sum(0), dB.sum(2), dC.sum(2)
         dD = dD.sum(0) if dD is not None else None
-    return _grads_as_inputs(x, dt, A, B, C, D, dx, ddt, dA, dB, dC, dD, dh0)
-
-
-def _grads_as_inputs(x, dt, A, B, C, D, dx, ddt, dA, dB, dC, dD, dh0):
-    """The fp32 gradients in their inputs' dtypes (dh0 stays fp32, like the state)."""
     return (dx.to(x.dtype), ddt.to(dt.dtype), dA.to(A.dtype), dB.to(B.dtype), dC.to(C.dtype),
             dD.to(D.dtype) if D is not None else None, dh0)
-
-
-def tpar_blocks(T: int, Dm: int, S: int, tile: int) -> tuple[int, int, int]:
-    """(BLOCK_T, BLOCK_D, BLOCK_S) of the time-parallel kernels: the whole sequence, all of S, and about `tile`
-    state elements per program (at least one channel)."""
-    bt, bs = triton.next_power_of_2(T), triton.next_power_of_2(S)
-    return bt, max(1, min(triton.next_power_of_2(Dm), tile // (bt * bs))), bs
-
-
-def tpar_fwd_launch(T: int, Dm: int, S: int, has_d: bool, has_h0: bool, last: bool,
-                    check: bool) -> tuple[int, dict]:
-    """_fwd_tpar's channels per program and launch options (constexprs + num_warps) under TPAR."""
-    bt, bd, bs = tpar_blocks(T, Dm, S, TPAR["fwd_tile"])
-    return bd, dict(HAS_D=has_d, HAS_H0=has_h0, STORE_LAST=last, CHECK=check, BLOCK_T=bt, BLOCK_D=bd, BLOCK_S=bs,
-                    num_warps=TPAR["num_warps"])
-
-
-def tpar_bwd_launch(T: int, Dm: int, S: int, has_d: bool, has_dhlast: bool, has_h0: bool) -> tuple[int, dict]:
-    """_bwd_tpar's channels per program (NSUB sub-blocks of BLOCK_D) and launch options under TPAR."""
-    bt, bd, bs = tpar_blocks(T, Dm, S, TPAR["bwd_tile"])
-    nsub = max(1, min(TPAR["bwd_channels"] // bd, triton.cdiv(Dm, bd)))
-    return bd * nsub, dict(HAS_D=has_d, HAS_DHLAST=has_dhlast, HAS_H0=has_h0, NSUB=nsub, BLOCK_T=bt, BLOCK_D=bd,
-                           BLOCK_S=bs, num_warps=TPAR["num_warps"])
-
-
-def use_tpar(T: int) -> bool:
-    """Whether a scan of T steps runs the time-parallel kernels (TPAR)."""
-    return TPAR["enabled"] and T <= TPAR["max_t"]
-
-
-def _backward_tpar(x, dt, A, B, C, D, h0, dy, dhlast):
-    """Launch _bwd_tpar -> the gradients of (x, dt, A, B, C, D, h0), each None where its input was None."""
-    n, T, Dm = x.shape
-    S = A.shape[1]
-    per_program, launch = tpar_bwd_launch(T, Dm, S, D is not None, dhlast is not None, h0 is not None)
-    grid = (n, triton.cdiv(Dm, per_program))
-    dev = x.device
-    dx, ddt, dA = _out(n, T, Dm, device=dev), _out(n, T, Dm, device=dev), _out(n, Dm, S, device=dev)
-    dB, dC = _out(n, T, grid[1], S, device=dev), _out(n, T, grid[1], S, device=dev)
-    dD = _out(n, Dm, device=dev) if D is not None else None
-    dh0 = _out(n, Dm, S, device=dev) if h0 is not None else None
-    dyc = dy.contiguous().float()
-    dhl = dhlast.contiguous().float() if dhlast is not None else dyc
-    _bwd_tpar[grid](x, dt, A, B, C, D if D is not None else x, h0 if h0 is not None else x, dyc, dhl,
-                    dx, ddt, dA, dB, dC, dD if D is not None else dx, dh0 if h0 is not None else dx,
-                    T, Dm, S, **launch)
-    return _grads_as_inputs(x, dt, A, B, C, D, dx, ddt, dA.sum(0), dB.sum(2), dC.sum(2),
-                            dD.sum(0) if D is not None else None, dh0)
 
 
 def fwd_launch(Dm: int, S: int, chunk: int | None, has_d: bool, has_h0: bool, last: bool,
@@ -533,7 +351,6 @@ def fwd_launch(Dm: int, S: int, chunk: int | None, has_d: bool, has_h0: bool, la
 
 def _forward(x, dt, A, B, C, D, h0, chunk: int | None, last: bool = True, check: bool = False):
     """Launch the forward on contiguous inputs -> (y fp32, last state or None, chunk-start states or None).
-    Where use_tpar(T), the time-parallel forward, which stores no chunk starts (its backward recomputes).
     chunk=None: no gradient will be taken, so the chunk starts are neither stored nor allocated (at
     (512,16,512,64) with CHUNK 4 they are 67 MB, more than the forward's inputs and outputs together).
     last=False: nobody reads the last state, so it is neither written nor allocated.
@@ -542,20 +359,15 @@ def _forward(x, dt, A, B, C, D, h0, chunk: int | None, last: bool = True, check:
     n, T, Dm = x.shape
     S = A.shape[1]
     y, hlast = _out(n, T, Dm, device=x.device), _out(n, Dm, S, device=x.device) if last else None
+    nck = triton.cdiv(T, chunk) if chunk else 1
+    hck = torch.empty(n, nck, Dm, S, device=x.device, dtype=torch.float32) if chunk else None
+    bd, launch = fwd_launch(Dm, S, chunk, D is not None, h0 is not None, last, check)
+    grid = (n, triton.cdiv(Dm, bd))
     Dc = D.contiguous() if D is not None else x
     h0c = h0.contiguous() if h0 is not None else x
     bad = torch.zeros(1, device=x.device, dtype=torch.float32) if check else x
-    if use_tpar(T):  # every state at once; no chunk starts stored whether or not a backward follows
-        hck = None
-        bd, launch = tpar_fwd_launch(T, Dm, S, D is not None, h0 is not None, last, check)
-        _fwd_tpar[(n, triton.cdiv(Dm, bd))](x, dt, A, B, C, Dc, h0c, y, hlast if last else x, bad, T, Dm, S,
-                                            **launch)
-    else:
-        nck = triton.cdiv(T, chunk) if chunk else 1
-        hck = torch.empty(n, nck, Dm, S, device=x.device, dtype=torch.float32) if chunk else None
-        bd, launch = fwd_launch(Dm, S, chunk, D is not None, h0 is not None, last, check)
-        _fwd[(n, triton.cdiv(Dm, bd))](x, dt, A, B, C, Dc, h0c, y, hlast if last else x, hck if chunk else x, bad,
-                                       T, Dm, S, nck, **launch)
+    _fwd[grid](x, dt, A, B, C, Dc, h0c, y, hlast if last else x, hck if chunk else x, bad, T, Dm, S, nck,
+               **launch)
     if check and bad.item() > 0:
         raise ValueError(DT_NOT_FINITE)
     return y, hlast, hck

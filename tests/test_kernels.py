@@ -132,24 +132,3 @@ def test_kernels_compile_for_hopper_without_a_gpu():
             assert r["MUFU"] == per_thread, (name, r)
     with pytest.raises(Exception, match="four positive integers"):
         skr.shape_arg("512,16,512")
-
-
-def test_the_model_ssm_checks_dt_outside_training_and_leaves_nan_to_the_trainer_in_training():
-    """L0's SSM skips the kernels' NaN checks of dt in training mode (each is a host sync on a GPU; the trainer
-    counts and skips the NaN loss instead), keeps them in eval mode, and a NaN dt is never silently finite."""
-    from hclsm.world_model.dynamics.ssm import SelectiveSSM
-
-    torch.manual_seed(0)
-    ssm = SelectiveSSM(d=8, expand=2, d_state=4)
-    with torch.no_grad():
-        ssm.dt_proj.bias[3] = float("nan")  # one channel's dt becomes NaN
-    u, h = torch.randn(2, 5, 8), torch.zeros(2, 16, 4)
-    ssm.train()
-    y, _ = ssm(u)
-    step_y, _ = ssm.step(u[:, 0], h)
-    assert not torch.isfinite(y).all() and not torch.isfinite(step_y).all()
-    ssm.eval()
-    with pytest.raises(ValueError, match="NaN or inf"):
-        ssm(u)
-    with pytest.raises(ValueError, match="NaN or inf"):
-        ssm.step(u[:, 0], h)

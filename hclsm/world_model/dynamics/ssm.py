@@ -41,22 +41,16 @@ class SelectiveSSM(nn.Module):
     def initial_state(self, tracks: int, device) -> torch.Tensor:
         return torch.zeros(tracks, self.d_inner, self.d_state, device=device)
 
-    # In training mode the kernels' NaN/inf checks of dt are skipped: each is a host sync on a GPU (the checked scan
-    # forward + backward took 1.85 ms at (512,16,512,64) on an H100 against 1.19 ms unchecked, 2026-12-22,
-    # benchmarks/results/default_2026-12-22/session32/ssm_scan.md), a training step makes several per frame, and a
-    # NaN dt there gives a NaN loss, which the trainer counts and skips (Trainer.nonfinite). Outside training
-    # (observe, step) the checks stay.
     def forward(self, u: torch.Tensor, h0: torch.Tensor | None = None):
         """Sequence mode: u (tracks, T, d) -> (out (tracks, T, d), last state)."""
         x, z, dt, Bm, Cm, A = self._inputs(u)
         scan = ssm_scan.selective_scan_ref if self.use_reference else ssm_scan.selective_scan
-        y, h = scan(x.float(), dt, A, Bm, Cm, self.D.float(), h0, return_last_state=True,
-                    check_finite=not self.training)
+        y, h = scan(x.float(), dt, A, Bm, Cm, self.D.float(), h0, return_last_state=True)
         return self.out_proj((y * torch.nn.functional.silu(z.float())).to(u.dtype)), h
 
     def step(self, u: torch.Tensor, h: torch.Tensor, check_finite: bool = True):
         """Recurrent mode: u (tracks, d), h (tracks, d_inner, S) -> (out (tracks, d), h_next)."""
         x, z, dt, Bm, Cm, A = self._inputs(u)
         update = ssm_scan.selective_state_update_ref if self.use_reference else ssm_scan.selective_state_update
-        y, h = update(h, x.float(), dt, A, Bm, Cm, self.D.float(), check_finite and not self.training)
+        y, h = update(h, x.float(), dt, A, Bm, Cm, self.D.float(), check_finite)
         return self.out_proj((y * torch.nn.functional.silu(z.float())).to(u.dtype)), h

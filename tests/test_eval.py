@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import torch
 
 from hclsm.eval.decomposition import ari, mean_best_overlap, shared_slots
 
@@ -76,6 +77,39 @@ def test_decomposition_reports_its_spread_and_the_frames_where_objects_share_a_s
     assert np.isnan(res["fg_ari_frames_not_sharing"])
     assert set(res["frames_sharing_a_slot"]) == {"goal+block", "goal+agent", "block+agent"}
     assert max(res["frames_sharing_a_slot"].values()) <= 8 and sum(res["frames_sharing_a_slot"].values()) >= 8
+
+
+def test_decomposition_scores_attention_maps_on_request_and_names_a_bad_choice(dream_checkpoint, tiny_dataset):
+    """masks="attention" labels pixels by slot attention's patch maps, a different labelling from the decoder's
+    alpha masks on the same frames; the alive count does not depend on it; an unknown choice is refused by name."""
+    from hclsm.data.clips import PushTClips
+    from hclsm.eval.decomposition import evaluate, slot_labels
+    from hclsm.training.checkpoint import load_model
+
+    model, clips = load_model(dream_checkpoint), PushTClips.open(tiny_dataset[0])
+    alpha, attention = (evaluate(model, clips, frames=6, masks=m) for m in ("alpha", "attention"))
+    assert alpha["masks"] == "alpha" and attention["masks"] == "attention"
+    assert alpha["alive_slots_mean"] == attention["alive_slots_mean"]
+    frame = torch.from_numpy(np.array(clips.frames[0])).permute(2, 0, 1)[None, None]
+    with torch.no_grad():
+        (a, _), (b, _) = slot_labels(model, frame, "alpha"), slot_labels(model, frame, "attention")
+    assert a.shape == b.shape == (96 * 96,) and not np.array_equal(a, b)
+    # each attention label covers whole 8 x 8 patches: the labelling is constant on every patch
+    patches = b.reshape(12, 8, 12, 8)
+    assert (patches == patches[:, :1, :, :1]).all()
+    # beside it, the true object labels by patch majority, which lose the pixels of the patches' minority objects
+    assert 0 < attention["fg_ari_true_labels_by_patch"] < 1 and "fg_ari_true_labels_by_patch" not in alpha
+    with pytest.raises(ValueError, match="masks='slots'"):
+        evaluate(model, clips, frames=2, masks="slots")
+
+
+def test_patch_majority_labels_each_patch_by_its_most_common_object_label():
+    """Hand-checked: a 4 x 4 labelling on a 2 x 2 patch grid, background 0: a patch with any object pixel takes its
+    most common object label (top left: 2, though 0 covers three of its pixels); one without keeps the background."""
+    from hclsm.eval.decomposition import patch_majority
+
+    gt = np.array([[0, 0, 1, 1], [0, 2, 1, 1], [3, 3, 0, 0], [3, 0, 0, 0]])
+    assert patch_majority(gt, 2, background=0).tolist() == [[2, 2, 1, 1], [2, 2, 1, 1], [3, 3, 0, 0], [3, 3, 0, 0]]
 
 
 def test_decomposition_cli_takes_more_slot_iterations_and_refuses_none(dream_checkpoint, tiny_dataset, capsys):

@@ -1,12 +1,15 @@
 """Decomposition quality: FG-ARI and mBO of the decoder's alpha masks against the simulator's object masks.
 
     python -m hclsm.eval.decomposition --data DIR [--checkpoint PATH] [--frames 200] [--slot-iters N]
+        [--masks alpha|attention]
 
 Ground truth comes from `hclsm.envs.pusht_sim.object_masks` (background, goal, block, agent) of
 each frame's exact simulator state, so the dataset needs observation.environment_state. Beside the means it
 reports the median FG-ARI, the frames below 0.5, and in how many frames two objects share a slot (each
 object's slot: the one most of its pixels go to), which is what pulls the mean down: a merged pair of
-objects scores near 0 on those frames.
+objects scores near 0 on those frames. --masks attention scores slot attention's own maps over the ViT's patch
+tokens instead (each pixel labelled by the slot that attends most to its patch): whether the encoder's slots bind
+to objects, or only the decoder's masks separate them.
 """
 
 from __future__ import annotations
@@ -17,6 +20,9 @@ import json
 
 import numpy as np
 import torch
+import torch.nn.functional as F
+
+MASKS = ("alpha", "attention")
 
 
 def ari(true: np.ndarray, pred: np.ndarray) -> float:
@@ -65,31 +71,64 @@ def shared_slots(true: np.ndarray, pred: np.ndarray, labels: dict) -> list[str]:
 
 
 @torch.no_grad()
-def evaluate(model, clips, frames: int = 200, seed: int = 0) -> dict:
+def slot_labels(model, frame: torch.Tensor, masks: str = "alpha") -> tuple[np.ndarray, torch.Tensor]:
+    """One frame (1, 1, 3, H, W) uint8 -> (each pixel's slot (H*W,), alive probabilities (N,)). masks="alpha": the
+    decoder's alpha masks over the alive slots; "attention": slot attention's weights over the patch tokens, each
+    patch's slot upsampled to its pixels."""
+    enc = model.encode_sequence(model._frames(frame), None)
+    slots, alive = enc["slots"][:, -1], torch.sigmoid(enc["alive_logits"][:, -1].float())
+    if masks == "alpha":
+        _, m, _ = model.decoder(slots, alive)
+        return m[0].argmax(0).cpu().numpy().ravel(), alive[0]
+    attn = enc["attn"][0, -1]  # (N, M): M patch tokens on a square grid
+    side = int(round(attn.shape[1] ** 0.5))
+    up = F.interpolate(attn.reshape(1, -1, side, side).float(), size=tuple(frame.shape[-2:]), mode="nearest")[0]
+    return up.argmax(0).cpu().numpy().ravel(), alive[0]
+
+
+def patch_majority(gt: np.ndarray, side: int, background: int) -> np.ndarray:
+    """(H, W) labels -> each pixel labelled by its patch's most common object label (background only in a patch
+    without objects), on a side x side patch grid: a labelling by patches of the object pixels that FG-ARI scores,
+    and so about the best --masks attention can score."""
+    H, W = gt.shape
+    ph, pw = H // side, W // side
+    patches = gt.reshape(side, ph, side, pw).transpose(0, 2, 1, 3).reshape(side * side, ph * pw)
+    counts = np.stack([np.bincount(p, minlength=gt.max() + 1) for p in patches])
+    objects = counts.copy()
+    objects[:, background] = 0
+    major = np.where(objects.sum(1) > 0, objects.argmax(1), background).reshape(side, side)
+    return np.repeat(np.repeat(major, ph, 0), pw, 1)
+
+
+def evaluate(model, clips, frames: int = 200, seed: int = 0, masks: str = "alpha") -> dict:
     from hclsm.envs import pusht_sim
 
+    if masks not in MASKS:
+        raise ValueError(f"masks={masks!r}: use one of {MASKS}")
     if not clips.has_env_state:
         raise ValueError("decomposition needs observation.environment_state (ground-truth masks)")
     rng = np.random.default_rng(seed)
     rows = rng.choice(len(clips.arrays["env_state"]), size=min(frames, len(clips.arrays["env_state"])), replace=False)
-    aris, mbos, alive_counts, merged = [], [], [], []
+    aris, mbos, alive_counts, merged, by_patch = [], [], [], [], []
     names = {pusht_sim.GOAL: "goal", pusht_sim.BLOCK: "block", pusht_sim.AGENT: "agent"}
     shared = {f"{a}+{b}": 0 for a, b in itertools.combinations(names.values(), 2)}
     dev = next(model.parameters()).device
     for r in rows:
         f = torch.from_numpy(np.array(clips.frames[r])).permute(2, 0, 1)[None, None].to(dev)  # a writable copy
-        st = model.observe(f)
-        _, masks, _ = model.decoder(st.slots, st.alive)
-        pred = masks[0].argmax(0).cpu().numpy().ravel()
-        gt = pusht_sim.object_masks(clips.arrays["env_state"][r]).ravel()
+        pred, alive = slot_labels(model, f, masks)
+        gt2 = pusht_sim.object_masks(clips.arrays["env_state"][r])
+        gt = gt2.ravel()
         fg = gt != pusht_sim.BACKGROUND
         aris.append(ari(gt[fg], pred[fg]))
+        if masks == "attention":
+            by_patch.append(ari(gt[fg], patch_majority(gt2, model.cfg.image_size // model.cfg.patch,
+                                                             pusht_sim.BACKGROUND).ravel()[fg]))
         mbos.append(mean_best_overlap(gt, pred, tuple(names)))
         pairs = shared_slots(gt, pred, names)
         for pair in pairs:
             shared[pair] += 1
         merged.append(bool(pairs))
-        alive_counts.append(int((st.alive[0] > model.cfg.alive_threshold).sum()))
+        alive_counts.append(int((alive > model.cfg.alive_threshold).sum()))
     aris, merged = np.array(aris), np.array(merged)
     return {"frames": len(rows), "fg_ari": float(np.nanmean(aris)), "fg_ari_median": float(np.nanmedian(aris)),
             "frames_fg_ari_below_0.5": int((aris < 0.5).sum()), "frames_sharing_a_slot": shared,
@@ -98,7 +137,8 @@ def evaluate(model, clips, frames: int = 200, seed: int = 0) -> dict:
             "fg_ari_frames_not_sharing": float(np.nanmean(aris[~merged])) if (~merged).any() else float("nan"),
             "mbo": float(np.nanmean(mbos)),
             "alive_slots_mean": float(np.mean(alive_counts)), "n_slots": model.cfg.n_slots,
-            "true_regions": 4, "true_objects": 3}
+            "true_regions": 4, "true_objects": 3, "masks": masks,
+            **({"fg_ari_true_labels_by_patch": float(np.nanmean(by_patch))} if by_patch else {})}
 
 
 def main(argv=None) -> None:
@@ -114,13 +154,15 @@ def main(argv=None) -> None:
     p.add_argument("--slot-iters", type=int, default=None,
                    help="slot-attention iterations on each frame (default: the checkpoint's slot_iters); "
                         "more than it was trained with tells whether a poor decomposition is unconverged attention")
+    p.add_argument("--masks", choices=MASKS, default="alpha",
+                   help="what is scored: the decoder's alpha masks (default) or slot attention's maps over patches")
     args = p.parse_args(argv)
     if args.slot_iters is not None and args.slot_iters < 1:
         p.error(f"--slot-iters must be >= 1, got {args.slot_iters}")
     model = load_model(args.checkpoint, args.device)
     if args.slot_iters is not None:
         model.cfg.slot_iters = args.slot_iters
-    res = evaluate(model, PushTClips.open(args.data), args.frames, args.seed)
+    res = evaluate(model, PushTClips.open(args.data), args.frames, args.seed, args.masks)
     print(json.dumps(res, indent=2))
 
 

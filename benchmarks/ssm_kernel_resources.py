@@ -13,11 +13,10 @@ are multiples of 16 marked as such). Per kernel it reports, from `cuobjdump -res
   (warp shuffles: reductions), FP32 arithmetic (FFMA / FMUL / FADD), global loads / stores, local (spill) traffic;
 - the instructions in the body of its loop over T (the outermost backward branch of the SASS; the backward's body
   holds its recompute loop once, which runs CHUNK - 1 times every CHUNK steps; the paired backward's loop walks
-  chunks of 2 steps) and the issue floor: body x
-  trips x the launch's warps / (4 schedulers x --sms x --ghz), the time the warp schedulers need to issue the loop at
-  one instruction per clock each, stalls not counted (for a kernel without a loop: all of its instructions once).
-  Against a measured time it says whether a kernel is short of issue slots or stalled (benchmarks/ssm_scan.py times
-  them on a GPU).
+  chunks of 2 steps) and the issue floor: body x trips x the launch's warps / (4 schedulers x --sms x --ghz), the
+  time the warp schedulers need to issue the loop at one instruction per clock each, stalls not counted (for a
+  kernel without a loop: all of its instructions once). Against a measured time it says whether a kernel is short
+  of issue slots or stalled (benchmarks/ssm_scan.py times them on a GPU).
 
 Why: GPU time is scarce here, and registers, spills and barriers explain much of a kernel's speed before it runs.
 --sweep adds the channel-block x warp options of benchmarks/ssm_scan.py's launch sweeps. Writes

@@ -8,8 +8,8 @@
 # With .peer carried (scripts/fetch_peer.sh), the first call also runs benchmarks/ssm_scan.py and the
 # CUDA-only tests on the GPU while the CPU cores generate (the GPU is idle then); the call that finishes
 # the run also times planning with the new model (benchmarks/planning.py --compile); without it, the first
-# call times the scan forward's launch options after generating (benchmarks/ssm_scan.py --fwd-sweep; SWEEP_S=0: not), and
-# with FULL_S=SECONDS the whole scan benchmark after that (benchmarks/ssm_scan.py --no-compile).
+# call times the scan forward's launch options after generating (benchmarks/ssm_scan.py --fwd-sweep; not with
+# SWEEP_S=0), and with FULL_S=SECONDS the whole scan benchmark after that (benchmarks/ssm_scan.py --no-compile).
 # MIX=... sets the training data's --policy-mix (hclsm.data.generate; default its own).
 #   bash scripts/gpu_ship.sh EPISODES STEPS CHUNK_SECONDS [-- EXTRA PRETRAIN ARGS (first call only)]
 set -uo pipefail

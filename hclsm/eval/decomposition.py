@@ -116,13 +116,13 @@ def evaluate(model, clips, frames: int = 200, seed: int = 0, masks: str = "alpha
     for r in rows:
         f = torch.from_numpy(np.array(clips.frames[r])).permute(2, 0, 1)[None, None].to(dev)  # a writable copy
         pred, alive = slot_labels(model, f, masks)
-        gt2 = pusht_sim.object_masks(clips.arrays["env_state"][r])
-        gt = gt2.ravel()
+        gt_image = pusht_sim.object_masks(clips.arrays["env_state"][r])  # (H, W)
+        gt = gt_image.ravel()
         fg = gt != pusht_sim.BACKGROUND
         aris.append(ari(gt[fg], pred[fg]))
         if masks == "attention":
-            by_patch.append(ari(gt[fg], patch_majority(gt2, model.cfg.image_size // model.cfg.patch,
-                                                             pusht_sim.BACKGROUND).ravel()[fg]))
+            side = model.cfg.image_size // model.cfg.patch
+            by_patch.append(ari(gt[fg], patch_majority(gt_image, side, pusht_sim.BACKGROUND).ravel()[fg]))
         mbos.append(mean_best_overlap(gt, pred, tuple(names)))
         pairs = shared_slots(gt, pred, names)
         for pair in pairs:

@@ -80,8 +80,8 @@ def slot_labels(model, frame: torch.Tensor, masks: str = "alpha") -> tuple[np.nd
     if masks == "alpha":
         _, m, _ = model.decoder(slots, alive)
         return m[0].argmax(0).cpu().numpy().ravel(), alive[0]
-    attn = enc["attn"][0, -1]  # (N, M): M patch tokens on a square grid
-    side = int(round(attn.shape[1] ** 0.5))
+    attn = enc["attn"][0, -1]  # (N, M): M = side x side patch tokens
+    side = model.cfg.image_size // model.cfg.patch
     up = F.interpolate(attn.reshape(1, -1, side, side).float(), size=tuple(frame.shape[-2:]), mode="nearest")[0]
     return up.argmax(0).cpu().numpy().ravel(), alive[0]
 
@@ -113,6 +113,7 @@ def evaluate(model, clips, frames: int = 200, seed: int = 0, masks: str = "alpha
     names = {pusht_sim.GOAL: "goal", pusht_sim.BLOCK: "block", pusht_sim.AGENT: "agent"}
     shared = {f"{a}+{b}": 0 for a, b in itertools.combinations(names.values(), 2)}
     dev = next(model.parameters()).device
+    side = model.cfg.image_size // model.cfg.patch  # the patch grid, for the true labels by patch
     for r in rows:
         f = torch.from_numpy(np.array(clips.frames[r])).permute(2, 0, 1)[None, None].to(dev)  # a writable copy
         pred, alive = slot_labels(model, f, masks)
@@ -121,7 +122,6 @@ def evaluate(model, clips, frames: int = 200, seed: int = 0, masks: str = "alpha
         fg = gt != pusht_sim.BACKGROUND
         aris.append(ari(gt[fg], pred[fg]))
         if masks == "attention":
-            side = model.cfg.image_size // model.cfg.patch
             by_patch.append(ari(gt[fg], patch_majority(gt_image, side, pusht_sim.BACKGROUND).ravel()[fg]))
         mbos.append(mean_best_overlap(gt, pred, tuple(names)))
         pairs = shared_slots(gt, pred, names)

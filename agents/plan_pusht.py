@@ -361,7 +361,7 @@ def build_agent(args, device):
                        "--reader and --agent-dynamics", "block dynamics off: they need the state reader and the agent dynamics")
         # the shipped ensemble where the cost scores plans by their worst fit: P2, and P1's state cost (the default)
         blocks = load_block_dynamics_option(blocks, args.protocol == "p2" or args.goal_cost != "slots", device)
-        if blocks is not None and args.aoti_dynamics:
+        if blocks is not None and aoti_dynamics(args, device):
             for fit in blocks if isinstance(blocks, tuple) else (blocks,):
                 fit.aoti_step(pcfg.samples)  # the search's batch; the final choice's smaller ones step eagerly
         elif blocks is not None and compile_dynamics(args, device):
@@ -497,6 +497,16 @@ def push_commit(text: str) -> int:
 def verify_commit(args) -> bool:
     """--verify-commit as given, else P1's default (on) or P2's (off)."""
     return args.protocol == "p1" if args.verify_commit is None else args.verify_commit
+
+
+def aoti_dynamics(args, device: torch.device) -> bool:
+    """--aoti-dynamics as given, else on for P1 on a CPU: P1's replan (300 x 30) took 0.87 / 0.95 s with it against
+    2.04 / 1.97 s eager, taking turns on this project's 2-core CPU, and P1 stayed at 91/100 (2026-12-22, session 31);
+    its package is built once per machine (about 30 s) and cached. Off elsewhere: P2's small searches and CUDA,
+    where --compile-dynamics is the default."""
+    if args.aoti_dynamics is not None:
+        return args.aoti_dynamics
+    return device.type == "cpu" and args.protocol == "p1"
 
 
 def compile_dynamics(args, device: torch.device) -> bool:
@@ -690,11 +700,11 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--compile-dynamics", action=argparse.BooleanOptionalAction, default=None,
                    help="hclsm agent with block dynamics: roll the block with torch.compile'd steps "
                         "(BlockDynamics.compile_step; the first replan compiles). Default: on with CUDA, off on a CPU")
-    p.add_argument("--aoti-dynamics", action=argparse.BooleanOptionalAction, default=False,
+    p.add_argument("--aoti-dynamics", action=argparse.BooleanOptionalAction, default=None,
                    help="hclsm agent with block dynamics: roll the planner's candidates with an AOTInductor package "
                         "of the block step (BlockDynamics.aoti_step; built at the first replan, about 40 s on a 2-core "
-                        "CPU, then cached in $HCLSM_CACHE/aoti or ~/.cache/hclsm/aoti). For CPUs; replaces "
-                        "--compile-dynamics")
+                        "CPU, then cached in $HCLSM_CACHE/aoti or ~/.cache/hclsm/aoti). Default: on for P1 on a CPU "
+                        "(replans about 2x faster), off elsewhere; replaces --compile-dynamics")
     return p
 
 

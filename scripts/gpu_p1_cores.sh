@@ -6,6 +6,8 @@
 # project's machine, 14 one-thread processes of at most 8 pairs each, once per LABEL=AGENT_OPTIONS given (the
 # options after `--` of benchmarks/p1_exported_pairs.py run). Results in $OUT/r.tgz, packed after each label.
 #   WHEELS=.whl_p1 bash scripts/gpu_p1_cores.sh "default=" "walls=--block-dynamics A.pt,B.pt,C.pt"
+# Since session 32 P1 on a CPU rolls its block candidates through an AOTInductor package by default (each process
+# builds or loads it before its first replan); "eager=--no-aoti-dynamics" gives session 29's eager runs.
 set -uo pipefail
 source "$(dirname "$0")/gpu_setup.sh"
 export OMP_NUM_THREADS=1

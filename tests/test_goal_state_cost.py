@@ -248,7 +248,7 @@ def test_the_state_cost_agent_plans_a_p1_pair_with_push_and_reach_plans(dream_ch
 
     args = plan_pusht.make_parser().parse_args(["--checkpoint", str(dream_checkpoint), "--device", "cpu",
                                                 "--protocol", "p1", "--goal-cost", "state", "--samples", "8",
-                                                "--iterations", "1", "--elites", "2"])
+                                                "--iterations", "1", "--elites", "2", "--no-aoti-dynamics"])
     agent = plan_pusht.build_agent(args, torch.device("cpu"))[0]
     scored = []
     make_cost = agent.mpc.make_cost

@@ -275,17 +275,20 @@ def test_plan_pusht_refuses_bad_planner_sizes_with_the_value(dream_checkpoint):
 
 
 def test_plan_pusht_aoti_dynamics_gives_each_block_fit_a_packaged_step_at_the_search_batch(dream_checkpoint):
-    """--aoti-dynamics (CPU): every block-dynamics fit of the P1 agent rolls out through BlockDynamics.aoti_step at
-    the planner's sample count (built lazily, so nothing is built here); without it, on a CPU, they step eagerly."""
+    """--aoti-dynamics (CPU; P1's default there): every block-dynamics fit of the P1 agent rolls out through
+    BlockDynamics.aoti_step at the planner's sample count (built lazily, so nothing is built here); with
+    --no-aoti-dynamics, and in P2 by default, they step eagerly."""
     import sys
     from pathlib import Path
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     from agents import plan_pusht
 
-    for extra, packaged in ((["--aoti-dynamics"], True), ([], False)):
+    for extra, packaged in ((["--protocol", "p1", "--aoti-dynamics"], True), (["--protocol", "p1"], True),
+                            (["--protocol", "p1", "--no-aoti-dynamics"], False), (["--protocol", "p2"], False),
+                            (["--protocol", "p2", "--aoti-dynamics"], True)):
         args = plan_pusht.make_parser().parse_args(["--checkpoint", str(dream_checkpoint), "--device", "cpu",
-                                                    "--protocol", "p1", "--samples", "7", "--elites", "3", *extra])
+                                                    "--samples", "7", "--elites", "3", *extra])
         agent, _ = plan_pusht.build_agent(args, torch.device("cpu"))
         fits = agent.block_dynamics if isinstance(agent.block_dynamics, tuple) else (agent.block_dynamics,)
         assert fits and all(f is not None for f in fits)

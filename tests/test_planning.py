@@ -922,7 +922,8 @@ def test_p1_pair_trace_rows_are_the_true_errors_every_block(tiny_dataset, dream_
     npz = tmp_path / "pairs.npz"
     export(str(tiny_dataset[0]), str(npz), 2)
     out = main(["--pairs", str(npz), "--indices", "1", "--out", str(tmp_path / "t.json"), "--",
-                "--checkpoint", str(dream_checkpoint), "--samples", "4", "--iterations", "1", "--elites", "2"])
+                "--checkpoint", str(dream_checkpoint), "--samples", "4", "--iterations", "1", "--elites", "2",
+                "--no-aoti-dynamics"])  # P1's CPU default would build an AOTInductor package first
     pair = load_pairs(str(npz), None)[1]
     env = pusht_sim.make_env(max_episode_steps=None)
     env.reset(seed=0)
@@ -952,7 +953,7 @@ def test_p1_replan_latency_times_each_replan_of_the_pairs_it_plays(tiny_dataset,
     out = tmp_path / "lat.json"
     res = main(["--pairs", str(npz), "--indices", "0,2", "--steps", "6", "--out", str(out), "--",
                 "--checkpoint", str(dream_checkpoint), "--device", "cpu", "--samples", "4", "--iterations", "1",
-                "--elites", "2", "--success-commit", "1"])
+                "--elites", "2", "--success-commit", "1", "--no-aoti-dynamics"])
     assert res["replans"] == 2 * 2  # 6 steps of 5-step blocks: a replan at steps 0 and 5, per pair
     assert 0 < res["mean_s"] <= res["p95_s"] and json.loads(out.read_text())["replans"] == 4
     with pytest.raises(SystemExit, match="no such file"):

@@ -205,3 +205,64 @@ def test_channels_last_weights_train_like_contiguous_ones_and_save_plain_checkpo
     fresh.load_state_dict(cl.state_dict()["model"])
     for (k, p), q in zip(cl.model.state_dict().items(), fresh.state_dict().values(), strict=True):
         assert torch.equal(p, q), k
+
+
+@pytest.mark.xdist_group("tiny_run")
+def test_fit_dynamics_rollout_is_observe_then_imagine(tiny_run, tiny_dataset):
+    """The refit's training rollout (posteriors of a window encoded once, then the dynamics) computes what the
+    evaluations and planners compute: `observe` on the context, `imagine` under the recorded actions."""
+    from hclsm.training import fit_dynamics
+    from hclsm.training.checkpoint import load_model
+
+    _, res, _ = tiny_run
+    model = load_model(res.run_dir / "model.pt")
+    clips = PushTClips.open(tiny_dataset[0])
+    win = fit_dynamics.collect(model, clips, starts=3, context=3, horizon=6, seed=0)
+    with torch.no_grad():
+        z, p = fit_dynamics.rollout(model, win, context=3)
+    assert z.shape == (3, 6, CFG.n_slots, CFG.d_slot) and p.shape == (3, 6, CFG.n_slots)
+    for i in range(3):
+        e, s = win["window"][i].tolist()
+        ep = clips.episode(e)
+        f = torch.from_numpy(ep["frames"][s:s + 3]).permute(0, 3, 1, 2)[None]
+        with torch.no_grad():
+            st = model.observe(f, win["actions"][i:i + 1, :2])
+            traj = model.imagine(st, win["actions"][i:i + 1, 2:])
+        torch.testing.assert_close(z[i], traj.slots[0], rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(p[i], traj.alive[0], rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.xdist_group("tiny_run")
+def test_fit_dynamics_lowers_rollout_errors_and_changes_only_the_dynamics(tiny_run, tiny_dataset, tmp_path, capsys):
+    from hclsm.training import fit_dynamics
+
+    _, res, _ = tiny_run
+    src, out = res.run_dir / "model.pt", tmp_path / "dyn.pt"
+    with pytest.raises(SystemExit, match="must differ"):
+        fit_dynamics.main(["--checkpoint", str(src), "--data", str(tiny_dataset[0]), "--out", str(src)])
+    with pytest.raises(SystemExit, match="smaller --horizon"):
+        fit_dynamics.main(["--checkpoint", str(src), "--data", str(tiny_dataset[0]), "--out", str(out),
+                           "--horizon", "500", "--device", "cpu"])
+    with pytest.raises(SystemExit, match="--lr must be"):
+        fit_dynamics.main(["--checkpoint", str(src), "--data", str(tiny_dataset[0]), "--out", str(out),
+                           "--lr", "nan"])
+    assert not out.exists()  # nothing written by the refused runs
+    args = ["--checkpoint", str(src), "--data", str(tiny_dataset[0]), "--starts", "60", "--horizon", "8", "--lr", "1e-3",
+            "--w-features", "0.3", "--cache", str(tmp_path / "windows.pt"), "--device", "cpu"]
+    fit_dynamics.main([*args, "--out", str(out), "--steps", "150"])
+    assert "read the encoded windows" not in capsys.readouterr().out
+    fit_dynamics.main([*args, "--out", str(tmp_path / "again.pt"), "--steps", "2"])  # the same windows: from the cache
+    assert "read the encoded windows" in capsys.readouterr().out
+    fit_dynamics.main([*args, "--horizon", "6", "--out", str(tmp_path / "h6.pt"), "--steps", "2"])  # other windows
+    assert "read the encoded windows" not in capsys.readouterr().out
+    a, b = torch.load(src, weights_only=False), torch.load(out, weights_only=False)
+    changed = {k.split(".")[0] for k in a["model"] if not torch.equal(a["model"][k], b["model"][k])}
+    assert changed == {"dynamics"}
+    fit = b["dynamics_fit"]
+    log = fit["log"]
+    # the training loss of the 8-step rollouts falls (first logged batch against the mean of the last three)
+    first = log[0]["slots"] + log[0]["heads"] + 0.3 * log[0]["features"]
+    last = np.mean([r["slots"] + r["heads"] + 0.3 * r["features"] for r in log[-3:]])
+    assert last < 0.7 * first, log
+    assert len(fit["held_out_after"]["slot_err"]) == 8
+    assert all(np.isfinite(v).all() for v in fit["held_out_after"].values())

@@ -100,6 +100,16 @@ def fit(model, feats, agent, pose, reward, steps: int, lr: float = 1e-3, seed: i
         sched.step()
 
 
+def with_weights(ck: dict, model, modules: tuple[str, ...]) -> dict:
+    """A copy of checkpoint dict `ck` whose weights of the named top-level modules are the model's."""
+    out = copy.copy(ck)
+    out["model"] = {k: v.clone() for k, v in ck["model"].items()}
+    for k, v in model.state_dict().items():
+        if k.split(".")[0] in modules:
+            out["model"][k] = v.detach().clone().to(ck["model"][k].dtype)
+    return out
+
+
 def main(argv=None) -> None:
     from hclsm.data.clips import DatasetError, PushTClips
 
@@ -134,11 +144,7 @@ def main(argv=None) -> None:
         getattr(model, h).requires_grad_(True)
     fit(model, *data, steps=args.steps)
     after, fit_after = errors(model, *held), errors(model, *data)
-    out = copy.copy(ck)
-    out["model"] = {k: v.clone() for k, v in ck["model"].items()}
-    for k, v in model.state_dict().items():
-        if k.split(".")[0] in HEADS:
-            out["model"][k] = v.detach().clone().to(ck["model"][k].dtype)
+    out = with_weights(ck, model, HEADS)
     out["head_fit"] = {"from": str(args.checkpoint), "data": str(args.data), "starts": len(data[0]),
                        "context": args.context, "horizon": args.horizon, "steps": args.steps,
                        "held_out_before": before, "held_out_after": after, "fit_before": fit_before,

@@ -15,7 +15,6 @@ a copy of the checkpoint with new dynamics weights and a `dynamics_fit` record o
 
 from __future__ import annotations
 
-import argparse
 import time
 from pathlib import Path
 
@@ -23,8 +22,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from hclsm.training.checkpoint import CheckpointError, build_model, read, save_atomic
-from hclsm.training.fit_heads import pose_errors, with_weights
+from hclsm.training.checkpoint import save_atomic
+from hclsm.training.fit_heads import open_refit, pose_errors, refit_parser, with_weights
 from hclsm.world_model.losses import gather_slots, match_slots, pose_target, slot_prediction_error
 
 
@@ -193,16 +192,7 @@ def plot_horizons(path, before: dict, after: dict) -> None:
 
 
 def main(argv=None) -> None:
-    from hclsm.data.clips import DatasetError, PushTClips
-
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--checkpoint", required=True)
-    p.add_argument("--data", required=True, help="dataset with observation.environment_state (the head targets)")
-    p.add_argument("--out", required=True, help="new checkpoint (the input is never overwritten)")
-    p.add_argument("--starts", type=int, default=2000, help="windows encoded, 90%% fit / 10%% held out (by episode)")
-    p.add_argument("--context", type=int, default=3)
-    p.add_argument("--horizon", type=int, default=25)
-    p.add_argument("--steps", type=int, default=1200)
+    p = refit_parser(__doc__, 2000, 1200, "windows encoded, 90%% fit / 10%% held out (by episode)")
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--lr", type=float, default=3e-4)
     p.add_argument("--w-heads", type=float, default=1.0, help="weight of the frozen heads' errors on imagined states")
@@ -211,27 +201,14 @@ def main(argv=None) -> None:
     p.add_argument("--cache", default=None, help="file of the encoded windows: read if it was written for the same "
                    "checkpoint, data, starts, context, horizon and seed, else written (encoding is most of the time)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     args = p.parse_args(argv)
-    if str(args.out) == str(args.checkpoint):
-        raise SystemExit("error: --out must differ from --checkpoint (the trained checkpoint is kept)")
-    for name in ("starts", "steps", "batch_size", "horizon"):
+    for name in ("starts", "steps", "batch_size", "horizon", "context"):
         if getattr(args, name) < 1:
             raise SystemExit(f"error: --{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    if args.context < 1:
-        raise SystemExit(f"error: --context must be >= 1, got {args.context}")
     if not (args.lr > 0 and np.isfinite(args.lr)):
         raise SystemExit(f"error: --lr must be a positive number, got {args.lr}")
     t0 = time.time()
-    torch.set_flush_denormal(True)
-    try:
-        ck = read(args.checkpoint)
-        model = build_model(ck, args.checkpoint, args.device).requires_grad_(False)
-        clips = PushTClips.open(args.data)
-    except (CheckpointError, DatasetError) as e:
-        raise SystemExit(f"error: {e}") from None
-    if not clips.has_env_state:
-        raise SystemExit(f"error: {args.data} has no observation.environment_state; the head targets come from it")
+    ck, model, clips = open_refit(args)
     key = {k: str(getattr(args, k)) for k in ("checkpoint", "data", "starts", "context", "horizon", "seed")}
     cached = torch.load(args.cache, weights_only=False) if args.cache and Path(args.cache).exists() else None
     if cached is not None and cached.get("key") == key:

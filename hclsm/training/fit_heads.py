@@ -110,22 +110,27 @@ def with_weights(ck: dict, model, modules: tuple[str, ...]) -> dict:
     return out
 
 
-def main(argv=None) -> None:
-    from hclsm.data.clips import DatasetError, PushTClips
-
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def refit_parser(doc: str, starts: int, steps: int, starts_help: str) -> argparse.ArgumentParser:
+    """The options every refit of a trained checkpoint shares (this module's and fit_dynamics')."""
+    p = argparse.ArgumentParser(description=doc.split("\n\n")[0])
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--data", required=True, help="dataset with observation.environment_state (the targets)")
     p.add_argument("--out", required=True, help="new checkpoint (the input is never overwritten)")
-    p.add_argument("--starts", type=int, default=2000, help="(episode, start) pairs, 90%% fit / 10%% held out")
+    p.add_argument("--starts", type=int, default=starts, help=starts_help)
     p.add_argument("--context", type=int, default=3)
     p.add_argument("--horizon", type=int, default=25)
-    p.add_argument("--steps", type=int, default=3000)
+    p.add_argument("--steps", type=int, default=steps)
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    args = p.parse_args(argv)
+    return p
+
+
+def open_refit(args):
+    """-> (checkpoint dict, its model frozen on args.device, the dataset): the inputs of a refit, or SystemExit naming
+    what is wrong (--out equal to --checkpoint, an unreadable checkpoint or dataset, a dataset without targets)."""
+    from hclsm.data.clips import DatasetError, PushTClips
+
     if str(args.out) == str(args.checkpoint):
         raise SystemExit("error: --out must differ from --checkpoint (the trained checkpoint is kept)")
-    t0 = time.time()
     torch.set_flush_denormal(True)
     try:
         ck = read(args.checkpoint)
@@ -134,7 +139,14 @@ def main(argv=None) -> None:
     except (CheckpointError, DatasetError) as e:
         raise SystemExit(f"error: {e}") from None
     if not clips.has_env_state:
-        raise SystemExit(f"error: {args.data} has no observation.environment_state; the head targets come from it")
+        raise SystemExit(f"error: {args.data} has no observation.environment_state; the targets come from it")
+    return ck, model, clips
+
+
+def main(argv=None) -> None:
+    args = refit_parser(__doc__, 2000, 3000, "(episode, start) pairs, 90%% fit / 10%% held out").parse_args(argv)
+    t0 = time.time()
+    ck, model, clips = open_refit(args)
     train, val = clips.split(0.1, seed=0)
     data = collect(model, train, args.starts, args.context, args.horizon, seed=0)
     held = collect(model, val, max(64, args.starts // 10), args.context, args.horizon, seed=1)

@@ -8,7 +8,7 @@ import torch
 
 import hclsm  # noqa: F401  (registers HCLSM-Dream-PushT)
 from hclsm.envs.dream import pixel_renderer
-from hclsm.training.checkpoint import CheckpointError, load_model, model_fingerprint
+from hclsm.training.checkpoint import CheckpointError, load_model, model_fingerprint, slot_space_fingerprint
 from hclsm.training.fit_frame_decoder import LAYOUTS, decoder_errors, example_loss, main, slot_sets
 from hclsm.training.minibatch_fit import fit_minibatches
 from hclsm.world_model.frame_decoder import (
@@ -92,6 +92,27 @@ def test_model_fingerprint_names_the_weights(dream_checkpoint):
     assert model_fingerprint(a) != model_fingerprint(b)
 
 
+def test_a_frame_decoder_survives_a_dynamics_refit_but_not_a_new_decoder(dream_checkpoint, tmp_path):
+    """The frame decoder imitates how a model makes and draws its slots (perception, slot attention, decoder): a model
+    whose dynamics or heads were refit (fit_dynamics, fit_heads) keeps it; one whose decoder changed is refused."""
+    from hclsm.envs.dream import pixel_renderer
+
+    model = load_model(dream_checkpoint)
+    f = tmp_path / "fd.pt"
+    save_frame_decoder(small_decoder(model.cfg.d_slot).eval(), f, {"teacher_fingerprint": slot_space_fingerprint(model)})
+    full = model_fingerprint(model)
+    with torch.no_grad():
+        next(model.dynamics.parameters()).add_(1e-3)
+        next(model.pose_head.parameters()).add_(1e-3)
+    assert model_fingerprint(model) != full
+    assert pixel_renderer(model, "frame", f)[1] == "frame"
+    with torch.no_grad():
+        next(model.decoder.parameters()).add_(1e-3)
+    with pytest.raises(ValueError, match="distilled from another world model"):
+        pixel_renderer(model, "frame", f)
+    assert pixel_renderer(model, "auto")[1] == "slots"  # the shipped file is not this model's: the broadcast decoder
+
+
 @pytest.mark.xdist_group("tiny_run")
 def test_frame_decoder_learns_the_tiny_models_images(tiny_run, tiny_dataset):
     """200 steps on 4 tiny episodes' slot sets: on the 2 held-out episodes' the error against the broadcast
@@ -127,7 +148,7 @@ def test_fit_cli_writes_a_file_the_env_uses_and_refuses_bad_input(tiny_dataset, 
     assert out.exists() and out.with_suffix(".png").exists() and (tmp_path / "fd_examples.png").exists()
     fd = load_frame_decoder(out)
     model = load_model(dream_checkpoint)
-    assert fd.fit_record["teacher_fingerprint"] == model_fingerprint(model) == record["teacher_fingerprint"]
+    assert fd.fit_record["teacher_fingerprint"] == slot_space_fingerprint(model) == record["teacher_fingerprint"]
     assert [h["step"] for h in record["history"]] == [0, 2, 3]
     # the env draws with it when asked, and its spaces and checks hold
     env = gym.make("HCLSM-Dream-PushT", checkpoint=dream_checkpoint, device="cpu", pixel_decoder="frame",

@@ -54,15 +54,16 @@ PIXEL_DECODERS = ("auto", "frame", "slots")
 def pixel_renderer(model, pixel_decoder: str = "auto", frame_decoder=None, device="cpu"):
     """(state -> image (B, 3, 96, 96) float, name "frame" or "slots"): what the dream env draws its pixels with.
 
-    pixel_decoder "frame" with a frame decoder distilled from another world model (its fit record's
-    fingerprint) is a ValueError naming the fix; "auto" falls back to the broadcast decoder instead, unless
+    pixel_decoder "frame" with a frame decoder distilled from another world model (its fit record's fingerprint of
+    the weights that make and draw the slots, `slot_space_fingerprint`: a model whose dynamics or heads were refit
+    keeps its frame decoder) is a ValueError naming the fix; "auto" falls back to the broadcast decoder instead, unless
     `frame_decoder` names a file, which is then used or refused as with "frame"."""
     if pixel_decoder not in PIXEL_DECODERS:
         raise ValueError(f"pixel_decoder must be one of {PIXEL_DECODERS}, got {pixel_decoder!r}")
 
     if pixel_decoder == "slots":
         return model.render, "slots"
-    from hclsm.training.checkpoint import CheckpointError, model_fingerprint
+    from hclsm.training.checkpoint import CheckpointError, slot_space_fingerprint
     from hclsm.world_model.frame_decoder import DEFAULT_FRAME_DECODER, load_frame_decoder
 
     lenient = pixel_decoder == "auto" and frame_decoder is None
@@ -72,7 +73,7 @@ def pixel_renderer(model, pixel_decoder: str = "auto", frame_decoder=None, devic
         if lenient:
             return model.render, "slots"
         raise
-    theirs, ours = fd.fit_record.get("teacher_fingerprint"), model_fingerprint(model)
+    theirs, ours = fd.fit_record.get("teacher_fingerprint"), slot_space_fingerprint(model)
     if theirs != ours:
         if lenient:
             return model.render, "slots"

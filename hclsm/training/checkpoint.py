@@ -64,17 +64,29 @@ def load_fitted(path: str | Path, fmt: str, what: str, make_hint: str, build, de
     return model.train(False).requires_grad_(False).to(device)
 
 
-def model_fingerprint(model: torch.nn.Module) -> str:
-    """16 hex digits of a hash of every parameter and buffer (names, shapes, values): which trained model a
-    head fitted on its slots (the frame decoder) belongs to. Equal for the same weights on any device."""
+# The modules that make a model's slots from frames and draw them back: what a decoder distilled on its slots (the
+# frame decoder) imitates. A refit of the dynamics or of the heads (fit_dynamics, fit_heads) leaves them as they were.
+SLOT_SPACE = ("perception", "slot_attention", "decoder")
+
+
+def model_fingerprint(model: torch.nn.Module, modules: tuple[str, ...] | None = None) -> str:
+    """16 hex digits of a hash of every parameter and buffer (names, shapes, values), or of those of the named
+    top-level modules only. Equal for the same weights on any device."""
     import hashlib
 
     h = hashlib.sha1()
     for name, t in sorted(model.state_dict().items()):
+        if modules is not None and name.split(".")[0] not in modules:
+            continue
         h.update(name.encode())
         h.update(str(tuple(t.shape)).encode())
         h.update(t.detach().float().cpu().contiguous().numpy().tobytes())
     return h.hexdigest()[:16]
+
+
+def slot_space_fingerprint(model: torch.nn.Module) -> str:
+    """`model_fingerprint` of the SLOT_SPACE modules: which trained model's slots a frame decoder was distilled on."""
+    return model_fingerprint(model, SLOT_SPACE)
 
 
 def read(path: str | Path) -> dict:

@@ -122,7 +122,7 @@ def plot_examples(path: Path, decoder: FrameDecoder, data: dict, n: int = 6) -> 
 
 def main(argv=None) -> dict:
     from hclsm.data.clips import DatasetError
-    from hclsm.training.checkpoint import CheckpointError, load_model, model_fingerprint
+    from hclsm.training.checkpoint import CheckpointError, load_model, slot_space_fingerprint
 
     p = fit_parser(__doc__.split("\n\n")[0], "checkpoints/frame_decoder.pt", batch=32, lr=2e-3)
     p.add_argument("--checkpoint", default=None, help="the world model whose decoder is copied (default: the shipped)")
@@ -155,7 +155,7 @@ def main(argv=None) -> dict:
                     args.steps, args.lr, args.seed, on_step)
     bar.close()
     record = fit_record(args, history, t0, checkpoint=str(args.checkpoint or "shipped"),
-                        teacher_fingerprint=model_fingerprint(model), train_examples=len(train["slots"]),
+                        teacher_fingerprint=slot_space_fingerprint(model), train_examples=len(train["slots"]),
                         val_examples=len(val["slots"]), horizon=args.horizon, start_every=args.start_every)
     out = Path(args.out)
     save_frame_decoder(decoder, out, record)

@@ -253,6 +253,9 @@ def test_fit_dynamics_lowers_rollout_errors_and_changes_only_the_dynamics(tiny_r
     assert "read the encoded windows" not in capsys.readouterr().out
     fit_dynamics.main([*args, "--out", str(tmp_path / "again.pt"), "--steps", "2"])  # the same windows: from the cache
     assert "read the encoded windows" in capsys.readouterr().out
+    # the refit model makes the same posteriors (only its dynamics changed), so its refit may reuse them too
+    fit_dynamics.main([*args, "--checkpoint", str(out), "--out", str(tmp_path / "twice.pt"), "--steps", "2"])
+    assert "read the encoded windows" in capsys.readouterr().out
     fit_dynamics.main([*args, "--horizon", "6", "--out", str(tmp_path / "h6.pt"), "--steps", "2"])  # other windows
     assert "read the encoded windows" not in capsys.readouterr().out
     a, b = torch.load(src, weights_only=False), torch.load(out, weights_only=False)

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from hclsm.training.checkpoint import save_atomic
+from hclsm.training.checkpoint import save_atomic, slot_space_fingerprint
 from hclsm.training.fit_heads import open_refit, pose_errors, refit_parser, with_weights
 from hclsm.world_model.losses import gather_slots, match_slots, pose_target, slot_prediction_error
 
@@ -116,9 +116,9 @@ def errors(model, data: dict, context: int, batch: int = 64) -> dict:
         tgt = win["slots"][:, context:]
         sums["slot_err"].append(slot_prediction_error(z, gather_slots(tgt, match_slots(z, tgt)), model.cfg.jepa_space))
         f = model._features(z, p)
-        pos, ang = pose_errors(model.pose_head(f).float(), win["pose"][:, context:])
-        sums["block_px"].append(pos)
         true = win["pose"][:, context:]
+        pos, ang = pose_errors(model.pose_head(f).float(), true)
+        sums["block_px"].append(pos)
         sums["block_copy_px"].append(pose_errors(win["pose"][:, context - 1:context].expand_as(true), true)[0])
         sums["angle_deg"].append(ang)
         un = model.normalizer.unnormalize
@@ -199,7 +199,7 @@ def main(argv=None) -> None:
     p.add_argument("--w-features", type=float, default=0.3,
                    help="weight of the imagined states' slot summary against the posteriors' (in units of its spread)")
     p.add_argument("--cache", default=None, help="file of the encoded windows: read if it was written for the same "
-                   "checkpoint, data, starts, context, horizon and seed, else written (encoding is most of the time)")
+                   "model slot space, data, starts, context, horizon and seed, else written (encoding is most of the time)")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
     for name in ("starts", "steps", "batch_size", "horizon", "context"):
@@ -209,7 +209,10 @@ def main(argv=None) -> None:
         raise SystemExit(f"error: --lr must be a positive number, got {args.lr}")
     t0 = time.time()
     ck, model, clips = open_refit(args)
-    key = {k: str(getattr(args, k)) for k in ("checkpoint", "data", "starts", "context", "horizon", "seed")}
+    # the windows are posteriors, which only the slot space's weights make: a cache stays valid across dynamics
+    # refits of one model and is refused for another model, whatever the checkpoint's path
+    key = {k: str(getattr(args, k)) for k in ("data", "starts", "context", "horizon", "seed")}
+    key |= {"slot_space": slot_space_fingerprint(model), "frames": int(sum(clips.ep_len[e] for e in clips.episodes))}
     cached = torch.load(args.cache, weights_only=False) if args.cache and Path(args.cache).exists() else None
     if cached is not None and cached.get("key") == key:
         data, held = cached["train"], cached["held"]

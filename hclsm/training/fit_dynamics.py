@@ -84,16 +84,21 @@ def feature_scale(model, data: dict) -> torch.Tensor:
     return torch.maximum(sd, 0.05 * sd.mean() + 1e-8)
 
 
+def imagined(model, win: dict, context: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """`rollout` of a batch of windows -> (slot error (b, H) against the true frames' posteriors, slots matched one to
+    one, in `cfg.jepa_space`; the imagined states' slot summary (b, H, 2d), what the heads read)."""
+    z, p = rollout(model, win, context)
+    tgt = win["slots"][:, context:]
+    slot_err = slot_prediction_error(z, gather_slots(tgt, match_slots(z, tgt)), model.cfg.jepa_space)
+    return slot_err, model._features(z, p)
+
+
 def losses(model, win: dict, context: int, scale: torch.Tensor | None = None) -> dict:
     """Per-horizon (H,) losses of one batch: `slots` (matched slot error against the true frames' posteriors),
     `heads` (pose + agent squared error of the frozen heads on the imagined states) and, given `scale`
     (`feature_scale`), `features`: the imagined states' slot summary against the posteriors', per feature in
     units of its spread (a linear readout fit on posteriors reads imagined states as well as they match here)."""
-    z, p = rollout(model, win, context)
-    tgt = win["slots"][:, context:]
-    tgt = gather_slots(tgt, match_slots(z, tgt))
-    slot_err = slot_prediction_error(z, tgt, model.cfg.jepa_space)  # (b, H)
-    f = model._features(z, p)
+    slot_err, f = imagined(model, win, context)
     head_err = ((model.pose_head(f).float() - win["pose"][:, context:]) ** 2).mean(-1) \
         + ((model.agent_head(f).float() - win["agent"][:, context:]) ** 2).mean(-1)
     out = {"slots": slot_err.mean(0), "heads": head_err.mean(0)}
@@ -112,10 +117,8 @@ def errors(model, data: dict, context: int, batch: int = 64) -> dict:
     n = data["slots"].shape[0]
     for i in range(0, n, batch):
         win = {k: v[i:i + batch] for k, v in data.items()}
-        z, p = rollout(model, win, context)
-        tgt = win["slots"][:, context:]
-        sums["slot_err"].append(slot_prediction_error(z, gather_slots(tgt, match_slots(z, tgt)), model.cfg.jepa_space))
-        f = model._features(z, p)
+        slot_err, f = imagined(model, win, context)
+        sums["slot_err"].append(slot_err)
         true = win["pose"][:, context:]
         pos, ang = pose_errors(model.pose_head(f).float(), true)
         sums["block_px"].append(pos)

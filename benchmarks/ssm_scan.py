@@ -70,10 +70,16 @@ def exp_rate(numel: int = 64 * 2**20 // 4, iters: int = 64, device: str = "cuda"
 
 STEP_SHAPES = [(128, 256, 32), (512, 512, 64), (4096, 512, 64), (1800, 256, 16)]  # last: a small-preset CEM step
 BWD_CHUNKS = (4, 8)  # beside the default ssm_triton.CHUNK (2 since 2026-12-17)
-# backward launch options beside the default (changes to ssm_triton.BWD, at the default CHUNK): the paired walk
-# (session 27; benchmarks/ssm_kernel_resources.py: fewer instructions per step, no spills at block_d 16) and the
-# step-by-step walk at block_d 16 beside it
-BWD_VARIANTS = {"paired": {"paired": True}, "paired_bd16": {"paired": True, "block_d": 16}, "bd16": {"block_d": 16}}
+# backward launch options beside the default (changes to ssm_triton.BWD, at the default CHUNK): the step-by-step walk
+# at block_d 16, and the quad walk (session 34: chunks of 4 steps with their states in registers, the training
+# forward storing T / 4 states) at the channel blocks and warps where benchmarks/ssm_kernel_resources.py finds it
+# spill-free on sm_90 (block_d 16 at 4 warps, 32 at 8, 8 at 2) and at block_d 16, 2 warps (255 registers, 144 B of
+# spills). Each column comes with its gradients' worst relative error against the loop's (r["..._grad_err"]).
+# The paired walk (session 27) was slower than the default in every run on a card and is no longer timed here.
+BWD_VARIANTS = {"bd16": {"block_d": 16}, "quad_bd16": {"quad": True, "block_d": 16},
+                "quad_bd16_w4": {"quad": True, "block_d": 16, "num_warps": 4},
+                "quad_bd32_w8": {"quad": True, "block_d": 32, "num_warps": 8},
+                "quad_bd8": {"quad": True, "block_d": 8}}
 # forward launch options beside the defaults (changes to ssm_triton.FWD): the defaults before 2026-12-15 (tl.exp,
 # 4 warps; the contended sweep that replaced them is to be confirmed on an idle card) and exp2 at 4 warps
 FWD_VARIANTS = {"ours": {}, "ours_until_2026_12_15": {"exp2": False, "num_warps": 4}, "ours_w4": {"num_warps": 4}}
@@ -126,6 +132,14 @@ def fwd_sweep(out: str | None) -> None:
 BWD_SWEEP = {"block_d": (16, 32, 64), "num_warps": (2, 4, 8), "partials": (False, True), "chunk": (2, 4, 8)}
 
 
+def grads(fn, xg) -> list:
+    """The gradients of fn(*xg).sum() for every input of xg, computed afresh (earlier ones dropped)."""
+    for t in xg:
+        t.grad = None
+    fn(*xg).sum().backward()
+    return [t.grad.clone() for t in xg]
+
+
 def bwd_sweep(out: str | None) -> None:
     """--bwd-sweep: forward + backward (``y.sum().backward()``, the forward's defaults) at every shape for each
     backward launch option in BWD_SWEEP, beside the loop with autograd, with the worst relative error of the
@@ -141,18 +155,15 @@ def bwd_sweep(out: str | None) -> None:
     headline = (512, 16, 512, 64)
     for n, T, D, S in [headline] + [s for s in SHAPES if s != headline]:
         xg = inputs(n, T, D, S, grad=True)
-        selective_scan_ref(*xg).sum().backward()
-        g_ref = [t.grad.clone() for t in xg]
+        g_ref = grads(selective_scan_ref, xg)
         r = {"shape": [n, T, D, S], "configs": [],
              "loop_fwdbwd_ms": do_bench(lambda a=xg: selective_scan_ref(*a).sum().backward())}
         for bd, w, part, ck in itertools.product(*BWD_SWEEP.values()):
             ssm_triton.BWD.update(block_d=bd, num_warps=w, partials=part)
             ssm_triton.CHUNK = ck
             try:
-                for t in xg:
-                    t.grad = None
-                selective_scan(*xg).sum().backward()
-                err = max(float((t.grad - g).abs().max() / g.abs().max()) for t, g in zip(xg, g_ref, strict=True))
+                err = max(float((a - b).abs().max() / b.abs().max())
+                          for a, b in zip(grads(selective_scan, xg), g_ref, strict=True))
                 t_ms = do_bench(lambda a=xg: selective_scan(*a).sum().backward())
             except Exception as ex:  # a launch the card cannot fit is a row, not the end
                 print(f"{bd, w, part, ck} at {n, T, D, S} failed: {type(ex).__name__}: {str(ex)[:200]}", flush=True)
@@ -216,8 +227,9 @@ def markdown(result: dict) -> str:
                     f"{r['loop_fwdbwd_ms']:.3f} | {r.get('compiled_fwdbwd_ms', float('nan')):.3f} | "
                     f"{r['ours_fwdbwd_ms']:.3f} ({r['loop_fwdbwd_ms'] / r['ours_fwdbwd_ms']:.0f}x loop) | "
                     + " | ".join(f"{r.get(f'ours_chunk{c}_fwdbwd_ms', float('nan')):.3f}" for c in BWD_CHUNKS) + " | "
-                    + " | ".join(f"{r.get(k, float('nan')):.3f}" for k in ["ours_unchecked_fwdbwd_ms"]
-                                 + [f"ours_{v}_unchecked_fwdbwd_ms" for v in BWD_VARIANTS]) + " |")
+                    + f"{r.get('ours_unchecked_fwdbwd_ms', float('nan')):.3f} | "
+                    + " | ".join(f"{r.get(f'ours_{v}_unchecked_fwdbwd_ms', float('nan')):.3f} "
+                                 f"({r.get(f'ours_{v}_grad_err', float('nan')):.0e})" for v in BWD_VARIANTS) + " |")
     srows = [f"| {n},{D},{S} | {r['floor_ms']:.4f} | {r['ref_ms']:.4f} | {r['ours_ms']:.4f} "
              f"({r['ref_ms'] / r['ours_ms']:.1f}x) | {r.get('mamba_ms', float('nan')):.4f} |"
              for r in result["step_shapes"] for n, D, S in [r["shape"]]]
@@ -228,7 +240,7 @@ def markdown(result: dict) -> str:
         "", "| tracks,T,D,S | floor | exp floor | loop fwd | compiled fwd | " + " | ".join(f"{v} fwd" for v in FWD_VARIANTS)
         + " | best fwd | " + " | ".join(f"{v} fwd, check_finite=False" for v in FWD_VARIANTS) + " | loop fwd+bwd | compiled fwd+bwd | ours fwd+bwd (default CHUNK) | "
         + " | ".join(f"CHUNK {c}" for c in BWD_CHUNKS) + " | ours fwd+bwd, check_finite=False | "
-        + " | ".join(f"{v} fwd+bwd, check_finite=False" for v in BWD_VARIANTS) + " |",
+        + " | ".join(f"{v} fwd+bwd, check_finite=False (grads' max rel err)" for v in BWD_VARIANTS) + " |",
         "|---" * (10 + 2 * len(FWD_VARIANTS) + len(BWD_CHUNKS) + len(BWD_VARIANTS)) + "|", *rows,
         "", "One recurrent step, `selective_state_update` (ms; mamba-ssm's updates its state in place):", "",
         "| tracks,D,S | floor | PyTorch reference | ours (Triton) | mamba-ssm Triton |", "|---|---|---|---|---|",
@@ -326,8 +338,15 @@ def main() -> None:
                 ssm_triton.CHUNK = chunk_default
                 r["ours_unchecked_fwdbwd_ms"] = ms(lambda f=fn, a=xg: f(*a, check_finite=False).sum().backward(),
                                                    "unchecked fwd+bwd")
+                g_ref = grads(selective_scan_ref, xg)
                 for v, opts in BWD_VARIANTS.items():
                     ssm_triton.BWD.update({**bwd_default, **opts})
+                    try:
+                        r[f"ours_{v}_grad_err"] = max(float((a - b).abs().max() / b.abs().max())
+                                                      for a, b in zip(grads(fn, xg), g_ref, strict=True))
+                    except Exception as e:  # reported as NaN beside a NaN time, like a failed column
+                        print(f"{v} gradients failed: {type(e).__name__}: {str(e)[:300]}", flush=True)
+                        r[f"ours_{v}_grad_err"] = float("nan")
                     r[f"ours_{v}_unchecked_fwdbwd_ms"] = ms(
                         lambda f=fn, a=xg: f(*a, check_finite=False).sum().backward(), f"{v} fwd+bwd")
                 ssm_triton.BWD.update(bwd_default)

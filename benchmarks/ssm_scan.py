@@ -132,6 +132,15 @@ def fwd_sweep(out: str | None) -> None:
 BWD_SWEEP = {"block_d": (16, 32, 64), "num_warps": (2, 4, 8), "partials": (False, True), "chunk": (2, 4, 8)}
 
 
+def fresh_step(fn, xg, **kw) -> None:
+    """fn(*xg, **kw).sum().backward() with every input's gradient dropped first, as a training step after
+    ``zero_grad(set_to_none=True)`` has it: no accumulation kernels into earlier gradients (the other fwd+bwd
+    columns keep them, as they have since 2026-12-14)."""
+    for t in xg:
+        t.grad = None
+    fn(*xg, **kw).sum().backward()
+
+
 def grads(fn, xg) -> list:
     """The gradients of fn(*xg).sum() for every input of xg, computed afresh (earlier ones dropped)."""
     for t in xg:
@@ -230,6 +239,12 @@ def markdown(result: dict) -> str:
                     + f"{r.get('ours_unchecked_fwdbwd_ms', float('nan')):.3f} | "
                     + " | ".join(f"{r.get(f'ours_{v}_unchecked_fwdbwd_ms', float('nan')):.3f} "
                                  f"({r.get(f'ours_{v}_grad_err', float('nan')):.0e})" for v in BWD_VARIANTS) + " |")
+    nan = float("nan")
+    frows = [f"| {n},{T},{D},{S} | {r.get('loop_fresh_fwdbwd_ms', nan):.3f} | "
+             + " | ".join(f"{r.get(k, nan):.3f} ({r.get('loop_fresh_fwdbwd_ms', nan) / r.get(k, nan):.0f}x)"
+                          for k in ["ours_unchecked_fresh_fwdbwd_ms"]
+                          + [f"ours_{v}_unchecked_fresh_fwdbwd_ms" for v in BWD_VARIANTS]) + " |"
+             for r in result["shapes"] for n, T, D, S in [r["shape"]]]
     srows = [f"| {n},{D},{S} | {r['floor_ms']:.4f} | {r['ref_ms']:.4f} | {r['ours_ms']:.4f} "
              f"({r['ref_ms'] / r['ours_ms']:.1f}x) | {r.get('mamba_ms', float('nan')):.4f} |"
              for r in result["step_shapes"] for n, D, S in [r["shape"]]]
@@ -242,6 +257,10 @@ def markdown(result: dict) -> str:
         + " | ".join(f"CHUNK {c}" for c in BWD_CHUNKS) + " | ours fwd+bwd, check_finite=False | "
         + " | ".join(f"{v} fwd+bwd, check_finite=False (grads' max rel err)" for v in BWD_VARIANTS) + " |",
         "|---" * (10 + 2 * len(FWD_VARIANTS) + len(BWD_CHUNKS) + len(BWD_VARIANTS)) + "|", *rows,
+        "", "Forward + backward with fresh gradients (each input's .grad dropped before every call, as after "
+        "`zero_grad(set_to_none=True)`; the table above accumulates into them), check_finite=False, ms (x the loop's):",
+        "", "| tracks,T,D,S | loop | ours (default) | " + " | ".join(BWD_VARIANTS) + " |",
+        "|---" * (3 + len(BWD_VARIANTS)) + "|", *frows,
         "", "One recurrent step, `selective_state_update` (ms; mamba-ssm's updates its state in place):", "",
         "| tracks,D,S | floor | PyTorch reference | ours (Triton) | mamba-ssm Triton |", "|---|---|---|---|---|",
         *srows])
@@ -338,6 +357,10 @@ def main() -> None:
                 ssm_triton.CHUNK = chunk_default
                 r["ours_unchecked_fwdbwd_ms"] = ms(lambda f=fn, a=xg: f(*a, check_finite=False).sum().backward(),
                                                    "unchecked fwd+bwd")
+                # the fresh-gradient columns: the loop, the default and (below) every backward variant
+                r["loop_fresh_fwdbwd_ms"] = ms(lambda a=xg: fresh_step(selective_scan_ref, a), "loop fresh fwd+bwd")
+                r["ours_unchecked_fresh_fwdbwd_ms"] = ms(lambda f=fn, a=xg: fresh_step(f, a, check_finite=False),
+                                                         "unchecked fresh fwd+bwd")
                 g_ref = grads(selective_scan_ref, xg)
                 for v, opts in BWD_VARIANTS.items():
                     ssm_triton.BWD.update({**bwd_default, **opts})
@@ -349,6 +372,8 @@ def main() -> None:
                         r[f"ours_{v}_grad_err"] = float("nan")
                     r[f"ours_{v}_unchecked_fwdbwd_ms"] = ms(
                         lambda f=fn, a=xg: f(*a, check_finite=False).sum().backward(), f"{v} fwd+bwd")
+                    r[f"ours_{v}_unchecked_fresh_fwdbwd_ms"] = ms(
+                        lambda f=fn, a=xg: fresh_step(f, a, check_finite=False), f"{v} fresh fwd+bwd")
                 ssm_triton.BWD.update(bwd_default)
         result["shapes"].append(r)
         report()  # after every shape: a run cut short still leaves what it measured

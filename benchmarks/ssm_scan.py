@@ -295,11 +295,17 @@ def main() -> None:
     p.add_argument("--once", type=shape_arg, default=None, metavar="TRACKS,T,D,S",
                    help="only run forward + backward 3 times at this shape, untimed: a target for a profiler "
                         "(ncu --launch-skip 2 --launch-count 2 -k regex:'^_(fwd|bwd)$' catches the second round)")
+    p.add_argument("--bwd", default=None, metavar="NAME",
+                   help=f"with --once: the backward variant NAME of BWD_VARIANTS ({', '.join(BWD_VARIANTS)}) instead "
+                        "of the default")
     p.add_argument("--out", default=None)
     args = p.parse_args()
+    if args.bwd is not None and args.bwd not in BWD_VARIANTS:
+        p.error(f"--bwd {args.bwd!r} is not one of BWD_VARIANTS: {', '.join(BWD_VARIANTS)}")
     if not torch.cuda.is_available():
         raise SystemExit("benchmarks/ssm_scan.py measures GPU kernels: run it on a CUDA machine")
     if args.once:
+        ssm_triton.BWD.update(BWD_VARIANTS.get(args.bwd, {}))
         xg = inputs(*args.once, grad=True)
         for _ in range(3):
             selective_scan(*xg, check_finite=False).sum().backward()

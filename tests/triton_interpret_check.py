@@ -29,7 +29,8 @@ for dtype, tol, prefetch, chunk, launch, bwd in (
         (torch.float32, 1e-5, True, 2, {}, {"paired": True}), (torch.bfloat16, 1e-2, True, 2, {}, {"paired": True}),
         (torch.float32, 1e-5, True, 2, {}, {"paired": True, "partials": False, "block_d": 2}),
         (torch.float32, 1e-5, True, 2, {}, {"quad": True}), (torch.bfloat16, 1e-2, True, 2, {}, {"quad": True}),
-        (torch.float32, 1e-5, True, 2, {}, {"quad": True, "partials": False, "block_d": 2})):
+        (torch.float32, 1e-5, True, 2, {}, {"quad": True, "partials": False, "block_d": 2}),
+        (torch.float32, 1e-5, True, 2, {}, {"quad": True, "quad_recompute": True, "block_d": 2})):
     ssm_triton.FWD.update(prefetch=prefetch, exp2=launch.get("exp2", False), block_d=launch.get("block_d"))
     ssm_triton.BWD.update({**DEFAULTS[2], **bwd})
     ssm_triton.CHUNK = chunk

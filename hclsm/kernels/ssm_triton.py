@@ -44,8 +44,10 @@ CHUNK = 2
 # 2026-12-20) it spills at this block_d (456 B of stack); at block_d 16 it does not, and issues its loop in about
 # 222 us at (512,16,512,64) against about 245 us for the step-by-step walk here.
 # quad: chunks of 4 steps walked with their states in registers (_bwd, QUAD; the forward then stores T / 4 states,
-# whatever CHUNK says); off until a GPU times it (benchmarks/ssm_scan.py's quad columns).
-BWD = {"block_d": None, "num_warps": 2, "partials": True, "exp2": True, "paired": False, "quad": False}
+# whatever CHUNK says); off until a GPU times it (benchmarks/ssm_scan.py's quad columns). quad_recompute: its reverse
+# walk computes the decays again instead of keeping four more tiles in registers.
+BWD = {"block_d": None, "num_warps": 2, "partials": True, "exp2": True, "paired": False, "quad": False,
+       "quad_recompute": False}
 POISON = False  # tests set this: outputs start as NaN, so any element a kernel fails to write shows up
 
 
@@ -81,10 +83,16 @@ def _state_or_zero(ptr, hoff, m2, PRESENT: tl.constexpr, BLOCK_D: tl.constexpr, 
 
 
 @triton.jit
+def _dt_at(dt_ptr, row, Dm, offs_d, md):
+    """dt_t (BLOCK_D,) of one (track, time) row, in fp32."""
+    return tl.load(dt_ptr + row * Dm + offs_d, mask=md, other=0.0).to(tl.float32)
+
+
+@triton.jit
 def _inputs_at(x_ptr, dt_ptr, B_ptr, row, Dm, S, offs_d, md, offs_s, ms):
     """x_t, dt_t (BLOCK_D,) and B_t (BLOCK_S,) of one (track, time) row, in fp32."""
     x = tl.load(x_ptr + row * Dm + offs_d, mask=md, other=0.0).to(tl.float32)
-    dt = tl.load(dt_ptr + row * Dm + offs_d, mask=md, other=0.0).to(tl.float32)
+    dt = _dt_at(dt_ptr, row, Dm, offs_d, md)
     Bt = tl.load(B_ptr + row * S + offs_s, mask=ms, other=0.0).to(tl.float32)
     return x, dt, Bt
 
@@ -232,7 +240,7 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, hck_ptr, dy_ptr, dhlast_ptr,
          T, Dm, S, NCK,
          HAS_D: tl.constexpr, HAS_DHLAST: tl.constexpr, HAS_H0: tl.constexpr, CHUNK: tl.constexpr,
          PARTIALS: tl.constexpr, EXP2: tl.constexpr, PAIRED: tl.constexpr, QUAD: tl.constexpr,
-         BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr):
+         QUAD_RECOMPUTE: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr):
     """PARTIALS: dA_ptr is (tracks, D, S), dD_ptr (tracks, D), dB_ptr and dC_ptr (tracks, T, NBLK, S), one
     slice per program, written with plain stores; else dA (D, S), dD (D,), dB, dC (tracks, T, S), atomic adds.
     HAS_H0: write dL/dh0 (a (tracks, D, S) state, as large as dA's partials); without an h0 nobody reads it.
@@ -242,7 +250,8 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, hck_ptr, dy_ptr, dhlast_ptr,
     QUAD (CHUNK 4 only): the same for chunks of 4 steps: the chunk's start state is loaded once, its four steps
     recomputed once, keeping three states and four decays in registers, and dC written during that recompute; then
     the four gradient steps in reverse. One exp per element and step, one state loaded per four steps, and the
-    forward stores T / 4 states (CHUNK 2: T / 2)."""
+    forward stores T / 4 states (CHUNK 2: T / 2). QUAD_RECOMPUTE: the four decays are computed again in the reverse
+    walk instead of kept (two exps per element and step, four fewer tiles in registers)."""
     n, offs_d, offs_s, md, ms, m2, A, Dv, hoff = _tile(A_ptr, D_ptr, Dm, S, HAS_D, BLOCK_D, BLOCK_S)
     if EXP2:
         A = A * 1.4426950408889634  # log2(e); _grad_step multiplies ddt back by ln(2)
@@ -268,18 +277,26 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, hck_ptr, dy_ptr, dhlast_ptr,
             _, d3, x3, dt3, B3, C3, dy3 = _quad_step(h2, A, x_ptr, dt_ptr, B_ptr, C_ptr, dy_ptr, dC_ptr, r0 + 3,
                                                      t0 + 3 < T, Dm, S, offs_d, md, offs_s, ms, blk, nblk, PARTIALS,
                                                      EXP2)
+            if QUAD_RECOMPUTE:  # the decays again, from dt loaded again (not merged with the first), not kept
+                d3 = _decay(A, _dt_at(dt_ptr, r0 + 3, Dm, offs_d, md & (t0 + 3 < T)), EXP2)
             if t0 + 3 < T:
                 g, dA_acc, dD_acc = _grad_core(g, dA_acc, dD_acc, h2, d3, x3, dt3, B3, C3, dy3, r0 + 3, A, Dv, dx_ptr,
                                                ddt_ptr, dB_ptr, Dm, S, offs_d, md, offs_s, ms, blk, nblk, HAS_D,
                                                PARTIALS, EXP2)
+            if QUAD_RECOMPUTE:
+                d2 = _decay(A, _dt_at(dt_ptr, r0 + 2, Dm, offs_d, md & (t0 + 2 < T)), EXP2)
             if t0 + 2 < T:
                 g, dA_acc, dD_acc = _grad_core(g, dA_acc, dD_acc, h1, d2, x2, dt2, B2, C2, dy2, r0 + 2, A, Dv, dx_ptr,
                                                ddt_ptr, dB_ptr, Dm, S, offs_d, md, offs_s, ms, blk, nblk, HAS_D,
                                                PARTIALS, EXP2)
+            if QUAD_RECOMPUTE:
+                d1 = _decay(A, _dt_at(dt_ptr, r0 + 1, Dm, offs_d, md & (t0 + 1 < T)), EXP2)
             if t0 + 1 < T:
                 g, dA_acc, dD_acc = _grad_core(g, dA_acc, dD_acc, h0, d1, x1, dt1, B1, C1, dy1, r0 + 1, A, Dv, dx_ptr,
                                                ddt_ptr, dB_ptr, Dm, S, offs_d, md, offs_s, ms, blk, nblk, HAS_D,
                                                PARTIALS, EXP2)
+            if QUAD_RECOMPUTE:
+                d0 = _decay(A, _dt_at(dt_ptr, r0, Dm, offs_d, md), EXP2)
             g, dA_acc, dD_acc = _grad_core(g, dA_acc, dD_acc, hs, d0, x0, dt0, B0, C0, dy0, r0, A, Dv, dx_ptr, ddt_ptr,
                                            dB_ptr, Dm, S, offs_d, md, offs_s, ms, blk, nblk, HAS_D, PARTIALS, EXP2)
     elif PAIRED:
@@ -376,7 +393,7 @@ def bwd_launch(Dm: int, S: int, chunk: int, has_d: bool, has_dhlast: bool, has_h
     bd = BWD["block_d"] or bd
     return bd, dict(HAS_D=has_d, HAS_DHLAST=has_dhlast, HAS_H0=has_h0, CHUNK=chunk, PARTIALS=BWD["partials"],
                     EXP2=BWD["exp2"], PAIRED=bool(BWD["paired"]) and chunk == 2, QUAD=bool(BWD["quad"]) and chunk == 4,
-                    BLOCK_D=bd, BLOCK_S=bs, num_warps=BWD["num_warps"])
+                    QUAD_RECOMPUTE=bool(BWD["quad_recompute"]), BLOCK_D=bd, BLOCK_S=bs, num_warps=BWD["num_warps"])
 
 
 def _backward(x, dt, A, B, C, D, hck, dy, dhlast, chunk: int, has_h0: bool):

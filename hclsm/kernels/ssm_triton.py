@@ -4,9 +4,11 @@ Forward: one program per (track, BLOCK_D channels) holds h (BLOCK_D, S) in fp32 
 T; it stores y, the last state, and the state at the start of every CHUNK steps (T / CHUNK states,
 never one per step). Backward: the same programs walk the chunks in reverse; inside a chunk the
 states h_{t-1} are recomputed from the chunk's stored start (O(T * CHUNK) work, no per-step
-states in HBM). Gradients that sum over channels (dB, dC) or over tracks (dA, dD) are either written
-as per-program partials that PyTorch sums afterwards (BWD["partials"], the default: no two programs
-write one address) or combined with atomic adds into fp32 buffers.
+states in HBM). With BWD["quad"] the backward walks chunks of 4 steps instead, recomputing each chunk
+once and keeping its states in registers (the forward then stores T / 4 states). Gradients that sum
+over channels (dB, dC) or over tracks (dA, dD) are either written as per-program partials that
+PyTorch sums afterwards (BWD["partials"], the default: no two programs write one address) or
+combined with atomic adds into fp32 buffers.
 
 `_update` is one recurrent step (imagination and planning call it once per imagined step).
 

@@ -298,6 +298,9 @@ def main() -> None:
     p.add_argument("--once", type=shape_arg, default=None, metavar="TRACKS,T,D,S",
                    help="only run forward + backward 3 times at this shape, untimed: a target for a profiler "
                         "(ncu --launch-skip 2 --launch-count 2 -k regex:'^_(fwd|bwd)$' catches the second round)")
+    p.add_argument("--shape", type=shape_arg, action="append", default=None, metavar="TRACKS,T,D,S",
+                   help="time only this scan shape (repeatable; default: all of SHAPES, then the one-step shapes, "
+                        "which a --shape run leaves out)")
     p.add_argument("--bwd", default=None, metavar="NAME",
                    help=f"with --once: the backward variant NAME of BWD_VARIANTS ({', '.join(BWD_VARIANTS)}) instead "
                         "of the default")
@@ -339,7 +342,7 @@ def main() -> None:
     def report():
         write_result("ssm_scan", result, markdown(result), args.out)
 
-    for n, T, D, S in SHAPES:
+    for n, T, D, S in args.shape or SHAPES:
         floor = (4 * (2 * n * T * D + 2 * n * T * S + D * S + D) + 4 * n * T * D) / bw * 1e3
         r = {"shape": [n, T, D, S], "floor_ms": floor, "exp_floor_ms": n * T * D * S / er * 1e3}
         fns = {"loop": selective_scan_ref, "ours": selective_scan}
@@ -388,7 +391,7 @@ def main() -> None:
         report()  # after every shape: a run cut short still leaves what it measured
 
     with torch.no_grad():
-        for n, D, S in STEP_SHAPES:
+        for n, D, S in [] if args.shape else STEP_SHAPES:
             a = step_inputs(n, D, S)
             r = {"shape": [n, D, S], "floor_ms": 4 * (2 * n * D * S + 4 * n * D + 2 * n * S + D * S + D) / bw * 1e3,
                  "ref_ms": ms(lambda a=a: selective_state_update_ref(*a, check_finite=False), f"ref step {n, D, S}"),

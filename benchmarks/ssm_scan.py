@@ -301,17 +301,22 @@ def main() -> None:
     p.add_argument("--shape", type=shape_arg, action="append", default=None, metavar="TRACKS,T,D,S",
                    help="time only this scan shape (repeatable; default: all of SHAPES, then the one-step shapes, "
                         "which a --shape run leaves out)")
-    p.add_argument("--bwd", default=None, metavar="NAME",
-                   help=f"with --once: the backward variant NAME of BWD_VARIANTS ({', '.join(BWD_VARIANTS)}) instead "
-                        "of the default")
+    p.add_argument("--bwd", default=None, metavar="NAME[,NAME...]",
+                   help=f"backward variants of BWD_VARIANTS ({', '.join(BWD_VARIANTS)}): with --once, the one run "
+                        "instead of the default; else the only ones timed beside it (default: all)")
     p.add_argument("--out", default=None)
     args = p.parse_args()
-    if args.bwd is not None and args.bwd not in BWD_VARIANTS:
-        p.error(f"--bwd {args.bwd!r} is not one of BWD_VARIANTS: {', '.join(BWD_VARIANTS)}")
+    chosen = args.bwd.split(",") if args.bwd else list(BWD_VARIANTS)
+    bad = [v for v in chosen if v not in BWD_VARIANTS]
+    if bad or (args.once and len(chosen) > 1 and args.bwd):
+        p.error(f"--bwd {args.bwd!r}: give {'one name' if args.once else 'names'} of BWD_VARIANTS: "
+                f"{', '.join(BWD_VARIANTS)}")
+    for v in set(BWD_VARIANTS) - set(chosen):  # the markdown's columns follow BWD_VARIANTS
+        del BWD_VARIANTS[v]
     if not torch.cuda.is_available():
         raise SystemExit("benchmarks/ssm_scan.py measures GPU kernels: run it on a CUDA machine")
     if args.once:
-        ssm_triton.BWD.update(BWD_VARIANTS.get(args.bwd, {}))
+        ssm_triton.BWD.update(BWD_VARIANTS[args.bwd] if args.bwd else {})
         xg = inputs(*args.once, grad=True)
         for _ in range(3):
             selective_scan(*xg, check_finite=False).sum().backward()

@@ -93,20 +93,20 @@ def compile_kernel(fn, sizes: dict[str, int], launch: dict, arch: int = 90) -> d
 
 def issue_floor_us(row: dict, shape, sms: int, ghz: float, launch: dict) -> float:
     """The issue floor of a kernel at shape (see the module docstring), in microseconds: its loop's body times the
-    loop's trips (T steps; T / 2 for the paired walk, PAIRED; T / 4 for the quad walk, QUAD), or, for a kernel without a loop (the one-step
+    loop's trips (T steps; T / 2 for the paired walk, PAIRED), or, for a kernel without a loop (the one-step
     update), all of its code once, for every warp of the launch."""
     n, T, D, _ = shape
     warps = n * triton.cdiv(D, row["block_d"]) * row["num_warps"]
     if not row["loop_body"]:
         return row["instructions"] * warps / (4 * sms * ghz * 1e3)
-    trips = triton.cdiv(T, 2) if launch.get("PAIRED") else triton.cdiv(T, 4) if launch.get("QUAD") else T
+    trips = triton.cdiv(T, 2) if launch.get("PAIRED") else T
     return row["loop_body"] * trips * warps / (4 * sms * ghz * 1e3)
 
 
 def configs(shape, sweep: bool) -> list[tuple[str, object, dict, dict]]:
     """(name, kernel, integer sizes, launch) for the scan's kernels at `shape`: the forward without gradients (the
-    inference path), the training forward (chunk starts stored), the backward (and, at CHUNK 2, its paired walk; and
-    the quad walk with its CHUNK 4 training forward) and the one-step update, as the module would launch them; with sweep, also the channel-block x warp options."""
+    inference path), the training forward (chunk starts stored), the backward (and, at CHUNK 2, its paired walk) and
+    the one-step update, as the module would launch them; with sweep, also the channel-block x warp options."""
     n, T, D, S = shape
     chunk = ssm_triton.CHUNK
     nck = triton.cdiv(T, chunk)
@@ -121,14 +121,6 @@ def configs(shape, sweep: bool) -> list[tuple[str, object, dict, dict]]:
            ("one-step update", ssm_triton._update, {"Dm": D, "S": S}, upd)]
     if chunk == 2 and not bwd["PAIRED"]:  # the paired backward (BWD["paired"]), beside the default
         out.insert(3, ("backward, paired (CHUNK 2)", ssm_triton._bwd, fsize | {"NCK": nck}, bwd | {"PAIRED": True}))
-    if not bwd["QUAD"]:  # the quad backward (BWD["quad"]: CHUNK 4, its training forward storing T / 4 states)
-        nck4 = triton.cdiv(T, 4)
-        _, train4 = ssm_triton.fwd_launch(D, S, 4, True, False, False)
-        quad = bwd | {"CHUNK": 4, "PAIRED": False, "QUAD": True}
-        # at the backward's own block_d (32 at S = 64, 2 warps) it spills about 2.8 kB: block_d 16 at 2 and 4 warps
-        out[3:3] = [("forward, training (CHUNK 4)", ssm_triton._fwd, fsize | {"NCK": nck4}, train4)] + [
-            (f"backward, quad (CHUNK 4), block_d 16, {w} warps", ssm_triton._bwd, fsize | {"NCK": nck4},
-             quad | {"BLOCK_D": 16, "num_warps": w}) for w in (2, 4)]
     if sweep:
         for bd in (16, 32, 64):
             for w in (2, 4, 8):

@@ -70,19 +70,13 @@ def exp_rate(numel: int = 64 * 2**20 // 4, iters: int = 64, device: str = "cuda"
 
 STEP_SHAPES = [(128, 256, 32), (512, 512, 64), (4096, 512, 64), (1800, 256, 16)]  # last: a small-preset CEM step
 BWD_CHUNKS = (4, 8)  # beside the default ssm_triton.CHUNK (2 since 2026-12-17)
-# backward launch options beside the default (changes to ssm_triton.BWD, at the default CHUNK): the step-by-step walk
-# at block_d 16, and the quad walk (session 34: chunks of 4 steps with their states in registers, the training
-# forward storing T / 4 states) at the channel blocks and warps where benchmarks/ssm_kernel_resources.py finds it
-# spill-free on sm_90 (block_d 16 at 4 warps, 32 at 8, 8 at 2) and at block_d 16, 2 warps (255 registers, 144 B of
-# spills); quadr: the quad walk computing its decays twice instead of keeping them (spill-free at block_d 16, 2 warps
-# and block_d 32, 4 warps). Each column comes with its gradients' worst relative error against the loop's (r["..._grad_err"]).
-# The paired walk (session 27) was slower than the default in every run on a card and is no longer timed here.
-BWD_VARIANTS = {"bd16": {"block_d": 16}, "quad_bd16": {"quad": True, "block_d": 16},
-                "quad_bd16_w4": {"quad": True, "block_d": 16, "num_warps": 4},
-                "quad_bd32_w8": {"quad": True, "block_d": 32, "num_warps": 8},
-                "quad_bd8": {"quad": True, "block_d": 8},
-                "quadr_bd16": {"quad": True, "quad_recompute": True, "block_d": 16},
-                "quadr_bd32_w4": {"quad": True, "quad_recompute": True, "block_d": 32, "num_warps": 4}}
+# backward launch options beside the default (changes to ssm_triton.BWD, at the default CHUNK): the paired walk
+# (session 27; benchmarks/ssm_kernel_resources.py: fewer instructions per step, no spills at block_d 16) and the
+# step-by-step walk at block_d 16 beside it. Each column comes with its gradients' worst relative error against the
+# loop's (r["..._grad_err"]). Tried and removed (session 34, commit 1727899): a "quad" walk over chunks of 4 steps
+# with their states in registers, the forward storing T / 4 states; at (512,16,512,64) on an H200 it took
+# 1.14-1.74 ms forward + backward against the default's 1.05-1.19 in the same runs (benchmarks/NOTES.md, session 34).
+BWD_VARIANTS = {"paired": {"paired": True}, "paired_bd16": {"paired": True, "block_d": 16}, "bd16": {"block_d": 16}}
 # forward launch options beside the defaults (changes to ssm_triton.FWD): the defaults before 2026-12-15 (tl.exp,
 # 4 warps; the contended sweep that replaced them is to be confirmed on an idle card) and exp2 at 4 warps
 FWD_VARIANTS = {"ours": {}, "ours_until_2026_12_15": {"exp2": False, "num_warps": 4}, "ours_w4": {"num_warps": 4}}

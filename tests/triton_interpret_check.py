@@ -19,18 +19,14 @@ failures = []
 DEFAULTS = dict(ssm_triton.FWD), ssm_triton.CHUNK, dict(ssm_triton.BWD)
 # the variants the benchmark compares (the last two: benchmarks/ssm_scan.py --fwd-sweep's exp2 and block_d options,
 # block_d 2 so that D = 3..33 spans several blocks with a partial last one, and --bwd-sweep's: atomics or partials,
-# exp or exp2, block_d 2 in the backward; the paired backward, CHUNK 2, with odd T; the quad backward, whose T / 4
-# chunks end past T at every shape here)
+# exp or exp2, block_d 2 in the backward; the paired backward, CHUNK 2, with odd T)
 for dtype, tol, prefetch, chunk, launch, bwd in (
         (torch.float32, 1e-5, False, 8, {}, {}), (torch.bfloat16, 1e-2, False, 8, {}, {}),
         (torch.float32, 1e-5, True, 4, {}, {}), (torch.float32, 1e-5, False, 16, {}, {}),
         (torch.float32, 1e-5, True, 4, {"exp2": True, "block_d": 2}, {"partials": False, "exp2": False}),
         (torch.float32, 1e-5, True, 2, {}, {"block_d": 2, "partials": True, "exp2": True}),
         (torch.float32, 1e-5, True, 2, {}, {"paired": True}), (torch.bfloat16, 1e-2, True, 2, {}, {"paired": True}),
-        (torch.float32, 1e-5, True, 2, {}, {"paired": True, "partials": False, "block_d": 2}),
-        (torch.float32, 1e-5, True, 2, {}, {"quad": True}), (torch.bfloat16, 1e-2, True, 2, {}, {"quad": True}),
-        (torch.float32, 1e-5, True, 2, {}, {"quad": True, "partials": False, "block_d": 2}),
-        (torch.float32, 1e-5, True, 2, {}, {"quad": True, "quad_recompute": True, "block_d": 2})):
+        (torch.float32, 1e-5, True, 2, {}, {"paired": True, "partials": False, "block_d": 2})):
     ssm_triton.FWD.update(prefetch=prefetch, exp2=launch.get("exp2", False), block_d=launch.get("block_d"))
     ssm_triton.BWD.update({**DEFAULTS[2], **bwd})
     ssm_triton.CHUNK = chunk

@@ -4,11 +4,9 @@ Forward: one program per (track, BLOCK_D channels) holds h (BLOCK_D, S) in fp32 
 T; it stores y, the last state, and the state at the start of every CHUNK steps (T / CHUNK states,
 never one per step). Backward: the same programs walk the chunks in reverse; inside a chunk the
 states h_{t-1} are recomputed from the chunk's stored start (O(T * CHUNK) work, no per-step
-states in HBM). With BWD["quad"] the backward walks chunks of 4 steps instead, recomputing each chunk
-once and keeping its states in registers (the forward then stores T / 4 states). Gradients that sum
-over channels (dB, dC) or over tracks (dA, dD) are either written as per-program partials that
-PyTorch sums afterwards (BWD["partials"], the default: no two programs write one address) or
-combined with atomic adds into fp32 buffers.
+states in HBM). Gradients that sum over channels (dB, dC) or over tracks (dA, dD) are either written
+as per-program partials that PyTorch sums afterwards (BWD["partials"], the default: no two programs
+write one address) or combined with atomic adds into fp32 buffers.
 
 `_update` is one recurrent step (imagination and planning call it once per imagined step).
 
@@ -45,11 +43,7 @@ CHUNK = 2
 # until a GPU times it (benchmarks/ssm_scan.py's paired columns). Built for sm_90 (benchmarks/ssm_kernel_resources.py,
 # 2026-12-20) it spills at this block_d (456 B of stack); at block_d 16 it does not, and issues its loop in about
 # 222 us at (512,16,512,64) against about 245 us for the step-by-step walk here.
-# quad: chunks of 4 steps walked with their states in registers (_bwd, QUAD; the forward then stores T / 4 states,
-# whatever CHUNK says); off until a GPU times it (benchmarks/ssm_scan.py's quad columns). quad_recompute: its reverse
-# walk computes the decays again instead of keeping four more tiles in registers.
-BWD = {"block_d": None, "num_warps": 2, "partials": True, "exp2": True, "paired": False, "quad": False,
-       "quad_recompute": False}
+BWD = {"block_d": None, "num_warps": 2, "partials": True, "exp2": True, "paired": False}
 POISON = False  # tests set this: outputs start as NaN, so any element a kernel fails to write shows up
 
 
@@ -85,16 +79,10 @@ def _state_or_zero(ptr, hoff, m2, PRESENT: tl.constexpr, BLOCK_D: tl.constexpr, 
 
 
 @triton.jit
-def _dt_at(dt_ptr, row, Dm, offs_d, md):
-    """dt_t (BLOCK_D,) of one (track, time) row, in fp32."""
-    return tl.load(dt_ptr + row * Dm + offs_d, mask=md, other=0.0).to(tl.float32)
-
-
-@triton.jit
 def _inputs_at(x_ptr, dt_ptr, B_ptr, row, Dm, S, offs_d, md, offs_s, ms):
     """x_t, dt_t (BLOCK_D,) and B_t (BLOCK_S,) of one (track, time) row, in fp32."""
     x = tl.load(x_ptr + row * Dm + offs_d, mask=md, other=0.0).to(tl.float32)
-    dt = _dt_at(dt_ptr, row, Dm, offs_d, md)
+    dt = tl.load(dt_ptr + row * Dm + offs_d, mask=md, other=0.0).to(tl.float32)
     Bt = tl.load(B_ptr + row * S + offs_s, mask=ms, other=0.0).to(tl.float32)
     return x, dt, Bt
 
@@ -176,12 +164,16 @@ def _fwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, y_ptr, hlast_ptr, hc
 
 
 @triton.jit
-def _grad_core(g, dA_acc, dD_acc, hp, dAt, x, dt, Bt, Ct, dy, row, A, Dv, dx_ptr, ddt_ptr, dB_ptr, Dm, S, offs_d, md,
-               offs_s, ms, blk, nblk, HAS_D: tl.constexpr, PARTIALS: tl.constexpr, EXP2: tl.constexpr):
-    """One step t of the backward without dC_t, given h_{t-1} (hp) and exp(dt_t A) (dAt) as (BLOCK_D, BLOCK_S) tiles,
-    C_t, dy_t, and dL/dh_t from the steps after t (g): writes dx_t, ddt_t and this program's dB_t (a partial or atomic
-    adds), adds to the dA and dD accumulators, and returns (dL/dh_{t-1}, dA_acc, dD_acc)."""
+def _grad_step(g, dA_acc, dD_acc, hp, dAt, h, x, dt, Bt, row, A, Dv, C_ptr, dy_ptr, dx_ptr, ddt_ptr, dB_ptr, dC_ptr,
+               Dm, S, offs_d, md, offs_s, ms, blk, nblk, HAS_D: tl.constexpr, PARTIALS: tl.constexpr,
+               EXP2: tl.constexpr):
+    """One step t of the backward, given h_{t-1} (hp), exp(dt_t A) (dAt) and h_t (h) as (BLOCK_D, BLOCK_S) tiles and
+    dL/dh_t from the steps after t (g): writes dx_t, ddt_t and this program's dB_t, dC_t (partials or atomic adds),
+    adds to the dA and dD accumulators, and returns (dL/dh_{t-1}, dA_acc, dD_acc)."""
+    Ct = tl.load(C_ptr + row * S + offs_s, mask=ms, other=0.0).to(tl.float32)
+    dy = tl.load(dy_ptr + row * Dm + offs_d, mask=md, other=0.0).to(tl.float32)
     g += dy[:, None] * Ct[None, :]  # dL/dh_t
+    dCt = tl.sum(h * dy[:, None], axis=0)
     gB = tl.sum(g * Bt[None, :], axis=1)
     dx = dt * gB
     if HAS_D:
@@ -194,46 +186,14 @@ def _grad_core(g, dA_acc, dD_acc, hp, dAt, x, dt, Bt, Ct, dy, row, A, Dv, dx_ptr
         ddt = ddt * 0.6931471805599453  # A here is A log2(e)
     tl.store(ddt_ptr + row * Dm + offs_d, ddt + x * gB, mask=md)
     dA_acc += gdA * dt[:, None]
-    _store_partial(dB_ptr, tl.sum(g * (dt * x)[:, None], axis=0), row, blk, nblk, S, offs_s, ms, PARTIALS)
-    return g * dAt, dA_acc, dD_acc  # dL/dh_{t-1}
-
-
-@triton.jit
-def _store_partial(ptr, v, row, blk, nblk, S, offs_s, ms, PARTIALS: tl.constexpr):
-    """This program's (BLOCK_S,) share of dB_t or dC_t: its own slice of (tracks, T, NBLK, S) where PARTIALS, else
-    atomic adds into (tracks, T, S)."""
+    dBt = tl.sum(g * (dt * x)[:, None], axis=0)
     if PARTIALS:
-        tl.store(ptr + (row * nblk + blk) * S + offs_s, v, mask=ms)
+        tl.store(dC_ptr + (row * nblk + blk) * S + offs_s, dCt, mask=ms)
+        tl.store(dB_ptr + (row * nblk + blk) * S + offs_s, dBt, mask=ms)
     else:
-        tl.atomic_add(ptr + row * S + offs_s, v, mask=ms)
-
-
-@triton.jit
-def _grad_step(g, dA_acc, dD_acc, hp, dAt, h, x, dt, Bt, row, A, Dv, C_ptr, dy_ptr, dx_ptr, ddt_ptr, dB_ptr, dC_ptr,
-               Dm, S, offs_d, md, offs_s, ms, blk, nblk, HAS_D: tl.constexpr, PARTIALS: tl.constexpr,
-               EXP2: tl.constexpr):
-    """_grad_core, and dC_t from h_t (h): loads C_t and dy_t itself."""
-    Ct = tl.load(C_ptr + row * S + offs_s, mask=ms, other=0.0).to(tl.float32)
-    dy = tl.load(dy_ptr + row * Dm + offs_d, mask=md, other=0.0).to(tl.float32)
-    _store_partial(dC_ptr, tl.sum(h * dy[:, None], axis=0), row, blk, nblk, S, offs_s, ms, PARTIALS)
-    return _grad_core(g, dA_acc, dD_acc, hp, dAt, x, dt, Bt, Ct, dy, row, A, Dv, dx_ptr, ddt_ptr, dB_ptr, Dm, S,
-                      offs_d, md, offs_s, ms, blk, nblk, HAS_D, PARTIALS, EXP2)
-
-
-@triton.jit
-def _quad_step(h, A, x_ptr, dt_ptr, B_ptr, C_ptr, dy_ptr, dC_ptr, row, valid, Dm, S, offs_d, md, offs_s, ms, blk,
-               nblk, PARTIALS: tl.constexpr, EXP2: tl.constexpr):
-    """The quad walk's recompute of one step: h_t and exp(dt_t A) from h_{t-1} (h), and dC_t written from h_t right
-    away, so h_t need not stay live for the reverse walk. valid False (a step past T in the last chunk): every load
-    reads 0, so the state passes through unchanged (decay 1, no input), and nothing is written."""
-    mdv = md & valid
-    msv = ms & valid
-    x, dt, Bt = _inputs_at(x_ptr, dt_ptr, B_ptr, row, Dm, S, offs_d, mdv, offs_s, msv)
-    Ct = tl.load(C_ptr + row * S + offs_s, mask=msv, other=0.0).to(tl.float32)
-    dy = tl.load(dy_ptr + row * Dm + offs_d, mask=mdv, other=0.0).to(tl.float32)
-    h, dAt = _advance_decay(h, A, x, dt, Bt, EXP2)
-    _store_partial(dC_ptr, tl.sum(h * dy[:, None], axis=0), row, blk, nblk, S, offs_s, msv, PARTIALS)
-    return h, dAt, x, dt, Bt, Ct, dy
+        tl.atomic_add(dC_ptr + row * S + offs_s, dCt, mask=ms)
+        tl.atomic_add(dB_ptr + row * S + offs_s, dBt, mask=ms)
+    return g * dAt, dA_acc, dD_acc  # dL/dh_{t-1}
 
 
 @triton.jit
@@ -241,19 +201,14 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, hck_ptr, dy_ptr, dhlast_ptr,
          dx_ptr, ddt_ptr, dA_ptr, dB_ptr, dC_ptr, dD_ptr, dh0_ptr,
          T, Dm, S, NCK,
          HAS_D: tl.constexpr, HAS_DHLAST: tl.constexpr, HAS_H0: tl.constexpr, CHUNK: tl.constexpr,
-         PARTIALS: tl.constexpr, EXP2: tl.constexpr, PAIRED: tl.constexpr, QUAD: tl.constexpr,
-         QUAD_RECOMPUTE: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr):
+         PARTIALS: tl.constexpr, EXP2: tl.constexpr, PAIRED: tl.constexpr, BLOCK_D: tl.constexpr,
+         BLOCK_S: tl.constexpr):
     """PARTIALS: dA_ptr is (tracks, D, S), dD_ptr (tracks, D), dB_ptr and dC_ptr (tracks, T, NBLK, S), one
     slice per program, written with plain stores; else dA (D, S), dD (D,), dB, dC (tracks, T, S), atomic adds.
     HAS_H0: write dL/dh0 (a (tracks, D, S) state, as large as dA's partials); without an h0 nobody reads it.
     PAIRED (CHUNK 2 only): walk the chunks, not the steps: each chunk's start state is loaded once, its first step's
     state and decay are computed once and kept in registers for both of its steps, so the backward computes one exp
-    per element and step (the step-by-step walk: 1.5) and loads one state per two steps (there: one per step).
-    QUAD (CHUNK 4 only): the same for chunks of 4 steps: the chunk's start state is loaded once, its four steps
-    recomputed once, keeping three states and four decays in registers, and dC written during that recompute; then
-    the four gradient steps in reverse. One exp per element and step, one state loaded per four steps, and the
-    forward stores T / 4 states (CHUNK 2: T / 2). QUAD_RECOMPUTE: the four decays are computed again in the reverse
-    walk instead of kept (two exps per element and step, four fewer tiles in registers)."""
+    per element and step (the step-by-step walk: 1.5) and loads one state per two steps (there: one per step)."""
     n, offs_d, offs_s, md, ms, m2, A, Dv, hoff = _tile(A_ptr, D_ptr, Dm, S, HAS_D, BLOCK_D, BLOCK_S)
     if EXP2:
         A = A * 1.4426950408889634  # log2(e); _grad_step multiplies ddt back by ln(2)
@@ -262,46 +217,7 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, hck_ptr, dy_ptr, dhlast_ptr,
     g = _state_or_zero(dhlast_ptr, hoff, m2, HAS_DHLAST, BLOCK_D, BLOCK_S)  # dL/dh_T from the last state
     dA_acc = tl.zeros((BLOCK_D, BLOCK_S), dtype=tl.float32)
     dD_acc = tl.zeros((BLOCK_D,), dtype=tl.float32)
-    if QUAD:
-        for ci in range(0, NCK):
-            c = NCK - 1 - ci
-            t0 = 4 * c
-            r0 = n * T + t0
-            hs = tl.load(hck_ptr + (n * NCK + c) * Dm * S + offs_d[:, None] * S + offs_s[None, :], mask=m2, other=0.0)
-            h0, d0, x0, dt0, B0, C0, dy0 = _quad_step(hs, A, x_ptr, dt_ptr, B_ptr, C_ptr, dy_ptr, dC_ptr, r0, t0 < T,
-                                                      Dm, S, offs_d, md, offs_s, ms, blk, nblk, PARTIALS, EXP2)
-            h1, d1, x1, dt1, B1, C1, dy1 = _quad_step(h0, A, x_ptr, dt_ptr, B_ptr, C_ptr, dy_ptr, dC_ptr, r0 + 1,
-                                                      t0 + 1 < T, Dm, S, offs_d, md, offs_s, ms, blk, nblk, PARTIALS,
-                                                      EXP2)
-            h2, d2, x2, dt2, B2, C2, dy2 = _quad_step(h1, A, x_ptr, dt_ptr, B_ptr, C_ptr, dy_ptr, dC_ptr, r0 + 2,
-                                                      t0 + 2 < T, Dm, S, offs_d, md, offs_s, ms, blk, nblk, PARTIALS,
-                                                      EXP2)
-            _, d3, x3, dt3, B3, C3, dy3 = _quad_step(h2, A, x_ptr, dt_ptr, B_ptr, C_ptr, dy_ptr, dC_ptr, r0 + 3,
-                                                     t0 + 3 < T, Dm, S, offs_d, md, offs_s, ms, blk, nblk, PARTIALS,
-                                                     EXP2)
-            if QUAD_RECOMPUTE:  # the decays again, from dt loaded again (not merged with the first), not kept
-                d3 = _decay(A, _dt_at(dt_ptr, r0 + 3, Dm, offs_d, md & (t0 + 3 < T)), EXP2)
-            if t0 + 3 < T:
-                g, dA_acc, dD_acc = _grad_core(g, dA_acc, dD_acc, h2, d3, x3, dt3, B3, C3, dy3, r0 + 3, A, Dv, dx_ptr,
-                                               ddt_ptr, dB_ptr, Dm, S, offs_d, md, offs_s, ms, blk, nblk, HAS_D,
-                                               PARTIALS, EXP2)
-            if QUAD_RECOMPUTE:
-                d2 = _decay(A, _dt_at(dt_ptr, r0 + 2, Dm, offs_d, md & (t0 + 2 < T)), EXP2)
-            if t0 + 2 < T:
-                g, dA_acc, dD_acc = _grad_core(g, dA_acc, dD_acc, h1, d2, x2, dt2, B2, C2, dy2, r0 + 2, A, Dv, dx_ptr,
-                                               ddt_ptr, dB_ptr, Dm, S, offs_d, md, offs_s, ms, blk, nblk, HAS_D,
-                                               PARTIALS, EXP2)
-            if QUAD_RECOMPUTE:
-                d1 = _decay(A, _dt_at(dt_ptr, r0 + 1, Dm, offs_d, md & (t0 + 1 < T)), EXP2)
-            if t0 + 1 < T:
-                g, dA_acc, dD_acc = _grad_core(g, dA_acc, dD_acc, h0, d1, x1, dt1, B1, C1, dy1, r0 + 1, A, Dv, dx_ptr,
-                                               ddt_ptr, dB_ptr, Dm, S, offs_d, md, offs_s, ms, blk, nblk, HAS_D,
-                                               PARTIALS, EXP2)
-            if QUAD_RECOMPUTE:
-                d0 = _decay(A, _dt_at(dt_ptr, r0, Dm, offs_d, md), EXP2)
-            g, dA_acc, dD_acc = _grad_core(g, dA_acc, dD_acc, hs, d0, x0, dt0, B0, C0, dy0, r0, A, Dv, dx_ptr, ddt_ptr,
-                                           dB_ptr, Dm, S, offs_d, md, offs_s, ms, blk, nblk, HAS_D, PARTIALS, EXP2)
-    elif PAIRED:
+    if PAIRED:
         for ci in range(0, NCK):
             c = NCK - 1 - ci
             row0 = n * T + 2 * c
@@ -371,7 +287,7 @@ class _TritonScan(torch.autograd.Function):
         """last: the caller reads the last state (else the forward neither writes nor returns it: None);
         check: ValueError if dt holds NaN or inf (tested inside the forward kernel)."""
         x, dt, A, B, C = (t.contiguous() for t in (x, dt, A, B, C))
-        chunk = train_chunk()
+        chunk = CHUNK
         y, hlast, hck = _forward(x, dt, A, B, C, D, h0, chunk, last, check)
         ctx.save_for_backward(x, dt, A, B, C, D if D is not None else torch.empty(0, device=x.device), hck)
         ctx.has_d, ctx.has_h0, ctx.chunk = D is not None, h0 is not None, chunk
@@ -383,19 +299,14 @@ class _TritonScan(torch.autograd.Function):
         return *_backward(x, dt, A, B, C, D if ctx.has_d else None, hck, dy, dhlast, ctx.chunk, ctx.has_h0), None, None
 
 
-def train_chunk() -> int:
-    """Steps between the states the training forward stores: 4 under the quad walk (BWD["quad"]), else CHUNK."""
-    return 4 if BWD["quad"] else CHUNK
-
-
 def bwd_launch(Dm: int, S: int, chunk: int, has_d: bool, has_dhlast: bool, has_h0: bool) -> tuple[int, dict]:
     """The backward's channel block and its launch options (constexprs + num_warps) under BWD, for D = Dm, S;
     `_backward` launches with them and benchmarks/ssm_kernel_resources.py compiles them."""
     bd, bs = _blocks(Dm, S, tile=2048)
     bd = BWD["block_d"] or bd
     return bd, dict(HAS_D=has_d, HAS_DHLAST=has_dhlast, HAS_H0=has_h0, CHUNK=chunk, PARTIALS=BWD["partials"],
-                    EXP2=BWD["exp2"], PAIRED=bool(BWD["paired"]) and chunk == 2, QUAD=bool(BWD["quad"]) and chunk == 4,
-                    QUAD_RECOMPUTE=bool(BWD["quad_recompute"]), BLOCK_D=bd, BLOCK_S=bs, num_warps=BWD["num_warps"])
+                    EXP2=BWD["exp2"], PAIRED=bool(BWD["paired"]) and chunk == 2, BLOCK_D=bd, BLOCK_S=bs,
+                    num_warps=BWD["num_warps"])
 
 
 def _backward(x, dt, A, B, C, D, hck, dy, dhlast, chunk: int, has_h0: bool):

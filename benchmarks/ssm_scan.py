@@ -140,10 +140,13 @@ def fresh_step(fn, xg, **kw) -> None:
 
 def grads(fn, xg) -> list:
     """The gradients of fn(*xg).sum() for every input of xg, computed afresh (earlier ones dropped)."""
-    for t in xg:
-        t.grad = None
-    fn(*xg).sum().backward()
+    fresh_step(fn, xg)
     return [t.grad.clone() for t in xg]
+
+
+def grad_err(fn, xg, g_ref) -> float:
+    """The worst relative error (max |diff| / max |reference|, over the inputs) of fn's gradients against g_ref."""
+    return max(float((a - b).abs().max() / b.abs().max()) for a, b in zip(grads(fn, xg), g_ref, strict=True))
 
 
 def bwd_sweep(out: str | None) -> None:
@@ -168,8 +171,7 @@ def bwd_sweep(out: str | None) -> None:
             ssm_triton.BWD.update(block_d=bd, num_warps=w, partials=part)
             ssm_triton.CHUNK = ck
             try:
-                err = max(float((a - b).abs().max() / b.abs().max())
-                          for a, b in zip(grads(selective_scan, xg), g_ref, strict=True))
+                err = grad_err(selective_scan, xg, g_ref)
                 t_ms = do_bench(lambda a=xg: selective_scan(*a).sum().backward())
             except Exception as ex:  # a launch the card cannot fit is a row, not the end
                 print(f"{bd, w, part, ck} at {n, T, D, S} failed: {type(ex).__name__}: {str(ex)[:200]}", flush=True)
@@ -376,8 +378,7 @@ def main() -> None:
                 for v, opts in BWD_VARIANTS.items():
                     ssm_triton.BWD.update({**bwd_default, **opts})
                     try:
-                        r[f"ours_{v}_grad_err"] = max(float((a - b).abs().max() / b.abs().max())
-                                                      for a, b in zip(grads(fn, xg), g_ref, strict=True))
+                        r[f"ours_{v}_grad_err"] = grad_err(fn, xg, g_ref)
                     except Exception as e:  # reported as NaN beside a NaN time, like a failed column
                         print(f"{v} gradients failed: {type(e).__name__}: {str(e)[:300]}", flush=True)
                         r[f"ours_{v}_grad_err"] = float("nan")

@@ -246,11 +246,18 @@ def test_fit_dynamics_lowers_rollout_errors_and_changes_only_the_dynamics(tiny_r
     with pytest.raises(SystemExit, match="--lr must be"):
         fit_dynamics.main(["--checkpoint", str(src), "--data", str(tiny_dataset[0]), "--out", str(out),
                            "--lr", "nan"])
+    with pytest.raises(SystemExit, match="--time-budget must be"):
+        fit_dynamics.main(["--checkpoint", str(src), "--data", str(tiny_dataset[0]), "--out", str(out),
+                           "--time-budget", "0"])
     assert not out.exists()  # nothing written by the refused runs
     args = ["--checkpoint", str(src), "--data", str(tiny_dataset[0]), "--starts", "60", "--horizon", "8", "--lr", "1e-3",
             "--w-features", "0.3", "--cache", str(tmp_path / "windows.pt"), "--device", "cpu"]
+    with pytest.raises(SystemExit, match="--encode-only writes the windows to --cache"):
+        fit_dynamics.main(["--checkpoint", str(src), "--data", str(tiny_dataset[0]), "--out", str(out), "--encode-only"])
+    fit_dynamics.main([*args, "--out", str(out), "--encode-only"])  # the windows alone: no model written
+    assert (tmp_path / "windows.pt").exists() and not out.exists()
     fit_dynamics.main([*args, "--out", str(out), "--steps", "150"])
-    assert "read the encoded windows" not in capsys.readouterr().out
+    assert "read the encoded windows" in capsys.readouterr().out
     fit_dynamics.main([*args, "--out", str(tmp_path / "again.pt"), "--steps", "2"])  # the same windows: from the cache
     assert "read the encoded windows" in capsys.readouterr().out
     # the refit model makes the same posteriors (only its dynamics changed), so its refit may reuse them too
@@ -258,6 +265,10 @@ def test_fit_dynamics_lowers_rollout_errors_and_changes_only_the_dynamics(tiny_r
     assert "read the encoded windows" in capsys.readouterr().out
     fit_dynamics.main([*args, "--horizon", "6", "--out", str(tmp_path / "h6.pt"), "--steps", "2"])  # other windows
     assert "read the encoded windows" not in capsys.readouterr().out
+    # a budget far below one step's time: the schedule ends after the 25 steps that measure the pace, plus one
+    fit_dynamics.main([*args, "--out", str(tmp_path / "budget.pt"), "--steps", "400", "--time-budget", "1e-6"])
+    budget = torch.load(tmp_path / "budget.pt", weights_only=False)["dynamics_fit"]
+    assert budget["steps"] == 26 and budget["log"][-1]["step"] == 25 and budget["time_budget_s"] == 1e-6
     a, b = torch.load(src, weights_only=False), torch.load(out, weights_only=False)
     changed = {k.split(".")[0] for k in a["model"] if not torch.equal(a["model"][k], b["model"][k])}
     assert changed == {"dynamics"}

@@ -15,6 +15,7 @@ a copy of the checkpoint with new dynamics weights and a `dynamics_fit` record o
 
 from __future__ import annotations
 
+import math
 import time
 from pathlib import Path
 
@@ -23,7 +24,7 @@ import torch
 from tqdm import tqdm
 
 from hclsm.training.checkpoint import save_atomic, slot_space_fingerprint
-from hclsm.training.fit_heads import open_refit, pose_errors, refit_parser, with_weights
+from hclsm.training.fit_heads import open_refit, pick_windows, pose_errors, refit_parser, with_weights
 from hclsm.world_model.losses import gather_slots, match_slots, pose_target, slot_prediction_error
 
 
@@ -35,11 +36,7 @@ def collect(model, clips, starts: int, context: int, horizon: int, seed: int, ba
     targets; L = context + horizon; window (M, 2): each window's (episode, first frame)."""
     dev = next(model.parameters()).device
     span = context + horizon
-    cands = [(int(e), s) for e in clips.episodes for s in range(int(clips.ep_len[e]) - span + 1)]
-    if not cands:
-        raise ValueError(f"no episode has context + horizon = {span} frames; pass a smaller --horizon")
-    rng = np.random.default_rng(seed)
-    picks = [cands[i] for i in rng.choice(len(cands), size=min(starts, len(cands)), replace=False)]
+    picks = pick_windows(clips, span, starts, seed)
     out = {k: [] for k in ("slots", "alive", "actions", "pose", "agent")}
     out["window"] = [torch.tensor(picks, dtype=torch.long)]
     for i in tqdm(range(0, len(picks), batch), desc="encoding windows", leave=False):
@@ -130,8 +127,10 @@ def errors(model, data: dict, context: int, batch: int = 64) -> dict:
 
 
 def fit(model, data: dict, context: int, steps: int, batch: int, lr: float, w_heads: float, w_features: float = 0.0,
-        seed: int = 0, log_every: int = 25) -> list[dict]:
+        seed: int = 0, log_every: int = 25, time_budget_s: float | None = None) -> list[dict]:
     """AdamW on `model.dynamics` only, cosine decay, gradient norm clipped at 1; every horizon weighted alike.
+    With `time_budget_s`, the pace of steps 5-24 fixes the number of steps (at most `steps`) that fit in the
+    budget, and the cosine decays over those: a lease-sized run ends with a finished schedule, not a cut one.
     Returns the logged (step, slots, heads[, features]) losses."""
     torch.manual_seed(seed)
     scale = feature_scale(model, data) if w_features > 0 else None
@@ -139,11 +138,23 @@ def fit(model, data: dict, context: int, steps: int, batch: int, lr: float, w_he
     for q in params:
         q.requires_grad_(True)
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=0.0)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
+    total = [steps]  # read by the schedule, so a time budget can shorten it once the pace is known
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda t: 0.5 * (1 + math.cos(math.pi * min(t, total[0]) / total[0])))
     g = torch.Generator().manual_seed(seed)
     n, log = data["slots"].shape[0], []
     bar = tqdm(range(steps), desc="fitting dynamics")
+    t_start = 0.0
     for step in bar:
+        if step >= total[0]:
+            break
+        if step == 5:  # the pace is taken over steps 5-24: the first few also warm up allocators and kernels
+            t_start = time.perf_counter()
+        if time_budget_s is not None and step == 25:
+            pace = (time.perf_counter() - t_start) / 20
+            total[0] = max(26, min(steps, int(time_budget_s / pace)))
+            bar.reset(total=total[0])
+            bar.update(step)
+            print(f"{pace * 1e3:.0f} ms a step: {total[0]} steps fit the {time_budget_s:.0f} s budget")
         i = torch.randint(n, (batch,), generator=g)
         ls = losses(model, {k: v[i] for k, v in data.items()}, context, scale)
         loss = ls["slots"].mean() + w_heads * ls["heads"].mean()
@@ -156,7 +167,7 @@ def fit(model, data: dict, context: int, steps: int, batch: int, lr: float, w_he
         torch.nn.utils.clip_grad_norm_(params, 1.0)
         opt.step()
         sched.step()
-        if step % log_every == 0 or step == steps - 1:
+        if step % log_every == 0 or step == total[0] - 1:
             sl, hd = ls["slots"].detach(), ls["heads"].detach()
             row = {"step": step, "slots": float(sl.mean()), "heads": float(hd.mean()), "slots_last": float(sl[-1]),
                    "heads_last": float(hd[-1])}
@@ -204,12 +215,21 @@ def main(argv=None) -> None:
     p.add_argument("--cache", default=None, help="file of the encoded windows: read if it was written for the same "
                    "model slot space, data, starts, context, horizon and seed, else written (encoding is most of the time)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--encode-only", action="store_true",
+                   help="encode the windows into --cache and stop (several fits then read the one cache)")
+    p.add_argument("--time-budget", type=float, default=None, metavar="SECONDS",
+                   help="fit as many of --steps as this many seconds of training allow (the pace of the first steps "
+                   "decides; the cosine schedule ends with them); encoding and evaluation come on top")
     args = p.parse_args(argv)
     for name in ("starts", "steps", "batch_size", "horizon", "context"):
         if getattr(args, name) < 1:
             raise SystemExit(f"error: --{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if not (args.lr > 0 and np.isfinite(args.lr)):
         raise SystemExit(f"error: --lr must be a positive number, got {args.lr}")
+    if args.time_budget is not None and not (args.time_budget > 0 and np.isfinite(args.time_budget)):
+        raise SystemExit(f"error: --time-budget must be a positive number of seconds, got {args.time_budget}")
+    if args.encode_only and not args.cache:
+        raise SystemExit("error: --encode-only writes the windows to --cache; name the file")
     t0 = time.time()
     ck, model, clips = open_refit(args)
     # the windows are posteriors, which only the slot space's weights make: a cache stays valid across dynamics
@@ -223,21 +243,28 @@ def main(argv=None) -> None:
     else:
         train, val = clips.split(0.1, seed=0)
         try:
-            data = collect(model, train, args.starts, args.context, args.horizon, seed=args.seed)
-            held = collect(model, val, max(32, args.starts // 10), args.context, args.horizon, seed=args.seed + 1)
+            batch = 128 if args.device.startswith("cuda") else 16  # windows encoded at once
+            data = collect(model, train, args.starts, args.context, args.horizon, seed=args.seed, batch=batch)
+            held = collect(model, val, max(32, args.starts // 10), args.context, args.horizon, seed=args.seed + 1,
+                           batch=batch)
         except ValueError as e:
             raise SystemExit(f"error: {e}") from None
         if args.cache:
             save_atomic({"key": key, "train": data, "held": held}, args.cache)
+    if args.encode_only:
+        print(f"wrote {data['slots'].shape[0]} + {held['slots'].shape[0]} encoded windows to {args.cache} "
+              f"in {time.time() - t0:.0f}s")
+        return
     dev = next(model.parameters()).device
     data, held = ({k: v.to(dev) for k, v in d.items()} for d in (data, held))
     before = errors(model, held, args.context)
     log = fit(model, data, args.context, args.steps, args.batch_size, args.lr, args.w_heads, args.w_features,
-              args.seed)
+              args.seed, time_budget_s=args.time_budget)
     after = errors(model, held, args.context)
     out = with_weights(ck, model, ("dynamics",))
     out["dynamics_fit"] = {"from": str(args.checkpoint), "data": str(args.data), "windows": int(data["slots"].shape[0]),
-                           "context": args.context, "horizon": args.horizon, "steps": args.steps,
+                           "context": args.context, "horizon": args.horizon, "steps": log[-1]["step"] + 1,
+                           "time_budget_s": args.time_budget,
                            "batch_size": args.batch_size, "lr": args.lr, "w_heads": args.w_heads, "w_features": args.w_features,
                            "seed": args.seed,
                            "held_out_before": before, "held_out_after": after, "log": log,

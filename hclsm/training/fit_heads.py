@@ -29,17 +29,24 @@ from hclsm.world_model.losses import pose_target
 HEADS = ("agent_head", "pose_head", "reward_head")
 
 
+def pick_windows(clips, span: int, starts: int, seed: int, first: int = 0) -> list[tuple[int, int]]:
+    """`starts` distinct (episode, first frame) windows of `span` frames drawn at random (all there are if fewer),
+    none starting before frame `first`; ValueError if no episode is long enough."""
+    cands = [(int(e), s) for e in clips.episodes for s in range(first, int(clips.ep_len[e]) - span + 1)]
+    if not cands:
+        raise ValueError(f"no episode has the {first + span} frames a window needs (context + horizon"
+                         f"{f' + {first}' if first else ''}); pass a smaller --horizon or --context")
+    rng = np.random.default_rng(seed)
+    return [cands[i] for i in rng.choice(len(cands), size=min(starts, len(cands)), replace=False)]
+
+
 @torch.no_grad()
 def collect(model, clips, starts: int, context: int, horizon: int, seed: int, batch: int = 32):
     """Features (M, horizon + 1, 2d) of the posterior (h = 0) and imagined states, and their targets:
     agent (M, H+1, 2) normalised, pose (M, H+1, 4), reward (M, H+1) (coverage / 0.95 of that state)."""
     dev = next(model.parameters()).device
     span = context + horizon
-    cands = [(int(e), s) for e in clips.episodes for s in range(1, int(clips.ep_len[e]) - span + 1)]
-    if not cands:
-        raise ValueError(f"no episode is longer than context + horizon + 1 = {span + 1} steps")
-    rng = np.random.default_rng(seed)
-    picks = [cands[i] for i in rng.choice(len(cands), size=min(starts, len(cands)), replace=False)]
+    picks = pick_windows(clips, span, starts, seed, first=1)  # the reward target reads the row before a window
     feats, agent, pose, reward = [], [], [], []
     for i in range(0, len(picks), batch):
         eps = [(clips.episode(e), s) for e, s in picks[i:i + batch]]

@@ -7,7 +7,8 @@
 #      424242) and val20b (seed 515151), the held-out sets of scripts/evaluate_shipped.sh, as .npz files;
 #   2. encodes STARTS windows once (fit_dynamics --encode-only; every variant reads them from that cache);
 #   3. trains every variant for at most BUDGET seconds (fit_dynamics --time-budget), at once;
-#   4. evaluates them and the shipped model; the checkpoints, records and JSON come back in $OUT.
+#   4. evaluates them and the shipped model; the checkpoints come back in $OUT, their logs, plots and JSON packed
+#      in $OUT/results.tgz.
 #   WHEELS=.whl_p1 bash scripts/gpu_fit_dynamics.sh EPISODES STARTS BUDGET "VARIANT ARGS" ["VARIANT ARGS" ...]
 # e.g. bash scripts/gpu_fit_dynamics.sh 600 16000 280 "--lr 3e-4" "--lr 1e-3" "--lr 3e-4 --w-features 1.0"
 # DEVICE=cpu runs it all on the CPU (a pilot at tiny sizes; the data generation's workers: WORKERS).
@@ -16,6 +17,8 @@ source "$(dirname "$0")/gpu_setup.sh"
 EPISODES=$1; STARTS=$2; BUDGET=$3; shift 3
 DEVICE=${DEVICE:-cuda}; WORKERS=${WORKERS:-12}; BATCH=${BATCH:-256}; OUT=${OUT:-out/gpu_fit_dynamics}
 mkdir -p data runs "$OUT"
+# a device call returns at most 8 files: the checkpoints, and everything else packed in one archive
+trap '(cd "$OUT" && tar czf results.tgz --remove-files -- *.json *.log *.png variants.txt 2>/dev/null)' EXIT
 export TQDM_MININTERVAL=10  # the fits' logs: a progress line every 10 s, not every step
 t0=$(date +%s)
 stamp() { echo "[$(( $(date +%s) - t0 ))s] $*"; }

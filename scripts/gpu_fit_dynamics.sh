@@ -11,7 +11,8 @@
 #      in $OUT/results.tgz.
 #   WHEELS=.whl_p1 bash scripts/gpu_fit_dynamics.sh EPISODES STARTS BUDGET "VARIANT ARGS" ["VARIANT ARGS" ...]
 # e.g. bash scripts/gpu_fit_dynamics.sh 600 16000 280 "--lr 3e-4" "--lr 1e-3" "--lr 3e-4 --w-features 1.0"
-# DEVICE=cpu runs it all on the CPU (a pilot at tiny sizes; the data generation's workers: WORKERS).
+# DEVICE=cpu runs it all on the CPU (a pilot at tiny sizes; the data generation's workers: WORKERS). GEN_SEED: the
+# training data's seed (default 0, the generator's: the first episodes of the pretraining data).
 set -uo pipefail
 source "$(dirname "$0")/gpu_setup.sh"
 EPISODES=$1; STARTS=$2; BUDGET=$3; shift 3
@@ -29,7 +30,7 @@ held_out() {  # NAME SEED
 held_out val20 424242 &
 held_out val20b 515151 &
 python3 -m hclsm.data.generate --out data/dyn_train.npz --episodes "$EPISODES" --episode-len 200 --workers "$WORKERS" \
-  --overwrite 2>&1 | generation_summary 2
+  --seed "${GEN_SEED:-0}" --overwrite 2>&1 | generation_summary 2
 wait
 stamp "data generated"
 CACHE=runs/dyn_windows.pt

@@ -147,3 +147,21 @@ def test_prediction_probe_fit_on_imagined_states_runs_beside_the_posterior_probe
     assert runs["posterior"]["25"]["model_pos"] != runs["imagined"]["25"]["model_pos"]  # a different probe
     with pytest.raises(ValueError, match="probe_fit must be 'posterior' or 'imagined', got 'slots'"):
         evaluate(model, train, val, probe_fit="slots")
+
+
+def test_prediction_cli_seed_redraws_the_probe_frames_and_starts(dream_checkpoint, tiny_dataset, capsys):
+    """`--seed` draws other probe frames and validation starts from the same episode split; the same seed gives
+    the same numbers (the spread over seeds is how noisy the probe is)."""
+    import json
+
+    from hclsm.eval import prediction
+
+    def run(seed):
+        prediction.main(["--data", str(tiny_dataset[0]), "--checkpoint", str(dream_checkpoint), "--starts", "4",
+                         "--val-fraction", "0.34", "--device", "cpu", "--seed", str(seed)])
+        return json.loads(capsys.readouterr().out)
+
+    a, b, c = run(0), run(0), run(1)
+    assert a == b
+    assert a["25"]["copy_pos"] != c["25"]["copy_pos"]  # other starts
+    assert a["0"]["model_pos"] != c["0"]["model_pos"]  # another probe, other starts

@@ -178,11 +178,13 @@ def main(argv=None) -> None:
                         "imagined from them over 1..25 steps")
     p.add_argument("--val-fraction", type=float, default=0.1)
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--seed", type=int, default=0,
+                   help="draws the probe's training frames and the validation starts (the episode split stays)")
     args = p.parse_args(argv)
     clips = PushTClips.open(args.data)
     train, val = clips.split(args.val_fraction, seed=0)
     print(json.dumps(evaluate(load_model(args.checkpoint, args.device), train, val, starts=args.starts,
-                                     probe_fit=args.probe_fit), indent=2))
+                                     seed=args.seed, probe_fit=args.probe_fit), indent=2))
 
 
 if __name__ == "__main__":

@@ -165,3 +165,25 @@ def test_prediction_cli_seed_redraws_the_probe_frames_and_starts(dream_checkpoin
     assert a == b
     assert a["25"]["copy_pos"] != c["25"]["copy_pos"]  # other starts
     assert a["0"]["model_pos"] != c["0"]["model_pos"]  # another probe, other starts
+
+
+def test_probe_ridge_sweep_reproduces_the_evaluations_probe(dream_checkpoint, tiny_dataset, tmp_path):
+    """benchmarks/probe_ridge_sweep.py draws what the evaluation draws: its 1e-2 row is `evaluate`'s probe error at
+    every horizon; every row is finite, and the JSON holds them all."""
+    import json
+
+    from benchmarks import probe_ridge_sweep as sweep
+    from hclsm.data.clips import PushTClips
+    from hclsm.eval.prediction import evaluate
+    from hclsm.training.checkpoint import load_model
+
+    out = tmp_path / "sweep.json"
+    rows = sweep.main(["--data", str(tiny_dataset[0]), "--checkpoint", str(dream_checkpoint), "--starts", "4",
+                       "--val-fraction", "0.34", "--out", str(out)])
+    assert [r["strength"] for r in rows] == list(sweep.STRENGTHS) and json.loads(out.read_text())["rows"] == rows
+    assert all(np.isfinite(list(r.values())).all() for r in rows)
+    clips = PushTClips.open(tiny_dataset[0])
+    ref = evaluate(load_model(dream_checkpoint), *clips.split(0.34, seed=0), starts=4)
+    row = rows[list(sweep.STRENGTHS).index(1e-2)]
+    for h in ("0", "1", "5", "10", "25"):
+        assert row[f"h{h}_px"] == pytest.approx(ref[h]["model_pos"], rel=1e-6), h

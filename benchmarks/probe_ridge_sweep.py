@@ -18,7 +18,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from hclsm.eval.prediction import HORIZONS, _context_features, _errors, _imagined_features, _target, fit_ridge
+from hclsm.eval.prediction import (
+    HORIZONS,
+    _context_features,
+    _errors,
+    _imagined_features,
+    _target,
+    draw_frames,
+    fit_ridge,
+)
 
 STRENGTHS = (1e-4, 1e-3, 1e-2, 3e-2, 1e-1, 3e-1, 1.0)
 
@@ -50,11 +58,7 @@ def main(argv=None) -> list[dict]:
     clips = PushTClips.open(args.data)
     train, val = clips.split(args.val_fraction, seed=0)
     context, H = 3, max(HORIZONS)
-    rng = np.random.default_rng(args.seed)  # drawn in the evaluation's order: probe frames, then starts
-    picks = [(int(e), s) for e in train.episodes for s in range(int(train.ep_len[e]) - context + 1)]
-    picks = [picks[i] for i in rng.choice(len(picks), min(args.probe_frames, len(picks)), False)]
-    cands = [(int(e), s) for e in val.episodes for s in range(int(val.ep_len[e]) - context - H + 1)]
-    starts = [cands[i] for i in rng.choice(len(cands), min(args.starts, len(cands)), False)]
+    picks, starts = draw_frames(train, val, context, H, args.probe_frames, args.starts, args.seed)  # the evaluation's
     with torch.no_grad():
         x, states = _context_features(model, train, picks, context)
         xv, sv = _imagined_features(model, val, starts, context, H)

@@ -102,6 +102,18 @@ def _latent_errors(imagined: torch.Tensor, copy: torch.Tensor, post: torch.Tenso
             "latent_norm_ratio": float(imagined.norm(dim=-1).mean() / post.norm(dim=-1).mean().clamp_min(1e-8))}
 
 
+def draw_frames(train, val, context: int, horizon: int, probe_frames: int, starts: int, seed: int):
+    """-> (the probe's training (episode, start) posteriors, up to `probe_frames`; the validation (episode, start)
+    open-loop windows, up to `starts`), drawn in that order from one generator seeded `seed`."""
+    rng = np.random.default_rng(seed)
+    fit = [(int(e), s) for e in train.episodes for s in range(int(train.ep_len[e]) - context + 1)]
+    fit = [fit[i] for i in rng.choice(len(fit), min(probe_frames, len(fit)), False)]
+    cands = [(int(e), s) for e in val.episodes for s in range(int(val.ep_len[e]) - context - horizon + 1)]
+    if not cands:
+        raise ValueError(f"validation episodes are shorter than context + {horizon} steps")
+    return fit, [cands[i] for i in rng.choice(len(cands), size=min(starts, len(cands)), replace=False)]
+
+
 @torch.no_grad()
 def evaluate(model, train, val, context: int = 3, starts: int = 100, probe_frames: int = 600, seed: int = 0,
              probe_fit: str = "posterior") -> dict:
@@ -110,10 +122,8 @@ def evaluate(model, train, val, context: int = 3, starts: int = 100, probe_frame
     probe is not asked to read slots unlike any it was fit on."""
     if probe_fit not in ("posterior", "imagined"):
         raise ValueError(f"probe_fit must be 'posterior' or 'imagined', got {probe_fit!r}")
-    rng = np.random.default_rng(seed)
     H = max(HORIZONS)
-    train_picks = [(int(e), st) for e in train.episodes for st in range(int(train.ep_len[e]) - context + 1)]
-    train_picks = [train_picks[i] for i in rng.choice(len(train_picks), min(probe_frames, len(train_picks)), False)]
+    train_picks, pick = draw_frames(train, val, context, H, probe_frames, starts, seed)
     if probe_fit == "posterior":
         x, states = _context_features(model, train, train_picks, context)
     else:  # its own draw, so that the validation starts below are the posterior probe's
@@ -122,10 +132,6 @@ def evaluate(model, train, val, context: int = 3, starts: int = 100, probe_frame
         n = min(max(1, probe_frames // (H + 1)), len(long))
         x, states = _imagined_features(model, train, [long[i] for i in fit_rng.choice(len(long), n, False)], context, H)
     probe = fit_ridge(x, _target(states))
-    cands = [(int(e), s) for e in val.episodes for s in range(int(val.ep_len[e]) - context - H + 1)]
-    if not cands:
-        raise ValueError(f"validation episodes are shorter than context + {H} steps")
-    pick = [cands[i] for i in rng.choice(len(cands), size=min(starts, len(cands)), replace=False)]
     dev = next(model.parameters()).device
     res = {h: {k: [] for k in ("model_pos", "model_ang", "head_pos", "head_ang", "copy_pos", "copy_ang",
                                                 "agent_head_pos", "agent_copy_pos", "latent_err", "latent_copy_err",

@@ -252,8 +252,9 @@ def main(argv=None) -> None:
         if args.cache:
             save_atomic({"key": key, "train": data, "held": held}, args.cache)
     if args.encode_only:
-        print(f"wrote {data['slots'].shape[0]} + {held['slots'].shape[0]} encoded windows to {args.cache} "
-              f"in {time.time() - t0:.0f}s")
+        # a cache that was already valid was only read above: say where the windows are, not that they were written
+        print(f"{data['slots'].shape[0]} + {held['slots'].shape[0]} encoded windows are in {args.cache} "
+              f"({time.time() - t0:.0f}s)")
         return
     dev = next(model.parameters()).device
     data, held = ({k: v.to(dev) for k, v in d.items()} for d in (data, held))

@@ -100,6 +100,9 @@ def issue_floor_us(row: dict, shape, sms: int, ghz: float, launch: dict) -> floa
     if not row["loop_body"]:
         return row["instructions"] * warps / (4 * sms * ghz * 1e3)
     trips = triton.cdiv(T, 2) if launch.get("PAIRED") else T
+    if "NSUB" in launch:  # the scan backward: one trip per chunk and channel sub-block (row["block_d"]: its BLOCK_D)
+        trips = triton.cdiv(T, launch["TC"]) * launch["NSUB"]
+        warps = n * triton.cdiv(D, row["block_d"] * launch["NSUB"]) * row["num_warps"]
     return row["loop_body"] * trips * warps / (4 * sms * ghz * 1e3)
 
 
@@ -119,6 +122,15 @@ def configs(shape, sweep: bool) -> list[tuple[str, object, dict, dict]]:
            (f"forward, training (CHUNK {chunk})", ssm_triton._fwd, fsize | {"NCK": nck}, train),
            (f"backward (CHUNK {chunk})", ssm_triton._bwd, fsize | {"NCK": nck}, bwd),
            ("one-step update", ssm_triton._update, {"Dm": D, "S": S}, upd)]
+    # the scan backward (BWD["scan"], off): its training forward stores one state per SCAN["chunk"] steps after the
+    # first; the backward's loop is over channel sub-blocks, inside the loop over chunks
+    tc = ssm_triton.SCAN["chunk"]
+    _, scan_fwd = ssm_triton.fwd_launch(D, S, tc, True, False, False, skip_first=True)
+    _, scan_bwd = ssm_triton.bwd_scan_launch(D, S, T, True, False, False)
+    scan_sizes = fsize | {"NCK": max(1, triton.cdiv(T, tc) - 1)}
+    out[3:3] = [(f"forward, training for the scan backward (chunk {tc})", ssm_triton._fwd, scan_sizes, scan_fwd),
+                (f"backward, scan (chunk {tc}, block_d {scan_bwd['BLOCK_D']})", ssm_triton._bwd_scan, scan_sizes,
+                 scan_bwd)]
     if chunk == 2 and not bwd["PAIRED"]:  # the paired backward (BWD["paired"]), beside the default
         out.insert(3, ("backward, paired (CHUNK 2)", ssm_triton._bwd, fsize | {"NCK": nck}, bwd | {"PAIRED": True}))
     if sweep:

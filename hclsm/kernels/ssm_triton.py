@@ -43,7 +43,14 @@ CHUNK = 2
 # until a GPU times it (benchmarks/ssm_scan.py's paired columns). Built for sm_90 (benchmarks/ssm_kernel_resources.py,
 # 2026-12-20) it spills at this block_d (456 B of stack); at block_d 16 it does not, and issues its loop in about
 # 222 us at (512,16,512,64) against about 245 us for the step-by-step walk here.
-BWD = {"block_d": None, "num_warps": 2, "partials": True, "exp2": True, "paired": False}
+# scan: the backward as associative scans over chunks of SCAN["chunk"] steps in registers (_bwd_scan): the forward
+# stores one state per chunk after the first (none at T <= chunk) where CHUNK 2 stores T / 2 (537 MB at
+# (512,16,512,64), much of what the training forward's 232 us and the backward's 609 us move: Nsight Compute, H100,
+# 2026-12-22). Each program takes SCAN["channels"] channels, BLOCK_D = SCAN["block_d"] at a time. Off: compiled for
+# sm_90, Triton lays S across the 32 lanes of a warp, so both reductions over S take 5 shuffle levels per (t, d), and
+# the backward's issue floor is 894 us against the default's 268 (benchmarks/ssm_kernel_resources.py, 2026-12-24).
+BWD = {"block_d": None, "num_warps": 2, "partials": True, "exp2": True, "paired": False, "scan": False}
+SCAN = {"chunk": 16, "block_d": 2, "channels": 64, "num_warps": 4}
 POISON = False  # tests set this: outputs start as NaN, so any element a kernel fails to write shows up
 
 
@@ -128,7 +135,7 @@ def _fwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, y_ptr, hlast_ptr, hc
          T, Dm, S, NCK,
          HAS_D: tl.constexpr, HAS_H0: tl.constexpr, CHUNK: tl.constexpr, PREFETCH: tl.constexpr,
          SAVE: tl.constexpr, STORE_LAST: tl.constexpr, EXP2: tl.constexpr, CHECK: tl.constexpr,
-         BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr):
+         BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr, SKIP_FIRST: tl.constexpr):
     """STORE_LAST: write the last state; without it (no caller reads it) the forward writes y alone, which at
     (512,16,512,64) is 17 MB against the state's 67 MB. CHECK: raise bad_ptr[0] (zeroed by the caller) to 1 if
     any dt this program reads is NaN or +-inf: the dt check on values already in registers, where a separate
@@ -141,8 +148,10 @@ def _fwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, y_ptr, hlast_ptr, hc
     Ct = tl.load(C_ptr + n * T * S + offs_s, mask=ms, other=0.0).to(tl.float32)
     nbad = tl.zeros([BLOCK_D], dtype=tl.float32)
     for t in range(0, T):
-        if SAVE and t % CHUNK == 0:  # the backward's chunk starts; a forward without gradients skips them
-            tl.store(hck_ptr + (n * NCK + t // CHUNK) * Dm * S + offs_d[:, None] * S + offs_s[None, :], h, mask=m2)
+        if SAVE and t % CHUNK == 0 and t >= CHUNK * SKIP_FIRST:  # the backward's chunk starts (not the first one
+            # with SKIP_FIRST: it is h0 or zero); a forward without gradients skips them
+            tl.store(hck_ptr + (n * NCK + t // CHUNK - SKIP_FIRST) * Dm * S + offs_d[:, None] * S + offs_s[None, :], h,
+                     mask=m2)
         row = n * T + t
         if PREFETCH:  # issue step t+1's loads before step t's math: they do not depend on h
             nxt = n * T + tl.minimum(t + 1, T - 1)
@@ -262,6 +271,111 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, hck_ptr, dy_ptr, dhlast_ptr,
 
 
 @triton.jit
+def _compose(qa, pa, qb, pb):
+    """Two steps of the affine map h -> q h + p, (qa, pa) first: the combine of both associative scans below (in a
+    reverse scan the first is the later steps', already accumulated)."""
+    return qa * qb, qb * pa + pb
+
+
+@triton.jit
+def _bwd_scan(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, hck_ptr, dy_ptr, dhlast_ptr,
+              dx_ptr, ddt_ptr, dA_ptr, dB_ptr, dC_ptr, dD_ptr, dh_ptr,
+              T, Dm, S, NCK,
+              HAS_D: tl.constexpr, HAS_DHLAST: tl.constexpr, HAS_H0: tl.constexpr, CARRY: tl.constexpr,
+              TC: tl.constexpr, NSUB: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr):
+    """The backward as two associative scans over chunks of TC steps held in registers (BWD["scan"]).
+
+    Per chunk (last first) and channel sub-block (BLOCK_D channels, NSUB of them per program): the decays
+    a_t = exp(dt_t A) and inputs b_t = dt_t x_t B_t as (TC, BLOCK_D, BLOCK_S) tiles; one forward scan gives every
+    state h_t of the chunk from its start state; one reverse scan gives every adjoint g_t = dL/dh_t, whose
+    recurrence g_t = dy_t C_t + a_{t+1} g_{t+1} reads the next step's decay (dt loaded one row on). No state of any
+    step is stored in HBM: the forward stores one state every TC steps (none at all when T <= TC and there is no
+    h0), and the terms a_t h_{t-1} that dA and ddt need are h_t - b_t. dB, dC sum over the program's channels in
+    registers: partials (tracks, T, programs, S); dA, dD partials per track, as the step-by-step backward's.
+    CARRY: the adjoint leaving a chunk, dL/dh at the step before it, goes through dh_ptr ((tracks, D, S): dh0
+    when HAS_H0), written after a chunk and read before the one before it."""
+    n = tl.program_id(0)
+    blk = tl.program_id(1)
+    nblk = tl.num_programs(1)
+    offs_t = tl.arange(0, TC)
+    offs_s = tl.arange(0, BLOCK_S)
+    ms = offs_s < S
+    first = (offs_t == 0)[:, None, None]
+    nchunk = tl.cdiv(T, TC)
+    for ci in range(0, nchunk):
+        c = nchunk - 1 - ci
+        t = c * TC + offs_t
+        mt = t < T
+        rows = n * T + t
+        mts = mt[:, None] & ms[None, :]
+        Bc = tl.load(B_ptr + rows[:, None] * S + offs_s[None, :], mask=mts, other=0.0).to(tl.float32)
+        Cc = tl.load(C_ptr + rows[:, None] * S + offs_s[None, :], mask=mts, other=0.0).to(tl.float32)
+        dBc = tl.zeros((TC, BLOCK_S), dtype=tl.float32)
+        dCc = tl.zeros((TC, BLOCK_S), dtype=tl.float32)
+        mnext = (offs_t < TC - 1) & (t + 1 < T)  # the next step is in this chunk (its decay links g_t to g_{t+1})
+        for j in range(0, NSUB):
+            offs_d = (blk * NSUB + j) * BLOCK_D + tl.arange(0, BLOCK_D)
+            md = offs_d < Dm
+            m2 = md[:, None] & ms[None, :]
+            mtd = mt[:, None] & md[None, :]
+            A = tl.load(A_ptr + offs_d[:, None] * S + offs_s[None, :], mask=m2, other=0.0).to(tl.float32)
+            A = A * 1.4426950408889634  # log2(e): exp(dt A) = exp2(dt (A log2 e))
+            td = rows[:, None] * Dm + offs_d[None, :]
+            x = tl.load(x_ptr + td, mask=mtd, other=0.0).to(tl.float32)
+            dt = tl.load(dt_ptr + td, mask=mtd, other=0.0).to(tl.float32)
+            dy = tl.load(dy_ptr + td, mask=mtd, other=0.0).to(tl.float32)
+            dtn = tl.load(dt_ptr + td + Dm, mask=mnext[:, None] & md[None, :], other=0.0).to(tl.float32)
+            u = dt * x
+            hoff = n * Dm * S + offs_d[:, None] * S + offs_s[None, :]
+            # every state of the chunk: h_t = P_t + Q_t h_start
+            a = tl.exp2(dt[:, :, None] * A[None, :, :])
+            b = u[:, :, None] * Bc[:, None, :]
+            q, p = tl.associative_scan((a, b), 0, _compose)
+            hs = tl.zeros((BLOCK_D, BLOCK_S), dtype=tl.float32)
+            if c > 0:
+                hs = tl.load(hck_ptr + (n * NCK + c - 1) * Dm * S + offs_d[:, None] * S + offs_s[None, :], mask=m2,
+                             other=0.0)
+            elif HAS_H0:
+                hs = tl.load(h0_ptr + hoff, mask=m2, other=0.0).to(tl.float32)
+            h = p + q * hs[None, :, :]
+            # every adjoint of the chunk: g_t = P'_t + Q'_t g_in, g_in from the chunks after (dhlast after the last)
+            an = tl.exp2(dtn[:, :, None] * A[None, :, :])  # 1 where there is no next step in the chunk
+            e = dy[:, :, None] * Cc[:, None, :]
+            qr, pr = tl.associative_scan((an, e), 0, _compose, reverse=True)
+            gin = tl.zeros((BLOCK_D, BLOCK_S), dtype=tl.float32)
+            if c < nchunk - 1:
+                gin = tl.load(dh_ptr + hoff, mask=m2, other=0.0)
+            elif HAS_DHLAST:
+                gin = tl.load(dhlast_ptr + hoff, mask=m2, other=0.0)
+            g = pr + qr * gin[None, :, :]
+            gB = tl.sum(g * Bc[:, None, :], axis=2)
+            dx = dt * gB
+            if HAS_D:
+                Dv = tl.load(D_ptr + offs_d, mask=md, other=0.0).to(tl.float32)
+                dx += Dv[None, :] * dy
+            tl.store(dx_ptr + td, dx, mask=mtd)
+            gdA = g * (h - b)  # g_t a_t h_{t-1}
+            tl.store(ddt_ptr + td, tl.sum(gdA * A[None, :, :], axis=2) * 0.6931471805599453 + x * gB, mask=mtd)
+            dA_c = tl.sum(gdA * dt[:, :, None], axis=0)
+            dD_c = tl.sum(dy * x, axis=0)
+            if ci > 0:  # later chunks' sums, this program's own partial slice
+                dA_c += tl.load(dA_ptr + hoff, mask=m2, other=0.0)
+                if HAS_D:
+                    dD_c += tl.load(dD_ptr + n * Dm + offs_d, mask=md, other=0.0)
+            tl.store(dA_ptr + hoff, dA_c, mask=m2)
+            if HAS_D:
+                tl.store(dD_ptr + n * Dm + offs_d, dD_c, mask=md)
+            dBc += tl.sum(g * u[:, :, None], axis=1)
+            dCc += tl.sum(h * dy[:, :, None], axis=1)
+            if CARRY:  # dL/dh at the step before this chunk: a_first g_first
+                tl.store(dh_ptr + hoff, tl.sum(tl.where(first, a * g, 0.0), axis=0), mask=m2)
+        tl.debug_barrier()  # the carries and dA, dD partials this chunk wrote are read, by other threads, next chunk
+        pc = (rows[:, None] * nblk + blk) * S + offs_s[None, :]
+        tl.store(dB_ptr + pc, dBc, mask=mts)
+        tl.store(dC_ptr + pc, dCc, mask=mts)
+
+
+@triton.jit
 def _update(h_ptr, x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, y_ptr, hout_ptr, Dm, S,
             HAS_D: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr):
     """One recurrent step of the scan: each program reads its (BLOCK_D, S) state tile once, writes h_next and y."""
@@ -287,16 +401,24 @@ class _TritonScan(torch.autograd.Function):
         """last: the caller reads the last state (else the forward neither writes nor returns it: None);
         check: ValueError if dt holds NaN or inf (tested inside the forward kernel)."""
         x, dt, A, B, C = (t.contiguous() for t in (x, dt, A, B, C))
-        chunk = CHUNK
-        y, hlast, hck = _forward(x, dt, A, B, C, D, h0, chunk, last, check)
-        ctx.save_for_backward(x, dt, A, B, C, D if D is not None else torch.empty(0, device=x.device), hck)
-        ctx.has_d, ctx.has_h0, ctx.chunk = D is not None, h0 is not None, chunk
+        scan = bool(BWD["scan"])
+        chunk = SCAN["chunk"] if scan else CHUNK
+        y, hlast, hck = _forward(x, dt, A, B, C, D, h0, chunk, last, check, skip_first=scan)
+        empty = torch.empty(0, device=x.device)
+        ctx.save_for_backward(x, dt, A, B, C, D if D is not None else empty, h0 if h0 is not None and scan else empty,
+                              hck)
+        ctx.has_d, ctx.has_h0, ctx.chunk, ctx.scan = D is not None, h0 is not None, chunk, scan
         return y.to(x.dtype), hlast
 
     @staticmethod
     def backward(ctx, dy, dhlast):
-        x, dt, A, B, C, D, hck = ctx.saved_tensors
-        return *_backward(x, dt, A, B, C, D if ctx.has_d else None, hck, dy, dhlast, ctx.chunk, ctx.has_h0), None, None
+        x, dt, A, B, C, D, h0, hck = ctx.saved_tensors
+        D = D if ctx.has_d else None
+        if ctx.scan:
+            grads = _backward_scan(x, dt, A, B, C, D, h0 if ctx.has_h0 else None, hck, dy, dhlast, ctx.chunk)
+        else:
+            grads = _backward(x, dt, A, B, C, D, hck, dy, dhlast, ctx.chunk, ctx.has_h0)
+        return *grads, None, None
 
 
 def bwd_launch(Dm: int, S: int, chunk: int, has_d: bool, has_dhlast: bool, has_h0: bool) -> tuple[int, dict]:
@@ -337,8 +459,39 @@ def _backward(x, dt, A, B, C, D, hck, dy, dhlast, chunk: int, has_h0: bool):
             dD.to(D.dtype) if D is not None else None, dh0)
 
 
+def bwd_scan_launch(Dm: int, S: int, T: int, has_d: bool, has_dhlast: bool, has_h0: bool) -> tuple[int, dict]:
+    """The scan backward's channels per program and its launch options under SCAN, for D = Dm, S and T steps;
+    `_backward_scan` launches with them and benchmarks/ssm_kernel_resources.py compiles them."""
+    bd = min(SCAN["block_d"], triton.next_power_of_2(Dm))
+    per_program = max(bd, min(SCAN["channels"], triton.cdiv(Dm, bd) * bd) // bd * bd)
+    return per_program, dict(HAS_D=has_d, HAS_DHLAST=has_dhlast, HAS_H0=has_h0,
+                             CARRY=has_h0 or T > SCAN["chunk"], TC=SCAN["chunk"], NSUB=per_program // bd,
+                             BLOCK_D=bd, BLOCK_S=triton.next_power_of_2(S), num_warps=SCAN["num_warps"])
+
+
+def _backward_scan(x, dt, A, B, C, D, h0, hck, dy, dhlast, chunk: int):
+    """Launch the scan backward (`_bwd_scan`) -> the gradients of (x, dt, A, B, C, D, h0), None where the input was."""
+    n, T, Dm = x.shape
+    S = A.shape[1]
+    per_program, launch = bwd_scan_launch(Dm, S, T, D is not None, dhlast is not None, h0 is not None)
+    assert launch["TC"] == chunk, (launch["TC"], chunk)  # SCAN["chunk"] changed between forward and backward
+    grid = (n, triton.cdiv(Dm, per_program))
+    dx, ddt = _out(n, T, Dm, device=x.device), _out(n, T, Dm, device=x.device)
+    dA, dD = _out(n, Dm, S, device=x.device), _out(n, Dm, device=x.device) if D is not None else None
+    dB, dC = _out(n, T, grid[1], S, device=x.device), _out(n, T, grid[1], S, device=x.device)
+    dh = _out(n, Dm, S, device=x.device) if launch["CARRY"] else None  # dh0, and the carries between chunks
+    dyc = dy.contiguous().float()
+    _bwd_scan[grid](x, dt, A, B, C, D if D is not None else x, h0 if h0 is not None else x,
+                    hck if hck.numel() else x, dyc,  # no stored state when T <= chunk
+                    dhlast.contiguous().float() if dhlast is not None else dyc, dx, ddt, dA, dB, dC,
+                    dD if D is not None else dx, dh if dh is not None else dx, T, Dm, S, max(1, hck.shape[1]),
+                    **launch)
+    return (dx.to(x.dtype), ddt.to(dt.dtype), dA.sum(0).to(A.dtype), dB.sum(2).to(B.dtype), dC.sum(2).to(C.dtype),
+            dD.sum(0).to(D.dtype) if D is not None else None, dh if h0 is not None else None)
+
+
 def fwd_launch(Dm: int, S: int, chunk: int | None, has_d: bool, has_h0: bool, last: bool,
-               check: bool = True) -> tuple[int, dict]:
+               check: bool = True, skip_first: bool = False) -> tuple[int, dict]:
     """The forward's channel block and its launch options (constexprs + num_warps) under FWD, for D = Dm, S;
     chunk None: no chunk-start states stored (no gradient); check: the in-kernel dt check. `_forward` launches
     with them and benchmarks/ssm_kernel_resources.py compiles them."""
@@ -346,28 +499,30 @@ def fwd_launch(Dm: int, S: int, chunk: int | None, has_d: bool, has_h0: bool, la
     bd = FWD["block_d"] or bd
     return bd, dict(HAS_D=has_d, HAS_H0=has_h0, CHUNK=chunk or 1, PREFETCH=FWD["prefetch"], SAVE=bool(chunk),
                     STORE_LAST=last, EXP2=FWD["exp2"], CHECK=check, BLOCK_D=bd, BLOCK_S=bs,
-                    num_warps=FWD["num_warps"])
+                    SKIP_FIRST=int(skip_first), num_warps=FWD["num_warps"])
 
 
-def _forward(x, dt, A, B, C, D, h0, chunk: int | None, last: bool = True, check: bool = False):
+def _forward(x, dt, A, B, C, D, h0, chunk: int | None, last: bool = True, check: bool = False,
+             skip_first: bool = False):
     """Launch the forward on contiguous inputs -> (y fp32, last state or None, chunk-start states or None).
     chunk=None: no gradient will be taken, so the chunk starts are neither stored nor allocated (at
     (512,16,512,64) with CHUNK 4 they are 67 MB, more than the forward's inputs and outputs together).
     last=False: nobody reads the last state, so it is neither written nor allocated.
     check: ValueError if dt holds NaN or inf. The kernel flags it, and reading the flag waits for the kernel:
-    one host sync after the launch, where a separate check's sync came before it."""
+    one host sync after the launch, where a separate check's sync came before it.
+    skip_first: the first chunk's start (h0 or zero) is not stored: T / chunk - 1 states (the scan backward's)."""
     n, T, Dm = x.shape
     S = A.shape[1]
     y, hlast = _out(n, T, Dm, device=x.device), _out(n, Dm, S, device=x.device) if last else None
-    nck = triton.cdiv(T, chunk) if chunk else 1
+    nck = triton.cdiv(T, chunk) - int(skip_first) if chunk else 1
     hck = torch.empty(n, nck, Dm, S, device=x.device, dtype=torch.float32) if chunk else None
-    bd, launch = fwd_launch(Dm, S, chunk, D is not None, h0 is not None, last, check)
+    bd, launch = fwd_launch(Dm, S, chunk, D is not None, h0 is not None, last, check, skip_first)
     grid = (n, triton.cdiv(Dm, bd))
     Dc = D.contiguous() if D is not None else x
     h0c = h0.contiguous() if h0 is not None else x
     bad = torch.zeros(1, device=x.device, dtype=torch.float32) if check else x
-    _fwd[grid](x, dt, A, B, C, Dc, h0c, y, hlast if last else x, hck if chunk else x, bad, T, Dm, S, nck,
-               **launch)
+    _fwd[grid](x, dt, A, B, C, Dc, h0c, y, hlast if last else x, hck if chunk and nck else x, bad, T, Dm, S,
+               max(nck, 1), **launch)
     if check and bad.item() > 0:
         raise ValueError(DT_NOT_FINITE)
     return y, hlast, hck

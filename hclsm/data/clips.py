@@ -149,6 +149,17 @@ def episode_split(episodes: np.ndarray, val_fraction: float, seed: int) -> tuple
     return np.sort(perm[n_val:]), np.sort(perm[:n_val])
 
 
+def window_starts(clips, span: int, first: int = 0) -> list[tuple[int, int]]:
+    """Every (episode, first frame) window of `span` consecutive frames of `clips` (PushTClips or a split of it),
+    none starting before frame `first`, in episode order."""
+    return [(int(e), s) for e in clips.episodes for s in range(first, int(clips.ep_len[e]) - span + 1)]
+
+
+def draw(rng: np.random.Generator, items: list, k: int) -> list:
+    """k distinct elements of `items` drawn by `rng` (all of them, in a random order, if there are fewer)."""
+    return [items[i] for i in rng.choice(len(items), size=min(k, len(items)), replace=False)]
+
+
 def _fingerprint(meta) -> str:
     info = {"episodes": meta.total_episodes, "frames": meta.total_frames, "fps": meta.fps,
             "features": {k: list(v["shape"]) for k, v in meta.features.items()}}

@@ -25,6 +25,8 @@ import json
 import numpy as np
 import torch
 
+from hclsm.data.clips import draw, window_starts
+
 HORIZONS = (1, 5, 10, 25)  # plus 0: the probe on the last context frame's posterior (probe quality alone)
 
 
@@ -106,12 +108,11 @@ def draw_frames(train, val, context: int, horizon: int, probe_frames: int, start
     """-> (the probe's training (episode, start) posteriors, up to `probe_frames`; the validation (episode, start)
     open-loop windows, up to `starts`), drawn in that order from one generator seeded `seed`."""
     rng = np.random.default_rng(seed)
-    fit = [(int(e), s) for e in train.episodes for s in range(int(train.ep_len[e]) - context + 1)]
-    fit = [fit[i] for i in rng.choice(len(fit), min(probe_frames, len(fit)), False)]
-    cands = [(int(e), s) for e in val.episodes for s in range(int(val.ep_len[e]) - context - horizon + 1)]
+    fit = draw(rng, window_starts(train, context), probe_frames)
+    cands = window_starts(val, context + horizon)
     if not cands:
         raise ValueError(f"validation episodes are shorter than context + {horizon} steps")
-    return fit, [cands[i] for i in rng.choice(len(cands), size=min(starts, len(cands)), replace=False)]
+    return fit, draw(rng, cands, starts)
 
 
 @torch.no_grad()
@@ -127,10 +128,9 @@ def evaluate(model, train, val, context: int = 3, starts: int = 100, probe_frame
     if probe_fit == "posterior":
         x, states = _context_features(model, train, train_picks, context)
     else:  # its own draw, so that the validation starts below are the posterior probe's
-        fit_rng = np.random.default_rng([seed, 1])
-        long = [(int(e), st) for e in train.episodes for st in range(int(train.ep_len[e]) - context - H + 1)]
-        n = min(max(1, probe_frames // (H + 1)), len(long))
-        x, states = _imagined_features(model, train, [long[i] for i in fit_rng.choice(len(long), n, False)], context, H)
+        long = draw(np.random.default_rng([seed, 1]), window_starts(train, context + H),
+                    max(1, probe_frames // (H + 1)))
+        x, states = _imagined_features(model, train, long, context, H)
     probe = fit_ridge(x, _target(states))
     dev = next(model.parameters()).device
     res = {h: {k: [] for k in ("model_pos", "model_ang", "head_pos", "head_ang", "copy_pos", "copy_ang",

@@ -22,6 +22,7 @@ import time
 import numpy as np
 import torch
 
+from hclsm.data.clips import draw, window_starts
 from hclsm.geometry import wrap_angle
 from hclsm.training.checkpoint import CheckpointError, build_model, read, save_atomic
 from hclsm.world_model.losses import pose_target
@@ -32,12 +33,11 @@ HEADS = ("agent_head", "pose_head", "reward_head")
 def pick_windows(clips, span: int, starts: int, seed: int, first: int = 0) -> list[tuple[int, int]]:
     """`starts` distinct (episode, first frame) windows of `span` frames drawn at random (all there are if fewer),
     none starting before frame `first`; ValueError if no episode is long enough."""
-    cands = [(int(e), s) for e in clips.episodes for s in range(first, int(clips.ep_len[e]) - span + 1)]
+    cands = window_starts(clips, span, first)
     if not cands:
         raise ValueError(f"no episode has the {first + span} frames a window needs (context + horizon"
                          f"{f' + {first}' if first else ''}); pass a smaller --horizon or --context")
-    rng = np.random.default_rng(seed)
-    return [cands[i] for i in rng.choice(len(cands), size=min(starts, len(cands)), replace=False)]
+    return draw(np.random.default_rng(seed), cands, starts)
 
 
 @torch.no_grad()

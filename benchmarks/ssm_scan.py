@@ -76,16 +76,25 @@ BWD_CHUNKS = (4, 8)  # beside the default ssm_triton.CHUNK (2 since 2026-12-17)
 # loop's (r["..._grad_err"]). Tried and removed (session 34, commit 1727899): a "quad" walk over chunks of 4 steps
 # with their states in registers, the forward storing T / 4 states; at (512,16,512,64) on an H200 it took
 # 1.14-1.74 ms forward + backward against the default's 1.05-1.19 in the same runs (benchmarks/NOTES.md, session 34).
-# scan (session 36): the backward as two associative scans over chunks of 16 steps in registers, no per-step states in
-# HBM (ssm_triton._bwd_scan); benchmarks/ssm_kernel_resources.py puts its issue floor at 3.3x the default's.
+# scan (session 36): the backward as two associative scans over chunks of steps held in registers, one state stored per
+# chunk (ssm_triton._bwd_scan), at ssm_triton.SCAN's options and (scan_c8) over chunks of 8 steps, one channel block
+# of 2 at a time, 1 warp ("SCAN": changes to ssm_triton.SCAN); benchmarks/ssm_kernel_resources.py puts the first's
+# issue floor at 1.7x the default's.
 BWD_VARIANTS = {"paired": {"paired": True}, "paired_bd16": {"paired": True, "block_d": 16}, "bd16": {"block_d": 16},
-                "scan": {"scan": True}}
+                "scan": {"scan": True}, "scan_c8": {"scan": True, "SCAN": {"chunk": 8, "block_d": 2, "num_warps": 1}}}
 # forward launch options beside the defaults (changes to ssm_triton.FWD): the defaults before 2026-12-15 (tl.exp,
 # 4 warps; the contended sweep that replaced them is to be confirmed on an idle card) and exp2 at 4 warps
 FWD_VARIANTS = {"ours": {}, "ours_until_2026_12_15": {"exp2": False, "num_warps": 4}, "ours_w4": {"num_warps": 4}}
 
 
 SWEEP = {"block_d": (16, 32, 64, 128), "num_warps": (2, 4, 8), "exp2": (False, True)}
+
+
+def use_variant(opts: dict, bwd_default: dict, scan_default: dict) -> None:
+    """Set ssm_triton.BWD to bwd_default changed by a BWD_VARIANTS entry, and ssm_triton.SCAN to scan_default
+    changed by its "SCAN" entry."""
+    ssm_triton.BWD.update({**bwd_default, **{k: v for k, v in opts.items() if k != "SCAN"}})
+    ssm_triton.SCAN.update({**scan_default, **opts.get("SCAN", {})})
 
 
 def fwd_sweep(out: str | None) -> None:
@@ -315,7 +324,7 @@ def main() -> None:
     if not torch.cuda.is_available():
         raise SystemExit("benchmarks/ssm_scan.py measures GPU kernels: run it on a CUDA machine")
     if args.once:
-        ssm_triton.BWD.update(BWD_VARIANTS[args.bwd] if args.bwd else {})
+        use_variant(BWD_VARIANTS[args.bwd] if args.bwd else {}, dict(ssm_triton.BWD), dict(ssm_triton.SCAN))
         xg = inputs(*args.once, grad=True)
         for _ in range(3):
             selective_scan(*xg, check_finite=False).sum().backward()
@@ -326,6 +335,7 @@ def main() -> None:
     if args.bwd_sweep:
         return bwd_sweep(args.out)
     fwd_default, chunk_default, bwd_default = dict(ssm_triton.FWD), ssm_triton.CHUNK, dict(ssm_triton.BWD)
+    scan_default = dict(ssm_triton.SCAN)
     bw = bandwidth()
     try:
         er = exp_rate()
@@ -379,7 +389,7 @@ def main() -> None:
                                                          "unchecked fresh fwd+bwd")
                 g_ref = grads(selective_scan_ref, xg)
                 for v, opts in BWD_VARIANTS.items():
-                    ssm_triton.BWD.update({**bwd_default, **opts})
+                    use_variant(opts, bwd_default, scan_default)
                     try:
                         r[f"ours_{v}_grad_err"] = grad_err(fn, xg, g_ref)
                     except Exception as e:  # reported as NaN beside a NaN time, like a failed column
@@ -389,7 +399,7 @@ def main() -> None:
                         lambda f=fn, a=xg: f(*a, check_finite=False).sum().backward(), f"{v} fwd+bwd")
                     r[f"ours_{v}_unchecked_fresh_fwdbwd_ms"] = ms(
                         lambda f=fn, a=xg: fresh_step(f, a, check_finite=False), f"{v} fresh fwd+bwd")
-                ssm_triton.BWD.update(bwd_default)
+                use_variant({}, bwd_default, scan_default)
         result["shapes"].append(r)
         report()  # after every shape: a run cut short still leaves what it measured
 

@@ -44,13 +44,15 @@ CHUNK = 2
 # 2026-12-20) it spills at this block_d (456 B of stack); at block_d 16 it does not, and issues its loop in about
 # 222 us at (512,16,512,64) against about 245 us for the step-by-step walk here.
 # scan: the backward as associative scans over chunks of SCAN["chunk"] steps in registers (_bwd_scan): the forward
-# stores one state per chunk after the first (none at T <= chunk) where CHUNK 2 stores T / 2 (537 MB at
+# stores one state per chunk after the first (T / 4 - 1 at chunk 4) where CHUNK 2 stores T / 2 (537 MB at
 # (512,16,512,64), much of what the training forward's 232 us and the backward's 609 us move: Nsight Compute, H100,
-# 2026-12-22). Each program takes SCAN["channels"] channels, BLOCK_D = SCAN["block_d"] at a time. Off: compiled for
-# sm_90, Triton lays S across the 32 lanes of a warp, so both reductions over S take 5 shuffle levels per (t, d), and
-# the backward's issue floor is 894 us against the default's 268 (benchmarks/ssm_kernel_resources.py, 2026-12-24).
+# 2026-12-22). Each program takes SCAN["channels"] channels, BLOCK_D = SCAN["block_d"] at a time. Its options: the
+# fewest instructions per element without spills, compiled for sm_90 (chunk 4, block_d 4, 2 warps: 57 a step of
+# the sub-block loop per element, 220 registers; chunk 8 at block_d 4: 59, spilling 152 B); that backward's issue
+# floor is 457 us at (512,16,512,64), the default's 268 (benchmarks/ssm_kernel_resources.py, 2026-12-24). Off until
+# a GPU times it (benchmarks/ssm_scan.py's scan columns).
 BWD = {"block_d": None, "num_warps": 2, "partials": True, "exp2": True, "paired": False, "scan": False}
-SCAN = {"chunk": 16, "block_d": 2, "channels": 64, "num_warps": 4}
+SCAN = {"chunk": 4, "block_d": 4, "channels": 64, "num_warps": 2}
 POISON = False  # tests set this: outputs start as NaN, so any element a kernel fails to write shows up
 
 
@@ -300,77 +302,84 @@ def _bwd_scan(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, hck_ptr, dy_ptr
     offs_t = tl.arange(0, TC)
     offs_s = tl.arange(0, BLOCK_S)
     ms = offs_s < S
-    first = (offs_t == 0)[:, None, None]
+    first = (offs_t == 0)[None, :, None]
     nchunk = tl.cdiv(T, TC)
     for ci in range(0, nchunk):
         c = nchunk - 1 - ci
         t = c * TC + offs_t
         mt = t < T
         rows = n * T + t
-        mts = mt[:, None] & ms[None, :]
-        Bc = tl.load(B_ptr + rows[:, None] * S + offs_s[None, :], mask=mts, other=0.0).to(tl.float32)
-        Cc = tl.load(C_ptr + rows[:, None] * S + offs_s[None, :], mask=mts, other=0.0).to(tl.float32)
         dBc = tl.zeros((TC, BLOCK_S), dtype=tl.float32)
         dCc = tl.zeros((TC, BLOCK_S), dtype=tl.float32)
         mnext = (offs_t < TC - 1) & (t + 1 < T)  # the next step is in this chunk (its decay links g_t to g_{t+1})
+        # B_t, C_t of the chunk, the same for every channel: (BLOCK_D, TC, BLOCK_S) tiles loaded once per chunk
+        p3 = rows[None, :, None] * S + offs_s[None, None, :] + 0 * tl.arange(0, BLOCK_D)[:, None, None]
+        m3 = mt[None, :, None] & ms[None, None, :]
+        B3 = tl.load(B_ptr + p3, mask=m3, other=0.0).to(tl.float32)
+        C3 = tl.load(C_ptr + p3, mask=m3, other=0.0).to(tl.float32)
         for j in range(0, NSUB):
             offs_d = (blk * NSUB + j) * BLOCK_D + tl.arange(0, BLOCK_D)
             md = offs_d < Dm
             m2 = md[:, None] & ms[None, :]
-            mtd = mt[:, None] & md[None, :]
-            A = tl.load(A_ptr + offs_d[:, None] * S + offs_s[None, :], mask=m2, other=0.0).to(tl.float32)
-            A = A * 1.4426950408889634  # log2(e): exp(dt A) = exp2(dt (A log2 e))
-            td = rows[:, None] * Dm + offs_d[None, :]
-            x = tl.load(x_ptr + td, mask=mtd, other=0.0).to(tl.float32)
-            dt = tl.load(dt_ptr + td, mask=mtd, other=0.0).to(tl.float32)
-            dy = tl.load(dy_ptr + td, mask=mtd, other=0.0).to(tl.float32)
-            dtn = tl.load(dt_ptr + td + Dm, mask=mnext[:, None] & md[None, :], other=0.0).to(tl.float32)
+            mdt = md[:, None] & mt[None, :]
+            # (BLOCK_D, TC, BLOCK_S) tiles, loaded as such so that their layout (S in 4-wide vectors over the lanes,
+            # D over the lanes left and the warps, T within each thread) is that of every tile below
+            A3 = tl.load(A_ptr + offs_d[:, None, None] * S + offs_s[None, None, :] + 0 * offs_t[None, :, None],
+                         mask=m2[:, None, :], other=0.0).to(tl.float32)
+            A3 = A3 * 1.4426950408889634  # log2(e): exp(dt A) = exp2(dt (A log2 e))
+            td = rows[None, :] * Dm + offs_d[:, None]  # (BLOCK_D, TC)
+            x = tl.load(x_ptr + td, mask=mdt, other=0.0).to(tl.float32)
+            dt = tl.load(dt_ptr + td, mask=mdt, other=0.0).to(tl.float32)
+            dy = tl.load(dy_ptr + td, mask=mdt, other=0.0).to(tl.float32)
+            dtn = tl.load(dt_ptr + td + Dm, mask=md[:, None] & mnext[None, :], other=0.0).to(tl.float32)
             u = dt * x
             hoff = n * Dm * S + offs_d[:, None] * S + offs_s[None, :]
             # every state of the chunk: h_t = P_t + Q_t h_start
-            a = tl.exp2(dt[:, :, None] * A[None, :, :])
-            b = u[:, :, None] * Bc[:, None, :]
-            q, p = tl.associative_scan((a, b), 0, _compose)
-            hs = tl.zeros((BLOCK_D, BLOCK_S), dtype=tl.float32)
-            if c > 0:
-                hs = tl.load(hck_ptr + (n * NCK + c - 1) * Dm * S + offs_d[:, None] * S + offs_s[None, :], mask=m2,
-                             other=0.0)
-            elif HAS_H0:
-                hs = tl.load(h0_ptr + hoff, mask=m2, other=0.0).to(tl.float32)
-            h = p + q * hs[None, :, :]
+            a = tl.exp2(dt[:, :, None] * A3)
+            b = u[:, :, None] * B3
+            q, p = tl.associative_scan((a, b), 1, _compose)
+            # (masked loads, not branches: a branch here has the compiler copy the rest of the loop body per path)
+            hs = tl.load(hck_ptr + (n * NCK + c - 1) * Dm * S + offs_d[:, None] * S + offs_s[None, :],
+                         mask=m2 & (c > 0), other=0.0)
+            if HAS_H0:
+                hs += tl.load(h0_ptr + hoff, mask=m2 & (c == 0), other=0.0).to(tl.float32)
+            h = p + q * hs[:, None, :]
             # every adjoint of the chunk: g_t = P'_t + Q'_t g_in, g_in from the chunks after (dhlast after the last)
-            an = tl.exp2(dtn[:, :, None] * A[None, :, :])  # 1 where there is no next step in the chunk
-            e = dy[:, :, None] * Cc[:, None, :]
-            qr, pr = tl.associative_scan((an, e), 0, _compose, reverse=True)
-            gin = tl.zeros((BLOCK_D, BLOCK_S), dtype=tl.float32)
-            if c < nchunk - 1:
-                gin = tl.load(dh_ptr + hoff, mask=m2, other=0.0)
-            elif HAS_DHLAST:
-                gin = tl.load(dhlast_ptr + hoff, mask=m2, other=0.0)
-            g = pr + qr * gin[None, :, :]
-            gB = tl.sum(g * Bc[:, None, :], axis=2)
+            an = tl.exp2(dtn[:, :, None] * A3)  # 1 where there is no next step in the chunk
+            e = dy[:, :, None] * C3
+            # a reverse scan as a forward one between two flips: Triton 3.6 lowers reverse=True with warp shuffles
+            # (320 per step of the sub-block loop at 4 x 4 x 64) where T lies within each thread; these flips move
+            # registers only
+            qr, pr = tl.associative_scan((tl.flip(an, 1), tl.flip(e, 1)), 1, _compose)
+            qr, pr = tl.flip(qr, 1), tl.flip(pr, 1)
+            gin = tl.load(dh_ptr + hoff, mask=m2 & (c < nchunk - 1), other=0.0)
+            if HAS_DHLAST:
+                gin += tl.load(dhlast_ptr + hoff, mask=m2 & (c == nchunk - 1), other=0.0)
+            g = pr + qr * gin[:, None, :]
+            gB = tl.sum(g * B3, axis=2)
             dx = dt * gB
             if HAS_D:
                 Dv = tl.load(D_ptr + offs_d, mask=md, other=0.0).to(tl.float32)
-                dx += Dv[None, :] * dy
-            tl.store(dx_ptr + td, dx, mask=mtd)
+                dx += Dv[:, None] * dy
+            tl.store(dx_ptr + td, dx, mask=mdt)
             gdA = g * (h - b)  # g_t a_t h_{t-1}
-            tl.store(ddt_ptr + td, tl.sum(gdA * A[None, :, :], axis=2) * 0.6931471805599453 + x * gB, mask=mtd)
-            dA_c = tl.sum(gdA * dt[:, :, None], axis=0)
-            dD_c = tl.sum(dy * x, axis=0)
-            if ci > 0:  # later chunks' sums, this program's own partial slice
-                dA_c += tl.load(dA_ptr + hoff, mask=m2, other=0.0)
-                if HAS_D:
-                    dD_c += tl.load(dD_ptr + n * Dm + offs_d, mask=md, other=0.0)
+            tl.store(ddt_ptr + td, tl.sum(gdA * A3, axis=2) * 0.6931471805599453 + x * gB, mask=mdt)
+            dA_c = tl.sum(gdA * dt[:, :, None], axis=1)
+            dD_c = tl.sum(dy * x, axis=1)
+            # plus the later chunks' sums, in this program's own partial slice
+            dA_c += tl.load(dA_ptr + hoff, mask=m2 & (ci > 0), other=0.0)
+            if HAS_D:
+                dD_c += tl.load(dD_ptr + n * Dm + offs_d, mask=md & (ci > 0), other=0.0)
             tl.store(dA_ptr + hoff, dA_c, mask=m2)
             if HAS_D:
                 tl.store(dD_ptr + n * Dm + offs_d, dD_c, mask=md)
-            dBc += tl.sum(g * u[:, :, None], axis=1)
-            dCc += tl.sum(h * dy[:, :, None], axis=1)
+            dBc += tl.sum(g * u[:, :, None], axis=0)
+            dCc += tl.sum(h * dy[:, :, None], axis=0)
             if CARRY:  # dL/dh at the step before this chunk: a_first g_first
-                tl.store(dh_ptr + hoff, tl.sum(tl.where(first, a * g, 0.0), axis=0), mask=m2)
+                tl.store(dh_ptr + hoff, tl.sum(tl.where(first, a * g, 0.0), axis=1), mask=m2)
         tl.debug_barrier()  # the carries and dA, dD partials this chunk wrote are read, by other threads, next chunk
         pc = (rows[:, None] * nblk + blk) * S + offs_s[None, :]
+        mts = mt[:, None] & ms[None, :]
         tl.store(dB_ptr + pc, dBc, mask=mts)
         tl.store(dC_ptr + pc, dCc, mask=mts)
 

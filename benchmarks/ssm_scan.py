@@ -93,6 +93,8 @@ SWEEP = {"block_d": (16, 32, 64, 128), "num_warps": (2, 4, 8), "exp2": (False, T
 def use_variant(opts: dict, bwd_default: dict, scan_default: dict) -> None:
     """Set ssm_triton.BWD to bwd_default changed by a BWD_VARIANTS entry, and ssm_triton.SCAN to scan_default
     changed by its "SCAN" entry."""
+    from hclsm.kernels import ssm_triton
+
     ssm_triton.BWD.update({**bwd_default, **{k: v for k, v in opts.items() if k != "SCAN"}})
     ssm_triton.SCAN.update({**scan_default, **opts.get("SCAN", {})})
 

@@ -77,11 +77,12 @@ BWD_CHUNKS = (4, 8)  # beside the default ssm_triton.CHUNK (2 since 2026-12-17)
 # with their states in registers, the forward storing T / 4 states; at (512,16,512,64) on an H200 it took
 # 1.14-1.74 ms forward + backward against the default's 1.05-1.19 in the same runs (benchmarks/NOTES.md, session 34).
 # scan (session 36): the backward as two associative scans over chunks of steps held in registers, one state stored per
-# chunk (ssm_triton._bwd_scan), at ssm_triton.SCAN's options and (scan_c8) over chunks of 8 steps, one channel block
-# of 2 at a time, 1 warp ("SCAN": changes to ssm_triton.SCAN); benchmarks/ssm_kernel_resources.py puts the first's
-# issue floor at 1.7x the default's.
+# chunk (ssm_triton._bwd_scan), at ssm_triton.SCAN's options, at 4 channels a block and 2 warps (scan_bd4) and over
+# chunks of 8 steps (scan_c8) ("SCAN": changes to ssm_triton.SCAN); benchmarks/ssm_kernel_resources.py puts the first's
+# issue floor at 1.5x the default's.
 BWD_VARIANTS = {"paired": {"paired": True}, "paired_bd16": {"paired": True, "block_d": 16}, "bd16": {"block_d": 16},
-                "scan": {"scan": True}, "scan_c8": {"scan": True, "SCAN": {"chunk": 8, "block_d": 2, "num_warps": 1}}}
+                "scan": {"scan": True}, "scan_bd4": {"scan": True, "SCAN": {"block_d": 4, "num_warps": 2}},
+                "scan_c8": {"scan": True, "SCAN": {"chunk": 8}}}
 # forward launch options beside the defaults (changes to ssm_triton.FWD): the defaults before 2026-12-15 (tl.exp,
 # 4 warps; the contended sweep that replaced them is to be confirmed on an idle card) and exp2 at 4 warps
 FWD_VARIANTS = {"ours": {}, "ours_until_2026_12_15": {"exp2": False, "num_warps": 4}, "ours_w4": {"num_warps": 4}}

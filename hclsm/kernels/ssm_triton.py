@@ -47,12 +47,12 @@ CHUNK = 2
 # stores one state per chunk after the first (T / 4 - 1 at chunk 4) where CHUNK 2 stores T / 2 (537 MB at
 # (512,16,512,64), much of what the training forward's 232 us and the backward's 609 us move: Nsight Compute, H100,
 # 2026-12-22). Each program takes SCAN["channels"] channels, BLOCK_D = SCAN["block_d"] at a time. Its options: the
-# fewest instructions per element without spills, compiled for sm_90 (chunk 4, block_d 4, 2 warps: 57 a step of
-# the sub-block loop per element, 220 registers; chunk 8 at block_d 4: 59, spilling 152 B); that backward's issue
-# floor is 457 us at (512,16,512,64), the default's 268 (benchmarks/ssm_kernel_resources.py, 2026-12-24). Off until
-# a GPU times it (benchmarks/ssm_scan.py's scan columns).
+# fewest instructions per element without spills, compiled for sm_90 (chunk 4, block_d 2, 1 warp: 50 a step of the
+# sub-block loop per element, 224 registers; block_d 4 at 2 warps: 56; chunk 8: 52, spilling 216 B); that backward's
+# issue floor is 398 us at (512,16,512,64), the default's 268 (benchmarks/ssm_kernel_resources.py, 2026-12-24).
+# Off until a GPU times it (benchmarks/ssm_scan.py's scan columns).
 BWD = {"block_d": None, "num_warps": 2, "partials": True, "exp2": True, "paired": False, "scan": False}
-SCAN = {"chunk": 4, "block_d": 4, "channels": 64, "num_warps": 2}
+SCAN = {"chunk": 4, "block_d": 2, "channels": 64, "num_warps": 1}
 POISON = False  # tests set this: outputs start as NaN, so any element a kernel fails to write shows up
 
 
@@ -309,8 +309,8 @@ def _bwd_scan(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, hck_ptr, dy_ptr
         t = c * TC + offs_t
         mt = t < T
         rows = n * T + t
-        dBc = tl.zeros((TC, BLOCK_S), dtype=tl.float32)
-        dCc = tl.zeros((TC, BLOCK_S), dtype=tl.float32)
+        dB3 = tl.zeros((BLOCK_D, TC, BLOCK_S), dtype=tl.float32)  # summed over the channels after the sub-blocks:
+        dC3 = tl.zeros((BLOCK_D, TC, BLOCK_S), dtype=tl.float32)  # one reduction across lanes and warps a chunk
         mnext = (offs_t < TC - 1) & (t + 1 < T)  # the next step is in this chunk (its decay links g_t to g_{t+1})
         # B_t, C_t of the chunk, the same for every channel: (BLOCK_D, TC, BLOCK_S) tiles loaded once per chunk
         p3 = rows[None, :, None] * S + offs_s[None, None, :] + 0 * tl.arange(0, BLOCK_D)[:, None, None]
@@ -373,15 +373,15 @@ def _bwd_scan(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, hck_ptr, dy_ptr
             tl.store(dA_ptr + hoff, dA_c, mask=m2)
             if HAS_D:
                 tl.store(dD_ptr + n * Dm + offs_d, dD_c, mask=md)
-            dBc += tl.sum(g * u[:, :, None], axis=0)
-            dCc += tl.sum(h * dy[:, :, None], axis=0)
+            dB3 += g * u[:, :, None]
+            dC3 += h * dy[:, :, None]
             if CARRY:  # dL/dh at the step before this chunk: a_first g_first
                 tl.store(dh_ptr + hoff, tl.sum(tl.where(first, a * g, 0.0), axis=1), mask=m2)
         tl.debug_barrier()  # the carries and dA, dD partials this chunk wrote are read, by other threads, next chunk
         pc = (rows[:, None] * nblk + blk) * S + offs_s[None, :]
         mts = mt[:, None] & ms[None, :]
-        tl.store(dB_ptr + pc, dBc, mask=mts)
-        tl.store(dC_ptr + pc, dCc, mask=mts)
+        tl.store(dB_ptr + pc, tl.sum(dB3, axis=0), mask=mts)
+        tl.store(dC_ptr + pc, tl.sum(dC3, axis=0), mask=mts)
 
 
 @triton.jit

@@ -8,6 +8,10 @@ states in HBM). Gradients that sum over channels (dB, dC) or over tracks (dA, dD
 as per-program partials that PyTorch sums afterwards (BWD["partials"], the default: no two programs
 write one address) or combined with atomic adds into fp32 buffers.
 
+`_bwd_scan` (BWD["scan"], off) is a second backward: per chunk of SCAN["chunk"] steps, two associative scans over
+(D, T, S) register tiles give every state and every adjoint of the chunk at once, so the forward stores one state
+per chunk after the first instead of one per CHUNK steps.
+
 `_update` is one recurrent step (imagination and planning call it once per imagined step).
 
 Tested against the reference on CPU through Triton's interpreter (TRITON_INTERPRET=1).
@@ -50,6 +54,10 @@ CHUNK = 2
 # fewest instructions per element without spills, compiled for sm_90 (chunk 4, block_d 2, 1 warp: 50 a step of the
 # sub-block loop per element, 224 registers; block_d 4 at 2 warps: 56; chunk 8: 52, spilling 216 B); that backward's
 # issue floor is 398 us at (512,16,512,64), the default's 268 (benchmarks/ssm_kernel_resources.py, 2026-12-24).
+# Session 32's time-parallel kernels (TPAR, removed at 3.0x the default's time, H100) scanned whole (T, D, S) tiles:
+# Triton put S across the 32 lanes (5 shuffle levels in each reduction over S) and lowered the reverse scan with warp
+# shuffles; compiled that way this backward's floor was 894 us. (D, T, S) tiles loaded as such keep T within each
+# thread and S over 16 lanes in 4-wide vectors, and flips turn the reverse scan into a forward one.
 # Off until a GPU times it (benchmarks/ssm_scan.py's scan columns).
 BWD = {"block_d": None, "num_warps": 2, "partials": True, "exp2": True, "paired": False, "scan": False}
 SCAN = {"chunk": 4, "block_d": 2, "channels": 64, "num_warps": 1}

@@ -15,8 +15,9 @@ are multiples of 16 marked as such). Per kernel it reports, from `cuobjdump -res
   holds its recompute loop once, which runs CHUNK - 1 times every CHUNK steps; the paired backward's loop walks
   chunks of 2 steps) and the issue floor: body x trips x the launch's warps / (4 schedulers x --sms x --ghz), the
   time the warp schedulers need to issue the loop at one instruction per clock each, stalls not counted (for a
-  kernel without a loop: all of its instructions once). Against a measured time it says whether a kernel is short
-  of issue slots or stalled (benchmarks/ssm_scan.py times them on a GPU).
+  kernel without a loop: all of its instructions once; for the scan backward, whose loop over chunks holds a loop
+  over NSUB channel sub-blocks: (outer body - inner body + inner body x NSUB) x chunks). Against a measured time it
+  says whether a kernel is short of issue slots or stalled (benchmarks/ssm_scan.py times them on a GPU).
 
 Why: GPU time is scarce here, and registers, spills and barriers explain much of a kernel's speed before it runs.
 --sweep adds the channel-block x warp options of benchmarks/ssm_scan.py's launch sweeps. Writes
@@ -48,16 +49,27 @@ SASS_CLASSES = {"MUFU": r"MUFU\.", "SHFL": r"SHFL\.", "FP32 arith": r"\b(FFMA|FM
                 "STG": r"\bSTG\.", "LDL/STL (spills)": r"\b(LDL|STL)\b", "BAR.SYNC": r"\bBAR\.SYNC"}
 
 
+def loops(sass: str) -> list[tuple[int, int]]:
+    """(first, last) instruction index of every loop of a SASS listing (the span of each backward branch), longest
+    first."""
+    spans = []
+    for m in re.finditer(r"/\*([0-9a-f]{4,})\*/\s+(?:@!?U?P\w+\s+)?BRA(?:\.\w+)*\s+(?:`\(\.L_x_\d+\)|0x([0-9a-f]+))", sass):
+        if m.group(2) is not None and int(m.group(2), 16) < int(m.group(1), 16):
+            spans.append((int(m.group(2), 16) // 16, int(m.group(1), 16) // 16))  # sm_90 instructions are 16 bytes
+    return sorted(spans, key=lambda s: s[0] - s[1])
+
+
 def loop_body(sass: str) -> int:
     """Instructions in the outermost loop of a SASS listing: the span of its longest backward branch (0: no loop)."""
-    body = 0
-    for m in re.finditer(r"/\*([0-9a-f]{4,})\*/\s+(?:@!?U?P\w+\s+)?BRA(?:\.\w+)*\s+(?:`\(\.L_x_\d+\)|0x([0-9a-f]+))", sass):
-        if m.group(2) is None:
-            continue
-        at, to = int(m.group(1), 16), int(m.group(2), 16)
-        if to < at:
-            body = max(body, (at - to) // 16 + 1)  # sm_90 instructions are 16 bytes
-    return body
+    spans = loops(sass)
+    return spans[0][1] - spans[0][0] + 1 if spans else 0
+
+
+def inner_loop_body(sass: str) -> int:
+    """Instructions in the longest loop nested inside the outermost one (0: none)."""
+    spans = loops(sass)
+    inner = [b - a + 1 for a, b in spans[1:] if spans[0][0] <= a and b <= spans[0][1]]
+    return max(inner, default=0)
 
 
 def compile_kernel(fn, sizes: dict[str, int], launch: dict, arch: int = 90) -> dict:
@@ -88,6 +100,7 @@ def compile_kernel(fn, sizes: dict[str, int], launch: dict, arch: int = 90) -> d
     return {"num_warps": warps, "registers": int(m.group(1)), "stack_bytes": int(m.group(2)),
             "shared_bytes": int(m.group(3)), "layout_conversions": k.asm["ttgir"].count("ttg.convert_layout"),
             **{c: len(re.findall(p, sass)) for c, p in SASS_CLASSES.items()}, "loop_body": loop_body(sass),
+            "inner_loop_body": inner_loop_body(sass),
             "instructions": len(re.findall(r"/\*[0-9a-f]{4,}\*/\s+\S", sass))}
 
 
@@ -100,9 +113,11 @@ def issue_floor_us(row: dict, shape, sms: int, ghz: float, launch: dict) -> floa
     if not row["loop_body"]:
         return row["instructions"] * warps / (4 * sms * ghz * 1e3)
     trips = triton.cdiv(T, 2) if launch.get("PAIRED") else T
-    if "NSUB" in launch:  # the scan backward: one trip per chunk and channel sub-block (row["block_d"]: its BLOCK_D)
-        trips = triton.cdiv(T, launch["TC"]) * launch["NSUB"]
+    if "NSUB" in launch:  # the scan backward: its loop over chunks runs the inner one over NSUB channel sub-blocks
+        inner = row["inner_loop_body"]
         warps = n * triton.cdiv(D, row["block_d"] * launch["NSUB"]) * row["num_warps"]
+        return (row["loop_body"] - inner + inner * launch["NSUB"]) * triton.cdiv(T, launch["TC"]) * warps / (
+            4 * sms * ghz * 1e3)
     return row["loop_body"] * trips * warps / (4 * sms * ghz * 1e3)
 
 
@@ -163,7 +178,7 @@ def main() -> None:
         print(f"{name}: {r['registers']} registers, {r['stack_bytes']} B stack, issue floor {row['issue_floor_us']} us",
               flush=True)
     cols = ["block_d", "num_warps", "registers", "stack_bytes", "layout_conversions", *SASS_CLASSES, "loop_body",
-            "instructions", "issue_floor_us"]
+            "inner_loop_body", "instructions", "issue_floor_us"]
     md = [f"SSM scan kernels compiled for sm_{args.arch} at (tracks, T, D, S) = {args.shape} "
           f"(`python benchmarks/ssm_kernel_resources.py`; static counts of the compiled code; issue floor at "
           f"{args.sms} SMs x {args.ghz} GHz)", "",

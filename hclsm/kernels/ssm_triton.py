@@ -51,9 +51,10 @@ CHUNK = 2
 # stores one state per chunk after the first (T / 4 - 1 at chunk 4) where CHUNK 2 stores T / 2 (537 MB at
 # (512,16,512,64), much of what the training forward's 232 us and the backward's 609 us move: Nsight Compute, H100,
 # 2026-12-22). Each program takes SCAN["channels"] channels, BLOCK_D = SCAN["block_d"] at a time. Its options: the
-# fewest instructions per element without spills, compiled for sm_90 (chunk 4, block_d 2, 1 warp: 50 a step of the
-# sub-block loop per element, 224 registers; block_d 4 at 2 warps: 56; chunk 8: 52, spilling 216 B); that backward's
-# issue floor is 398 us at (512,16,512,64), the default's 268 (benchmarks/ssm_kernel_resources.py, 2026-12-24).
+# fewest instructions per element without spills, compiled for sm_90 (chunk 4, block_d 2, 1 warp: 35 per element in
+# the loop over sub-blocks, 224 registers; block_d 4 at 2 warps: 35, with more outside it; chunk 8: 37, spilling
+# 216 B); that backward's issue floor is 286 us at (512,16,512,64), the default's 268, which runs at 609
+# (benchmarks/ssm_kernel_resources.py, 2026-12-24; Nsight Compute, H100, 2026-12-22).
 # Session 32's time-parallel kernels (TPAR, removed at 3.0x the default's time, H100) scanned whole (T, D, S) tiles:
 # Triton put S across the 32 lanes (5 shuffle levels in each reduction over S) and lowered the reverse scan with warp
 # shuffles; compiled that way this backward's floor was 894 us. (D, T, S) tiles loaded as such keep T within each

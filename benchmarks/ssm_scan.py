@@ -79,7 +79,7 @@ BWD_CHUNKS = (4, 8)  # beside the default ssm_triton.CHUNK (2 since 2026-12-17)
 # scan (session 36): the backward as two associative scans over chunks of steps held in registers, one state stored per
 # chunk (ssm_triton._bwd_scan), at ssm_triton.SCAN's options, at 4 channels a block and 2 warps (scan_bd4) and over
 # chunks of 8 steps (scan_c8) ("SCAN": changes to ssm_triton.SCAN); benchmarks/ssm_kernel_resources.py puts the first's
-# issue floor at 1.07x the default's (286 against 268 us).
+# issue floor at 1.07x the default's (286 against 268 us); on an H200 (2026-12-24) all three ran within 5% of the default.
 BWD_VARIANTS = {"paired": {"paired": True}, "paired_bd16": {"paired": True, "block_d": 16}, "bd16": {"block_d": 16},
                 "scan": {"scan": True}, "scan_bd4": {"scan": True, "SCAN": {"block_d": 4, "num_warps": 2}},
                 "scan_c8": {"scan": True, "SCAN": {"chunk": 8}}}

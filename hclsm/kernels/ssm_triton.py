@@ -59,7 +59,9 @@ CHUNK = 2
 # Triton put S across the 32 lanes (5 shuffle levels in each reduction over S) and lowered the reverse scan with warp
 # shuffles; compiled that way this backward's floor was 894 us. (D, T, S) tiles loaded as such keep T within each
 # thread and S over 16 lanes in 4-wide vectors, and flips turn the reverse scan into a forward one.
-# Off until a GPU times it (benchmarks/ssm_scan.py's scan columns).
+# Off: no faster. On an H200 (2026-12-24), forward + backward at (512,16,512,64) with fresh gradients took 1.246 ms
+# against the default's 1.229 (benchmarks/ssm_scan.py's scan columns; its forward stores 3 states where the default
+# stores 8, 201 against 537 MB there, so the stored-state traffic, as session 34 found, is not what bounds the time).
 BWD = {"block_d": None, "num_warps": 2, "partials": True, "exp2": True, "paired": False, "scan": False}
 SCAN = {"chunk": 4, "block_d": 2, "channels": 64, "num_warps": 1}
 POISON = False  # tests set this: outputs start as NaN, so any element a kernel fails to write shows up

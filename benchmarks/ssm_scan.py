@@ -91,6 +91,40 @@ FWD_VARIANTS = {"ours": {}, "ours_until_2026_12_15": {"exp2": False, "num_warps"
 SWEEP = {"block_d": (16, 32, 64, 128), "num_warps": (2, 4, 8), "exp2": (False, True)}
 
 
+def profile_breakdown(shape, out: str | None) -> None:
+    """--profile: the GPU time of one forward + backward with fresh gradients (``fresh_step``, no dt check) split by
+    kernel (torch.profiler, 10 rounds after 3 untimed), for the default backward and each variant left in
+    BWD_VARIANTS; writes ssm_scan_profile.{json,md}. Says where the time beyond the two scan kernels goes (the
+    partial sums, the loss's sum, the gradient buffers)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    from hclsm.kernels import ssm_triton
+
+    bwd_default, scan_default = dict(ssm_triton.BWD), dict(ssm_triton.SCAN)
+    xg = inputs(*shape, grad=True)
+    result, md = {"shape": list(shape), "variants": {}}, []
+    for name, opts in {"default": {}, **BWD_VARIANTS}.items():
+        use_variant(opts, bwd_default, scan_default)
+        for _ in range(3):  # compile and warm up outside the profile
+            fresh_step(selective_scan, xg, check_finite=False)
+        torch.cuda.synchronize()
+        with profile(activities=[ProfilerActivity.CUDA]) as prof:
+            for _ in range(10):
+                fresh_step(selective_scan, xg, check_finite=False)
+            torch.cuda.synchronize()
+        # the kernels' own rows (the operators' rows hold their kernels' time again)
+        kernels = [e for e in prof.key_averages() if e.device_type == torch.autograd.DeviceType.CUDA]
+        rows = sorted(((e.key, e.device_time_total / 10 / 1e3, e.count // 10) for e in kernels), key=lambda r: -r[1])
+        result["variants"][name] = [{"kernel": k, "ms_per_round": t, "calls_per_round": c} for k, t, c in rows]
+        md += [f"### {name}: {sum(t for _, t, _ in rows):.3f} ms of kernels per round", "",
+               "| kernel | ms per round | calls per round |", "|---|---|---|"]
+        md += [f"| `{k[:80]}` | {t:.4f} | {c} |" for k, t, c in rows[:12]] + [""]
+    use_variant({}, bwd_default, scan_default)
+    write_result("ssm_scan_profile", result, "\n".join([f"GPU time of forward + backward at {tuple(shape)} by "
+                                                         "kernel (torch.profiler, fresh gradients, no dt check)",
+                                                         "", *md]), out)
+
+
 def use_variant(opts: dict, bwd_default: dict, scan_default: dict) -> None:
     """Set ssm_triton.BWD to bwd_default changed by a BWD_VARIANTS entry, and ssm_triton.SCAN to scan_default
     changed by its "SCAN" entry."""
@@ -309,6 +343,9 @@ def main() -> None:
     p.add_argument("--once", type=shape_arg, default=None, metavar="TRACKS,T,D,S",
                    help="only run forward + backward 3 times at this shape, untimed: a target for a profiler "
                         "(ncu --launch-skip 2 --launch-count 2 -k regex:'^_(fwd|bwd)$' catches the second round)")
+    p.add_argument("--profile", action="store_true",
+                   help="only split one forward + backward's GPU time by kernel (torch.profiler) at the first --shape "
+                        "(default 512,16,512,64), for the default backward and the --bwd variants")
     p.add_argument("--shape", type=shape_arg, action="append", default=None, metavar="TRACKS,T,D,S",
                    help="time only this scan shape (repeatable; default: all of SHAPES, then the one-step shapes, "
                         "which a --shape run leaves out)")
@@ -333,6 +370,8 @@ def main() -> None:
             selective_scan(*xg, check_finite=False).sum().backward()
         torch.cuda.synchronize()
         return None
+    if args.profile:
+        return profile_breakdown(args.shape[0] if args.shape else (512, 16, 512, 64), args.out)
     if args.fwd_sweep:
         return fwd_sweep(args.out)
     if args.bwd_sweep:

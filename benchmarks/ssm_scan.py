@@ -1,6 +1,7 @@
 """Selective-scan speed on one GPU: sequential loop, its torch.compile, our Triton kernel, the memory floor.
 
     python benchmarks/ssm_scan.py [--no-compile | --fwd-sweep | --bwd-sweep] [--mamba-src DIR] [--out benchmarks/results]
+    python benchmarks/ssm_scan.py --profile [--shape 512,16,512,64] [--bwd scan]   # one fwd+bwd's time by kernel
 
 In one run on one card: device copy bandwidth; then for (tracks, T, D, S) in SHAPES, forward and
 forward+backward times (triton.testing.do_bench, median ms) of `selective_scan_ref` (the loop),

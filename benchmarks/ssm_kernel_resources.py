@@ -141,7 +141,7 @@ def configs(shape, sweep: bool) -> list[tuple[str, object, dict, dict]]:
     # first; the backward's loop is over channel sub-blocks, inside the loop over chunks
     tc = ssm_triton.SCAN["chunk"]
     _, scan_fwd = ssm_triton.fwd_launch(D, S, tc, True, False, False, skip_first=True)
-    _, scan_bwd = ssm_triton.bwd_scan_launch(D, S, T, True, False, False)
+    _, scan_bwd = ssm_triton.bwd_scan_launch(D, S, T, tc, True, False, False)
     scan_sizes = fsize | {"NCK": max(1, triton.cdiv(T, tc) - 1)}
     out[3:3] = [(f"forward, training for the scan backward (chunk {tc})", ssm_triton._fwd, scan_sizes, scan_fwd),
                 (f"backward, scan (chunk {tc}, block_d {scan_bwd['BLOCK_D']})", ssm_triton._bwd_scan, scan_sizes,

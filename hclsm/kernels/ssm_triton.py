@@ -299,14 +299,14 @@ def _bwd_scan(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, hck_ptr, dy_ptr
     """The backward as two associative scans over chunks of TC steps held in registers (BWD["scan"]).
 
     Per chunk (last first) and channel sub-block (BLOCK_D channels, NSUB of them per program): the decays
-    a_t = exp(dt_t A) and inputs b_t = dt_t x_t B_t as (TC, BLOCK_D, BLOCK_S) tiles; one forward scan gives every
-    state h_t of the chunk from its start state; one reverse scan gives every adjoint g_t = dL/dh_t, whose
-    recurrence g_t = dy_t C_t + a_{t+1} g_{t+1} reads the next step's decay (dt loaded one row on). No state of any
-    step is stored in HBM: the forward stores one state every TC steps (none at all when T <= TC and there is no
-    h0), and the terms a_t h_{t-1} that dA and ddt need are h_t - b_t. dB, dC sum over the program's channels in
-    registers: partials (tracks, T, programs, S); dA, dD partials per track, as the step-by-step backward's.
-    CARRY: the adjoint leaving a chunk, dL/dh at the step before it, goes through dh_ptr ((tracks, D, S): dh0
-    when HAS_H0), written after a chunk and read before the one before it."""
+    a_t = exp(dt_t A) and inputs b_t = dt_t x_t B_t as (BLOCK_D, TC, BLOCK_S) tiles; one scan gives every state h_t
+    of the chunk from its start state, a second (reversed by flips) every adjoint g_t = dL/dh_t, whose recurrence
+    g_t = dy_t C_t + a_{t+1} g_{t+1} reads the next step's decay (dt loaded one row on). The forward stores the start
+    state of every chunk but the first (none when T <= TC; the first starts from h0 or zero), and the terms
+    a_t h_{t-1} that dA and ddt need are h_t - b_t. dB, dC sum over the program's channels in registers: partials
+    (tracks, T, programs, S); dA, dD partials per track, as the step-by-step backward's. CARRY: the adjoint leaving
+    a chunk, dL/dh at the step before it, goes through dh_ptr ((tracks, D, S): dh0 when HAS_H0), written after a
+    chunk and read before the one before it."""
     n = tl.program_id(0)
     blk = tl.program_id(1)
     nblk = tl.num_programs(1)
@@ -479,22 +479,23 @@ def _backward(x, dt, A, B, C, D, hck, dy, dhlast, chunk: int, has_h0: bool):
             dD.to(D.dtype) if D is not None else None, dh0)
 
 
-def bwd_scan_launch(Dm: int, S: int, T: int, has_d: bool, has_dhlast: bool, has_h0: bool) -> tuple[int, dict]:
-    """The scan backward's channels per program and its launch options under SCAN, for D = Dm, S and T steps;
-    `_backward_scan` launches with them and benchmarks/ssm_kernel_resources.py compiles them."""
+def bwd_scan_launch(Dm: int, S: int, T: int, chunk: int, has_d: bool, has_dhlast: bool,
+                    has_h0: bool) -> tuple[int, dict]:
+    """The scan backward's channels per program and its launch options under SCAN, for D = Dm, S, T steps and the
+    chunk length the forward stored its states at; `_backward_scan` launches with them and
+    benchmarks/ssm_kernel_resources.py compiles them."""
     bd = min(SCAN["block_d"], triton.next_power_of_2(Dm))
     per_program = max(bd, min(SCAN["channels"], triton.cdiv(Dm, bd) * bd) // bd * bd)
-    return per_program, dict(HAS_D=has_d, HAS_DHLAST=has_dhlast, HAS_H0=has_h0,
-                             CARRY=has_h0 or T > SCAN["chunk"], TC=SCAN["chunk"], NSUB=per_program // bd,
-                             BLOCK_D=bd, BLOCK_S=triton.next_power_of_2(S), num_warps=SCAN["num_warps"])
+    return per_program, dict(HAS_D=has_d, HAS_DHLAST=has_dhlast, HAS_H0=has_h0, CARRY=has_h0 or T > chunk,
+                             TC=chunk, NSUB=per_program // bd, BLOCK_D=bd, BLOCK_S=triton.next_power_of_2(S),
+                             num_warps=SCAN["num_warps"])
 
 
 def _backward_scan(x, dt, A, B, C, D, h0, hck, dy, dhlast, chunk: int):
     """Launch the scan backward (`_bwd_scan`) -> the gradients of (x, dt, A, B, C, D, h0), None where the input was."""
     n, T, Dm = x.shape
     S = A.shape[1]
-    per_program, launch = bwd_scan_launch(Dm, S, T, D is not None, dhlast is not None, h0 is not None)
-    assert launch["TC"] == chunk, (launch["TC"], chunk)  # SCAN["chunk"] changed between forward and backward
+    per_program, launch = bwd_scan_launch(Dm, S, T, chunk, D is not None, dhlast is not None, h0 is not None)
     grid = (n, triton.cdiv(Dm, per_program))
     dx, ddt = _out(n, T, Dm, device=x.device), _out(n, T, Dm, device=x.device)
     dA, dD = _out(n, Dm, S, device=x.device), _out(n, Dm, device=x.device) if D is not None else None

@@ -25,7 +25,7 @@ import json
 import numpy as np
 import torch
 
-from hclsm.data.clips import draw, window_starts
+from hclsm.data.clips import PushTClips, draw, window_starts
 
 HORIZONS = (1, 5, 10, 25)  # plus 0: the probe on the last context frame's posterior (probe quality alone)
 
@@ -172,7 +172,6 @@ def evaluate(model, train, val, context: int = 3, starts: int = 100, probe_frame
 
 
 def main(argv=None) -> None:
-    from hclsm.data.clips import PushTClips
     from hclsm.training.checkpoint import load_model
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])

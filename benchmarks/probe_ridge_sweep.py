@@ -12,13 +12,16 @@ the validation posteriors (h = 0) and on the imagined states 1, 5, 10 and 25 ste
 from __future__ import annotations
 
 import argparse
-import json
+import sys
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from hclsm.eval.prediction import (
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import write_json  # noqa: E402
+
+from hclsm.eval.prediction import (  # noqa: E402
     HORIZONS,
     _context_features,
     _errors,
@@ -72,7 +75,7 @@ def main(argv=None) -> list[dict]:
         rows.append(row)
         print("  ".join(f"{k} {v:.4g}" for k, v in row.items()))
     if args.out:
-        Path(args.out).write_text(json.dumps({"args": vars(args), "rows": rows}, indent=1))
+        write_json(args.out, {"args": vars(args), "rows": rows})
     return rows
 
 

@@ -62,7 +62,8 @@ CHUNK = 2
 # Off: no faster. On an H200 (2026-12-24), forward + backward at (512,16,512,64) with fresh gradients took 1.246 ms
 # against the default's 1.229 (benchmarks/ssm_scan.py's scan columns; its forward stores 3 states where the default
 # stores 8, 201 against 537 MB there, so the stored-state traffic, as session 34 found, is not what bounds the time).
-BWD = {"block_d": None, "num_warps": 2, "partials": True, "exp2": True, "paired": False, "scan": False}
+BWD = {"block_d": None, "num_warps": 2, "partials": True, "exp2": True, "paired": False, "prefetch": False,
+       "scan": False}
 SCAN = {"chunk": 4, "block_d": 2, "channels": 64, "num_warps": 1}
 POISON = False  # tests set this: outputs start as NaN, so any element a kernel fails to write shows up
 
@@ -186,14 +187,22 @@ def _fwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, y_ptr, hlast_ptr, hc
 
 
 @triton.jit
-def _grad_step(g, dA_acc, dD_acc, hp, dAt, h, x, dt, Bt, row, A, Dv, C_ptr, dy_ptr, dx_ptr, ddt_ptr, dB_ptr, dC_ptr,
-               Dm, S, offs_d, md, offs_s, ms, blk, nblk, HAS_D: tl.constexpr, PARTIALS: tl.constexpr,
-               EXP2: tl.constexpr):
-    """One step t of the backward, given h_{t-1} (hp), exp(dt_t A) (dAt) and h_t (h) as (BLOCK_D, BLOCK_S) tiles and
-    dL/dh_t from the steps after t (g): writes dx_t, ddt_t and this program's dB_t, dC_t (partials or atomic adds),
-    adds to the dA and dD accumulators, and returns (dL/dh_{t-1}, dA_acc, dD_acc)."""
+def _readout_inputs_at(C_ptr, dy_ptr, row, Dm, S, offs_d, md, offs_s, ms):
+    """C_t (BLOCK_S,) and dL/dy_t (BLOCK_D,) of one (track, time) row, in fp32: what the backward's step t reads
+    beside _inputs_at's."""
     Ct = tl.load(C_ptr + row * S + offs_s, mask=ms, other=0.0).to(tl.float32)
     dy = tl.load(dy_ptr + row * Dm + offs_d, mask=md, other=0.0).to(tl.float32)
+    return Ct, dy
+
+
+@triton.jit
+def _grad_step(g, dA_acc, dD_acc, hp, dAt, h, x, dt, Bt, Ct, dy, row, A, Dv, dx_ptr, ddt_ptr, dB_ptr, dC_ptr,
+               Dm, S, offs_d, md, offs_s, ms, blk, nblk, HAS_D: tl.constexpr, PARTIALS: tl.constexpr,
+               EXP2: tl.constexpr):
+    """One step t of the backward, given h_{t-1} (hp), exp(dt_t A) (dAt) and h_t (h) as (BLOCK_D, BLOCK_S) tiles, the
+    step's inputs (x, dt, Bt, Ct, dy) and dL/dh_t from the steps after t (g): writes dx_t, ddt_t and this program's
+    dB_t, dC_t (partials or atomic adds), adds to the dA and dD accumulators, and returns (dL/dh_{t-1}, dA_acc,
+    dD_acc)."""
     g += dy[:, None] * Ct[None, :]  # dL/dh_t
     dCt = tl.sum(h * dy[:, None], axis=0)
     gB = tl.sum(g * Bt[None, :], axis=1)
@@ -219,12 +228,27 @@ def _grad_step(g, dA_acc, dD_acc, hp, dAt, h, x, dt, Bt, row, A, Dv, C_ptr, dy_p
 
 
 @triton.jit
+def _pair_loads(hck_ptr, x_ptr, dt_ptr, B_ptr, C_ptr, dy_ptr, n, c, T, Dm, S, NCK, offs_d, md, offs_s, ms, m2):
+    """What the paired walk's chunk c of track n reads: its start state (BLOCK_D, BLOCK_S), then x, dt, B, C, dy of
+    its first step and of its second (the last chunk of an odd T has no second step: its first step's row is read
+    twice, and the walk skips that step)."""
+    hs = tl.load(hck_ptr + (n * NCK + c) * Dm * S + offs_d[:, None] * S + offs_s[None, :], mask=m2, other=0.0)
+    row0 = n * T + 2 * c
+    row1 = tl.minimum(row0 + 1, n * T + T - 1)
+    x0, dt0, B0 = _inputs_at(x_ptr, dt_ptr, B_ptr, row0, Dm, S, offs_d, md, offs_s, ms)
+    C0, dy0 = _readout_inputs_at(C_ptr, dy_ptr, row0, Dm, S, offs_d, md, offs_s, ms)
+    x1, dt1, B1 = _inputs_at(x_ptr, dt_ptr, B_ptr, row1, Dm, S, offs_d, md, offs_s, ms)
+    C1, dy1 = _readout_inputs_at(C_ptr, dy_ptr, row1, Dm, S, offs_d, md, offs_s, ms)
+    return hs, x0, dt0, B0, C0, dy0, x1, dt1, B1, C1, dy1
+
+
+@triton.jit
 def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, hck_ptr, dy_ptr, dhlast_ptr,
          dx_ptr, ddt_ptr, dA_ptr, dB_ptr, dC_ptr, dD_ptr, dh0_ptr,
          T, Dm, S, NCK,
          HAS_D: tl.constexpr, HAS_DHLAST: tl.constexpr, HAS_H0: tl.constexpr, CHUNK: tl.constexpr,
-         PARTIALS: tl.constexpr, EXP2: tl.constexpr, PAIRED: tl.constexpr, BLOCK_D: tl.constexpr,
-         BLOCK_S: tl.constexpr):
+         PARTIALS: tl.constexpr, EXP2: tl.constexpr, PAIRED: tl.constexpr, PREFETCH: tl.constexpr,
+         BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr):
     """PARTIALS: dA_ptr is (tracks, D, S), dD_ptr (tracks, D), dB_ptr and dC_ptr (tracks, T, NBLK, S), one
     slice per program, written with plain stores; else dA (D, S), dD (D,), dB, dC (tracks, T, S), atomic adds.
     HAS_H0: write dL/dh0 (a (tracks, D, S) state, as large as dA's partials); without an h0 nobody reads it.
@@ -240,21 +264,30 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, hck_ptr, dy_ptr, dhlast_ptr,
     dA_acc = tl.zeros((BLOCK_D, BLOCK_S), dtype=tl.float32)
     dD_acc = tl.zeros((BLOCK_D,), dtype=tl.float32)
     if PAIRED:
+        if PREFETCH:  # chunk c's loads are issued during chunk c + 1's math: none of them depends on g
+            hs, x0, dt0, B0, C0, dy0, x1, dt1, B1, C1, dy1 = _pair_loads(
+                hck_ptr, x_ptr, dt_ptr, B_ptr, C_ptr, dy_ptr, n, NCK - 1, T, Dm, S, NCK, offs_d, md, offs_s, ms, m2)
         for ci in range(0, NCK):
             c = NCK - 1 - ci
             row0 = n * T + 2 * c
-            hs = tl.load(hck_ptr + (n * NCK + c) * Dm * S + offs_d[:, None] * S + offs_s[None, :], mask=m2, other=0.0)
-            x0, dt0, B0 = _inputs_at(x_ptr, dt_ptr, B_ptr, row0, Dm, S, offs_d, md, offs_s, ms)
+            if PREFETCH:
+                hsn, x0n, dt0n, B0n, C0n, dy0n, x1n, dt1n, B1n, C1n, dy1n = _pair_loads(
+                    hck_ptr, x_ptr, dt_ptr, B_ptr, C_ptr, dy_ptr, n, tl.maximum(c - 1, 0), T, Dm, S, NCK, offs_d, md,
+                    offs_s, ms, m2)
+            else:
+                hs, x0, dt0, B0, C0, dy0, x1, dt1, B1, C1, dy1 = _pair_loads(
+                    hck_ptr, x_ptr, dt_ptr, B_ptr, C_ptr, dy_ptr, n, c, T, Dm, S, NCK, offs_d, md, offs_s, ms, m2)
             h0, d0 = _advance_decay(hs, A, x0, dt0, B0, EXP2)
             if 2 * c + 1 < T:  # the chunk's second step (the last chunk of an odd T has none)
-                x1, dt1, B1 = _inputs_at(x_ptr, dt_ptr, B_ptr, row0 + 1, Dm, S, offs_d, md, offs_s, ms)
                 h1, d1 = _advance_decay(h0, A, x1, dt1, B1, EXP2)
-                g, dA_acc, dD_acc = _grad_step(g, dA_acc, dD_acc, h0, d1, h1, x1, dt1, B1, row0 + 1, A, Dv, C_ptr,
-                                               dy_ptr, dx_ptr, ddt_ptr, dB_ptr, dC_ptr, Dm, S, offs_d, md, offs_s, ms,
+                g, dA_acc, dD_acc = _grad_step(g, dA_acc, dD_acc, h0, d1, h1, x1, dt1, B1, C1, dy1, row0 + 1, A, Dv,
+                                               dx_ptr, ddt_ptr, dB_ptr, dC_ptr, Dm, S, offs_d, md, offs_s, ms,
                                                blk, nblk, HAS_D, PARTIALS, EXP2)
-            g, dA_acc, dD_acc = _grad_step(g, dA_acc, dD_acc, hs, d0, h0, x0, dt0, B0, row0, A, Dv, C_ptr, dy_ptr,
-                                           dx_ptr, ddt_ptr, dB_ptr, dC_ptr, Dm, S, offs_d, md, offs_s, ms, blk, nblk,
+            g, dA_acc, dD_acc = _grad_step(g, dA_acc, dD_acc, hs, d0, h0, x0, dt0, B0, C0, dy0, row0, A, Dv, dx_ptr,
+                                           ddt_ptr, dB_ptr, dC_ptr, Dm, S, offs_d, md, offs_s, ms, blk, nblk,
                                            HAS_D, PARTIALS, EXP2)
+            if PREFETCH:
+                hs, x0, dt0, B0, C0, dy0, x1, dt1, B1, C1, dy1 = hsn, x0n, dt0n, B0n, C0n, dy0n, x1n, dt1n, B1n, C1n, dy1n
     else:
         for i in range(0, T):
             t = T - 1 - i
@@ -267,9 +300,10 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, hck_ptr, dy_ptr, dhlast_ptr,
                 hp = _advance_fwd(hp, A, xu, dtu, Bu, EXP2)
             row = n * T + t
             x, dt, Bt = _inputs_at(x_ptr, dt_ptr, B_ptr, row, Dm, S, offs_d, md, offs_s, ms)
+            Ct, dy = _readout_inputs_at(C_ptr, dy_ptr, row, Dm, S, offs_d, md, offs_s, ms)
             h, dAt = _advance_decay(hp, A, x, dt, Bt, EXP2)
-            g, dA_acc, dD_acc = _grad_step(g, dA_acc, dD_acc, hp, dAt, h, x, dt, Bt, row, A, Dv, C_ptr, dy_ptr,
-                                           dx_ptr, ddt_ptr, dB_ptr, dC_ptr, Dm, S, offs_d, md, offs_s, ms, blk, nblk,
+            g, dA_acc, dD_acc = _grad_step(g, dA_acc, dD_acc, hp, dAt, h, x, dt, Bt, Ct, dy, row, A, Dv, dx_ptr,
+                                           ddt_ptr, dB_ptr, dC_ptr, Dm, S, offs_d, md, offs_s, ms, blk, nblk,
                                            HAS_D, PARTIALS, EXP2)
     if HAS_H0:
         tl.store(dh0_ptr + hoff, g, mask=m2)
@@ -447,7 +481,8 @@ def bwd_launch(Dm: int, S: int, chunk: int, has_d: bool, has_dhlast: bool, has_h
     bd, bs = _blocks(Dm, S, tile=2048)
     bd = BWD["block_d"] or bd
     return bd, dict(HAS_D=has_d, HAS_DHLAST=has_dhlast, HAS_H0=has_h0, CHUNK=chunk, PARTIALS=BWD["partials"],
-                    EXP2=BWD["exp2"], PAIRED=bool(BWD["paired"]) and chunk == 2, BLOCK_D=bd, BLOCK_S=bs,
+                    EXP2=BWD["exp2"], PAIRED=bool(BWD["paired"]) and chunk == 2,
+                    PREFETCH=bool(BWD["prefetch"]) and bool(BWD["paired"]) and chunk == 2, BLOCK_D=bd, BLOCK_S=bs,
                     num_warps=BWD["num_warps"])
 
 

@@ -87,6 +87,8 @@ BWD_CHUNKS = (4, 8)  # beside the default ssm_triton.CHUNK (2 since 2026-12-17)
 # floor 244 us against the default's 268 (at block_d 32 it spills 2 KB).
 BWD_VARIANTS = {"paired": {"paired": True}, "paired_bd16": {"paired": True, "block_d": 16}, "bd16": {"block_d": 16},
                 "paired_pf_bd16": {"paired": True, "prefetch": True, "block_d": 16},
+                "t4": {"tracks": 4}, "t4_bca": {"tracks": 4, "bc_atomic": True},
+                "pf_bd16_t4_bca": {"paired": True, "prefetch": True, "block_d": 16, "tracks": 4, "bc_atomic": True},
                 "scan": {"scan": True}, "scan_bd4": {"scan": True, "SCAN": {"block_d": 4, "num_warps": 2}},
                 "scan_c8": {"scan": True, "SCAN": {"chunk": 8}}}
 # forward launch options beside the defaults (changes to ssm_triton.FWD): the defaults before 2026-12-15 (tl.exp,
@@ -100,8 +102,10 @@ SWEEP = {"block_d": (16, 32, 64, 128), "num_warps": (2, 4, 8), "exp2": (False, T
 def profile_breakdown(shape, out: str | None) -> None:
     """--profile: the GPU time of one forward + backward with fresh gradients (``fresh_step``, no dt check) split by
     kernel (torch.profiler, 10 rounds after 3 untimed), for the default backward and each variant left in
-    BWD_VARIANTS; writes ssm_scan_profile.{json,md}. Says where the time beyond the two scan kernels goes (the
-    partial sums, the loss's sum, the gradient buffers)."""
+    BWD_VARIANTS, beside its host time, its wall time and the time of its replay as one CUDA graph (`host_and_graph`);
+    writes ssm_scan_profile.{json,md}. Says where the time beyond the two scan kernels goes (the partial sums, the
+    loss's sum, the gradient buffers, and the host launching them: H200, 2026-12-24, the kernels summed to 0.88 ms per
+    round where do_bench timed 1.01)."""
     from torch.profiler import ProfilerActivity, profile
 
     from hclsm.kernels import ssm_triton
@@ -121,14 +125,53 @@ def profile_breakdown(shape, out: str | None) -> None:
         # the kernels' own rows (the operators' rows hold their kernels' time again)
         kernels = [e for e in prof.key_averages() if e.device_type == torch.autograd.DeviceType.CUDA]
         rows = sorted(((e.key, e.device_time_total / 10 / 1e3, e.count // 10) for e in kernels), key=lambda r: -r[1])
-        result["variants"][name] = [{"kernel": k, "ms_per_round": t, "calls_per_round": c} for k, t, c in rows]
-        md += [f"### {name}: {sum(t for _, t, _ in rows):.3f} ms of kernels per round", "",
+        times = host_and_graph(lambda: fresh_step(selective_scan, xg, check_finite=False))
+        result["variants"][name] = {"kernels": [{"kernel": k, "ms_per_round": t, "calls_per_round": c}
+                                                for k, t, c in rows], **times}
+        md += [f"### {name}: {sum(t for _, t, _ in rows):.3f} ms of kernels per round; host {times['host_ms']:.3f} ms "
+               f"a call, wall {times['wall_ms']:.3f} ms a call, one CUDA graph {times['graph_ms']:.3f} ms"
+               + (f" ({times['graph_error']})" if "graph_error" in times else ""), "",
                "| kernel | ms per round | calls per round |", "|---|---|---|"]
         md += [f"| `{k[:80]}` | {t:.4f} | {c} |" for k, t, c in rows[:12]] + [""]
     use_variant({}, bwd_default, scan_default)
-    write_result("ssm_scan_profile", result, "\n".join([f"GPU time of forward + backward at {tuple(shape)} by "
-                                                         "kernel (torch.profiler, fresh gradients, no dt check)",
-                                                         "", *md]), out)
+    write_result("ssm_scan_profile", result, "\n".join([
+        f"GPU time of forward + backward at {tuple(shape)} by kernel (torch.profiler, fresh gradients, no dt check); "
+        "host: the CPU's time to issue one call (20 calls, no wait for the GPU); wall: the same 20 calls until the GPU "
+        "is done; one CUDA graph: the call captured once and replayed (do_bench), its GPU time without the host",
+        "", *md]), out)
+
+
+def host_and_graph(fn, calls: int = 20) -> dict:
+    """fn's host time (ms a call: the CPU issuing `calls` calls, not waiting for the GPU), wall time (the same calls
+    until the GPU has run them) and, captured once as a CUDA graph, the replay's time (do_bench): where wall exceeds
+    the kernels' sum and the graph's time, the GPU waits for the host. graph_ms is NaN (graph_error says why) if fn
+    cannot be captured."""
+    import time
+
+    from triton.testing import do_bench
+
+    torch.cuda.synchronize()
+    t0 = time.perf_counter()
+    for _ in range(calls):
+        fn()
+    t1 = time.perf_counter()
+    torch.cuda.synchronize()
+    t2 = time.perf_counter()
+    out = {"host_ms": (t1 - t0) * 1e3 / calls, "wall_ms": (t2 - t0) * 1e3 / calls, "graph_ms": float("nan")}
+    try:
+        side = torch.cuda.Stream()
+        side.wait_stream(torch.cuda.current_stream())
+        with torch.cuda.stream(side):  # warm-up on a side stream, as capture needs
+            for _ in range(3):
+                fn()
+        torch.cuda.current_stream().wait_stream(side)
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph):
+            fn()
+        out["graph_ms"] = do_bench(graph.replay)
+    except Exception as e:  # noqa: BLE001 - reported beside the other numbers, not fatal
+        out["graph_error"] = f"{type(e).__name__}: {str(e).splitlines()[0][:120]}"
+    return out
 
 
 def use_variant(opts: dict, bwd_default: dict, scan_default: dict) -> None:

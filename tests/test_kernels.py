@@ -135,3 +135,18 @@ def test_kernels_compile_for_hopper_without_a_gpu():
     assert prefetched["stack_bytes"] == 0, prefetched  # why the prefetched walk's column runs at block_d 16
     with pytest.raises(Exception, match="four positive integers"):
         skr.shape_arg("512,16,512")
+
+
+def test_backward_tracks_per_program_divide_the_tracks():
+    """bwd_tracks gives every backward program the same number of tracks: the largest divisor of the track count up
+    to BWD["tracks"] (the dA partials are one slice per program)."""
+    from hclsm.kernels import ssm_triton
+
+    before = ssm_triton.BWD["tracks"]
+    try:
+        ssm_triton.BWD["tracks"] = 4
+        assert [ssm_triton.bwd_tracks(n) for n in (512, 6, 7, 1, 9)] == [4, 3, 1, 1, 3]
+        ssm_triton.BWD["tracks"] = 1
+        assert ssm_triton.bwd_tracks(512) == 1
+    finally:
+        ssm_triton.BWD["tracks"] = before

@@ -63,7 +63,7 @@ CHUNK = 2
 # against the default's 1.229 (benchmarks/ssm_scan.py's scan columns; its forward stores 3 states where the default
 # stores 8, 201 against 537 MB there, so the stored-state traffic, as session 34 found, is not what bounds the time).
 BWD = {"block_d": None, "num_warps": 2, "partials": True, "exp2": True, "paired": False, "prefetch": False,
-       "scan": False}
+       "tracks": 1, "bc_atomic": False, "scan": False}
 SCAN = {"chunk": 4, "block_d": 2, "channels": 64, "num_warps": 1}
 POISON = False  # tests set this: outputs start as NaN, so any element a kernel fails to write shows up
 
@@ -197,12 +197,12 @@ def _readout_inputs_at(C_ptr, dy_ptr, row, Dm, S, offs_d, md, offs_s, ms):
 
 @triton.jit
 def _grad_step(g, dA_acc, dD_acc, hp, dAt, h, x, dt, Bt, Ct, dy, row, A, Dv, dx_ptr, ddt_ptr, dB_ptr, dC_ptr,
-               Dm, S, offs_d, md, offs_s, ms, blk, nblk, HAS_D: tl.constexpr, PARTIALS: tl.constexpr,
+               Dm, S, offs_d, md, offs_s, ms, blk, nblk, HAS_D: tl.constexpr, BC_PARTIALS: tl.constexpr,
                EXP2: tl.constexpr):
     """One step t of the backward, given h_{t-1} (hp), exp(dt_t A) (dAt) and h_t (h) as (BLOCK_D, BLOCK_S) tiles, the
     step's inputs (x, dt, Bt, Ct, dy) and dL/dh_t from the steps after t (g): writes dx_t, ddt_t and this program's
-    dB_t, dC_t (partials or atomic adds), adds to the dA and dD accumulators, and returns (dL/dh_{t-1}, dA_acc,
-    dD_acc)."""
+    dB_t, dC_t (BC_PARTIALS: per-program partials, else atomic adds), adds to the dA and dD accumulators, and returns
+    (dL/dh_{t-1}, dA_acc, dD_acc)."""
     g += dy[:, None] * Ct[None, :]  # dL/dh_t
     dCt = tl.sum(h * dy[:, None], axis=0)
     gB = tl.sum(g * Bt[None, :], axis=1)
@@ -218,7 +218,7 @@ def _grad_step(g, dA_acc, dD_acc, hp, dAt, h, x, dt, Bt, Ct, dy, row, A, Dv, dx_
     tl.store(ddt_ptr + row * Dm + offs_d, ddt + x * gB, mask=md)
     dA_acc += gdA * dt[:, None]
     dBt = tl.sum(g * (dt * x)[:, None], axis=0)
-    if PARTIALS:
+    if BC_PARTIALS:
         tl.store(dC_ptr + (row * nblk + blk) * S + offs_s, dCt, mask=ms)
         tl.store(dB_ptr + (row * nblk + blk) * S + offs_s, dBt, mask=ms)
     else:
@@ -247,70 +247,77 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, hck_ptr, dy_ptr, dhlast_ptr,
          dx_ptr, ddt_ptr, dA_ptr, dB_ptr, dC_ptr, dD_ptr, dh0_ptr,
          T, Dm, S, NCK,
          HAS_D: tl.constexpr, HAS_DHLAST: tl.constexpr, HAS_H0: tl.constexpr, CHUNK: tl.constexpr,
-         PARTIALS: tl.constexpr, EXP2: tl.constexpr, PAIRED: tl.constexpr, PREFETCH: tl.constexpr,
-         BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr):
-    """PARTIALS: dA_ptr is (tracks, D, S), dD_ptr (tracks, D), dB_ptr and dC_ptr (tracks, T, NBLK, S), one
-    slice per program, written with plain stores; else dA (D, S), dD (D,), dB, dC (tracks, T, S), atomic adds.
+         PARTIALS: tl.constexpr, BC_ATOMIC: tl.constexpr, EXP2: tl.constexpr, PAIRED: tl.constexpr,
+         PREFETCH: tl.constexpr, TRACKS: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr):
+    """Each program walks TRACKS tracks (tracks / TRACKS programs along grid axis 0), one after another, for one
+    channel block. PARTIALS: dA_ptr is (tracks / TRACKS, D, S), dD_ptr (tracks / TRACKS, D), one slice per program
+    (its tracks summed in registers), and dB_ptr and dC_ptr (tracks, T, NBLK, S), written with plain stores; else dA
+    (D, S), dD (D,), dB, dC (tracks, T, S), atomic adds. BC_ATOMIC (with PARTIALS): dB and dC alone as atomic adds
+    into (tracks, T, S), which only the NBLK channel blocks of a track share.
     HAS_H0: write dL/dh0 (a (tracks, D, S) state, as large as dA's partials); without an h0 nobody reads it.
     PAIRED (CHUNK 2 only): walk the chunks, not the steps: each chunk's start state is loaded once, its first step's
     state and decay are computed once and kept in registers for both of its steps, so the backward computes one exp
     per element and step (the step-by-step walk: 1.5) and loads one state per two steps (there: one per step)."""
-    n, offs_d, offs_s, md, ms, m2, A, Dv, hoff = _tile(A_ptr, D_ptr, Dm, S, HAS_D, BLOCK_D, BLOCK_S)
+    nb, offs_d, offs_s, md, ms, m2, A, Dv, _ = _tile(A_ptr, D_ptr, Dm, S, HAS_D, BLOCK_D, BLOCK_S)
     if EXP2:
         A = A * 1.4426950408889634  # log2(e); _grad_step multiplies ddt back by ln(2)
     blk = tl.program_id(1)
     nblk = tl.num_programs(1)
-    g = _state_or_zero(dhlast_ptr, hoff, m2, HAS_DHLAST, BLOCK_D, BLOCK_S)  # dL/dh_T from the last state
-    dA_acc = tl.zeros((BLOCK_D, BLOCK_S), dtype=tl.float32)
+    dA_acc = tl.zeros((BLOCK_D, BLOCK_S), dtype=tl.float32)  # summed over this program's TRACKS tracks
     dD_acc = tl.zeros((BLOCK_D,), dtype=tl.float32)
-    if PAIRED:
-        if PREFETCH:  # chunk c's loads are issued during chunk c + 1's math: none of them depends on g
-            hs, x0, dt0, B0, C0, dy0, x1, dt1, B1, C1, dy1 = _pair_loads(
-                hck_ptr, x_ptr, dt_ptr, B_ptr, C_ptr, dy_ptr, n, NCK - 1, T, Dm, S, NCK, offs_d, md, offs_s, ms, m2)
-        for ci in range(0, NCK):
-            c = NCK - 1 - ci
-            row0 = n * T + 2 * c
-            if PREFETCH:
-                hsn, x0n, dt0n, B0n, C0n, dy0n, x1n, dt1n, B1n, C1n, dy1n = _pair_loads(
-                    hck_ptr, x_ptr, dt_ptr, B_ptr, C_ptr, dy_ptr, n, tl.maximum(c - 1, 0), T, Dm, S, NCK, offs_d, md,
-                    offs_s, ms, m2)
-            else:
+    for j in range(0, TRACKS):
+        n = nb * TRACKS + j
+        hoff = n * Dm * S + offs_d[:, None] * S + offs_s[None, :]
+        g = _state_or_zero(dhlast_ptr, hoff, m2, HAS_DHLAST, BLOCK_D, BLOCK_S)  # dL/dh_T from the last state
+        if PAIRED:
+            if PREFETCH:  # chunk c's loads are issued during chunk c + 1's math: none of them depends on g
                 hs, x0, dt0, B0, C0, dy0, x1, dt1, B1, C1, dy1 = _pair_loads(
-                    hck_ptr, x_ptr, dt_ptr, B_ptr, C_ptr, dy_ptr, n, c, T, Dm, S, NCK, offs_d, md, offs_s, ms, m2)
-            h0, d0 = _advance_decay(hs, A, x0, dt0, B0, EXP2)
-            if 2 * c + 1 < T:  # the chunk's second step (the last chunk of an odd T has none)
-                h1, d1 = _advance_decay(h0, A, x1, dt1, B1, EXP2)
-                g, dA_acc, dD_acc = _grad_step(g, dA_acc, dD_acc, h0, d1, h1, x1, dt1, B1, C1, dy1, row0 + 1, A, Dv,
-                                               dx_ptr, ddt_ptr, dB_ptr, dC_ptr, Dm, S, offs_d, md, offs_s, ms,
-                                               blk, nblk, HAS_D, PARTIALS, EXP2)
-            g, dA_acc, dD_acc = _grad_step(g, dA_acc, dD_acc, hs, d0, h0, x0, dt0, B0, C0, dy0, row0, A, Dv, dx_ptr,
-                                           ddt_ptr, dB_ptr, dC_ptr, Dm, S, offs_d, md, offs_s, ms, blk, nblk,
-                                           HAS_D, PARTIALS, EXP2)
-            if PREFETCH:
-                hs, x0, dt0, B0, C0, dy0, x1, dt1, B1, C1, dy1 = hsn, x0n, dt0n, B0n, C0n, dy0n, x1n, dt1n, B1n, C1n, dy1n
-    else:
-        for i in range(0, T):
-            t = T - 1 - i
-            c0 = (t // CHUNK) * CHUNK
-            # recompute h_{t-1}: from the chunk's stored start state, forward to t-1
-            hp = tl.load(hck_ptr + (n * NCK + t // CHUNK) * Dm * S + offs_d[:, None] * S + offs_s[None, :],
-                         mask=m2, other=0.0)
-            for u in range(c0, t):
-                xu, dtu, Bu = _inputs_at(x_ptr, dt_ptr, B_ptr, n * T + u, Dm, S, offs_d, md, offs_s, ms)
-                hp = _advance_fwd(hp, A, xu, dtu, Bu, EXP2)
-            row = n * T + t
-            x, dt, Bt = _inputs_at(x_ptr, dt_ptr, B_ptr, row, Dm, S, offs_d, md, offs_s, ms)
-            Ct, dy = _readout_inputs_at(C_ptr, dy_ptr, row, Dm, S, offs_d, md, offs_s, ms)
-            h, dAt = _advance_decay(hp, A, x, dt, Bt, EXP2)
-            g, dA_acc, dD_acc = _grad_step(g, dA_acc, dD_acc, hp, dAt, h, x, dt, Bt, Ct, dy, row, A, Dv, dx_ptr,
-                                           ddt_ptr, dB_ptr, dC_ptr, Dm, S, offs_d, md, offs_s, ms, blk, nblk,
-                                           HAS_D, PARTIALS, EXP2)
-    if HAS_H0:
-        tl.store(dh0_ptr + hoff, g, mask=m2)
+                    hck_ptr, x_ptr, dt_ptr, B_ptr, C_ptr, dy_ptr, n, NCK - 1, T, Dm, S, NCK, offs_d, md, offs_s, ms, m2)
+            for ci in range(0, NCK):
+                c = NCK - 1 - ci
+                row0 = n * T + 2 * c
+                if PREFETCH:
+                    hsn, x0n, dt0n, B0n, C0n, dy0n, x1n, dt1n, B1n, C1n, dy1n = _pair_loads(
+                        hck_ptr, x_ptr, dt_ptr, B_ptr, C_ptr, dy_ptr, n, tl.maximum(c - 1, 0), T, Dm, S, NCK, offs_d, md,
+                        offs_s, ms, m2)
+                else:
+                    hs, x0, dt0, B0, C0, dy0, x1, dt1, B1, C1, dy1 = _pair_loads(
+                        hck_ptr, x_ptr, dt_ptr, B_ptr, C_ptr, dy_ptr, n, c, T, Dm, S, NCK, offs_d, md, offs_s, ms, m2)
+                h0, d0 = _advance_decay(hs, A, x0, dt0, B0, EXP2)
+                if 2 * c + 1 < T:  # the chunk's second step (the last chunk of an odd T has none)
+                    h1, d1 = _advance_decay(h0, A, x1, dt1, B1, EXP2)
+                    g, dA_acc, dD_acc = _grad_step(g, dA_acc, dD_acc, h0, d1, h1, x1, dt1, B1, C1, dy1, row0 + 1, A, Dv,
+                                                   dx_ptr, ddt_ptr, dB_ptr, dC_ptr, Dm, S, offs_d, md, offs_s, ms,
+                                                   blk, nblk, HAS_D, PARTIALS and not BC_ATOMIC, EXP2)
+                g, dA_acc, dD_acc = _grad_step(g, dA_acc, dD_acc, hs, d0, h0, x0, dt0, B0, C0, dy0, row0, A, Dv, dx_ptr,
+                                               ddt_ptr, dB_ptr, dC_ptr, Dm, S, offs_d, md, offs_s, ms, blk, nblk,
+                                               HAS_D, PARTIALS and not BC_ATOMIC, EXP2)
+                if PREFETCH:
+                    hs, x0, dt0, B0, C0, dy0, x1, dt1, B1, C1, dy1 = hsn, x0n, dt0n, B0n, C0n, dy0n, x1n, dt1n, B1n, C1n, dy1n
+        else:
+            for i in range(0, T):
+                t = T - 1 - i
+                c0 = (t // CHUNK) * CHUNK
+                # recompute h_{t-1}: from the chunk's stored start state, forward to t-1
+                hp = tl.load(hck_ptr + (n * NCK + t // CHUNK) * Dm * S + offs_d[:, None] * S + offs_s[None, :],
+                             mask=m2, other=0.0)
+                for u in range(c0, t):
+                    xu, dtu, Bu = _inputs_at(x_ptr, dt_ptr, B_ptr, n * T + u, Dm, S, offs_d, md, offs_s, ms)
+                    hp = _advance_fwd(hp, A, xu, dtu, Bu, EXP2)
+                row = n * T + t
+                x, dt, Bt = _inputs_at(x_ptr, dt_ptr, B_ptr, row, Dm, S, offs_d, md, offs_s, ms)
+                Ct, dy = _readout_inputs_at(C_ptr, dy_ptr, row, Dm, S, offs_d, md, offs_s, ms)
+                h, dAt = _advance_decay(hp, A, x, dt, Bt, EXP2)
+                g, dA_acc, dD_acc = _grad_step(g, dA_acc, dD_acc, hp, dAt, h, x, dt, Bt, Ct, dy, row, A, Dv, dx_ptr,
+                                               ddt_ptr, dB_ptr, dC_ptr, Dm, S, offs_d, md, offs_s, ms, blk, nblk,
+                                               HAS_D, PARTIALS and not BC_ATOMIC, EXP2)
+        if HAS_H0:
+            tl.store(dh0_ptr + hoff, g, mask=m2)
+    pof = nb * Dm * S + offs_d[:, None] * S + offs_s[None, :]  # this program's slice of the dA partials
     if PARTIALS:
-        tl.store(dA_ptr + hoff, dA_acc, mask=m2)
+        tl.store(dA_ptr + pof, dA_acc, mask=m2)
         if HAS_D:
-            tl.store(dD_ptr + n * Dm + offs_d, dD_acc, mask=md)
+            tl.store(dD_ptr + nb * Dm + offs_d, dD_acc, mask=md)
     else:
         tl.atomic_add(dA_ptr + offs_d[:, None] * S + offs_s[None, :], dA_acc, mask=m2)
         if HAS_D:
@@ -475,15 +482,24 @@ class _TritonScan(torch.autograd.Function):
         return *grads, None, None
 
 
-def bwd_launch(Dm: int, S: int, chunk: int, has_d: bool, has_dhlast: bool, has_h0: bool) -> tuple[int, dict]:
-    """The backward's channel block and its launch options (constexprs + num_warps) under BWD, for D = Dm, S;
-    `_backward` launches with them and benchmarks/ssm_kernel_resources.py compiles them."""
+def bwd_launch(Dm: int, S: int, chunk: int, has_d: bool, has_dhlast: bool, has_h0: bool,
+               tracks: int = 1) -> tuple[int, dict]:
+    """The backward's channel block and its launch options (constexprs + num_warps) under BWD, for D = Dm, S and
+    `tracks` tracks a program (`bwd_tracks`); `_backward` launches with them and benchmarks/ssm_kernel_resources.py
+    compiles them."""
     bd, bs = _blocks(Dm, S, tile=2048)
     bd = BWD["block_d"] or bd
+    paired = bool(BWD["paired"]) and chunk == 2
     return bd, dict(HAS_D=has_d, HAS_DHLAST=has_dhlast, HAS_H0=has_h0, CHUNK=chunk, PARTIALS=BWD["partials"],
-                    EXP2=BWD["exp2"], PAIRED=bool(BWD["paired"]) and chunk == 2,
-                    PREFETCH=bool(BWD["prefetch"]) and bool(BWD["paired"]) and chunk == 2, BLOCK_D=bd, BLOCK_S=bs,
+                    BC_ATOMIC=bool(BWD["bc_atomic"]) and BWD["partials"], EXP2=BWD["exp2"], PAIRED=paired,
+                    PREFETCH=bool(BWD["prefetch"]) and paired, TRACKS=tracks, BLOCK_D=bd, BLOCK_S=bs,
                     num_warps=BWD["num_warps"])
+
+
+def bwd_tracks(n: int) -> int:
+    """Tracks per backward program for `n` tracks: the largest divisor of n up to BWD["tracks"], so that every
+    program has as many."""
+    return max(k for k in range(1, max(1, BWD["tracks"]) + 1) if n % k == 0)
 
 
 def _backward(x, dt, A, B, C, D, hck, dy, dhlast, chunk: int, has_h0: bool):
@@ -491,14 +507,18 @@ def _backward(x, dt, A, B, C, D, hck, dy, dhlast, chunk: int, has_h0: bool):
     n, T, Dm = x.shape
     S = A.shape[1]
     f32 = dict(device=x.device, dtype=torch.float32)
-    bd, launch = bwd_launch(Dm, S, chunk, D is not None, dhlast is not None, has_h0)
-    grid = (n, triton.cdiv(Dm, bd))
+    k = bwd_tracks(n)
+    bd, launch = bwd_launch(Dm, S, chunk, D is not None, dhlast is not None, has_h0, tracks=k)
+    grid = (n // k, triton.cdiv(Dm, bd))
     nblk = grid[1]
     dx, ddt = _out(n, T, Dm, device=x.device), _out(n, T, Dm, device=x.device)
     dh0 = _out(n, Dm, S, device=x.device) if has_h0 else None
-    if BWD["partials"]:  # every element written by exactly one program: no zero-fill needed
-        dA, dD = _out(n, Dm, S, device=x.device), _out(n, Dm, device=x.device) if D is not None else None
-        dB, dC = _out(n, T, nblk, S, device=x.device), _out(n, T, nblk, S, device=x.device)
+    if BWD["partials"]:  # every partial written by exactly one program: no zero-fill needed
+        dA, dD = _out(n // k, Dm, S, device=x.device), _out(n // k, Dm, device=x.device) if D is not None else None
+        if launch["BC_ATOMIC"]:
+            dB, dC = torch.zeros(n, T, S, **f32), torch.zeros(n, T, S, **f32)
+        else:
+            dB, dC = _out(n, T, nblk, S, device=x.device), _out(n, T, nblk, S, device=x.device)
     else:
         dA, dD = torch.zeros(Dm, S, **f32), torch.zeros(Dm, **f32)
         dB, dC = torch.zeros(n, T, S, **f32), torch.zeros(n, T, S, **f32)
@@ -508,8 +528,10 @@ def _backward(x, dt, A, B, C, D, hck, dy, dhlast, chunk: int, has_h0: bool):
                dD if dD is not None else dx, dh0 if has_h0 else dx,  # the kernel touches neither without D or h0
                T, Dm, S, hck.shape[1], **launch)
     if BWD["partials"]:
-        dA, dB, dC = dA.sum(0), dB.sum(2), dC.sum(2)
+        dA = dA.sum(0)
         dD = dD.sum(0) if dD is not None else None
+        if not launch["BC_ATOMIC"]:
+            dB, dC = dB.sum(2), dC.sum(2)
     return (dx.to(x.dtype), ddt.to(dt.dtype), dA.to(A.dtype), dB.to(B.dtype), dC.to(C.dtype),
             dD.to(D.dtype) if D is not None else None, dh0)
 

@@ -87,8 +87,8 @@ BWD_CHUNKS = (4, 8)  # beside the default ssm_triton.CHUNK (2 since 2026-12-17)
 # floor 244 us against the default's 268 (at block_d 32 it spills 2 KB).
 BWD_VARIANTS = {"paired": {"paired": True}, "paired_bd16": {"paired": True, "block_d": 16}, "bd16": {"block_d": 16},
                 "paired_pf_bd16": {"paired": True, "prefetch": True, "block_d": 16},
-                "t4": {"tracks": 4}, "t4_bca": {"tracks": 4, "bc_atomic": True},
-                "pf_bd16_t4_bca": {"paired": True, "prefetch": True, "block_d": 16, "tracks": 4, "bc_atomic": True},
+                "t4": {"tracks": 4}, "t8": {"tracks": 8},
+                "pf_bd16_t4": {"paired": True, "prefetch": True, "block_d": 16, "tracks": 4},
                 "scan": {"scan": True}, "scan_bd4": {"scan": True, "SCAN": {"block_d": 4, "num_warps": 2}},
                 "scan_c8": {"scan": True, "SCAN": {"chunk": 8}}}
 # forward launch options beside the defaults (changes to ssm_triton.FWD): the defaults before 2026-12-15 (tl.exp,

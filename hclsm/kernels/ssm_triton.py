@@ -63,7 +63,7 @@ CHUNK = 2
 # against the default's 1.229 (benchmarks/ssm_scan.py's scan columns; its forward stores 3 states where the default
 # stores 8, 201 against 537 MB there, so the stored-state traffic, as session 34 found, is not what bounds the time).
 BWD = {"block_d": None, "num_warps": 2, "partials": True, "exp2": True, "paired": False, "prefetch": False,
-       "tracks": 1, "bc_atomic": False, "scan": False}
+       "tracks": 1, "scan": False}
 SCAN = {"chunk": 4, "block_d": 2, "channels": 64, "num_warps": 1}
 POISON = False  # tests set this: outputs start as NaN, so any element a kernel fails to write shows up
 
@@ -197,11 +197,11 @@ def _readout_inputs_at(C_ptr, dy_ptr, row, Dm, S, offs_d, md, offs_s, ms):
 
 @triton.jit
 def _grad_step(g, dA_acc, dD_acc, hp, dAt, h, x, dt, Bt, Ct, dy, row, A, Dv, dx_ptr, ddt_ptr, dB_ptr, dC_ptr,
-               Dm, S, offs_d, md, offs_s, ms, blk, nblk, HAS_D: tl.constexpr, BC_PARTIALS: tl.constexpr,
+               Dm, S, offs_d, md, offs_s, ms, blk, nblk, HAS_D: tl.constexpr, PARTIALS: tl.constexpr,
                EXP2: tl.constexpr):
     """One step t of the backward, given h_{t-1} (hp), exp(dt_t A) (dAt) and h_t (h) as (BLOCK_D, BLOCK_S) tiles, the
     step's inputs (x, dt, Bt, Ct, dy) and dL/dh_t from the steps after t (g): writes dx_t, ddt_t and this program's
-    dB_t, dC_t (BC_PARTIALS: per-program partials, else atomic adds), adds to the dA and dD accumulators, and returns
+    dB_t, dC_t (partials or atomic adds), adds to the dA and dD accumulators, and returns
     (dL/dh_{t-1}, dA_acc, dD_acc)."""
     g += dy[:, None] * Ct[None, :]  # dL/dh_t
     dCt = tl.sum(h * dy[:, None], axis=0)
@@ -218,7 +218,7 @@ def _grad_step(g, dA_acc, dD_acc, hp, dAt, h, x, dt, Bt, Ct, dy, row, A, Dv, dx_
     tl.store(ddt_ptr + row * Dm + offs_d, ddt + x * gB, mask=md)
     dA_acc += gdA * dt[:, None]
     dBt = tl.sum(g * (dt * x)[:, None], axis=0)
-    if BC_PARTIALS:
+    if PARTIALS:
         tl.store(dC_ptr + (row * nblk + blk) * S + offs_s, dCt, mask=ms)
         tl.store(dB_ptr + (row * nblk + blk) * S + offs_s, dBt, mask=ms)
     else:
@@ -247,13 +247,12 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, hck_ptr, dy_ptr, dhlast_ptr,
          dx_ptr, ddt_ptr, dA_ptr, dB_ptr, dC_ptr, dD_ptr, dh0_ptr,
          T, Dm, S, NCK,
          HAS_D: tl.constexpr, HAS_DHLAST: tl.constexpr, HAS_H0: tl.constexpr, CHUNK: tl.constexpr,
-         PARTIALS: tl.constexpr, BC_ATOMIC: tl.constexpr, EXP2: tl.constexpr, PAIRED: tl.constexpr,
-         PREFETCH: tl.constexpr, TRACKS: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr):
+         PARTIALS: tl.constexpr, EXP2: tl.constexpr, PAIRED: tl.constexpr, PREFETCH: tl.constexpr,
+         TRACKS: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr):
     """Each program walks TRACKS tracks (tracks / TRACKS programs along grid axis 0), one after another, for one
     channel block. PARTIALS: dA_ptr is (tracks / TRACKS, D, S), dD_ptr (tracks / TRACKS, D), one slice per program
     (its tracks summed in registers), and dB_ptr and dC_ptr (tracks, T, NBLK, S), written with plain stores; else dA
-    (D, S), dD (D,), dB, dC (tracks, T, S), atomic adds. BC_ATOMIC (with PARTIALS): dB and dC alone as atomic adds
-    into (tracks, T, S), which only the NBLK channel blocks of a track share.
+    (D, S), dD (D,), dB, dC (tracks, T, S), atomic adds.
     HAS_H0: write dL/dh0 (a (tracks, D, S) state, as large as dA's partials); without an h0 nobody reads it.
     PAIRED (CHUNK 2 only): walk the chunks, not the steps: each chunk's start state is loaded once, its first step's
     state and decay are computed once and kept in registers for both of its steps, so the backward computes one exp
@@ -288,10 +287,10 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, hck_ptr, dy_ptr, dhlast_ptr,
                     h1, d1 = _advance_decay(h0, A, x1, dt1, B1, EXP2)
                     g, dA_acc, dD_acc = _grad_step(g, dA_acc, dD_acc, h0, d1, h1, x1, dt1, B1, C1, dy1, row0 + 1, A, Dv,
                                                    dx_ptr, ddt_ptr, dB_ptr, dC_ptr, Dm, S, offs_d, md, offs_s, ms,
-                                                   blk, nblk, HAS_D, PARTIALS and not BC_ATOMIC, EXP2)
+                                                   blk, nblk, HAS_D, PARTIALS, EXP2)
                 g, dA_acc, dD_acc = _grad_step(g, dA_acc, dD_acc, hs, d0, h0, x0, dt0, B0, C0, dy0, row0, A, Dv, dx_ptr,
                                                ddt_ptr, dB_ptr, dC_ptr, Dm, S, offs_d, md, offs_s, ms, blk, nblk,
-                                               HAS_D, PARTIALS and not BC_ATOMIC, EXP2)
+                                               HAS_D, PARTIALS, EXP2)
                 if PREFETCH:
                     hs, x0, dt0, B0, C0, dy0, x1, dt1, B1, C1, dy1 = hsn, x0n, dt0n, B0n, C0n, dy0n, x1n, dt1n, B1n, C1n, dy1n
         else:
@@ -310,7 +309,7 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, hck_ptr, dy_ptr, dhlast_ptr,
                 h, dAt = _advance_decay(hp, A, x, dt, Bt, EXP2)
                 g, dA_acc, dD_acc = _grad_step(g, dA_acc, dD_acc, hp, dAt, h, x, dt, Bt, Ct, dy, row, A, Dv, dx_ptr,
                                                ddt_ptr, dB_ptr, dC_ptr, Dm, S, offs_d, md, offs_s, ms, blk, nblk,
-                                               HAS_D, PARTIALS and not BC_ATOMIC, EXP2)
+                                               HAS_D, PARTIALS, EXP2)
         if HAS_H0:
             tl.store(dh0_ptr + hoff, g, mask=m2)
     pof = nb * Dm * S + offs_d[:, None] * S + offs_s[None, :]  # this program's slice of the dA partials
@@ -491,7 +490,7 @@ def bwd_launch(Dm: int, S: int, chunk: int, has_d: bool, has_dhlast: bool, has_h
     bd = BWD["block_d"] or bd
     paired = bool(BWD["paired"]) and chunk == 2
     return bd, dict(HAS_D=has_d, HAS_DHLAST=has_dhlast, HAS_H0=has_h0, CHUNK=chunk, PARTIALS=BWD["partials"],
-                    BC_ATOMIC=bool(BWD["bc_atomic"]) and BWD["partials"], EXP2=BWD["exp2"], PAIRED=paired,
+                    EXP2=BWD["exp2"], PAIRED=paired,
                     PREFETCH=bool(BWD["prefetch"]) and paired, TRACKS=tracks, BLOCK_D=bd, BLOCK_S=bs,
                     num_warps=BWD["num_warps"])
 
@@ -515,10 +514,7 @@ def _backward(x, dt, A, B, C, D, hck, dy, dhlast, chunk: int, has_h0: bool):
     dh0 = _out(n, Dm, S, device=x.device) if has_h0 else None
     if BWD["partials"]:  # every partial written by exactly one program: no zero-fill needed
         dA, dD = _out(n // k, Dm, S, device=x.device), _out(n // k, Dm, device=x.device) if D is not None else None
-        if launch["BC_ATOMIC"]:
-            dB, dC = torch.zeros(n, T, S, **f32), torch.zeros(n, T, S, **f32)
-        else:
-            dB, dC = _out(n, T, nblk, S, device=x.device), _out(n, T, nblk, S, device=x.device)
+        dB, dC = _out(n, T, nblk, S, device=x.device), _out(n, T, nblk, S, device=x.device)
     else:
         dA, dD = torch.zeros(Dm, S, **f32), torch.zeros(Dm, **f32)
         dB, dC = torch.zeros(n, T, S, **f32), torch.zeros(n, T, S, **f32)
@@ -528,10 +524,8 @@ def _backward(x, dt, A, B, C, D, hck, dy, dhlast, chunk: int, has_h0: bool):
                dD if dD is not None else dx, dh0 if has_h0 else dx,  # the kernel touches neither without D or h0
                T, Dm, S, hck.shape[1], **launch)
     if BWD["partials"]:
-        dA = dA.sum(0)
+        dA, dB, dC = dA.sum(0), dB.sum(2), dC.sum(2)
         dD = dD.sum(0) if dD is not None else None
-        if not launch["BC_ATOMIC"]:
-            dB, dC = dB.sum(2), dC.sum(2)
     return (dx.to(x.dtype), ddt.to(dt.dtype), dA.to(A.dtype), dB.to(B.dtype), dC.to(C.dtype),
             dD.to(D.dtype) if D is not None else None, dh0)
 

@@ -87,8 +87,7 @@ BWD_CHUNKS = (4, 8)  # beside the default ssm_triton.CHUNK (2 since 2026-12-17)
 # floor 244 us against the default's 268 (at block_d 32 it spills 2 KB).
 BWD_VARIANTS = {"paired": {"paired": True}, "paired_bd16": {"paired": True, "block_d": 16}, "bd16": {"block_d": 16},
                 "paired_pf_bd16": {"paired": True, "prefetch": True, "block_d": 16},
-                "t4": {"tracks": 4}, "t8": {"tracks": 8},
-                "pf_bd16_t4": {"paired": True, "prefetch": True, "block_d": 16, "tracks": 4},
+                "t1": {"tracks": 1}, "t8": {"tracks": 8},  # one track a program (the default until 2026-12-24), 8
                 "scan": {"scan": True}, "scan_bd4": {"scan": True, "SCAN": {"block_d": 4, "num_warps": 2}},
                 "scan_c8": {"scan": True, "SCAN": {"chunk": 8}}}
 # forward launch options beside the defaults (changes to ssm_triton.FWD): the defaults before 2026-12-15 (tl.exp,
@@ -342,6 +341,14 @@ def markdown(result: dict) -> str:
                           for k in ["ours_unchecked_fresh_fwdbwd_ms"]
                           + [f"ours_{v}_unchecked_fresh_fwdbwd_ms" for v in BWD_VARIANTS]) + " |"
              for r in result["shapes"] for n, T, D, S in [r["shape"]]]
+    keys = ["ours"] + [f"ours_{v}" for v in BWD_VARIANTS]
+    grows = [f"| {n},{T},{D},{S} | {r.get('loop_graph_fwdbwd_ms', nan):.3f} | "
+             + " | ".join(f"{r.get(f'{k}_graph_fwdbwd_ms', nan):.3f} "
+                          f"({r.get('loop_graph_fwdbwd_ms', nan) / r.get(f'{k}_graph_fwdbwd_ms', nan):.0f}x)"
+                          for k in keys) + " |"
+             + f"\n| {n},{T},{D},{S}, host | {r.get('loop_host_fwdbwd_ms', nan):.3f} | "
+             + " | ".join(f"{r.get(f'{k}_host_fwdbwd_ms', nan):.3f}" for k in keys) + " |"
+             for r in result["shapes"] for n, T, D, S in [r["shape"]]]
     srows = [f"| {n},{D},{S} | {r['floor_ms']:.4f} | {r['ref_ms']:.4f} | {r['ours_ms']:.4f} "
              f"({r['ref_ms'] / r['ours_ms']:.1f}x) | {r.get('mamba_ms', float('nan')):.4f} |"
              for r in result["step_shapes"] for n, D, S in [r["shape"]]]
@@ -358,6 +365,10 @@ def markdown(result: dict) -> str:
         "`zero_grad(set_to_none=True)`; the table above accumulates into them), check_finite=False, ms (x the loop's):",
         "", "| tracks,T,D,S | loop | ours (default) | " + " | ".join(BWD_VARIANTS) + " |",
         "|---" * (3 + len(BWD_VARIANTS)) + "|", *frows,
+        "", "The same captured once as a CUDA graph and replayed (do_bench): the GPU's time without the host's, ms (x the "
+        "loop's, also as a graph); below each, the host's time to issue one call (`host_and_graph`):", "",
+        "| tracks,T,D,S | loop | ours (default) | " + " | ".join(BWD_VARIANTS) + " |",
+        "|---" * (3 + len(BWD_VARIANTS)) + "|", *grows,
         "", "One recurrent step, `selective_state_update` (ms; mamba-ssm's updates its state in place):", "",
         "| tracks,D,S | floor | PyTorch reference | ours (Triton) | mamba-ssm Triton |", "|---|---|---|---|---|",
         *srows])
@@ -478,6 +489,11 @@ def main() -> None:
                 r["loop_fresh_fwdbwd_ms"] = ms(lambda a=xg: fresh_step(selective_scan_ref, a), "loop fresh fwd+bwd")
                 r["ours_unchecked_fresh_fwdbwd_ms"] = ms(lambda f=fn, a=xg: fresh_step(f, a, check_finite=False),
                                                          "unchecked fresh fwd+bwd")
+                # the same as one CUDA graph (the GPU's time without the host's) and the host's time a call
+                for key, f in (("loop", lambda a=xg: fresh_step(selective_scan_ref, a)),
+                               ("ours", lambda f=fn, a=xg: fresh_step(f, a, check_finite=False))):
+                    t = host_and_graph(f)
+                    r[f"{key}_graph_fwdbwd_ms"], r[f"{key}_host_fwdbwd_ms"] = t["graph_ms"], t["host_ms"]
                 g_ref = grads(selective_scan_ref, xg)
                 for v, opts in BWD_VARIANTS.items():
                     use_variant(opts, bwd_default, scan_default)
@@ -490,6 +506,8 @@ def main() -> None:
                         lambda f=fn, a=xg: f(*a, check_finite=False).sum().backward(), f"{v} fwd+bwd")
                     r[f"ours_{v}_unchecked_fresh_fwdbwd_ms"] = ms(
                         lambda f=fn, a=xg: fresh_step(f, a, check_finite=False), f"{v} fresh fwd+bwd")
+                    t = host_and_graph(lambda f=fn, a=xg: fresh_step(f, a, check_finite=False))
+                    r[f"ours_{v}_graph_fwdbwd_ms"], r[f"ours_{v}_host_fwdbwd_ms"] = t["graph_ms"], t["host_ms"]
                 use_variant({}, bwd_default, scan_default)
         result["shapes"].append(r)
         report()  # after every shape: a run cut short still leaves what it measured

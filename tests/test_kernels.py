@@ -139,14 +139,18 @@ def test_kernels_compile_for_hopper_without_a_gpu():
 
 def test_backward_tracks_per_program_divide_the_tracks():
     """bwd_tracks gives every backward program the same number of tracks: the largest divisor of the track count up
-    to BWD["tracks"] (the dA partials are one slice per program)."""
+    to BWD["tracks"] (the dA partials are one slice per program), and one track a program where more would leave
+    fewer than 8 programs per multiprocessor."""
     from hclsm.kernels import ssm_triton
 
     before = ssm_triton.BWD["tracks"]
     try:
         ssm_triton.BWD["tracks"] = 4
-        assert [ssm_triton.bwd_tracks(n) for n in (512, 6, 7, 1, 9)] == [4, 3, 1, 1, 3]
+        assert [ssm_triton.bwd_tracks(n, 16, 1) for n in (512, 6, 7, 1, 9)] == [4, 3, 1, 1, 3]
+        assert ssm_triton.bwd_tracks(512, 16, 132) == 4  # 2,048 programs on an H100
+        assert ssm_triton.bwd_tracks(128, 4, 132) == 1  # 512 programs: all of them needed
+        assert ssm_triton.bwd_tracks(264, 8, 132) == 2  # 4 tracks would leave 528 programs; 2 leave 1,056
         ssm_triton.BWD["tracks"] = 1
-        assert ssm_triton.bwd_tracks(512) == 1
+        assert ssm_triton.bwd_tracks(512, 16, 132) == 1
     finally:
         ssm_triton.BWD["tracks"] = before

@@ -19,6 +19,8 @@ Tested against the reference on CPU through Triton's interpreter (TRITON_INTERPR
 
 from __future__ import annotations
 
+import functools
+
 import torch
 import triton
 import triton.language as tl
@@ -62,8 +64,16 @@ CHUNK = 2
 # Off: no faster. On an H200 (2026-12-24), forward + backward at (512,16,512,64) with fresh gradients took 1.246 ms
 # against the default's 1.229 (benchmarks/ssm_scan.py's scan columns; its forward stores 3 states where the default
 # stores 8, 201 against 537 MB there, so the stored-state traffic, as session 34 found, is not what bounds the time).
+# tracks (4 since 2026-12-24): tracks a program walks one after another (`bwd_tracks`: fewer where the launch would
+# leave under 8 programs per multiprocessor), summing their dA, dD in registers, so the partials PyTorch sums after the
+# launch are a quarter as large (67 -> 17 MB at (512,16,512,64)). On an H200 (benchmarks/ssm_scan.py --profile, two
+# runs, 2026-12-24) forward + backward took 0.816 / 0.825 ms of GPU time as one CUDA graph against 0.872 / 0.884 with
+# one track a program (the partial sums 39 against 70 us, the backward 564 against 592); 8 tracks: 0.809.
+# prefetch (with paired): each chunk's loads are issued during the later chunk's math; at block_d 16 on an H200 0.850 /
+# 0.856 ms against paired_bd16's 0.912 / 0.921, but not ahead of the default walk, so off. dB and dC as atomic adds
+# (only a track's channel blocks share them) took 1.079 ms at 4 tracks, against 0.825 with partials: removed.
 BWD = {"block_d": None, "num_warps": 2, "partials": True, "exp2": True, "paired": False, "prefetch": False,
-       "tracks": 1, "scan": False}
+       "tracks": 4, "scan": False}
 SCAN = {"chunk": 4, "block_d": 2, "channels": 64, "num_warps": 1}
 POISON = False  # tests set this: outputs start as NaN, so any element a kernel fails to write shows up
 
@@ -495,10 +505,17 @@ def bwd_launch(Dm: int, S: int, chunk: int, has_d: bool, has_dhlast: bool, has_h
                     num_warps=BWD["num_warps"])
 
 
-def bwd_tracks(n: int) -> int:
-    """Tracks per backward program for `n` tracks: the largest divisor of n up to BWD["tracks"], so that every
-    program has as many."""
-    return max(k for k in range(1, max(1, BWD["tracks"]) + 1) if n % k == 0)
+def bwd_tracks(n: int, blocks: int, sms: int) -> int:
+    """Tracks per backward program for `n` tracks of `blocks` channel blocks each on a card of `sms` multiprocessors:
+    the largest divisor of n up to BWD["tracks"] (every program walks as many; the dA partials are one slice per
+    program) that still leaves 8 programs per multiprocessor, so that a small launch keeps the card busy."""
+    return max(k for k in range(1, max(1, BWD["tracks"]) + 1) if n % k == 0 and (k == 1 or n // k * blocks >= 8 * sms))
+
+
+@functools.cache
+def _multiprocessors(device: torch.device) -> int:
+    """The card's multiprocessor count (1 off CUDA: Triton's interpreter)."""
+    return torch.cuda.get_device_properties(device).multi_processor_count if device.type == "cuda" else 1
 
 
 def _backward(x, dt, A, B, C, D, hck, dy, dhlast, chunk: int, has_h0: bool):
@@ -506,7 +523,8 @@ def _backward(x, dt, A, B, C, D, hck, dy, dhlast, chunk: int, has_h0: bool):
     n, T, Dm = x.shape
     S = A.shape[1]
     f32 = dict(device=x.device, dtype=torch.float32)
-    k = bwd_tracks(n)
+    bd, _ = bwd_launch(Dm, S, chunk, D is not None, dhlast is not None, has_h0)
+    k = bwd_tracks(n, triton.cdiv(Dm, bd), _multiprocessors(x.device))
     bd, launch = bwd_launch(Dm, S, chunk, D is not None, dhlast is not None, has_h0, tracks=k)
     grid = (n // k, triton.cdiv(Dm, bd))
     nblk = grid[1]

@@ -490,10 +490,13 @@ def main() -> None:
                 r["ours_unchecked_fresh_fwdbwd_ms"] = ms(lambda f=fn, a=xg: fresh_step(f, a, check_finite=False),
                                                          "unchecked fresh fwd+bwd")
                 # the same as one CUDA graph (the GPU's time without the host's) and the host's time a call
-                for key, f in (("loop", lambda a=xg: fresh_step(selective_scan_ref, a)),
+                # (the loop without its dt check: reading the check's result waits for the GPU, which a capture refuses)
+                for key, f in (("loop", lambda a=xg: fresh_step(selective_scan_ref, a, check_finite=False)),
                                ("ours", lambda f=fn, a=xg: fresh_step(f, a, check_finite=False))):
                     t = host_and_graph(f)
                     r[f"{key}_graph_fwdbwd_ms"], r[f"{key}_host_fwdbwd_ms"] = t["graph_ms"], t["host_ms"]
+                    if "graph_error" in t:
+                        r[f"{key}_graph_error"] = t["graph_error"]
                 g_ref = grads(selective_scan_ref, xg)
                 for v, opts in BWD_VARIANTS.items():
                     use_variant(opts, bwd_default, scan_default)
@@ -508,6 +511,8 @@ def main() -> None:
                         lambda f=fn, a=xg: fresh_step(f, a, check_finite=False), f"{v} fresh fwd+bwd")
                     t = host_and_graph(lambda f=fn, a=xg: fresh_step(f, a, check_finite=False))
                     r[f"ours_{v}_graph_fwdbwd_ms"], r[f"ours_{v}_host_fwdbwd_ms"] = t["graph_ms"], t["host_ms"]
+                    if "graph_error" in t:
+                        r[f"ours_{v}_graph_error"] = t["graph_error"]
                 use_variant({}, bwd_default, scan_default)
         result["shapes"].append(r)
         report()  # after every shape: a run cut short still leaves what it measured

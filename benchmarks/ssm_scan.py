@@ -88,6 +88,7 @@ BWD_CHUNKS = (4, 8)  # beside the default ssm_triton.CHUNK (2 since 2026-12-17)
 BWD_VARIANTS = {"paired": {"paired": True}, "paired_bd16": {"paired": True, "block_d": 16}, "bd16": {"block_d": 16},
                 "paired_pf_bd16": {"paired": True, "prefetch": True, "block_d": 16},
                 "t1": {"tracks": 1}, "t8": {"tracks": 8},  # one track a program (the default until 2026-12-24), 8
+                "w4": {"num_warps": 4},  # 142 registers, not 252: 12 warps a multiprocessor, not 8 (sm_90 build)
                 "scan": {"scan": True}, "scan_bd4": {"scan": True, "SCAN": {"block_d": 4, "num_warps": 2}},
                 "scan_c8": {"scan": True, "SCAN": {"chunk": 8}}}
 # forward launch options beside the defaults (changes to ssm_triton.FWD): the defaults before 2026-12-15 (tl.exp,

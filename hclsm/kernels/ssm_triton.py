@@ -528,21 +528,24 @@ def _backward(x, dt, A, B, C, D, hck, dy, dhlast, chunk: int, has_h0: bool):
     bd, launch = bwd_launch(Dm, S, chunk, D is not None, dhlast is not None, has_h0, tracks=k)
     grid = (n // k, triton.cdiv(Dm, bd))
     nblk = grid[1]
-    dx, ddt = _out(n, T, Dm, device=x.device), _out(n, T, Dm, device=x.device)
+    # dx and ddt in one allocation, dB and dC (or their partials) in another, summed in one call: each allocation
+    # and sum costs the host more time than the GPU (benchmarks/NOTES.md, session 37)
+    dx, ddt = _out(2, n, T, Dm, device=x.device).unbind(0)
     dh0 = _out(n, Dm, S, device=x.device) if has_h0 else None
     if BWD["partials"]:  # every partial written by exactly one program: no zero-fill needed
         dA, dD = _out(n // k, Dm, S, device=x.device), _out(n // k, Dm, device=x.device) if D is not None else None
-        dB, dC = _out(n, T, nblk, S, device=x.device), _out(n, T, nblk, S, device=x.device)
+        dBC = _out(2, n, T, nblk, S, device=x.device)
     else:
         dA, dD = torch.zeros(Dm, S, **f32), torch.zeros(Dm, **f32)
-        dB, dC = torch.zeros(n, T, S, **f32), torch.zeros(n, T, S, **f32)
+        dBC = torch.zeros(2, n, T, S, **f32)
+    dB, dC = dBC.unbind(0)
     dyc = dy.contiguous().float()
     dhl = dhlast.contiguous().float() if dhlast is not None else dyc
     _bwd[grid](x, dt, A, B, C, D if D is not None else x, hck, dyc, dhl, dx, ddt, dA, dB, dC,
                dD if dD is not None else dx, dh0 if has_h0 else dx,  # the kernel touches neither without D or h0
                T, Dm, S, hck.shape[1], **launch)
     if BWD["partials"]:
-        dA, dB, dC = dA.sum(0), dB.sum(2), dC.sum(2)
+        dA, (dB, dC) = dA.sum(0), dBC.sum(3).unbind(0)
         dD = dD.sum(0) if dD is not None else None
     return (dx.to(x.dtype), ddt.to(dt.dtype), dA.to(A.dtype), dB.to(B.dtype), dC.to(C.dtype),
             dD.to(D.dtype) if D is not None else None, dh0)

@@ -148,12 +148,8 @@ def configs(shape, sweep: bool) -> list[tuple[str, object, dict, dict]]:
     out[3:3] = [(f"forward, training for the scan backward (chunk {tc})", ssm_triton._fwd, scan_sizes, scan_fwd),
                 (f"backward, scan (chunk {tc}, block_d {scan_bwd['BLOCK_D']})", ssm_triton._bwd_scan, scan_sizes,
                  scan_bwd)]
-    if chunk == 2 and not bwd["PAIRED"]:  # the paired backward (BWD["paired"]), beside the default, and with its
-        # loads prefetched a chunk ahead (BWD["prefetch"]) at block_d 16 (at 32 it spills 2 KB)
-        paired = [("backward, paired (CHUNK 2)", bwd | {"PAIRED": True}),
-                  ("backward, paired, prefetch, block_d 16 (CHUNK 2)",
-                   bwd | {"PAIRED": True, "PREFETCH": True, "BLOCK_D": 16})]
-        out[3:3] = [(name, ssm_triton._bwd, fsize | {"NCK": nck}, launch) for name, launch in paired]
+    if chunk == 2 and not bwd["PAIRED"]:  # the paired backward (BWD["paired"]), beside the default
+        out.insert(3, ("backward, paired (CHUNK 2)", ssm_triton._bwd, fsize | {"NCK": nck}, bwd | {"PAIRED": True}))
     if sweep:
         for bd in (16, 32, 64):
             for w in (2, 4, 8):

@@ -81,12 +81,9 @@ BWD_CHUNKS = (4, 8)  # beside the default ssm_triton.CHUNK (2 since 2026-12-17)
 # chunk (ssm_triton._bwd_scan), at ssm_triton.SCAN's options, at 4 channels a block and 2 warps (scan_bd4) and over
 # chunks of 8 steps (scan_c8) ("SCAN": changes to ssm_triton.SCAN); benchmarks/ssm_kernel_resources.py puts the first's
 # issue floor at 1.07x the default's (286 against 268 us); on an H200 (2026-12-24) all three ran within 5% of the default.
-# paired_pf_bd16 (session 37): the paired walk at block_d 16 with chunk c's loads issued during chunk c + 1's math
-# (BWD["prefetch"]), as the forward's PREFETCH does: the backward runs at 12.5% occupancy (Nsight Compute, H100,
-# 2026-12-22), so without it each chunk waits out its loads' latency; built for sm_90: 255 registers, no spills, issue
-# floor 244 us against the default's 268 (at block_d 32 it spills 2 KB).
+# Session 37 tried and removed the paired walk with prefetched loads (paired_pf_bd16: 0.850-0.870 ms as one CUDA graph
+# on an H200, against the default's 0.816-0.826) and dB / dC as atomic adds (1.079 ms).
 BWD_VARIANTS = {"paired": {"paired": True}, "paired_bd16": {"paired": True, "block_d": 16}, "bd16": {"block_d": 16},
-                "paired_pf_bd16": {"paired": True, "prefetch": True, "block_d": 16},
                 "t1": {"tracks": 1}, "t8": {"tracks": 8},  # one track a program (the default until 2026-12-24), 8
                 "w4": {"num_warps": 4},  # 142 registers, not 252: 12 warps a multiprocessor, not 8 (sm_90 build)
                 "scan": {"scan": True}, "scan_bd4": {"scan": True, "SCAN": {"block_d": 4, "num_warps": 2}},

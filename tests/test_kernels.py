@@ -122,8 +122,7 @@ def test_kernels_compile_for_hopper_without_a_gpu():
 
     rows = {name: (launch, skr.compile_kernel(fn, sizes, launch))
             for name, fn, sizes, launch in skr.configs((512, 16, 512, 64), sweep=False)}
-    assert len(rows) == 8  # forward x 2, backward, the scan backward and its forward, the paired walk without and with
-    # prefetch, one-step update
+    assert len(rows) == 7  # forward x 2, backward, the scan backward and its forward, the paired walk, one-step update
     for name, (launch, r) in rows.items():
         assert 0 < r["registers"] <= 255, (name, r)
         assert (r["loop_body"] > 0) == (not name.startswith("one-step")), (name, r)  # the T loop; the update has none
@@ -131,8 +130,6 @@ def test_kernels_compile_for_hopper_without_a_gpu():
             assert r["stack_bytes"] == 0, (name, r)
             per_thread = launch["BLOCK_D"] * launch["BLOCK_S"] // (32 * r["num_warps"])
             assert r["MUFU"] == per_thread, (name, r)
-    prefetched = rows["backward, paired, prefetch, block_d 16 (CHUNK 2)"][1]
-    assert prefetched["stack_bytes"] == 0, prefetched  # why the prefetched walk's column runs at block_d 16
     with pytest.raises(Exception, match="four positive integers"):
         skr.shape_arg("512,16,512")
 

@@ -19,7 +19,7 @@ failures = []
 DEFAULTS = dict(ssm_triton.FWD), ssm_triton.CHUNK, dict(ssm_triton.BWD), dict(ssm_triton.SCAN)
 # the variants the benchmark compares (the last two: benchmarks/ssm_scan.py --fwd-sweep's exp2 and block_d options,
 # block_d 2 so that D = 3..33 spans several blocks with a partial last one, and --bwd-sweep's: atomics or partials,
-# exp or exp2, block_d 2 in the backward; the paired backward, CHUNK 2, with odd T, also with its loads prefetched;
+# exp or exp2, block_d 2 in the backward; the paired backward, CHUNK 2, with odd T;
 # several tracks a program (2 and 3: shapes whose track count they do not divide get fewer);
 # the scan backward over chunks of 4 steps, 2 channels at a time, 4 per program (several chunks, sub-blocks and
 # programs, partial ones too), of 16, and at ssm_triton.SCAN's options)
@@ -30,11 +30,9 @@ for dtype, tol, prefetch, chunk, launch, bwd in (
         (torch.float32, 1e-5, True, 2, {}, {"block_d": 2, "partials": True, "exp2": True}),
         (torch.float32, 1e-5, True, 2, {}, {"paired": True}), (torch.bfloat16, 1e-2, True, 2, {}, {"paired": True}),
         (torch.float32, 1e-5, True, 2, {}, {"paired": True, "partials": False, "block_d": 2}),
-        (torch.float32, 1e-5, True, 2, {}, {"paired": True, "prefetch": True, "block_d": 2}),
-        (torch.bfloat16, 1e-2, True, 2, {}, {"paired": True, "prefetch": True}),
         (torch.float32, 1e-5, True, 2, {}, {"tracks": 2, "block_d": 2}),
         (torch.float32, 1e-5, True, 4, {}, {"tracks": 3}),
-        (torch.float32, 1e-5, True, 2, {}, {"paired": True, "prefetch": True, "tracks": 2}),
+        (torch.float32, 1e-5, True, 2, {}, {"paired": True, "tracks": 2}),
         (torch.float32, 1e-5, True, 2, {}, {"scan": {"chunk": 4, "block_d": 2, "channels": 4}}),
         (torch.bfloat16, 1e-2, True, 2, {}, {"scan": {"chunk": 4, "block_d": 2, "channels": 4}}),
         (torch.float32, 1e-5, True, 2, {}, {"scan": {"chunk": 16}}), (torch.float32, 1e-5, True, 2, {}, {"scan": {}})):

@@ -69,11 +69,11 @@ CHUNK = 2
 # launch are a quarter as large (67 -> 17 MB at (512,16,512,64)). On an H200 (benchmarks/ssm_scan.py --profile, two
 # runs, 2026-12-24) forward + backward took 0.816 / 0.825 ms of GPU time as one CUDA graph against 0.872 / 0.884 with
 # one track a program (the partial sums 39 against 70 us, the backward 564 against 592); 8 tracks: 0.809.
-# prefetch (with paired): each chunk's loads are issued during the later chunk's math; at block_d 16 on an H200 0.850 /
-# 0.856 ms against paired_bd16's 0.912 / 0.921, but not ahead of the default walk, so off. dB and dC as atomic adds
-# (only a track's channel blocks share them) took 1.079 ms at 4 tracks, against 0.825 with partials: removed.
-BWD = {"block_d": None, "num_warps": 2, "partials": True, "exp2": True, "paired": False, "prefetch": False,
-       "tracks": 4, "scan": False}
+# Tried in session 37 and removed (benchmarks/NOTES.md): the paired walk with each chunk's loads issued during the
+# later chunk's math (prefetch), at block_d 16: 0.850 / 0.856 ms with one track a program, against paired_bd16's
+# 0.912 / 0.921, but 0.866 at 4 tracks (8 B spilled), behind the default; dB and dC as atomic adds (only a track's
+# channel blocks share them): 1.079 ms at 4 tracks, against 0.825 with partials.
+BWD = {"block_d": None, "num_warps": 2, "partials": True, "exp2": True, "paired": False, "tracks": 4, "scan": False}
 SCAN = {"chunk": 4, "block_d": 2, "channels": 64, "num_warps": 1}
 POISON = False  # tests set this: outputs start as NaN, so any element a kernel fails to write shows up
 
@@ -238,27 +238,12 @@ def _grad_step(g, dA_acc, dD_acc, hp, dAt, h, x, dt, Bt, Ct, dy, row, A, Dv, dx_
 
 
 @triton.jit
-def _pair_loads(hck_ptr, x_ptr, dt_ptr, B_ptr, C_ptr, dy_ptr, n, c, T, Dm, S, NCK, offs_d, md, offs_s, ms, m2):
-    """What the paired walk's chunk c of track n reads: its start state (BLOCK_D, BLOCK_S), then x, dt, B, C, dy of
-    its first step and of its second (the last chunk of an odd T has no second step: its first step's row is read
-    twice, and the walk skips that step)."""
-    hs = tl.load(hck_ptr + (n * NCK + c) * Dm * S + offs_d[:, None] * S + offs_s[None, :], mask=m2, other=0.0)
-    row0 = n * T + 2 * c
-    row1 = tl.minimum(row0 + 1, n * T + T - 1)
-    x0, dt0, B0 = _inputs_at(x_ptr, dt_ptr, B_ptr, row0, Dm, S, offs_d, md, offs_s, ms)
-    C0, dy0 = _readout_inputs_at(C_ptr, dy_ptr, row0, Dm, S, offs_d, md, offs_s, ms)
-    x1, dt1, B1 = _inputs_at(x_ptr, dt_ptr, B_ptr, row1, Dm, S, offs_d, md, offs_s, ms)
-    C1, dy1 = _readout_inputs_at(C_ptr, dy_ptr, row1, Dm, S, offs_d, md, offs_s, ms)
-    return hs, x0, dt0, B0, C0, dy0, x1, dt1, B1, C1, dy1
-
-
-@triton.jit
 def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, hck_ptr, dy_ptr, dhlast_ptr,
          dx_ptr, ddt_ptr, dA_ptr, dB_ptr, dC_ptr, dD_ptr, dh0_ptr,
          T, Dm, S, NCK,
          HAS_D: tl.constexpr, HAS_DHLAST: tl.constexpr, HAS_H0: tl.constexpr, CHUNK: tl.constexpr,
-         PARTIALS: tl.constexpr, EXP2: tl.constexpr, PAIRED: tl.constexpr, PREFETCH: tl.constexpr,
-         TRACKS: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr):
+         PARTIALS: tl.constexpr, EXP2: tl.constexpr, PAIRED: tl.constexpr, TRACKS: tl.constexpr,
+         BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr):
     """Each program walks TRACKS tracks (tracks / TRACKS programs along grid axis 0), one after another, for one
     channel block. PARTIALS: dA_ptr is (tracks / TRACKS, D, S), dD_ptr (tracks / TRACKS, D), one slice per program
     (its tracks summed in registers), and dB_ptr and dC_ptr (tracks, T, NBLK, S), written with plain stores; else dA
@@ -279,30 +264,24 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, hck_ptr, dy_ptr, dhlast_ptr,
         hoff = n * Dm * S + offs_d[:, None] * S + offs_s[None, :]
         g = _state_or_zero(dhlast_ptr, hoff, m2, HAS_DHLAST, BLOCK_D, BLOCK_S)  # dL/dh_T from the last state
         if PAIRED:
-            if PREFETCH:  # chunk c's loads are issued during chunk c + 1's math: none of them depends on g
-                hs, x0, dt0, B0, C0, dy0, x1, dt1, B1, C1, dy1 = _pair_loads(
-                    hck_ptr, x_ptr, dt_ptr, B_ptr, C_ptr, dy_ptr, n, NCK - 1, T, Dm, S, NCK, offs_d, md, offs_s, ms, m2)
             for ci in range(0, NCK):
                 c = NCK - 1 - ci
                 row0 = n * T + 2 * c
-                if PREFETCH:
-                    hsn, x0n, dt0n, B0n, C0n, dy0n, x1n, dt1n, B1n, C1n, dy1n = _pair_loads(
-                        hck_ptr, x_ptr, dt_ptr, B_ptr, C_ptr, dy_ptr, n, tl.maximum(c - 1, 0), T, Dm, S, NCK, offs_d, md,
-                        offs_s, ms, m2)
-                else:
-                    hs, x0, dt0, B0, C0, dy0, x1, dt1, B1, C1, dy1 = _pair_loads(
-                        hck_ptr, x_ptr, dt_ptr, B_ptr, C_ptr, dy_ptr, n, c, T, Dm, S, NCK, offs_d, md, offs_s, ms, m2)
+                hs = tl.load(hck_ptr + (n * NCK + c) * Dm * S + offs_d[:, None] * S + offs_s[None, :], mask=m2,
+                             other=0.0)
+                x0, dt0, B0 = _inputs_at(x_ptr, dt_ptr, B_ptr, row0, Dm, S, offs_d, md, offs_s, ms)
                 h0, d0 = _advance_decay(hs, A, x0, dt0, B0, EXP2)
                 if 2 * c + 1 < T:  # the chunk's second step (the last chunk of an odd T has none)
+                    x1, dt1, B1 = _inputs_at(x_ptr, dt_ptr, B_ptr, row0 + 1, Dm, S, offs_d, md, offs_s, ms)
+                    C1, dy1 = _readout_inputs_at(C_ptr, dy_ptr, row0 + 1, Dm, S, offs_d, md, offs_s, ms)
                     h1, d1 = _advance_decay(h0, A, x1, dt1, B1, EXP2)
-                    g, dA_acc, dD_acc = _grad_step(g, dA_acc, dD_acc, h0, d1, h1, x1, dt1, B1, C1, dy1, row0 + 1, A, Dv,
-                                                   dx_ptr, ddt_ptr, dB_ptr, dC_ptr, Dm, S, offs_d, md, offs_s, ms,
-                                                   blk, nblk, HAS_D, PARTIALS, EXP2)
-                g, dA_acc, dD_acc = _grad_step(g, dA_acc, dD_acc, hs, d0, h0, x0, dt0, B0, C0, dy0, row0, A, Dv, dx_ptr,
-                                               ddt_ptr, dB_ptr, dC_ptr, Dm, S, offs_d, md, offs_s, ms, blk, nblk,
-                                               HAS_D, PARTIALS, EXP2)
-                if PREFETCH:
-                    hs, x0, dt0, B0, C0, dy0, x1, dt1, B1, C1, dy1 = hsn, x0n, dt0n, B0n, C0n, dy0n, x1n, dt1n, B1n, C1n, dy1n
+                    g, dA_acc, dD_acc = _grad_step(g, dA_acc, dD_acc, h0, d1, h1, x1, dt1, B1, C1, dy1, row0 + 1, A,
+                                                   Dv, dx_ptr, ddt_ptr, dB_ptr, dC_ptr, Dm, S, offs_d, md, offs_s,
+                                                   ms, blk, nblk, HAS_D, PARTIALS, EXP2)
+                C0, dy0 = _readout_inputs_at(C_ptr, dy_ptr, row0, Dm, S, offs_d, md, offs_s, ms)
+                g, dA_acc, dD_acc = _grad_step(g, dA_acc, dD_acc, hs, d0, h0, x0, dt0, B0, C0, dy0, row0, A, Dv,
+                                               dx_ptr, ddt_ptr, dB_ptr, dC_ptr, Dm, S, offs_d, md, offs_s, ms, blk,
+                                               nblk, HAS_D, PARTIALS, EXP2)
         else:
             for i in range(0, T):
                 t = T - 1 - i
@@ -501,7 +480,7 @@ def bwd_launch(Dm: int, S: int, chunk: int, has_d: bool, has_dhlast: bool, has_h
     paired = bool(BWD["paired"]) and chunk == 2
     return bd, dict(HAS_D=has_d, HAS_DHLAST=has_dhlast, HAS_H0=has_h0, CHUNK=chunk, PARTIALS=BWD["partials"],
                     EXP2=BWD["exp2"], PAIRED=paired,
-                    PREFETCH=bool(BWD["prefetch"]) and paired, TRACKS=tracks, BLOCK_D=bd, BLOCK_S=bs,
+                    TRACKS=tracks, BLOCK_D=bd, BLOCK_S=bs,
                     num_warps=BWD["num_warps"])
 
 

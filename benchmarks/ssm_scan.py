@@ -82,10 +82,10 @@ BWD_CHUNKS = (4, 8)  # beside the default ssm_triton.CHUNK (2 since 2026-12-17)
 # chunks of 8 steps (scan_c8) ("SCAN": changes to ssm_triton.SCAN); benchmarks/ssm_kernel_resources.py puts the first's
 # issue floor at 1.07x the default's (286 against 268 us); on an H200 (2026-12-24) all three ran within 5% of the default.
 # Session 37 tried and removed the paired walk with prefetched loads (paired_pf_bd16: 0.850-0.870 ms as one CUDA graph
-# on an H200, against the default's 0.816-0.826) and dB / dC as atomic adds (1.079 ms).
+# on an H200, against the default's 0.814-0.826) and dB / dC as atomic adds (1.079 ms), and timed 8 tracks a program
+# (0.809-0.825, as 4) and 4 warps (142 registers a thread, not 252, so 12 warps a multiprocessor, not 8: 1.167 ms).
 BWD_VARIANTS = {"paired": {"paired": True}, "paired_bd16": {"paired": True, "block_d": 16}, "bd16": {"block_d": 16},
-                "t1": {"tracks": 1}, "t8": {"tracks": 8},  # one track a program (the default until 2026-12-24), 8
-                "w4": {"num_warps": 4},  # 142 registers, not 252: 12 warps a multiprocessor, not 8 (sm_90 build)
+                "t1": {"tracks": 1},  # one track a program, the default until 2026-12-24
                 "scan": {"scan": True}, "scan_bd4": {"scan": True, "SCAN": {"block_d": 4, "num_warps": 2}},
                 "scan_c8": {"scan": True, "SCAN": {"chunk": 8}}}
 # forward launch options beside the defaults (changes to ssm_triton.FWD): the defaults before 2026-12-15 (tl.exp,

@@ -107,7 +107,9 @@ def compile_kernel(fn, sizes: dict[str, int], launch: dict, arch: int = 90) -> d
 def issue_floor_us(row: dict, shape, sms: int, ghz: float, launch: dict) -> float:
     """The issue floor of a kernel at shape (see the module docstring), in microseconds: its loop's body times the
     loop's trips (T steps; T / 2 for the paired walk, PAIRED), or, for a kernel without a loop (the one-step
-    update), all of its code once, for every warp of the launch."""
+    update), all of its code once, for every warp of the launch. A backward of several tracks a program (TRACKS) has
+    its loop over tracks outermost, holding the loop over T once: that body x T trips x every track's warps counts
+    the same issue slots, give or take each track's set-up."""
     n, T, D, _ = shape
     warps = n * triton.cdiv(D, row["block_d"]) * row["num_warps"]
     if not row["loop_body"]:
@@ -121,10 +123,11 @@ def issue_floor_us(row: dict, shape, sms: int, ghz: float, launch: dict) -> floa
     return row["loop_body"] * trips * warps / (4 * sms * ghz * 1e3)
 
 
-def configs(shape, sweep: bool) -> list[tuple[str, object, dict, dict]]:
+def configs(shape, sweep: bool, sms: int = 132) -> list[tuple[str, object, dict, dict]]:
     """(name, kernel, integer sizes, launch) for the scan's kernels at `shape`: the forward without gradients (the
     inference path), the training forward (chunk starts stored), the backward (and, at CHUNK 2, its paired walk) and
-    the one-step update, as the module would launch them; with sweep, also the channel-block x warp options."""
+    the one-step update, as the module would launch them on a card of `sms` multiprocessors (the backward's tracks a
+    program depend on it); with sweep, also the channel-block x warp options."""
     n, T, D, S = shape
     chunk = ssm_triton.CHUNK
     nck = triton.cdiv(T, chunk)
@@ -133,7 +136,7 @@ def configs(shape, sweep: bool) -> list[tuple[str, object, dict, dict]]:
     _, train = ssm_triton.fwd_launch(D, S, chunk, True, False, False)
     bd, _ = ssm_triton.bwd_launch(D, S, chunk, True, False, False)
     _, bwd = ssm_triton.bwd_launch(D, S, chunk, True, False, False,
-                                   tracks=ssm_triton.bwd_tracks(n, triton.cdiv(D, bd), sms=132))
+                                   tracks=ssm_triton.bwd_tracks(n, triton.cdiv(D, bd), sms))
     _, upd = ssm_triton.update_launch(D, S, True)
     out = [("forward, no gradient", ssm_triton._fwd, fsize, inf),
            (f"forward, training (CHUNK {chunk})", ssm_triton._fwd, fsize | {"NCK": nck}, train),
@@ -172,7 +175,7 @@ def main() -> None:
     p.add_argument("--out", default=None)
     args = p.parse_args()
     rows = []
-    for name, fn, sizes, launch in configs(args.shape, args.sweep):
+    for name, fn, sizes, launch in configs(args.shape, args.sweep, args.sms):
         r = compile_kernel(fn, sizes, launch, args.arch)
         row = {"kernel": name, "block_d": launch["BLOCK_D"], **r}
         row["issue_floor_us"] = round(issue_floor_us(row, args.shape, args.sms, args.ghz, launch), 1)

@@ -134,9 +134,7 @@ def configs(shape, sweep: bool, sms: int = 132) -> list[tuple[str, object, dict,
     fsize = {"T": T, "Dm": D, "S": S, "NCK": 1}
     _, inf = ssm_triton.fwd_launch(D, S, None, True, False, False)
     _, train = ssm_triton.fwd_launch(D, S, chunk, True, False, False)
-    bd, _ = ssm_triton.bwd_launch(D, S, chunk, True, False, False)
-    _, bwd = ssm_triton.bwd_launch(D, S, chunk, True, False, False,
-                                   tracks=ssm_triton.bwd_tracks(n, triton.cdiv(D, bd), sms))
+    _, bwd = ssm_triton.bwd_launch(D, S, chunk, True, False, False, n, sms)
     _, upd = ssm_triton.update_launch(D, S, True)
     out = [("forward, no gradient", ssm_triton._fwd, fsize, inf),
            (f"forward, training (CHUNK {chunk})", ssm_triton._fwd, fsize | {"NCK": nck}, train),

@@ -171,6 +171,15 @@ def host_and_graph(fn, calls: int = 20) -> dict:
     return out
 
 
+def record_graph(r: dict, key: str, fn) -> None:
+    """r[key + "_graph_fwdbwd_ms"] and r[key + "_host_fwdbwd_ms"]: fn's `host_and_graph` times (and, where the
+    capture failed, r[key + "_graph_error"])."""
+    t = host_and_graph(fn)
+    r[f"{key}_graph_fwdbwd_ms"], r[f"{key}_host_fwdbwd_ms"] = t["graph_ms"], t["host_ms"]
+    if "graph_error" in t:
+        r[f"{key}_graph_error"] = t["graph_error"]
+
+
 def use_variant(opts: dict, bwd_default: dict, scan_default: dict) -> None:
     """Set ssm_triton.BWD to bwd_default changed by a BWD_VARIANTS entry, and ssm_triton.SCAN to scan_default
     changed by its "SCAN" entry."""
@@ -489,12 +498,8 @@ def main() -> None:
                                                          "unchecked fresh fwd+bwd")
                 # the same as one CUDA graph (the GPU's time without the host's) and the host's time a call
                 # (the loop without its dt check: reading the check's result waits for the GPU, which a capture refuses)
-                for key, f in (("loop", lambda a=xg: fresh_step(selective_scan_ref, a, check_finite=False)),
-                               ("ours", lambda f=fn, a=xg: fresh_step(f, a, check_finite=False))):
-                    t = host_and_graph(f)
-                    r[f"{key}_graph_fwdbwd_ms"], r[f"{key}_host_fwdbwd_ms"] = t["graph_ms"], t["host_ms"]
-                    if "graph_error" in t:
-                        r[f"{key}_graph_error"] = t["graph_error"]
+                record_graph(r, "loop", lambda a=xg: fresh_step(selective_scan_ref, a, check_finite=False))
+                record_graph(r, "ours", lambda f=fn, a=xg: fresh_step(f, a, check_finite=False))
                 g_ref = grads(selective_scan_ref, xg)
                 for v, opts in BWD_VARIANTS.items():
                     use_variant(opts, bwd_default, scan_default)
@@ -507,10 +512,7 @@ def main() -> None:
                         lambda f=fn, a=xg: f(*a, check_finite=False).sum().backward(), f"{v} fwd+bwd")
                     r[f"ours_{v}_unchecked_fresh_fwdbwd_ms"] = ms(
                         lambda f=fn, a=xg: fresh_step(f, a, check_finite=False), f"{v} fresh fwd+bwd")
-                    t = host_and_graph(lambda f=fn, a=xg: fresh_step(f, a, check_finite=False))
-                    r[f"ours_{v}_graph_fwdbwd_ms"], r[f"ours_{v}_host_fwdbwd_ms"] = t["graph_ms"], t["host_ms"]
-                    if "graph_error" in t:
-                        r[f"ours_{v}_graph_error"] = t["graph_error"]
+                    record_graph(r, f"ours_{v}", lambda f=fn, a=xg: fresh_step(f, a, check_finite=False))
                 use_variant({}, bwd_default, scan_default)
         result["shapes"].append(r)
         report()  # after every shape: a run cut short still leaves what it measured

@@ -470,17 +470,16 @@ class _TritonScan(torch.autograd.Function):
         return *grads, None, None
 
 
-def bwd_launch(Dm: int, S: int, chunk: int, has_d: bool, has_dhlast: bool, has_h0: bool,
-               tracks: int = 1) -> tuple[int, dict]:
+def bwd_launch(Dm: int, S: int, chunk: int, has_d: bool, has_dhlast: bool, has_h0: bool, tracks: int = 1,
+               sms: int = 1) -> tuple[int, dict]:
     """The backward's channel block and its launch options (constexprs + num_warps) under BWD, for D = Dm, S and
-    `tracks` tracks a program (`bwd_tracks`); `_backward` launches with them and benchmarks/ssm_kernel_resources.py
-    compiles them."""
+    `tracks` tracks on a card of `sms` multiprocessors (TRACKS, the tracks a program walks: `bwd_tracks`); `_backward`
+    launches with them and benchmarks/ssm_kernel_resources.py compiles them."""
     bd, bs = _blocks(Dm, S, tile=2048)
     bd = BWD["block_d"] or bd
-    paired = bool(BWD["paired"]) and chunk == 2
     return bd, dict(HAS_D=has_d, HAS_DHLAST=has_dhlast, HAS_H0=has_h0, CHUNK=chunk, PARTIALS=BWD["partials"],
-                    EXP2=BWD["exp2"], PAIRED=paired,
-                    TRACKS=tracks, BLOCK_D=bd, BLOCK_S=bs,
+                    EXP2=BWD["exp2"], PAIRED=bool(BWD["paired"]) and chunk == 2,
+                    TRACKS=bwd_tracks(tracks, triton.cdiv(Dm, bd), sms), BLOCK_D=bd, BLOCK_S=bs,
                     num_warps=BWD["num_warps"])
 
 
@@ -502,9 +501,8 @@ def _backward(x, dt, A, B, C, D, hck, dy, dhlast, chunk: int, has_h0: bool):
     n, T, Dm = x.shape
     S = A.shape[1]
     f32 = dict(device=x.device, dtype=torch.float32)
-    bd, _ = bwd_launch(Dm, S, chunk, D is not None, dhlast is not None, has_h0)
-    k = bwd_tracks(n, triton.cdiv(Dm, bd), _multiprocessors(x.device))
-    bd, launch = bwd_launch(Dm, S, chunk, D is not None, dhlast is not None, has_h0, tracks=k)
+    bd, launch = bwd_launch(Dm, S, chunk, D is not None, dhlast is not None, has_h0, n, _multiprocessors(x.device))
+    k = launch["TRACKS"]
     grid = (n // k, triton.cdiv(Dm, bd))
     nblk = grid[1]
     # dx and ddt in one allocation, dB and dC (or their partials) in another, summed in one call: each allocation

@@ -130,10 +130,10 @@ def configs(shape, sweep: bool, sms: int = 132) -> list[tuple[str, object, dict,
     program depend on it); with sweep, also the channel-block x warp options."""
     n, T, D, S = shape
     chunk = ssm_triton.CHUNK
-    nck = triton.cdiv(T, chunk)
+    nck = max(1, triton.cdiv(T, chunk) - 1)  # chunk starts stored: all but the first (SKIP_FIRST)
     fsize = {"T": T, "Dm": D, "S": S, "NCK": 1}
     _, inf = ssm_triton.fwd_launch(D, S, None, True, False, False)
-    _, train = ssm_triton.fwd_launch(D, S, chunk, True, False, False)
+    _, train = ssm_triton.fwd_launch(D, S, chunk, True, False, False, skip_first=True)
     _, bwd = ssm_triton.bwd_launch(D, S, chunk, True, False, False, n, sms)
     _, upd = ssm_triton.update_launch(D, S, True)
     out = [("forward, no gradient", ssm_triton._fwd, fsize, inf),

@@ -111,19 +111,23 @@ for where, value in (((0, 0, 0), float("nan")), ((1, 5, 4), float("inf")), ((1, 
         if torch.isfinite(y).all():
             failures.append(f"dt[{where}] = {value}: check_finite=False output is finite")
 ssm_triton.FWD.update(DEFAULTS[0])
-# without D and h0 (the HAS_D / HAS_H0 = False paths), gradients of the remaining inputs
-g = torch.Generator().manual_seed(7)
-x, dt = torch.randn(2, 6, 5, generator=g), torch.nn.functional.softplus(torch.randn(2, 6, 5, generator=g))
-A = -torch.rand(5, 3, generator=g) - 0.1
-B, C = torch.randn(2, 6, 3, generator=g), torch.randn(2, 6, 3, generator=g)
-args = [t.requires_grad_(True) for t in (x, dt, A, B, C)]
-ref_args = [t.detach().double().requires_grad_(True) for t in args]
-selective_scan(*args).square().sum().backward()
-selective_scan_ref(*ref_args).square().sum().backward()
-for name, a, b in zip("x dt A B C".split(), args, ref_args, strict=True):
-    err = ((a.grad.double() - b.grad).abs().max() / b.grad.abs().max()).item()
-    if not err < 1e-5:
-        failures.append(f"no D/h0: d{name} rel err {err}")
+# without D and h0 (the HAS_D / HAS_H0 = False paths: the first chunk starts from zero), gradients of the remaining
+# inputs, in the step-by-step and the paired walks
+for bwd in ({}, {"paired": True}):
+    ssm_triton.BWD.update({**DEFAULTS[2], **bwd})
+    g = torch.Generator().manual_seed(7)
+    x, dt = torch.randn(2, 6, 5, generator=g), torch.nn.functional.softplus(torch.randn(2, 6, 5, generator=g))
+    A = -torch.rand(5, 3, generator=g) - 0.1
+    B, C = torch.randn(2, 6, 3, generator=g), torch.randn(2, 6, 3, generator=g)
+    args = [t.requires_grad_(True) for t in (x, dt, A, B, C)]
+    ref_args = [t.detach().double().requires_grad_(True) for t in args]
+    selective_scan(*args).square().sum().backward()
+    selective_scan_ref(*ref_args).square().sum().backward()
+    for name, a, b in zip("x dt A B C".split(), args, ref_args, strict=True):
+        err = ((a.grad.double() - b.grad).abs().max() / b.grad.abs().max()).item()
+        if not err < 1e-5:
+            failures.append(f"no D/h0, bwd {bwd}: d{name} rel err {err}")
+ssm_triton.BWD.update(DEFAULTS[2])
 # the fused one-step update (no autograd: it is only dispatched to when no input needs a gradient)
 for dtype, tol in ((torch.float32, 1e-5), (torch.bfloat16, 1e-2)):
     for k, (n, D, S) in enumerate([(3, 6, 4), (2, 33, 1), (1, 5, 16)]):

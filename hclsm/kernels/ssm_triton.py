@@ -37,7 +37,10 @@ from hclsm.kernels.ssm_scan import DT_NOT_FINITE
 FWD = {"prefetch": True, "num_warps": 2, "block_d": None, "exp2": True}
 # CHUNK 2 since 2026-12-17: fastest forward + backward at 3 of the 4 benchmark shapes in the one sweep so far (H200,
 # benchmarks/results/h200/2026-12-17_session14/ssm_scan_bwd_sweep.md), 1.34 ms against 1.45 with CHUNK 4 at
-# (512,16,512,64); it stores T / 2 states for the backward (537 MB there, fp32), CHUNK 4 half that.
+# (512,16,512,64); it stores T / 2 states for the backward (537 MB there, fp32), CHUNK 4 half that. Since session 37
+# the first chunk's start (h0 or zero) is not stored (SKIP_FIRST, `_chunk_start`): T / 2 - 1 states, 470 MB there;
+# on an H200 (2026-12-24, benchmarks/ssm_scan.py --profile, the two versions taking turns, twice) forward +
+# backward as one CUDA graph took 0.809 / 0.809 ms against 0.824 / 0.823 (the forward 0.183 against 0.192 ms).
 CHUNK = 2
 # Backward launch options. block_d None: _blocks' choice, capped at 2048 // S channels: the backward holds about
 # seven (BLOCK_D, S) fp32 tiles (state, adjoint, recomputed state, decay, A, dA, products) where the forward holds
@@ -238,7 +241,19 @@ def _grad_step(g, dA_acc, dD_acc, hp, dAt, h, x, dt, Bt, Ct, dy, row, A, Dv, dx_
 
 
 @triton.jit
-def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, hck_ptr, dy_ptr, dhlast_ptr,
+def _chunk_start(hck_ptr, h0_ptr, n, c, NCK, Dm, S, offs_d, offs_s, m2, HAS_H0: tl.constexpr):
+    """The state at the start of chunk c of track n, (BLOCK_D, BLOCK_S) fp32. The training forward stores every
+    chunk's start but the first (SKIP_FIRST), which is h0, or zero without one: one state a track less to write
+    and read."""
+    tile = offs_d[:, None] * S + offs_s[None, :]
+    hs = tl.load(hck_ptr + (n * NCK + c - 1) * Dm * S + tile, mask=m2 & (c > 0), other=0.0)
+    if HAS_H0:
+        hs += tl.load(h0_ptr + n * Dm * S + tile, mask=m2 & (c == 0), other=0.0).to(tl.float32)
+    return hs
+
+
+@triton.jit
+def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, hck_ptr, dy_ptr, dhlast_ptr,
          dx_ptr, ddt_ptr, dA_ptr, dB_ptr, dC_ptr, dD_ptr, dh0_ptr,
          T, Dm, S, NCK,
          HAS_D: tl.constexpr, HAS_DHLAST: tl.constexpr, HAS_H0: tl.constexpr, CHUNK: tl.constexpr,
@@ -264,11 +279,10 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, hck_ptr, dy_ptr, dhlast_ptr,
         hoff = n * Dm * S + offs_d[:, None] * S + offs_s[None, :]
         g = _state_or_zero(dhlast_ptr, hoff, m2, HAS_DHLAST, BLOCK_D, BLOCK_S)  # dL/dh_T from the last state
         if PAIRED:
-            for ci in range(0, NCK):
-                c = NCK - 1 - ci
+            for ci in range(0, tl.cdiv(T, 2)):  # every chunk (NCK: the stored ones, one fewer)
+                c = tl.cdiv(T, 2) - 1 - ci
                 row0 = n * T + 2 * c
-                hs = tl.load(hck_ptr + (n * NCK + c) * Dm * S + offs_d[:, None] * S + offs_s[None, :], mask=m2,
-                             other=0.0)
+                hs = _chunk_start(hck_ptr, h0_ptr, n, c, NCK, Dm, S, offs_d, offs_s, m2, HAS_H0)
                 x0, dt0, B0 = _inputs_at(x_ptr, dt_ptr, B_ptr, row0, Dm, S, offs_d, md, offs_s, ms)
                 h0, d0 = _advance_decay(hs, A, x0, dt0, B0, EXP2)
                 if 2 * c + 1 < T:  # the chunk's second step (the last chunk of an odd T has none)
@@ -287,8 +301,7 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, hck_ptr, dy_ptr, dhlast_ptr,
                 t = T - 1 - i
                 c0 = (t // CHUNK) * CHUNK
                 # recompute h_{t-1}: from the chunk's stored start state, forward to t-1
-                hp = tl.load(hck_ptr + (n * NCK + t // CHUNK) * Dm * S + offs_d[:, None] * S + offs_s[None, :],
-                             mask=m2, other=0.0)
+                hp = _chunk_start(hck_ptr, h0_ptr, n, t // CHUNK, NCK, Dm, S, offs_d, offs_s, m2, HAS_H0)
                 for u in range(c0, t):
                     xu, dtu, Bu = _inputs_at(x_ptr, dt_ptr, B_ptr, n * T + u, Dm, S, offs_d, md, offs_s, ms)
                     hp = _advance_fwd(hp, A, xu, dtu, Bu, EXP2)
@@ -452,10 +465,10 @@ class _TritonScan(torch.autograd.Function):
         x, dt, A, B, C = (t.contiguous() for t in (x, dt, A, B, C))
         scan = bool(BWD["scan"])
         chunk = SCAN["chunk"] if scan else CHUNK
-        y, hlast, hck = _forward(x, dt, A, B, C, D, h0, chunk, last, check, skip_first=scan)
+        # the first chunk's start is h0 (or zero): not stored, both backwards read h0
+        y, hlast, hck = _forward(x, dt, A, B, C, D, h0, chunk, last, check, skip_first=True)
         empty = torch.empty(0, device=x.device)
-        ctx.save_for_backward(x, dt, A, B, C, D if D is not None else empty, h0 if h0 is not None and scan else empty,
-                              hck)
+        ctx.save_for_backward(x, dt, A, B, C, D if D is not None else empty, h0 if h0 is not None else empty, hck)
         ctx.has_d, ctx.has_h0, ctx.chunk, ctx.scan = D is not None, h0 is not None, chunk, scan
         return y.to(x.dtype), hlast
 
@@ -466,7 +479,7 @@ class _TritonScan(torch.autograd.Function):
         if ctx.scan:
             grads = _backward_scan(x, dt, A, B, C, D, h0 if ctx.has_h0 else None, hck, dy, dhlast, ctx.chunk)
         else:
-            grads = _backward(x, dt, A, B, C, D, hck, dy, dhlast, ctx.chunk, ctx.has_h0)
+            grads = _backward(x, dt, A, B, C, D, h0 if ctx.has_h0 else None, hck, dy, dhlast, ctx.chunk)
         return *grads, None, None
 
 
@@ -496,8 +509,10 @@ def _multiprocessors(device: torch.device) -> int:
     return torch.cuda.get_device_properties(device).multi_processor_count if device.type == "cuda" else 1
 
 
-def _backward(x, dt, A, B, C, D, hck, dy, dhlast, chunk: int, has_h0: bool):
-    """Launch the backward -> the gradients of (x, dt, A, B, C, D, h0), each None where its input was None."""
+def _backward(x, dt, A, B, C, D, h0, hck, dy, dhlast, chunk: int):
+    """Launch the backward on the chunk starts the forward stored (all but the first: SKIP_FIRST) -> the gradients of
+    (x, dt, A, B, C, D, h0), each None where its input was None."""
+    has_h0 = h0 is not None
     n, T, Dm = x.shape
     S = A.shape[1]
     f32 = dict(device=x.device, dtype=torch.float32)
@@ -518,9 +533,10 @@ def _backward(x, dt, A, B, C, D, hck, dy, dhlast, chunk: int, has_h0: bool):
     dB, dC = dBC.unbind(0)
     dyc = dy.contiguous().float()
     dhl = dhlast.contiguous().float() if dhlast is not None else dyc
-    _bwd[grid](x, dt, A, B, C, D if D is not None else x, hck, dyc, dhl, dx, ddt, dA, dB, dC,
+    _bwd[grid](x, dt, A, B, C, D if D is not None else x, h0 if has_h0 else x,
+               hck if hck.numel() else x, dyc, dhl, dx, ddt, dA, dB, dC,  # no stored state when T <= chunk
                dD if dD is not None else dx, dh0 if has_h0 else dx,  # the kernel touches neither without D or h0
-               T, Dm, S, hck.shape[1], **launch)
+               T, Dm, S, max(1, hck.shape[1]), **launch)
     if BWD["partials"]:
         dA, (dB, dC) = dA.sum(0), dBC.sum(3).unbind(0)
         dD = dD.sum(0) if dD is not None else None
@@ -580,7 +596,7 @@ def _forward(x, dt, A, B, C, D, h0, chunk: int | None, last: bool = True, check:
     last=False: nobody reads the last state, so it is neither written nor allocated.
     check: ValueError if dt holds NaN or inf. The kernel flags it, and reading the flag waits for the kernel:
     one host sync after the launch, where a separate check's sync came before it.
-    skip_first: the first chunk's start (h0 or zero) is not stored: T / chunk - 1 states (the scan backward's)."""
+    skip_first: the first chunk's start (h0 or zero) is not stored: T / chunk - 1 states (what both backwards read)."""
     n, T, Dm = x.shape
     S = A.shape[1]
     y, hlast = _out(n, T, Dm, device=x.device), _out(n, Dm, S, device=x.device) if last else None

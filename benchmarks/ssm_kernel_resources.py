@@ -11,12 +11,12 @@ are multiples of 16 marked as such). Per kernel it reports, from `cuobjdump -res
 - layout conversions in Triton's GPU IR (each moves a vector through shared memory) and barriers (BAR.SYNC);
 - static instruction counts (the code, not how often it runs): MUFU (exp2, on the multifunction unit), SHFL
   (warp shuffles: reductions), FP32 arithmetic (FFMA / FMUL / FADD), global loads / stores, local (spill) traffic;
-- the instructions in the body of its loop over T (the outermost backward branch of the SASS; the backward's body
-  holds its recompute loop once, which runs CHUNK - 1 times every CHUNK steps; the paired backward's loop walks
-  chunks of 2 steps) and the issue floor: body x trips x the launch's warps / (4 schedulers x --sms x --ghz), the
-  time the warp schedulers need to issue the loop at one instruction per clock each, stalls not counted (for a
-  kernel without a loop: all of its instructions once; for the scan backward, whose loop over chunks holds a loop
-  over NSUB channel sub-blocks: (outer body - inner body + inner body x NSUB) x chunks). Against a measured time it
+- the instructions in the body of its outermost loop (the longest backward branch of the SASS: the loop over T, or
+  in a backward of several tracks a program the loop over tracks, which holds the loop over T once; the backward's
+  loop over T holds its recompute loop once, which runs CHUNK - 1 times every CHUNK steps; the paired backward's loop
+  walks chunks of 2 steps), the longest loop nested in it, and the issue floor: body x trips x the launch's warps /
+  (4 schedulers x --sms x --ghz), the time the warp schedulers need to issue the loop at one instruction per clock
+  each, stalls not counted (for a kernel without a loop: all of its instructions once). Against a measured time it
   says whether a kernel is short of issue slots or stalled (benchmarks/ssm_scan.py times them on a GPU).
 
 Why: GPU time is scarce here, and registers, spills and barriers explain much of a kernel's speed before it runs.
@@ -115,11 +115,6 @@ def issue_floor_us(row: dict, shape, sms: int, ghz: float, launch: dict) -> floa
     if not row["loop_body"]:
         return row["instructions"] * warps / (4 * sms * ghz * 1e3)
     trips = triton.cdiv(T, 2) if launch.get("PAIRED") else T
-    if "NSUB" in launch:  # the scan backward: its loop over chunks runs the inner one over NSUB channel sub-blocks
-        inner = row["inner_loop_body"]
-        warps = n * triton.cdiv(D, row["block_d"] * launch["NSUB"]) * row["num_warps"]
-        return (row["loop_body"] - inner + inner * launch["NSUB"]) * triton.cdiv(T, launch["TC"]) * warps / (
-            4 * sms * ghz * 1e3)
     return row["loop_body"] * trips * warps / (4 * sms * ghz * 1e3)
 
 
@@ -130,25 +125,16 @@ def configs(shape, sweep: bool, sms: int = 132) -> list[tuple[str, object, dict,
     program depend on it); with sweep, also the channel-block x warp options."""
     n, T, D, S = shape
     chunk = ssm_triton.CHUNK
-    nck = max(1, triton.cdiv(T, chunk) - 1)  # chunk starts stored: all but the first (SKIP_FIRST)
+    nck = max(1, triton.cdiv(T, chunk) - 1)  # chunk starts stored: all but the first
     fsize = {"T": T, "Dm": D, "S": S, "NCK": 1}
     _, inf = ssm_triton.fwd_launch(D, S, None, True, False, False)
-    _, train = ssm_triton.fwd_launch(D, S, chunk, True, False, False, skip_first=True)
+    _, train = ssm_triton.fwd_launch(D, S, chunk, True, False, False)
     _, bwd = ssm_triton.bwd_launch(D, S, chunk, True, False, False, n, sms)
     _, upd = ssm_triton.update_launch(D, S, True)
     out = [("forward, no gradient", ssm_triton._fwd, fsize, inf),
            (f"forward, training (CHUNK {chunk})", ssm_triton._fwd, fsize | {"NCK": nck}, train),
            (f"backward (CHUNK {chunk})", ssm_triton._bwd, fsize | {"NCK": nck}, bwd),
            ("one-step update", ssm_triton._update, {"Dm": D, "S": S}, upd)]
-    # the scan backward (BWD["scan"], off): its training forward stores one state per SCAN["chunk"] steps after the
-    # first; the backward's loop is over channel sub-blocks, inside the loop over chunks
-    tc = ssm_triton.SCAN["chunk"]
-    _, scan_fwd = ssm_triton.fwd_launch(D, S, tc, True, False, False, skip_first=True)
-    _, scan_bwd = ssm_triton.bwd_scan_launch(D, S, T, tc, True, False, False)
-    scan_sizes = fsize | {"NCK": max(1, triton.cdiv(T, tc) - 1)}
-    out[3:3] = [(f"forward, training for the scan backward (chunk {tc})", ssm_triton._fwd, scan_sizes, scan_fwd),
-                (f"backward, scan (chunk {tc}, block_d {scan_bwd['BLOCK_D']})", ssm_triton._bwd_scan, scan_sizes,
-                 scan_bwd)]
     if chunk == 2 and not bwd["PAIRED"]:  # the paired backward (BWD["paired"]), beside the default
         out.insert(3, ("backward, paired (CHUNK 2)", ssm_triton._bwd, fsize | {"NCK": nck}, bwd | {"PAIRED": True}))
     if sweep:

@@ -1,7 +1,7 @@
 """Selective-scan speed on one GPU: sequential loop, its torch.compile, our Triton kernel, the memory floor.
 
     python benchmarks/ssm_scan.py [--no-compile | --fwd-sweep | --bwd-sweep] [--mamba-src DIR] [--out benchmarks/results]
-    python benchmarks/ssm_scan.py --profile [--shape 512,16,512,64] [--bwd scan]   # one fwd+bwd's time by kernel
+    python benchmarks/ssm_scan.py --profile [--shape 512,16,512,64] [--bwd t1]     # one fwd+bwd's time by kernel
 
 In one run on one card: device copy bandwidth; then for (tracks, T, D, S) in SHAPES, forward and
 forward+backward times (triton.testing.do_bench, median ms) of `selective_scan_ref` (the loop),
@@ -77,17 +77,13 @@ BWD_CHUNKS = (4, 8)  # beside the default ssm_triton.CHUNK (2 since 2026-12-17)
 # loop's (r["..._grad_err"]). Tried and removed (session 34, commit 1727899): a "quad" walk over chunks of 4 steps
 # with their states in registers, the forward storing T / 4 states; at (512,16,512,64) on an H200 it took
 # 1.14-1.74 ms forward + backward against the default's 1.05-1.19 in the same runs (benchmarks/NOTES.md, session 34).
-# scan (session 36): the backward as two associative scans over chunks of steps held in registers, one state stored per
-# chunk (ssm_triton._bwd_scan), at ssm_triton.SCAN's options, at 4 channels a block and 2 warps (scan_bd4) and over
-# chunks of 8 steps (scan_c8) ("SCAN": changes to ssm_triton.SCAN); benchmarks/ssm_kernel_resources.py puts the first's
-# issue floor at 1.07x the default's (286 against 268 us); on an H200 (2026-12-24) all three ran within 5% of the default.
-# Session 37 tried and removed the paired walk with prefetched loads (paired_pf_bd16: 0.850-0.870 ms as one CUDA graph
+# Removed in session 37: session 36's scan backward (two associative scans over chunks of steps held in registers,
+# columns scan, scan_bd4, scan_c8: 1.08-1.10 ms as one CUDA graph on an H200 against the default's 0.81-0.87). Session 37
+# also tried and removed the paired walk with prefetched loads (paired_pf_bd16: 0.850-0.870 ms as one CUDA graph
 # on an H200, against the default's 0.814-0.826) and dB / dC as atomic adds (1.079 ms), and timed 8 tracks a program
 # (0.809-0.825, as 4) and 4 warps (142 registers a thread, not 252, so 12 warps a multiprocessor, not 8: 1.167 ms).
 BWD_VARIANTS = {"paired": {"paired": True}, "paired_bd16": {"paired": True, "block_d": 16}, "bd16": {"block_d": 16},
-                "t1": {"tracks": 1},  # one track a program, the default until 2026-12-24
-                "scan": {"scan": True}, "scan_bd4": {"scan": True, "SCAN": {"block_d": 4, "num_warps": 2}},
-                "scan_c8": {"scan": True, "SCAN": {"chunk": 8}}}
+                "t1": {"tracks": 1}}  # one track a program, the default until 2026-12-24
 # forward launch options beside the defaults (changes to ssm_triton.FWD): the defaults before 2026-12-15 (tl.exp,
 # 4 warps; the contended sweep that replaced them is to be confirmed on an idle card) and exp2 at 4 warps
 FWD_VARIANTS = {"ours": {}, "ours_until_2026_12_15": {"exp2": False, "num_warps": 4}, "ours_w4": {"num_warps": 4}}
@@ -107,11 +103,11 @@ def profile_breakdown(shape, out: str | None) -> None:
 
     from hclsm.kernels import ssm_triton
 
-    bwd_default, scan_default = dict(ssm_triton.BWD), dict(ssm_triton.SCAN)
+    bwd_default = dict(ssm_triton.BWD)
     xg = inputs(*shape, grad=True)
     result, md = {"shape": list(shape), "variants": {}}, []
     for name, opts in {"default": {}, **BWD_VARIANTS}.items():
-        use_variant(opts, bwd_default, scan_default)
+        use_variant(opts, bwd_default)
         for _ in range(3):  # compile and warm up outside the profile
             fresh_step(selective_scan, xg, check_finite=False)
         torch.cuda.synchronize()
@@ -130,7 +126,7 @@ def profile_breakdown(shape, out: str | None) -> None:
                + (f" ({times['graph_error']})" if "graph_error" in times else ""), "",
                "| kernel | ms per round | calls per round |", "|---|---|---|"]
         md += [f"| `{k[:80]}` | {t:.4f} | {c} |" for k, t, c in rows[:12]] + [""]
-    use_variant({}, bwd_default, scan_default)
+    use_variant({}, bwd_default)
     write_result("ssm_scan_profile", result, "\n".join([
         f"GPU time of forward + backward at {tuple(shape)} by kernel (torch.profiler, fresh gradients, no dt check); "
         "host: the CPU's time to issue one call (20 calls, no wait for the GPU); wall: the same 20 calls until the GPU "
@@ -180,13 +176,11 @@ def record_graph(r: dict, key: str, fn) -> None:
         r[f"{key}_graph_error"] = t["graph_error"]
 
 
-def use_variant(opts: dict, bwd_default: dict, scan_default: dict) -> None:
-    """Set ssm_triton.BWD to bwd_default changed by a BWD_VARIANTS entry, and ssm_triton.SCAN to scan_default
-    changed by its "SCAN" entry."""
+def use_variant(opts: dict, bwd_default: dict) -> None:
+    """Set ssm_triton.BWD to bwd_default changed by a BWD_VARIANTS entry."""
     from hclsm.kernels import ssm_triton
 
-    ssm_triton.BWD.update({**bwd_default, **{k: v for k, v in opts.items() if k != "SCAN"}})
-    ssm_triton.SCAN.update({**scan_default, **opts.get("SCAN", {})})
+    ssm_triton.BWD.update({**bwd_default, **opts})
 
 
 def fwd_sweep(out: str | None) -> None:
@@ -431,7 +425,7 @@ def main() -> None:
     if not torch.cuda.is_available():
         raise SystemExit("benchmarks/ssm_scan.py measures GPU kernels: run it on a CUDA machine")
     if args.once:
-        use_variant(BWD_VARIANTS[args.bwd] if args.bwd else {}, dict(ssm_triton.BWD), dict(ssm_triton.SCAN))
+        use_variant(BWD_VARIANTS[args.bwd] if args.bwd else {}, dict(ssm_triton.BWD))
         xg = inputs(*args.once, grad=True)
         for _ in range(3):
             selective_scan(*xg, check_finite=False).sum().backward()
@@ -444,7 +438,6 @@ def main() -> None:
     if args.bwd_sweep:
         return bwd_sweep(args.out)
     fwd_default, chunk_default, bwd_default = dict(ssm_triton.FWD), ssm_triton.CHUNK, dict(ssm_triton.BWD)
-    scan_default = dict(ssm_triton.SCAN)
     bw = bandwidth()
     try:
         er = exp_rate()
@@ -502,7 +495,7 @@ def main() -> None:
                 record_graph(r, "ours", lambda f=fn, a=xg: fresh_step(f, a, check_finite=False))
                 g_ref = grads(selective_scan_ref, xg)
                 for v, opts in BWD_VARIANTS.items():
-                    use_variant(opts, bwd_default, scan_default)
+                    use_variant(opts, bwd_default)
                     try:
                         r[f"ours_{v}_grad_err"] = grad_err(fn, xg, g_ref)
                     except Exception as e:  # reported as NaN beside a NaN time, like a failed column
@@ -513,7 +506,7 @@ def main() -> None:
                     r[f"ours_{v}_unchecked_fresh_fwdbwd_ms"] = ms(
                         lambda f=fn, a=xg: fresh_step(f, a, check_finite=False), f"{v} fresh fwd+bwd")
                     record_graph(r, f"ours_{v}", lambda f=fn, a=xg: fresh_step(f, a, check_finite=False))
-                use_variant({}, bwd_default, scan_default)
+                use_variant({}, bwd_default)
         result["shapes"].append(r)
         report()  # after every shape: a run cut short still leaves what it measured
 

@@ -122,7 +122,7 @@ def test_kernels_compile_for_hopper_without_a_gpu():
 
     rows = {name: (launch, skr.compile_kernel(fn, sizes, launch))
             for name, fn, sizes, launch in skr.configs((512, 16, 512, 64), sweep=False)}
-    assert len(rows) == 7  # forward x 2, backward, the scan backward and its forward, the paired walk, one-step update
+    assert len(rows) == 5  # forward x 2, backward, the paired walk, one-step update
     for name, (launch, r) in rows.items():
         assert 0 < r["registers"] <= 255, (name, r)
         assert (r["loop_body"] > 0) == (not name.startswith("one-step")), (name, r)  # the T loop; the update has none

@@ -16,13 +16,12 @@ from hclsm.kernels.ssm_scan import (
 ssm_triton.POISON = True
 SHAPES = [(2, 5, 3, 4), (3, 17, 6, 1), (1, 1, 5, 3), (2, 9, 33, 8)]  # odd D, S = 1, T = 1, D > one block
 failures = []
-DEFAULTS = dict(ssm_triton.FWD), ssm_triton.CHUNK, dict(ssm_triton.BWD), dict(ssm_triton.SCAN)
+DEFAULTS = dict(ssm_triton.FWD), ssm_triton.CHUNK, dict(ssm_triton.BWD)
 # the variants the benchmark compares (the last two: benchmarks/ssm_scan.py --fwd-sweep's exp2 and block_d options,
 # block_d 2 so that D = 3..33 spans several blocks with a partial last one, and --bwd-sweep's: atomics or partials,
-# exp or exp2, block_d 2 in the backward; the paired backward, CHUNK 2, with odd T;
-# several tracks a program (2 and 3: shapes whose track count they do not divide get fewer);
-# the scan backward over chunks of 4 steps, 2 channels at a time, 4 per program (several chunks, sub-blocks and
-# programs, partial ones too), of 16, and at ssm_triton.SCAN's options)
+# exp or exp2, block_d 2 in the backward; the paired backward, CHUNK 2, with odd T; several tracks a program (2 and 3:
+# shapes whose track count they do not divide get fewer). With CHUNK 16 only T = 17 stores a chunk start (the first
+# chunk starts from h0 or zero, never stored).
 for dtype, tol, prefetch, chunk, launch, bwd in (
         (torch.float32, 1e-5, False, 8, {}, {}), (torch.bfloat16, 1e-2, False, 8, {}, {}),
         (torch.float32, 1e-5, True, 4, {}, {}), (torch.float32, 1e-5, False, 16, {}, {}),
@@ -32,13 +31,9 @@ for dtype, tol, prefetch, chunk, launch, bwd in (
         (torch.float32, 1e-5, True, 2, {}, {"paired": True, "partials": False, "block_d": 2}),
         (torch.float32, 1e-5, True, 2, {}, {"tracks": 2, "block_d": 2}),
         (torch.float32, 1e-5, True, 4, {}, {"tracks": 3}),
-        (torch.float32, 1e-5, True, 2, {}, {"paired": True, "tracks": 2}),
-        (torch.float32, 1e-5, True, 2, {}, {"scan": {"chunk": 4, "block_d": 2, "channels": 4}}),
-        (torch.bfloat16, 1e-2, True, 2, {}, {"scan": {"chunk": 4, "block_d": 2, "channels": 4}}),
-        (torch.float32, 1e-5, True, 2, {}, {"scan": {"chunk": 16}}), (torch.float32, 1e-5, True, 2, {}, {"scan": {}})):
+        (torch.float32, 1e-5, True, 2, {}, {"paired": True, "tracks": 2})):
     ssm_triton.FWD.update(prefetch=prefetch, exp2=launch.get("exp2", False), block_d=launch.get("block_d"))
-    ssm_triton.BWD.update({**DEFAULTS[2], **bwd, "scan": "scan" in bwd})
-    ssm_triton.SCAN.update({**DEFAULTS[3], **bwd.get("scan", {})})
+    ssm_triton.BWD.update({**DEFAULTS[2], **bwd})
     ssm_triton.CHUNK = chunk
     for k, (n, T, D, S) in enumerate(SHAPES):
         g = torch.Generator().manual_seed(100 + k)
@@ -68,7 +63,6 @@ for dtype, tol, prefetch, chunk, launch, bwd in (
 ssm_triton.FWD.update(DEFAULTS[0])  # back to the defaults for the checks below
 ssm_triton.CHUNK = DEFAULTS[1]
 ssm_triton.BWD.update(DEFAULTS[2])
-ssm_triton.SCAN.update(DEFAULTS[3])
 # the forward without gradients (no chunk-start states stored), with and without the dt check
 for k, (n, T, D, S) in enumerate(SHAPES):
     g = torch.Generator().manual_seed(200 + k)

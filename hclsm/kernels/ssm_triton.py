@@ -1,16 +1,12 @@
 """Triton selective scan: forward and backward kernels, same math and signature as `ssm_scan.selective_scan_ref`.
 
 Forward: one program per (track, BLOCK_D channels) holds h (BLOCK_D, S) in fp32 registers and walks
-T; it stores y, the last state, and the state at the start of every CHUNK steps (T / CHUNK states,
-never one per step). Backward: the same programs walk the chunks in reverse; inside a chunk the
+T; it stores y, the last state, and the state at the start of every CHUNK steps but the first (T / CHUNK - 1
+states, never one per step; the first is h0 or zero). Backward: the same programs walk the chunks in reverse; inside a chunk the
 states h_{t-1} are recomputed from the chunk's stored start (O(T * CHUNK) work, no per-step
 states in HBM). Gradients that sum over channels (dB, dC) or over tracks (dA, dD) are either written
 as per-program partials that PyTorch sums afterwards (BWD["partials"], the default: no two programs
 write one address) or combined with atomic adds into fp32 buffers.
-
-`_bwd_scan` (BWD["scan"], off) is a second backward: per chunk of SCAN["chunk"] steps, two associative scans over
-(D, T, S) register tiles give every state and every adjoint of the chunk at once, so the forward stores one state
-per chunk after the first instead of one per CHUNK steps.
 
 `_update` is one recurrent step (imagination and planning call it once per imagined step).
 
@@ -38,7 +34,7 @@ FWD = {"prefetch": True, "num_warps": 2, "block_d": None, "exp2": True}
 # CHUNK 2 since 2026-12-17: fastest forward + backward at 3 of the 4 benchmark shapes in the one sweep so far (H200,
 # benchmarks/results/h200/2026-12-17_session14/ssm_scan_bwd_sweep.md), 1.34 ms against 1.45 with CHUNK 4 at
 # (512,16,512,64); it stores T / 2 states for the backward (537 MB there, fp32), CHUNK 4 half that. Since session 37
-# the first chunk's start (h0 or zero) is not stored (SKIP_FIRST, `_chunk_start`): T / 2 - 1 states, 470 MB there;
+# the first chunk's start (h0 or zero) is not stored (`_chunk_start` reads it): T / 2 - 1 states, 470 MB there;
 # on an H200 (2026-12-24, benchmarks/ssm_scan.py --profile, the two versions taking turns, twice) forward +
 # backward as one CUDA graph took 0.809 / 0.809 ms against 0.824 / 0.823 (the forward 0.183 against 0.192 ms).
 CHUNK = 2
@@ -52,21 +48,10 @@ CHUNK = 2
 # until a GPU times it (benchmarks/ssm_scan.py's paired columns). Built for sm_90 (benchmarks/ssm_kernel_resources.py,
 # 2026-12-20) it spills at this block_d (456 B of stack); at block_d 16 it does not, and issues its loop in about
 # 222 us at (512,16,512,64) against about 245 us for the step-by-step walk here.
-# scan: the backward as associative scans over chunks of SCAN["chunk"] steps in registers (_bwd_scan): the forward
-# stores one state per chunk after the first (T / 4 - 1 at chunk 4) where CHUNK 2 stores T / 2 (537 MB at
-# (512,16,512,64), much of what the training forward's 232 us and the backward's 609 us move: Nsight Compute, H100,
-# 2026-12-22). Each program takes SCAN["channels"] channels, BLOCK_D = SCAN["block_d"] at a time. Its options: the
-# fewest instructions per element without spills, compiled for sm_90 (chunk 4, block_d 2, 1 warp: 35 per element in
-# the loop over sub-blocks, 224 registers; block_d 4 at 2 warps: 35, with more outside it; chunk 8: 37, spilling
-# 216 B); that backward's issue floor is 286 us at (512,16,512,64), the default's 268, which runs at 609
-# (benchmarks/ssm_kernel_resources.py, 2026-12-24; Nsight Compute, H100, 2026-12-22).
-# Session 32's time-parallel kernels (TPAR, removed at 3.0x the default's time, H100) scanned whole (T, D, S) tiles:
-# Triton put S across the 32 lanes (5 shuffle levels in each reduction over S) and lowered the reverse scan with warp
-# shuffles; compiled that way this backward's floor was 894 us. (D, T, S) tiles loaded as such keep T within each
-# thread and S over 16 lanes in 4-wide vectors, and flips turn the reverse scan into a forward one.
-# Off: no faster. On an H200 (2026-12-24), forward + backward at (512,16,512,64) with fresh gradients took 1.246 ms
-# against the default's 1.229 (benchmarks/ssm_scan.py's scan columns; its forward stores 3 states where the default
-# stores 8, 201 against 537 MB there, so the stored-state traffic, as session 34 found, is not what bounds the time).
+# Tried and removed (benchmarks/NOTES.md): session 36's scan backward (each chunk of 4 steps as two associative scans
+# over (D, T, S) register tiles, one state stored per chunk; commit b8c27ae has it): 1.08-1.10 ms as one CUDA graph on
+# an H200 (2026-12-24) against the default's 0.81-0.87 in the same runs, though it stored 3 states where the default
+# stored 8. Session 32's time-parallel kernels (all T at once) had been 3x slower.
 # tracks (4 since 2026-12-24): tracks a program walks one after another (`bwd_tracks`: fewer where the launch would
 # leave under 8 programs per multiprocessor), summing their dA, dD in registers, so the partials PyTorch sums after the
 # launch are a quarter as large (67 -> 17 MB at (512,16,512,64)). On an H200 (benchmarks/ssm_scan.py --profile, two
@@ -76,8 +61,7 @@ CHUNK = 2
 # later chunk's math (prefetch), at block_d 16: 0.850 / 0.856 ms with one track a program, against paired_bd16's
 # 0.912 / 0.921, but 0.866 at 4 tracks (8 B spilled), behind the default; dB and dC as atomic adds (only a track's
 # channel blocks share them): 1.079 ms at 4 tracks, against 0.825 with partials.
-BWD = {"block_d": None, "num_warps": 2, "partials": True, "exp2": True, "paired": False, "tracks": 4, "scan": False}
-SCAN = {"chunk": 4, "block_d": 2, "channels": 64, "num_warps": 1}
+BWD = {"block_d": None, "num_warps": 2, "partials": True, "exp2": True, "paired": False, "tracks": 4}
 POISON = False  # tests set this: outputs start as NaN, so any element a kernel fails to write shows up
 
 
@@ -162,7 +146,7 @@ def _fwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, y_ptr, hlast_ptr, hc
          T, Dm, S, NCK,
          HAS_D: tl.constexpr, HAS_H0: tl.constexpr, CHUNK: tl.constexpr, PREFETCH: tl.constexpr,
          SAVE: tl.constexpr, STORE_LAST: tl.constexpr, EXP2: tl.constexpr, CHECK: tl.constexpr,
-         BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr, SKIP_FIRST: tl.constexpr):
+         BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr):
     """STORE_LAST: write the last state; without it (no caller reads it) the forward writes y alone, which at
     (512,16,512,64) is 17 MB against the state's 67 MB. CHECK: raise bad_ptr[0] (zeroed by the caller) to 1 if
     any dt this program reads is NaN or +-inf: the dt check on values already in registers, where a separate
@@ -175,10 +159,9 @@ def _fwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, y_ptr, hlast_ptr, hc
     Ct = tl.load(C_ptr + n * T * S + offs_s, mask=ms, other=0.0).to(tl.float32)
     nbad = tl.zeros([BLOCK_D], dtype=tl.float32)
     for t in range(0, T):
-        if SAVE and t % CHUNK == 0 and t >= CHUNK * SKIP_FIRST:  # the backward's chunk starts (not the first one
-            # with SKIP_FIRST: it is h0 or zero); a forward without gradients skips them
-            tl.store(hck_ptr + (n * NCK + t // CHUNK - SKIP_FIRST) * Dm * S + offs_d[:, None] * S + offs_s[None, :], h,
-                     mask=m2)
+        if SAVE and t % CHUNK == 0 and t >= CHUNK:  # the backward's chunk starts but the first (h0 or zero: not
+            # stored); a forward without gradients skips them
+            tl.store(hck_ptr + (n * NCK + t // CHUNK - 1) * Dm * S + offs_d[:, None] * S + offs_s[None, :], h, mask=m2)
         row = n * T + t
         if PREFETCH:  # issue step t+1's loads before step t's math: they do not depend on h
             nxt = n * T + tl.minimum(t + 1, T - 1)
@@ -243,7 +226,7 @@ def _grad_step(g, dA_acc, dD_acc, hp, dAt, h, x, dt, Bt, Ct, dy, row, A, Dv, dx_
 @triton.jit
 def _chunk_start(hck_ptr, h0_ptr, n, c, NCK, Dm, S, offs_d, offs_s, m2, HAS_H0: tl.constexpr):
     """The state at the start of chunk c of track n, (BLOCK_D, BLOCK_S) fp32. The training forward stores every
-    chunk's start but the first (SKIP_FIRST), which is h0, or zero without one: one state a track less to write
+    chunk's start but the first, which is h0, or zero without one: one state a track less to write
     and read."""
     tile = offs_d[:, None] * S + offs_s[None, :]
     hs = tl.load(hck_ptr + (n * NCK + c - 1) * Dm * S + tile, mask=m2 & (c > 0), other=0.0)
@@ -326,118 +309,6 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, hck_ptr, dy_ptr, dhl
 
 
 @triton.jit
-def _compose(qa, pa, qb, pb):
-    """Two steps of the affine map h -> q h + p, (qa, pa) first: the combine of both associative scans below (in a
-    reverse scan the first is the later steps', already accumulated)."""
-    return qa * qb, qb * pa + pb
-
-
-@triton.jit
-def _bwd_scan(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, hck_ptr, dy_ptr, dhlast_ptr,
-              dx_ptr, ddt_ptr, dA_ptr, dB_ptr, dC_ptr, dD_ptr, dh_ptr,
-              T, Dm, S, NCK,
-              HAS_D: tl.constexpr, HAS_DHLAST: tl.constexpr, HAS_H0: tl.constexpr, CARRY: tl.constexpr,
-              TC: tl.constexpr, NSUB: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr):
-    """The backward as two associative scans over chunks of TC steps held in registers (BWD["scan"]).
-
-    Per chunk (last first) and channel sub-block (BLOCK_D channels, NSUB of them per program): the decays
-    a_t = exp(dt_t A) and inputs b_t = dt_t x_t B_t as (BLOCK_D, TC, BLOCK_S) tiles; one scan gives every state h_t
-    of the chunk from its start state, a second (reversed by flips) every adjoint g_t = dL/dh_t, whose recurrence
-    g_t = dy_t C_t + a_{t+1} g_{t+1} reads the next step's decay (dt loaded one row on). The forward stores the start
-    state of every chunk but the first (none when T <= TC; the first starts from h0 or zero), and the terms
-    a_t h_{t-1} that dA and ddt need are h_t - b_t. dB, dC sum over the program's channels in registers: partials
-    (tracks, T, programs, S); dA, dD partials per track, as the step-by-step backward's. CARRY: the adjoint leaving
-    a chunk, dL/dh at the step before it, goes through dh_ptr ((tracks, D, S): dh0 when HAS_H0), written after a
-    chunk and read before the one before it."""
-    n = tl.program_id(0)
-    blk = tl.program_id(1)
-    nblk = tl.num_programs(1)
-    offs_t = tl.arange(0, TC)
-    offs_s = tl.arange(0, BLOCK_S)
-    ms = offs_s < S
-    first = (offs_t == 0)[None, :, None]
-    nchunk = tl.cdiv(T, TC)
-    for ci in range(0, nchunk):
-        c = nchunk - 1 - ci
-        t = c * TC + offs_t
-        mt = t < T
-        rows = n * T + t
-        dB3 = tl.zeros((BLOCK_D, TC, BLOCK_S), dtype=tl.float32)  # summed over the channels after the sub-blocks:
-        dC3 = tl.zeros((BLOCK_D, TC, BLOCK_S), dtype=tl.float32)  # one reduction across lanes and warps a chunk
-        mnext = (offs_t < TC - 1) & (t + 1 < T)  # the next step is in this chunk (its decay links g_t to g_{t+1})
-        # B_t, C_t of the chunk, the same for every channel: (BLOCK_D, TC, BLOCK_S) tiles loaded once per chunk
-        p3 = rows[None, :, None] * S + offs_s[None, None, :] + 0 * tl.arange(0, BLOCK_D)[:, None, None]
-        m3 = mt[None, :, None] & ms[None, None, :]
-        B3 = tl.load(B_ptr + p3, mask=m3, other=0.0).to(tl.float32)
-        C3 = tl.load(C_ptr + p3, mask=m3, other=0.0).to(tl.float32)
-        for j in range(0, NSUB):
-            offs_d = (blk * NSUB + j) * BLOCK_D + tl.arange(0, BLOCK_D)
-            md = offs_d < Dm
-            m2 = md[:, None] & ms[None, :]
-            mdt = md[:, None] & mt[None, :]
-            # (BLOCK_D, TC, BLOCK_S) tiles, loaded as such so that their layout (S in 4-wide vectors over the lanes,
-            # D over the lanes left and the warps, T within each thread) is that of every tile below
-            A3 = tl.load(A_ptr + offs_d[:, None, None] * S + offs_s[None, None, :] + 0 * offs_t[None, :, None],
-                         mask=m2[:, None, :], other=0.0).to(tl.float32)
-            A3 = A3 * 1.4426950408889634  # log2(e): exp(dt A) = exp2(dt (A log2 e))
-            td = rows[None, :] * Dm + offs_d[:, None]  # (BLOCK_D, TC)
-            x = tl.load(x_ptr + td, mask=mdt, other=0.0).to(tl.float32)
-            dt = tl.load(dt_ptr + td, mask=mdt, other=0.0).to(tl.float32)
-            dy = tl.load(dy_ptr + td, mask=mdt, other=0.0).to(tl.float32)
-            dtn = tl.load(dt_ptr + td + Dm, mask=md[:, None] & mnext[None, :], other=0.0).to(tl.float32)
-            u = dt * x
-            hoff = n * Dm * S + offs_d[:, None] * S + offs_s[None, :]
-            # every state of the chunk: h_t = P_t + Q_t h_start
-            a = tl.exp2(dt[:, :, None] * A3)
-            b = u[:, :, None] * B3
-            q, p = tl.associative_scan((a, b), 1, _compose)
-            # (masked loads, not branches: a branch here has the compiler copy the rest of the loop body per path)
-            hs = tl.load(hck_ptr + (n * NCK + c - 1) * Dm * S + offs_d[:, None] * S + offs_s[None, :],
-                         mask=m2 & (c > 0), other=0.0)
-            if HAS_H0:
-                hs += tl.load(h0_ptr + hoff, mask=m2 & (c == 0), other=0.0).to(tl.float32)
-            h = p + q * hs[:, None, :]
-            # every adjoint of the chunk: g_t = P'_t + Q'_t g_in, g_in from the chunks after (dhlast after the last)
-            an = tl.exp2(dtn[:, :, None] * A3)  # 1 where there is no next step in the chunk
-            e = dy[:, :, None] * C3
-            # a reverse scan as a forward one between two flips: Triton 3.6 lowers reverse=True with warp shuffles
-            # (320 per step of the sub-block loop at 4 x 4 x 64) where T lies within each thread; these flips move
-            # registers only
-            qr, pr = tl.associative_scan((tl.flip(an, 1), tl.flip(e, 1)), 1, _compose)
-            qr, pr = tl.flip(qr, 1), tl.flip(pr, 1)
-            gin = tl.load(dh_ptr + hoff, mask=m2 & (c < nchunk - 1), other=0.0)
-            if HAS_DHLAST:
-                gin += tl.load(dhlast_ptr + hoff, mask=m2 & (c == nchunk - 1), other=0.0)
-            g = pr + qr * gin[:, None, :]
-            gB = tl.sum(g * B3, axis=2)
-            dx = dt * gB
-            if HAS_D:
-                Dv = tl.load(D_ptr + offs_d, mask=md, other=0.0).to(tl.float32)
-                dx += Dv[:, None] * dy
-            tl.store(dx_ptr + td, dx, mask=mdt)
-            gdA = g * (h - b)  # g_t a_t h_{t-1}
-            tl.store(ddt_ptr + td, tl.sum(gdA * A3, axis=2) * 0.6931471805599453 + x * gB, mask=mdt)
-            dA_c = tl.sum(gdA * dt[:, :, None], axis=1)
-            dD_c = tl.sum(dy * x, axis=1)
-            # plus the later chunks' sums, in this program's own partial slice
-            dA_c += tl.load(dA_ptr + hoff, mask=m2 & (ci > 0), other=0.0)
-            if HAS_D:
-                dD_c += tl.load(dD_ptr + n * Dm + offs_d, mask=md & (ci > 0), other=0.0)
-            tl.store(dA_ptr + hoff, dA_c, mask=m2)
-            if HAS_D:
-                tl.store(dD_ptr + n * Dm + offs_d, dD_c, mask=md)
-            dB3 += g * u[:, :, None]
-            dC3 += h * dy[:, :, None]
-            if CARRY:  # dL/dh at the step before this chunk: a_first g_first
-                tl.store(dh_ptr + hoff, tl.sum(tl.where(first, a * g, 0.0), axis=1), mask=m2)
-        tl.debug_barrier()  # the carries and dA, dD partials this chunk wrote are read, by other threads, next chunk
-        pc = (rows[:, None] * nblk + blk) * S + offs_s[None, :]
-        mts = mt[:, None] & ms[None, :]
-        tl.store(dB_ptr + pc, tl.sum(dB3, axis=0), mask=mts)
-        tl.store(dC_ptr + pc, tl.sum(dC3, axis=0), mask=mts)
-
-
-@triton.jit
 def _update(h_ptr, x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, y_ptr, hout_ptr, Dm, S,
             HAS_D: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr):
     """One recurrent step of the scan: each program reads its (BLOCK_D, S) state tile once, writes h_next and y."""
@@ -463,23 +334,18 @@ class _TritonScan(torch.autograd.Function):
         """last: the caller reads the last state (else the forward neither writes nor returns it: None);
         check: ValueError if dt holds NaN or inf (tested inside the forward kernel)."""
         x, dt, A, B, C = (t.contiguous() for t in (x, dt, A, B, C))
-        scan = bool(BWD["scan"])
-        chunk = SCAN["chunk"] if scan else CHUNK
-        # the first chunk's start is h0 (or zero): not stored, both backwards read h0
-        y, hlast, hck = _forward(x, dt, A, B, C, D, h0, chunk, last, check, skip_first=True)
+        # the first chunk's start is h0 (or zero): not stored, the backward reads h0
+        y, hlast, hck = _forward(x, dt, A, B, C, D, h0, CHUNK, last, check)
         empty = torch.empty(0, device=x.device)
         ctx.save_for_backward(x, dt, A, B, C, D if D is not None else empty, h0 if h0 is not None else empty, hck)
-        ctx.has_d, ctx.has_h0, ctx.chunk, ctx.scan = D is not None, h0 is not None, chunk, scan
+        ctx.has_d, ctx.has_h0, ctx.chunk = D is not None, h0 is not None, CHUNK
         return y.to(x.dtype), hlast
 
     @staticmethod
     def backward(ctx, dy, dhlast):
         x, dt, A, B, C, D, h0, hck = ctx.saved_tensors
         D = D if ctx.has_d else None
-        if ctx.scan:
-            grads = _backward_scan(x, dt, A, B, C, D, h0 if ctx.has_h0 else None, hck, dy, dhlast, ctx.chunk)
-        else:
-            grads = _backward(x, dt, A, B, C, D, h0 if ctx.has_h0 else None, hck, dy, dhlast, ctx.chunk)
+        grads = _backward(x, dt, A, B, C, D, h0 if ctx.has_h0 else None, hck, dy, dhlast, ctx.chunk)
         return *grads, None, None
 
 
@@ -510,7 +376,7 @@ def _multiprocessors(device: torch.device) -> int:
 
 
 def _backward(x, dt, A, B, C, D, h0, hck, dy, dhlast, chunk: int):
-    """Launch the backward on the chunk starts the forward stored (all but the first: SKIP_FIRST) -> the gradients of
+    """Launch the backward on the chunk starts the forward stored (all but the first) -> the gradients of
     (x, dt, A, B, C, D, h0), each None where its input was None."""
     has_h0 = h0 is not None
     n, T, Dm = x.shape
@@ -544,40 +410,8 @@ def _backward(x, dt, A, B, C, D, h0, hck, dy, dhlast, chunk: int):
             dD.to(D.dtype) if D is not None else None, dh0)
 
 
-def bwd_scan_launch(Dm: int, S: int, T: int, chunk: int, has_d: bool, has_dhlast: bool,
-                    has_h0: bool) -> tuple[int, dict]:
-    """The scan backward's channels per program and its launch options under SCAN, for D = Dm, S, T steps and the
-    chunk length the forward stored its states at; `_backward_scan` launches with them and
-    benchmarks/ssm_kernel_resources.py compiles them."""
-    bd = min(SCAN["block_d"], triton.next_power_of_2(Dm))
-    per_program = max(bd, min(SCAN["channels"], triton.cdiv(Dm, bd) * bd) // bd * bd)
-    return per_program, dict(HAS_D=has_d, HAS_DHLAST=has_dhlast, HAS_H0=has_h0, CARRY=has_h0 or T > chunk,
-                             TC=chunk, NSUB=per_program // bd, BLOCK_D=bd, BLOCK_S=triton.next_power_of_2(S),
-                             num_warps=SCAN["num_warps"])
-
-
-def _backward_scan(x, dt, A, B, C, D, h0, hck, dy, dhlast, chunk: int):
-    """Launch the scan backward (`_bwd_scan`) -> the gradients of (x, dt, A, B, C, D, h0), None where the input was."""
-    n, T, Dm = x.shape
-    S = A.shape[1]
-    per_program, launch = bwd_scan_launch(Dm, S, T, chunk, D is not None, dhlast is not None, h0 is not None)
-    grid = (n, triton.cdiv(Dm, per_program))
-    dx, ddt = _out(n, T, Dm, device=x.device), _out(n, T, Dm, device=x.device)
-    dA, dD = _out(n, Dm, S, device=x.device), _out(n, Dm, device=x.device) if D is not None else None
-    dB, dC = _out(n, T, grid[1], S, device=x.device), _out(n, T, grid[1], S, device=x.device)
-    dh = _out(n, Dm, S, device=x.device) if launch["CARRY"] else None  # dh0, and the carries between chunks
-    dyc = dy.contiguous().float()
-    _bwd_scan[grid](x, dt, A, B, C, D if D is not None else x, h0 if h0 is not None else x,
-                    hck if hck.numel() else x, dyc,  # no stored state when T <= chunk
-                    dhlast.contiguous().float() if dhlast is not None else dyc, dx, ddt, dA, dB, dC,
-                    dD if D is not None else dx, dh if dh is not None else dx, T, Dm, S, max(1, hck.shape[1]),
-                    **launch)
-    return (dx.to(x.dtype), ddt.to(dt.dtype), dA.sum(0).to(A.dtype), dB.sum(2).to(B.dtype), dC.sum(2).to(C.dtype),
-            dD.sum(0).to(D.dtype) if D is not None else None, dh if h0 is not None else None)
-
-
 def fwd_launch(Dm: int, S: int, chunk: int | None, has_d: bool, has_h0: bool, last: bool,
-               check: bool = True, skip_first: bool = False) -> tuple[int, dict]:
+               check: bool = True) -> tuple[int, dict]:
     """The forward's channel block and its launch options (constexprs + num_warps) under FWD, for D = Dm, S;
     chunk None: no chunk-start states stored (no gradient); check: the in-kernel dt check. `_forward` launches
     with them and benchmarks/ssm_kernel_resources.py compiles them."""
@@ -585,24 +419,23 @@ def fwd_launch(Dm: int, S: int, chunk: int | None, has_d: bool, has_h0: bool, la
     bd = FWD["block_d"] or bd
     return bd, dict(HAS_D=has_d, HAS_H0=has_h0, CHUNK=chunk or 1, PREFETCH=FWD["prefetch"], SAVE=bool(chunk),
                     STORE_LAST=last, EXP2=FWD["exp2"], CHECK=check, BLOCK_D=bd, BLOCK_S=bs,
-                    SKIP_FIRST=int(skip_first), num_warps=FWD["num_warps"])
+                    num_warps=FWD["num_warps"])
 
 
-def _forward(x, dt, A, B, C, D, h0, chunk: int | None, last: bool = True, check: bool = False,
-             skip_first: bool = False):
-    """Launch the forward on contiguous inputs -> (y fp32, last state or None, chunk-start states or None).
-    chunk=None: no gradient will be taken, so the chunk starts are neither stored nor allocated (at
-    (512,16,512,64) with CHUNK 4 they are 67 MB, more than the forward's inputs and outputs together).
+def _forward(x, dt, A, B, C, D, h0, chunk: int | None, last: bool = True, check: bool = False):
+    """Launch the forward on contiguous inputs -> (y fp32, last state or None, chunk-start states or None): the
+    start of every chunk but the first (h0 or zero), T / chunk - 1 states a track. chunk=None: no gradient will be
+    taken, so the chunk starts are neither stored nor allocated (at (512,16,512,64) with CHUNK 2 they are 470 MB,
+    far more than the forward's inputs and outputs together).
     last=False: nobody reads the last state, so it is neither written nor allocated.
     check: ValueError if dt holds NaN or inf. The kernel flags it, and reading the flag waits for the kernel:
-    one host sync after the launch, where a separate check's sync came before it.
-    skip_first: the first chunk's start (h0 or zero) is not stored: T / chunk - 1 states (what both backwards read)."""
+    one host sync after the launch, where a separate check's sync came before it."""
     n, T, Dm = x.shape
     S = A.shape[1]
     y, hlast = _out(n, T, Dm, device=x.device), _out(n, Dm, S, device=x.device) if last else None
-    nck = triton.cdiv(T, chunk) - int(skip_first) if chunk else 1
+    nck = triton.cdiv(T, chunk) - 1 if chunk else 1
     hck = torch.empty(n, nck, Dm, S, device=x.device, dtype=torch.float32) if chunk else None
-    bd, launch = fwd_launch(Dm, S, chunk, D is not None, h0 is not None, last, check, skip_first)
+    bd, launch = fwd_launch(Dm, S, chunk, D is not None, h0 is not None, last, check)
     grid = (n, triton.cdiv(Dm, bd))
     Dc = D.contiguous() if D is not None else x
     h0c = h0.contiguous() if h0 is not None else x

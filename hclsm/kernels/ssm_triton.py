@@ -2,8 +2,8 @@
 
 Forward: one program per (track, BLOCK_D channels) holds h (BLOCK_D, S) in fp32 registers and walks
 T; it stores y, the last state, and the state at the start of every CHUNK steps but the first (T / CHUNK - 1
-states, never one per step; the first is h0 or zero). Backward: the same programs walk the chunks in reverse; inside a chunk the
-states h_{t-1} are recomputed from the chunk's stored start (O(T * CHUNK) work, no per-step
+states, never one per step; the first is h0 or zero). Backward: the same programs walk the chunks in reverse;
+inside a chunk the states h_{t-1} are recomputed from the chunk's stored start (O(T * CHUNK) work, no per-step
 states in HBM). Gradients that sum over channels (dB, dC) or over tracks (dA, dD) are either written
 as per-program partials that PyTorch sums afterwards (BWD["partials"], the default: no two programs
 write one address) or combined with atomic adds into fp32 buffers.
@@ -185,7 +185,7 @@ def _fwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, y_ptr, hlast_ptr, hc
 @triton.jit
 def _readout_inputs_at(C_ptr, dy_ptr, row, Dm, S, offs_d, md, offs_s, ms):
     """C_t (BLOCK_S,) and dL/dy_t (BLOCK_D,) of one (track, time) row, in fp32: what the backward's step t reads
-    beside _inputs_at's."""
+    beside _inputs_at's, loaded by the walk before the step's math (as measured on the H200, 2026-12-24)."""
     Ct = tl.load(C_ptr + row * S + offs_s, mask=ms, other=0.0).to(tl.float32)
     dy = tl.load(dy_ptr + row * Dm + offs_d, mask=md, other=0.0).to(tl.float32)
     return Ct, dy
@@ -349,16 +349,16 @@ class _TritonScan(torch.autograd.Function):
         return *grads, None, None
 
 
-def bwd_launch(Dm: int, S: int, chunk: int, has_d: bool, has_dhlast: bool, has_h0: bool, tracks: int = 1,
+def bwd_launch(Dm: int, S: int, chunk: int, has_d: bool, has_dhlast: bool, has_h0: bool, n: int = 1,
                sms: int = 1) -> tuple[int, dict]:
     """The backward's channel block and its launch options (constexprs + num_warps) under BWD, for D = Dm, S and
-    `tracks` tracks on a card of `sms` multiprocessors (TRACKS, the tracks a program walks: `bwd_tracks`); `_backward`
+    n tracks on a card of `sms` multiprocessors (TRACKS, the tracks a program walks: `bwd_tracks`); `_backward`
     launches with them and benchmarks/ssm_kernel_resources.py compiles them."""
     bd, bs = _blocks(Dm, S, tile=2048)
     bd = BWD["block_d"] or bd
     return bd, dict(HAS_D=has_d, HAS_DHLAST=has_dhlast, HAS_H0=has_h0, CHUNK=chunk, PARTIALS=BWD["partials"],
                     EXP2=BWD["exp2"], PAIRED=bool(BWD["paired"]) and chunk == 2,
-                    TRACKS=bwd_tracks(tracks, triton.cdiv(Dm, bd), sms), BLOCK_D=bd, BLOCK_S=bs,
+                    TRACKS=bwd_tracks(n, triton.cdiv(Dm, bd), sms), BLOCK_D=bd, BLOCK_S=bs,
                     num_warps=BWD["num_warps"])
 
 

@@ -37,6 +37,7 @@ from pathlib import Path
 import triton
 from triton.backends.compiler import GPUTarget
 from triton.compiler import ASTSource
+from triton.experimental.gluon._runtime import GluonASTSource
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import write_result  # noqa: E402
@@ -85,7 +86,8 @@ def compile_kernel(fn, sizes: dict[str, int], launch: dict, arch: int = 90) -> d
     sig = {n: "*fp32" if n.endswith("_ptr") else "i32" for n in names}
     div16 = [n for n in names if n.endswith("_ptr") or sizes[n] % 16 == 0]
     attrs = {(fn.arg_names.index(n),): [["tt.divisibility", 16]] for n in div16}
-    k = triton.compile(ASTSource(fn=fn, signature=sig, constexprs=launch, attrs=attrs),
+    source = GluonASTSource if getattr(fn, "is_gluon", lambda: False)() else ASTSource  # ssm_gluon's kernels
+    k = triton.compile(source(fn=fn, signature=sig, constexprs=launch, attrs=attrs),
                        target=GPUTarget("cuda", arch, 32), options={"num_warps": warps})
     with tempfile.TemporaryDirectory() as tmp:
         cubin = os.path.join(tmp, "k.cubin")
@@ -122,21 +124,36 @@ def configs(shape, sweep: bool, sms: int = 132) -> list[tuple[str, object, dict,
     """(name, kernel, integer sizes, launch) for the scan's kernels at `shape`: the forward without gradients (the
     inference path), the training forward (chunk starts stored), the backward (and, at CHUNK 2, its paired walk) and
     the one-step update, as the module would launch them on a card of `sms` multiprocessors (the backward's tracks a
-    program depend on it); with sweep, also the channel-block x warp options."""
+    program depend on it), then the Gluon kernels (ssm_gluon) where the defaults are not both; with sweep, also the
+    channel-block x warp options."""
     n, T, D, S = shape
     chunk = ssm_triton.CHUNK
     nck = max(1, triton.cdiv(T, chunk) - 1)  # chunk starts stored: all but the first
     fsize = {"T": T, "Dm": D, "S": S, "NCK": 1}
-    _, inf = ssm_triton.fwd_launch(D, S, None, True, False, False)
-    _, train = ssm_triton.fwd_launch(D, S, chunk, True, False, False)
-    _, bwd = ssm_triton.bwd_launch(D, S, chunk, True, False, False, n, sms)
+
+    def kernels(fwd_gluon: bool, bwd_gluon: bool, tag: str) -> list:
+        """The two forwards and the backward, each the Gluon kernel (ssm_gluon) or ssm_triton's."""
+        fwd0, bwd0 = ssm_triton.FWD["gluon"], ssm_triton.BWD["gluon"]
+        ssm_triton.FWD["gluon"], ssm_triton.BWD["gluon"] = fwd_gluon, bwd_gluon
+        try:
+            _, inf = ssm_triton.fwd_launch(D, S, None, True, False, False)
+            _, train = ssm_triton.fwd_launch(D, S, chunk, True, False, False)
+            _, bwd = ssm_triton.bwd_launch(D, S, chunk, True, False, False, n, sms)
+            fk, bk = ssm_triton.fwd_kernel(), ssm_triton.bwd_kernel()
+        finally:
+            ssm_triton.FWD["gluon"], ssm_triton.BWD["gluon"] = fwd0, bwd0
+        return [(f"forward{tag}, no gradient", fk, fsize, inf),
+                (f"forward{tag}, training (CHUNK {chunk})", fk, fsize | {"NCK": nck}, train),
+                (f"backward{tag} (CHUNK {chunk})", bk, fsize | {"NCK": nck}, bwd)]
+
     _, upd = ssm_triton.update_launch(D, S, True)
-    out = [("forward, no gradient", ssm_triton._fwd, fsize, inf),
-           (f"forward, training (CHUNK {chunk})", ssm_triton._fwd, fsize | {"NCK": nck}, train),
-           (f"backward (CHUNK {chunk})", ssm_triton._bwd, fsize | {"NCK": nck}, bwd),
-           ("one-step update", ssm_triton._update, {"Dm": D, "S": S}, upd)]
-    if chunk == 2 and not bwd["PAIRED"]:  # the paired backward (BWD["paired"]), beside the default
+    out = kernels(ssm_triton.FWD["gluon"], ssm_triton.BWD["gluon"], "")
+    out.append(("one-step update", ssm_triton._update, {"Dm": D, "S": S}, upd))
+    _, (_, _, _, train), (_, _, _, bwd) = kernels(False, False, "")  # ssm_triton's: the paired walk and the sweep
+    if chunk == 2 and not (ssm_triton.BWD["paired"] and not ssm_triton.BWD["gluon"]):  # the paired backward (BWD["paired"]), beside the default
         out.insert(3, ("backward, paired (CHUNK 2)", ssm_triton._bwd, fsize | {"NCK": nck}, bwd | {"PAIRED": True}))
+    if not (ssm_triton.FWD["gluon"] and ssm_triton.BWD["gluon"]):  # the Gluon kernels (ssm_gluon), beside them
+        out += kernels(True, True, " (Gluon)")
     if sweep:
         for bd in (16, 32, 64):
             for w in (2, 4, 8):

@@ -25,9 +25,11 @@ import triton.language as tl
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import write_result  # noqa: E402
 
+from hclsm.kernels import ssm_triton  # noqa: E402
 from hclsm.kernels.ssm_scan import selective_scan, selective_scan_ref  # noqa: E402
 
 SHAPES = [(128, 16, 256, 32), (512, 16, 512, 64), (512, 64, 512, 64), (4096, 16, 512, 64)]
+FWD_DEFAULT = dict(ssm_triton.FWD)  # FWD as imported: the base use_variant changes
 
 
 def inputs(n, T, D, S, grad=False):
@@ -82,14 +84,25 @@ BWD_CHUNKS = (4, 8)  # beside the default ssm_triton.CHUNK (2 since 2026-12-17)
 # also tried and removed the paired walk with prefetched loads (paired_pf_bd16: 0.850-0.870 ms as one CUDA graph
 # on an H200, against the default's 0.814-0.826) and dB / dC as atomic adds (1.079 ms), and timed 8 tracks a program
 # (0.809-0.825, as 4) and 4 warps (142 registers a thread, not 252, so 12 warps a multiprocessor, not 8: 1.167 ms).
+# An entry's "fwd" options change ssm_triton.FWD for that column: gluon_fwd is the default backward after the Gluon
+# forward (ssm_gluon._fwd, FWD["gluon"]); gluon_bwd the Gluon backward (ssm_gluon._bwd, BWD["gluon"]: 16 channels, 1
+# warp, 8 threads a row at S = 64) after the default forward, gluon_both after the Gluon forward, and two launches of it.
 BWD_VARIANTS = {"paired": {"paired": True}, "paired_bd16": {"paired": True, "block_d": 16}, "bd16": {"block_d": 16},
-                "t1": {"tracks": 1}}  # one track a program, the default until 2026-12-24
+                "t1": {"tracks": 1},  # one track a program, the default until 2026-12-24
+                "gluon_fwd": {"fwd": {"gluon": True}}, "gluon_bwd": {"gluon": True},
+                "gluon_both": {"gluon": True, "fwd": {"gluon": True}},
+                "gluon_both_ts4": {"gluon": True, "gluon_ts": 4, "fwd": {"gluon": True}},
+                "gluon_both_w2": {"gluon": True, "gluon_warps": 2, "gluon_block_d": 32, "fwd": {"gluon": True}},
+                "gluon_both_bd8": {"gluon": True, "gluon_block_d": 8, "fwd": {"gluon": True}}}
 # forward launch options beside the defaults (changes to ssm_triton.FWD): the defaults before 2026-12-15 (tl.exp,
-# 4 warps; the contended sweep that replaced them is to be confirmed on an idle card) and exp2 at 4 warps
-FWD_VARIANTS = {"ours": {}, "ours_until_2026_12_15": {"exp2": False, "num_warps": 4}, "ours_w4": {"num_warps": 4}}
+# 4 warps; the contended sweep that replaced them is to be confirmed on an idle card), exp2 at 4 warps, and the
+# Gluon forward at the default launch
+FWD_VARIANTS = {"ours": {}, "ours_until_2026_12_15": {"exp2": False, "num_warps": 4}, "ours_w4": {"num_warps": 4},
+                "gluon": {"gluon": True}}
 
 
-SWEEP = {"block_d": (16, 32, 64, 128), "num_warps": (2, 4, 8), "exp2": (False, True)}
+# gluon: the Gluon forward (always exp2: its exp2 False rows are not run)
+SWEEP = {"block_d": (16, 32, 64, 128), "num_warps": (1, 2, 4, 8), "exp2": (False, True), "gluon": (False, True)}
 
 
 def profile_breakdown(shape, out: str | None) -> None:
@@ -101,7 +114,6 @@ def profile_breakdown(shape, out: str | None) -> None:
     round where do_bench timed 1.01)."""
     from torch.profiler import ProfilerActivity, profile
 
-    from hclsm.kernels import ssm_triton
 
     bwd_default = dict(ssm_triton.BWD)
     xg = inputs(*shape, grad=True)
@@ -177,9 +189,11 @@ def record_graph(r: dict, key: str, fn) -> None:
 
 
 def use_variant(opts: dict, bwd_default: dict) -> None:
-    """Set ssm_triton.BWD to bwd_default changed by a BWD_VARIANTS entry."""
-    from hclsm.kernels import ssm_triton
+    """Set ssm_triton.BWD to bwd_default changed by a BWD_VARIANTS entry, and ssm_triton.FWD to its defaults changed
+    by the entry's "fwd" options."""
 
+    opts = dict(opts)
+    ssm_triton.FWD.update({**FWD_DEFAULT, **opts.pop("fwd", {})})
     ssm_triton.BWD.update({**bwd_default, **opts})
 
 
@@ -190,7 +204,6 @@ def fwd_sweep(out: str | None) -> None:
 
     from triton.testing import do_bench
 
-    from hclsm.kernels import ssm_triton
 
     default = dict(ssm_triton.FWD)
     rows, result = [], {"sweep": SWEEP, "default": default, "shapes": []}
@@ -199,15 +212,18 @@ def fwd_sweep(out: str | None) -> None:
         xs = inputs(n, T, D, S)
         y_ref = selective_scan_ref(*xs, check_finite=False)
         r = {"shape": [n, T, D, S], "configs": []}
-        for bd, w, e2 in itertools.product(*SWEEP.values()):
-            ssm_triton.FWD.update(block_d=bd, num_warps=w, exp2=e2)
+        for bd, w, e2, gluon in itertools.product(*SWEEP.values()):
+            if gluon and not e2:
+                continue
+            ssm_triton.FWD.update(block_d=bd, num_warps=w, exp2=e2, gluon=gluon)
             try:
                 err = float((selective_scan(*xs, check_finite=False) - y_ref).abs().max())
                 t = do_bench(lambda a=xs: selective_scan(*a, check_finite=False))
             except Exception as ex:  # a launch the card cannot fit (registers, shared memory) is a row, not the end
                 print(f"{bd, w, e2} at {n, T, D, S} failed: {type(ex).__name__}: {str(ex)[:200]}", flush=True)
                 err, t = float("nan"), float("nan")
-            r["configs"].append({"block_d": bd, "num_warps": w, "exp2": e2, "fwd_ms": t, "max_abs_err": err})
+            r["configs"].append({"block_d": bd, "num_warps": w, "exp2": e2, "gluon": gluon, "fwd_ms": t,
+                                 "max_abs_err": err})
         ssm_triton.FWD.update(default)
         r["default_fwd_ms"] = do_bench(lambda a=xs: selective_scan(*a, check_finite=False))
         ok = [c for c in r["configs"] if c["fwd_ms"] == c["fwd_ms"]]
@@ -215,11 +231,12 @@ def fwd_sweep(out: str | None) -> None:
         r["best"] = best
         result["shapes"].append(r)
         rows.append(f"| {n},{T},{D},{S} | {r['default_fwd_ms']:.4f} | {best['fwd_ms']:.4f} | block_d {best['block_d']}, "
-                    f"{best['num_warps']} warps, exp2 {best['exp2']} | {best['max_abs_err']:.1e} | "
-                    + ", ".join(f"{c['block_d']}/{c['num_warps']}/{'e2' if c['exp2'] else 'e'}: {c['fwd_ms']:.3f}"
-                                for c in sorted(ok, key=lambda c: c["fwd_ms"])[:6]) + " |")
+                    f"{best['num_warps']} warps, exp2 {best['exp2']}, gluon {best['gluon']} | {best['max_abs_err']:.1e} | "
+                    + ", ".join(f"{c['block_d']}/{c['num_warps']}/{'g' if c['gluon'] else 'e2' if c['exp2'] else 'e'}: "
+                                f"{c['fwd_ms']:.3f}" for c in sorted(ok, key=lambda c: c["fwd_ms"])[:6]) + " |")
         md = "\n".join([f"Forward launch sweep (median ms, do_bench, check_finite=False); default {default}", "",
-                        "| tracks,T,D,S | default | best | best option | its max abs err | six fastest (block_d/warps/exp) |",
+                        "| tracks,T,D,S | default | best | best option | its max abs err | six fastest "
+                        "(block_d/warps/exp, e2 or g: Gluon) |",
                         "|---|---|---|---|---|---|", *rows])
         write_result("ssm_scan_fwd_sweep", result, md, out)  # after every shape, as the main run does
 
@@ -255,7 +272,6 @@ def bwd_sweep(out: str | None) -> None:
 
     from triton.testing import do_bench
 
-    from hclsm.kernels import ssm_triton
 
     default, chunk0 = dict(ssm_triton.BWD), ssm_triton.CHUNK
     rows, result = [], {"sweep": BWD_SWEEP, "default": default | {"chunk": chunk0}, "shapes": []}
@@ -390,7 +406,6 @@ def shape_arg(text: str) -> tuple[int, int, int, int]:
 def main() -> None:
     from triton.testing import do_bench
 
-    from hclsm.kernels import ssm_triton
     from hclsm.kernels.ssm_scan import selective_state_update, selective_state_update_ref
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])

@@ -113,7 +113,9 @@ def test_triton_kernels_match_reference_under_the_interpreter():
 def test_kernels_compile_for_hopper_without_a_gpu():
     """benchmarks/ssm_kernel_resources.py compiles the launch each kernel would get at the benchmark's headline shape
     for sm_90 on this CPU. The forwards (inference and training) keep their state tile in registers: no stack
-    frame (spilled registers), each with as many MUFU (exp2) instructions per step as elements per thread."""
+    frame (spilled registers), each with as many MUFU (exp2) instructions per step as elements per thread. The Gluon
+    kernels (ssm_gluon) compile too: the backward without a barrier, the forwards with at most the 2 of their dt
+    check's max over the warps after the loop (the Triton forward has 13)."""
     import sys
     from pathlib import Path
 
@@ -122,7 +124,11 @@ def test_kernels_compile_for_hopper_without_a_gpu():
 
     rows = {name: (launch, skr.compile_kernel(fn, sizes, launch))
             for name, fn, sizes, launch in skr.configs((512, 16, 512, 64), sweep=False)}
-    assert len(rows) == 5  # forward x 2, backward, the paired walk, one-step update
+    # forward x 2, backward, the paired walk, one-step update, and the Gluon kernels (forward x 2, backward)
+    assert len(rows) == 8
+    gluon = [name for name in rows if "(Gluon)" in name]
+    bars = {name: rows[name][1]["BAR.SYNC"] for name in gluon}
+    assert len(gluon) == 3 and bars["backward (Gluon) (CHUNK 2)"] == 0 and max(bars.values()) <= 2, bars
     for name, (launch, r) in rows.items():
         assert 0 < r["registers"] <= 255, (name, r)
         assert (r["loop_body"] > 0) == (not name.startswith("one-step")), (name, r)  # the T loop; the update has none

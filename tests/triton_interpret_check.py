@@ -1,5 +1,9 @@
 """Run by tests/test_kernels.py in a subprocess with TRITON_INTERPRET=1 (set before triton is imported):
-checks the Triton kernels against the float64 reference on fresh random inputs, outputs poisoned."""
+checks the Triton kernels against the float64 reference on fresh random inputs, outputs poisoned.
+
+    TRITON_INTERPRET=1 python tests/triton_interpret_check.py    # CPU, Triton's interpreter (the CI test)
+    python tests/triton_interpret_check.py --cuda                # the same checks of the compiled kernels on a GPU
+"""
 
 import sys
 
@@ -14,6 +18,18 @@ from hclsm.kernels.ssm_scan import (
 )
 
 ssm_triton.POISON = True
+DEV = torch.device("cuda" if "--cuda" in sys.argv else "cpu")
+
+
+def randn(*shape, g):
+    """torch.randn from the CPU generator g (the same numbers on either device), on DEV."""
+    return torch.randn(*shape, generator=g).to(DEV)
+
+
+def rand(*shape, g):
+    return torch.rand(*shape, generator=g).to(DEV)
+
+
 SHAPES = [(2, 5, 3, 4), (3, 17, 6, 1), (1, 1, 5, 3), (2, 9, 33, 8)]  # odd D, S = 1, T = 1, D > one block
 failures = []
 DEFAULTS = dict(ssm_triton.FWD), ssm_triton.CHUNK, dict(ssm_triton.BWD)
@@ -31,22 +47,34 @@ for dtype, tol, prefetch, chunk, launch, bwd in (
         (torch.float32, 1e-5, True, 2, {}, {"paired": True, "partials": False, "block_d": 2}),
         (torch.float32, 1e-5, True, 2, {}, {"tracks": 2, "block_d": 2}),
         (torch.float32, 1e-5, True, 4, {}, {"tracks": 3}),
-        (torch.float32, 1e-5, True, 2, {}, {"paired": True, "tracks": 2})):
-    ssm_triton.FWD.update(prefetch=prefetch, exp2=launch.get("exp2", False), block_d=launch.get("block_d"))
+        (torch.float32, 1e-5, True, 2, {}, {"paired": True, "tracks": 2}),
+        # the Gluon forward (ssm_gluon._fwd, FWD["gluon"]) under the default backward, in both dtypes, with several
+        # channel blocks (block_d 2) and with CHUNK 16 (only T = 17 stores a chunk start)
+        (torch.float32, 1e-5, True, 2, {"gluon": True}, {}), (torch.bfloat16, 1e-2, True, 2, {"gluon": True}, {}),
+        (torch.float32, 1e-5, True, 4, {"gluon": True, "block_d": 2}, {}),
+        (torch.float32, 1e-5, True, 16, {"gluon": True}, {}),
+        # the Gluon backward (ssm_gluon._bwd, BWD["gluon"]) after either forward: both dtypes, CHUNK 4 (a recompute
+        # loop of up to 3 steps), several channel blocks and 2 or 3 tracks a program, 2 warps, odd T
+        (torch.float32, 1e-5, True, 2, {"gluon": True}, {"gluon": True}),
+        (torch.bfloat16, 1e-2, True, 2, {}, {"gluon": True}),
+        (torch.float32, 1e-5, True, 4, {}, {"gluon": True, "gluon_block_d": 2, "tracks": 2}),
+        (torch.float32, 1e-5, True, 2, {"gluon": True}, {"gluon": True, "tracks": 3, "gluon_warps": 2})):
+    ssm_triton.FWD.update(prefetch=prefetch, exp2=launch.get("exp2", False), block_d=launch.get("block_d"),
+                          gluon=launch.get("gluon", False))
     ssm_triton.BWD.update({**DEFAULTS[2], **bwd})
     ssm_triton.CHUNK = chunk
     for k, (n, T, D, S) in enumerate(SHAPES):
         g = torch.Generator().manual_seed(100 + k)
-        x = torch.randn(n, T, D, generator=g)
-        dt = torch.nn.functional.softplus(torch.randn(n, T, D, generator=g))
-        A = -torch.rand(D, S, generator=g) * 2 - 0.1
-        B, C = torch.randn(n, T, S, generator=g), torch.randn(n, T, S, generator=g)
-        Dv, h0 = torch.randn(D, generator=g), torch.randn(n, D, S, generator=g)
+        x = randn(n, T, D, g=g)
+        dt = torch.nn.functional.softplus(randn(n, T, D, g=g))
+        A = -rand(D, S, g=g) * 2 - 0.1
+        B, C = randn(n, T, S, g=g), randn(n, T, S, g=g)
+        Dv, h0 = randn(D, g=g), randn(n, D, S, g=g)
         args = [t.to(dtype).requires_grad_(True) for t in (x, dt, A, B, C, Dv, h0)]
         ref_args = [t.detach().double().requires_grad_(True) for t in args]
         y, h = selective_scan(*args, return_last_state=True)  # dispatches to Triton under the interpreter
         yr, hr = selective_scan_ref(*ref_args, return_last_state=True)
-        gy, gh = torch.randn(y.shape, generator=g), torch.randn(h.shape, generator=g)
+        gy, gh = randn(y.shape, g=g), randn(h.shape, g=g)
         torch.autograd.backward([y, h], [gy.to(y.dtype), gh])
         torch.autograd.backward([yr, hr], [gy.to(y.dtype).double(), gh.double()])
 
@@ -58,18 +86,19 @@ for dtype, tol, prefetch, chunk, launch, bwd in (
                                                                         strict=True)}
         for name, err in checks.items():
             if not err < tol:  # NaN (an unwritten, poisoned element) fails too
-                failures.append(f"{dtype} prefetch={prefetch} chunk={chunk} {launch} bwd {bwd} {(n, T, D, S)} "
+                failures.append(f"{dtype} prefetch={prefetch} chunk={chunk} fwd {launch} bwd {bwd} {(n, T, D, S)} "
                                 f"{name}: rel err {err}")
 ssm_triton.FWD.update(DEFAULTS[0])  # back to the defaults for the checks below
 ssm_triton.CHUNK = DEFAULTS[1]
 ssm_triton.BWD.update(DEFAULTS[2])
-# the forward without gradients (no chunk-start states stored), with and without the dt check
-for k, (n, T, D, S) in enumerate(SHAPES):
+# the forward without gradients (no chunk-start states stored), with and without the dt check, in both forwards
+for k, ((n, T, D, S), gluon) in enumerate((shape, gluon) for gluon in (False, True) for shape in SHAPES):
+    ssm_triton.FWD.update(gluon=gluon)
     g = torch.Generator().manual_seed(200 + k)
-    x, dt = torch.randn(n, T, D, generator=g), torch.nn.functional.softplus(torch.randn(n, T, D, generator=g))
-    A = -torch.rand(D, S, generator=g) - 0.1
-    B, C, Dv, h0 = (torch.randn(n, T, S, generator=g), torch.randn(n, T, S, generator=g), torch.randn(D, generator=g),
-                    torch.randn(n, D, S, generator=g))
+    x, dt = randn(n, T, D, g=g), torch.nn.functional.softplus(randn(n, T, D, g=g))
+    A = -rand(D, S, g=g) - 0.1
+    B, C, Dv, h0 = (randn(n, T, S, g=g), randn(n, T, S, g=g), randn(D, g=g),
+                    randn(n, D, S, g=g))
     yr, hr = selective_scan_ref(*(t.double() for t in (x, dt, A, B, C, Dv, h0)), return_last_state=True)
     for check in (True, False):
         with torch.no_grad():
@@ -77,42 +106,47 @@ for k, (n, T, D, S) in enumerate(SHAPES):
         for name, a, b in (("y", y, yr), ("h", h, hr)):
             err = ((a.double() - b).abs().max() / b.abs().max()).item()
             if not err < 1e-5:
-                failures.append(f"no-grad forward check_finite={check} {(n, T, D, S)} {name}: rel err {err}")
+                failures.append(f"no-grad forward gluon={gluon} check_finite={check} {(n, T, D, S)} {name}: "
+                                f"rel err {err}")
     with torch.no_grad():  # y alone: the last state is neither written nor returned (STORE_LAST off)
         y = selective_scan(x, dt, A, B, C, Dv, h0, check_finite=False)
     err = ((y.double() - yr).abs().max() / yr.abs().max()).item()
     if not (isinstance(y, torch.Tensor) and err < 1e-5):
-        failures.append(f"no-grad forward without the last state {(n, T, D, S)} y: rel err {err}")
+        failures.append(f"no-grad forward gluon={gluon} without the last state {(n, T, D, S)} y: rel err {err}")
+ssm_triton.FWD.update(DEFAULTS[0])
 # the dt check inside the forward kernel (CHECK): one NaN or inf anywhere in dt, in the last channel block
-# (block_d 2, D = 5) or at the last step, raises in both forwards; check_finite=False lets it through
-ssm_triton.FWD.update(block_d=2)
-for where, value in (((0, 0, 0), float("nan")), ((1, 5, 4), float("inf")), ((1, 2, 3), -float("inf"))):
+# (block_d 2, D = 5) or at the last step, raises in both forwards (with and without gradients) of both kernels;
+# check_finite=False lets it through
+BAD_DT = (((0, 0, 0), float("nan")), ((1, 5, 4), float("inf")), ((1, 2, 3), -float("inf")))
+for gluon, (where, value) in ((gluon, w) for gluon in (False, True) for w in BAD_DT):
+    ssm_triton.FWD.update(block_d=2, gluon=gluon)
     g = torch.Generator().manual_seed(400)
-    x, dt = torch.randn(2, 6, 5, generator=g), torch.nn.functional.softplus(torch.randn(2, 6, 5, generator=g))
-    A = -torch.rand(5, 3, generator=g) - 0.1
-    B, C = torch.randn(2, 6, 3, generator=g), torch.randn(2, 6, 3, generator=g)
+    x, dt = randn(2, 6, 5, g=g), torch.nn.functional.softplus(randn(2, 6, 5, g=g))
+    A = -rand(5, 3, g=g) - 0.1
+    B, C = randn(2, 6, 3, g=g), randn(2, 6, 3, g=g)
     dt[where] = value
     for grad in (False, True):
         xs = [t.clone().requires_grad_(grad) for t in (x, dt, A, B, C)]
         try:
             selective_scan(*xs)
-            failures.append(f"dt[{where}] = {value}, grad={grad}: no error")
+            failures.append(f"gluon={gluon} dt[{where}] = {value}, grad={grad}: no error")
         except ValueError as e:
             if "NaN or inf" not in str(e):
-                failures.append(f"dt[{where}] = {value}, grad={grad}: wrong message {e}")
+                failures.append(f"gluon={gluon} dt[{where}] = {value}, grad={grad}: wrong message {e}")
         with torch.no_grad():
             y = selective_scan(*xs, check_finite=False)
         if torch.isfinite(y).all():
-            failures.append(f"dt[{where}] = {value}: check_finite=False output is finite")
+            failures.append(f"gluon={gluon} dt[{where}] = {value}: check_finite=False output is finite")
 ssm_triton.FWD.update(DEFAULTS[0])
 # without D and h0 (the HAS_D / HAS_H0 = False paths: the first chunk starts from zero), gradients of the remaining
 # inputs, in the step-by-step and the paired walks
-for bwd in ({}, {"paired": True}):
+for bwd, gluon in (({}, False), ({"paired": True}, False), ({}, True), ({"gluon": True}, True)):
     ssm_triton.BWD.update({**DEFAULTS[2], **bwd})
+    ssm_triton.FWD.update(gluon=gluon)
     g = torch.Generator().manual_seed(7)
-    x, dt = torch.randn(2, 6, 5, generator=g), torch.nn.functional.softplus(torch.randn(2, 6, 5, generator=g))
-    A = -torch.rand(5, 3, generator=g) - 0.1
-    B, C = torch.randn(2, 6, 3, generator=g), torch.randn(2, 6, 3, generator=g)
+    x, dt = randn(2, 6, 5, g=g), torch.nn.functional.softplus(randn(2, 6, 5, g=g))
+    A = -rand(5, 3, g=g) - 0.1
+    B, C = randn(2, 6, 3, g=g), randn(2, 6, 3, g=g)
     args = [t.requires_grad_(True) for t in (x, dt, A, B, C)]
     ref_args = [t.detach().double().requires_grad_(True) for t in args]
     selective_scan(*args).square().sum().backward()
@@ -120,16 +154,17 @@ for bwd in ({}, {"paired": True}):
     for name, a, b in zip("x dt A B C".split(), args, ref_args, strict=True):
         err = ((a.grad.double() - b.grad).abs().max() / b.grad.abs().max()).item()
         if not err < 1e-5:
-            failures.append(f"no D/h0, bwd {bwd}: d{name} rel err {err}")
+            failures.append(f"no D/h0, bwd {bwd}, gluon={gluon}: d{name} rel err {err}")
 ssm_triton.BWD.update(DEFAULTS[2])
+ssm_triton.FWD.update(DEFAULTS[0])
 # the fused one-step update (no autograd: it is only dispatched to when no input needs a gradient)
 for dtype, tol in ((torch.float32, 1e-5), (torch.bfloat16, 1e-2)):
     for k, (n, D, S) in enumerate([(3, 6, 4), (2, 33, 1), (1, 5, 16)]):
         g = torch.Generator().manual_seed(300 + k)
-        h = torch.randn(n, D, S, generator=g)
-        x, dt = torch.randn(n, D, generator=g).to(dtype), torch.nn.functional.softplus(torch.randn(n, D, generator=g))
-        A = -torch.rand(D, S, generator=g) - 0.1
-        B, C, Dv = torch.randn(n, S, generator=g), torch.randn(n, S, generator=g), torch.randn(D, generator=g)
+        h = randn(n, D, S, g=g)
+        x, dt = randn(n, D, g=g).to(dtype), torch.nn.functional.softplus(randn(n, D, g=g))
+        A = -rand(D, S, g=g) - 0.1
+        B, C, Dv = randn(n, S, g=g), randn(n, S, g=g), randn(D, g=g)
         for d in (Dv, None):
             h_before = h.clone()
             y, hn = selective_state_update(h, x, dt, A, B, C, d)  # Triton under the interpreter
@@ -153,10 +188,10 @@ class _Step(torch.nn.Module):
 
 g = torch.Generator().manual_seed(500)
 n, T, D, S = 2, 4, 5, 3
-step_args = (torch.randn(n, D, S, generator=g), torch.randn(n, D, generator=g), torch.rand(n, D, generator=g),
-             -torch.rand(D, S, generator=g) - 0.1, torch.randn(n, S, generator=g), torch.randn(n, S, generator=g),
-             torch.randn(D, generator=g), torch.randn(n, T, D, generator=g), torch.rand(n, T, D, generator=g),
-             torch.randn(n, T, S, generator=g), torch.randn(n, T, S, generator=g))
+step_args = (randn(n, D, S, g=g), randn(n, D, g=g), rand(n, D, g=g),
+             -rand(D, S, g=g) - 0.1, randn(n, S, g=g), randn(n, S, g=g),
+             randn(D, g=g), randn(n, T, D, g=g), rand(n, T, D, g=g),
+             randn(n, T, S, g=g), randn(n, T, S, g=g))
 with torch.no_grad():
     try:
         exported = torch.export.export(_Step(), step_args).module()(*step_args)

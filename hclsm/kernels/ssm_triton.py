@@ -10,6 +10,9 @@ write one address) or combined with atomic adds into fp32 buffers.
 
 `_update` is one recurrent step (imagination and planning call it once per imagined step).
 
+FWD["gluon"] / BWD["gluon"] launch `ssm_gluon`'s forward / backward instead: the same math and arguments with the
+register layout written out (Triton moves this module's per-step vectors through shared memory, with barriers).
+
 Tested against the reference on CPU through Triton's interpreter (TRITON_INTERPRET=1).
 """
 
@@ -21,6 +24,7 @@ import torch
 import triton
 import triton.language as tl
 
+from hclsm.kernels import ssm_gluon
 from hclsm.kernels.ssm_scan import DT_NOT_FINITE
 
 # Forward launch options, and CHUNK (steps between stored states: the backward recomputes up to CHUNK - 1
@@ -30,7 +34,10 @@ from hclsm.kernels.ssm_scan import DT_NOT_FINITE
 # exp2 with 2 warps since 2026-12-15: the one H100 sweep so far (run beside data generation, so noisy;
 # benchmarks/results/h100/ssm_scan_fwd_sweep_contended.md) had exp2 faster for all 12 (block_d, warps) pairs
 # at (512,16,512,64), 0.150 ms at 2 warps vs 0.243 for the former {"num_warps": 4, "exp2": False}, same error.
-FWD = {"prefetch": True, "num_warps": 2, "block_d": None, "exp2": True}
+# gluon: the forward is ssm_gluon._fwd (the same math with its register layout written out: no layout conversions
+# or barriers in its loop), which always prefetches and uses exp2; off until a GPU times it beside this module's
+# (benchmarks/ssm_scan.py's "gluon" variant).
+FWD = {"gluon": False, "prefetch": True, "num_warps": 2, "block_d": None, "exp2": True}
 # CHUNK 2 since 2026-12-17: fastest forward + backward at 3 of the 4 benchmark shapes in the one sweep so far (H200,
 # benchmarks/results/h200/2026-12-17_session14/ssm_scan_bwd_sweep.md), 1.34 ms against 1.45 with CHUNK 4 at
 # (512,16,512,64); it stores T / 2 states for the backward (537 MB there, fp32), CHUNK 4 half that. Since session 37
@@ -61,7 +68,11 @@ CHUNK = 2
 # later chunk's math (prefetch), at block_d 16: 0.850 / 0.856 ms with one track a program, against paired_bd16's
 # 0.912 / 0.921, but 0.866 at 4 tracks (8 B spilled), behind the default; dB and dC as atomic adds (only a track's
 # channel blocks share them): 1.079 ms at 4 tracks, against 0.825 with partials.
-BWD = {"block_d": None, "num_warps": 2, "partials": True, "exp2": True, "paired": False, "tracks": 4}
+# gluon: the backward is ssm_gluon._bwd (the step-by-step walk with partials and exp2, its layout written out; at 1 warp
+# its sums over channels are shuffles, no barrier), at gluon_block_d channels (None: 1024 // S) and gluon_warps warps,
+# TS gluon_ts threads a channel row; off until a GPU times it (benchmarks/ssm_scan.py's gluon_bwd variant).
+BWD = {"block_d": None, "num_warps": 2, "partials": True, "exp2": True, "paired": False, "tracks": 4, "gluon": False,
+       "gluon_block_d": None, "gluon_warps": 1, "gluon_ts": 8}
 POISON = False  # tests set this: outputs start as NaN, so any element a kernel fails to write shows up
 
 
@@ -354,12 +365,23 @@ def bwd_launch(Dm: int, S: int, chunk: int, has_d: bool, has_dhlast: bool, has_h
     """The backward's channel block and its launch options (constexprs + num_warps) under BWD, for D = Dm, S and
     n tracks on a card of `sms` multiprocessors (TRACKS, the tracks a program walks: `bwd_tracks`); `_backward`
     launches with them and benchmarks/ssm_kernel_resources.py compiles them."""
+    if BWD["gluon"]:
+        bd, bs = _blocks(Dm, S, tile=1024)
+        bd, w = BWD["gluon_block_d"] or bd, BWD["gluon_warps"]
+        return bd, dict(HAS_D=has_d, HAS_DHLAST=has_dhlast, HAS_H0=has_h0, CHUNK=chunk,
+                        TRACKS=bwd_tracks(n, triton.cdiv(Dm, bd), sms), BLOCK_D=bd, BLOCK_S=bs,
+                        TS=ssm_gluon.threads_per_row(bs, bd, w, BWD["gluon_ts"]), WARPS=w, num_warps=w)
     bd, bs = _blocks(Dm, S, tile=2048)
     bd = BWD["block_d"] or bd
     return bd, dict(HAS_D=has_d, HAS_DHLAST=has_dhlast, HAS_H0=has_h0, CHUNK=chunk, PARTIALS=BWD["partials"],
                     EXP2=BWD["exp2"], PAIRED=bool(BWD["paired"]) and chunk == 2,
                     TRACKS=bwd_tracks(n, triton.cdiv(Dm, bd), sms), BLOCK_D=bd, BLOCK_S=bs,
                     num_warps=BWD["num_warps"])
+
+
+def bwd_kernel():
+    """The backward kernel BWD selects: `ssm_gluon._bwd` or this module's `_bwd`."""
+    return ssm_gluon._bwd if BWD["gluon"] else _bwd
 
 
 def bwd_tracks(n: int, blocks: int, sms: int) -> int:
@@ -390,7 +412,8 @@ def _backward(x, dt, A, B, C, D, h0, hck, dy, dhlast, chunk: int):
     # and sum costs the host more time than the GPU (benchmarks/NOTES.md, session 37)
     dx, ddt = _out(2, n, T, Dm, device=x.device).unbind(0)
     dh0 = _out(n, Dm, S, device=x.device) if has_h0 else None
-    if BWD["partials"]:  # every partial written by exactly one program: no zero-fill needed
+    partials = BWD["partials"] or BWD["gluon"]  # the Gluon backward always writes partials
+    if partials:  # every partial written by exactly one program: no zero-fill needed
         dA, dD = _out(n // k, Dm, S, device=x.device), _out(n // k, Dm, device=x.device) if D is not None else None
         dBC = _out(2, n, T, nblk, S, device=x.device)
     else:
@@ -399,11 +422,11 @@ def _backward(x, dt, A, B, C, D, h0, hck, dy, dhlast, chunk: int):
     dB, dC = dBC.unbind(0)
     dyc = dy.contiguous().float()
     dhl = dhlast.contiguous().float() if dhlast is not None else dyc
-    _bwd[grid](x, dt, A, B, C, D if D is not None else x, h0 if has_h0 else x,
-               hck if hck.numel() else x, dyc, dhl, dx, ddt, dA, dB, dC,  # no stored state when T <= chunk
-               dD if dD is not None else dx, dh0 if has_h0 else dx,  # the kernel touches neither without D or h0
-               T, Dm, S, max(1, hck.shape[1]), **launch)
-    if BWD["partials"]:
+    bwd_kernel()[grid](x, dt, A, B, C, D if D is not None else x, h0 if has_h0 else x,
+                       hck if hck.numel() else x, dyc, dhl, dx, ddt, dA, dB, dC,  # no stored state when T <= chunk
+                       dD if dD is not None else dx, dh0 if has_h0 else dx,  # neither touched without D or h0
+                       T, Dm, S, max(1, hck.shape[1]), **launch)
+    if partials:
         dA, (dB, dC) = dA.sum(0), dBC.sum(3).unbind(0)
         dD = dD.sum(0) if dD is not None else None
     return (dx.to(x.dtype), ddt.to(dt.dtype), dA.to(A.dtype), dB.to(B.dtype), dC.to(C.dtype),
@@ -416,10 +439,17 @@ def fwd_launch(Dm: int, S: int, chunk: int | None, has_d: bool, has_h0: bool, la
     chunk None: no chunk-start states stored (no gradient); check: the in-kernel dt check. `_forward` launches
     with them and benchmarks/ssm_kernel_resources.py compiles them."""
     bd, bs = _blocks(Dm, S)
-    bd = FWD["block_d"] or bd
-    return bd, dict(HAS_D=has_d, HAS_H0=has_h0, CHUNK=chunk or 1, PREFETCH=FWD["prefetch"], SAVE=bool(chunk),
-                    STORE_LAST=last, EXP2=FWD["exp2"], CHECK=check, BLOCK_D=bd, BLOCK_S=bs,
-                    num_warps=FWD["num_warps"])
+    bd, w = FWD["block_d"] or bd, FWD["num_warps"]
+    launch = dict(HAS_D=has_d, HAS_H0=has_h0, CHUNK=chunk or 1, SAVE=bool(chunk), STORE_LAST=last, CHECK=check,
+                  BLOCK_D=bd, BLOCK_S=bs, num_warps=w)
+    if FWD["gluon"]:
+        return bd, launch | dict(TS=ssm_gluon.threads_per_row(bs, bd, w), WARPS=w)
+    return bd, launch | dict(PREFETCH=FWD["prefetch"], EXP2=FWD["exp2"])
+
+
+def fwd_kernel():
+    """The forward kernel FWD selects: `ssm_gluon._fwd` or this module's `_fwd` (same arguments)."""
+    return ssm_gluon._fwd if FWD["gluon"] else _fwd
 
 
 def _forward(x, dt, A, B, C, D, h0, chunk: int | None, last: bool = True, check: bool = False):
@@ -440,8 +470,8 @@ def _forward(x, dt, A, B, C, D, h0, chunk: int | None, last: bool = True, check:
     Dc = D.contiguous() if D is not None else x
     h0c = h0.contiguous() if h0 is not None else x
     bad = torch.zeros(1, device=x.device, dtype=torch.float32) if check else x
-    _fwd[grid](x, dt, A, B, C, Dc, h0c, y, hlast if last else x, hck if chunk and nck else x, bad, T, Dm, S,
-               max(nck, 1), **launch)
+    fwd_kernel()[grid](x, dt, A, B, C, Dc, h0c, y, hlast if last else x, hck if chunk and nck else x, bad, T, Dm,
+                       S, max(nck, 1), **launch)
     if check and bad.item() > 0:
         raise ValueError(DT_NOT_FINITE)
     return y, hlast, hck

@@ -1,0 +1,210 @@
+"""The selective scan's forward as a Gluon kernel: `ssm_triton._fwd`'s math with its register layout written out.
+
+Why Gluon: Triton gives every 1-D load its own layout, so the Triton forward moves x_t, dt_t, B_t, C_t and y_t
+through shared memory into the (D, S) tile's row and column layouts at every step (5 layout conversions, 13
+barriers a step at (512,16,512,64); benchmarks/ssm_kernel_resources.py). Here each vector is loaded straight into
+the slice of the tile's layout that uses it: a thread holds BLOCK_S / TS consecutive states of a channel row, TS
+threads share a row, so the readout's sum over S is mostly in registers (2 shuffle levels, not 4) and the step
+has no barrier.
+
+Triton's interpreter (TRITON_INTERPRET=1, the CPU tests) runs Triton kernels, not Gluon ones. So under it this
+module's `gl` is `_InterpretedGluon`, which maps each Gluon call used here to its triton.language twin and drops the
+layouts; the kernel's text is the same one the GPU compiles, and tests/triton_interpret_check.py checks it against
+the float64 reference.
+"""
+
+import triton
+import triton.language as tl
+
+
+class _InterpretedGluon:
+    """The few Gluon calls the kernel below makes, as triton.language calls for Triton's interpreter; layouts are
+    None (the interpreter computes on whole arrays, where a layout means nothing)."""
+
+    constexpr = tl.constexpr
+    float32 = tl.float32
+
+    @staticmethod
+    def BlockedLayout(**_):  # noqa: N802  (Gluon's name)
+        return None
+
+    @staticmethod
+    def SliceLayout(*_):  # noqa: N802
+        return None
+
+    @staticmethod
+    def arange(start, end, layout=None):
+        return tl.arange(start, end)
+
+    @staticmethod
+    def zeros(shape, dtype, layout=None):
+        return tl.zeros(shape, dtype)
+
+
+
+def _same_in_triton(name: str):
+    """gl.<name> as tl.<name>, looked up at each call: the interpreter swaps triton.language's functions for its
+    own while a kernel runs."""
+    return staticmethod(lambda *args, **kwargs: getattr(tl, name)(*args, **kwargs))
+
+
+for _name in ("program_id", "num_programs", "load", "store", "sum", "max", "maximum", "minimum", "where", "abs", "exp2", "atomic_max"):
+    setattr(_InterpretedGluon, _name, _same_in_triton(_name))
+
+
+if triton.knobs.runtime.interpret:
+    gl = _InterpretedGluon
+    jit = triton.jit
+else:
+    from triton.experimental import gluon
+    from triton.experimental.gluon import language as gl
+
+    jit = gluon.jit
+
+
+@jit
+def _fwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, y_ptr, hlast_ptr, hck_ptr, bad_ptr,
+         T, Dm, S, NCK,
+         HAS_D: tl.constexpr, HAS_H0: tl.constexpr, CHUNK: tl.constexpr, SAVE: tl.constexpr,
+         STORE_LAST: tl.constexpr, CHECK: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr,
+         TS: tl.constexpr, WARPS: tl.constexpr):
+    """One program per (track, BLOCK_D channels), as `ssm_triton._fwd` (same arguments, same outputs; A arrives
+    unscaled and is scaled by log2(e) here, for exp2). The tile's layout: TS threads (a power of two dividing
+    BLOCK_S and 32) span a channel row's BLOCK_S states, 32 / TS rows a warp, WARPS warps (the launch's num_warps)
+    stacked along the channels. Step t+1's loads are issued before step t's math (they do not depend on h)."""
+    L: gl.constexpr = gl.BlockedLayout(size_per_thread=[1, BLOCK_S // TS], threads_per_warp=[32 // TS, TS],
+                                       warps_per_cta=[WARPS, 1], order=[1, 0])
+    LD: gl.constexpr = gl.SliceLayout(1, L)  # a channel vector (x_t, dt_t, y_t, D)
+    LS: gl.constexpr = gl.SliceLayout(0, L)  # a state vector (B_t, C_t)
+    n = gl.program_id(0)
+    offs_d = gl.program_id(1) * BLOCK_D + gl.arange(0, BLOCK_D, layout=LD)
+    offs_s = gl.arange(0, BLOCK_S, layout=LS)
+    md = offs_d < Dm
+    ms = offs_s < S
+    m2 = md[:, None] & ms[None, :]
+    tile = offs_d[:, None] * S + offs_s[None, :]
+    A = gl.load(A_ptr + tile, mask=m2, other=0.0).to(gl.float32) * 1.4426950408889634  # exp(dt A) = exp2(dt A log2 e)
+    hoff = n * Dm * S + tile
+    if HAS_H0:
+        h = gl.load(h0_ptr + hoff, mask=m2, other=0.0).to(gl.float32)
+    else:
+        h = gl.zeros((BLOCK_D, BLOCK_S), gl.float32, L)
+    r0 = n * T
+    x = gl.load(x_ptr + r0 * Dm + offs_d, mask=md, other=0.0).to(gl.float32)
+    dt = gl.load(dt_ptr + r0 * Dm + offs_d, mask=md, other=0.0).to(gl.float32)
+    Bt = gl.load(B_ptr + r0 * S + offs_s, mask=ms, other=0.0).to(gl.float32)
+    Ct = gl.load(C_ptr + r0 * S + offs_s, mask=ms, other=0.0).to(gl.float32)
+    if HAS_D:
+        Dv = gl.load(D_ptr + offs_d, mask=md, other=0.0).to(gl.float32)
+    nbad = gl.zeros((BLOCK_D,), gl.float32, LD)
+    for t in range(0, T):
+        if SAVE:  # the backward's chunk starts but the first (h0 or zero: not stored)
+            if t % CHUNK == 0 and t >= CHUNK:
+                gl.store(hck_ptr + (n * NCK + t // CHUNK - 1) * Dm * S + tile, h, mask=m2)
+        row = r0 + t
+        nxt = r0 + gl.minimum(t + 1, T - 1)
+        xn = gl.load(x_ptr + nxt * Dm + offs_d, mask=md, other=0.0).to(gl.float32)
+        dtn = gl.load(dt_ptr + nxt * Dm + offs_d, mask=md, other=0.0).to(gl.float32)
+        Bn = gl.load(B_ptr + nxt * S + offs_s, mask=ms, other=0.0).to(gl.float32)
+        Cn = gl.load(C_ptr + nxt * S + offs_s, mask=ms, other=0.0).to(gl.float32)
+        if CHECK:  # NaN and +-inf both fail |dt| <= FLT_MAX (masked channels load 0)
+            nbad = gl.maximum(nbad, gl.where(gl.abs(dt) <= 3.4028234663852886e38, 0.0, 1.0))
+        h = gl.exp2(dt[:, None] * A) * h + (dt * x)[:, None] * Bt[None, :]
+        y = gl.sum(h * Ct[None, :], axis=1)
+        if HAS_D:
+            y += Dv * x
+        gl.store(y_ptr + row * Dm + offs_d, y, mask=md)
+        x = xn
+        dt = dtn
+        Bt = Bn
+        Ct = Cn
+    if STORE_LAST:
+        gl.store(hlast_ptr + hoff, h, mask=m2)
+    if CHECK:
+        gl.atomic_max(bad_ptr, gl.max(nbad, axis=0))
+
+
+def threads_per_row(block_s: int, block_d: int, warps: int, prefer: int = 4) -> int:
+    """TS for the kernels here: `prefer` threads a channel row (a power of two up to 32; 4: 16 states each at
+    S = 64), fewer where BLOCK_S is smaller, and more where BLOCK_D is too small to give every thread of the WARPS
+    warps its own row (the layout would otherwise repeat rows across threads)."""
+    ts = min(prefer, block_s)
+    while ts < min(32, block_s) and (32 // ts) * warps > block_d:
+        ts *= 2
+    return ts
+
+
+@jit
+def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, hck_ptr, dy_ptr, dhlast_ptr,
+         dx_ptr, ddt_ptr, dA_ptr, dB_ptr, dC_ptr, dD_ptr, dh0_ptr,
+         T, Dm, S, NCK,
+         HAS_D: tl.constexpr, HAS_DHLAST: tl.constexpr, HAS_H0: tl.constexpr, CHUNK: tl.constexpr,
+         TRACKS: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr, TS: tl.constexpr,
+         WARPS: tl.constexpr):
+    """`ssm_triton._bwd`'s step-by-step walk with partial sums (same arguments less PARTIALS, EXP2 and PAIRED,
+    which it always, always and never does), in `_fwd`'s layout. The sums over the block's channels (dB_t, dC_t)
+    cross the rows' threads and, with more than one warp, the warps: at WARPS 1 they are all shuffles, no barrier."""
+    L: gl.constexpr = gl.BlockedLayout(size_per_thread=[1, BLOCK_S // TS], threads_per_warp=[32 // TS, TS],
+                                       warps_per_cta=[WARPS, 1], order=[1, 0])
+    LD: gl.constexpr = gl.SliceLayout(1, L)
+    LS: gl.constexpr = gl.SliceLayout(0, L)
+    nb = gl.program_id(0)
+    blk = gl.program_id(1)
+    nblk = gl.num_programs(1)
+    offs_d = blk * BLOCK_D + gl.arange(0, BLOCK_D, layout=LD)
+    offs_s = gl.arange(0, BLOCK_S, layout=LS)
+    md = offs_d < Dm
+    ms = offs_s < S
+    m2 = md[:, None] & ms[None, :]
+    tile = offs_d[:, None] * S + offs_s[None, :]
+    A = gl.load(A_ptr + tile, mask=m2, other=0.0).to(gl.float32) * 1.4426950408889634  # log2(e); ddt scales back
+    if HAS_D:
+        Dv = gl.load(D_ptr + offs_d, mask=md, other=0.0).to(gl.float32)
+    dA_acc = gl.zeros((BLOCK_D, BLOCK_S), gl.float32, L)  # summed over this program's TRACKS tracks
+    dD_acc = gl.zeros((BLOCK_D,), gl.float32, LD)
+    for j in range(0, TRACKS):
+        n = nb * TRACKS + j
+        hoff = n * Dm * S + tile
+        if HAS_DHLAST:  # dL/dh_T from the last state
+            g = gl.load(dhlast_ptr + hoff, mask=m2, other=0.0)
+        else:
+            g = gl.zeros((BLOCK_D, BLOCK_S), gl.float32, L)
+        for i in range(0, T):
+            t = T - 1 - i
+            c = t // CHUNK
+            # h_{t-1}, recomputed from the chunk's start: the stored state, or h0 (or zero) for the first chunk
+            hp = gl.load(hck_ptr + (n * NCK + c - 1) * Dm * S + tile, mask=m2 & (c > 0), other=0.0)
+            if HAS_H0:
+                hp += gl.load(h0_ptr + hoff, mask=m2 & (c == 0), other=0.0).to(gl.float32)
+            for u in range(c * CHUNK, t):
+                r = n * T + u
+                xu = gl.load(x_ptr + r * Dm + offs_d, mask=md, other=0.0).to(gl.float32)
+                dtu = gl.load(dt_ptr + r * Dm + offs_d, mask=md, other=0.0).to(gl.float32)
+                Bu = gl.load(B_ptr + r * S + offs_s, mask=ms, other=0.0).to(gl.float32)
+                hp = gl.exp2(dtu[:, None] * A) * hp + (dtu * xu)[:, None] * Bu[None, :]
+            row = n * T + t
+            x = gl.load(x_ptr + row * Dm + offs_d, mask=md, other=0.0).to(gl.float32)
+            dt = gl.load(dt_ptr + row * Dm + offs_d, mask=md, other=0.0).to(gl.float32)
+            Bt = gl.load(B_ptr + row * S + offs_s, mask=ms, other=0.0).to(gl.float32)
+            Ct = gl.load(C_ptr + row * S + offs_s, mask=ms, other=0.0).to(gl.float32)
+            dy = gl.load(dy_ptr + row * Dm + offs_d, mask=md, other=0.0).to(gl.float32)
+            dAt = gl.exp2(dt[:, None] * A)
+            h = dAt * hp + (dt * x)[:, None] * Bt[None, :]
+            g += dy[:, None] * Ct[None, :]  # dL/dh_t
+            gB = gl.sum(g * Bt[None, :], axis=1)
+            dx = dt * gB
+            if HAS_D:
+                dx += Dv * dy
+                dD_acc += dy * x
+            gl.store(dx_ptr + row * Dm + offs_d, dx, mask=md)
+            gdA = g * dAt * hp
+            gl.store(ddt_ptr + row * Dm + offs_d, gl.sum(gdA * A, axis=1) * 0.6931471805599453 + x * gB, mask=md)
+            dA_acc += gdA * dt[:, None]
+            gl.store(dC_ptr + (row * nblk + blk) * S + offs_s, gl.sum(h * dy[:, None], axis=0), mask=ms)
+            gl.store(dB_ptr + (row * nblk + blk) * S + offs_s, gl.sum(g * (dt * x)[:, None], axis=0), mask=ms)
+            g = g * dAt  # dL/dh_{t-1}
+        if HAS_H0:
+            gl.store(dh0_ptr + hoff, g, mask=m2)
+    gl.store(dA_ptr + nb * Dm * S + tile, dA_acc, mask=m2)
+    if HAS_D:
+        gl.store(dD_ptr + nb * Dm + offs_d, dD_acc, mask=md)

@@ -3,6 +3,7 @@ checks the Triton kernels against the float64 reference on fresh random inputs, 
 
     TRITON_INTERPRET=1 python tests/triton_interpret_check.py    # CPU, Triton's interpreter (the CI test)
     python tests/triton_interpret_check.py --cuda                # the same checks of the compiled kernels on a GPU
+    python tests/triton_interpret_check.py --cuda --gluon-only   # only those that run an ssm_gluon kernel
 """
 
 import sys
@@ -19,6 +20,7 @@ from hclsm.kernels.ssm_scan import (
 
 ssm_triton.POISON = True
 DEV = torch.device("cuda" if "--cuda" in sys.argv else "cpu")
+GLUON = (True,) if "--gluon-only" in sys.argv else (False, True)  # the forward kernels the later sections check
 
 
 def randn(*shape, g):
@@ -59,6 +61,8 @@ for dtype, tol, prefetch, chunk, launch, bwd in (
         (torch.bfloat16, 1e-2, True, 2, {}, {"gluon": True}),
         (torch.float32, 1e-5, True, 4, {}, {"gluon": True, "gluon_block_d": 2, "tracks": 2}),
         (torch.float32, 1e-5, True, 2, {"gluon": True}, {"gluon": True, "tracks": 3, "gluon_warps": 2})):
+    if GLUON == (True,) and not (launch.get("gluon") or bwd.get("gluon")):
+        continue
     ssm_triton.FWD.update(prefetch=prefetch, exp2=launch.get("exp2", False), block_d=launch.get("block_d"),
                           gluon=launch.get("gluon", False))
     ssm_triton.BWD.update({**DEFAULTS[2], **bwd})
@@ -92,7 +96,7 @@ ssm_triton.FWD.update(DEFAULTS[0])  # back to the defaults for the checks below
 ssm_triton.CHUNK = DEFAULTS[1]
 ssm_triton.BWD.update(DEFAULTS[2])
 # the forward without gradients (no chunk-start states stored), with and without the dt check, in both forwards
-for k, ((n, T, D, S), gluon) in enumerate((shape, gluon) for gluon in (False, True) for shape in SHAPES):
+for k, ((n, T, D, S), gluon) in enumerate((shape, gluon) for gluon in GLUON for shape in SHAPES):
     ssm_triton.FWD.update(gluon=gluon)
     g = torch.Generator().manual_seed(200 + k)
     x, dt = randn(n, T, D, g=g), torch.nn.functional.softplus(randn(n, T, D, g=g))
@@ -118,7 +122,7 @@ ssm_triton.FWD.update(DEFAULTS[0])
 # (block_d 2, D = 5) or at the last step, raises in both forwards (with and without gradients) of both kernels;
 # check_finite=False lets it through
 BAD_DT = (((0, 0, 0), float("nan")), ((1, 5, 4), float("inf")), ((1, 2, 3), -float("inf")))
-for gluon, (where, value) in ((gluon, w) for gluon in (False, True) for w in BAD_DT):
+for gluon, (where, value) in ((gluon, w) for gluon in GLUON for w in BAD_DT):
     ssm_triton.FWD.update(block_d=2, gluon=gluon)
     g = torch.Generator().manual_seed(400)
     x, dt = randn(2, 6, 5, g=g), torch.nn.functional.softplus(randn(2, 6, 5, g=g))
@@ -140,7 +144,8 @@ for gluon, (where, value) in ((gluon, w) for gluon in (False, True) for w in BAD
 ssm_triton.FWD.update(DEFAULTS[0])
 # without D and h0 (the HAS_D / HAS_H0 = False paths: the first chunk starts from zero), gradients of the remaining
 # inputs, in the step-by-step and the paired walks
-for bwd, gluon in (({}, False), ({"paired": True}, False), ({}, True), ({"gluon": True}, True)):
+for bwd, gluon in (((b, gl) for b, gl in (({}, False), ({"paired": True}, False), ({}, True), ({"gluon": True}, True))
+                   if gl in GLUON)):
     ssm_triton.BWD.update({**DEFAULTS[2], **bwd})
     ssm_triton.FWD.update(gluon=gluon)
     g = torch.Generator().manual_seed(7)

@@ -157,3 +157,18 @@ def test_backward_tracks_per_program_divide_the_tracks():
         assert ssm_triton.bwd_tracks(512, 16, 132) == 1
     finally:
         ssm_triton.BWD["tracks"] = before
+
+
+def test_gluon_threads_per_row_fit_the_tile():
+    """ssm_gluon.threads_per_row: TS divides BLOCK_S (each thread holds BLOCK_S / TS whole states of a row), keeps
+    the preferred 4 (8) at the default tiles, and grows only where the warps' rows would outnumber BLOCK_D."""
+    from hclsm.kernels.ssm_gluon import threads_per_row
+
+    assert threads_per_row(64, 64, 2) == 4 and threads_per_row(64, 16, 1, prefer=8) == 8
+    assert threads_per_row(1, 8, 2) == 1 and threads_per_row(4, 4, 2) == 4  # S = 1; a 4-state tile
+    for bs in (1, 2, 4, 8, 16, 32, 64, 128):
+        for bd in (1, 2, 8, 16, 64):
+            for warps in (1, 2, 4):
+                ts = threads_per_row(bs, bd, warps)
+                assert bs % ts == 0 and 32 % ts == 0, (bs, bd, warps, ts)
+                assert (32 // ts) * warps <= bd or ts == min(32, bs), (bs, bd, warps, ts)

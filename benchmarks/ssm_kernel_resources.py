@@ -150,7 +150,8 @@ def configs(shape, sweep: bool, sms: int = 132) -> list[tuple[str, object, dict,
     out = kernels(ssm_triton.FWD["gluon"], ssm_triton.BWD["gluon"], "")
     out.append(("one-step update", ssm_triton._update, {"Dm": D, "S": S}, upd))
     _, (_, _, _, train), (_, _, _, bwd) = kernels(False, False, "")  # ssm_triton's: the paired walk and the sweep
-    if chunk == 2 and not (ssm_triton.BWD["paired"] and not ssm_triton.BWD["gluon"]):  # the paired backward (BWD["paired"]), beside the default
+    default_paired = ssm_triton.BWD["paired"] and not ssm_triton.BWD["gluon"]
+    if chunk == 2 and not default_paired:  # the paired backward (BWD["paired"]), beside the default
         out.insert(3, ("backward, paired (CHUNK 2)", ssm_triton._bwd, fsize | {"NCK": nck}, bwd | {"PAIRED": True}))
     if not (ssm_triton.FWD["gluon"] and ssm_triton.BWD["gluon"]):  # the Gluon kernels (ssm_gluon), beside them
         out += kernels(True, True, " (Gluon)")

@@ -114,7 +114,6 @@ def profile_breakdown(shape, out: str | None) -> None:
     round where do_bench timed 1.01)."""
     from torch.profiler import ProfilerActivity, profile
 
-
     bwd_default = dict(ssm_triton.BWD)
     xg = inputs(*shape, grad=True)
     result, md = {"shape": list(shape), "variants": {}}, []
@@ -191,7 +190,6 @@ def record_graph(r: dict, key: str, fn) -> None:
 def use_variant(opts: dict, bwd_default: dict) -> None:
     """Set ssm_triton.BWD to bwd_default changed by a BWD_VARIANTS entry, and ssm_triton.FWD to its defaults changed
     by the entry's "fwd" options."""
-
     opts = dict(opts)
     ssm_triton.FWD.update({**FWD_DEFAULT, **opts.pop("fwd", {})})
     ssm_triton.BWD.update({**bwd_default, **opts})
@@ -203,7 +201,6 @@ def fwd_sweep(out: str | None) -> None:
     import itertools
 
     from triton.testing import do_bench
-
 
     default = dict(ssm_triton.FWD)
     rows, result = [], {"sweep": SWEEP, "default": default, "shapes": []}
@@ -271,7 +268,6 @@ def bwd_sweep(out: str | None) -> None:
     import itertools
 
     from triton.testing import do_bench
-
 
     default, chunk0 = dict(ssm_triton.BWD), ssm_triton.CHUNK
     rows, result = [], {"sweep": BWD_SWEEP, "default": default | {"chunk": chunk0}, "shapes": []}

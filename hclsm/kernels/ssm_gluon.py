@@ -1,16 +1,17 @@
-"""The selective scan's forward as a Gluon kernel: `ssm_triton._fwd`'s math with its register layout written out.
+"""The selective scan's forward and backward as Gluon kernels: `ssm_triton._fwd`'s and `_bwd`'s math (the backward's
+step-by-step walk with partial sums) with the register layout written out.
 
-Why Gluon: Triton gives every 1-D load its own layout, so the Triton forward moves x_t, dt_t, B_t, C_t and y_t
-through shared memory into the (D, S) tile's row and column layouts at every step (5 layout conversions, 13
-barriers a step at (512,16,512,64); benchmarks/ssm_kernel_resources.py). Here each vector is loaded straight into
-the slice of the tile's layout that uses it: a thread holds BLOCK_S / TS consecutive states of a channel row, TS
-threads share a row, so the readout's sum over S is mostly in registers (2 shuffle levels, not 4) and the step
-has no barrier.
+Why Gluon: Triton gives every 1-D load its own layout, so the Triton kernels move x_t, dt_t, B_t, C_t (dy_t) and
+y_t (dx_t, ddt_t, dB_t, dC_t) through shared memory into and out of the (D, S) tile's row and column layouts at every
+step (forward: 5 layout conversions and 13 barriers a step at (512,16,512,64); backward: 7 and 20;
+benchmarks/ssm_kernel_resources.py). Here each vector is loaded straight into the slice of the tile's layout that
+uses it: a thread holds BLOCK_S / TS consecutive states of a channel row and TS threads share a row, so the sums over
+S are mostly in registers, and the loops have no barrier.
 
 Triton's interpreter (TRITON_INTERPRET=1, the CPU tests) runs Triton kernels, not Gluon ones. So under it this
 module's `gl` is `_InterpretedGluon`, which maps each Gluon call used here to its triton.language twin and drops the
-layouts; the kernel's text is the same one the GPU compiles, and tests/triton_interpret_check.py checks it against
-the float64 reference.
+layouts; the kernels' text is the one the GPU compiles, and tests/triton_interpret_check.py checks it against the
+float64 reference.
 """
 
 import triton
@@ -18,7 +19,7 @@ import triton.language as tl
 
 
 class _InterpretedGluon:
-    """The few Gluon calls the kernel below makes, as triton.language calls for Triton's interpreter; layouts are
+    """The few Gluon calls the kernels below make, as triton.language calls for Triton's interpreter; layouts are
     None (the interpreter computes on whole arrays, where a layout means nothing)."""
 
     constexpr = tl.constexpr
@@ -41,14 +42,14 @@ class _InterpretedGluon:
         return tl.zeros(shape, dtype)
 
 
-
 def _same_in_triton(name: str):
     """gl.<name> as tl.<name>, looked up at each call: the interpreter swaps triton.language's functions for its
     own while a kernel runs."""
     return staticmethod(lambda *args, **kwargs: getattr(tl, name)(*args, **kwargs))
 
 
-for _name in ("program_id", "num_programs", "load", "store", "sum", "max", "maximum", "minimum", "where", "abs", "exp2", "atomic_max"):
+for _name in ("program_id", "num_programs", "load", "store", "sum", "max", "maximum", "minimum", "where", "abs",
+              "exp2", "atomic_max"):
     setattr(_InterpretedGluon, _name, _same_in_triton(_name))
 
 
@@ -60,6 +61,16 @@ else:
     from triton.experimental.gluon import language as gl
 
     jit = gluon.jit
+
+
+@jit
+def _inputs_at(x_ptr, dt_ptr, B_ptr, row, Dm, S, offs_d, md, offs_s, ms):
+    """x_t, dt_t (BLOCK_D,) and B_t (BLOCK_S,) of one (track, time) row, in fp32, each in the layout of its offsets
+    (the tile's row and column slices)."""
+    x = gl.load(x_ptr + row * Dm + offs_d, mask=md, other=0.0).to(gl.float32)
+    dt = gl.load(dt_ptr + row * Dm + offs_d, mask=md, other=0.0).to(gl.float32)
+    Bt = gl.load(B_ptr + row * S + offs_s, mask=ms, other=0.0).to(gl.float32)
+    return x, dt, Bt
 
 
 @jit
@@ -83,16 +94,15 @@ def _fwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, y_ptr, hlast_ptr, hc
     ms = offs_s < S
     m2 = md[:, None] & ms[None, :]
     tile = offs_d[:, None] * S + offs_s[None, :]
-    A = gl.load(A_ptr + tile, mask=m2, other=0.0).to(gl.float32) * 1.4426950408889634  # exp(dt A) = exp2(dt A log2 e)
+    # exp(dt A) = exp2(dt A log2 e)
+    A = gl.load(A_ptr + tile, mask=m2, other=0.0).to(gl.float32) * 1.4426950408889634
     hoff = n * Dm * S + tile
     if HAS_H0:
         h = gl.load(h0_ptr + hoff, mask=m2, other=0.0).to(gl.float32)
     else:
         h = gl.zeros((BLOCK_D, BLOCK_S), gl.float32, L)
     r0 = n * T
-    x = gl.load(x_ptr + r0 * Dm + offs_d, mask=md, other=0.0).to(gl.float32)
-    dt = gl.load(dt_ptr + r0 * Dm + offs_d, mask=md, other=0.0).to(gl.float32)
-    Bt = gl.load(B_ptr + r0 * S + offs_s, mask=ms, other=0.0).to(gl.float32)
+    x, dt, Bt = _inputs_at(x_ptr, dt_ptr, B_ptr, r0, Dm, S, offs_d, md, offs_s, ms)
     Ct = gl.load(C_ptr + r0 * S + offs_s, mask=ms, other=0.0).to(gl.float32)
     if HAS_D:
         Dv = gl.load(D_ptr + offs_d, mask=md, other=0.0).to(gl.float32)
@@ -103,9 +113,7 @@ def _fwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, y_ptr, hlast_ptr, hc
                 gl.store(hck_ptr + (n * NCK + t // CHUNK - 1) * Dm * S + tile, h, mask=m2)
         row = r0 + t
         nxt = r0 + gl.minimum(t + 1, T - 1)
-        xn = gl.load(x_ptr + nxt * Dm + offs_d, mask=md, other=0.0).to(gl.float32)
-        dtn = gl.load(dt_ptr + nxt * Dm + offs_d, mask=md, other=0.0).to(gl.float32)
-        Bn = gl.load(B_ptr + nxt * S + offs_s, mask=ms, other=0.0).to(gl.float32)
+        xn, dtn, Bn = _inputs_at(x_ptr, dt_ptr, B_ptr, nxt, Dm, S, offs_d, md, offs_s, ms)
         Cn = gl.load(C_ptr + nxt * S + offs_s, mask=ms, other=0.0).to(gl.float32)
         if CHECK:  # NaN and +-inf both fail |dt| <= FLT_MAX (masked channels load 0)
             nbad = gl.maximum(nbad, gl.where(gl.abs(dt) <= 3.4028234663852886e38, 0.0, 1.0))
@@ -177,15 +185,10 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, hck_ptr, dy_ptr, dhl
             if HAS_H0:
                 hp += gl.load(h0_ptr + hoff, mask=m2 & (c == 0), other=0.0).to(gl.float32)
             for u in range(c * CHUNK, t):
-                r = n * T + u
-                xu = gl.load(x_ptr + r * Dm + offs_d, mask=md, other=0.0).to(gl.float32)
-                dtu = gl.load(dt_ptr + r * Dm + offs_d, mask=md, other=0.0).to(gl.float32)
-                Bu = gl.load(B_ptr + r * S + offs_s, mask=ms, other=0.0).to(gl.float32)
+                xu, dtu, Bu = _inputs_at(x_ptr, dt_ptr, B_ptr, n * T + u, Dm, S, offs_d, md, offs_s, ms)
                 hp = gl.exp2(dtu[:, None] * A) * hp + (dtu * xu)[:, None] * Bu[None, :]
             row = n * T + t
-            x = gl.load(x_ptr + row * Dm + offs_d, mask=md, other=0.0).to(gl.float32)
-            dt = gl.load(dt_ptr + row * Dm + offs_d, mask=md, other=0.0).to(gl.float32)
-            Bt = gl.load(B_ptr + row * S + offs_s, mask=ms, other=0.0).to(gl.float32)
+            x, dt, Bt = _inputs_at(x_ptr, dt_ptr, B_ptr, row, Dm, S, offs_d, md, offs_s, ms)
             Ct = gl.load(C_ptr + row * S + offs_s, mask=ms, other=0.0).to(gl.float32)
             dy = gl.load(dy_ptr + row * Dm + offs_d, mask=md, other=0.0).to(gl.float32)
             dAt = gl.exp2(dt[:, None] * A)
@@ -198,7 +201,8 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, hck_ptr, dy_ptr, dhl
                 dD_acc += dy * x
             gl.store(dx_ptr + row * Dm + offs_d, dx, mask=md)
             gdA = g * dAt * hp
-            gl.store(ddt_ptr + row * Dm + offs_d, gl.sum(gdA * A, axis=1) * 0.6931471805599453 + x * gB, mask=md)
+            ddt = gl.sum(gdA * A, axis=1) * 0.6931471805599453 + x * gB  # ln(2): A here is A log2(e)
+            gl.store(ddt_ptr + row * Dm + offs_d, ddt, mask=md)
             dA_acc += gdA * dt[:, None]
             gl.store(dC_ptr + (row * nblk + blk) * S + offs_s, gl.sum(h * dy[:, None], axis=0), mask=ms)
             gl.store(dB_ptr + (row * nblk + blk) * S + offs_s, gl.sum(g * (dt * x)[:, None], axis=0), mask=ms)

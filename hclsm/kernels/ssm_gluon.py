@@ -17,6 +17,18 @@ float64 reference.
 import triton
 import triton.language as tl
 
+# the math both kernel sets share: @triton.jit helpers, which a Gluon kernel may call (their values keep the layouts
+# of the tensors passed in). ssm_triton imports this module at its end, after defining them.
+from hclsm.kernels.ssm_triton import (
+    _advance_decay,
+    _advance_fwd,
+    _chunk_start,
+    _grad_step,
+    _inputs_at,
+    _readout,
+    _readout_inputs_at,
+)
+
 
 class _InterpretedGluon:
     """The few Gluon calls the kernels below make, as triton.language calls for Triton's interpreter; layouts are
@@ -63,15 +75,6 @@ else:
     jit = gluon.jit
 
 
-@jit
-def _inputs_at(x_ptr, dt_ptr, B_ptr, row, Dm, S, offs_d, md, offs_s, ms):
-    """x_t, dt_t (BLOCK_D,) and B_t (BLOCK_S,) of one (track, time) row, in fp32, each in the layout of its offsets
-    (the tile's row and column slices)."""
-    x = gl.load(x_ptr + row * Dm + offs_d, mask=md, other=0.0).to(gl.float32)
-    dt = gl.load(dt_ptr + row * Dm + offs_d, mask=md, other=0.0).to(gl.float32)
-    Bt = gl.load(B_ptr + row * S + offs_s, mask=ms, other=0.0).to(gl.float32)
-    return x, dt, Bt
-
 
 @jit
 def _fwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, y_ptr, hlast_ptr, hck_ptr, bad_ptr,
@@ -106,6 +109,8 @@ def _fwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, y_ptr, hlast_ptr, hc
     Ct = gl.load(C_ptr + r0 * S + offs_s, mask=ms, other=0.0).to(gl.float32)
     if HAS_D:
         Dv = gl.load(D_ptr + offs_d, mask=md, other=0.0).to(gl.float32)
+    else:
+        Dv = gl.zeros((BLOCK_D,), gl.float32, LD)
     nbad = gl.zeros((BLOCK_D,), gl.float32, LD)
     for t in range(0, T):
         if SAVE:  # the backward's chunk starts but the first (h0 or zero: not stored)
@@ -117,11 +122,8 @@ def _fwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, y_ptr, hlast_ptr, hc
         Cn = gl.load(C_ptr + nxt * S + offs_s, mask=ms, other=0.0).to(gl.float32)
         if CHECK:  # NaN and +-inf both fail |dt| <= FLT_MAX (masked channels load 0)
             nbad = gl.maximum(nbad, gl.where(gl.abs(dt) <= 3.4028234663852886e38, 0.0, 1.0))
-        h = gl.exp2(dt[:, None] * A) * h + (dt * x)[:, None] * Bt[None, :]
-        y = gl.sum(h * Ct[None, :], axis=1)
-        if HAS_D:
-            y += Dv * x
-        gl.store(y_ptr + row * Dm + offs_d, y, mask=md)
+        h = _advance_fwd(h, A, x, dt, Bt, True)
+        gl.store(y_ptr + row * Dm + offs_d, _readout(h, Ct, Dv, x, HAS_D), mask=md)
         x = xn
         dt = dtn
         Bt = Bn
@@ -168,6 +170,8 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, hck_ptr, dy_ptr, dhl
     A = gl.load(A_ptr + tile, mask=m2, other=0.0).to(gl.float32) * 1.4426950408889634  # log2(e); ddt scales back
     if HAS_D:
         Dv = gl.load(D_ptr + offs_d, mask=md, other=0.0).to(gl.float32)
+    else:
+        Dv = gl.zeros((BLOCK_D,), gl.float32, LD)
     dA_acc = gl.zeros((BLOCK_D, BLOCK_S), gl.float32, L)  # summed over this program's TRACKS tracks
     dD_acc = gl.zeros((BLOCK_D,), gl.float32, LD)
     for j in range(0, TRACKS):
@@ -181,32 +185,17 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, hck_ptr, dy_ptr, dhl
             t = T - 1 - i
             c = t // CHUNK
             # h_{t-1}, recomputed from the chunk's start: the stored state, or h0 (or zero) for the first chunk
-            hp = gl.load(hck_ptr + (n * NCK + c - 1) * Dm * S + tile, mask=m2 & (c > 0), other=0.0)
-            if HAS_H0:
-                hp += gl.load(h0_ptr + hoff, mask=m2 & (c == 0), other=0.0).to(gl.float32)
+            hp = _chunk_start(hck_ptr, h0_ptr, n, c, NCK, Dm, S, offs_d, offs_s, m2, HAS_H0)
             for u in range(c * CHUNK, t):
                 xu, dtu, Bu = _inputs_at(x_ptr, dt_ptr, B_ptr, n * T + u, Dm, S, offs_d, md, offs_s, ms)
-                hp = gl.exp2(dtu[:, None] * A) * hp + (dtu * xu)[:, None] * Bu[None, :]
+                hp = _advance_fwd(hp, A, xu, dtu, Bu, True)
             row = n * T + t
             x, dt, Bt = _inputs_at(x_ptr, dt_ptr, B_ptr, row, Dm, S, offs_d, md, offs_s, ms)
-            Ct = gl.load(C_ptr + row * S + offs_s, mask=ms, other=0.0).to(gl.float32)
-            dy = gl.load(dy_ptr + row * Dm + offs_d, mask=md, other=0.0).to(gl.float32)
-            dAt = gl.exp2(dt[:, None] * A)
-            h = dAt * hp + (dt * x)[:, None] * Bt[None, :]
-            g += dy[:, None] * Ct[None, :]  # dL/dh_t
-            gB = gl.sum(g * Bt[None, :], axis=1)
-            dx = dt * gB
-            if HAS_D:
-                dx += Dv * dy
-                dD_acc += dy * x
-            gl.store(dx_ptr + row * Dm + offs_d, dx, mask=md)
-            gdA = g * dAt * hp
-            ddt = gl.sum(gdA * A, axis=1) * 0.6931471805599453 + x * gB  # ln(2): A here is A log2(e)
-            gl.store(ddt_ptr + row * Dm + offs_d, ddt, mask=md)
-            dA_acc += gdA * dt[:, None]
-            gl.store(dC_ptr + (row * nblk + blk) * S + offs_s, gl.sum(h * dy[:, None], axis=0), mask=ms)
-            gl.store(dB_ptr + (row * nblk + blk) * S + offs_s, gl.sum(g * (dt * x)[:, None], axis=0), mask=ms)
-            g = g * dAt  # dL/dh_{t-1}
+            Ct, dy = _readout_inputs_at(C_ptr, dy_ptr, row, Dm, S, offs_d, md, offs_s, ms)
+            h, dAt = _advance_decay(hp, A, x, dt, Bt, True)
+            g, dA_acc, dD_acc = _grad_step(g, dA_acc, dD_acc, hp, dAt, h, x, dt, Bt, Ct, dy, row, A, Dv, dx_ptr, ddt_ptr,
+                                           dB_ptr, dC_ptr, Dm, S, offs_d, md, offs_s, ms, blk, nblk, HAS_D, True,
+                                           True)
         if HAS_H0:
             gl.store(dh0_ptr + hoff, g, mask=m2)
     gl.store(dA_ptr + nb * Dm * S + tile, dA_acc, mask=m2)

@@ -24,7 +24,6 @@ import torch
 import triton
 import triton.language as tl
 
-from hclsm.kernels import ssm_gluon
 from hclsm.kernels.ssm_scan import DT_NOT_FINITE
 
 # Forward launch options, and CHUNK (steps between stored states: the backward recomputes up to CHUNK - 1
@@ -508,3 +507,7 @@ def update_launch(Dm: int, S: int, has_d: bool) -> tuple[int, dict]:
     """The one-step kernel's channel block and constexprs (Triton's default num_warps) for D = Dm, S."""
     bd, bs = _blocks(Dm, S)
     return bd, dict(HAS_D=has_d, BLOCK_D=bd, BLOCK_S=bs)
+
+
+# last: ssm_gluon's kernels call this module's @triton.jit helpers (the shared math), so they must exist first
+from hclsm.kernels import ssm_gluon  # noqa: E402

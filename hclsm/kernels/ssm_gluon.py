@@ -23,9 +23,9 @@ from hclsm.kernels.ssm_triton import (
     _advance_decay,
     _advance_fwd,
     _chunk_start,
+    _fwd_step,
     _grad_step,
     _inputs_at,
-    _readout,
     _readout_inputs_at,
 )
 
@@ -120,10 +120,7 @@ def _fwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, y_ptr, hlast_ptr, hc
         nxt = r0 + gl.minimum(t + 1, T - 1)
         xn, dtn, Bn = _inputs_at(x_ptr, dt_ptr, B_ptr, nxt, Dm, S, offs_d, md, offs_s, ms)
         Cn = gl.load(C_ptr + nxt * S + offs_s, mask=ms, other=0.0).to(gl.float32)
-        if CHECK:  # NaN and +-inf both fail |dt| <= FLT_MAX (masked channels load 0)
-            nbad = gl.maximum(nbad, gl.where(gl.abs(dt) <= 3.4028234663852886e38, 0.0, 1.0))
-        h = _advance_fwd(h, A, x, dt, Bt, True)
-        gl.store(y_ptr + row * Dm + offs_d, _readout(h, Ct, Dv, x, HAS_D), mask=md)
+        h, nbad = _fwd_step(h, nbad, A, x, dt, Bt, Ct, Dv, y_ptr, row, Dm, offs_d, md, HAS_D, True, CHECK)
         x = xn
         dt = dtn
         Bt = Bn

@@ -152,6 +152,18 @@ def _readout(h, Ct, Dv, x, HAS_D: tl.constexpr):
 
 
 @triton.jit
+def _fwd_step(h, nbad, A, x, dt, Bt, Ct, Dv, y_ptr, row, Dm, offs_d, md, HAS_D: tl.constexpr, EXP2: tl.constexpr,
+              CHECK: tl.constexpr):
+    """One forward step on the loaded inputs: (h_t, the dt check's flags), y_t written. CHECK: nbad (BLOCK_D,) is
+    raised to 1 where dt_t is NaN or +-inf (both fail |dt| <= FLT_MAX; masked channels load 0)."""
+    if CHECK:
+        nbad = tl.maximum(nbad, tl.where(tl.abs(dt) <= 3.4028234663852886e38, 0.0, 1.0))
+    h = _advance_fwd(h, A, x, dt, Bt, EXP2)
+    tl.store(y_ptr + row * Dm + offs_d, _readout(h, Ct, Dv, x, HAS_D), mask=md)
+    return h, nbad
+
+
+@triton.jit
 def _fwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, y_ptr, hlast_ptr, hck_ptr, bad_ptr,
          T, Dm, S, NCK,
          HAS_D: tl.constexpr, HAS_H0: tl.constexpr, CHUNK: tl.constexpr, PREFETCH: tl.constexpr,
@@ -180,10 +192,7 @@ def _fwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, y_ptr, hlast_ptr, hc
         else:
             x, dt, Bt = _inputs_at(x_ptr, dt_ptr, B_ptr, row, Dm, S, offs_d, md, offs_s, ms)
             Ct = tl.load(C_ptr + row * S + offs_s, mask=ms, other=0.0).to(tl.float32)
-        if CHECK:  # NaN and +-inf both fail |dt| <= FLT_MAX (masked channels load 0)
-            nbad = tl.maximum(nbad, tl.where(tl.abs(dt) <= 3.4028234663852886e38, 0.0, 1.0))
-        h = _advance_fwd(h, A, x, dt, Bt, EXP2)
-        tl.store(y_ptr + row * Dm + offs_d, _readout(h, Ct, Dv, x, HAS_D), mask=md)
+        h, nbad = _fwd_step(h, nbad, A, x, dt, Bt, Ct, Dv, y_ptr, row, Dm, offs_d, md, HAS_D, EXP2, CHECK)
         if PREFETCH:
             x, dt, Bt, Ct = xn, dtn, Bn, Cn
     if STORE_LAST:

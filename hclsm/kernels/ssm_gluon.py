@@ -19,15 +19,7 @@ import triton.language as tl
 
 # the math both kernel sets share: @triton.jit helpers, which a Gluon kernel may call (their values keep the layouts
 # of the tensors passed in). ssm_triton imports this module at its end, after defining them.
-from hclsm.kernels.ssm_triton import (
-    _advance_decay,
-    _advance_fwd,
-    _chunk_start,
-    _fwd_step,
-    _grad_step,
-    _inputs_at,
-    _readout_inputs_at,
-)
+from hclsm.kernels.ssm_triton import _fwd_step, _inputs_at, _walk_track
 
 
 class _InterpretedGluon:
@@ -178,21 +170,9 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, hck_ptr, dy_ptr, dhl
             g = gl.load(dhlast_ptr + hoff, mask=m2, other=0.0)
         else:
             g = gl.zeros((BLOCK_D, BLOCK_S), gl.float32, L)
-        for i in range(0, T):
-            t = T - 1 - i
-            c = t // CHUNK
-            # h_{t-1}, recomputed from the chunk's start: the stored state, or h0 (or zero) for the first chunk
-            hp = _chunk_start(hck_ptr, h0_ptr, n, c, NCK, Dm, S, offs_d, offs_s, m2, HAS_H0)
-            for u in range(c * CHUNK, t):
-                xu, dtu, Bu = _inputs_at(x_ptr, dt_ptr, B_ptr, n * T + u, Dm, S, offs_d, md, offs_s, ms)
-                hp = _advance_fwd(hp, A, xu, dtu, Bu, True)
-            row = n * T + t
-            x, dt, Bt = _inputs_at(x_ptr, dt_ptr, B_ptr, row, Dm, S, offs_d, md, offs_s, ms)
-            Ct, dy = _readout_inputs_at(C_ptr, dy_ptr, row, Dm, S, offs_d, md, offs_s, ms)
-            h, dAt = _advance_decay(hp, A, x, dt, Bt, True)
-            g, dA_acc, dD_acc = _grad_step(g, dA_acc, dD_acc, hp, dAt, h, x, dt, Bt, Ct, dy, row, A, Dv, dx_ptr, ddt_ptr,
-                                           dB_ptr, dC_ptr, Dm, S, offs_d, md, offs_s, ms, blk, nblk, HAS_D, True,
-                                           True)
+        g, dA_acc, dD_acc = _walk_track(g, dA_acc, dD_acc, n, x_ptr, dt_ptr, B_ptr, C_ptr, dy_ptr, hck_ptr, h0_ptr,
+                                        dx_ptr, ddt_ptr, dB_ptr, dC_ptr, A, Dv, T, Dm, S, NCK, offs_d, md, offs_s, ms,
+                                        m2, blk, nblk, HAS_D, HAS_H0, CHUNK, True, True)
         if HAS_H0:
             gl.store(dh0_ptr + hoff, g, mask=m2)
     gl.store(dA_ptr + nb * Dm * S + tile, dA_acc, mask=m2)

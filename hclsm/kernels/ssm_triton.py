@@ -255,6 +255,29 @@ def _chunk_start(hck_ptr, h0_ptr, n, c, NCK, Dm, S, offs_d, offs_s, m2, HAS_H0: 
 
 
 @triton.jit
+def _walk_track(g, dA_acc, dD_acc, n, x_ptr, dt_ptr, B_ptr, C_ptr, dy_ptr, hck_ptr, h0_ptr, dx_ptr, ddt_ptr, dB_ptr,
+                dC_ptr, A, Dv, T, Dm, S, NCK, offs_d, md, offs_s, ms, m2, blk, nblk, HAS_D: tl.constexpr,
+                HAS_H0: tl.constexpr, CHUNK: tl.constexpr, PARTIALS: tl.constexpr, EXP2: tl.constexpr):
+    """The step-by-step backward walk of track n, t = T-1 .. 0 (`_grad_step` at each step, h_{t-1} recomputed from
+    its chunk's start: the stored state, or h0 or zero for the first chunk) -> (dL/dh0 of the track, dA_acc, dD_acc).
+    Both backwards call it (this module's, ssm_gluon's)."""
+    for i in range(0, T):
+        t = T - 1 - i
+        c0 = (t // CHUNK) * CHUNK
+        hp = _chunk_start(hck_ptr, h0_ptr, n, t // CHUNK, NCK, Dm, S, offs_d, offs_s, m2, HAS_H0)
+        for u in range(c0, t):
+            xu, dtu, Bu = _inputs_at(x_ptr, dt_ptr, B_ptr, n * T + u, Dm, S, offs_d, md, offs_s, ms)
+            hp = _advance_fwd(hp, A, xu, dtu, Bu, EXP2)
+        row = n * T + t
+        x, dt, Bt = _inputs_at(x_ptr, dt_ptr, B_ptr, row, Dm, S, offs_d, md, offs_s, ms)
+        Ct, dy = _readout_inputs_at(C_ptr, dy_ptr, row, Dm, S, offs_d, md, offs_s, ms)
+        h, dAt = _advance_decay(hp, A, x, dt, Bt, EXP2)
+        g, dA_acc, dD_acc = _grad_step(g, dA_acc, dD_acc, hp, dAt, h, x, dt, Bt, Ct, dy, row, A, Dv, dx_ptr, ddt_ptr,
+                                       dB_ptr, dC_ptr, Dm, S, offs_d, md, offs_s, ms, blk, nblk, HAS_D, PARTIALS, EXP2)
+    return g, dA_acc, dD_acc
+
+
+@triton.jit
 def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, hck_ptr, dy_ptr, dhlast_ptr,
          dx_ptr, ddt_ptr, dA_ptr, dB_ptr, dC_ptr, dD_ptr, dh0_ptr,
          T, Dm, S, NCK,
@@ -299,21 +322,9 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, hck_ptr, dy_ptr, dhl
                                                dx_ptr, ddt_ptr, dB_ptr, dC_ptr, Dm, S, offs_d, md, offs_s, ms, blk,
                                                nblk, HAS_D, PARTIALS, EXP2)
         else:
-            for i in range(0, T):
-                t = T - 1 - i
-                c0 = (t // CHUNK) * CHUNK
-                # recompute h_{t-1}: from the chunk's stored start state, forward to t-1
-                hp = _chunk_start(hck_ptr, h0_ptr, n, t // CHUNK, NCK, Dm, S, offs_d, offs_s, m2, HAS_H0)
-                for u in range(c0, t):
-                    xu, dtu, Bu = _inputs_at(x_ptr, dt_ptr, B_ptr, n * T + u, Dm, S, offs_d, md, offs_s, ms)
-                    hp = _advance_fwd(hp, A, xu, dtu, Bu, EXP2)
-                row = n * T + t
-                x, dt, Bt = _inputs_at(x_ptr, dt_ptr, B_ptr, row, Dm, S, offs_d, md, offs_s, ms)
-                Ct, dy = _readout_inputs_at(C_ptr, dy_ptr, row, Dm, S, offs_d, md, offs_s, ms)
-                h, dAt = _advance_decay(hp, A, x, dt, Bt, EXP2)
-                g, dA_acc, dD_acc = _grad_step(g, dA_acc, dD_acc, hp, dAt, h, x, dt, Bt, Ct, dy, row, A, Dv, dx_ptr,
-                                               ddt_ptr, dB_ptr, dC_ptr, Dm, S, offs_d, md, offs_s, ms, blk, nblk,
-                                               HAS_D, PARTIALS, EXP2)
+            g, dA_acc, dD_acc = _walk_track(g, dA_acc, dD_acc, n, x_ptr, dt_ptr, B_ptr, C_ptr, dy_ptr, hck_ptr, h0_ptr,
+                                            dx_ptr, ddt_ptr, dB_ptr, dC_ptr, A, Dv, T, Dm, S, NCK, offs_d, md, offs_s,
+                                            ms, m2, blk, nblk, HAS_D, HAS_H0, CHUNK, PARTIALS, EXP2)
         if HAS_H0:
             tl.store(dh0_ptr + hoff, g, mask=m2)
     pof = nb * Dm * S + offs_d[:, None] * S + offs_s[None, :]  # this program's slice of the dA partials

@@ -52,8 +52,7 @@ def _same_in_triton(name: str):
     return staticmethod(lambda *args, **kwargs: getattr(tl, name)(*args, **kwargs))
 
 
-for _name in ("program_id", "num_programs", "load", "store", "sum", "max", "maximum", "minimum", "where", "abs",
-              "exp2", "atomic_max"):
+for _name in ("program_id", "num_programs", "load", "store", "max", "minimum", "atomic_max", "zeros_like"):
     setattr(_InterpretedGluon, _name, _same_in_triton(_name))
 
 
@@ -67,6 +66,29 @@ else:
     jit = gluon.jit
 
 
+@jit
+def _tile(A_ptr, D_ptr, Dm, S, HAS_D: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr, TS: tl.constexpr,
+          WARPS: tl.constexpr):
+    """`ssm_triton._tile` in the kernels' layout: TS threads (a power of two dividing BLOCK_S and 32) span a channel
+    row's BLOCK_S states, 32 / TS rows a warp, WARPS warps (the launch's num_warps) stacked along the channels. ->
+    channel and state offsets (the layout's row and column slices) and masks, the (BLOCK_D, BLOCK_S) offsets of the
+    program's tile in a (D, S) state, A scaled by log2(e) (exp(dt A) = exp2(dt A log2 e)) and D (zeros without
+    one), in fp32."""
+    L: gl.constexpr = gl.BlockedLayout(size_per_thread=[1, BLOCK_S // TS], threads_per_warp=[32 // TS, TS],
+                                       warps_per_cta=[WARPS, 1], order=[1, 0])
+    offs_d = gl.program_id(1) * BLOCK_D + gl.arange(0, BLOCK_D, layout=gl.SliceLayout(1, L))
+    offs_s = gl.arange(0, BLOCK_S, layout=gl.SliceLayout(0, L))
+    md = offs_d < Dm
+    ms = offs_s < S
+    m2 = md[:, None] & ms[None, :]
+    tile = offs_d[:, None] * S + offs_s[None, :]
+    A = gl.load(A_ptr + tile, mask=m2, other=0.0).to(gl.float32) * 1.4426950408889634
+    if HAS_D:
+        Dv = gl.load(D_ptr + offs_d, mask=md, other=0.0).to(gl.float32)
+    else:
+        Dv = gl.zeros((BLOCK_D,), gl.float32, gl.SliceLayout(1, L))
+    return offs_d, offs_s, md, ms, m2, tile, A, Dv
+
 
 @jit
 def _fwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, y_ptr, hlast_ptr, hck_ptr, bad_ptr,
@@ -75,35 +97,19 @@ def _fwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, y_ptr, hlast_ptr, hc
          STORE_LAST: tl.constexpr, CHECK: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr,
          TS: tl.constexpr, WARPS: tl.constexpr):
     """One program per (track, BLOCK_D channels), as `ssm_triton._fwd` (same arguments, same outputs; A arrives
-    unscaled and is scaled by log2(e) here, for exp2). The tile's layout: TS threads (a power of two dividing
-    BLOCK_S and 32) span a channel row's BLOCK_S states, 32 / TS rows a warp, WARPS warps (the launch's num_warps)
-    stacked along the channels. Step t+1's loads are issued before step t's math (they do not depend on h)."""
-    L: gl.constexpr = gl.BlockedLayout(size_per_thread=[1, BLOCK_S // TS], threads_per_warp=[32 // TS, TS],
-                                       warps_per_cta=[WARPS, 1], order=[1, 0])
-    LD: gl.constexpr = gl.SliceLayout(1, L)  # a channel vector (x_t, dt_t, y_t, D)
-    LS: gl.constexpr = gl.SliceLayout(0, L)  # a state vector (B_t, C_t)
+    unscaled and is scaled by log2(e) here, for exp2), in `_tile`'s layout. Step t+1's loads are issued before step
+    t's math (they do not depend on h)."""
     n = gl.program_id(0)
-    offs_d = gl.program_id(1) * BLOCK_D + gl.arange(0, BLOCK_D, layout=LD)
-    offs_s = gl.arange(0, BLOCK_S, layout=LS)
-    md = offs_d < Dm
-    ms = offs_s < S
-    m2 = md[:, None] & ms[None, :]
-    tile = offs_d[:, None] * S + offs_s[None, :]
-    # exp(dt A) = exp2(dt A log2 e)
-    A = gl.load(A_ptr + tile, mask=m2, other=0.0).to(gl.float32) * 1.4426950408889634
+    offs_d, offs_s, md, ms, m2, tile, A, Dv = _tile(A_ptr, D_ptr, Dm, S, HAS_D, BLOCK_D, BLOCK_S, TS, WARPS)
     hoff = n * Dm * S + tile
     if HAS_H0:
         h = gl.load(h0_ptr + hoff, mask=m2, other=0.0).to(gl.float32)
     else:
-        h = gl.zeros((BLOCK_D, BLOCK_S), gl.float32, L)
+        h = gl.zeros_like(A)
     r0 = n * T
     x, dt, Bt = _inputs_at(x_ptr, dt_ptr, B_ptr, r0, Dm, S, offs_d, md, offs_s, ms)
     Ct = gl.load(C_ptr + r0 * S + offs_s, mask=ms, other=0.0).to(gl.float32)
-    if HAS_D:
-        Dv = gl.load(D_ptr + offs_d, mask=md, other=0.0).to(gl.float32)
-    else:
-        Dv = gl.zeros((BLOCK_D,), gl.float32, LD)
-    nbad = gl.zeros((BLOCK_D,), gl.float32, LD)
+    nbad = gl.zeros_like(Dv)
     for t in range(0, T):
         if SAVE:  # the backward's chunk starts but the first (h0 or zero: not stored)
             if t % CHUNK == 0 and t >= CHUNK:
@@ -141,35 +147,21 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, hck_ptr, dy_ptr, dhl
          TRACKS: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr, TS: tl.constexpr,
          WARPS: tl.constexpr):
     """`ssm_triton._bwd`'s step-by-step walk with partial sums (same arguments less PARTIALS, EXP2 and PAIRED,
-    which it always, always and never does), in `_fwd`'s layout. The sums over the block's channels (dB_t, dC_t)
+    which it always, always and never does), in `_tile`'s layout. The sums over the block's channels (dB_t, dC_t)
     cross the rows' threads and, with more than one warp, the warps: at WARPS 1 they are all shuffles, no barrier."""
-    L: gl.constexpr = gl.BlockedLayout(size_per_thread=[1, BLOCK_S // TS], threads_per_warp=[32 // TS, TS],
-                                       warps_per_cta=[WARPS, 1], order=[1, 0])
-    LD: gl.constexpr = gl.SliceLayout(1, L)
-    LS: gl.constexpr = gl.SliceLayout(0, L)
     nb = gl.program_id(0)
     blk = gl.program_id(1)
     nblk = gl.num_programs(1)
-    offs_d = blk * BLOCK_D + gl.arange(0, BLOCK_D, layout=LD)
-    offs_s = gl.arange(0, BLOCK_S, layout=LS)
-    md = offs_d < Dm
-    ms = offs_s < S
-    m2 = md[:, None] & ms[None, :]
-    tile = offs_d[:, None] * S + offs_s[None, :]
-    A = gl.load(A_ptr + tile, mask=m2, other=0.0).to(gl.float32) * 1.4426950408889634  # log2(e); ddt scales back
-    if HAS_D:
-        Dv = gl.load(D_ptr + offs_d, mask=md, other=0.0).to(gl.float32)
-    else:
-        Dv = gl.zeros((BLOCK_D,), gl.float32, LD)
-    dA_acc = gl.zeros((BLOCK_D, BLOCK_S), gl.float32, L)  # summed over this program's TRACKS tracks
-    dD_acc = gl.zeros((BLOCK_D,), gl.float32, LD)
+    offs_d, offs_s, md, ms, m2, tile, A, Dv = _tile(A_ptr, D_ptr, Dm, S, HAS_D, BLOCK_D, BLOCK_S, TS, WARPS)
+    dA_acc = gl.zeros_like(A)  # summed over this program's TRACKS tracks
+    dD_acc = gl.zeros_like(Dv)
     for j in range(0, TRACKS):
         n = nb * TRACKS + j
         hoff = n * Dm * S + tile
         if HAS_DHLAST:  # dL/dh_T from the last state
             g = gl.load(dhlast_ptr + hoff, mask=m2, other=0.0)
         else:
-            g = gl.zeros((BLOCK_D, BLOCK_S), gl.float32, L)
+            g = gl.zeros_like(A)
         g, dA_acc, dD_acc = _walk_track(g, dA_acc, dD_acc, n, x_ptr, dt_ptr, B_ptr, C_ptr, dy_ptr, hck_ptr, h0_ptr,
                                         dx_ptr, ddt_ptr, dB_ptr, dC_ptr, A, Dv, T, Dm, S, NCK, offs_d, md, offs_s, ms,
                                         m2, blk, nblk, HAS_D, HAS_H0, CHUNK, True, True)

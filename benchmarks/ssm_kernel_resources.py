@@ -84,7 +84,10 @@ def compile_kernel(fn, sizes: dict[str, int], launch: dict, arch: int = 90) -> d
     if missing:
         raise ValueError(f"{fn.__name__} takes integer arguments {missing}: give them in sizes")
     sig = {n: "*fp32" if n.endswith("_ptr") else "i32" for n in names}
-    div16 = [n for n in names if n.endswith("_ptr") or sizes[n] % 16 == 0]
+    for n in names:  # a launch passes an integer argument equal to 1 as a constant (Triton's specialisation)
+        if not n.endswith("_ptr") and sizes[n] == 1:
+            sig[n], launch[n] = "constexpr", 1
+    div16 = [n for n in names if sig[n] != "constexpr" and (n.endswith("_ptr") or sizes[n] % 16 == 0)]
     attrs = {(fn.arg_names.index(n),): [["tt.divisibility", 16]] for n in div16}
     source = GluonASTSource if getattr(fn, "is_gluon", lambda: False)() else ASTSource  # ssm_gluon's kernels
     k = triton.compile(source(fn=fn, signature=sig, constexprs=launch, attrs=attrs),
@@ -124,37 +127,42 @@ def configs(shape, sweep: bool, sms: int = 132) -> list[tuple[str, object, dict,
     """(name, kernel, integer sizes, launch) for the scan's kernels at `shape`: the forward without gradients (the
     inference path), the training forward (chunk starts stored), the backward (and, at CHUNK 2, its paired walk) and
     the one-step update, as the module would launch them on a card of `sms` multiprocessors (the backward's tracks a
-    program depend on it), then the Gluon kernels (ssm_gluon) where the defaults are not both; with sweep, also the
-    channel-block x warp options."""
+    program depend on it), then each of the three from the other kernel set (ssm_gluon's where the default is
+    ssm_triton's, and the other way round); with sweep, also ssm_triton's channel-block x warp options."""
     n, T, D, S = shape
     chunk = ssm_triton.CHUNK
     nck = max(1, triton.cdiv(T, chunk) - 1)  # chunk starts stored: all but the first
     fsize = {"T": T, "Dm": D, "S": S, "NCK": 1}
 
-    def kernels(fwd_gluon: bool, bwd_gluon: bool, tag: str) -> list:
-        """The two forwards and the backward, each the Gluon kernel (ssm_gluon) or ssm_triton's."""
-        fwd0, bwd0 = ssm_triton.FWD["gluon"], ssm_triton.BWD["gluon"]
-        ssm_triton.FWD["gluon"], ssm_triton.BWD["gluon"] = fwd_gluon, bwd_gluon
+    def kernels(gluon: tuple[bool, bool, bool]) -> list:
+        """The forward without gradients, the training forward and the backward, each ssm_gluon's (gluon[i]) or
+        ssm_triton's, named with its kind."""
+        saved = dict(ssm_triton.FWD), dict(ssm_triton.BWD)
+        ssm_triton.FWD.update(gluon=gluon[0], gluon_training=gluon[1])
+        ssm_triton.BWD["gluon"] = gluon[2]
         try:
             _, inf = ssm_triton.fwd_launch(D, S, None, True, False, False)
             _, train = ssm_triton.fwd_launch(D, S, chunk, True, False, False)
             _, bwd = ssm_triton.bwd_launch(D, S, chunk, True, False, False, n, sms)
-            fk, bk = ssm_triton.fwd_kernel(), ssm_triton.bwd_kernel()
+            fk, tk, bk = ssm_triton.fwd_kernel(None), ssm_triton.fwd_kernel(chunk), ssm_triton.bwd_kernel()
         finally:
-            ssm_triton.FWD["gluon"], ssm_triton.BWD["gluon"] = fwd0, bwd0
-        return [(f"forward{tag}, no gradient", fk, fsize, inf),
-                (f"forward{tag}, training (CHUNK {chunk})", fk, fsize | {"NCK": nck}, train),
-                (f"backward{tag} (CHUNK {chunk})", bk, fsize | {"NCK": nck}, bwd)]
+            ssm_triton.FWD.update(saved[0])
+            ssm_triton.BWD.update(saved[1])
+        kind = ["(Gluon)" if g else "(Triton)" for g in gluon]
+        return [(f"forward {kind[0]}, no gradient", fk, fsize, inf),
+                (f"forward {kind[1]}, training (CHUNK {chunk})", tk, fsize | {"NCK": nck}, train),
+                (f"backward {kind[2]} (CHUNK {chunk})", bk, fsize | {"NCK": nck}, bwd)]
 
+    defaults = (ssm_triton.FWD["gluon"], ssm_triton.FWD["gluon_training"], ssm_triton.BWD["gluon"])
     _, upd = ssm_triton.update_launch(D, S, True)
-    out = kernels(ssm_triton.FWD["gluon"], ssm_triton.BWD["gluon"], "")
+    out = kernels(defaults)
     out.append(("one-step update", ssm_triton._update, {"Dm": D, "S": S}, upd))
-    _, (_, _, _, train), (_, _, _, bwd) = kernels(False, False, "")  # ssm_triton's: the paired walk and the sweep
+    _, (_, _, _, train), (_, _, _, bwd) = kernels((False, False, False))  # ssm_triton's: the paired walk, the sweep
     default_paired = ssm_triton.BWD["paired"] and not ssm_triton.BWD["gluon"]
     if chunk == 2 and not default_paired:  # the paired backward (BWD["paired"]), beside the default
-        out.insert(3, ("backward, paired (CHUNK 2)", ssm_triton._bwd, fsize | {"NCK": nck}, bwd | {"PAIRED": True}))
-    if not (ssm_triton.FWD["gluon"] and ssm_triton.BWD["gluon"]):  # the Gluon kernels (ssm_gluon), beside them
-        out += kernels(True, True, " (Gluon)")
+        out.insert(3, ("backward (Triton), paired (CHUNK 2)", ssm_triton._bwd, fsize | {"NCK": nck},
+                       bwd | {"PAIRED": True}))
+    out += kernels(tuple(not g for g in defaults))  # the other kernel of each, beside the defaults
     if sweep:
         for bd in (16, 32, 64):
             for w in (2, 4, 8):

@@ -140,6 +140,35 @@ def test_kernels_compile_for_hopper_without_a_gpu():
         skr.shape_arg("512,16,512")
 
 
+def test_forward_launches_compile_for_hopper_at_short_sequences():
+    """The training forward's launch at T = 1, 2 (<= CHUNK: no chunk start stored) and 3 compiles for sm_90 with
+    either kernel as the launch specialises it (an integer argument of 1 becomes a constant). At T = 1 the Gluon
+    forward that stores chunk starts does not (Triton 3.6), so `launch_chunk` launches it without them."""
+    import sys
+    from pathlib import Path
+
+    import triton
+
+    from hclsm.kernels import ssm_triton
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import ssm_kernel_resources as skr
+
+    saved = dict(ssm_triton.FWD)
+    try:
+        for gluon in (False, True):
+            ssm_triton.FWD.update(gluon=gluon, gluon_training=gluon)
+            for T in (1, 2, 3):
+                chunk = ssm_triton.launch_chunk(T, 2)
+                assert (chunk is None) == (T <= 2)
+                _, launch = ssm_triton.fwd_launch(5, 3, chunk, True, True, True, True)
+                nck = max(1, triton.cdiv(T, 2) - 1)
+                r = skr.compile_kernel(ssm_triton.fwd_kernel(chunk), {"T": T, "Dm": 5, "S": 3, "NCK": nck}, launch)
+                assert r["registers"] > 0, (gluon, T, r)
+    finally:
+        ssm_triton.FWD.update(saved)
+
+
 def test_backward_tracks_per_program_divide_the_tracks():
     """bwd_tracks gives every backward program the same number of tracks: the largest divisor of the track count up
     to BWD["tracks"] (the dA partials are one slice per program), and one track a program where more would leave

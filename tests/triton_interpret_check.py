@@ -50,22 +50,26 @@ for dtype, tol, prefetch, chunk, launch, bwd in (
         (torch.float32, 1e-5, True, 2, {}, {"tracks": 2, "block_d": 2}),
         (torch.float32, 1e-5, True, 4, {}, {"tracks": 3}),
         (torch.float32, 1e-5, True, 2, {}, {"paired": True, "tracks": 2}),
-        # the Gluon forward (ssm_gluon._fwd, FWD["gluon"]) under the default backward, in both dtypes, with several
-        # channel blocks (block_d 2) and with CHUNK 16 (only T = 17 stores a chunk start)
-        (torch.float32, 1e-5, True, 2, {"gluon": True}, {}), (torch.bfloat16, 1e-2, True, 2, {"gluon": True}, {}),
-        (torch.float32, 1e-5, True, 4, {"gluon": True, "block_d": 2}, {}),
-        (torch.float32, 1e-5, True, 16, {"gluon": True}, {}),
+        # the Gluon forward (ssm_gluon._fwd) as the training forward (FWD["gluon_training"]) under this module's
+        # backward, in both dtypes, with several channel blocks (block_d 2), 2 warps with the thread's 16 states in one
+        # run, and CHUNK 16 (only T = 17 stores a chunk start)
+        (torch.float32, 1e-5, True, 2, {"gluon_training": True}, {}),
+        (torch.bfloat16, 1e-2, True, 2, {"gluon_training": True}, {}),
+        (torch.float32, 1e-5, True, 4, {"gluon_training": True, "gluon_block_d": 2}, {}),
+        (torch.float32, 1e-5, True, 2, {"gluon_training": True, "gluon_warps": 2, "gluon_vec": 16}, {}),
+        (torch.float32, 1e-5, True, 16, {"gluon_training": True}, {}),
         # the Gluon backward (ssm_gluon._bwd, BWD["gluon"]) after either forward: both dtypes, CHUNK 4 (a recompute
         # loop of up to 3 steps), several channel blocks and 2 or 3 tracks a program, 2 warps, odd T
-        (torch.float32, 1e-5, True, 2, {"gluon": True}, {"gluon": True}),
+        (torch.float32, 1e-5, True, 2, {"gluon_training": True}, {"gluon": True}),
         (torch.bfloat16, 1e-2, True, 2, {}, {"gluon": True}),
-        (torch.float32, 1e-5, True, 4, {}, {"gluon": True, "gluon_block_d": 2, "tracks": 2}),
-        (torch.float32, 1e-5, True, 2, {"gluon": True}, {"gluon": True, "tracks": 3, "gluon_warps": 2})):
-    if GLUON == (True,) and not (launch.get("gluon") or bwd.get("gluon")):
+        (torch.float32, 1e-5, True, 4, {}, {"gluon": True, "gluon_block_d": 2, "tracks": 2, "gluon_vec": 1}),
+        (torch.float32, 1e-5, True, 2, {"gluon_training": True}, {"gluon": True, "tracks": 3, "gluon_warps": 2})):
+    if GLUON == (True,) and not (launch.get("gluon_training") or bwd.get("gluon")):
         continue
-    ssm_triton.FWD.update(prefetch=prefetch, exp2=launch.get("exp2", False), block_d=launch.get("block_d"),
-                          gluon=launch.get("gluon", False))
-    ssm_triton.BWD.update({**DEFAULTS[2], **bwd})
+    # this module's kernels unless a row names Gluon's (the forward without gradients too: T = 1 launches it)
+    ssm_triton.FWD.update({**DEFAULTS[0], "gluon": launch.get("gluon_training", False), "gluon_training": False,
+                           "prefetch": prefetch, "exp2": launch.get("exp2", False), **launch})
+    ssm_triton.BWD.update({**DEFAULTS[2], "gluon": False, **bwd})
     ssm_triton.CHUNK = chunk
     for k, (n, T, D, S) in enumerate(SHAPES):
         g = torch.Generator().manual_seed(100 + k)
@@ -123,7 +127,7 @@ ssm_triton.FWD.update(DEFAULTS[0])
 # check_finite=False lets it through
 BAD_DT = (((0, 0, 0), float("nan")), ((1, 5, 4), float("inf")), ((1, 2, 3), -float("inf")))
 for gluon, (where, value) in ((gluon, w) for gluon in GLUON for w in BAD_DT):
-    ssm_triton.FWD.update(block_d=2, gluon=gluon)
+    ssm_triton.FWD.update(block_d=2, gluon_block_d=2, gluon=gluon, gluon_training=gluon)
     g = torch.Generator().manual_seed(400)
     x, dt = randn(2, 6, 5, g=g), torch.nn.functional.softplus(randn(2, 6, 5, g=g))
     A = -rand(5, 3, g=g) - 0.1

@@ -56,25 +56,31 @@ for _name in ("program_id", "num_programs", "load", "store", "max", "minimum", "
     setattr(_InterpretedGluon, _name, _same_in_triton(_name))
 
 
+# AVAILABLE: this Triton has Gluon (3.6, the pinned one, does). Without it the kernels below are defined as Triton
+# kernels through the shim, and ssm_triton launches its own instead.
+AVAILABLE = True
 if triton.knobs.runtime.interpret:
     gl = _InterpretedGluon
     jit = triton.jit
 else:
-    from triton.experimental import gluon
-    from triton.experimental.gluon import language as gl
+    try:
+        from triton.experimental import gluon
+        from triton.experimental.gluon import language as gl
 
-    jit = gluon.jit
+        jit = gluon.jit
+    except ImportError:
+        gl, jit, AVAILABLE = _InterpretedGluon, triton.jit, False
 
 
 @jit
 def _tile(A_ptr, D_ptr, Dm, S, HAS_D: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr, TS: tl.constexpr,
-          WARPS: tl.constexpr):
+          VEC: tl.constexpr, WARPS: tl.constexpr):
     """`ssm_triton._tile` in the kernels' layout: TS threads (a power of two dividing BLOCK_S and 32) span a channel
     row's BLOCK_S states, 32 / TS rows a warp, WARPS warps (the launch's num_warps) stacked along the channels. ->
     channel and state offsets (the layout's row and column slices) and masks, the (BLOCK_D, BLOCK_S) offsets of the
     program's tile in a (D, S) state, A scaled by log2(e) (exp(dt A) = exp2(dt A log2 e)) and D (zeros without
     one), in fp32."""
-    L: gl.constexpr = gl.BlockedLayout(size_per_thread=[1, BLOCK_S // TS], threads_per_warp=[32 // TS, TS],
+    L: gl.constexpr = gl.BlockedLayout(size_per_thread=[1, VEC], threads_per_warp=[32 // TS, TS],
                                        warps_per_cta=[WARPS, 1], order=[1, 0])
     offs_d = gl.program_id(1) * BLOCK_D + gl.arange(0, BLOCK_D, layout=gl.SliceLayout(1, L))
     offs_s = gl.arange(0, BLOCK_S, layout=gl.SliceLayout(0, L))
@@ -95,12 +101,12 @@ def _fwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, y_ptr, hlast_ptr, hc
          T, Dm, S, NCK,
          HAS_D: tl.constexpr, HAS_H0: tl.constexpr, CHUNK: tl.constexpr, SAVE: tl.constexpr,
          STORE_LAST: tl.constexpr, CHECK: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr,
-         TS: tl.constexpr, WARPS: tl.constexpr):
+         TS: tl.constexpr, VEC: tl.constexpr, WARPS: tl.constexpr):
     """One program per (track, BLOCK_D channels), as `ssm_triton._fwd` (same arguments, same outputs; A arrives
     unscaled and is scaled by log2(e) here, for exp2), in `_tile`'s layout. Step t+1's loads are issued before step
     t's math (they do not depend on h)."""
     n = gl.program_id(0)
-    offs_d, offs_s, md, ms, m2, tile, A, Dv = _tile(A_ptr, D_ptr, Dm, S, HAS_D, BLOCK_D, BLOCK_S, TS, WARPS)
+    offs_d, offs_s, md, ms, m2, tile, A, Dv = _tile(A_ptr, D_ptr, Dm, S, HAS_D, BLOCK_D, BLOCK_S, TS, VEC, WARPS)
     hoff = n * Dm * S + tile
     if HAS_H0:
         h = gl.load(h0_ptr + hoff, mask=m2, other=0.0).to(gl.float32)
@@ -145,14 +151,14 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, hck_ptr, dy_ptr, dhl
          T, Dm, S, NCK,
          HAS_D: tl.constexpr, HAS_DHLAST: tl.constexpr, HAS_H0: tl.constexpr, CHUNK: tl.constexpr,
          TRACKS: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr, TS: tl.constexpr,
-         WARPS: tl.constexpr):
+         VEC: tl.constexpr, WARPS: tl.constexpr):
     """`ssm_triton._bwd`'s step-by-step walk with partial sums (same arguments less PARTIALS, EXP2 and PAIRED,
     which it always, always and never does), in `_tile`'s layout. The sums over the block's channels (dB_t, dC_t)
     cross the rows' threads and, with more than one warp, the warps: at WARPS 1 they are all shuffles, no barrier."""
     nb = gl.program_id(0)
     blk = gl.program_id(1)
     nblk = gl.num_programs(1)
-    offs_d, offs_s, md, ms, m2, tile, A, Dv = _tile(A_ptr, D_ptr, Dm, S, HAS_D, BLOCK_D, BLOCK_S, TS, WARPS)
+    offs_d, offs_s, md, ms, m2, tile, A, Dv = _tile(A_ptr, D_ptr, Dm, S, HAS_D, BLOCK_D, BLOCK_S, TS, VEC, WARPS)
     dA_acc = gl.zeros_like(A)  # summed over this program's TRACKS tracks
     dD_acc = gl.zeros_like(Dv)
     for j in range(0, TRACKS):

@@ -10,8 +10,9 @@ write one address) or combined with atomic adds into fp32 buffers.
 
 `_update` is one recurrent step (imagination and planning call it once per imagined step).
 
-FWD["gluon"] / BWD["gluon"] launch `ssm_gluon`'s forward / backward instead: the same math and arguments with the
-register layout written out (Triton moves this module's per-step vectors through shared memory, with barriers).
+By default the forward without gradients and the backward are `ssm_gluon`'s (FWD["gluon"], BWD["gluon"]): the same
+math and arguments with the register layout written out (Triton moves this module's per-step vectors through shared
+memory, with barriers); the training forward is this module's `_fwd` (FWD["gluon_training"]).
 
 Tested against the reference on CPU through Triton's interpreter (TRITON_INTERPRET=1).
 """
@@ -33,10 +34,15 @@ from hclsm.kernels.ssm_scan import DT_NOT_FINITE
 # exp2 with 2 warps since 2026-12-15: the one H100 sweep so far (run beside data generation, so noisy;
 # benchmarks/results/h100/ssm_scan_fwd_sweep_contended.md) had exp2 faster for all 12 (block_d, warps) pairs
 # at (512,16,512,64), 0.150 ms at 2 warps vs 0.243 for the former {"num_warps": 4, "exp2": False}, same error.
-# gluon: the forward is ssm_gluon._fwd (the same math with its register layout written out: no layout conversions
-# or barriers in its loop), which always prefetches and uses exp2; off until a GPU times it beside this module's
-# (benchmarks/ssm_scan.py's "gluon" variant).
-FWD = {"gluon": False, "prefetch": True, "num_warps": 2, "block_d": None, "exp2": True}
+# gluon: the forward without gradients (no chunk starts stored: inference, imagination) is ssm_gluon._fwd, the same
+# math with its register layout written out (no layout conversions or barriers in its loop), always prefetching and
+# using exp2, at gluon_block_d channels (None: 1024 // S) and gluon_warps warps, each thread holding runs of gluon_vec
+# consecutive states (None: all of its BLOCK_S / TS in one run); gluon_training: the training forward too. On an H200
+# (2026-12-24, session 39, benchmarks/NOTES.md) the Gluon forward without gradients took 0.111-0.118 ms at
+# (512,16,512,64) against 0.134-0.157 (--fwd-sweep, two runs), and was faster at the other large shapes, but the
+# training forward took 0.243-0.318 ms against 0.182 (--profile), so training keeps this module's _fwd.
+FWD = {"gluon": True, "gluon_training": False, "gluon_block_d": None, "gluon_warps": 1, "gluon_vec": 4,
+       "prefetch": True, "num_warps": 2, "block_d": None, "exp2": True}
 # CHUNK 2 since 2026-12-17: fastest forward + backward at 3 of the 4 benchmark shapes in the one sweep so far (H200,
 # benchmarks/results/h200/2026-12-17_session14/ssm_scan_bwd_sweep.md), 1.34 ms against 1.45 with CHUNK 4 at
 # (512,16,512,64); it stores T / 2 states for the backward (537 MB there, fp32), CHUNK 4 half that. Since session 37
@@ -67,11 +73,14 @@ CHUNK = 2
 # later chunk's math (prefetch), at block_d 16: 0.850 / 0.856 ms with one track a program, against paired_bd16's
 # 0.912 / 0.921, but 0.866 at 4 tracks (8 B spilled), behind the default; dB and dC as atomic adds (only a track's
 # channel blocks share them): 1.079 ms at 4 tracks, against 0.825 with partials.
-# gluon: the backward is ssm_gluon._bwd (the step-by-step walk with partials and exp2, its layout written out; at 1 warp
-# its sums over channels are shuffles, no barrier), at gluon_block_d channels (None: 1024 // S) and gluon_warps warps,
-# TS gluon_ts threads a channel row; off until a GPU times it (benchmarks/ssm_scan.py's gluon_bwd variant).
-BWD = {"block_d": None, "num_warps": 2, "partials": True, "exp2": True, "paired": False, "tracks": 4, "gluon": False,
-       "gluon_block_d": None, "gluon_warps": 1, "gluon_ts": 8}
+# gluon: the backward is ssm_gluon._bwd (the step-by-step walk with partials and exp2, its layout written out: at 1
+# warp its sums over channels are shuffles, no barrier), at gluon_block_d channels (None: 1024 // S) and gluon_warps
+# warps, TS gluon_ts threads a channel row, runs of gluon_vec states a thread (None: all of its states in one run).
+# Default since session 39: on an H200 (2026-12-24, benchmarks/ssm_scan.py --profile, two runs) the backward took
+# 0.409 ms against this module's 0.553-0.556, forward + backward 0.671 ms as one CUDA graph against 0.800 (the
+# partial sums of its twice as many channel blocks 0.055 ms against 0.038); runs of 4 states: 0.459 ms.
+BWD = {"gluon": True, "gluon_block_d": None, "gluon_warps": 1, "gluon_ts": 8, "gluon_vec": None,
+       "block_d": None, "num_warps": 2, "partials": True, "exp2": True, "paired": False, "tracks": 4}
 POISON = False  # tests set this: outputs start as NaN, so any element a kernel fails to write shows up
 
 
@@ -384,12 +393,13 @@ def bwd_launch(Dm: int, S: int, chunk: int, has_d: bool, has_dhlast: bool, has_h
     """The backward's channel block and its launch options (constexprs + num_warps) under BWD, for D = Dm, S and
     n tracks on a card of `sms` multiprocessors (TRACKS, the tracks a program walks: `bwd_tracks`); `_backward`
     launches with them and benchmarks/ssm_kernel_resources.py compiles them."""
-    if BWD["gluon"]:
+    if _gluon_backward():
         bd, bs = _blocks(Dm, S, tile=1024)
         bd, w = BWD["gluon_block_d"] or bd, BWD["gluon_warps"]
+        ts = ssm_gluon.threads_per_row(bs, bd, w, BWD["gluon_ts"])
         return bd, dict(HAS_D=has_d, HAS_DHLAST=has_dhlast, HAS_H0=has_h0, CHUNK=chunk,
-                        TRACKS=bwd_tracks(n, triton.cdiv(Dm, bd), sms), BLOCK_D=bd, BLOCK_S=bs,
-                        TS=ssm_gluon.threads_per_row(bs, bd, w, BWD["gluon_ts"]), WARPS=w, num_warps=w)
+                        TRACKS=bwd_tracks(n, triton.cdiv(Dm, bd), sms), BLOCK_D=bd, BLOCK_S=bs, TS=ts,
+                        VEC=min(BWD["gluon_vec"] or bs, bs // ts), WARPS=w, num_warps=w)
     bd, bs = _blocks(Dm, S, tile=2048)
     bd = BWD["block_d"] or bd
     return bd, dict(HAS_D=has_d, HAS_DHLAST=has_dhlast, HAS_H0=has_h0, CHUNK=chunk, PARTIALS=BWD["partials"],
@@ -400,7 +410,11 @@ def bwd_launch(Dm: int, S: int, chunk: int, has_d: bool, has_dhlast: bool, has_h
 
 def bwd_kernel():
     """The backward kernel BWD selects: `ssm_gluon._bwd` or this module's `_bwd`."""
-    return ssm_gluon._bwd if BWD["gluon"] else _bwd
+    return ssm_gluon._bwd if _gluon_backward() else _bwd
+
+
+def _gluon_backward() -> bool:
+    return ssm_gluon.AVAILABLE and BWD["gluon"]
 
 
 def bwd_tracks(n: int, blocks: int, sms: int) -> int:
@@ -431,7 +445,7 @@ def _backward(x, dt, A, B, C, D, h0, hck, dy, dhlast, chunk: int):
     # and sum costs the host more time than the GPU (benchmarks/NOTES.md, session 37)
     dx, ddt = _out(2, n, T, Dm, device=x.device).unbind(0)
     dh0 = _out(n, Dm, S, device=x.device) if has_h0 else None
-    partials = BWD["partials"] or BWD["gluon"]  # the Gluon backward always writes partials
+    partials = BWD["partials"] or _gluon_backward()  # the Gluon backward always writes partials
     if partials:  # every partial written by exactly one program: no zero-fill needed
         dA, dD = _out(n // k, Dm, S, device=x.device), _out(n // k, Dm, device=x.device) if D is not None else None
         dBC = _out(2, n, T, nblk, S, device=x.device)
@@ -457,18 +471,34 @@ def fwd_launch(Dm: int, S: int, chunk: int | None, has_d: bool, has_h0: bool, la
     """The forward's channel block and its launch options (constexprs + num_warps) under FWD, for D = Dm, S;
     chunk None: no chunk-start states stored (no gradient); check: the in-kernel dt check. `_forward` launches
     with them and benchmarks/ssm_kernel_resources.py compiles them."""
+    launch = dict(HAS_D=has_d, HAS_H0=has_h0, CHUNK=chunk or 1, SAVE=bool(chunk), STORE_LAST=last, CHECK=check)
+    if _gluon_forward(chunk):
+        bd, bs = _blocks(Dm, S, tile=1024)
+        bd, w = FWD["gluon_block_d"] or bd, FWD["gluon_warps"]
+        ts = ssm_gluon.threads_per_row(bs, bd, w)
+        return bd, launch | dict(BLOCK_D=bd, BLOCK_S=bs, TS=ts, VEC=min(FWD["gluon_vec"] or bs, bs // ts), WARPS=w,
+                                 num_warps=w)
     bd, bs = _blocks(Dm, S)
     bd, w = FWD["block_d"] or bd, FWD["num_warps"]
-    launch = dict(HAS_D=has_d, HAS_H0=has_h0, CHUNK=chunk or 1, SAVE=bool(chunk), STORE_LAST=last, CHECK=check,
-                  BLOCK_D=bd, BLOCK_S=bs, num_warps=w)
-    if FWD["gluon"]:
-        return bd, launch | dict(TS=ssm_gluon.threads_per_row(bs, bd, w), WARPS=w)
-    return bd, launch | dict(PREFETCH=FWD["prefetch"], EXP2=FWD["exp2"])
+    return bd, launch | dict(BLOCK_D=bd, BLOCK_S=bs, num_warps=w, PREFETCH=FWD["prefetch"], EXP2=FWD["exp2"])
 
 
-def fwd_kernel():
-    """The forward kernel FWD selects: `ssm_gluon._fwd` or this module's `_fwd` (same arguments)."""
-    return ssm_gluon._fwd if FWD["gluon"] else _fwd
+def launch_chunk(T: int, chunk: int | None) -> int | None:
+    """The chunk the forward of T steps launches with: None where it stores no chunk start (no gradient, or T <= chunk:
+    the first chunk's start is never stored), so that it runs as the forward without gradients; at T = 1 the Gluon
+    forward that stores them does not compile for sm_90 (an assertion in Triton 3.6's ConvertTritonGPUToLLVM)."""
+    return chunk if chunk and T > chunk else None
+
+
+def _gluon_forward(chunk: int | None) -> bool:
+    """Whether the forward that stores chunk starts every `chunk` steps (None: none, no gradient) is ssm_gluon's."""
+    return ssm_gluon.AVAILABLE and (FWD["gluon_training"] if chunk else FWD["gluon"])
+
+
+def fwd_kernel(chunk: int | None = None):
+    """The forward kernel FWD selects for `chunk` (as fwd_launch's): `ssm_gluon._fwd` or this module's `_fwd` (same
+    arguments)."""
+    return ssm_gluon._fwd if _gluon_forward(chunk) else _fwd
 
 
 def _forward(x, dt, A, B, C, D, h0, chunk: int | None, last: bool = True, check: bool = False):
@@ -484,12 +514,13 @@ def _forward(x, dt, A, B, C, D, h0, chunk: int | None, last: bool = True, check:
     y, hlast = _out(n, T, Dm, device=x.device), _out(n, Dm, S, device=x.device) if last else None
     nck = triton.cdiv(T, chunk) - 1 if chunk else 1
     hck = torch.empty(n, nck, Dm, S, device=x.device, dtype=torch.float32) if chunk else None
+    chunk = launch_chunk(T, chunk)
     bd, launch = fwd_launch(Dm, S, chunk, D is not None, h0 is not None, last, check)
     grid = (n, triton.cdiv(Dm, bd))
     Dc = D.contiguous() if D is not None else x
     h0c = h0.contiguous() if h0 is not None else x
     bad = torch.zeros(1, device=x.device, dtype=torch.float32) if check else x
-    fwd_kernel()[grid](x, dt, A, B, C, Dc, h0c, y, hlast if last else x, hck if chunk and nck else x, bad, T, Dm,
+    fwd_kernel(chunk)[grid](x, dt, A, B, C, Dc, h0c, y, hlast if last else x, hck if chunk and nck else x, bad, T, Dm,
                        S, max(nck, 1), **launch)
     if check and bad.item() > 0:
         raise ValueError(DT_NOT_FINITE)

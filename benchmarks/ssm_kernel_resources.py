@@ -13,8 +13,7 @@ are multiples of 16 marked as such). Per kernel it reports, from `cuobjdump -res
   (warp shuffles: reductions), FP32 arithmetic (FFMA / FMUL / FADD), global loads / stores, local (spill) traffic;
 - the instructions in the body of its outermost loop (the longest backward branch of the SASS: the loop over T, or
   in a backward of several tracks a program the loop over tracks, which holds the loop over T once; the backward's
-  loop over T holds its recompute loop once, which runs CHUNK - 1 times every CHUNK steps; the paired backward's loop
-  walks chunks of 2 steps), the longest loop nested in it, and the issue floor: body x trips x the launch's warps /
+  loop over T holds its recompute loop once, which runs CHUNK - 1 times every CHUNK steps), the longest loop nested in it, and the issue floor: body x trips x the launch's warps /
   (4 schedulers x --sms x --ghz), the time the warp schedulers need to issue the loop at one instruction per clock
   each, stalls not counted (for a kernel without a loop: all of its instructions once). Against a measured time it
   says whether a kernel is short of issue slots or stalled (benchmarks/ssm_scan.py times them on a GPU).
@@ -111,7 +110,7 @@ def compile_kernel(fn, sizes: dict[str, int], launch: dict, arch: int = 90) -> d
 
 def issue_floor_us(row: dict, shape, sms: int, ghz: float, launch: dict) -> float:
     """The issue floor of a kernel at shape (see the module docstring), in microseconds: its loop's body times the
-    loop's trips (T steps; T / 2 for the paired walk, PAIRED), or, for a kernel without a loop (the one-step
+    loop's trips (T steps), or, for a kernel without a loop (the one-step
     update), all of its code once, for every warp of the launch. A backward of several tracks a program (TRACKS) has
     its loop over tracks outermost, holding the loop over T once: that body x T trips x every track's warps counts
     the same issue slots, give or take each track's set-up."""
@@ -119,14 +118,12 @@ def issue_floor_us(row: dict, shape, sms: int, ghz: float, launch: dict) -> floa
     warps = n * triton.cdiv(D, row["block_d"]) * row["num_warps"]
     if not row["loop_body"]:
         return row["instructions"] * warps / (4 * sms * ghz * 1e3)
-    trips = triton.cdiv(T, 2) if launch.get("PAIRED") else T
-    return row["loop_body"] * trips * warps / (4 * sms * ghz * 1e3)
+    return row["loop_body"] * T * warps / (4 * sms * ghz * 1e3)
 
 
 def configs(shape, sweep: bool, sms: int = 132) -> list[tuple[str, object, dict, dict]]:
     """(name, kernel, integer sizes, launch) for the scan's kernels at `shape`: the forward without gradients (the
-    inference path), the training forward (chunk starts stored), the backward (and, at CHUNK 2, its paired walk) and
-    the one-step update, as the module would launch them on a card of `sms` multiprocessors (the backward's tracks a
+    inference path), the training forward (chunk starts stored), the backward and the one-step update, as the module would launch them on a card of `sms` multiprocessors (the backward's tracks a
     program depend on it), then each of the three from the other kernel set (ssm_gluon's where the default is
     ssm_triton's, and the other way round); with sweep, also ssm_triton's channel-block x warp options."""
     n, T, D, S = shape
@@ -157,21 +154,15 @@ def configs(shape, sweep: bool, sms: int = 132) -> list[tuple[str, object, dict,
     _, upd = ssm_triton.update_launch(D, S, True)
     out = kernels(defaults)
     out.append(("one-step update", ssm_triton._update, {"Dm": D, "S": S}, upd))
-    _, (_, _, _, train), (_, _, _, bwd) = kernels((False, False, False))  # ssm_triton's: the paired walk, the sweep
-    default_paired = ssm_triton.BWD["paired"] and not ssm_triton.BWD["gluon"]
-    if chunk == 2 and not default_paired:  # the paired backward (BWD["paired"]), beside the default
-        out.insert(3, ("backward (Triton), paired (CHUNK 2)", ssm_triton._bwd, fsize | {"NCK": nck},
-                       bwd | {"PAIRED": True}))
     out += kernels(tuple(not g for g in defaults))  # the other kernel of each, beside the defaults
+    _, (_, _, _, train), (_, _, _, bwd) = kernels((False, False, False))  # ssm_triton's, for the sweep
     if sweep:
         for bd in (16, 32, 64):
             for w in (2, 4, 8):
                 out.append((f"sweep: forward, training, block_d {bd}, {w} warps", ssm_triton._fwd,
                             fsize | {"NCK": nck}, train | {"BLOCK_D": bd, "num_warps": w}))
-                for paired in (False, True) if chunk == 2 else (False,):
-                    out.append((f"sweep: backward{', paired' if paired else ''}, block_d {bd}, {w} warps",
-                                ssm_triton._bwd, fsize | {"NCK": nck},
-                                bwd | {"BLOCK_D": bd, "num_warps": w, "PAIRED": paired}))
+                out.append((f"sweep: backward, block_d {bd}, {w} warps", ssm_triton._bwd, fsize | {"NCK": nck},
+                            bwd | {"BLOCK_D": bd, "num_warps": w}))
     return out
 
 

@@ -73,9 +73,9 @@ def exp_rate(numel: int = 64 * 2**20 // 4, iters: int = 64, device: str = "cuda"
 
 STEP_SHAPES = [(128, 256, 32), (512, 512, 64), (4096, 512, 64), (1800, 256, 16)]  # last: a small-preset CEM step
 BWD_CHUNKS = (4, 8)  # beside the default ssm_triton.CHUNK (2 since 2026-12-17)
-# backward launch options beside the default (changes to ssm_triton.BWD, at the default CHUNK): ssm_triton's paired
-# walk (session 27) and its step-by-step walk (the default backward until session 39), the Gluon backward with runs
-# of 4 states, and the Gluon forward in training. Each column comes with its gradients' worst relative error against the
+# backward launch options beside the default (changes to ssm_triton.BWD, at the default CHUNK): ssm_triton's
+# step-by-step walk (the default backward until session 39), the Gluon backward with runs of 4 states, and the Gluon
+# forward in training. Each column comes with its gradients' worst relative error against the
 # loop's (r["..._grad_err"]). Tried and removed (session 34, commit 1727899): a "quad" walk over chunks of 4 steps
 # with their states in registers, the forward storing T / 4 states; at (512,16,512,64) on an H200 it took
 # 1.14-1.74 ms forward + backward against the default's 1.05-1.19 in the same runs (benchmarks/NOTES.md, session 34).
@@ -84,12 +84,12 @@ BWD_CHUNKS = (4, 8)  # beside the default ssm_triton.CHUNK (2 since 2026-12-17)
 # also tried and removed the paired walk with prefetched loads (paired_pf_bd16: 0.850-0.870 ms as one CUDA graph
 # on an H200, against the default's 0.814-0.826) and dB / dC as atomic adds (1.079 ms), and timed 8 tracks a program
 # (0.809-0.825, as 4) and 4 warps (142 registers a thread, not 252, so 12 warps a multiprocessor, not 8: 1.167 ms).
+# Removed in session 39: ssm_triton's paired walk (session 27; 1.000 ms as one CUDA graph against 0.809 in session 37).
 # An entry's "fwd" options change ssm_triton.FWD for that column. Tried in sessions 38-39 and removed (H200,
 # 2026-12-24, benchmarks/NOTES.md; as one CUDA graph at (512,16,512,64), against the Gluon backward's 0.671-0.673 ms
 # after ssm_triton's training forward): the Gluon forward in training (0.733-0.822: its _fwd 0.243-0.318 ms against
 # 0.182), 4 threads a row in the backward (0.926, with it), 2 warps and 32 channels (0.934), 8 channels (0.979).
-BWD_VARIANTS = {"paired": {"gluon": False, "paired": True},
-                "triton_bwd": {"gluon": False},  # ssm_triton's backward, the default until session 39
+BWD_VARIANTS = {"triton_bwd": {"gluon": False},  # ssm_triton's backward, the default until session 39
                 "gluon_bwd_v4": {"gluon_vec": 4},  # runs of 4 states a thread, not 8
                 "gluon_training_fwd": {"fwd": {"gluon_training": True}}}  # the Gluon forward in training too
 # forward variants beside the default (changes to ssm_triton.FWD; the forward without gradients is ssm_gluon's since

@@ -124,8 +124,8 @@ def test_kernels_compile_for_hopper_without_a_gpu():
 
     rows = {name: (launch, skr.compile_kernel(fn, sizes, launch))
             for name, fn, sizes, launch in skr.configs((512, 16, 512, 64), sweep=False)}
-    # forward x 2, backward, the paired walk, one-step update, and the Gluon kernels (forward x 2, backward)
-    assert len(rows) == 8
+    # the default forward x 2 and backward, the one-step update, and the other kernel set's forward x 2 and backward
+    assert len(rows) == 7
     gluon = [name for name in rows if "(Gluon)" in name]
     bars = {name: rows[name][1]["BAR.SYNC"] for name in gluon}
     assert len(gluon) == 3 and bars["backward (Gluon) (CHUNK 2)"] == 0 and max(bars.values()) <= 2, bars

@@ -37,7 +37,7 @@ failures = []
 DEFAULTS = dict(ssm_triton.FWD), ssm_triton.CHUNK, dict(ssm_triton.BWD)
 # the variants the benchmark compares (the last two: benchmarks/ssm_scan.py --fwd-sweep's exp2 and block_d options,
 # block_d 2 so that D = 3..33 spans several blocks with a partial last one, and --bwd-sweep's: atomics or partials,
-# exp or exp2, block_d 2 in the backward; the paired backward, CHUNK 2, with odd T; several tracks a program (2 and 3:
+# exp or exp2, block_d 2 in the backward; CHUNK 2 with odd T, in both dtypes; several tracks a program (2 and 3:
 # shapes whose track count they do not divide get fewer). With CHUNK 16 only T = 17 stores a chunk start (the first
 # chunk starts from h0 or zero, never stored).
 for dtype, tol, prefetch, chunk, launch, bwd in (
@@ -45,11 +45,10 @@ for dtype, tol, prefetch, chunk, launch, bwd in (
         (torch.float32, 1e-5, True, 4, {}, {}), (torch.float32, 1e-5, False, 16, {}, {}),
         (torch.float32, 1e-5, True, 4, {"exp2": True, "block_d": 2}, {"partials": False, "exp2": False}),
         (torch.float32, 1e-5, True, 2, {}, {"block_d": 2, "partials": True, "exp2": True}),
-        (torch.float32, 1e-5, True, 2, {}, {"paired": True}), (torch.bfloat16, 1e-2, True, 2, {}, {"paired": True}),
-        (torch.float32, 1e-5, True, 2, {}, {"paired": True, "partials": False, "block_d": 2}),
+        (torch.bfloat16, 1e-2, True, 2, {}, {}), (torch.float32, 1e-5, True, 2, {}, {"partials": False, "block_d": 2}),
         (torch.float32, 1e-5, True, 2, {}, {"tracks": 2, "block_d": 2}),
         (torch.float32, 1e-5, True, 4, {}, {"tracks": 3}),
-        (torch.float32, 1e-5, True, 2, {}, {"paired": True, "tracks": 2}),
+        (torch.float32, 1e-5, True, 2, {}, {"tracks": 2}),
         # the Gluon forward (ssm_gluon._fwd) as the training forward (FWD["gluon_training"]) under this module's
         # backward, in both dtypes, with several channel blocks (block_d 2), 2 warps with the thread's 16 states in one
         # run, and CHUNK 16 (only T = 17 stores a chunk start)
@@ -147,11 +146,10 @@ for gluon, (where, value) in ((gluon, w) for gluon in GLUON for w in BAD_DT):
             failures.append(f"gluon={gluon} dt[{where}] = {value}: check_finite=False output is finite")
 ssm_triton.FWD.update(DEFAULTS[0])
 # without D and h0 (the HAS_D / HAS_H0 = False paths: the first chunk starts from zero), gradients of the remaining
-# inputs, in the step-by-step and the paired walks
-for bwd, gluon in (((b, gl) for b, gl in (({}, False), ({"paired": True}, False), ({}, True), ({"gluon": True}, True))
-                   if gl in GLUON)):
-    ssm_triton.BWD.update({**DEFAULTS[2], **bwd})
-    ssm_triton.FWD.update(gluon=gluon)
+# inputs, with each kernel set's forward and backward
+for gluon in GLUON:
+    ssm_triton.BWD.update({**DEFAULTS[2], "gluon": gluon})
+    ssm_triton.FWD.update(gluon=gluon, gluon_training=gluon)
     g = torch.Generator().manual_seed(7)
     x, dt = randn(2, 6, 5, g=g), torch.nn.functional.softplus(randn(2, 6, 5, g=g))
     A = -rand(5, 3, g=g) - 0.1
@@ -163,7 +161,7 @@ for bwd, gluon in (((b, gl) for b, gl in (({}, False), ({"paired": True}, False)
     for name, a, b in zip("x dt A B C".split(), args, ref_args, strict=True):
         err = ((a.grad.double() - b.grad).abs().max() / b.grad.abs().max()).item()
         if not err < 1e-5:
-            failures.append(f"no D/h0, bwd {bwd}, gluon={gluon}: d{name} rel err {err}")
+            failures.append(f"no D/h0, gluon={gluon}: d{name} rel err {err}")
 ssm_triton.BWD.update(DEFAULTS[2])
 ssm_triton.FWD.update(DEFAULTS[0])
 # the fused one-step update (no autograd: it is only dispatched to when no input needs a gradient)

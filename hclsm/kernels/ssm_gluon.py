@@ -152,8 +152,8 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, hck_ptr, dy_ptr, dhl
          HAS_D: tl.constexpr, HAS_DHLAST: tl.constexpr, HAS_H0: tl.constexpr, CHUNK: tl.constexpr,
          TRACKS: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr, TS: tl.constexpr,
          VEC: tl.constexpr, WARPS: tl.constexpr):
-    """`ssm_triton._bwd`'s step-by-step walk with partial sums (same arguments less PARTIALS, EXP2 and PAIRED,
-    which it always, always and never does), in `_tile`'s layout. The sums over the block's channels (dB_t, dC_t)
+    """`ssm_triton._bwd`'s step-by-step walk with partial sums (same arguments less PARTIALS and EXP2, which it
+    always does), in `_tile`'s layout. The sums over the block's channels (dB_t, dC_t)
     cross the rows' threads and, with more than one warp, the warps: at WARPS 1 they are all shuffles, no barrier."""
     nb = gl.program_id(0)
     blk = gl.program_id(1)

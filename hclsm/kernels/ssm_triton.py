@@ -39,8 +39,9 @@ from hclsm.kernels.ssm_scan import DT_NOT_FINITE
 # using exp2, at gluon_block_d channels (None: 1024 // S) and gluon_warps warps, each thread holding runs of gluon_vec
 # consecutive states (None: all of its BLOCK_S / TS in one run); gluon_training: the training forward too. On an H200
 # (2026-12-24, session 39, benchmarks/NOTES.md) the Gluon forward without gradients took 0.111-0.118 ms at
-# (512,16,512,64) against 0.134-0.157 (--fwd-sweep, two runs), and was faster at the other large shapes, but the
-# training forward took 0.243-0.318 ms against 0.182 (--profile), so training keeps this module's _fwd.
+# (512,16,512,64) against 0.134-0.157 (--fwd-sweep, two runs), and was faster at the other large shapes (H100, the
+# same day: 0.114 against 0.135), but the training forward took 0.243-0.318 ms against 0.182 (--profile), so training
+# keeps this module's _fwd.
 FWD = {"gluon": True, "gluon_training": False, "gluon_block_d": None, "gluon_warps": 1, "gluon_vec": 4,
        "prefetch": True, "num_warps": 2, "block_d": None, "exp2": True}
 # CHUNK 2 since 2026-12-17: fastest forward + backward at 3 of the 4 benchmark shapes in the one sweep so far (H200,
@@ -56,11 +57,9 @@ CHUNK = 2
 # partial sums (summed by PyTorch after the launch) instead of atomic adds: at (512,16,512,64) every element of dA
 # is otherwise added to by all 512 tracks. benchmarks/ssm_scan.py --bwd-sweep times the options; in its H200 run
 # (2026-12-17) block_d 32 (this choice at S = 64), 2 warps and partials were fastest at 3 of 4 shapes.
-# paired: with CHUNK 2, the backward walks chunks and keeps each chunk's first state in registers (_bwd, PAIRED); off
-# until a GPU times it (benchmarks/ssm_scan.py's paired columns). Built for sm_90 (benchmarks/ssm_kernel_resources.py,
-# 2026-12-20) it spills at this block_d (456 B of stack); at block_d 16 it does not, and issues its loop in about
-# 222 us at (512,16,512,64) against about 245 us for the step-by-step walk here.
-# Tried and removed (benchmarks/NOTES.md): session 36's scan backward (each chunk of 4 steps as two associative scans
+# Tried and removed (benchmarks/NOTES.md): the paired walk (session 27: with CHUNK 2, each chunk's first state kept in
+# registers for both of its steps; commit 4fc5ef0 has it), slower in every H200 run (session 37, as one CUDA graph:
+# 1.000 ms against 0.809, 0.912-0.921 at block_d 16); session 36's scan backward (each chunk of 4 steps as two associative scans
 # over (D, T, S) register tiles, one state stored per chunk; commit b8c27ae has it): 1.08-1.10 ms as one CUDA graph on
 # an H200 (2026-12-24) against the default's 0.81-0.87 in the same runs, though it stored 3 states where the default
 # stored 8. Session 32's time-parallel kernels (all T at once) had been 3x slower.
@@ -78,9 +77,10 @@ CHUNK = 2
 # warps, TS gluon_ts threads a channel row, runs of gluon_vec states a thread (None: all of its states in one run).
 # Default since session 39: on an H200 (2026-12-24, benchmarks/ssm_scan.py --profile, two runs) the backward took
 # 0.409 ms against this module's 0.553-0.556, forward + backward 0.671 ms as one CUDA graph against 0.800 (the
-# partial sums of its twice as many channel blocks 0.055 ms against 0.038); runs of 4 states: 0.459 ms.
+# partial sums of its twice as many channel blocks 0.055 ms against 0.038); runs of 4 states: 0.459 ms. On an H100
+# (the same day, benchmarks/ssm_scan.py --no-compile) forward + backward as one CUDA graph took 0.743 ms against 0.860.
 BWD = {"gluon": True, "gluon_block_d": None, "gluon_warps": 1, "gluon_ts": 8, "gluon_vec": None,
-       "block_d": None, "num_warps": 2, "partials": True, "exp2": True, "paired": False, "tracks": 4}
+       "block_d": None, "num_warps": 2, "partials": True, "exp2": True, "tracks": 4}
 POISON = False  # tests set this: outputs start as NaN, so any element a kernel fails to write shows up
 
 
@@ -291,16 +291,13 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, hck_ptr, dy_ptr, dhl
          dx_ptr, ddt_ptr, dA_ptr, dB_ptr, dC_ptr, dD_ptr, dh0_ptr,
          T, Dm, S, NCK,
          HAS_D: tl.constexpr, HAS_DHLAST: tl.constexpr, HAS_H0: tl.constexpr, CHUNK: tl.constexpr,
-         PARTIALS: tl.constexpr, EXP2: tl.constexpr, PAIRED: tl.constexpr, TRACKS: tl.constexpr,
+         PARTIALS: tl.constexpr, EXP2: tl.constexpr, TRACKS: tl.constexpr,
          BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr):
     """Each program walks TRACKS tracks (tracks / TRACKS programs along grid axis 0), one after another, for one
     channel block. PARTIALS: dA_ptr is (tracks / TRACKS, D, S), dD_ptr (tracks / TRACKS, D), one slice per program
     (its tracks summed in registers), and dB_ptr and dC_ptr (tracks, T, NBLK, S), written with plain stores; else dA
     (D, S), dD (D,), dB, dC (tracks, T, S), atomic adds.
-    HAS_H0: write dL/dh0 (a (tracks, D, S) state, as large as dA's partials); without an h0 nobody reads it.
-    PAIRED (CHUNK 2 only): walk the chunks, not the steps: each chunk's start state is loaded once, its first step's
-    state and decay are computed once and kept in registers for both of its steps, so the backward computes one exp
-    per element and step (the step-by-step walk: 1.5) and loads one state per two steps (there: one per step)."""
+    HAS_H0: write dL/dh0 (a (tracks, D, S) state, as large as dA's partials); without an h0 nobody reads it."""
     nb, offs_d, offs_s, md, ms, m2, A, Dv, _ = _tile(A_ptr, D_ptr, Dm, S, HAS_D, BLOCK_D, BLOCK_S)
     if EXP2:
         A = A * 1.4426950408889634  # log2(e); _grad_step multiplies ddt back by ln(2)
@@ -312,28 +309,9 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, hck_ptr, dy_ptr, dhl
         n = nb * TRACKS + j
         hoff = n * Dm * S + offs_d[:, None] * S + offs_s[None, :]
         g = _state_or_zero(dhlast_ptr, hoff, m2, HAS_DHLAST, BLOCK_D, BLOCK_S)  # dL/dh_T from the last state
-        if PAIRED:
-            for ci in range(0, tl.cdiv(T, 2)):  # every chunk (NCK: the stored ones, one fewer)
-                c = tl.cdiv(T, 2) - 1 - ci
-                row0 = n * T + 2 * c
-                hs = _chunk_start(hck_ptr, h0_ptr, n, c, NCK, Dm, S, offs_d, offs_s, m2, HAS_H0)
-                x0, dt0, B0 = _inputs_at(x_ptr, dt_ptr, B_ptr, row0, Dm, S, offs_d, md, offs_s, ms)
-                h0, d0 = _advance_decay(hs, A, x0, dt0, B0, EXP2)
-                if 2 * c + 1 < T:  # the chunk's second step (the last chunk of an odd T has none)
-                    x1, dt1, B1 = _inputs_at(x_ptr, dt_ptr, B_ptr, row0 + 1, Dm, S, offs_d, md, offs_s, ms)
-                    C1, dy1 = _readout_inputs_at(C_ptr, dy_ptr, row0 + 1, Dm, S, offs_d, md, offs_s, ms)
-                    h1, d1 = _advance_decay(h0, A, x1, dt1, B1, EXP2)
-                    g, dA_acc, dD_acc = _grad_step(g, dA_acc, dD_acc, h0, d1, h1, x1, dt1, B1, C1, dy1, row0 + 1, A,
-                                                   Dv, dx_ptr, ddt_ptr, dB_ptr, dC_ptr, Dm, S, offs_d, md, offs_s,
-                                                   ms, blk, nblk, HAS_D, PARTIALS, EXP2)
-                C0, dy0 = _readout_inputs_at(C_ptr, dy_ptr, row0, Dm, S, offs_d, md, offs_s, ms)
-                g, dA_acc, dD_acc = _grad_step(g, dA_acc, dD_acc, hs, d0, h0, x0, dt0, B0, C0, dy0, row0, A, Dv,
-                                               dx_ptr, ddt_ptr, dB_ptr, dC_ptr, Dm, S, offs_d, md, offs_s, ms, blk,
-                                               nblk, HAS_D, PARTIALS, EXP2)
-        else:
-            g, dA_acc, dD_acc = _walk_track(g, dA_acc, dD_acc, n, x_ptr, dt_ptr, B_ptr, C_ptr, dy_ptr, hck_ptr, h0_ptr,
-                                            dx_ptr, ddt_ptr, dB_ptr, dC_ptr, A, Dv, T, Dm, S, NCK, offs_d, md, offs_s,
-                                            ms, m2, blk, nblk, HAS_D, HAS_H0, CHUNK, PARTIALS, EXP2)
+        g, dA_acc, dD_acc = _walk_track(g, dA_acc, dD_acc, n, x_ptr, dt_ptr, B_ptr, C_ptr, dy_ptr, hck_ptr, h0_ptr,
+                                        dx_ptr, ddt_ptr, dB_ptr, dC_ptr, A, Dv, T, Dm, S, NCK, offs_d, md, offs_s, ms,
+                                        m2, blk, nblk, HAS_D, HAS_H0, CHUNK, PARTIALS, EXP2)
         if HAS_H0:
             tl.store(dh0_ptr + hoff, g, mask=m2)
     pof = nb * Dm * S + offs_d[:, None] * S + offs_s[None, :]  # this program's slice of the dA partials
@@ -403,7 +381,7 @@ def bwd_launch(Dm: int, S: int, chunk: int, has_d: bool, has_dhlast: bool, has_h
     bd, bs = _blocks(Dm, S, tile=2048)
     bd = BWD["block_d"] or bd
     return bd, dict(HAS_D=has_d, HAS_DHLAST=has_dhlast, HAS_H0=has_h0, CHUNK=chunk, PARTIALS=BWD["partials"],
-                    EXP2=BWD["exp2"], PAIRED=bool(BWD["paired"]) and chunk == 2,
+                    EXP2=BWD["exp2"],
                     TRACKS=bwd_tracks(n, triton.cdiv(Dm, bd), sms), BLOCK_D=bd, BLOCK_S=bs,
                     num_warps=BWD["num_warps"])
 
@@ -484,9 +462,10 @@ def fwd_launch(Dm: int, S: int, chunk: int | None, has_d: bool, has_h0: bool, la
 
 
 def launch_chunk(T: int, chunk: int | None) -> int | None:
-    """The chunk the forward of T steps launches with: None where it stores no chunk start (no gradient, or T <= chunk:
-    the first chunk's start is never stored), so that it runs as the forward without gradients; at T = 1 the Gluon
-    forward that stores them does not compile for sm_90 (an assertion in Triton 3.6's ConvertTritonGPUToLLVM)."""
+    """The chunk the forward of T steps launches with: None where it stores no chunk start (no gradient, or
+    T <= chunk: the first chunk's start is never stored), so that it runs as the forward without gradients; at T = 1
+    the Gluon forward that stores them does not compile for sm_90 (an assertion in Triton 3.6's
+    ConvertTritonGPUToLLVM)."""
     return chunk if chunk and T > chunk else None
 
 
@@ -520,8 +499,8 @@ def _forward(x, dt, A, B, C, D, h0, chunk: int | None, last: bool = True, check:
     Dc = D.contiguous() if D is not None else x
     h0c = h0.contiguous() if h0 is not None else x
     bad = torch.zeros(1, device=x.device, dtype=torch.float32) if check else x
-    fwd_kernel(chunk)[grid](x, dt, A, B, C, Dc, h0c, y, hlast if last else x, hck if chunk and nck else x, bad, T, Dm,
-                       S, max(nck, 1), **launch)
+    fwd_kernel(chunk)[grid](x, dt, A, B, C, Dc, h0c, y, hlast if last else x, hck if chunk else x, bad, T, Dm, S,
+                            max(nck, 1), **launch)
     if check and bad.item() > 0:
         raise ValueError(DT_NOT_FINITE)
     return y, hlast, hck

@@ -56,8 +56,8 @@ for _name in ("program_id", "num_programs", "load", "store", "max", "minimum", "
     setattr(_InterpretedGluon, _name, _same_in_triton(_name))
 
 
-# AVAILABLE: this Triton has Gluon (3.6, the pinned one, does). Without it the kernels below are defined as Triton
-# kernels through the shim, and ssm_triton launches its own instead.
+# AVAILABLE: this Triton has Gluon (3.6, the pinned one, does). Without it the kernels below are still defined (through
+# the shim, never compiled) and ssm_triton launches its own instead.
 AVAILABLE = True
 if triton.knobs.runtime.interpret:
     gl = _InterpretedGluon

@@ -201,3 +201,20 @@ def test_gluon_threads_per_row_fit_the_tile():
                 ts = threads_per_row(bs, bd, warps)
                 assert bs % ts == 0 and 32 % ts == 0, (bs, bd, warps, ts)
                 assert (32 // ts) * warps <= bd or ts == min(32, bs), (bs, bd, warps, ts)
+
+
+def test_kernel_choice_follows_the_defaults_and_falls_back_without_gluon(monkeypatch):
+    """By default the forward without gradients and the backward are ssm_gluon's and the training forward is
+    ssm_triton's; a Triton without Gluon (ssm_gluon.AVAILABLE False) gets ssm_triton's kernels and launch options."""
+    from hclsm.kernels import ssm_gluon, ssm_triton
+
+    monkeypatch.setitem(ssm_triton.FWD, "gluon", True)
+    monkeypatch.setitem(ssm_triton.FWD, "gluon_training", False)
+    monkeypatch.setitem(ssm_triton.BWD, "gluon", True)
+    assert ssm_triton.fwd_kernel(None) is ssm_gluon._fwd and ssm_triton.bwd_kernel() is ssm_gluon._bwd
+    assert ssm_triton.fwd_kernel(2) is ssm_triton._fwd
+    assert "TS" in ssm_triton.fwd_launch(512, 64, None, True, False, False)[1]
+    monkeypatch.setattr(ssm_gluon, "AVAILABLE", False)
+    assert ssm_triton.fwd_kernel(None) is ssm_triton._fwd and ssm_triton.bwd_kernel() is ssm_triton._bwd
+    assert "TS" not in ssm_triton.fwd_launch(512, 64, None, True, False, False)[1]
+    assert "PARTIALS" in ssm_triton.bwd_launch(512, 64, 2, True, False, False)[1]

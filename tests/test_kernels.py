@@ -218,3 +218,14 @@ def test_kernel_choice_follows_the_defaults_and_falls_back_without_gluon(monkeyp
     assert ssm_triton.fwd_kernel(None) is ssm_triton._fwd and ssm_triton.bwd_kernel() is ssm_triton._bwd
     assert "TS" not in ssm_triton.fwd_launch(512, 64, None, True, False, False)[1]
     assert "PARTIALS" in ssm_triton.bwd_launch(512, 64, 2, True, False, False)[1]
+
+
+def test_gluon_launches_keep_32_states_a_thread_at_large_state_sizes():
+    """The Gluon kernels' tile shrinks its channels, not its per-thread share, as S grows (at S = 256 a 16-channel
+    tile spilled registers when built for sm_90): at most 32 fp32 states a thread for S up to 1,024."""
+    from hclsm.kernels import ssm_triton
+
+    for S in (8, 16, 32, 64, 256, 1024):
+        for launch in (ssm_triton.fwd_launch(512, S, None, True, False, False)[1],
+                       ssm_triton.bwd_launch(512, S, 2, True, False, False)[1]):
+            assert launch["BLOCK_D"] * launch["BLOCK_S"] // (32 * launch["num_warps"]) <= 32, (S, launch)

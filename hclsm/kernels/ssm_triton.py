@@ -338,11 +338,19 @@ def _update(h_ptr, x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, y_ptr, hout_ptr, D
     tl.store(hout_ptr + hoff, h, mask=m2)
 
 
-def _blocks(Dm: int, S: int, tile: int = 4096) -> tuple[int, int]:
-    """(BLOCK_D, BLOCK_S): all of S in one block, and about `tile` state elements per program."""
+def _blocks(Dm: int, S: int, tile: int = 4096, min_d: int = 16) -> tuple[int, int]:
+    """(BLOCK_D, BLOCK_S): all of S in one block, and about `tile` state elements per program, but at least `min_d`
+    channels (as many as D has)."""
     bs = triton.next_power_of_2(S)
-    bd = max(1, min(triton.next_power_of_2(Dm), max(16, tile // bs)))
+    bd = max(1, min(triton.next_power_of_2(Dm), max(min_d, tile // bs)))
     return bd, bs
+
+
+def _gluon_blocks(Dm: int, S: int) -> tuple[int, int]:
+    """The Gluon kernels' (BLOCK_D, BLOCK_S): about 1,024 state elements a program, 32 a thread of their one warp
+    (16 channels at S = 64, as timed), and fewer channels rather than more a thread where S is larger: at S = 256 a
+    16-channel tile spilled 792 B (forward) and 2,824 B (backward) of registers when built for sm_90."""
+    return _blocks(Dm, S, tile=1024, min_d=1)
 
 
 class _TritonScan(torch.autograd.Function):
@@ -372,7 +380,7 @@ def bwd_launch(Dm: int, S: int, chunk: int, has_d: bool, has_dhlast: bool, has_h
     n tracks on a card of `sms` multiprocessors (TRACKS, the tracks a program walks: `bwd_tracks`); `_backward`
     launches with them and benchmarks/ssm_kernel_resources.py compiles them."""
     if _gluon_backward():
-        bd, bs = _blocks(Dm, S, tile=1024)
+        bd, bs = _gluon_blocks(Dm, S)
         bd, w = BWD["gluon_block_d"] or bd, BWD["gluon_warps"]
         ts = ssm_gluon.threads_per_row(bs, bd, w, BWD["gluon_ts"])
         return bd, dict(HAS_D=has_d, HAS_DHLAST=has_dhlast, HAS_H0=has_h0, CHUNK=chunk,
@@ -451,7 +459,7 @@ def fwd_launch(Dm: int, S: int, chunk: int | None, has_d: bool, has_h0: bool, la
     with them and benchmarks/ssm_kernel_resources.py compiles them."""
     launch = dict(HAS_D=has_d, HAS_H0=has_h0, CHUNK=chunk or 1, SAVE=bool(chunk), STORE_LAST=last, CHECK=check)
     if _gluon_forward(chunk):
-        bd, bs = _blocks(Dm, S, tile=1024)
+        bd, bs = _gluon_blocks(Dm, S)
         bd, w = FWD["gluon_block_d"] or bd, FWD["gluon_warps"]
         ts = ssm_gluon.threads_per_row(bs, bd, w)
         return bd, launch | dict(BLOCK_D=bd, BLOCK_S=bs, TS=ts, VEC=min(FWD["gluon_vec"] or bs, bs // ts), WARPS=w,

@@ -11,12 +11,13 @@ are multiples of 16 marked as such). Per kernel it reports, from `cuobjdump -res
 - layout conversions in Triton's GPU IR (each moves a vector through shared memory) and barriers (BAR.SYNC);
 - static instruction counts (the code, not how often it runs): MUFU (exp2, on the multifunction unit), SHFL
   (warp shuffles: reductions), FP32 arithmetic (FFMA / FMUL / FADD), global loads / stores, local (spill) traffic;
-- the instructions in the body of its outermost loop (the longest backward branch of the SASS: the loop over T, or
-  in a backward of several tracks a program the loop over tracks, which holds the loop over T once; the backward's
-  loop over T holds its recompute loop once, which runs CHUNK - 1 times every CHUNK steps), the longest loop nested in it, and the issue floor: body x trips x the launch's warps /
-  (4 schedulers x --sms x --ghz), the time the warp schedulers need to issue the loop at one instruction per clock
-  each, stalls not counted (for a kernel without a loop: all of its instructions once). Against a measured time it
-  says whether a kernel is short of issue slots or stalled (benchmarks/ssm_scan.py times them on a GPU).
+- the instructions in the body of its outermost loop (the longest backward branch of the SASS: the loop over T, or in a
+  backward of several tracks a program the loop over tracks, which holds the loop over T once; the backward's loop over
+  T holds its recompute loop once, which runs CHUNK - 1 times every CHUNK steps), the longest loop nested in it, and the
+  issue floor: body x trips x the launch's warps / (4 schedulers x --sms x --ghz), the time the warp schedulers need to
+  issue the loop at one instruction per clock each, stalls not counted (for a kernel without a loop: all of its
+  instructions once). Against a measured time it says whether a kernel is short of issue slots or stalled
+  (benchmarks/ssm_scan.py times them on a GPU).
 
 Why: GPU time is scarce here, and registers, spills and barriers explain much of a kernel's speed before it runs.
 --sweep adds the channel-block x warp options of benchmarks/ssm_scan.py's launch sweeps. Writes
@@ -123,9 +124,10 @@ def issue_floor_us(row: dict, shape, sms: int, ghz: float, launch: dict) -> floa
 
 def configs(shape, sweep: bool, sms: int = 132) -> list[tuple[str, object, dict, dict]]:
     """(name, kernel, integer sizes, launch) for the scan's kernels at `shape`: the forward without gradients (the
-    inference path), the training forward (chunk starts stored), the backward and the one-step update, as the module would launch them on a card of `sms` multiprocessors (the backward's tracks a
-    program depend on it), then each of the three from the other kernel set (ssm_gluon's where the default is
-    ssm_triton's, and the other way round); with sweep, also ssm_triton's channel-block x warp options."""
+    inference path), the training forward (chunk starts stored), the backward and the one-step update, as the module
+    would launch them on a card of `sms` multiprocessors (the backward's tracks a program depend on it), then each of
+    the three from the other kernel set (ssm_gluon's where the default is ssm_triton's, and the other way round); with
+    sweep, also ssm_triton's channel-block x warp options."""
     n, T, D, S = shape
     chunk = ssm_triton.CHUNK
     nck = max(1, triton.cdiv(T, chunk) - 1)  # chunk starts stored: all but the first
@@ -155,8 +157,8 @@ def configs(shape, sweep: bool, sms: int = 132) -> list[tuple[str, object, dict,
     out = kernels(defaults)
     out.append(("one-step update", ssm_triton._update, {"Dm": D, "S": S}, upd))
     out += kernels(tuple(not g for g in defaults))  # the other kernel of each, beside the defaults
-    _, (_, _, _, train), (_, _, _, bwd) = kernels((False, False, False))  # ssm_triton's, for the sweep
     if sweep:
+        _, (_, _, _, train), (_, _, _, bwd) = kernels((False, False, False))  # ssm_triton's launches, swept
         for bd in (16, 32, 64):
             for w in (2, 4, 8):
                 out.append((f"sweep: forward, training, block_d {bd}, {w} warps", ssm_triton._fwd,

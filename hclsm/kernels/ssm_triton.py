@@ -59,10 +59,10 @@ CHUNK = 2
 # (2026-12-17) block_d 32 (this choice at S = 64), 2 warps and partials were fastest at 3 of 4 shapes.
 # Tried and removed (benchmarks/NOTES.md): the paired walk (session 27: with CHUNK 2, each chunk's first state kept in
 # registers for both of its steps; commit 4fc5ef0 has it), slower in every H200 run (session 37, as one CUDA graph:
-# 1.000 ms against 0.809, 0.912-0.921 at block_d 16); session 36's scan backward (each chunk of 4 steps as two associative scans
-# over (D, T, S) register tiles, one state stored per chunk; commit b8c27ae has it): 1.08-1.10 ms as one CUDA graph on
-# an H200 (2026-12-24) against the default's 0.81-0.87 in the same runs, though it stored 3 states where the default
-# stored 8. Session 32's time-parallel kernels (all T at once) had been 3x slower.
+# 1.000 ms against 0.809, 0.912-0.921 at block_d 16); session 36's scan backward (each chunk of 4 steps as two
+# associative scans over (D, T, S) register tiles, one state stored per chunk; commit b8c27ae has it): 1.08-1.10 ms as
+# one CUDA graph on an H200 (2026-12-24) against the default's 0.81-0.87 in the same runs, though it stored 3 states
+# where the default stored 8. Session 32's time-parallel kernels (all T at once) had been 3x slower.
 # tracks (4 since 2026-12-24): tracks a program walks one after another (`bwd_tracks`: fewer where the launch would
 # leave under 8 programs per multiprocessor), summing their dA, dD in registers, so the partials PyTorch sums after the
 # launch are a quarter as large (67 -> 17 MB at (512,16,512,64)). On an H200 (benchmarks/ssm_scan.py --profile, two
@@ -346,11 +346,16 @@ def _blocks(Dm: int, S: int, tile: int = 4096, min_d: int = 16) -> tuple[int, in
     return bd, bs
 
 
-def _gluon_blocks(Dm: int, S: int) -> tuple[int, int]:
-    """The Gluon kernels' (BLOCK_D, BLOCK_S): about 1,024 state elements a program, 32 a thread of their one warp
-    (16 channels at S = 64, as timed), and fewer channels rather than more a thread where S is larger: at S = 256 a
-    16-channel tile spilled 792 B (forward) and 2,824 B (backward) of registers when built for sm_90."""
-    return _blocks(Dm, S, tile=1024, min_d=1)
+def _gluon_launch(Dm: int, S: int, opts: dict, prefer_ts: int) -> tuple[int, dict]:
+    """The Gluon kernels' channel block and tile constexprs + num_warps under `opts` (FWD or BWD: gluon_block_d,
+    gluon_warps, gluon_vec), TS from `prefer_ts` threads a row. The default block holds about 1,024 state elements,
+    32 a thread of one warp (16 channels at S = 64, as timed), and takes fewer channels rather than more states a
+    thread where S is larger: at S = 256 a 16-channel tile spilled 792 B (forward) and 2,824 B (backward) of registers
+    when built for sm_90."""
+    bd, bs = _blocks(Dm, S, tile=1024, min_d=1)
+    bd, w = opts["gluon_block_d"] or bd, opts["gluon_warps"]
+    ts = ssm_gluon.threads_per_row(bs, bd, w, prefer_ts)
+    return bd, dict(BLOCK_D=bd, BLOCK_S=bs, TS=ts, VEC=min(opts["gluon_vec"] or bs, bs // ts), WARPS=w, num_warps=w)
 
 
 class _TritonScan(torch.autograd.Function):
@@ -380,17 +385,13 @@ def bwd_launch(Dm: int, S: int, chunk: int, has_d: bool, has_dhlast: bool, has_h
     n tracks on a card of `sms` multiprocessors (TRACKS, the tracks a program walks: `bwd_tracks`); `_backward`
     launches with them and benchmarks/ssm_kernel_resources.py compiles them."""
     if _gluon_backward():
-        bd, bs = _gluon_blocks(Dm, S)
-        bd, w = BWD["gluon_block_d"] or bd, BWD["gluon_warps"]
-        ts = ssm_gluon.threads_per_row(bs, bd, w, BWD["gluon_ts"])
+        bd, tile = _gluon_launch(Dm, S, BWD, BWD["gluon_ts"])
         return bd, dict(HAS_D=has_d, HAS_DHLAST=has_dhlast, HAS_H0=has_h0, CHUNK=chunk,
-                        TRACKS=bwd_tracks(n, triton.cdiv(Dm, bd), sms), BLOCK_D=bd, BLOCK_S=bs, TS=ts,
-                        VEC=min(BWD["gluon_vec"] or bs, bs // ts), WARPS=w, num_warps=w)
+                        TRACKS=bwd_tracks(n, triton.cdiv(Dm, bd), sms), **tile)
     bd, bs = _blocks(Dm, S, tile=2048)
     bd = BWD["block_d"] or bd
     return bd, dict(HAS_D=has_d, HAS_DHLAST=has_dhlast, HAS_H0=has_h0, CHUNK=chunk, PARTIALS=BWD["partials"],
-                    EXP2=BWD["exp2"],
-                    TRACKS=bwd_tracks(n, triton.cdiv(Dm, bd), sms), BLOCK_D=bd, BLOCK_S=bs,
+                    EXP2=BWD["exp2"], TRACKS=bwd_tracks(n, triton.cdiv(Dm, bd), sms), BLOCK_D=bd, BLOCK_S=bs,
                     num_warps=BWD["num_warps"])
 
 
@@ -400,6 +401,7 @@ def bwd_kernel():
 
 
 def _gluon_backward() -> bool:
+    """Whether the backward is ssm_gluon's."""
     return ssm_gluon.AVAILABLE and BWD["gluon"]
 
 
@@ -459,11 +461,8 @@ def fwd_launch(Dm: int, S: int, chunk: int | None, has_d: bool, has_h0: bool, la
     with them and benchmarks/ssm_kernel_resources.py compiles them."""
     launch = dict(HAS_D=has_d, HAS_H0=has_h0, CHUNK=chunk or 1, SAVE=bool(chunk), STORE_LAST=last, CHECK=check)
     if _gluon_forward(chunk):
-        bd, bs = _gluon_blocks(Dm, S)
-        bd, w = FWD["gluon_block_d"] or bd, FWD["gluon_warps"]
-        ts = ssm_gluon.threads_per_row(bs, bd, w)
-        return bd, launch | dict(BLOCK_D=bd, BLOCK_S=bs, TS=ts, VEC=min(FWD["gluon_vec"] or bs, bs // ts), WARPS=w,
-                                 num_warps=w)
+        bd, tile = _gluon_launch(Dm, S, FWD, 4)
+        return bd, launch | tile
     bd, bs = _blocks(Dm, S)
     bd, w = FWD["block_d"] or bd, FWD["num_warps"]
     return bd, launch | dict(BLOCK_D=bd, BLOCK_S=bs, num_warps=w, PREFETCH=FWD["prefetch"], EXP2=FWD["exp2"])

@@ -41,7 +41,9 @@ from hclsm.kernels.ssm_scan import DT_NOT_FINITE
 # (2026-12-24, session 39, benchmarks/NOTES.md) the Gluon forward without gradients took 0.111-0.118 ms at
 # (512,16,512,64) against 0.134-0.157 (--fwd-sweep, two runs), and was faster at the other large shapes (H100, the
 # same day: 0.114 against 0.135), but the training forward took 0.243-0.318 ms against 0.182 (--profile), so training
-# keeps this module's _fwd.
+# keeps this module's _fwd. Tried in session 40 (H200, benchmarks/NOTES.md) and not kept: the Gluon training forward
+# storing its chunk starts at the constant stride BLOCK_S, unmasked (128 registers built for sm_90, not 182), with 4 or
+# 8 threads a channel row and runs of 4 to 16 states: 0.190-0.243 ms against this module's 0.183.
 FWD = {"gluon": True, "gluon_training": False, "gluon_block_d": None, "gluon_warps": 1, "gluon_vec": 4,
        "prefetch": True, "num_warps": 2, "block_d": None, "exp2": True}
 # CHUNK 2 since 2026-12-17: fastest forward + backward at 3 of the 4 benchmark shapes in the one sweep so far (H200,
@@ -79,6 +81,11 @@ CHUNK = 2
 # 0.409 ms against this module's 0.553-0.556, forward + backward 0.671 ms as one CUDA graph against 0.800 (the
 # partial sums of its twice as many channel blocks 0.055 ms against 0.038); runs of 4 states: 0.459 ms. On an H100
 # (the same day, benchmarks/ssm_scan.py --no-compile) forward + backward as one CUDA graph took 0.743 ms against 0.860.
+# Tried in session 40 on an H200 and removed (benchmarks/NOTES.md; as one CUDA graph at (512,16,512,64), against the
+# default's 0.671 ms in the same runs): every load of a step issued before any is used, the chunk start and the
+# recompute's inputs included (0.681); the dB, dC partials laid out by channel block, (NBLK, tracks, T, S) (0.672; the
+# sums take 0.054 ms either way); the chunk starts read at the constant stride BLOCK_S, unmasked (227 registers built
+# for sm_90, not 254, but 0.722).
 BWD = {"gluon": True, "gluon_block_d": None, "gluon_warps": 1, "gluon_ts": 8, "gluon_vec": None,
        "block_d": None, "num_warps": 2, "partials": True, "exp2": True, "tracks": 4}
 POISON = False  # tests set this: outputs start as NaN, so any element a kernel fails to write shows up

@@ -72,8 +72,9 @@ RELATIVE_STEP_PX = 60.0
 # (RefinedReader turns). With 4: P1's 100 pairs at 300 x 30 on this CPU (2026-12-20, session 25) 91/100 as with 1
 # (held-out pair 41, whose corner goal was misread, now solved; val20 pair 0 lost, read as well as before, its plan
 # diverging from step 20); frames read over 20 deg off in val20 + val20b 7 of 960 against 18. P2's 50 seeds with 4
-# (CPU, session 26): 38/50, 0.986, every seed as without it. Off by default: no closed-loop gain in either protocol,
-# for three more refiner passes per reading.
+# (CPU, session 26): 38/50, 0.986, every seed as without it. P1 over planner seeds 0-4 (eager, CPU, session 40):
+# 445/500 against 443, 6 pairs won (4 of them pair 41) and 4 lost. Off by default: no significant closed-loop gain in
+# either protocol, for three more refiner passes per reading.
 POSE_TURNS = 1
 # The costs count imagined block motion only once the agent path (agent dynamics) has come this close to the
 # T (hclsm.planners.costs.contact_gate). P1, 50 val20 pairs, CEM 64 x 3, horizon 3, shipped model, reader and

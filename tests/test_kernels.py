@@ -110,18 +110,24 @@ def test_triton_kernels_match_reference_under_the_interpreter():
     assert r.returncode == 0, r.stdout + r.stderr[-3000:]
 
 
+def _resources_tool():
+    """benchmarks/ssm_kernel_resources.py as a module (it builds the kernels for sm_90 without a GPU)."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import ssm_kernel_resources
+
+    return ssm_kernel_resources
+
+
 def test_kernels_compile_for_hopper_without_a_gpu():
     """benchmarks/ssm_kernel_resources.py compiles the launch each kernel would get at the benchmark's headline shape
     for sm_90 on this CPU. The forwards (inference and training) keep their state tile in registers: no stack
     frame (spilled registers), each with as many MUFU (exp2) instructions per step as elements per thread. The Gluon
     kernels (ssm_gluon) compile too: the backward without a barrier, the forwards with at most the 2 of their dt
     check's max over the warps after the loop (the Triton forward has 13)."""
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-    import ssm_kernel_resources as skr
-
+    skr = _resources_tool()
     rows = {name: (launch, skr.compile_kernel(fn, sizes, launch))
             for name, fn, sizes, launch in skr.configs((512, 16, 512, 64), sweep=False)}
     # the default forward x 2 and backward, the one-step update, and the other kernel set's forward x 2 and backward
@@ -144,16 +150,11 @@ def test_forward_launches_compile_for_hopper_at_short_sequences():
     """The training forward's launch at T = 1, 2 (<= CHUNK: no chunk start stored) and 3 compiles for sm_90 with
     either kernel as the launch specialises it (an integer argument of 1 becomes a constant). At T = 1 the Gluon
     forward that stores chunk starts does not (Triton 3.6), so `launch_chunk` launches it without them."""
-    import sys
-    from pathlib import Path
-
     import triton
 
     from hclsm.kernels import ssm_triton
 
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-    import ssm_kernel_resources as skr
-
+    skr = _resources_tool()
     saved = dict(ssm_triton.FWD)
     try:
         for gluon in (False, True):

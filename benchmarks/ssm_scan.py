@@ -30,6 +30,7 @@ from hclsm.kernels.ssm_scan import selective_scan, selective_scan_ref  # noqa: E
 
 SHAPES = [(128, 16, 256, 32), (512, 16, 512, 64), (512, 64, 512, 64), (4096, 16, 512, 64)]
 FWD_DEFAULT = dict(ssm_triton.FWD)  # FWD as imported: the base use_variant changes
+CHUNK_DEFAULT = ssm_triton.CHUNK  # likewise: a variant's "chunk" changes it
 
 
 def inputs(n, T, D, S, grad=False):
@@ -91,7 +92,16 @@ BWD_CHUNKS = (4, 8)  # beside the default ssm_triton.CHUNK (2 since 2026-12-17)
 # 0.182), 4 threads a row in the backward (0.926, with it), 2 warps and 32 channels (0.934), 8 channels (0.979).
 BWD_VARIANTS = {"triton_bwd": {"gluon": False},  # ssm_triton's backward, the default until session 39
                 "gluon_bwd_v4": {"gluon_vec": 4},  # runs of 4 states a thread, not 8
-                "gluon_training_fwd": {"fwd": {"gluon_training": True}}}  # the Gluon forward in training too
+                "gluon_training_fwd": {"fwd": {"gluon_training": True}},  # the Gluon forward in training too
+                # chunk starts every 4 steps, not 2 (at (512,16,512,64): 201 MB of them, not 470; the backward
+                # recomputes 1.5 steps a step, not 0.5). A "chunk" entry sets ssm_triton.CHUNK for its column.
+                "chunk4": {"chunk": 4}}
+# Tried in session 41 and removed (benchmarks/NOTES.md; --profile at (512,16,512,64) as one CUDA graph, against the
+# default in the same run; the code as timed: benchmarks/results/default_2026-12-24/session41/variants_as_timed.diff):
+# the Gluon backward capped at 200 / 168 / 128 registers (10 / 12 / 16 warps a multiprocessor, spilling 104-464 B),
+# H100: 0.856 / 1.012 / 1.587 ms against 0.747; each chunk recomputed once into shared memory (states, or states and
+# decays) at CHUNK 2, 4, 8, H200: 0.684-0.757 against 0.671-0.673 (H100, states at CHUNK 4: 0.727 against 0.747); the
+# next row's inputs loaded at the top of each step, H200: 0.676 against the walk without h_t's 0.646 (now the default).
 # forward variants beside the default (changes to ssm_triton.FWD; the forward without gradients is ssm_gluon's since
 # session 39): ssm_triton's forward (the default until then), and the Gluon forward with each thread's 16 states in
 # one run (session 38's layout) rather than runs of 4
@@ -185,10 +195,11 @@ def record_graph(r: dict, key: str, fn) -> None:
 
 
 def use_variant(opts: dict, bwd_default: dict) -> None:
-    """Set ssm_triton.BWD to bwd_default changed by a BWD_VARIANTS entry, and ssm_triton.FWD to its defaults changed
-    by the entry's "fwd" options."""
+    """Set ssm_triton.BWD to bwd_default changed by a BWD_VARIANTS entry, ssm_triton.FWD to its defaults changed
+    by the entry's "fwd" options, and ssm_triton.CHUNK to its "chunk" (default: the module's)."""
     opts = dict(opts)
     ssm_triton.FWD.update({**FWD_DEFAULT, **opts.pop("fwd", {})})
+    ssm_triton.CHUNK = opts.pop("chunk", CHUNK_DEFAULT)
     ssm_triton.BWD.update({**bwd_default, **opts})
 
 

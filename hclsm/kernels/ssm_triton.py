@@ -86,6 +86,10 @@ CHUNK = 2
 # recompute's inputs included (0.681); the dB, dC partials laid out by channel block, (NBLK, tracks, T, S) (0.672; the
 # sums take 0.054 ms either way); the chunk starts read at the constant stride BLOCK_S, unmasked (227 registers built
 # for sm_90, not 254, but 0.722).
+# Since session 41 both backwards' step (`_grad_step`) never forms h_t (one tile fewer live: the Gluon backward's loop
+# 841 instructions a step built for sm_90, not 876): on an H200 (benchmarks/ssm_scan.py --profile, two runs) the
+# Gluon backward took 0.384-0.386 ms against 0.408, forward + backward 0.646 ms as one CUDA graph against 0.671, and
+# it was faster at all four shapes. Tried then and removed: see benchmarks/ssm_scan.py's BWD_VARIANTS.
 BWD = {"gluon": True, "gluon_block_d": None, "gluon_warps": 1, "gluon_ts": 8, "gluon_vec": None,
        "block_d": None, "num_warps": 2, "partials": True, "exp2": True, "tracks": 4}
 POISON = False  # tests set this: outputs start as NaN, so any element a kernel fails to write shows up
@@ -146,16 +150,9 @@ def _decay(A, dt, EXP2: tl.constexpr):
 
 
 @triton.jit
-def _advance_decay(h, A, x, dt, Bt, EXP2: tl.constexpr):
-    """(h_t, exp(dt_t A)): _advance with A scaled by log2(e) where EXP2, and the decay it used (the backward's)."""
-    d = _decay(A, dt, EXP2)
-    return d * h + (dt * x)[:, None] * Bt[None, :], d
-
-
-@triton.jit
 def _advance_fwd(h, A, x, dt, Bt, EXP2: tl.constexpr):
     """_advance, with A scaled by log2(e) where EXP2."""
-    return _advance_decay(h, A, x, dt, Bt, EXP2)[0]
+    return _decay(A, dt, EXP2) * h + (dt * x)[:, None] * Bt[None, :]
 
 
 @triton.jit
@@ -227,28 +224,31 @@ def _readout_inputs_at(C_ptr, dy_ptr, row, Dm, S, offs_d, md, offs_s, ms):
 
 
 @triton.jit
-def _grad_step(g, dA_acc, dD_acc, hp, dAt, h, x, dt, Bt, Ct, dy, row, A, Dv, dx_ptr, ddt_ptr, dB_ptr, dC_ptr,
+def _grad_step(g, dA_acc, dD_acc, q, dAt, x, dt, Bt, Ct, dy, row, A, Dv, dx_ptr, ddt_ptr, dB_ptr, dC_ptr,
                Dm, S, offs_d, md, offs_s, ms, blk, nblk, HAS_D: tl.constexpr, PARTIALS: tl.constexpr,
                EXP2: tl.constexpr):
-    """One step t of the backward, given h_{t-1} (hp), exp(dt_t A) (dAt) and h_t (h) as (BLOCK_D, BLOCK_S) tiles, the
-    step's inputs (x, dt, Bt, Ct, dy) and dL/dh_t from the steps after t (g): writes dx_t, ddt_t and this program's
-    dB_t, dC_t (partials or atomic adds), adds to the dA and dD accumulators, and returns
-    (dL/dh_{t-1}, dA_acc, dD_acc)."""
+    """One step t of the backward, given q = exp(dt_t A) h_{t-1} and exp(dt_t A) (dAt) as (BLOCK_D, BLOCK_S) tiles,
+    the step's inputs (x, dt, Bt, Ct, dy) and dL/dh_t from the steps after t (g): writes dx_t, ddt_t and this
+    program's dB_t, dC_t (partials or atomic adds), adds to the dA and dD accumulators, and returns
+    (dL/dh_{t-1}, dA_acc, dD_acc). h_t = q + (dt_t x_t) B_t is never formed: dC_t = sum over channels of h_t dy_t is
+    sum q dy_t + B_t sum dt_t x_t dy_t, and dL/d(dt_t A) is g q, so one tile fewer is live through the step (on an H200,
+    2026-12-24: the Gluon backward 0.384 ms against 0.408 with h_t, benchmarks/NOTES.md, session 41)."""
     g += dy[:, None] * Ct[None, :]  # dL/dh_t
-    dCt = tl.sum(h * dy[:, None], axis=0)
+    dtx = dt * x
+    dCt = tl.sum(q * dy[:, None], axis=0) + Bt * tl.sum(dtx * dy, axis=0)
     gB = tl.sum(g * Bt[None, :], axis=1)
     dx = dt * gB
     if HAS_D:
         dx += Dv * dy
         dD_acc += dy * x
     tl.store(dx_ptr + row * Dm + offs_d, dx, mask=md)
-    gdA = g * dAt * hp
+    gdA = g * q
     ddt = tl.sum(gdA * A, axis=1)
     if EXP2:
         ddt = ddt * 0.6931471805599453  # A here is A log2(e)
     tl.store(ddt_ptr + row * Dm + offs_d, ddt + x * gB, mask=md)
     dA_acc += gdA * dt[:, None]
-    dBt = tl.sum(g * (dt * x)[:, None], axis=0)
+    dBt = tl.sum(g * dtx[:, None], axis=0)
     if PARTIALS:
         tl.store(dC_ptr + (row * nblk + blk) * S + offs_s, dCt, mask=ms)
         tl.store(dB_ptr + (row * nblk + blk) * S + offs_s, dBt, mask=ms)
@@ -287,9 +287,10 @@ def _walk_track(g, dA_acc, dD_acc, n, x_ptr, dt_ptr, B_ptr, C_ptr, dy_ptr, hck_p
         row = n * T + t
         x, dt, Bt = _inputs_at(x_ptr, dt_ptr, B_ptr, row, Dm, S, offs_d, md, offs_s, ms)
         Ct, dy = _readout_inputs_at(C_ptr, dy_ptr, row, Dm, S, offs_d, md, offs_s, ms)
-        h, dAt = _advance_decay(hp, A, x, dt, Bt, EXP2)
-        g, dA_acc, dD_acc = _grad_step(g, dA_acc, dD_acc, hp, dAt, h, x, dt, Bt, Ct, dy, row, A, Dv, dx_ptr, ddt_ptr,
-                                       dB_ptr, dC_ptr, Dm, S, offs_d, md, offs_s, ms, blk, nblk, HAS_D, PARTIALS, EXP2)
+        dAt = _decay(A, dt, EXP2)
+        g, dA_acc, dD_acc = _grad_step(g, dA_acc, dD_acc, dAt * hp, dAt, x, dt, Bt, Ct, dy, row, A, Dv, dx_ptr,
+                                       ddt_ptr, dB_ptr, dC_ptr, Dm, S, offs_d, md, offs_s, ms, blk, nblk, HAS_D,
+                                       PARTIALS, EXP2)
     return g, dA_acc, dD_acc
 
 

@@ -101,7 +101,10 @@ BWD_VARIANTS = {"triton_bwd": {"gluon": False},  # ssm_triton's backward, the de
 # the Gluon backward capped at 200 / 168 / 128 registers (10 / 12 / 16 warps a multiprocessor, spilling 104-464 B),
 # H100: 0.856 / 1.012 / 1.587 ms against 0.747; each chunk recomputed once into shared memory (states, or states and
 # decays) at CHUNK 2, 4, 8, H200: 0.684-0.757 against 0.671-0.673 (H100, states at CHUNK 4: 0.727 against 0.747); the
-# next row's inputs loaded at the top of each step, H200: 0.676 against the walk without h_t's 0.646 (now the default).
+# next row's inputs loaded at the top of each step, H200: 0.676 against the walk without h_t's 0.646 (now the default);
+# 2 / 4 channel blocks walked by one program into one dB, dC partial slot (each later block adding to what the earlier
+# wrote; blocks_as_timed.diff), H200: 0.764 / 0.771 against 0.652 (the partial sums 0.038 against 0.055 ms, but the
+# step's read-back made the backward 0.515 against 0.387).
 # forward variants beside the default (changes to ssm_triton.FWD; the forward without gradients is ssm_gluon's since
 # session 39): ssm_triton's forward (the default until then), and the Gluon forward with each thread's 16 states in
 # one run (session 38's layout) rather than runs of 4

@@ -89,7 +89,9 @@ CHUNK = 2
 # Since session 41 both backwards' step (`_grad_step`) never forms h_t (one tile fewer live: the Gluon backward's loop
 # 841 instructions a step built for sm_90, not 876): on an H200 (benchmarks/ssm_scan.py --profile, two runs) the
 # Gluon backward took 0.384-0.386 ms against 0.408, forward + backward 0.646 ms as one CUDA graph against 0.671, and
-# it was faster at all four shapes. Tried then and removed: see benchmarks/ssm_scan.py's BWD_VARIANTS.
+# it was faster at all four shapes; this module's backward (the fallback without Gluon) took 0.830 ms with it in a
+# later run, against 0.800-0.808 with h_t in sessions 39-40 (other machines). Tried then and removed: see
+# benchmarks/ssm_scan.py's BWD_VARIANTS.
 BWD = {"gluon": True, "gluon_block_d": None, "gluon_warps": 1, "gluon_ts": 8, "gluon_vec": None,
        "block_d": None, "num_warps": 2, "partials": True, "exp2": True, "tracks": 4}
 POISON = False  # tests set this: outputs start as NaN, so any element a kernel fails to write shows up

@@ -138,12 +138,6 @@ def _inputs_at(x_ptr, dt_ptr, B_ptr, row, Dm, S, offs_d, md, offs_s, ms):
 
 
 @triton.jit
-def _advance(h, A, x, dt, Bt):
-    """h_t = exp(dt_t A) h_{t-1} + (dt_t x_t) B_t on a (BLOCK_D, BLOCK_S) tile."""
-    return tl.exp(dt[:, None] * A) * h + (dt * x)[:, None] * Bt[None, :]
-
-
-@triton.jit
 def _decay(A, dt, EXP2: tl.constexpr):
     """exp(dt_t A) on a (BLOCK_D, BLOCK_S) tile; EXP2: A arrives already scaled by log2(e)."""
     if EXP2:
@@ -152,8 +146,8 @@ def _decay(A, dt, EXP2: tl.constexpr):
 
 
 @triton.jit
-def _advance_fwd(h, A, x, dt, Bt, EXP2: tl.constexpr):
-    """_advance, with A scaled by log2(e) where EXP2."""
+def _advance(h, A, x, dt, Bt, EXP2: tl.constexpr):
+    """h_t = exp(dt_t A) h_{t-1} + (dt_t x_t) B_t on a (BLOCK_D, BLOCK_S) tile; EXP2: A arrives scaled by log2(e)."""
     return _decay(A, dt, EXP2) * h + (dt * x)[:, None] * Bt[None, :]
 
 
@@ -173,7 +167,7 @@ def _fwd_step(h, nbad, A, x, dt, Bt, Ct, Dv, y_ptr, row, Dm, offs_d, md, HAS_D: 
     raised to 1 where dt_t is NaN or +-inf (both fail |dt| <= FLT_MAX; masked channels load 0)."""
     if CHECK:
         nbad = tl.maximum(nbad, tl.where(tl.abs(dt) <= 3.4028234663852886e38, 0.0, 1.0))
-    h = _advance_fwd(h, A, x, dt, Bt, EXP2)
+    h = _advance(h, A, x, dt, Bt, EXP2)
     tl.store(y_ptr + row * Dm + offs_d, _readout(h, Ct, Dv, x, HAS_D), mask=md)
     return h, nbad
 
@@ -285,7 +279,7 @@ def _walk_track(g, dA_acc, dD_acc, n, x_ptr, dt_ptr, B_ptr, C_ptr, dy_ptr, hck_p
         hp = _chunk_start(hck_ptr, h0_ptr, n, t // CHUNK, NCK, Dm, S, offs_d, offs_s, m2, HAS_H0)
         for u in range(c0, t):
             xu, dtu, Bu = _inputs_at(x_ptr, dt_ptr, B_ptr, n * T + u, Dm, S, offs_d, md, offs_s, ms)
-            hp = _advance_fwd(hp, A, xu, dtu, Bu, EXP2)
+            hp = _advance(hp, A, xu, dtu, Bu, EXP2)
         row = n * T + t
         x, dt, Bt = _inputs_at(x_ptr, dt_ptr, B_ptr, row, Dm, S, offs_d, md, offs_s, ms)
         Ct, dy = _readout_inputs_at(C_ptr, dy_ptr, row, Dm, S, offs_d, md, offs_s, ms)
@@ -343,7 +337,7 @@ def _update(h_ptr, x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, y_ptr, hout_ptr, D
     h = tl.load(h_ptr + hoff, mask=m2, other=0.0).to(tl.float32)
     x, dt, Bt = _inputs_at(x_ptr, dt_ptr, B_ptr, n, Dm, S, offs_d, md, offs_s, ms)  # (tracks, D) rows: row = n
     Ct = tl.load(C_ptr + n * S + offs_s, mask=ms, other=0.0).to(tl.float32)
-    h = _advance(h, A, x, dt, Bt)
+    h = _advance(h, A, x, dt, Bt, False)
     tl.store(y_ptr + n * Dm + offs_d, _readout(h, Ct, Dv, x, HAS_D), mask=md)
     tl.store(hout_ptr + hoff, h, mask=m2)
 

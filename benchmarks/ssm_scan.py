@@ -280,8 +280,8 @@ def bwd_sweep(out: str | None) -> None:
 
     from triton.testing import do_bench
 
-    default, chunk0 = dict(ssm_triton.BWD), ssm_triton.CHUNK
-    rows, result = [], {"sweep": BWD_SWEEP, "default": default | {"chunk": chunk0}, "shapes": []}
+    default = dict(ssm_triton.BWD)
+    rows, result = [], {"sweep": BWD_SWEEP, "default": default | {"chunk": CHUNK_DEFAULT}, "shapes": []}
     headline = (512, 16, 512, 64)
     for n, T, D, S in [headline] + [s for s in SHAPES if s != headline]:
         xg = inputs(n, T, D, S, grad=True)
@@ -300,7 +300,7 @@ def bwd_sweep(out: str | None) -> None:
             r["configs"].append({"block_d": bd, "num_warps": w, "partials": part, "chunk": ck, "fwdbwd_ms": t_ms,
                                  "max_rel_err": err})
         ssm_triton.BWD.update(default)
-        ssm_triton.CHUNK = chunk0
+        ssm_triton.CHUNK = CHUNK_DEFAULT
         r["default_fwdbwd_ms"] = do_bench(lambda a=xg: selective_scan(*a).sum().backward())
         ok = [c for c in r["configs"] if c["fwdbwd_ms"] == c["fwdbwd_ms"]]
         r["best"] = best = min(ok, key=lambda c: c["fwdbwd_ms"])
@@ -459,7 +459,7 @@ def main() -> None:
         return fwd_sweep(args.out)
     if args.bwd_sweep:
         return bwd_sweep(args.out)
-    fwd_default, chunk_default, bwd_default = dict(ssm_triton.FWD), ssm_triton.CHUNK, dict(ssm_triton.BWD)
+    bwd_default = dict(ssm_triton.BWD)
     bw = bandwidth()
     try:
         er = exp_rate()
@@ -490,12 +490,12 @@ def main() -> None:
             xs = inputs(n, T, D, S)
             if name == "ours":
                 for v, opts in FWD_VARIANTS.items():
-                    ssm_triton.FWD.update({**fwd_default, **opts})
+                    ssm_triton.FWD.update({**FWD_DEFAULT, **opts})
                     r[f"{v}_fwd_ms"] = ms(lambda f=fn, a=xs: f(*a), f"{v} fwd {r['shape']}")
                     # the same without the NaN test of dt (a reduction + host sync per call)
                     r[f"{v}_unchecked_fwd_ms"] = ms(lambda f=fn, a=xs: f(*a, check_finite=False),
                                                     f"{v} unchecked {r['shape']}")
-                ssm_triton.FWD.update(fwd_default)
+                ssm_triton.FWD.update(FWD_DEFAULT)
             else:
                 r[f"{name}_fwd_ms"] = ms(lambda f=fn, a=xs: f(*a), f"{name} fwd {r['shape']}")
             xg = inputs(n, T, D, S, grad=True)
@@ -504,7 +504,7 @@ def main() -> None:
                 for c in BWD_CHUNKS:
                     ssm_triton.CHUNK = c
                     r[f"ours_chunk{c}_fwdbwd_ms"] = ms(lambda f=fn, a=xg: f(*a).sum().backward(), f"chunk {c}")
-                ssm_triton.CHUNK = chunk_default
+                ssm_triton.CHUNK = CHUNK_DEFAULT
                 r["ours_unchecked_fwdbwd_ms"] = ms(lambda f=fn, a=xg: f(*a, check_finite=False).sum().backward(),
                                                    "unchecked fwd+bwd")
                 # the fresh-gradient columns: the loop, the default and (below) every backward variant

@@ -91,11 +91,13 @@ BWD_CHUNKS = (4, 8)  # beside the default ssm_triton.CHUNK (2 since 2026-12-17)
 # after ssm_triton's training forward): the Gluon forward in training (0.733-0.822: its _fwd 0.243-0.318 ms against
 # 0.182), 4 threads a row in the backward (0.926, with it), 2 warps and 32 channels (0.934), 8 channels (0.979).
 BWD_VARIANTS = {"triton_bwd": {"gluon": False},  # ssm_triton's backward, the default until session 39
-                "gluon_bwd_v4": {"gluon_vec": 4},  # runs of 4 states a thread, not 8
                 "gluon_training_fwd": {"fwd": {"gluon_training": True}},  # the Gluon forward in training too
                 # chunk starts every 4 steps, not 2 (at (512,16,512,64): 201 MB of them, not 470; the backward
                 # recomputes 1.5 steps a step, not 0.5). A "chunk" entry sets ssm_triton.CHUNK for its column.
-                "chunk4": {"chunk": 4}}
+                "chunk4": {"chunk": 4},
+                # the backward's inputs read from global memory at each step (the default until session 42)
+                # rather than staged in shared memory 4 steps at a time, the next window copied during this one
+                "unstaged": {"gluon_stage": 0}, "stage8": {"gluon_stage": 8}}
 # Tried in session 41 and removed (benchmarks/NOTES.md; --profile at (512,16,512,64) as one CUDA graph, against the
 # default in the same run; the code as timed: benchmarks/results/default_2026-12-24/session41/variants_as_timed.diff):
 # the Gluon backward capped at 200 / 168 / 128 registers (10 / 12 / 16 warps a multiprocessor, spilling 104-464 B),
@@ -105,6 +107,11 @@ BWD_VARIANTS = {"triton_bwd": {"gluon": False},  # ssm_triton's backward, the de
 # 2 / 4 channel blocks walked by one program into one dB, dC partial slot (each later block adding to what the earlier
 # wrote; blocks_as_timed.diff), H200: 0.764 / 0.771 against 0.652 (the partial sums 0.038 against 0.055 ms, but the
 # step's read-back made the backward 0.515 against 0.387).
+# Tried in session 42 and removed (benchmarks/NOTES.md; the code as timed: benchmarks/results/default_2026-12-24/
+# session42/*.diff): the backward running the forward again instead of reading stored chunk starts (the training
+# forward then stores none), keeping them in a scratch of one track a program or in shared memory, H200: 0.717 /
+# 0.748-0.760 ms against 0.653; runs of 4 states with session 41's step, H200: 0.712 against 0.653; staging windows
+# of 16 steps (1.62 ms on the H100: its unrolled window spills) and 8 with the second buffer (0.756-0.759).
 # forward variants beside the default (changes to ssm_triton.FWD; the forward without gradients is ssm_gluon's since
 # session 39): ssm_triton's forward (the default until then), and the Gluon forward with each thread's 16 states in
 # one run (session 38's layout) rather than runs of 4

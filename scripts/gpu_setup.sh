@@ -6,6 +6,8 @@
 # tree (45.6 MB) and .whl_min (21 MB) no longer fit together: carry WHEELS=.whl_p1 (18 MB: gymnasium,
 # farama_notifications, gym_pusht, pygame, pymunk, cffi, pycparser, shapely from .whl_min), which the .npz data
 # path, pretrain, the evaluations, P1 and the dream envs need (session 32 ran gpu_ship.sh and planning.py with it).
+# Since session 42 the tree (48.2 MB) and .whl_p1 no longer fit together either: the kernel benchmarks carry
+# WHEELS=.whl_kern (gymnasium and farama_notifications from .whl_p1: all `import hclsm.kernels` needs).
 # (once per call: a script started by another one of these scripts finds the packages installed)
 [ -n "${HCLSM_GPU_SETUP:-}" ] || python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
   --target /tmp/site "${WHEELS:-.whl_min}"/*.whl

@@ -125,8 +125,9 @@ def test_kernels_compile_for_hopper_without_a_gpu():
     """benchmarks/ssm_kernel_resources.py compiles the launch each kernel would get at the benchmark's headline shape
     for sm_90 on this CPU. The forwards (inference and training) keep their state tile in registers: no stack
     frame (spilled registers), each with as many MUFU (exp2) instructions per step as elements per thread. The Gluon
-    kernels (ssm_gluon) compile too: the backward without a barrier, the forwards with at most the 2 of their dt
-    check's max over the warps after the loop (the Triton forward has 13)."""
+    kernels (ssm_gluon) compile too: the forwards with at most the 2 barriers of their dt check's max over the warps
+    after the loop (the Triton forward has 13), the backward with at most the 5 of its staged windows (around each
+    window's copies, none between steps; unstaged, it has none)."""
     skr = _resources_tool()
     rows = {name: (launch, skr.compile_kernel(fn, sizes, launch))
             for name, fn, sizes, launch in skr.configs((512, 16, 512, 64), sweep=False)}
@@ -134,7 +135,18 @@ def test_kernels_compile_for_hopper_without_a_gpu():
     assert len(rows) == 7
     gluon = [name for name in rows if "(Gluon)" in name]
     bars = {name: rows[name][1]["BAR.SYNC"] for name in gluon}
-    assert len(gluon) == 3 and bars["backward (Gluon) (CHUNK 2)"] == 0 and max(bars.values()) <= 2, bars
+    bwd = bars.pop("backward (Gluon) (CHUNK 2)")
+    assert len(gluon) == 3 and bwd <= 5 and max(bars.values()) <= 2, (bwd, bars)
+    from hclsm.kernels import ssm_triton
+
+    saved = dict(ssm_triton.BWD)
+    try:
+        ssm_triton.BWD["gluon_stage"] = 0
+        _, launch = ssm_triton.bwd_launch(512, 64, 2, True, False, False, 512, 132)
+        unstaged = skr.compile_kernel(ssm_triton.bwd_kernel(), {"T": 16, "Dm": 512, "S": 64, "NCK": 7}, launch)
+    finally:
+        ssm_triton.BWD.update(saved)
+    assert launch["STAGE"] == 0 and unstaged["BAR.SYNC"] == 0, unstaged
     for name, (launch, r) in rows.items():
         assert 0 < r["registers"] <= 255, (name, r)
         assert (r["loop_body"] > 0) == (not name.startswith("one-step")), (name, r)  # the T loop; the update has none

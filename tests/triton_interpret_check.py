@@ -62,7 +62,18 @@ for dtype, tol, prefetch, chunk, launch, bwd in (
         (torch.float32, 1e-5, True, 2, {"gluon_training": True}, {"gluon": True}),
         (torch.bfloat16, 1e-2, True, 2, {}, {"gluon": True}),
         (torch.float32, 1e-5, True, 4, {}, {"gluon": True, "gluon_block_d": 2, "tracks": 2, "gluon_vec": 1}),
-        (torch.float32, 1e-5, True, 2, {"gluon_training": True}, {"gluon": True, "tracks": 3, "gluon_warps": 2})):
+        (torch.float32, 1e-5, True, 2, {"gluon_training": True}, {"gluon": True, "tracks": 3, "gluon_warps": 2}),
+        # the rows above walk with the inputs staged in shared memory 4 steps at a time, the next window copied
+        # during this one (the default, `_walk_track_staged`; bf16 inputs, never staged, walk `_walk_track`): here
+        # also without staging (CHUNK 2 and 4), one window at a time, windows of 2 and 16 steps (T = 17: a last window
+        # of 1; T = 5 and 9: several windows), several tracks and blocks, and a CHUNK the window does not hold (8 > 4:
+        # not staged)
+        (torch.float32, 1e-5, True, 2, {}, {"gluon": True, "gluon_stage": 0, "tracks": 2}),
+        (torch.float32, 1e-5, True, 4, {}, {"gluon": True, "gluon_stage": 0, "gluon_block_d": 2}),
+        (torch.float32, 1e-5, True, 2, {}, {"gluon": True, "gluon_stage_db": 0, "tracks": 3}),
+        (torch.float32, 1e-5, True, 4, {}, {"gluon": True, "gluon_stage": 16, "gluon_stage_db": 0, "gluon_block_d": 2}),
+        (torch.float32, 1e-5, True, 2, {"gluon_training": True}, {"gluon": True, "gluon_stage": 2, "tracks": 2}),
+        (torch.float32, 1e-5, True, 8, {}, {"gluon": True})):
     if GLUON == (True,) and not (launch.get("gluon_training") or bwd.get("gluon")):
         continue
     # this module's kernels unless a row names Gluon's (the forward without gradients too: T = 1 launches it)

@@ -92,8 +92,15 @@ CHUNK = 2
 # it was faster at all four shapes; this module's backward (the fallback without Gluon) took 0.830 ms with it in a
 # later run, against 0.800-0.808 with h_t in sessions 39-40 (other machines). Tried then and removed: see
 # benchmarks/ssm_scan.py's BWD_VARIANTS.
-BWD = {"gluon": True, "gluon_block_d": None, "gluon_warps": 1, "gluon_ts": 8, "gluon_vec": None,
-       "block_d": None, "num_warps": 2, "partials": True, "exp2": True, "tracks": 4}
+# gluon_stage (session 42): the Gluon backward reads its step's x, dt, dy, B, C from shared memory, copied there
+# asynchronously gluon_stage steps at a time (0: from global memory at each step, `_walk_track`), and with
+# gluon_stage_db the next window is copied while this one is walked (`ssm_gluon._walk_track_staged`; fp32 inputs
+# only, see bwd_launch). On an H100 (2026-12-24, benchmarks/ssm_scan.py --profile, two runs) forward + backward as one
+# CUDA graph took 0.696-0.697 ms at 4 steps with the second buffer, against 0.722-0.724 unstaged (the backward 0.379
+# against 0.406 ms), and it was faster at all four shapes (--no-compile); 4 without it 0.716-0.719, 8 0.719-0.720,
+# 8 with it 0.756-0.759, 16 1.62 (its unrolled window spills).
+BWD = {"gluon": True, "gluon_block_d": None, "gluon_warps": 1, "gluon_ts": 8, "gluon_vec": None, "gluon_stage": 4,
+       "gluon_stage_db": 1, "block_d": None, "num_warps": 2, "partials": True, "exp2": True, "tracks": 4}
 POISON = False  # tests set this: outputs start as NaN, so any element a kernel fails to write shows up
 
 
@@ -384,14 +391,18 @@ class _TritonScan(torch.autograd.Function):
 
 
 def bwd_launch(Dm: int, S: int, chunk: int, has_d: bool, has_dhlast: bool, has_h0: bool, n: int = 1,
-               sms: int = 1) -> tuple[int, dict]:
+               sms: int = 1, fp32_inputs: bool = True) -> tuple[int, dict]:
     """The backward's channel block and its launch options (constexprs + num_warps) under BWD, for D = Dm, S and
     n tracks on a card of `sms` multiprocessors (TRACKS, the tracks a program walks: `bwd_tracks`); `_backward`
-    launches with them and benchmarks/ssm_kernel_resources.py compiles them."""
+    launches with them and benchmarks/ssm_kernel_resources.py compiles them. The Gluon backward stages its inputs
+    (STAGE, DB) where the window is a multiple of `chunk` and x, dt, B, C are fp32 (fp32_inputs): an asynchronous copy
+    moves 4, 8 or 16 bytes, and a bf16 row of unknown alignment would be copied 2 bytes at a time (sm_90 builds fail)."""
     if _gluon_backward():
         bd, tile = _gluon_launch(Dm, S, BWD, BWD["gluon_ts"])
+        stage = BWD["gluon_stage"] if fp32_inputs and BWD["gluon_stage"] % chunk == 0 else 0
         return bd, dict(HAS_D=has_d, HAS_DHLAST=has_dhlast, HAS_H0=has_h0, CHUNK=chunk,
-                        TRACKS=bwd_tracks(n, triton.cdiv(Dm, bd), sms), **tile)
+                        TRACKS=bwd_tracks(n, triton.cdiv(Dm, bd), sms), STAGE=stage,
+                        DB=BWD["gluon_stage_db"] if stage else 0, **tile)
     bd, bs = _blocks(Dm, S, tile=2048)
     bd = BWD["block_d"] or bd
     return bd, dict(HAS_D=has_d, HAS_DHLAST=has_dhlast, HAS_H0=has_h0, CHUNK=chunk, PARTIALS=BWD["partials"],
@@ -429,7 +440,8 @@ def _backward(x, dt, A, B, C, D, h0, hck, dy, dhlast, chunk: int):
     n, T, Dm = x.shape
     S = A.shape[1]
     f32 = dict(device=x.device, dtype=torch.float32)
-    bd, launch = bwd_launch(Dm, S, chunk, D is not None, dhlast is not None, has_h0, n, _multiprocessors(x.device))
+    bd, launch = bwd_launch(Dm, S, chunk, D is not None, dhlast is not None, has_h0, n, _multiprocessors(x.device),
+                            all(t.dtype == torch.float32 for t in (x, dt, B, C)))
     k = launch["TRACKS"]
     grid = (n // k, triton.cdiv(Dm, bd))
     nblk = grid[1]

@@ -65,7 +65,7 @@ class _InterpretedGluon:
 
     @staticmethod
     def allocate_shared_memory(dtype, shape, layout=None):
-        return _InterpretedShared([int(d) for d in shape], dtype)
+        return _InterpretedShared([int(d) for d in shape])
 
 
 class _InterpretedShared:
@@ -73,8 +73,8 @@ class _InterpretedShared:
     dimension (the interpreter runs a program's code once for all of its threads, so a list is the buffer). Tiles
     start as NaN, as the poisoned outputs do, so a tile read before it is written shows in the result."""
 
-    def __init__(self, shape: list[int], dtype):
-        self.tiles = [tl.full(shape[1:], float("nan"), tl.float32) for _ in range(shape[0])]  # (the dtype: fp32)
+    def __init__(self, shape: list[int]):
+        self.tiles = [tl.full(shape[1:], float("nan"), tl.float32) for _ in range(shape[0])]
 
     def index(self, i):
         return _InterpretedSharedTile(self.tiles, int(i.handle.data) if hasattr(i, "handle") else int(i))
@@ -263,20 +263,20 @@ def _states_at(buf, i: tl.constexpr, L: tl.constexpr):
 
 
 @jit
-def _stage_window(xs, dts, dys, bs, cs, x_ptr, dt_ptr, dy_ptr, B_ptr, C_ptr, n, w0, T, Dm, S, blk,
+def _stage_window(xs, dts, dys, bs, cs, half, x_ptr, dt_ptr, dy_ptr, B_ptr, C_ptr, n, w0, T, Dm, S, blk,
                   W: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr, LX: tl.constexpr, LB: tl.constexpr):
-    """Start copying rows w0 .. w0 + W - 1 of track n's x, dt, dy (this program's channels) and B, C into the
-    (W, BLOCK) shared buffers, as one commit group."""
-    _stage_rows(xs, x_ptr, n, w0, T, Dm, blk * BLOCK_D, BLOCK_D, W, LX)
-    _stage_rows(dts, dt_ptr, n, w0, T, Dm, blk * BLOCK_D, BLOCK_D, W, LX)
-    _stage_rows(dys, dy_ptr, n, w0, T, Dm, blk * BLOCK_D, BLOCK_D, W, LX)
-    _stage_rows(bs, B_ptr, n, w0, T, S, 0, BLOCK_S, W, LB)
-    _stage_rows(cs, C_ptr, n, w0, T, S, 0, BLOCK_S, W, LB)
+    """Start copying rows w0 .. w0 + W - 1 of track n's x, dt, dy (this program's channels) and B, C into index
+    `half` of the (halves, W, BLOCK) shared buffers, as one commit group."""
+    _stage_rows(xs.index(half), x_ptr, n, w0, T, Dm, blk * BLOCK_D, BLOCK_D, W, LX)
+    _stage_rows(dts.index(half), dt_ptr, n, w0, T, Dm, blk * BLOCK_D, BLOCK_D, W, LX)
+    _stage_rows(dys.index(half), dy_ptr, n, w0, T, Dm, blk * BLOCK_D, BLOCK_D, W, LX)
+    _stage_rows(bs.index(half), B_ptr, n, w0, T, S, 0, BLOCK_S, W, LB)
+    _stage_rows(cs.index(half), C_ptr, n, w0, T, S, 0, BLOCK_S, W, LB)
     async_copy.commit_group()
 
 
 @jit
-def _walk_track_staged(g, dA_acc, dD_acc, n, xs, dts, bs, cs, dys, x_ptr, dt_ptr, B_ptr, C_ptr, dy_ptr, hck_ptr,
+def _walk_track_staged(g, dA_acc, dD_acc, n, xs, dts, dys, bs, cs, x_ptr, dt_ptr, B_ptr, C_ptr, dy_ptr, hck_ptr,
                        h0_ptr, dx_ptr, ddt_ptr, dB_ptr, dC_ptr, A, Dv, T, Dm, S, NCK, offs_d, md, offs_s, ms, m2, blk,
                        nblk, HAS_D: tl.constexpr, HAS_H0: tl.constexpr, CHUNK: tl.constexpr, W: tl.constexpr,
                        BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr, L: tl.constexpr, LX: tl.constexpr,
@@ -289,25 +289,24 @@ def _walk_track_staged(g, dA_acc, dD_acc, n, xs, dts, bs, cs, dys, x_ptr, dt_ptr
     are unrolled, so that every row read has a constant index."""
     nw = (T + W - 1) // W
     gl.thread_barrier()  # every thread is done with the last track's windows before they are overwritten
-    _stage_window(xs.index(0), dts.index(0), dys.index(0), bs.index(0), cs.index(0), x_ptr, dt_ptr, dy_ptr, B_ptr,
-                  C_ptr, n, (nw - 1) * W, T, Dm, S, blk, W, BLOCK_D, BLOCK_S, LX, LB)
+    _stage_window(xs, dts, dys, bs, cs, 0, x_ptr, dt_ptr, dy_ptr, B_ptr, C_ptr, n, (nw - 1) * W, T, Dm, S, blk, W,
+                  BLOCK_D, BLOCK_S, LX, LB)
     for iw in range(0, nw):
         w0 = (nw - 1 - iw) * W
         p = iw % 2 if DB else 0
         if DB:
             if iw + 1 < nw:  # the next window into the other half, once every thread is done walking it (iw - 1)
                 gl.thread_barrier()
-                _stage_window(xs.index(1 - p), dts.index(1 - p), dys.index(1 - p), bs.index(1 - p), cs.index(1 - p),
-                              x_ptr, dt_ptr, dy_ptr, B_ptr, C_ptr, n, w0 - W, T, Dm, S, blk, W, BLOCK_D, BLOCK_S,
-                              LX, LB)
+                _stage_window(xs, dts, dys, bs, cs, 1 - p, x_ptr, dt_ptr, dy_ptr, B_ptr, C_ptr, n, w0 - W, T, Dm, S,
+                              blk, W, BLOCK_D, BLOCK_S, LX, LB)
                 async_copy.wait_group(1)
             else:
                 async_copy.wait_group(0)
         else:
             if iw > 0:
                 gl.thread_barrier()  # every thread is done with the last window before it is overwritten
-                _stage_window(xs.index(0), dts.index(0), dys.index(0), bs.index(0), cs.index(0), x_ptr, dt_ptr,
-                              dy_ptr, B_ptr, C_ptr, n, w0, T, Dm, S, blk, W, BLOCK_D, BLOCK_S, LX, LB)
+                _stage_window(xs, dts, dys, bs, cs, 0, x_ptr, dt_ptr, dy_ptr, B_ptr, C_ptr, n, w0, T, Dm, S, blk, W,
+                              BLOCK_D, BLOCK_S, LX, LB)
             async_copy.wait_group(0)
         gl.thread_barrier()  # every thread's copies are visible to all
         xw, dtw, dyw, bw, cw = xs.index(p), dts.index(p), dys.index(p), bs.index(p), cs.index(p)
@@ -358,7 +357,7 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, hck_ptr, dy_ptr, dhl
         else:
             g = gl.zeros_like(A)
         if STAGE:
-            g, dA_acc, dD_acc = _walk_track_staged(g, dA_acc, dD_acc, n, xs, dts, bs, cs, dys, x_ptr, dt_ptr, B_ptr,
+            g, dA_acc, dD_acc = _walk_track_staged(g, dA_acc, dD_acc, n, xs, dts, dys, bs, cs, x_ptr, dt_ptr, B_ptr,
                                                    C_ptr, dy_ptr, hck_ptr, h0_ptr, dx_ptr, ddt_ptr, dB_ptr, dC_ptr, A,
                                                    Dv, T, Dm, S, NCK, offs_d, md, offs_s, ms, m2, blk, nblk, HAS_D,
                                                    HAS_H0, CHUNK, STAGE, BLOCK_D, BLOCK_S, _tile_layout(TS, VEC, WARPS),

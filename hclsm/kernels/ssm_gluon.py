@@ -12,8 +12,8 @@ a few steps of its inputs into shared memory asynchronously, the next window whi
 
 Triton's interpreter (TRITON_INTERPRET=1, the CPU tests) runs Triton kernels, not Gluon ones. So under it this
 module's `gl` is `_InterpretedGluon`, which maps each Gluon call used here to its triton.language twin and drops the
-layouts (shared memory is a list of tiles, an asynchronous copy a load and a store); the kernels' text is the one the GPU compiles, and tests/triton_interpret_check.py checks it against the
-float64 reference.
+layouts (shared memory is a list of tiles, an asynchronous copy a load and a store); the kernels' text is the one
+the GPU compiles, and tests/triton_interpret_check.py checks it against the float64 reference.
 """
 
 import triton
@@ -311,7 +311,8 @@ def _walk_track_staged(g, dA_acc, dD_acc, n, xs, dts, dys, bs, cs, x_ptr, dt_ptr
         gl.thread_barrier()  # every thread's copies are visible to all
         xw, dtw, dyw, bw, cw = xs.index(p), dts.index(p), dys.index(p), bs.index(p), cs.index(p)
         for k in tl.static_range(W):
-            t = w0 + W - 1 - k  # the step; W - 1 - k: its row in the window
+            t = w0 + W - 1 - k  # the step; W - 1 - k: its row in the window (spelled out at each use: a name
+            # assigned in the loop would not be a constant, and the rows' indices must be)
             if t < T:
                 hp = _chunk_start(hck_ptr, h0_ptr, n, t // CHUNK, NCK, Dm, S, offs_d, offs_s, m2, HAS_H0)
                 for u in tl.static_range((W - 1 - k) // CHUNK * CHUNK, W - 1 - k):  # the chunk's steps before t

@@ -395,8 +395,9 @@ def bwd_launch(Dm: int, S: int, chunk: int, has_d: bool, has_dhlast: bool, has_h
     """The backward's channel block and its launch options (constexprs + num_warps) under BWD, for D = Dm, S and
     n tracks on a card of `sms` multiprocessors (TRACKS, the tracks a program walks: `bwd_tracks`); `_backward`
     launches with them and benchmarks/ssm_kernel_resources.py compiles them. The Gluon backward stages its inputs
-    (STAGE, DB) where the window is a multiple of `chunk` and x, dt, B, C are fp32 (fp32_inputs): an asynchronous copy
-    moves 4, 8 or 16 bytes, and a bf16 row of unknown alignment would be copied 2 bytes at a time (sm_90 builds fail)."""
+    (STAGE, DB) where the window is a multiple of `chunk` and x, dt, B, C are fp32 (fp32_inputs): an asynchronous
+    copy moves 4, 8 or 16 bytes, and a bf16 row of unknown alignment would be copied 2 bytes at a time (sm_90 builds
+    fail)."""
     if _gluon_backward():
         bd, tile = _gluon_launch(Dm, S, BWD, BWD["gluon_ts"])
         stage = BWD["gluon_stage"] if fp32_inputs and BWD["gluon_stage"] % chunk == 0 else 0

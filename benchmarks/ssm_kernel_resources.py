@@ -9,6 +9,7 @@ are multiples of 16 marked as such). Per kernel it reports, from `cuobjdump -res
 
 - registers per thread and stack bytes (a stack frame in a kernel with no calls is spilled registers);
 - layout conversions in Triton's GPU IR (each moves a vector through shared memory) and barriers (BAR.SYNC);
+- global atomic adds (RED / ATOM) and memory fences (MEMBAR: an atomic add with acq_rel order brings them);
 - static instruction counts (the code, not how often it runs): MUFU (exp2, on the multifunction unit), SHFL
   (warp shuffles: reductions), FP32 arithmetic (FFMA / FMUL / FADD), global loads / stores, local (spill) traffic;
 - the instructions in the body of its outermost loop (the longest backward branch of the SASS: the loop over T, or in a
@@ -47,7 +48,8 @@ from hclsm.kernels import ssm_triton  # noqa: E402
 
 TOOLS = Path(triton.__file__).parent / "backends" / "nvidia" / "bin"
 SASS_CLASSES = {"MUFU": r"MUFU\.", "SHFL": r"SHFL\.", "FP32 arith": r"\b(FFMA|FMUL|FADD)\b", "LDG": r"\bLDG\.",
-                "STG": r"\bSTG\.", "LDL/STL (spills)": r"\b(LDL|STL)\b", "BAR.SYNC": r"\bBAR\.SYNC"}
+                "STG": r"\bSTG\.", "LDL/STL (spills)": r"\b(LDL|STL)\b", "BAR.SYNC": r"\bBAR\.SYNC",
+                "RED/ATOM (global atomics)": r"\b(REDG?|ATOMG?)\.", "MEMBAR": r"\bMEMBAR\b"}
 
 
 def loops(sass: str) -> list[tuple[int, int]]:

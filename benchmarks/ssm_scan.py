@@ -97,7 +97,13 @@ BWD_VARIANTS = {"triton_bwd": {"gluon": False},  # ssm_triton's backward, the de
                 "chunk4": {"chunk": 4},
                 # the backward's inputs read from global memory at each step (the default until session 42)
                 # rather than staged in shared memory 4 steps at a time, the next window copied during this one
-                "unstaged": {"gluon_stage": 0}, "stage8": {"gluon_stage": 8}}
+                "unstaged": {"gluon_stage": 0}, "stage8": {"gluon_stage": 8}, "stage2": {"gluon_stage": 2},
+                # per-program partials of dA, dD, dB, dC written and summed after the launch (the default until
+                # session 43: at (512,16,512,64) the dB, dC partials are 134 MB), or of dA, dD only, dB and dC added
+                # into their (tracks, T, S) buffers by relaxed atomic adds (the default adds all four)
+                "partials": {"gluon_atomics": 0}, "atomic_bc": {"gluon_atomics": 1},
+                # 4 tracks a backward program (the default until session 43), not 8
+                "tracks4": {"tracks": 4}}
 # Tried in session 41 and removed (benchmarks/NOTES.md; --profile at (512,16,512,64) as one CUDA graph, against the
 # default in the same run; the code as timed: benchmarks/results/default_2026-12-24/session41/variants_as_timed.diff):
 # the Gluon backward capped at 200 / 168 / 128 registers (10 / 12 / 16 warps a multiprocessor, spilling 104-464 B),

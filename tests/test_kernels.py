@@ -147,6 +147,10 @@ def test_kernels_compile_for_hopper_without_a_gpu():
     finally:
         ssm_triton.BWD.update(saved)
     assert launch["STAGE"] == 0 and unstaged["BAR.SYNC"] == 0, unstaged
+    # the Gluon backward adds its gradients by atomic adds (BWD["gluon_atomics"]), relaxed: no fence around them
+    gbwd = rows["backward (Gluon) (CHUNK 2)"]
+    assert gbwd[0]["ATOMICS"] == ssm_triton.BWD["gluon_atomics"] == 2, gbwd[0]
+    assert gbwd[1]["RED/ATOM (global atomics)"] > 0 and gbwd[1]["MEMBAR"] == 0, gbwd[1]
     for name, (launch, r) in rows.items():
         assert 0 < r["registers"] <= 255, (name, r)
         assert (r["loop_body"] > 0) == (not name.startswith("one-step")), (name, r)  # the T loop; the update has none
@@ -180,6 +184,46 @@ def test_forward_launches_compile_for_hopper_at_short_sequences():
                 assert r["registers"] > 0, (gluon, T, r)
     finally:
         ssm_triton.FWD.update(saved)
+
+
+def test_backward_launches_compile_for_hopper_at_short_sequences():
+    """The backward's launch at T = 1, 2, 3 and 5 (a last window of 1 step) compiles for sm_90 as the launch
+    specialises it. At T = 1 (a constant in the build) the staged walk does not (Triton 3.6; the GPU check found it,
+    session 43), so `bwd_launch` walks unstaged there; from T = 2 it stages."""
+    import triton
+
+    from hclsm.kernels import ssm_triton
+
+    skr = _resources_tool()
+    for T in (1, 2, 3, 5):
+        _, launch = ssm_triton.bwd_launch(5, 3, 2, True, True, True, 1, 1, True, T)
+        if ssm_triton.ssm_gluon.AVAILABLE and ssm_triton.BWD["gluon"]:
+            assert launch["STAGE"] == (0 if T == 1 else ssm_triton.BWD["gluon_stage"]), (T, launch)
+        nck = max(1, triton.cdiv(T, 2) - 1)
+        r = skr.compile_kernel(ssm_triton.bwd_kernel(), {"T": T, "Dm": 5, "S": 3, "NCK": nck}, launch)
+        assert r["registers"] > 0, (T, r)
+
+
+def test_backward_writes_partials_in_deterministic_mode():
+    """Atomic adds sum in whatever order the programs run; under torch.use_deterministic_algorithms(True) both
+    backwards write per-program partials instead (summed in a fixed order); outside it the Gluon one adds all four
+    gradients atomically."""
+    from hclsm.kernels import ssm_triton
+
+    saved = torch.are_deterministic_algorithms_enabled()
+    try:
+        torch.use_deterministic_algorithms(True)
+        assert ssm_triton.bwd_launch(512, 64, 2, True, False, False, 512, 132)[1].get("ATOMICS", 0) == 0
+        before = ssm_triton.BWD["gluon"]
+        ssm_triton.BWD["gluon"] = False
+        try:
+            assert ssm_triton.bwd_launch(512, 64, 2, True, False, False, 512, 132)[1]["PARTIALS"]
+        finally:
+            ssm_triton.BWD["gluon"] = before
+    finally:
+        torch.use_deterministic_algorithms(saved)
+    if ssm_triton.ssm_gluon.AVAILABLE and ssm_triton.BWD["gluon"]:
+        assert ssm_triton.bwd_launch(512, 64, 2, True, False, False, 512, 132)[1]["ATOMICS"] == 2
 
 
 def test_backward_tracks_per_program_divide_the_tracks():

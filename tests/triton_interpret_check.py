@@ -73,7 +73,13 @@ for dtype, tol, prefetch, chunk, launch, bwd in (
         (torch.float32, 1e-5, True, 2, {}, {"gluon": True, "gluon_stage_db": 0, "tracks": 3}),
         (torch.float32, 1e-5, True, 4, {}, {"gluon": True, "gluon_stage": 16, "gluon_stage_db": 0, "gluon_block_d": 2}),
         (torch.float32, 1e-5, True, 2, {"gluon_training": True}, {"gluon": True, "gluon_stage": 2, "tracks": 2}),
-        (torch.float32, 1e-5, True, 8, {}, {"gluon": True})):
+        (torch.float32, 1e-5, True, 8, {}, {"gluon": True}),
+        # the rows above add dA, dD, dB, dC by atomic adds (BWD["gluon_atomics"] 2, the default); here dB, dC alone
+        # (1) and none, every gradient as per-program partials (0): staged, with several channel blocks and tracks,
+        # and unstaged in bf16
+        (torch.float32, 1e-5, True, 2, {}, {"gluon": True, "gluon_atomics": 1, "gluon_block_d": 2, "tracks": 2}),
+        (torch.float32, 1e-5, True, 4, {}, {"gluon": True, "gluon_atomics": 0, "gluon_block_d": 2, "tracks": 2}),
+        (torch.bfloat16, 1e-2, True, 2, {}, {"gluon": True, "gluon_atomics": 0})):
     if GLUON == (True,) and not (launch.get("gluon_training") or bwd.get("gluon")):
         continue
     # this module's kernels unless a row names Gluon's (the forward without gradients too: T = 1 launches it)

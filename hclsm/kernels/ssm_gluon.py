@@ -1,5 +1,5 @@
 """The selective scan's forward and backward as Gluon kernels: `ssm_triton._fwd`'s and `_bwd`'s math (the backward's
-step-by-step walk with partial sums) with the register layout written out.
+step-by-step walk, its sums over programs by atomic adds or partials) with the register layout written out.
 
 Why Gluon: Triton gives every 1-D load its own layout, so the Triton kernels move x_t, dt_t, B_t, C_t (dy_t) and
 y_t (dx_t, ddt_t, dB_t, dC_t) through shared memory into and out of the (D, S) tile's row and column layouts at every
@@ -129,7 +129,8 @@ def _same_in_triton(name: str):
     return staticmethod(lambda *args, **kwargs: getattr(tl, name)(*args, **kwargs))
 
 
-for _name in ("program_id", "num_programs", "load", "store", "max", "sum", "minimum", "atomic_max", "zeros_like"):
+for _name in ("program_id", "num_programs", "load", "store", "max", "sum", "minimum", "atomic_max", "atomic_add",
+              "zeros_like"):
     setattr(_InterpretedGluon, _name, _same_in_triton(_name))
 
 
@@ -280,7 +281,7 @@ def _walk_track_staged(g, dA_acc, dD_acc, n, xs, dts, dys, bs, cs, x_ptr, dt_ptr
                        h0_ptr, dx_ptr, ddt_ptr, dB_ptr, dC_ptr, A, Dv, T, Dm, S, NCK, offs_d, md, offs_s, ms, m2, blk,
                        nblk, HAS_D: tl.constexpr, HAS_H0: tl.constexpr, CHUNK: tl.constexpr, W: tl.constexpr,
                        BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr, L: tl.constexpr, LX: tl.constexpr,
-                       LB: tl.constexpr, DB: tl.constexpr):
+                       LB: tl.constexpr, DB: tl.constexpr, PARTIALS: tl.constexpr):
     """`ssm_triton._walk_track` (same result) with the step's inputs read from shared memory: walking back, each
     window of W steps (a multiple of CHUNK, so a chunk's recompute stays in its window) has its rows of x, dt, dy
     (BLOCK_D channels) and B, C (all states) copied into xs, dts, dys, bs, cs ((1 + DB, W, BLOCK) buffers) at once,
@@ -323,7 +324,7 @@ def _walk_track_staged(g, dA_acc, dD_acc, n, xs, dts, dys, bs, cs, x_ptr, dt_ptr
                 g, dA_acc, dD_acc = _grad_step(g, dA_acc, dD_acc, dAt * hp, dAt, x, dt, _states_at(bw, W - 1 - k, L),
                                                _states_at(cw, W - 1 - k, L), _channels_at(dyw, W - 1 - k, L),
                                                n * T + t, A, Dv, dx_ptr, ddt_ptr, dB_ptr, dC_ptr, Dm, S, offs_d, md,
-                                               offs_s, ms, blk, nblk, HAS_D, True, True)
+                                               offs_s, ms, blk, nblk, HAS_D, PARTIALS, True)
     return g, dA_acc, dD_acc
 
 
@@ -333,10 +334,13 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, hck_ptr, dy_ptr, dhl
          T, Dm, S, NCK,
          HAS_D: tl.constexpr, HAS_DHLAST: tl.constexpr, HAS_H0: tl.constexpr, CHUNK: tl.constexpr,
          TRACKS: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr, TS: tl.constexpr,
-         VEC: tl.constexpr, WARPS: tl.constexpr, STAGE: tl.constexpr = 0, DB: tl.constexpr = 0):
-    """`ssm_triton._bwd`'s step-by-step walk with partial sums (same arguments less PARTIALS and EXP2, which it
-    always does), in `_tile`'s layout. The sums over the block's channels (dB_t, dC_t)
-    cross the rows' threads and, with more than one warp, the warps: at WARPS 1 they are all shuffles, no barrier."""
+         VEC: tl.constexpr, WARPS: tl.constexpr, STAGE: tl.constexpr = 0, DB: tl.constexpr = 0,
+         ATOMICS: tl.constexpr = 0):
+    """`ssm_triton._bwd`'s step-by-step walk (same arguments less PARTIALS and EXP2, which it always uses), in
+    `_tile`'s layout. ATOMICS 0: every gradient summed over programs as partials, as `ssm_triton._bwd` with
+    PARTIALS; 1: dB, dC by atomic adds into (tracks, T, S), dA, dD partials; 2: all four by atomic adds, dA_ptr
+    (D, S) and dD_ptr (D,). The sums over the block's channels (dB_t, dC_t) cross the rows' threads and, with more
+    than one warp, the warps: at WARPS 1 they are all shuffles, no barrier."""
     nb = gl.program_id(0)
     blk = gl.program_id(1)
     nblk = gl.num_programs(1)
@@ -362,13 +366,19 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, hck_ptr, dy_ptr, dhl
                                                    C_ptr, dy_ptr, hck_ptr, h0_ptr, dx_ptr, ddt_ptr, dB_ptr, dC_ptr, A,
                                                    Dv, T, Dm, S, NCK, offs_d, md, offs_s, ms, m2, blk, nblk, HAS_D,
                                                    HAS_H0, CHUNK, STAGE, BLOCK_D, BLOCK_S, _tile_layout(TS, VEC, WARPS),
-                                                   _stage_layout(BLOCK_D, WARPS), _stage_layout(BLOCK_S, WARPS), DB)
+                                                   _stage_layout(BLOCK_D, WARPS), _stage_layout(BLOCK_S, WARPS), DB,
+                                                   ATOMICS == 0)
         else:
             g, dA_acc, dD_acc = _walk_track(g, dA_acc, dD_acc, n, x_ptr, dt_ptr, B_ptr, C_ptr, dy_ptr, hck_ptr,
                                             h0_ptr, dx_ptr, ddt_ptr, dB_ptr, dC_ptr, A, Dv, T, Dm, S, NCK, offs_d, md,
-                                            offs_s, ms, m2, blk, nblk, HAS_D, HAS_H0, CHUNK, True, True)
+                                            offs_s, ms, m2, blk, nblk, HAS_D, HAS_H0, CHUNK, ATOMICS == 0, True)
         if HAS_H0:
             gl.store(dh0_ptr + hoff, g, mask=m2)
-    gl.store(dA_ptr + nb * Dm * S + tile, dA_acc, mask=m2)
-    if HAS_D:
-        gl.store(dD_ptr + nb * Dm + offs_d, dD_acc, mask=md)
+    if ATOMICS == 2:  # dA (D, S) and dD (D,) added to by every program of the channel block
+        gl.atomic_add(dA_ptr + tile, dA_acc, mask=m2, sem="relaxed")
+        if HAS_D:
+            gl.atomic_add(dD_ptr + offs_d, dD_acc, mask=md, sem="relaxed")
+    else:  # this program's slice of (tracks / TRACKS, D, S) and (tracks / TRACKS, D) partials
+        gl.store(dA_ptr + nb * Dm * S + tile, dA_acc, mask=m2)
+        if HAS_D:
+            gl.store(dD_ptr + nb * Dm + offs_d, dD_acc, mask=md)

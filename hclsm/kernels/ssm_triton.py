@@ -99,8 +99,19 @@ CHUNK = 2
 # CUDA graph took 0.696-0.697 ms at 4 steps with the second buffer, against 0.722-0.724 unstaged (the backward 0.379
 # against 0.406 ms), and it was faster at all four shapes (--no-compile); 4 without it 0.716-0.719, 8 0.719-0.720,
 # 8 with it 0.756-0.759, 16 1.62 (its unrolled window spills).
+# gluon_atomics (session 43): the Gluon backward adds dB, dC (1), and dA, dD too (2), into their final buffers by
+# relaxed atomic adds (REDG, no fence) rather than writing per-program partials that PyTorch sums after the launch
+# (0; at (512,16,512,64) the dB, dC partials are 134 MB). On an H100 (2026-12-24, benchmarks/ssm_scan.py --profile,
+# two runs) forward + backward as one CUDA graph took 0.634 / 0.636 ms with 2, 0.645 / 0.647 with 1, against 0.698 /
+# 0.699 with partials (H200: 0.591, 0.600, 0.626), and 2 was faster at all four shapes (--no-compile). The order of
+# the adds varies from run to run (the gradients' last bits too), so deterministic mode writes partials
+# (`bwd_launch`). Tried then and removed: the window's chunk starts copied into shared memory with its inputs (H100:
+# 0.659 ms against 0.636, 40 B spilled; benchmarks/results/default_2026-12-24/session43/stage_h_as_timed.diff).
+# tracks 8 since session 43 (4 before): with the adds atomic, a program's tracks no longer size any partials; H100,
+# same day, two runs: 0.631 / 0.631 ms against 0.636 / 0.636, and as fast or faster at all four shapes; 1 track 0.764.
 BWD = {"gluon": True, "gluon_block_d": None, "gluon_warps": 1, "gluon_ts": 8, "gluon_vec": None, "gluon_stage": 4,
-       "gluon_stage_db": 1, "block_d": None, "num_warps": 2, "partials": True, "exp2": True, "tracks": 4}
+       "gluon_stage_db": 1, "gluon_atomics": 2, "block_d": None, "num_warps": 2, "partials": True, "exp2": True,
+       "tracks": 8}
 POISON = False  # tests set this: outputs start as NaN, so any element a kernel fails to write shows up
 
 
@@ -256,8 +267,10 @@ def _grad_step(g, dA_acc, dD_acc, q, dAt, x, dt, Bt, Ct, dy, row, A, Dv, dx_ptr,
         tl.store(dC_ptr + (row * nblk + blk) * S + offs_s, dCt, mask=ms)
         tl.store(dB_ptr + (row * nblk + blk) * S + offs_s, dBt, mask=ms)
     else:
-        tl.atomic_add(dC_ptr + row * S + offs_s, dCt, mask=ms)
-        tl.atomic_add(dB_ptr + row * S + offs_s, dBt, mask=ms)
+        # relaxed: the adds need no order among themselves, only to be done when the kernel is (Triton's default,
+        # acq_rel, fences every add)
+        tl.atomic_add(dC_ptr + row * S + offs_s, dCt, mask=ms, sem="relaxed")
+        tl.atomic_add(dB_ptr + row * S + offs_s, dBt, mask=ms, sem="relaxed")
     return g * dAt, dA_acc, dD_acc  # dL/dh_{t-1}
 
 
@@ -391,22 +404,26 @@ class _TritonScan(torch.autograd.Function):
 
 
 def bwd_launch(Dm: int, S: int, chunk: int, has_d: bool, has_dhlast: bool, has_h0: bool, n: int = 1,
-               sms: int = 1, fp32_inputs: bool = True) -> tuple[int, dict]:
+               sms: int = 1, fp32_inputs: bool = True, T: int = 16) -> tuple[int, dict]:
     """The backward's channel block and its launch options (constexprs + num_warps) under BWD, for D = Dm, S and
     n tracks on a card of `sms` multiprocessors (TRACKS, the tracks a program walks: `bwd_tracks`); `_backward`
     launches with them and benchmarks/ssm_kernel_resources.py compiles them. The Gluon backward stages its inputs
     (STAGE, DB) where the window is a multiple of `chunk` and x, dt, B, C are fp32 (fp32_inputs): an asynchronous
     copy moves 4, 8 or 16 bytes, and a bf16 row of unknown alignment would be copied 2 bytes at a time (sm_90 builds
-    fail)."""
+    fail), and T > 1: Triton passes a T of 1 as a constant, and the staged walk then fails to build for sm_90
+    (LLVM's assertion `idx < size()` in ConvertTritonGPUToLLVM; found by the GPU check, session 43). Atomic adds
+    (BWD["gluon_atomics"], or this module's backward without partials) sum in whatever order the programs run, so
+    under torch.use_deterministic_algorithms(True) both backwards write partials and sum them in a fixed order."""
+    deterministic = torch.are_deterministic_algorithms_enabled()
     if _gluon_backward():
         bd, tile = _gluon_launch(Dm, S, BWD, BWD["gluon_ts"])
-        stage = BWD["gluon_stage"] if fp32_inputs and BWD["gluon_stage"] % chunk == 0 else 0
+        stage = BWD["gluon_stage"] if fp32_inputs and T > 1 and BWD["gluon_stage"] % chunk == 0 else 0
         return bd, dict(HAS_D=has_d, HAS_DHLAST=has_dhlast, HAS_H0=has_h0, CHUNK=chunk,
                         TRACKS=bwd_tracks(n, triton.cdiv(Dm, bd), sms), STAGE=stage,
-                        DB=BWD["gluon_stage_db"] if stage else 0, **tile)
+                        DB=BWD["gluon_stage_db"] if stage else 0, ATOMICS=0 if deterministic else BWD["gluon_atomics"], **tile)
     bd, bs = _blocks(Dm, S, tile=2048)
     bd = BWD["block_d"] or bd
-    return bd, dict(HAS_D=has_d, HAS_DHLAST=has_dhlast, HAS_H0=has_h0, CHUNK=chunk, PARTIALS=BWD["partials"],
+    return bd, dict(HAS_D=has_d, HAS_DHLAST=has_dhlast, HAS_H0=has_h0, CHUNK=chunk, PARTIALS=BWD["partials"] or deterministic,
                     EXP2=BWD["exp2"], TRACKS=bwd_tracks(n, triton.cdiv(Dm, bd), sms), BLOCK_D=bd, BLOCK_S=bs,
                     num_warps=BWD["num_warps"])
 
@@ -442,7 +459,7 @@ def _backward(x, dt, A, B, C, D, h0, hck, dy, dhlast, chunk: int):
     S = A.shape[1]
     f32 = dict(device=x.device, dtype=torch.float32)
     bd, launch = bwd_launch(Dm, S, chunk, D is not None, dhlast is not None, has_h0, n, _multiprocessors(x.device),
-                            all(t.dtype == torch.float32 for t in (x, dt, B, C)))
+                            all(t.dtype == torch.float32 for t in (x, dt, B, C)), T)
     k = launch["TRACKS"]
     grid = (n // k, triton.cdiv(Dm, bd))
     nblk = grid[1]
@@ -450,10 +467,11 @@ def _backward(x, dt, A, B, C, D, h0, hck, dy, dhlast, chunk: int):
     # and sum costs the host more time than the GPU (benchmarks/NOTES.md, session 37)
     dx, ddt = _out(2, n, T, Dm, device=x.device).unbind(0)
     dh0 = _out(n, Dm, S, device=x.device) if has_h0 else None
-    partials = BWD["partials"] or _gluon_backward()  # the Gluon backward always writes partials
-    if partials:  # every partial written by exactly one program: no zero-fill needed
+    # the Gluon backward's partials: dA, dD and dB, dC (ATOMICS 0), dA, dD (1), none (2)
+    atomics = launch.get("ATOMICS", 0 if launch.get("PARTIALS") else 2)
+    if atomics < 2:  # every partial written by exactly one program: no zero-fill needed
         dA, dD = _out(n // k, Dm, S, device=x.device), _out(n // k, Dm, device=x.device) if D is not None else None
-        dBC = _out(2, n, T, nblk, S, device=x.device)
+        dBC = _out(2, n, T, nblk, S, device=x.device) if atomics == 0 else torch.zeros(2, n, T, S, **f32)
     else:
         dA, dD = torch.zeros(Dm, S, **f32), torch.zeros(Dm, **f32)
         dBC = torch.zeros(2, n, T, S, **f32)
@@ -464,9 +482,10 @@ def _backward(x, dt, A, B, C, D, h0, hck, dy, dhlast, chunk: int):
                        hck if hck.numel() else x, dyc, dhl, dx, ddt, dA, dB, dC,  # no stored state when T <= chunk
                        dD if dD is not None else dx, dh0 if has_h0 else dx,  # neither touched without D or h0
                        T, Dm, S, max(1, hck.shape[1]), **launch)
-    if partials:
-        dA, (dB, dC) = dA.sum(0), dBC.sum(3).unbind(0)
-        dD = dD.sum(0) if dD is not None else None
+    if atomics < 2:
+        dA, dD = dA.sum(0), dD.sum(0) if dD is not None else None
+    if atomics == 0:
+        dB, dC = dBC.sum(3).unbind(0)
     return (dx.to(x.dtype), ddt.to(dt.dtype), dA.to(A.dtype), dB.to(B.dtype), dC.to(C.dtype),
             dD.to(D.dtype) if D is not None else None, dh0)
 

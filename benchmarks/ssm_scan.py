@@ -97,7 +97,8 @@ BWD_VARIANTS = {"triton_bwd": {"gluon": False},  # ssm_triton's backward, the de
                 "chunk4": {"chunk": 4},
                 # the backward's inputs read from global memory at each step (the default until session 42)
                 # rather than staged in shared memory 4 steps at a time, the next window copied during this one
-                "unstaged": {"gluon_stage": 0}, "stage8": {"gluon_stage": 8}, "stage2": {"gluon_stage": 2},
+                "unstaged": {"gluon_stage": 0}, "stage8": {"gluon_stage": 8},
+                "stage2": {"gluon_stage": 2},  # not timed yet (session 43: no device time left)
                 # per-program partials of dA, dD, dB, dC written and summed after the launch (the default until
                 # session 43: at (512,16,512,64) the dB, dC partials are 134 MB), or of dA, dD only, dB and dC added
                 # into their (tracks, T, S) buffers by relaxed atomic adds (the default adds all four)
@@ -118,6 +119,9 @@ BWD_VARIANTS = {"triton_bwd": {"gluon": False},  # ssm_triton's backward, the de
 # forward then stores none), keeping them in a scratch of one track a program or in shared memory, H200: 0.717 /
 # 0.748-0.760 ms against 0.653; runs of 4 states with session 41's step, H200: 0.712 against 0.653; staging windows
 # of 16 steps (1.62 ms on the H100: its unrolled window spills) and 8 with the second buffer (0.756-0.759).
+# Tried in session 43 and removed (the code as timed: benchmarks/results/default_2026-12-24/session43/
+# stage_h_as_timed.diff): the window's chunk starts copied into shared memory with its inputs, H100: 0.659 ms against
+# 0.636 (40 B spilled; 0.647 at CHUNK 4).
 # forward variants beside the default (changes to ssm_triton.FWD; the forward without gradients is ssm_gluon's since
 # session 39): ssm_triton's forward (the default until then), and the Gluon forward with each thread's 16 states in
 # one run (session 38's layout) rather than runs of 4

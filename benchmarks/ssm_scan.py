@@ -104,7 +104,10 @@ BWD_VARIANTS = {"triton_bwd": {"gluon": False},  # ssm_triton's backward, the de
                 # into their (tracks, T, S) buffers by relaxed atomic adds (the default adds all four)
                 "partials": {"gluon_atomics": 0}, "atomic_bc": {"gluon_atomics": 1},
                 # 4 tracks a backward program (the default until session 43), not 8
-                "tracks4": {"tracks": 4}}
+                "tracks4": {"tracks": 4},
+                # each chunk recomputed once into shared memory by its last step, at CHUNK 4 (201 MB of chunk starts
+                # at (512,16,512,64), not 470; 0.75 advances a step, not 1.5) and 2; not timed yet (session 43)
+                "cache_c4": {"gluon_cache": 1, "chunk": 4}, "cache_c2": {"gluon_cache": 1}}
 # Tried in session 41 and removed (benchmarks/NOTES.md; --profile at (512,16,512,64) as one CUDA graph, against the
 # default in the same run; the code as timed: benchmarks/results/default_2026-12-24/session41/variants_as_timed.diff):
 # the Gluon backward capped at 200 / 168 / 128 registers (10 / 12 / 16 warps a multiprocessor, spilling 104-464 B),

@@ -33,6 +33,9 @@ def rand(*shape, g):
 
 
 SHAPES = [(2, 5, 3, 4), (3, 17, 6, 1), (1, 1, 5, 3), (2, 9, 33, 8)]  # odd D, S = 1, T = 1, D > one block
+# for the backward's cached walk, which needs T a multiple of CHUNK (2 and 4): one window of 4, several, a last
+# window of 4 in 8
+SHAPES_EVEN_T = [(2, 8, 3, 4), (3, 16, 6, 1), (1, 4, 5, 3), (2, 12, 33, 8)]
 failures = []
 DEFAULTS = dict(ssm_triton.FWD), ssm_triton.CHUNK, dict(ssm_triton.BWD)
 # the variants the benchmark compares (the last two: benchmarks/ssm_scan.py --fwd-sweep's exp2 and block_d options,
@@ -79,7 +82,13 @@ for dtype, tol, prefetch, chunk, launch, bwd in (
         # and unstaged in bf16
         (torch.float32, 1e-5, True, 2, {}, {"gluon": True, "gluon_atomics": 1, "gluon_block_d": 2, "tracks": 2}),
         (torch.float32, 1e-5, True, 4, {}, {"gluon": True, "gluon_atomics": 0, "gluon_block_d": 2, "tracks": 2}),
-        (torch.bfloat16, 1e-2, True, 2, {}, {"gluon": True, "gluon_atomics": 0})):
+        (torch.bfloat16, 1e-2, True, 2, {}, {"gluon": True, "gluon_atomics": 0}),
+        # each chunk recomputed once into shared memory by its last step (BWD["gluon_cache"], on SHAPES_EVEN_T):
+        # CHUNK 4 and 2, windows of 4 and 8, with and without the second buffer, several tracks and blocks
+        (torch.float32, 1e-5, True, 4, {}, {"gluon": True, "gluon_cache": 1, "tracks": 2}),
+        (torch.float32, 1e-5, True, 2, {}, {"gluon": True, "gluon_cache": 1, "gluon_block_d": 2}),
+        (torch.float32, 1e-5, True, 2, {}, {"gluon": True, "gluon_cache": 1, "gluon_stage_db": 0, "tracks": 3}),
+        (torch.float32, 1e-5, True, 4, {}, {"gluon": True, "gluon_cache": 1, "gluon_stage": 8, "gluon_block_d": 2})):
     if GLUON == (True,) and not (launch.get("gluon_training") or bwd.get("gluon")):
         continue
     # this module's kernels unless a row names Gluon's (the forward without gradients too: T = 1 launches it)
@@ -87,7 +96,7 @@ for dtype, tol, prefetch, chunk, launch, bwd in (
                            "prefetch": prefetch, "exp2": launch.get("exp2", False), **launch})
     ssm_triton.BWD.update({**DEFAULTS[2], "gluon": False, **bwd})
     ssm_triton.CHUNK = chunk
-    for k, (n, T, D, S) in enumerate(SHAPES):
+    for k, (n, T, D, S) in enumerate(SHAPES_EVEN_T if bwd.get("gluon_cache") else SHAPES):
         g = torch.Generator().manual_seed(100 + k)
         x = randn(n, T, D, g=g)
         dt = torch.nn.functional.softplus(randn(n, T, D, g=g))

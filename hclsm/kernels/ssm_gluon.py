@@ -277,17 +277,20 @@ def _stage_window(xs, dts, dys, bs, cs, half, x_ptr, dt_ptr, dy_ptr, B_ptr, C_pt
 
 
 @jit
-def _walk_track_staged(g, dA_acc, dD_acc, n, xs, dts, dys, bs, cs, x_ptr, dt_ptr, B_ptr, C_ptr, dy_ptr, hck_ptr,
+def _walk_track_staged(g, dA_acc, dD_acc, n, xs, dts, dys, bs, cs, hbuf, x_ptr, dt_ptr, B_ptr, C_ptr, dy_ptr, hck_ptr,
                        h0_ptr, dx_ptr, ddt_ptr, dB_ptr, dC_ptr, A, Dv, T, Dm, S, NCK, offs_d, md, offs_s, ms, m2, blk,
                        nblk, HAS_D: tl.constexpr, HAS_H0: tl.constexpr, CHUNK: tl.constexpr, W: tl.constexpr,
                        BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr, L: tl.constexpr, LX: tl.constexpr,
-                       LB: tl.constexpr, DB: tl.constexpr, PARTIALS: tl.constexpr):
+                       LB: tl.constexpr, DB: tl.constexpr, PARTIALS: tl.constexpr, CACHE: tl.constexpr):
     """`ssm_triton._walk_track` (same result) with the step's inputs read from shared memory: walking back, each
     window of W steps (a multiple of CHUNK, so a chunk's recompute stays in its window) has its rows of x, dt, dy
     (BLOCK_D channels) and B, C (all states) copied into xs, dts, dys, bs, cs ((1 + DB, W, BLOCK) buffers) at once,
     so the steps wait on shared memory, not on global loads (37% of the stall samples of `_walk_track` on an H100,
     2026-12-24). DB: the next window is copied into the other half while this one is walked. The window's steps
-    are unrolled, so that every row read has a constant index."""
+    are unrolled, so that every row read has a constant index. CACHE (T a multiple of CHUNK): each chunk is
+    recomputed once, at its last step, into hbuf (CHUNK - 1, BLOCK_D, BLOCK_S), and its other steps read their
+    h_{t-1} back from it ((CHUNK - 1) / CHUNK advances a step, not (CHUNK - 1) / 2: at CHUNK 4, 0.75 against 1.5);
+    each thread reads back only the elements it wrote, so no barrier."""
     nw = (T + W - 1) // W
     gl.thread_barrier()  # every thread is done with the last track's windows before they are overwritten
     _stage_window(xs, dts, dys, bs, cs, 0, x_ptr, dt_ptr, dy_ptr, B_ptr, C_ptr, n, (nw - 1) * W, T, Dm, S, blk, W,
@@ -315,9 +318,15 @@ def _walk_track_staged(g, dA_acc, dD_acc, n, xs, dts, dys, bs, cs, x_ptr, dt_ptr
             t = w0 + W - 1 - k  # the step; W - 1 - k: its row in the window (spelled out at each use: a name
             # assigned in the loop would not be a constant, and the rows' indices must be)
             if t < T:
-                hp = _chunk_start(hck_ptr, h0_ptr, n, t // CHUNK, NCK, Dm, S, offs_d, offs_s, m2, HAS_H0)
-                for u in tl.static_range((W - 1 - k) // CHUNK * CHUNK, W - 1 - k):  # the chunk's steps before t
-                    hp = _advance(hp, A, _channels_at(xw, u, L), _channels_at(dtw, u, L), _states_at(bw, u, L), True)
+                if CACHE and (W - 1 - k) % CHUNK != CHUNK - 1:  # h_{t-1}, stored by the chunk's last step
+                    hp = hbuf.index((W - 1 - k) % CHUNK).load(L)
+                else:
+                    hp = _chunk_start(hck_ptr, h0_ptr, n, t // CHUNK, NCK, Dm, S, offs_d, offs_s, m2, HAS_H0)
+                    for u in tl.static_range((W - 1 - k) // CHUNK * CHUNK, W - 1 - k):  # the chunk's steps before t
+                        if CACHE:
+                            hbuf.index(u % CHUNK).store(hp)
+                        hp = _advance(hp, A, _channels_at(xw, u, L), _channels_at(dtw, u, L), _states_at(bw, u, L),
+                                      True)
                 x = _channels_at(xw, W - 1 - k, L)
                 dt = _channels_at(dtw, W - 1 - k, L)
                 dAt = _decay(A, dt, True)
@@ -335,7 +344,7 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, hck_ptr, dy_ptr, dhl
          HAS_D: tl.constexpr, HAS_DHLAST: tl.constexpr, HAS_H0: tl.constexpr, CHUNK: tl.constexpr,
          TRACKS: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_S: tl.constexpr, TS: tl.constexpr,
          VEC: tl.constexpr, WARPS: tl.constexpr, STAGE: tl.constexpr = 0, DB: tl.constexpr = 0,
-         ATOMICS: tl.constexpr = 0):
+         ATOMICS: tl.constexpr = 0, CACHE: tl.constexpr = 0):
     """`ssm_triton._bwd`'s step-by-step walk (same arguments less PARTIALS and EXP2, which it always uses), in
     `_tile`'s layout. ATOMICS 0: every gradient summed over programs as partials, as `ssm_triton._bwd` with
     PARTIALS; 1: dB, dC by atomic adds into (tracks, T, S), dA, dD partials; 2: all four by atomic adds, dA_ptr
@@ -354,6 +363,10 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, hck_ptr, dy_ptr, dhl
         dys = gl.allocate_shared_memory(dy_ptr.dtype.element_ty, [1 + DB, STAGE, BLOCK_D], SL)
         bs = gl.allocate_shared_memory(B_ptr.dtype.element_ty, [1 + DB, STAGE, BLOCK_S], SL)
         cs = gl.allocate_shared_memory(C_ptr.dtype.element_ty, [1 + DB, STAGE, BLOCK_S], SL)
+        if CACHE:  # a chunk's recomputed states (`_walk_track_staged`)
+            hbuf = gl.allocate_shared_memory(gl.float32, [CHUNK - 1, BLOCK_D, BLOCK_S], SL)
+        else:
+            hbuf = xs  # never touched
     for j in range(0, TRACKS):
         n = nb * TRACKS + j
         hoff = n * Dm * S + tile
@@ -362,12 +375,12 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, hck_ptr, dy_ptr, dhl
         else:
             g = gl.zeros_like(A)
         if STAGE:
-            g, dA_acc, dD_acc = _walk_track_staged(g, dA_acc, dD_acc, n, xs, dts, dys, bs, cs, x_ptr, dt_ptr, B_ptr,
+            g, dA_acc, dD_acc = _walk_track_staged(g, dA_acc, dD_acc, n, xs, dts, dys, bs, cs, hbuf, x_ptr, dt_ptr, B_ptr,
                                                    C_ptr, dy_ptr, hck_ptr, h0_ptr, dx_ptr, ddt_ptr, dB_ptr, dC_ptr, A,
                                                    Dv, T, Dm, S, NCK, offs_d, md, offs_s, ms, m2, blk, nblk, HAS_D,
                                                    HAS_H0, CHUNK, STAGE, BLOCK_D, BLOCK_S, _tile_layout(TS, VEC, WARPS),
                                                    _stage_layout(BLOCK_D, WARPS), _stage_layout(BLOCK_S, WARPS), DB,
-                                                   ATOMICS == 0)
+                                                   ATOMICS == 0, CACHE)
         else:
             g, dA_acc, dD_acc = _walk_track(g, dA_acc, dD_acc, n, x_ptr, dt_ptr, B_ptr, C_ptr, dy_ptr, hck_ptr,
                                             h0_ptr, dx_ptr, ddt_ptr, dB_ptr, dC_ptr, A, Dv, T, Dm, S, NCK, offs_d, md,

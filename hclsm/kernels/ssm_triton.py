@@ -109,9 +109,13 @@ CHUNK = 2
 # 0.659 ms against 0.636, 40 B spilled; benchmarks/results/default_2026-12-24/session43/stage_h_as_timed.diff).
 # tracks 8 since session 43 (4 before): with the adds atomic, a program's tracks no longer size any partials; H100,
 # same day, two runs: 0.631 / 0.631 ms against 0.636 / 0.636, and as fast or faster at all four shapes; 1 track 0.764.
+# gluon_cache (session 43, not timed yet: no device time was left): the staged walk recomputes each chunk once, at its
+# last step, into shared memory, and the chunk's other steps read h_{t-1} back (T a multiple of CHUNK; sm_90 build at
+# (512,16,512,64): CHUNK 4 loop 2,988 instructions against 3,508 uncached, CHUNK 2 2,876 against 2,936 with half the
+# chunk-start loads, no spill; benchmarks/ssm_scan.py's cache_c4, cache_c2).
 BWD = {"gluon": True, "gluon_block_d": None, "gluon_warps": 1, "gluon_ts": 8, "gluon_vec": None, "gluon_stage": 4,
-       "gluon_stage_db": 1, "gluon_atomics": 2, "block_d": None, "num_warps": 2, "partials": True, "exp2": True,
-       "tracks": 8}
+       "gluon_stage_db": 1, "gluon_atomics": 2, "gluon_cache": 0, "block_d": None, "num_warps": 2, "partials": True,
+       "exp2": True, "tracks": 8}
 POISON = False  # tests set this: outputs start as NaN, so any element a kernel fails to write shows up
 
 
@@ -420,7 +424,8 @@ def bwd_launch(Dm: int, S: int, chunk: int, has_d: bool, has_dhlast: bool, has_h
         stage = BWD["gluon_stage"] if fp32_inputs and T > 1 and BWD["gluon_stage"] % chunk == 0 else 0
         return bd, dict(HAS_D=has_d, HAS_DHLAST=has_dhlast, HAS_H0=has_h0, CHUNK=chunk,
                         TRACKS=bwd_tracks(n, triton.cdiv(Dm, bd), sms), STAGE=stage,
-                        DB=BWD["gluon_stage_db"] if stage else 0, ATOMICS=0 if deterministic else BWD["gluon_atomics"], **tile)
+                        DB=BWD["gluon_stage_db"] if stage else 0, ATOMICS=0 if deterministic else BWD["gluon_atomics"],
+                        CACHE=BWD["gluon_cache"] if stage and chunk > 1 and T % chunk == 0 else 0, **tile)
     bd, bs = _blocks(Dm, S, tile=2048)
     bd = BWD["block_d"] or bd
     return bd, dict(HAS_D=has_d, HAS_DHLAST=has_dhlast, HAS_H0=has_h0, CHUNK=chunk, PARTIALS=BWD["partials"] or deterministic,

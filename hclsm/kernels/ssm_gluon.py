@@ -375,10 +375,11 @@ def _bwd(x_ptr, dt_ptr, A_ptr, B_ptr, C_ptr, D_ptr, h0_ptr, hck_ptr, dy_ptr, dhl
         else:
             g = gl.zeros_like(A)
         if STAGE:
-            g, dA_acc, dD_acc = _walk_track_staged(g, dA_acc, dD_acc, n, xs, dts, dys, bs, cs, hbuf, x_ptr, dt_ptr, B_ptr,
-                                                   C_ptr, dy_ptr, hck_ptr, h0_ptr, dx_ptr, ddt_ptr, dB_ptr, dC_ptr, A,
-                                                   Dv, T, Dm, S, NCK, offs_d, md, offs_s, ms, m2, blk, nblk, HAS_D,
-                                                   HAS_H0, CHUNK, STAGE, BLOCK_D, BLOCK_S, _tile_layout(TS, VEC, WARPS),
+            g, dA_acc, dD_acc = _walk_track_staged(g, dA_acc, dD_acc, n, xs, dts, dys, bs, cs, hbuf, x_ptr, dt_ptr,
+                                                   B_ptr, C_ptr, dy_ptr, hck_ptr, h0_ptr, dx_ptr, ddt_ptr, dB_ptr,
+                                                   dC_ptr, A, Dv, T, Dm, S, NCK, offs_d, md, offs_s, ms, m2, blk, nblk,
+                                                   HAS_D, HAS_H0, CHUNK, STAGE, BLOCK_D, BLOCK_S,
+                                                   _tile_layout(TS, VEC, WARPS),
                                                    _stage_layout(BLOCK_D, WARPS), _stage_layout(BLOCK_S, WARPS), DB,
                                                    ATOMICS == 0, CACHE)
         else:

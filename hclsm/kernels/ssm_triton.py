@@ -428,9 +428,9 @@ def bwd_launch(Dm: int, S: int, chunk: int, has_d: bool, has_dhlast: bool, has_h
                         CACHE=BWD["gluon_cache"] if stage and chunk > 1 and T % chunk == 0 else 0, **tile)
     bd, bs = _blocks(Dm, S, tile=2048)
     bd = BWD["block_d"] or bd
-    return bd, dict(HAS_D=has_d, HAS_DHLAST=has_dhlast, HAS_H0=has_h0, CHUNK=chunk, PARTIALS=BWD["partials"] or deterministic,
-                    EXP2=BWD["exp2"], TRACKS=bwd_tracks(n, triton.cdiv(Dm, bd), sms), BLOCK_D=bd, BLOCK_S=bs,
-                    num_warps=BWD["num_warps"])
+    return bd, dict(HAS_D=has_d, HAS_DHLAST=has_dhlast, HAS_H0=has_h0, CHUNK=chunk,
+                    PARTIALS=BWD["partials"] or deterministic, EXP2=BWD["exp2"],
+                    TRACKS=bwd_tracks(n, triton.cdiv(Dm, bd), sms), BLOCK_D=bd, BLOCK_S=bs, num_warps=BWD["num_warps"])
 
 
 def bwd_kernel():
@@ -472,14 +472,14 @@ def _backward(x, dt, A, B, C, D, h0, hck, dy, dhlast, chunk: int):
     # and sum costs the host more time than the GPU (benchmarks/NOTES.md, session 37)
     dx, ddt = _out(2, n, T, Dm, device=x.device).unbind(0)
     dh0 = _out(n, Dm, S, device=x.device) if has_h0 else None
-    # the Gluon backward's partials: dA, dD and dB, dC (ATOMICS 0), dA, dD (1), none (2)
+    # what the backward sums by atomic adds (zero-filled first) rather than as per-program partials (each written by
+    # exactly one program: no zero-fill): none (ATOMICS 0), dB, dC (1), all four (2; this module's without PARTIALS)
     atomics = launch.get("ATOMICS", 0 if launch.get("PARTIALS") else 2)
-    if atomics < 2:  # every partial written by exactly one program: no zero-fill needed
+    if atomics < 2:
         dA, dD = _out(n // k, Dm, S, device=x.device), _out(n // k, Dm, device=x.device) if D is not None else None
-        dBC = _out(2, n, T, nblk, S, device=x.device) if atomics == 0 else torch.zeros(2, n, T, S, **f32)
     else:
         dA, dD = torch.zeros(Dm, S, **f32), torch.zeros(Dm, **f32)
-        dBC = torch.zeros(2, n, T, S, **f32)
+    dBC = _out(2, n, T, nblk, S, device=x.device) if atomics == 0 else torch.zeros(2, n, T, S, **f32)
     dB, dC = dBC.unbind(0)
     dyc = dy.contiguous().float()
     dhl = dhlast.contiguous().float() if dhlast is not None else dyc

@@ -290,7 +290,8 @@ def _walk_track_staged(g, dA_acc, dD_acc, n, xs, dts, dys, bs, cs, hbuf, x_ptr, 
     are unrolled, so that every row read has a constant index. CACHE (T a multiple of CHUNK): each chunk is
     recomputed once, at its last step, into hbuf (CHUNK - 1, BLOCK_D, BLOCK_S), and its other steps read their
     h_{t-1} back from it ((CHUNK - 1) / CHUNK advances a step, not (CHUNK - 1) / 2: at CHUNK 4, 0.75 against 1.5);
-    each thread reads back only the elements it wrote, so no barrier."""
+    each thread reads back only the elements it wrote, so the walk itself needs no barrier for it (the compiler's
+    shared-memory analysis still adds some: 8-10 in the sm_90 build at (512,16,512,64), against 5 without it)."""
     nw = (T + W - 1) // W
     gl.thread_barrier()  # every thread is done with the last track's windows before they are overwritten
     _stage_window(xs, dts, dys, bs, cs, 0, x_ptr, dt_ptr, dy_ptr, B_ptr, C_ptr, n, (nw - 1) * W, T, Dm, S, blk, W,

@@ -131,7 +131,7 @@ def configs(shape, sweep: bool, sms: int = 132) -> list[tuple[str, object, dict,
     the three from the other kernel set (ssm_gluon's where the default is ssm_triton's, and the other way round); with
     sweep, also ssm_triton's channel-block x warp options."""
     n, T, D, S = shape
-    chunk = ssm_triton.CHUNK
+    chunk = ssm_triton.training_chunk(T)  # fp32 inputs: 4 where the Gluon backward walks cached, else CHUNK
     nck = max(1, triton.cdiv(T, chunk) - 1)  # chunk starts stored: all but the first
     fsize = {"T": T, "Dm": D, "S": S, "NCK": 1}
 
@@ -144,7 +144,7 @@ def configs(shape, sweep: bool, sms: int = 132) -> list[tuple[str, object, dict,
         try:
             _, inf = ssm_triton.fwd_launch(D, S, None, True, False, False)
             _, train = ssm_triton.fwd_launch(D, S, chunk, True, False, False)
-            _, bwd = ssm_triton.bwd_launch(D, S, chunk, True, False, False, n, sms)
+            _, bwd = ssm_triton.bwd_launch(D, S, chunk, True, False, False, n, sms, T=T)
             fk, tk, bk = ssm_triton.fwd_kernel(None), ssm_triton.fwd_kernel(chunk), ssm_triton.bwd_kernel()
         finally:
             ssm_triton.FWD.update(saved[0])

@@ -31,6 +31,7 @@ from hclsm.kernels.ssm_scan import selective_scan, selective_scan_ref  # noqa: E
 SHAPES = [(128, 16, 256, 32), (512, 16, 512, 64), (512, 64, 512, 64), (4096, 16, 512, 64)]
 FWD_DEFAULT = dict(ssm_triton.FWD)  # FWD as imported: the base use_variant changes
 CHUNK_DEFAULT = ssm_triton.CHUNK  # likewise: a variant's "chunk" changes it
+CACHE_DEFAULT = ssm_triton.BWD["gluon_cache"]  # the cached walk's chunk, off in the CHUNK columns
 
 
 def inputs(n, T, D, S, grad=False):
@@ -73,7 +74,7 @@ def exp_rate(numel: int = 64 * 2**20 // 4, iters: int = 64, device: str = "cuda"
 
 
 STEP_SHAPES = [(128, 256, 32), (512, 512, 64), (4096, 512, 64), (1800, 256, 16)]  # last: a small-preset CEM step
-BWD_CHUNKS = (4, 8)  # beside the default ssm_triton.CHUNK (2 since 2026-12-17)
+BWD_CHUNKS = (4, 8)  # beside the default ssm_triton.CHUNK (2 since 2026-12-17), uncached
 # backward launch options beside the default (changes to ssm_triton.BWD, at the default CHUNK): ssm_triton's
 # step-by-step walk (the default backward until session 39), the Gluon backward with runs of 4 states, and the Gluon
 # forward in training. Each column comes with its gradients' worst relative error against the
@@ -94,7 +95,7 @@ BWD_VARIANTS = {"triton_bwd": {"gluon": False},  # ssm_triton's backward, the de
                 "gluon_training_fwd": {"fwd": {"gluon_training": True}},  # the Gluon forward in training too
                 # chunk starts every 4 steps, not 2 (at (512,16,512,64): 201 MB of them, not 470; the backward
                 # recomputes 1.5 steps a step, not 0.5). A "chunk" entry sets ssm_triton.CHUNK for its column.
-                "chunk4": {"chunk": 4},
+                "chunk4": {"chunk": 4, "gluon_cache": 0},
                 # the backward's inputs read from global memory at each step (the default until session 42)
                 # rather than staged in shared memory 4 steps at a time, the next window copied during this one
                 "unstaged": {"gluon_stage": 0}, "stage8": {"gluon_stage": 8},
@@ -105,9 +106,12 @@ BWD_VARIANTS = {"triton_bwd": {"gluon": False},  # ssm_triton's backward, the de
                 "partials": {"gluon_atomics": 0}, "atomic_bc": {"gluon_atomics": 1},
                 # 4 tracks a backward program (the default until session 43), not 8
                 "tracks4": {"tracks": 4},
-                # each chunk recomputed once into shared memory by its last step, at CHUNK 4 (201 MB of chunk starts
-                # at (512,16,512,64), not 470; 0.75 advances a step, not 1.5) and 2; not timed yet (session 43)
-                "cache_c4": {"gluon_cache": 1, "chunk": 4}, "cache_c2": {"gluon_cache": 1}}
+                # each chunk recomputed once into shared memory by its last step (the default since session 44, at
+                # 4 steps a chunk: 201 MB of chunk starts at (512,16,512,64), not 470; 0.75 advances a step, not
+                # 1.5): off (CHUNK 2, the default until then), at 2 steps, and at 8 in windows of 8 (one chunk start
+                # stored at T = 16; 0.875 advances a step)
+                "uncached": {"gluon_cache": 0}, "cache_c2": {"gluon_cache": 2},
+                "cache_c8": {"gluon_cache": 8, "gluon_stage": 8}, "cache_c4_s8": {"gluon_cache": 4, "gluon_stage": 8}}
 # Tried in session 41 and removed (benchmarks/NOTES.md; --profile at (512,16,512,64) as one CUDA graph, against the
 # default in the same run; the code as timed: benchmarks/results/default_2026-12-24/session41/variants_as_timed.diff):
 # the Gluon backward capped at 200 / 168 / 128 registers (10 / 12 / 16 warps a multiprocessor, spilling 104-464 B),
@@ -309,7 +313,7 @@ def bwd_sweep(out: str | None) -> None:
         r = {"shape": [n, T, D, S], "configs": [],
              "loop_fwdbwd_ms": do_bench(lambda a=xg: selective_scan_ref(*a).sum().backward())}
         for bd, w, part, ck in itertools.product(*BWD_SWEEP.values()):
-            ssm_triton.BWD.update(block_d=bd, num_warps=w, partials=part)
+            ssm_triton.BWD.update(block_d=bd, num_warps=w, partials=part, gluon_cache=0)  # CHUNK ck, uncached
             ssm_triton.CHUNK = ck
             try:
                 err = grad_err(selective_scan, xg, g_ref)
@@ -521,10 +525,10 @@ def main() -> None:
             xg = inputs(n, T, D, S, grad=True)
             r[f"{name}_fwdbwd_ms"] = ms(lambda f=fn, a=xg: f(*a).sum().backward(), f"{name} fwd+bwd {r['shape']}")
             if name == "ours":  # the backward's recompute span, its launch variants, and the kernels without the dt check
-                for c in BWD_CHUNKS:
-                    ssm_triton.CHUNK = c
+                for c in BWD_CHUNKS:  # uncached (the cached walk sets its own chunk: `training_chunk`)
+                    ssm_triton.CHUNK, ssm_triton.BWD["gluon_cache"] = c, 0
                     r[f"ours_chunk{c}_fwdbwd_ms"] = ms(lambda f=fn, a=xg: f(*a).sum().backward(), f"chunk {c}")
-                ssm_triton.CHUNK = CHUNK_DEFAULT
+                ssm_triton.CHUNK, ssm_triton.BWD["gluon_cache"] = CHUNK_DEFAULT, CACHE_DEFAULT
                 r["ours_unchecked_fwdbwd_ms"] = ms(lambda f=fn, a=xg: f(*a, check_finite=False).sum().backward(),
                                                    "unchecked fwd+bwd")
                 # the fresh-gradient columns: the loop, the default and (below) every backward variant

@@ -126,8 +126,9 @@ def test_kernels_compile_for_hopper_without_a_gpu():
     for sm_90 on this CPU. The forwards (inference and training) keep their state tile in registers: no stack
     frame (spilled registers), each with as many MUFU (exp2) instructions per step as elements per thread. The Gluon
     kernels (ssm_gluon) compile too: the forwards with at most the 2 barriers of their dt check's max over the warps
-    after the loop (the Triton forward has 13), the backward with at most the 5 of its staged windows (around each
-    window's copies, none between steps; unstaged, it has none)."""
+    after the loop (the Triton forward has 13), the backward with at most 10: its staged windows' (5, around each
+    window's copies, none between steps; unstaged, it has none) and the compiler's around the cached walk's
+    shared-memory states (at T = 16 the default walks cached, chunks of 4: `training_chunk`)."""
     skr = _resources_tool()
     rows = {name: (launch, skr.compile_kernel(fn, sizes, launch))
             for name, fn, sizes, launch in skr.configs((512, 16, 512, 64), sweep=False)}
@@ -135,9 +136,12 @@ def test_kernels_compile_for_hopper_without_a_gpu():
     assert len(rows) == 7
     gluon = [name for name in rows if "(Gluon)" in name]
     bars = {name: rows[name][1]["BAR.SYNC"] for name in gluon}
-    bwd = bars.pop("backward (Gluon) (CHUNK 2)")
-    assert len(gluon) == 3 and bwd <= 5 and max(bars.values()) <= 2, (bwd, bars)
     from hclsm.kernels import ssm_triton
+
+    bwd_name = f"backward (Gluon) (CHUNK {ssm_triton.training_chunk(16)})"
+    bwd = bars.pop(bwd_name)
+    assert len(gluon) == 3 and bwd <= 10 and max(bars.values()) <= 2, (bwd, bars)
+    assert rows[bwd_name][0]["CACHE"] == 1 and rows[bwd_name][1]["stack_bytes"] == 0, rows[bwd_name]
 
     saved = dict(ssm_triton.BWD)
     try:
@@ -148,7 +152,7 @@ def test_kernels_compile_for_hopper_without_a_gpu():
         ssm_triton.BWD.update(saved)
     assert launch["STAGE"] == 0 and unstaged["BAR.SYNC"] == 0, unstaged
     # the Gluon backward adds its gradients by atomic adds (BWD["gluon_atomics"]), relaxed: no fence around them
-    gbwd = rows["backward (Gluon) (CHUNK 2)"]
+    gbwd = rows[bwd_name]
     assert gbwd[0]["ATOMICS"] == ssm_triton.BWD["gluon_atomics"] == 2, gbwd[0]
     assert gbwd[1]["RED/ATOM (global atomics)"] > 0 and gbwd[1]["MEMBAR"] == 0, gbwd[1]
     for name, (launch, r) in rows.items():
@@ -202,6 +206,40 @@ def test_backward_launches_compile_for_hopper_at_short_sequences():
         nck = max(1, triton.cdiv(T, 2) - 1)
         r = skr.compile_kernel(ssm_triton.bwd_kernel(), {"T": T, "Dm": 5, "S": 3, "NCK": nck}, launch)
         assert r["registers"] > 0, (T, r)
+
+
+def test_training_chunk_is_the_cached_walks_where_it_applies(monkeypatch):
+    """The training forward stores a chunk start every BWD["gluon_cache"] steps (4) where the Gluon backward walks
+    cached: staged (fp32 inputs, T > 1) with that chunk dividing T and the staged window; elsewhere every CHUNK (2)
+    steps, and the backward's launch is uncached. The cached launch builds for sm_90 at T = 4, 8 and 12."""
+    import triton
+
+    from hclsm.kernels import ssm_gluon, ssm_triton
+
+    skr = _resources_tool()
+    monkeypatch.setitem(ssm_triton.BWD, "gluon", True)
+    monkeypatch.setitem(ssm_triton.BWD, "gluon_stage", 4)
+    monkeypatch.setitem(ssm_triton.BWD, "gluon_cache", 4)
+    monkeypatch.setattr(ssm_triton, "CHUNK", 2)
+    if not ssm_gluon.AVAILABLE:
+        assert ssm_triton.training_chunk(16) == 2
+        return
+    for T, fp32, chunk in ((16, True, 4), (8, True, 4), (4, True, 4), (6, True, 2), (17, True, 2), (1, True, 2),
+                           (16, False, 2)):
+        assert ssm_triton.training_chunk(T, fp32) == chunk, (T, fp32)
+        cache = ssm_triton.bwd_launch(5, 3, chunk, True, True, True, 1, 1, fp32, T)[1]["CACHE"]
+        assert cache == (chunk == 4), (T, fp32, cache)
+    for T in (4, 8, 12):
+        _, launch = ssm_triton.bwd_launch(5, 3, 4, True, True, True, 1, 1, True, T)
+        r = skr.compile_kernel(ssm_triton.bwd_kernel(), {"T": T, "Dm": 5, "S": 3, "NCK": max(1, triton.cdiv(T, 4) - 1)},
+                               launch)
+        assert launch["CACHE"] == 1 and r["registers"] > 0, (T, r)
+    monkeypatch.setitem(ssm_triton.BWD, "gluon_cache", 0)  # off: CHUNK everywhere, never cached
+    assert ssm_triton.training_chunk(16) == 2
+    assert ssm_triton.bwd_launch(5, 3, 2, True, True, True, 1, 1, True, 16)[1]["CACHE"] == 0
+    monkeypatch.setitem(ssm_triton.BWD, "gluon_cache", 4)
+    monkeypatch.setitem(ssm_triton.BWD, "gluon", False)  # ssm_triton's backward has no cached walk
+    assert ssm_triton.training_chunk(16) == 2
 
 
 def test_backward_writes_partials_in_deterministic_mode():

@@ -83,18 +83,21 @@ for dtype, tol, prefetch, chunk, launch, bwd in (
         (torch.float32, 1e-5, True, 2, {}, {"gluon": True, "gluon_atomics": 1, "gluon_block_d": 2, "tracks": 2}),
         (torch.float32, 1e-5, True, 4, {}, {"gluon": True, "gluon_atomics": 0, "gluon_block_d": 2, "tracks": 2}),
         (torch.bfloat16, 1e-2, True, 2, {}, {"gluon": True, "gluon_atomics": 0}),
-        # each chunk recomputed once into shared memory by its last step (BWD["gluon_cache"], on SHAPES_EVEN_T):
-        # CHUNK 4 and 2, windows of 4 and 8, with and without the second buffer, several tracks and blocks
-        (torch.float32, 1e-5, True, 4, {}, {"gluon": True, "gluon_cache": 1, "tracks": 2}),
-        (torch.float32, 1e-5, True, 2, {}, {"gluon": True, "gluon_cache": 1, "gluon_block_d": 2}),
-        (torch.float32, 1e-5, True, 2, {}, {"gluon": True, "gluon_cache": 1, "gluon_stage_db": 0, "tracks": 3}),
-        (torch.float32, 1e-5, True, 4, {}, {"gluon": True, "gluon_cache": 1, "gluon_stage": 8, "gluon_block_d": 2})):
+        # each chunk recomputed once into shared memory by its last step (BWD["gluon_cache"], the chunk it sets
+        # where it divides T, the default 4; the rows above: off), on SHAPES_EVEN_T: chunks of 4, 2 and 8, windows
+        # of 4 and 8, with and without the second buffer, several tracks and blocks (chunk 8 at T = 4 and 12: the
+        # row's CHUNK, uncached)
+        (torch.float32, 1e-5, True, 2, {}, {"gluon": True, "gluon_cache": 4, "tracks": 2}),
+        (torch.float32, 1e-5, True, 4, {}, {"gluon": True, "gluon_cache": 2, "gluon_block_d": 2}),
+        (torch.float32, 1e-5, True, 2, {}, {"gluon": True, "gluon_cache": 2, "gluon_stage_db": 0, "tracks": 3}),
+        (torch.float32, 1e-5, True, 2, {}, {"gluon": True, "gluon_cache": 4, "gluon_stage": 8, "gluon_block_d": 2}),
+        (torch.float32, 1e-5, True, 8, {}, {"gluon": True, "gluon_cache": 8, "gluon_stage": 8, "tracks": 2})):
     if GLUON == (True,) and not (launch.get("gluon_training") or bwd.get("gluon")):
         continue
     # this module's kernels unless a row names Gluon's (the forward without gradients too: T = 1 launches it)
     ssm_triton.FWD.update({**DEFAULTS[0], "gluon": launch.get("gluon_training", False), "gluon_training": False,
                            "prefetch": prefetch, "exp2": launch.get("exp2", False), **launch})
-    ssm_triton.BWD.update({**DEFAULTS[2], "gluon": False, **bwd})
+    ssm_triton.BWD.update({**DEFAULTS[2], "gluon": False, "gluon_cache": 0, **bwd})
     ssm_triton.CHUNK = chunk
     for k, (n, T, D, S) in enumerate(SHAPES_EVEN_T if bwd.get("gluon_cache") else SHAPES):
         g = torch.Generator().manual_seed(100 + k)
@@ -119,7 +122,8 @@ for dtype, tol, prefetch, chunk, launch, bwd in (
                                                                         strict=True)}
         for name, err in checks.items():
             if not err < tol:  # NaN (an unwritten, poisoned element) fails too
-                failures.append(f"{dtype} prefetch={prefetch} chunk={chunk} fwd {launch} bwd {bwd} {(n, T, D, S)} "
+                used = ssm_triton.training_chunk(T, dtype == torch.float32)  # the row's CHUNK or the cached walk's
+                failures.append(f"{dtype} prefetch={prefetch} chunk={used} fwd {launch} bwd {bwd} {(n, T, D, S)} "
                                 f"{name}: rel err {err}")
 ssm_triton.FWD.update(DEFAULTS[0])  # back to the defaults for the checks below
 ssm_triton.CHUNK = DEFAULTS[1]

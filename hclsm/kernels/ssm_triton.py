@@ -2,7 +2,8 @@
 
 Forward: one program per (track, BLOCK_D channels) holds h (BLOCK_D, S) in fp32 registers and walks
 T; it stores y, the last state, and the state at the start of every CHUNK steps but the first (T / CHUNK - 1
-states, never one per step; the first is h0 or zero). Backward: the same programs walk the chunks in reverse;
+states, never one per step; the first is h0 or zero; every 4 steps where the Gluon backward walks cached:
+`training_chunk`). Backward: the same programs walk the chunks in reverse;
 inside a chunk the states h_{t-1} are recomputed from the chunk's stored start (O(T * CHUNK) work, no per-step
 states in HBM). Gradients that sum over channels (dB, dC) or over tracks (dA, dD) are either written
 as per-program partials that PyTorch sums afterwards (BWD["partials"], the default: no two programs
@@ -52,6 +53,8 @@ FWD = {"gluon": True, "gluon_training": False, "gluon_block_d": None, "gluon_war
 # the first chunk's start (h0 or zero) is not stored (`_chunk_start` reads it): T / 2 - 1 states, 470 MB there;
 # on an H200 (2026-12-24, benchmarks/ssm_scan.py --profile, the two versions taking turns, twice) forward +
 # backward as one CUDA graph took 0.809 / 0.809 ms against 0.824 / 0.823 (the forward 0.183 against 0.192 ms).
+# Since session 44 the default Gluon backward walks chunks of 4 cached where it can (BWD["gluon_cache"] below,
+# `training_chunk`); CHUNK is the chunk everywhere else.
 CHUNK = 2
 # Backward launch options. block_d None: _blocks' choice, capped at 2048 // S channels: the backward holds about
 # seven (BLOCK_D, S) fp32 tiles (state, adjoint, recomputed state, decay, A, dA, products) where the forward holds
@@ -109,12 +112,18 @@ CHUNK = 2
 # 0.659 ms against 0.636, 40 B spilled; benchmarks/results/default_2026-12-24/session43/stage_h_as_timed.diff).
 # tracks 8 since session 43 (4 before): with the adds atomic, a program's tracks no longer size any partials; H100,
 # same day, two runs: 0.631 / 0.631 ms against 0.636 / 0.636, and as fast or faster at all four shapes; 1 track 0.764.
-# gluon_cache (session 43, not timed yet: no device time was left): the staged walk recomputes each chunk once, at its
-# last step, into shared memory, and the chunk's other steps read h_{t-1} back (T a multiple of CHUNK; sm_90 build at
-# (512,16,512,64): CHUNK 4 loop 2,988 instructions against 3,508 uncached, CHUNK 2 2,876 against 2,936 with half the
-# chunk-start loads, no spill; benchmarks/ssm_scan.py's cache_c4, cache_c2).
+# gluon_cache (session 43; 4, the default, since session 44): the chunk length c of the cached walk, or 0 (off). Where
+# the staged Gluon backward runs (fp32 inputs, T > 1) and c divides T and gluon_stage, the training forward stores a
+# chunk start every c steps, not CHUNK (`training_chunk`), and the backward recomputes each chunk once, at its last
+# step, into shared memory, the chunk's other steps reading h_{t-1} back ((c - 1) / c advances a step: 0.75 at c = 4,
+# where the uncached walk at CHUNK 4 makes 1.5). On an H100 (2026-12-24, benchmarks/ssm_scan.py --profile, two runs)
+# forward + backward as one CUDA graph took 0.578 / 0.578 ms at c = 4 against the uncached default's 0.631 / 0.631
+# (the training forward 0.155 ms against 0.216: 201 MB of chunk starts, not 470; the backward 0.389 against 0.378),
+# 0.651 / 0.652 at c = 2, and c = 4 was faster at all four shapes (--no-compile: 0.066 / 0.574 / 2.221 / 4.413 ms
+# against 0.071 / 0.629 / 2.487 / 5.164). Elsewhere (T not a multiple of c, bf16 inputs, ssm_triton's backward) the
+# chunk stays CHUNK, uncached.
 BWD = {"gluon": True, "gluon_block_d": None, "gluon_warps": 1, "gluon_ts": 8, "gluon_vec": None, "gluon_stage": 4,
-       "gluon_stage_db": 1, "gluon_atomics": 2, "gluon_cache": 0, "block_d": None, "num_warps": 2, "partials": True,
+       "gluon_stage_db": 1, "gluon_atomics": 2, "gluon_cache": 4, "block_d": None, "num_warps": 2, "partials": True,
        "exp2": True, "tracks": 8}
 POISON = False  # tests set this: outputs start as NaN, so any element a kernel fails to write shows up
 
@@ -393,10 +402,11 @@ class _TritonScan(torch.autograd.Function):
         check: ValueError if dt holds NaN or inf (tested inside the forward kernel)."""
         x, dt, A, B, C = (t.contiguous() for t in (x, dt, A, B, C))
         # the first chunk's start is h0 (or zero): not stored, the backward reads h0
-        y, hlast, hck = _forward(x, dt, A, B, C, D, h0, CHUNK, last, check)
+        chunk = training_chunk(x.shape[1], all(t.dtype == torch.float32 for t in (x, dt, B, C)))
+        y, hlast, hck = _forward(x, dt, A, B, C, D, h0, chunk, last, check)
         empty = torch.empty(0, device=x.device)
         ctx.save_for_backward(x, dt, A, B, C, D if D is not None else empty, h0 if h0 is not None else empty, hck)
-        ctx.has_d, ctx.has_h0, ctx.chunk = D is not None, h0 is not None, CHUNK
+        ctx.has_d, ctx.has_h0, ctx.chunk = D is not None, h0 is not None, chunk
         return y.to(x.dtype), hlast
 
     @staticmethod
@@ -405,6 +415,15 @@ class _TritonScan(torch.autograd.Function):
         D = D if ctx.has_d else None
         grads = _backward(x, dt, A, B, C, D, h0 if ctx.has_h0 else None, hck, dy, dhlast, ctx.chunk)
         return *grads, None, None
+
+
+def training_chunk(T: int, fp32_inputs: bool = True) -> int:
+    """The steps between the chunk starts the training forward stores for the backward: BWD["gluon_cache"] where
+    the backward walks cached (the staged Gluon backward, see bwd_launch, with that chunk dividing T and the staged
+    window), else CHUNK."""
+    c = BWD["gluon_cache"]
+    cached = (_gluon_backward() and c > 1 and fp32_inputs and T > 1 and T % c == 0 and BWD["gluon_stage"] % c == 0)
+    return c if cached else CHUNK
 
 
 def bwd_launch(Dm: int, S: int, chunk: int, has_d: bool, has_dhlast: bool, has_h0: bool, n: int = 1,
@@ -425,7 +444,7 @@ def bwd_launch(Dm: int, S: int, chunk: int, has_d: bool, has_dhlast: bool, has_h
         return bd, dict(HAS_D=has_d, HAS_DHLAST=has_dhlast, HAS_H0=has_h0, CHUNK=chunk,
                         TRACKS=bwd_tracks(n, triton.cdiv(Dm, bd), sms), STAGE=stage,
                         DB=BWD["gluon_stage_db"] if stage else 0, ATOMICS=0 if deterministic else BWD["gluon_atomics"],
-                        CACHE=BWD["gluon_cache"] if stage and chunk > 1 and T % chunk == 0 else 0, **tile)
+                        CACHE=int(bool(stage) and chunk == BWD["gluon_cache"] > 1 and T % chunk == 0), **tile)
     bd, bs = _blocks(Dm, S, tile=2048)
     bd = BWD["block_d"] or bd
     return bd, dict(HAS_D=has_d, HAS_DHLAST=has_dhlast, HAS_H0=has_h0, CHUNK=chunk,

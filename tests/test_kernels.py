@@ -242,6 +242,24 @@ def test_training_chunk_is_the_cached_walks_where_it_applies(monkeypatch):
     assert ssm_triton.training_chunk(16) == 2
 
 
+def test_dt_check_flag_is_zero_and_kept_per_thread():
+    """The forward's dt check raises a flag kept between calls (no fill kernel a call): one zero flag per device,
+    stream and thread, the same tensor on every call from one thread, another thread's its own. (That a failed check
+    zeroes it again: the interpreter check, a finite dt after a NaN.)"""
+    import threading
+
+    from hclsm.kernels import ssm_triton
+
+    cpu = torch.device("cpu")
+    mine = ssm_triton._dt_flag(cpu)
+    assert mine is ssm_triton._dt_flag(cpu) and mine.shape == (1,) and mine.item() == 0.0
+    other = []
+    t = threading.Thread(target=lambda: other.append(ssm_triton._dt_flag(cpu)))
+    t.start()
+    t.join()
+    assert other[0] is not mine and other[0].item() == 0.0
+
+
 def test_backward_writes_partials_in_deterministic_mode():
     """Atomic adds sum in whatever order the programs run; under torch.use_deterministic_algorithms(True) both
     backwards write per-program partials instead (summed in a fixed order); outside it the Gluon one adds all four

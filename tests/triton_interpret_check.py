@@ -170,6 +170,11 @@ for gluon, (where, value) in ((gluon, w) for gluon in GLUON for w in BAD_DT):
         except ValueError as e:
             if "NaN or inf" not in str(e):
                 failures.append(f"gluon={gluon} dt[{where}] = {value}, grad={grad}: wrong message {e}")
+        try:  # the flag the failed call raised is zero again: a finite dt passes the check
+            clean = xs[1].detach().nan_to_num(1.0, 1.0, 1.0)
+            selective_scan(xs[0], clean, *xs[2:])
+        except ValueError as e:
+            failures.append(f"gluon={gluon} a finite dt after dt[{where}] = {value}, grad={grad}: {e}")
         with torch.no_grad():
             y = selective_scan(*xs, check_finite=False)
         if torch.isfinite(y).all():

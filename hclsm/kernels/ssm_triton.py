@@ -21,6 +21,7 @@ Tested against the reference on CPU through Triton's interpreter (TRITON_INTERPR
 from __future__ import annotations
 
 import functools
+import threading
 
 import torch
 import triton
@@ -565,12 +566,27 @@ def _forward(x, dt, A, B, C, D, h0, chunk: int | None, last: bool = True, check:
     grid = (n, triton.cdiv(Dm, bd))
     Dc = D.contiguous() if D is not None else x
     h0c = h0.contiguous() if h0 is not None else x
-    bad = torch.zeros(1, device=x.device, dtype=torch.float32) if check else x
+    bad = _dt_flag(x.device) if check else x
     fwd_kernel(chunk)[grid](x, dt, A, B, C, Dc, h0c, y, hlast if last else x, hck if chunk else x, bad, T, Dm, S,
                             max(nck, 1), **launch)
     if check and bad.item() > 0:
+        bad.zero_()  # for the next call
         raise ValueError(DT_NOT_FINITE)
     return y, hlast, hck
+
+
+_DT_FLAGS: dict = {}
+
+
+def _dt_flag(device: torch.device) -> torch.Tensor:
+    """The dt check's flag (1,) for this device, stream and thread: zero, and kept between calls (the kernel only
+    raises it, and `_forward` zeroes it again after a call that did), so that a checked call launches no fill
+    kernel for it: at (128,16,256,32) the call's host time is most of its time."""
+    stream = torch.cuda.current_stream(device).stream_id if device.type == "cuda" else 0
+    key = (device, stream, threading.get_ident())
+    if key not in _DT_FLAGS:
+        _DT_FLAGS[key] = torch.zeros(1, device=device, dtype=torch.float32)
+    return _DT_FLAGS[key]
 
 
 def selective_scan_triton(x, dt, A, B, C, D=None, h0=None, return_last_state=False, check_finite=False):

@@ -99,12 +99,17 @@ BWD_VARIANTS = {"triton_bwd": {"gluon": False},  # ssm_triton's backward, the de
                 # the backward's inputs read from global memory at each step (the default until session 42)
                 # rather than staged in shared memory 4 steps at a time, the next window copied during this one
                 "unstaged": {"gluon_stage": 0}, "stage8": {"gluon_stage": 8},
+                # one staging buffer: each window copied in, then walked (the cached walk's sm_90 build: 8 barriers
+                # and a loop of 2,967 instructions against 10 and 2,988 with the second buffer); H100, session 44:
+                # 0.588-0.589 ms as one CUDA graph against the default's 0.577
+                "single_buffer": {"gluon_stage_db": 0},
                 "stage2": {"gluon_stage": 2},  # not timed yet (session 43: no device time left)
                 # per-program partials of dA, dD, dB, dC written and summed after the launch (the default until
                 # session 43: at (512,16,512,64) the dB, dC partials are 134 MB), or of dA, dD only, dB and dC added
                 # into their (tracks, T, S) buffers by relaxed atomic adds (the default adds all four)
                 "partials": {"gluon_atomics": 0}, "atomic_bc": {"gluon_atomics": 1},
-                # 4 tracks a backward program (the default until session 43), not 8
+                # 4 tracks a backward program (the default until session 43), not 8 (with the cached walk, H100,
+                # session 44: 0.582 ms against 0.577)
                 "tracks4": {"tracks": 4},
                 # each chunk recomputed once into shared memory by its last step (the default since session 44, at
                 # 4 steps a chunk: 201 MB of chunk starts at (512,16,512,64), not 470; 0.75 advances a step, not

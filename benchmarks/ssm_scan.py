@@ -103,7 +103,9 @@ BWD_VARIANTS = {"triton_bwd": {"gluon": False},  # ssm_triton's backward, the de
                 # and a loop of 2,967 instructions against 10 and 2,988 with the second buffer); H100, session 44:
                 # 0.588-0.589 ms as one CUDA graph against the default's 0.577
                 "single_buffer": {"gluon_stage_db": 0},
-                "stage2": {"gluon_stage": 2},  # not timed yet (session 43: no device time left)
+                # windows of 2 steps (uncached; H100, session 44: 0.626-0.627 ms as one CUDA graph against the
+                # uncached default's 0.631; with chunks of 4 cached a window must hold a chunk)
+                "stage2": {"gluon_stage": 2},
                 # per-program partials of dA, dD, dB, dC written and summed after the launch (the default until
                 # session 43: at (512,16,512,64) the dB, dC partials are 134 MB), or of dA, dD only, dB and dC added
                 # into their (tracks, T, S) buffers by relaxed atomic adds (the default adds all four)

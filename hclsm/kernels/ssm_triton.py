@@ -403,7 +403,7 @@ class _TritonScan(torch.autograd.Function):
         check: ValueError if dt holds NaN or inf (tested inside the forward kernel)."""
         x, dt, A, B, C = (t.contiguous() for t in (x, dt, A, B, C))
         # the first chunk's start is h0 (or zero): not stored, the backward reads h0
-        chunk = training_chunk(x.shape[1], all(t.dtype == torch.float32 for t in (x, dt, B, C)))
+        chunk = training_chunk(x.shape[1], _fp32(x, dt, B, C))
         y, hlast, hck = _forward(x, dt, A, B, C, D, h0, chunk, last, check)
         empty = torch.empty(0, device=x.device)
         ctx.save_for_backward(x, dt, A, B, C, D if D is not None else empty, h0 if h0 is not None else empty, hck)
@@ -416,6 +416,11 @@ class _TritonScan(torch.autograd.Function):
         D = D if ctx.has_d else None
         grads = _backward(x, dt, A, B, C, D, h0 if ctx.has_h0 else None, hck, dy, dhlast, ctx.chunk)
         return *grads, None, None
+
+
+def _fp32(*inputs: torch.Tensor) -> bool:
+    """Whether every one of the inputs is fp32: the staged backward copies x, dt, B, C only then (see bwd_launch)."""
+    return all(t.dtype == torch.float32 for t in inputs)
 
 
 def training_chunk(T: int, fp32_inputs: bool = True) -> int:
@@ -484,7 +489,7 @@ def _backward(x, dt, A, B, C, D, h0, hck, dy, dhlast, chunk: int):
     S = A.shape[1]
     f32 = dict(device=x.device, dtype=torch.float32)
     bd, launch = bwd_launch(Dm, S, chunk, D is not None, dhlast is not None, has_h0, n, _multiprocessors(x.device),
-                            all(t.dtype == torch.float32 for t in (x, dt, B, C)), T)
+                            _fp32(x, dt, B, C), T)
     k = launch["TRACKS"]
     grid = (n // k, triton.cdiv(Dm, bd))
     nblk = grid[1]

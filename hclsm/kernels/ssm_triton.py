@@ -428,8 +428,14 @@ def training_chunk(T: int, fp32_inputs: bool = True) -> int:
     the backward walks cached (the staged Gluon backward, see bwd_launch, with that chunk dividing T and the staged
     window), else CHUNK."""
     c = BWD["gluon_cache"]
-    cached = (_gluon_backward() and c > 1 and fp32_inputs and T > 1 and T % c == 0 and BWD["gluon_stage"] % c == 0)
+    cached = _gluon_backward() and c > 1 and T % c == 0 and _stage_steps(c, T, fp32_inputs)
     return c if cached else CHUNK
+
+
+def _stage_steps(chunk: int, T: int, fp32_inputs: bool) -> int:
+    """The steps the Gluon backward stages a window at (BWD["gluon_stage"]), or 0 where it walks unstaged: see
+    bwd_launch."""
+    return BWD["gluon_stage"] if fp32_inputs and T > 1 and BWD["gluon_stage"] % chunk == 0 else 0
 
 
 def bwd_launch(Dm: int, S: int, chunk: int, has_d: bool, has_dhlast: bool, has_h0: bool, n: int = 1,
@@ -446,7 +452,7 @@ def bwd_launch(Dm: int, S: int, chunk: int, has_d: bool, has_dhlast: bool, has_h
     deterministic = torch.are_deterministic_algorithms_enabled()
     if _gluon_backward():
         bd, tile = _gluon_launch(Dm, S, BWD, BWD["gluon_ts"])
-        stage = BWD["gluon_stage"] if fp32_inputs and T > 1 and BWD["gluon_stage"] % chunk == 0 else 0
+        stage = _stage_steps(chunk, T, fp32_inputs)
         return bd, dict(HAS_D=has_d, HAS_DHLAST=has_dhlast, HAS_H0=has_h0, CHUNK=chunk,
                         TRACKS=bwd_tracks(n, triton.cdiv(Dm, bd), sms), STAGE=stage,
                         DB=BWD["gluon_stage_db"] if stage else 0, ATOMICS=0 if deterministic else BWD["gluon_atomics"],

@@ -77,19 +77,20 @@ def inner_loop_body(sass: str) -> int:
 
 def compile_kernel(fn, sizes: dict[str, int], launch: dict, arch: int = 90) -> dict:
     """Compile the @triton.jit `fn` for sm_`arch` with constexprs + num_warps `launch`; sizes: its integer
-    arguments (their values decide the multiple-of-16 specialisation a launch would get). Every other
-    non-constexpr argument is a float32 pointer. -> registers, stack, conversions and SASS instruction counts."""
+    arguments (their values decide the multiple-of-16 specialisation a launch would get) and float ones (a Python
+    float: an fp32 scalar). Every other non-constexpr argument is a float32 pointer. -> registers, stack, conversions
+    and SASS instruction counts."""
     launch = dict(launch)
     warps = launch.pop("num_warps", 4)
     names = [p.name for p in fn.params if not p.is_constexpr]
     missing = [n for n in names if not n.endswith("_ptr") and n not in sizes]
     if missing:
         raise ValueError(f"{fn.__name__} takes integer arguments {missing}: give them in sizes")
-    sig = {n: "*fp32" if n.endswith("_ptr") else "i32" for n in names}
+    sig = {n: "*fp32" if n.endswith("_ptr") else "fp32" if isinstance(sizes[n], float) else "i32" for n in names}
     for n in names:  # a launch passes an integer argument equal to 1 as a constant (Triton's specialisation)
-        if not n.endswith("_ptr") and sizes[n] == 1:
+        if sig[n] == "i32" and sizes[n] == 1:
             sig[n], launch[n] = "constexpr", 1
-    div16 = [n for n in names if sig[n] != "constexpr" and (n.endswith("_ptr") or sizes[n] % 16 == 0)]
+    div16 = [n for n in names if sig[n] == "*fp32" or sig[n] == "i32" and sizes[n] % 16 == 0]
     attrs = {(fn.arg_names.index(n),): [["tt.divisibility", 16]] for n in div16}
     source = GluonASTSource if getattr(fn, "is_gluon", lambda: False)() else ASTSource  # ssm_gluon's kernels
     k = triton.compile(source(fn=fn, signature=sig, constexprs=launch, attrs=attrs),

@@ -8,6 +8,9 @@
 # path, pretrain, the evaluations, P1 and the dream envs need (session 32 ran gpu_ship.sh and planning.py with it).
 # Since session 42 the tree (48.2 MB) and .whl_p1 no longer fit together either: the kernel benchmarks carry
 # WHEELS=.whl_kern (gymnasium and farama_notifications from .whl_p1: all `import hclsm.kernels` needs).
+# Since session 45 .whl_p1's pygame is slimmed (`python3 scripts/slim_wheel.py .whl_p1/pygame-*.whl --drop
+# pygame/docs/ pygame/examples/ pygame/tests/`: 14.0 -> 7.9 MB, .whl_p1 12 MB), so the tree and .whl_p1 fit together
+# again and one call can run the kernel benchmarks and P1.
 # (once per call: a script started by another one of these scripts finds the packages installed)
 [ -n "${HCLSM_GPU_SETUP:-}" ] || python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
   --target /tmp/site "${WHEELS:-.whl_min}"/*.whl

@@ -1,5 +1,7 @@
 """hclsm.kernels.ssm_scan: the fast paths equal the sequential reference (float64), gradients included."""
 
+from pathlib import Path
+
 import pytest
 import torch
 
@@ -164,6 +166,39 @@ def test_kernels_compile_for_hopper_without_a_gpu():
             assert r["MUFU"] == per_thread, (name, r)
     with pytest.raises(Exception, match="four positive integers"):
         skr.shape_arg("512,16,512")
+
+
+@pytest.mark.skipif(tuple(int(v) for v in __import__("numpy").__version__.split(".")[:2]) >= (2, 5),
+                    reason="Triton 3.6's interpreter refuses numpy >= 2.5 (see the interpreter test above)")
+def test_scan_floor_kernel_matches_float64_and_builds_its_exps_as_asked(tmp_path):
+    """benchmarks/ssm_scan_floor.py (issue 6's arithmetic floor): under Triton's interpreter every variant's y
+    matches float64 arithmetic on the same values (the degree-5 polynomial exp2 as closely as MUFU's, < 1e-6; the
+    degree-4 one < 1e-5), and built for sm_90 the MUFU variant has one MUFU.EX2 per state element a thread holds, the
+    all-polynomial one none."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "ssm_scan_floor.py"
+    r = subprocess.run([sys.executable, str(script), "--shape", "2,3,64,64", "--block-d", "32", "--out", str(tmp_path)],
+                       env=dict(os.environ, TRITON_INTERPRET="1"), capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr[-3000:]
+    rows = json.loads((tmp_path / "ssm_scan_floor.json").read_text())["rows"]
+    assert len(rows) == 10
+    for row in rows:
+        assert row["max_rel_err"] < (1e-5 if row["degree"] == 4 else 1e-6), row
+    skr = _resources_tool()
+    import ssm_scan_floor
+
+    def build(modes):
+        return skr.compile_kernel(ssm_scan_floor._arith, {"T": 16, **{f"c{i}": 0.5 for i in range(6)}},
+                                  dict(D=512, S=64, BLOCK_D=64, M0=modes[0], M1=modes[1], M2=modes[2], M3=modes[3],
+                                       DEGREE=5, num_warps=4))
+
+    mufu, poly = build(ssm_scan_floor.VARIANTS["mufu"]), build(ssm_scan_floor.VARIANTS["poly_4of4"])
+    assert mufu["MUFU"] == 64 * 64 // 128 and poly["MUFU"] == 0, (mufu, poly)
+    assert mufu["stack_bytes"] == poly["stack_bytes"] == 0
 
 
 def test_forward_launches_compile_for_hopper_at_short_sequences():

@@ -130,7 +130,7 @@ class ModelAgent:
                  proposal_blocks: int | None = None, keep_plan: bool = False, stalled_ensemble: str | None = None,
                  success_blocks: int | None = None, goal_cost: str = "slots", goal_state_cost: dict | None = None,
                  search_one_fit: bool = False, verify_commit: bool = False, cuda_graph: bool | None = None,
-                 graph_plan: bool = False):
+                 graph_plan: bool = False, execute_steps: int | None = None):
         # P1: "slots" (GoalCost: the world model's imagined final state) or "state" (GoalStateCost: P1's distance
         # along the agent and block dynamics' paths, which needs both and the reader), and GoalStateCost's settings
         if goal_cost not in ("slots", "state"):
@@ -161,7 +161,8 @@ class ModelAgent:
                                  proposals=self._push_plans if push_primitives is not None else None,
                                  proposal_blocks=proposal_blocks, keep_plan=keep_plan, success_blocks=success_blocks,
                                  search_cost=self._one_fit if search_one_fit else None,
-                                 verify_commit=verify_commit, cuda_graph=cuda_graph, graph_plan=graph_plan)
+                                 verify_commit=verify_commit, cuda_graph=cuda_graph, graph_plan=graph_plan,
+                                 execute_steps=execute_steps)
         self.latencies = self.mpc.latencies
 
     def _make_cost(self, state):
@@ -389,6 +390,7 @@ def build_agent(args, device):
                       stalled_ensemble=args.stalled_ensemble,
                       goal_cost=goal_cost,
                       search_one_fit=args.search_one_fit, verify_commit=verify_commit(args),
+                      execute_steps=args.execute_steps,
                       cuda_graph=args.cuda_graph, graph_plan=args.graph_plan,
                       goal_state_cost={"success_margin": args.goal_margin, "agent_weight": args.goal_agent_weight,
                                        "ensemble": args.ensemble},
@@ -493,6 +495,11 @@ def push_depths(text: str) -> tuple[float, ...]:
 def push_commit(text: str) -> int:
     """--push-commit BLOCKS: a whole number >= 1."""
     return checked_number(text, lambda v: v >= 1, "a number of blocks >= 1, e.g. 3 (approach, standoff, push)", int)
+
+
+def env_steps(text: str) -> int:
+    """--execute-steps STEPS: a whole number >= 1."""
+    return checked_number(text, lambda v: v >= 1, "a number of env steps >= 1, e.g. 2", int)
 
 
 def verify_commit(args) -> bool:
@@ -626,6 +633,10 @@ def make_parser() -> argparse.ArgumentParser:
                         "coverage (p2) or P1's test (p1), execute up to this many of its blocks before replanning (WorldModelMPC "
                         f"success_blocks); default {SUCCESS_COMMIT_BLOCKS}, the whole plan at the CPU's horizon (5) and "
                         "the GPU's (8); 1: replan after one block, as before 2026-12-18")
+    p.add_argument("--execute-steps", type=env_steps, default=None, metavar="STEPS",
+                   help="hclsm agent: replan after at most STEPS env steps of a plan (its blocks stay --frameskip "
+                        "steps long), and with --verify-commit check a commitment every STEPS steps (WorldModelMPC "
+                        "execute_steps); default: whole blocks")
     p.add_argument("--verify-commit", action=argparse.BooleanOptionalAction, default=None,
                    help="hclsm agent with --success-commit: at each block of a commitment, score the rest of the plan "
                         "from the new frame and replan at once if it no longer passes (WorldModelMPC verify_commit); "

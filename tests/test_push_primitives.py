@@ -267,6 +267,57 @@ def test_verify_commit_replans_as_soon_as_the_rest_of_a_commitment_no_longer_pas
         WorldModelMPC(model, CEM(cfg), lambda s: ActionCost(target), verify_commit=True)
 
 
+def test_execute_steps_replans_within_a_block_and_checks_commitments_every_few_steps():
+    """execute_steps=3 with blocks of 2 steps: a plan predicted to fail runs its first block (2 steps; at most 3) and
+    the next warm start drops that block; a commitment runs whole, checked after every 3 steps on the steps it has
+    left (the 5 of its 8 that have not run), and the first check that fails replans at once with the 2 blocks it
+    began dropped. Fewer than 1 step is refused."""
+    from hclsm.planners import CEM, PlannerConfig
+    from hclsm.planners.mpc import WorldModelMPC
+    from tests.test_planning import _tiny
+
+    model = _tiny("cpu")
+    target = torch.tensor([0.6, -0.5])
+    obs = {"pixels": np.full((96, 96, 3), 255, np.uint8), "agent_pos": np.array([100.0, 200.0], np.float32)}
+    cfg = PlannerConfig(samples=8, iterations=1, elites=2, horizon=5, frameskip=2, seed=0)
+    shift, seen = [0.0], []
+
+    class Recorded(ActionCost):  # ActionCost + shift[0]; keeps the shape of every batch of actions it scores
+        def __call__(self, traj):
+            seen.append(tuple(traj.actions.shape))
+            return super().__call__(traj) + shift[0]
+
+    def agent():
+        return WorldModelMPC(model, CEM(cfg), lambda s: Recorded(target), relative_step_px=10.0,
+                             proposals=lambda cost: target.expand(1, 5, 2).clone(), success_blocks=4,
+                             verify_commit=True, execute_steps=3)
+
+    a = agent()  # not predicted to succeed: one block of 2 steps, then a replan
+    a.act(obs)
+    assert not a.committed and a.last_run == 1 and len(a.queue) == 1
+    a.act(obs)
+    a.act(obs)
+    assert len(a.latencies) == 2 and a.commit_checks == 0
+    for passes in (True, False):
+        shift[0] = -20.0
+        a = agent()
+        a.act(obs)
+        assert a.committed and len(a.queue) == 7
+        shift[0] = -20.0 if passes else 0.0
+        seen.clear()
+        shifted, warm = [], a.planner.warm_start
+        a.planner.warm_start = lambda blocks=1, s=shifted, w=warm: s.append(blocks) or w(blocks)
+        for _ in range(3):
+            a.act(obs)  # steps 2-4 of the commitment: the check comes before the 4th, after 3 steps ran
+        assert a.commit_checks == 1 and seen[0] == (1, 5, 2)
+        if passes:
+            assert a.commit_aborts == 0 and len(a.latencies) == 1 and len(a.queue) == 4
+        else:
+            assert a.commit_aborts == 1 and len(a.latencies) == 2 and not a.committed and shifted == [2]
+    with pytest.raises(ValueError, match="execute_steps"):
+        WorldModelMPC(model, CEM(cfg), lambda s: ActionCost(target), execute_steps=0)
+
+
 def test_keep_plan_goes_on_with_the_last_plan_unless_another_scores_lower():
     """keep_plan: the second replan also scores the first's plan shifted by the block executed (shift_blocks), so
     the push plan that won goes on when the new proposals are worse; without it, the new replan's best runs."""

@@ -39,7 +39,8 @@ class WorldModelMPC:
                  device: str | torch.device = "cpu", cuda_graph: bool | None = None, compile_step: bool = False,
                  relative_step_px: float | None = None, proposals: Callable | None = None,
                  proposal_blocks: int | None = None, keep_plan: bool = False, success_blocks: int | None = None,
-                 search_cost: Callable | None = None, verify_commit: bool = False, graph_plan: bool = False):
+                 search_cost: Callable | None = None, verify_commit: bool = False, graph_plan: bool = False,
+                 execute_steps: int | None = None):
         """cuda_graph: replay each cost evaluation (a planner iteration's rollout + cost, the proposals' scoring, a
         commitment check) as a CUDA graph (default: on a CUDA device; hclsm.planners.cuda_graph). graph_plan: with
         cuda_graph, replay each replan's whole search as one graph instead (cuda_graph.GraphedPlan: the same
@@ -75,7 +76,15 @@ class WorldModelMPC:
         (session 19's trace) pushed the T to 26-58 px of its goal, then walked the rest of the plan, to the
         agent's goal position, before the next replan. `commit_checks` / `commit_aborts` count them. P1's default
         (agents/plan_pusht.py): at 300 x 30 it solved 91 of 100 pairs against 79, at 16 x 3 78 against 77; in P2 121
-        of 150 seeds either way (CPU, README, session 21)."""
+        of 150 seeds either way (CPU, README, session 21). execute_steps: execute at most this many env steps of a
+        plan before the next replan (the plan keeps its blocks of frameskip steps; the next warm start drops the
+        block that began), and check a verify_commit commitment every this many steps, scoring the steps it has
+        left: in P1's misses a push's first block moved the T 15-20 px less than every fit predicted, and the plan
+        ran on (val20 24, 22; benchmarks/p1_pair_trace.py, session 45). None: whole blocks, checks at block
+        boundaries."""
+        if execute_steps is not None and execute_steps < 1:
+            raise ValueError(f"execute_steps must be >= 1 env step (or None for whole blocks), got {execute_steps}")
+        self.execute_steps = execute_steps
         if relative_step_px is not None and not relative_step_px > 0:
             raise ValueError(f"relative_step_px must be > 0 px (or None for absolute targets), got {relative_step_px}")
         if proposal_blocks is not None and proposal_blocks < 1:
@@ -115,6 +124,7 @@ class WorldModelMPC:
         self.last_run = self.execute_blocks  # blocks of the last plan executed
         self.committed = False  # the queue holds a success_blocks commitment (verify_commit checks it)
         self.commit_checks = self.commit_aborts = 0
+        self.queued = 0  # steps the last replan queued (execute_steps: the steps of it run so far = queued - queue)
 
     def _state(self):
         f = torch.from_numpy(np.stack(self.frames)).permute(0, 3, 1, 2)[None].to(self.device)
@@ -185,8 +195,14 @@ class WorldModelMPC:
         self._read_agent(obs)
         state = self._state()
         cost = self.make_cost(state)
-        done = self.last_run - len(self.queue) // self.planner.cfg.frameskip
-        c = float(self._scores(shift_blocks(self.last_plan, done)[None], cost, state)[0])
+        fs = self.planner.cfg.frameskip
+        if self.execute_steps is None:  # at a block boundary: the plan's blocks from the next one on
+            done = self.last_run - len(self.queue) // fs
+            c = float(self._scores(shift_blocks(self.last_plan, done)[None], cost, state)[0])
+        else:  # anywhere in a block: the steps queued that have not run, the part block first
+            done = -(-(self.queued - len(self.queue)) // fs)  # blocks begun
+            rest = torch.as_tensor(np.stack(self.queue), dtype=torch.float32, device=self.device)[None]
+            c = float(self._evaluate(self._rows(state, 1, cost), cost, rest)[0])
         self.commit_checks += 1
         self.check_latencies.append(time.perf_counter() - t0)
         if c < SUCCESS_COST:
@@ -204,7 +220,8 @@ class WorldModelMPC:
         if obs.get("agent_pos") is not None:
             self.agent_px.append(np.asarray(obs["agent_pos"], dtype=np.float64))
         fs = self.planner.cfg.frameskip
-        if (self.verify_commit and self.committed and self.queue and len(self.queue) % fs == 0
+        every = fs if self.execute_steps is None else self.execute_steps
+        if (self.verify_commit and self.committed and self.queue and (self.queued - len(self.queue)) % every == 0
                 and not self._commitment_holds(obs)):
             self.queue = []
         if not self.queue:
@@ -244,7 +261,11 @@ class WorldModelMPC:
             run = min(run, blocks.shape[0])  # success_blocks may ask for more blocks than the plan has
             self.last_run = run  # the next replan's warm start shifts CEM's mean by the blocks executed
             steps = blocks[:run].repeat_interleave(fs, 0)
+            if self.execute_steps is not None and not self.committed:
+                steps = steps[: self.execute_steps]
+                self.last_run = min(run, -(-self.execute_steps // fs))  # the blocks begun: the warm start drops them
             self.queue = list(steps.cpu().numpy())
+            self.queued = len(self.queue)
         a_norm = self.queue.pop(0)
         self.actions.append(a_norm)
         return self.model.normalizer.unnormalize(a_norm.astype(np.float64)).clip(0.0, 512.0).astype(np.float32)

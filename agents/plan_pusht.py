@@ -92,6 +92,12 @@ STALL_PX, STALL_REPLANS = 2.0, 4
 SUCCESS_COMMIT_BLOCKS = 8
 
 
+# P1: env steps of a plan to execute before replanning, and between a commitment's checks (--execute-steps). In P1's
+# misses a push's first block moved the T 15-20 px less than every block-dynamics fit predicted, and the plan ran on
+# (benchmarks/p1_pair_trace.py, session 45). At the protocol's 300 x 30, planner seeds 0-4, 100 pairs each: 94, 93,
+# 91, 90, 88 (456/500) against whole blocks' 92, 85, 88, 88, 90 (443/500); 24 pairs won and 11 lost, sign test
+# p = 0.04 (the H100 machine's CPU and this one, which give the same results pair for pair; README, session 45)
+P1_EXECUTE_STEPS = 3
 # P1's state cost: the agent's share of the distance outside the success test (--goal-agent-weight). P1's 50 val20
 # pairs, CEM 16 x 3, horizon 5, CPU (2026-12-18, README, session 18): 30/50 at 1 (32 at 64 x 3), 35 at 0.3, 39 and 35
 # (planner seeds 0 and 1) at 0.1, 36 at 0
@@ -390,7 +396,7 @@ def build_agent(args, device):
                       stalled_ensemble=args.stalled_ensemble,
                       goal_cost=goal_cost,
                       search_one_fit=args.search_one_fit, verify_commit=verify_commit(args),
-                      execute_steps=args.execute_steps,
+                      execute_steps=execute_steps(args),
                       cuda_graph=args.cuda_graph, graph_plan=args.graph_plan,
                       goal_state_cost={"success_margin": args.goal_margin, "agent_weight": args.goal_agent_weight,
                                        "ensemble": args.ensemble},
@@ -497,9 +503,19 @@ def push_commit(text: str) -> int:
     return checked_number(text, lambda v: v >= 1, "a number of blocks >= 1, e.g. 3 (approach, standoff, push)", int)
 
 
-def env_steps(text: str) -> int:
-    """--execute-steps STEPS: a whole number >= 1."""
-    return checked_number(text, lambda v: v >= 1, "a number of env steps >= 1, e.g. 2", int)
+def env_steps(text: str) -> int | str:
+    """--execute-steps STEPS: a whole number >= 1, or "blocks"."""
+    if text.strip().lower() == "blocks":
+        return "blocks"
+    return checked_number(text, lambda v: v >= 1, "a number of env steps >= 1 (e.g. 3) or 'blocks'", int)
+
+
+def execute_steps(args) -> int | None:
+    """--execute-steps as given ("blocks": None, whole blocks), else P1's default (P1_EXECUTE_STEPS) or P2's (whole
+    blocks)."""
+    if args.execute_steps is None:
+        return P1_EXECUTE_STEPS if args.protocol == "p1" else None
+    return None if args.execute_steps == "blocks" else args.execute_steps
 
 
 def verify_commit(args) -> bool:
@@ -636,7 +652,9 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--execute-steps", type=env_steps, default=None, metavar="STEPS",
                    help="hclsm agent: replan after at most STEPS env steps of a plan (its blocks stay --frameskip "
                         "steps long), and with --verify-commit check a commitment every STEPS steps (WorldModelMPC "
-                        "execute_steps); default: whole blocks")
+                        f"execute_steps); 'blocks': whole blocks. Default: {P1_EXECUTE_STEPS} in p1 (at 300 x 30, "
+                        "planner seeds 0-4: 456 of 500 pairs against 443 with whole blocks; README, session 45), "
+                        "whole blocks in p2")
     p.add_argument("--verify-commit", action=argparse.BooleanOptionalAction, default=None,
                    help="hclsm agent with --success-commit: at each block of a commitment, score the rest of the plan "
                         "from the new frame and replan at once if it no longer passes (WorldModelMPC verify_commit); "
@@ -804,6 +822,7 @@ def main(argv=None) -> dict:
             "angle_weight": args.angle_weight if args.agent == "hclsm" and args.protocol == "p2" else None,
             "search_one_fit": args.search_one_fit if args.agent == "hclsm" else None,
             "verify_commit": verify_commit(args) if args.agent == "hclsm" else None,
+            "execute_steps": execute_steps(args) if args.agent == "hclsm" else None,
             "wall_s": time.perf_counter() - t_start,
             "date": time.strftime("%Y-%m-%d")}
         (out / "results.json").write_text(json.dumps(

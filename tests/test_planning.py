@@ -915,6 +915,7 @@ def test_p1_pair_trace_rows_are_the_true_errors_every_block(tiny_dataset, dream_
     import json
     import math
 
+    from agents import plan_pusht
     from benchmarks.p1_exported_pairs import export, load_pairs
     from benchmarks.p1_pair_trace import goal_errors, main, pose_errors
     from hclsm.envs import pusht_sim
@@ -933,9 +934,10 @@ def test_p1_pair_trace_rows_are_the_true_errors_every_block(tiny_dataset, dream_
     assert [r[0] for r in rows] == list(range(0, out[1]["steps"], 5))
     assert json.loads((tmp_path / "t.json").read_text())["1"]["steps"] == out[1]["steps"]
     # the block pose each replan started from (the shipped reader's, here on the tiny model's agent), against the
-    # simulator's: one row per cost made, at block boundaries; and the goal image's reading
+    # simulator's: one row per cost made, every P1_EXECUTE_STEPS env steps (P1's replans); and the goal image's reading
     readings = out[1]["readings"]
-    assert readings and all(r[0] % 5 == 0 and r[1] >= 0 and 0 <= r[2] <= 180 for r in readings), readings
+    every = plan_pusht.P1_EXECUTE_STEPS
+    assert readings and all(r[0] % every == 0 and r[1] >= 0 and 0 <= r[2] <= 180 for r in readings), readings
     assert len(out[1]["goal_reading"]) == 2
     assert pose_errors([0.0, 0.0, math.pi - 0.1], [3.0, 4.0, -math.pi + 0.1]) == pytest.approx((5.0, math.degrees(0.2)))
     with pytest.raises(SystemExit, match="pairs 0-1"):

@@ -93,7 +93,7 @@ SUCCESS_COMMIT_BLOCKS = 8
 
 
 # P1: env steps of a plan to execute before replanning, and between a commitment's checks (--execute-steps). In P1's
-# misses a push's first block moved the T 15-20 px less than every block-dynamics fit predicted, and the plan ran on
+# misses a push's first block left the T 14-17 px from where every block-dynamics fit put it, and the plan ran on
 # (benchmarks/p1_pair_trace.py, session 45). At the protocol's 300 x 30, planner seeds 0-4, 100 pairs each: 94, 93,
 # 91, 90, 88 (456/500) against whole blocks' 92, 85, 88, 88, 90 (443/500); 24 pairs won and 11 lost, sign test
 # p = 0.04 (the H100 machine's CPU and this one, which give the same results pair for pair; README, session 45)

@@ -2,11 +2,11 @@
 
 `WorldModelMPC` keeps the last few real frames + actions, re-encodes them with
 `model.observe` at each replan, and plans with CEM/MPPI on `model.imagine`; it executes
-`execute_blocks` blocks of the plan (frameskip env steps each) before replanning. A cost whose
-`reads_imagination` is False (P2's TaskCost with agent and block dynamics) gets the planned actions
-alone (`PlannedActions`), and the world model imagines nothing for it. With `proposals` (push plans,
-hclsm.planners.push_primitives) the plan executed is the best of CEM's and the proposed ones under the same cost,
-and with `search_cost` CEM's own iterations may score with a cheaper one.
+`execute_blocks` blocks of the plan (frameskip env steps each), or at most `execute_steps` env steps,
+before replanning. A cost whose `reads_imagination` is False (P2's TaskCost with agent and block
+dynamics) gets the planned actions alone (`PlannedActions`), and the world model imagines nothing for it.
+With `proposals` (push plans, hclsm.planners.push_primitives) the plan executed is the best of CEM's and the
+proposed ones under the same cost, and with `search_cost` CEM's own iterations may score with a cheaper one.
 """
 
 from __future__ import annotations
@@ -79,7 +79,7 @@ class WorldModelMPC:
         of 150 seeds either way (CPU, README, session 21). execute_steps: execute at most this many env steps of a
         plan before the next replan (the plan keeps its blocks of frameskip steps; the next warm start drops the
         block that began), and check a verify_commit commitment every this many steps, scoring the steps it has
-        left: in P1's misses a push's first block moved the T 15-20 px less than every fit predicted, and the plan
+        left: in P1's misses a push's first block left the T 14-17 px from where every fit put it, and the plan
         ran on (val20 24, 22; benchmarks/p1_pair_trace.py, session 45). None: whole blocks, checks at block
         boundaries."""
         if execute_steps is not None and execute_steps < 1:

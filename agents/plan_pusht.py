@@ -94,10 +94,11 @@ SUCCESS_COMMIT_BLOCKS = 8
 
 # P1: env steps of a plan to execute before replanning, and between a commitment's checks (--execute-steps). In P1's
 # misses a push's first block left the T 14-17 px from where every block-dynamics fit put it, and the plan ran on
-# (benchmarks/p1_pair_trace.py, session 45). At the protocol's 300 x 30, planner seeds 0-4, 100 pairs each: 94, 93,
-# 91, 90, 88 (456/500) against whole blocks' 92, 85, 88, 88, 90 (443/500); 24 pairs won and 11 lost, sign test
-# p = 0.04 (the H100 machine's CPU and this one, which give the same results pair for pair; README, session 45)
-P1_EXECUTE_STEPS = 3
+# (benchmarks/p1_pair_trace.py, session 45). At the protocol's 300 x 30, planner seeds 0-4, 100 pairs each: with 2,
+# 94, 90, 95, 91, 92 (462/500); with 3, 94, 93, 91, 90, 88 (456/500); whole blocks 92, 85, 88, 88, 90 (443/500).
+# 2 against whole blocks: 28 pairs won and 9 lost, sign test p = 0.003; against 3: 16 won, 10 lost (the H100
+# machine's CPU and this one, which give the same results pair for pair; README, session 45)
+P1_EXECUTE_STEPS = 2
 # P1's state cost: the agent's share of the distance outside the success test (--goal-agent-weight). P1's 50 val20
 # pairs, CEM 16 x 3, horizon 5, CPU (2026-12-18, README, session 18): 30/50 at 1 (32 at 64 x 3), 35 at 0.3, 39 and 35
 # (planner seeds 0 and 1) at 0.1, 36 at 0
@@ -653,7 +654,7 @@ def make_parser() -> argparse.ArgumentParser:
                    help="hclsm agent: replan after at most STEPS env steps of a plan (its blocks stay --frameskip "
                         "steps long), and with --verify-commit check a commitment every STEPS steps (WorldModelMPC "
                         f"execute_steps); 'blocks': whole blocks. Default: {P1_EXECUTE_STEPS} in p1 (at 300 x 30, "
-                        "planner seeds 0-4: 456 of 500 pairs against 443 with whole blocks; README, session 45), "
+                        "planner seeds 0-4: 462 of 500 pairs, 456 with 3, 443 with whole blocks; README, session 45), "
                         "whole blocks in p2")
     p.add_argument("--verify-commit", action=argparse.BooleanOptionalAction, default=None,
                    help="hclsm agent with --success-commit: at each block of a commitment, score the rest of the plan "

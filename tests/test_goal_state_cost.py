@@ -224,9 +224,9 @@ def test_p1_state_cost_options_build_its_agent_and_bad_values_are_refused(dream_
     assert default.goal_cost == "state" and default.goal_state_cost["agent_weight"] == plan_pusht.GOAL_AGENT_WEIGHT
     assert isinstance(default.block_dynamics, tuple) and default.push_primitives is not None
     assert default.mpc.verify_commit and not agent("--no-verify-commit").mpc.verify_commit  # P1's default: on
-    assert default.mpc.execute_steps == plan_pusht.P1_EXECUTE_STEPS == 3  # P1 replans every 3 env steps
+    assert default.mpc.execute_steps == plan_pusht.P1_EXECUTE_STEPS == 2  # P1 replans every 2 env steps
     assert agent("--execute-steps", "blocks").mpc.execute_steps is None
-    assert agent("--execute-steps", "2").mpc.execute_steps == 2
+    assert agent("--execute-steps", "3").mpc.execute_steps == 3
     slots = agent("--goal-cost", "slots")
     assert slots.goal_cost == "slots" and slots.push_primitives is None and not isinstance(slots.block_dynamics, tuple)
     assert agent("--reader", "none").goal_cost == "slots"  # the default falls back where its parts are off

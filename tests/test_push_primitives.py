@@ -377,7 +377,7 @@ def test_p2_agent_options_reach_the_agent_and_bad_values_are_refused(dream_check
          "--keep-plan"]), torch.device("cpu"))[0]
     assert old.mpc.success_blocks == 1 and not old.push_primitives.detour and old.mpc.keep_plan
     assert not default.mpc.verify_commit  # P2's default; P1's is on (test_goal_state_cost.py)
-    assert default.mpc.execute_steps is None  # P2 replans after whole blocks; P1 every 3 steps
+    assert default.mpc.execute_steps is None  # P2 replans after whole blocks; P1 every 2 steps
     verified = plan_pusht.build_agent(plan_pusht.make_parser().parse_args(
         ["--checkpoint", str(dream_checkpoint), "--device", "cpu", "--verify-commit"]), torch.device("cpu"))[0]
     assert verified.mpc.verify_commit and set(verified.episode_extra()) == {

@@ -69,7 +69,9 @@ def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--pairs", required=True, help="the .npz of `benchmarks/p1_exported_pairs.py export`")
     p.add_argument("--indices", default="1,2,10", help="comma-separated pair indices (default 1,2,10)")
-    p.add_argument("--steps", type=int, default=15, help="env steps per pair (default 15: 3 replans at most)")
+    p.add_argument("--steps", type=int, default=15,
+                   help="env steps per pair (default 15: 3 replans at most with whole blocks, 8 at P1's default of a "
+                        "replan every 2 steps)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     p.add_argument("--warmup", type=int, default=10,
                    help="untimed env steps of the first pair before the timed ones (default 10; 0: none)")

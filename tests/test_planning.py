@@ -955,7 +955,7 @@ def test_p1_replan_latency_times_each_replan_of_the_pairs_it_plays(tiny_dataset,
     out = tmp_path / "lat.json"
     res = main(["--pairs", str(npz), "--indices", "0,2", "--steps", "6", "--out", str(out), "--",
                 "--checkpoint", str(dream_checkpoint), "--device", "cpu", "--samples", "4", "--iterations", "1",
-                "--elites", "2", "--success-commit", "1", "--no-aoti-dynamics"])
+                "--elites", "2", "--success-commit", "1", "--no-aoti-dynamics", "--execute-steps", "blocks"])
     assert res["replans"] == 2 * 2  # 6 steps of 5-step blocks: a replan at steps 0 and 5, per pair
     assert 0 < res["mean_s"] <= res["p95_s"] and json.loads(out.read_text())["replans"] == 4
     with pytest.raises(SystemExit, match="no such file"):

@@ -158,16 +158,23 @@ def shape_arg(text: str) -> tuple[int, int, int, int]:
     return n, T, D, S
 
 
-def issue_floor_ms(modes, degree: int, block_d: int, warps: int, shape) -> tuple[int, float]:
-    """(instructions in the loop over T of `_arith`'s sm_90 build, the time 132 multiprocessors at 1.98 GHz need to
-    issue them at one warp instruction a clock per scheduler): the variant's floor from its code, stalls not counted
-    (benchmarks/ssm_kernel_resources.py)."""
-    from ssm_kernel_resources import compile_kernel, issue_floor_us
+def build(modes, degree: int, block_d: int, warps: int, shape) -> dict:
+    """`_arith`'s sm_90 build for a variant at shape (no GPU needed): benchmarks/ssm_kernel_resources.py's row of
+    registers, stack, SASS counts and loop size."""
+    from ssm_kernel_resources import compile_kernel
 
     n, T, D, S = shape
-    row = compile_kernel(_arith, {"T": T, **{f"c{i}": 0.5 for i in range(6)}},
-                         dict(D=D, S=S, BLOCK_D=block_d, M0=modes[0], M1=modes[1], M2=modes[2], M3=modes[3],
-                              DEGREE=degree, num_warps=warps))
+    return compile_kernel(_arith, {"T": T, **{f"c{i}": 0.5 for i in range(6)}},
+                          dict(D=D, S=S, BLOCK_D=block_d, M0=modes[0], M1=modes[1], M2=modes[2], M3=modes[3],
+                               DEGREE=degree, num_warps=warps))
+
+
+def issue_floor_ms(modes, degree: int, block_d: int, warps: int, shape) -> tuple[int, float]:
+    """(instructions in the loop over T of the variant's sm_90 build, the time 132 multiprocessors at 1.98 GHz need
+    to issue them at one warp instruction a clock per scheduler): its floor from its code, stalls not counted."""
+    from ssm_kernel_resources import issue_floor_us
+
+    row = build(modes, degree, block_d, warps, shape)
     return row["loop_body"], issue_floor_us(row | {"block_d": block_d}, shape, 132, 1.98, {}) / 1e3
 
 

@@ -188,15 +188,11 @@ def test_scan_floor_kernel_matches_float64_and_builds_its_exps_as_asked(tmp_path
     assert len(rows) == 10
     for row in rows:
         assert row["max_rel_err"] < (1e-5 if row["degree"] == 4 else 1e-6), row
-    skr = _resources_tool()
+    _resources_tool()  # puts benchmarks/ on the path
     import ssm_scan_floor
 
-    def build(modes):
-        return skr.compile_kernel(ssm_scan_floor._arith, {"T": 16, **{f"c{i}": 0.5 for i in range(6)}},
-                                  dict(D=512, S=64, BLOCK_D=64, M0=modes[0], M1=modes[1], M2=modes[2], M3=modes[3],
-                                       DEGREE=5, num_warps=4))
-
-    mufu, poly = build(ssm_scan_floor.VARIANTS["mufu"]), build(ssm_scan_floor.VARIANTS["poly_4of4"])
+    mufu, poly = (ssm_scan_floor.build(ssm_scan_floor.VARIANTS[v], 5, 64, 4, (512, 16, 512, 64))
+                  for v in ("mufu", "poly_4of4"))
     assert mufu["MUFU"] == 64 * 64 // 128 and poly["MUFU"] == 0, (mufu, poly)
     assert mufu["stack_bytes"] == poly["stack_bytes"] == 0
 

@@ -428,8 +428,13 @@ def training_chunk(T: int, fp32_inputs: bool = True) -> int:
     the backward walks cached (the staged Gluon backward, see bwd_launch, with that chunk dividing T and the staged
     window), else CHUNK."""
     c = BWD["gluon_cache"]
-    cached = _gluon_backward() and c > 1 and T % c == 0 and _stage_steps(c, T, fp32_inputs)
-    return c if cached else CHUNK
+    return c if _cached_walk(c, T, fp32_inputs) else CHUNK
+
+
+def _cached_walk(chunk: int, T: int, fp32_inputs: bool) -> bool:
+    """Whether the Gluon backward can walk chunks of `chunk` steps cached: it stages its windows (`_stage_steps`), and
+    the chunk is longer than one step and divides T. training_chunk and bwd_launch (its CACHE) both ask this."""
+    return bool(_gluon_backward() and chunk > 1 and T % chunk == 0 and _stage_steps(chunk, T, fp32_inputs))
 
 
 def _stage_steps(chunk: int, T: int, fp32_inputs: bool) -> int:
@@ -456,7 +461,7 @@ def bwd_launch(Dm: int, S: int, chunk: int, has_d: bool, has_dhlast: bool, has_h
         return bd, dict(HAS_D=has_d, HAS_DHLAST=has_dhlast, HAS_H0=has_h0, CHUNK=chunk,
                         TRACKS=bwd_tracks(n, triton.cdiv(Dm, bd), sms), STAGE=stage,
                         DB=BWD["gluon_stage_db"] if stage else 0, ATOMICS=0 if deterministic else BWD["gluon_atomics"],
-                        CACHE=int(bool(stage) and chunk == BWD["gluon_cache"] > 1 and T % chunk == 0), **tile)
+                        CACHE=int(chunk == BWD["gluon_cache"] and _cached_walk(chunk, T, fp32_inputs)), **tile)
     bd, bs = _blocks(Dm, S, tile=2048)
     bd = BWD["block_d"] or bd
     return bd, dict(HAS_D=has_d, HAS_DHLAST=has_dhlast, HAS_H0=has_h0, CHUNK=chunk,

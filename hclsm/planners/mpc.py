@@ -155,8 +155,11 @@ class WorldModelMPC:
     def _scores(self, cand: torch.Tensor, cost, state) -> torch.Tensor:
         """(C, H, 2) absolute normalised block targets -> (C,) `cost` of each, in one batch: on the world model's
         imagination from `state`, or on the planned actions alone where the cost reads no imagination."""
-        actions = cand.repeat_interleave(self.planner.cfg.frameskip, 1)
-        return self._evaluate(self._rows(state, cand.shape[0], cost), cost, actions)
+        return self._step_scores(cand.repeat_interleave(self.planner.cfg.frameskip, 1), cost, state)
+
+    def _step_scores(self, actions: torch.Tensor, cost, state) -> torch.Tensor:
+        """(C, L, 2) absolute normalised targets, one per env step -> (C,) `cost` of each, as `_scores`."""
+        return self._evaluate(self._rows(state, actions.shape[0], cost), cost, actions)
 
     def _rows(self, state, n: int, cost):
         """`state` repeated to n rows for the world model's rollout, its history padded to the model's window where
@@ -202,7 +205,7 @@ class WorldModelMPC:
         else:  # anywhere in a block: the steps queued that have not run, the part block first
             done = -(-(self.queued - len(self.queue)) // fs)  # blocks begun
             rest = torch.as_tensor(np.stack(self.queue), dtype=torch.float32, device=self.device)[None]
-            c = float(self._evaluate(self._rows(state, 1, cost), cost, rest)[0])
+            c = float(self._step_scores(rest, cost, state)[0])
         self.commit_checks += 1
         self.check_latencies.append(time.perf_counter() - t0)
         if c < SUCCESS_COST:

@@ -99,6 +99,12 @@ SUCCESS_COMMIT_BLOCKS = 8
 # 2 against whole blocks: 28 pairs won and 9 lost, sign test p = 0.003; against 3: 16 won, 10 lost (the H100
 # machine's CPU and this one, which give the same results pair for pair; README, session 45)
 P1_EXECUTE_STEPS = 2
+# P1's state cost scores only the env steps left in the 50-step budget (--budget-cost; GoalStateCost.steps_left). In
+# P1's misses the plan near the end still counted a success due after the budget (benchmarks/p1_pair_trace.py, val20
+# 24: the T 23 px off at step 40 and the agent 148 px away). At 300 x 30 with a replan every 2 steps, planner seeds
+# 0-4, 100 pairs each: 97, 91, 96, 95, 95 (474/500) against 94, 90, 95, 91, 92 (462/500) without; 14 pairs won and 2
+# lost, sign test p = 0.004; pairs solved within 25 steps play exactly as before (README, session 46)
+P1_BUDGET_COST = True
 # P1's state cost: the agent's share of the distance outside the success test (--goal-agent-weight). P1's 50 val20
 # pairs, CEM 16 x 3, horizon 5, CPU (2026-12-18, README, session 18): 30/50 at 1 (32 at 64 x 3), 35 at 0.3, 39 and 35
 # (planner seeds 0 and 1) at 0.1, 36 at 0
@@ -137,7 +143,7 @@ class ModelAgent:
                  proposal_blocks: int | None = None, keep_plan: bool = False, stalled_ensemble: str | None = None,
                  success_blocks: int | None = None, goal_cost: str = "slots", goal_state_cost: dict | None = None,
                  search_one_fit: bool = False, verify_commit: bool = False, cuda_graph: bool | None = None,
-                 graph_plan: bool = False, execute_steps: int | None = None):
+                 graph_plan: bool = False, execute_steps: int | None = None, budget: int | None = None):
         # P1: "slots" (GoalCost: the world model's imagined final state) or "state" (GoalStateCost: P1's distance
         # along the agent and block dynamics' paths, which needs both and the reader), and GoalStateCost's settings
         if goal_cost not in ("slots", "state"):
@@ -171,14 +177,18 @@ class ModelAgent:
                                  verify_commit=verify_commit, cuda_graph=cuda_graph, graph_plan=graph_plan,
                                  execute_steps=execute_steps)
         self.latencies = self.mpc.latencies
+        # P1's state cost: the episode's budget of env steps (protocols.P1_BUDGET), so that plans score only the
+        # steps it has left (GoalStateCost.steps_left); None: every planned step counts
+        self.budget, self.steps = budget, 0
 
     def _make_cost(self, state):
         offsets = self._offsets(state)
         if self.protocol == "p2":
             cost = TaskCost(self.model, **offsets, **self.task_cost | self._ensemble(offsets["block_now"]))
         elif self.goal_cost == "state" and offsets["block_path"] is not None:
+            left = None if self.budget is None else torch.tensor(self.budget - self.steps, device=self.device)
             cost = GoalStateCost(self.model, self.goal_agent_px, self.goal_cost_args["goal_pose"], offsets["agent_path"],
-                                 offsets["block_path"], offsets["block_now"], **self.goal_state_cost)
+                                 offsets["block_path"], offsets["block_now"], **self.goal_state_cost, steps_left=left)
         else:  # (the state cost before the first observed agent position too: no agent path to roll yet)
             cost = GoalCost(self.model, **self.goal_cost_args, **self.goal_weights, **offsets)
         if self.fine_step is not None and self.relative_step_px is not None and cost.block_now is not None:
@@ -266,6 +276,7 @@ class ModelAgent:
     @torch.no_grad()
     def reset(self, goal_image=None, episode: int | None = None, **_):
         self.mpc.reset(episode)
+        self.steps = 0
         self.readings.clear()
         self.latencies = self.mpc.latencies
         if goal_image is not None:
@@ -279,7 +290,9 @@ class ModelAgent:
             self.goal_agent_px = self.model.normalizer.unnormalize(agent.double()).float()
 
     def act(self, obs, env):
-        return self.mpc.act(obs)
+        action = self.mpc.act(obs)
+        self.steps += 1
+        return action
 
     def episode_extra(self) -> dict:
         """What run_p1 / run_p2 keep in an episode's result: with push primitives, how many of the episode's replans
@@ -398,6 +411,7 @@ def build_agent(args, device):
                       goal_cost=goal_cost,
                       search_one_fit=args.search_one_fit, verify_commit=verify_commit(args),
                       execute_steps=execute_steps(args),
+                      budget=protocols.P1_BUDGET if args.protocol == "p1" and args.budget_cost else None,
                       cuda_graph=args.cuda_graph, graph_plan=args.graph_plan,
                       goal_state_cost={"success_margin": args.goal_margin, "agent_weight": args.goal_agent_weight,
                                        "ensemble": args.ensemble},
@@ -622,6 +636,11 @@ def make_parser() -> argparse.ArgumentParser:
                    help="p1 with --goal-cost state: the agent's error's weight in the distance the cost minimises "
                         f"outside the success test (GoalStateCost.agent_weight, in [0, 1]); default {GOAL_AGENT_WEIGHT:g}; "
                         "1: P1's own distance")
+    p.add_argument("--budget-cost", action=argparse.BooleanOptionalAction, default=P1_BUDGET_COST,
+                   help="p1 with --goal-cost state: score plans only on the env steps left in P1's budget of "
+                        f"{protocols.P1_BUDGET} (GoalStateCost.steps_left), so that near the end a plan that would "
+                        "pass after the budget scores as one that does not; default on (--no-budget-cost: every "
+                        "planned step counts, as before session 46)")
     p.add_argument("--relative-step", type=step_px, default=RELATIVE_STEP_PX, metavar="PX",
                    help="hclsm agent: plan each action block as a move of at most PX px from the previous block's "
                         "target (the offline data's policies move the target at most 40 px from the agent per step); "

@@ -9,7 +9,9 @@ rendered exactly as `run_p1` renders it and read four ways: by the world model's
 the pose refiner (`RefinedReader`, P1's agent), from the reader's pose and from --turns turns of it. A planner
 whose cost aims at a read goal can at best reach that reading, so "read goal passes" (the read state
 itself within 20 px on the 4-vector and pi/9 in angle of the true goal) bounds P1 success from above
-for a cost built on that reading, however good the model's dynamics.
+for a cost built on that reading, however good the model's dynamics. Each pair also gets the fraction of its goal
+T inside the image (`hclsm.geometry.tee_in_view`: gym_pusht's kinematic agent can push the T through a wall), and
+the summary lists the pairs whose goal shows less than half of it: their readings have little to go on.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from common import write_result  # noqa: E402
 from hclsm.data.clips import PushTClips  # noqa: E402
 from hclsm.envs import pusht_sim  # noqa: E402
 from hclsm.eval import protocols  # noqa: E402
+from hclsm.geometry import tee_in_view  # noqa: E402
 from hclsm.planners.costs import pose_to_world  # noqa: E402
 from hclsm.training.checkpoint import load_model  # noqa: E402
 from hclsm.world_model.pose_refiner import RefinedReader, load_pose_refiner  # noqa: E402
@@ -75,6 +78,7 @@ def main() -> None:
     env = pusht_sim.make_env(max_episode_steps=None)
     env.reset(seed=0)
     rows = {"heads": [], "reader": []} | {k: [] for k in refined}
+    in_view = [tee_in_view(pair.goal_state[:3]) for pair in pairs]
     for pair in pairs:
         pusht_sim.restore_by_replay(env, pair.first_state, pair.actions)
         f = torch.from_numpy(pusht_sim.render_goal_image(env, pair.goal_state)).permute(2, 0, 1)[None]
@@ -86,8 +90,9 @@ def main() -> None:
             agent, pose = r.read(f)
             rows[k].append(reading_errors(agent[0].double().numpy(), pose[0].double().numpy(), pair.goal_state))
     r = {"data": args.data, "checkpoint": args.checkpoint or "shipped", "reader": args.reader or "shipped",
-         "refiner": args.refiner or "shipped", "turns": args.turns, "pairs": len(pairs)} \
-        | {k: summary(v) for k, v in rows.items()} | {"per_pair": rows}
+         "refiner": args.refiner or "shipped", "turns": args.turns, "pairs": len(pairs),
+         "goal_tee_in_view": in_view} | {k: summary(v) for k, v in rows.items()} | {"per_pair": rows}
+    hidden = [k for k, v in enumerate(in_view) if v < 0.5]
     md = [f"P1 goal images of {len(pairs)} {args.data} pairs (pair seed 0), read by the model's heads, by the "
           f"state reader, and by the reader + pose refiner (P1's agent). `passes`: the reading itself is within "
           f"P1's success tolerance of the true goal.", "",
@@ -96,6 +101,10 @@ def main() -> None:
         s = r[k]
         md.append(f"| {k} | {s['agent_px']:.1f} | {s['block_px']:.1f} | {s['angle_deg']:.1f} / "
                   f"{s['angle_deg_median']:.1f} | {s['passes']} / {s['pairs']} |")
+    md += ["", f"Pairs whose goal image shows less than half of the T: {len(hidden)} of {len(pairs)}"
+           + "".join(f"\n- pair {k}: {in_view[k]:.0%} in view; the reader + refiner's reading "
+                     f"{rows['reader + refiner'][k]['block_px']:.0f} px and "
+                     f"{rows['reader + refiner'][k]['angle_deg']:.0f} deg off" for k in hidden)]
     write_result("p1_goal_reading", r, "\n".join(md), args.out)
 
 

@@ -59,6 +59,16 @@ def tee_polygons(pose) -> list[np.ndarray]:
     return [k[:4], k[4:]]
 
 
+def tee_in_view(pose, size: float = 512.0) -> float:
+    """The fraction of the T's area (pose (3,) px) inside the rendered window [0, size]^2 (gym_pusht renders its
+    512 px world, and its kinematic agent can push the T through a wall and off it): what an image shows of it."""
+    from shapely.geometry import Polygon, box
+    from shapely.ops import unary_union
+
+    tee = unary_union([Polygon(p) for p in tee_polygons(pose)])
+    return float(tee.intersection(box(0.0, 0.0, size, size)).area / tee.area)
+
+
 def turned_about_centroid(pose: torch.Tensor, angle: torch.Tensor | float) -> torch.Tensor:
     """pose (..., 3) = (x, y, angle) px/rad -> the pose of the same T turned by `angle` rad about its centroid (the
     centroid stays where it is; the block frame's origin moves)."""

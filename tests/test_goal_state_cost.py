@@ -39,6 +39,53 @@ def test_p1_cost_is_the_protocols_distance_at_the_best_step_with_a_bonus_where_i
     assert float(p1_cost(placed, placed, zero[:, :2], agent_weight=0.25)) < -8
 
 
+def test_p1_cost_with_a_budget_scores_only_the_steps_the_budget_has_left():
+    pos = torch.tensor([[60.0, 50.0, 40.0, 10.0],  # passes at its last step only
+                        [60.0, 30.0, 30.0, 30.0]])  # never passes, closer within the first three steps
+    agent, block, ang = 0.6 * pos, 0.8 * pos, torch.zeros(2, 4)
+    full = p1_cost(agent, block, ang)
+    assert full[0] < -8 < full[1]  # with every step counted, the late success wins
+    step = pos / 20.0 - 10.0 * (pos < 20.0)
+    for left, ranked in ((4, [0, 1]), (3, [1, 0]), (1, [0, 1])):
+        got = p1_cost(agent, block, ang, steps_left=torch.tensor(left))
+        want = step[:, :left].min(1).values + 0.1 * step[:, left - 1]
+        torch.testing.assert_close(got, want)
+        assert got.argsort().tolist() == ranked  # 3 steps left: the success after the budget no longer counts
+    # more steps left than planned: as without a budget; none left (the episode's last step ran): the first counts
+    torch.testing.assert_close(p1_cost(agent, block, ang, steps_left=torch.tensor(9)), full)
+    torch.testing.assert_close(p1_cost(agent, block, ang, steps_left=torch.tensor(0)), 1.1 * step[:, 0])
+
+
+def test_the_p1_agent_counts_its_steps_against_the_budget_in_its_cost(dream_checkpoint):
+    """ModelAgent(budget=) hands GoalStateCost the steps left at each replan, from the episode's start."""
+    from agents import plan_pusht
+
+    args = plan_pusht.make_parser().parse_args(
+        ["--protocol", "p1", "--checkpoint", str(dream_checkpoint), "--samples", "4", "--iterations", "1",
+         "--elites", "2", "--device", "cpu", "--execute-steps", "2", "--no-aoti-dynamics"])
+    agent, _ = plan_pusht.build_agent(args, torch.device("cpu"))
+    assert agent.budget == protocols.P1_BUDGET  # P1's default (--no-budget-cost: every planned step counts)
+    assert plan_pusht.make_parser().parse_args(["--protocol", "p1", "--no-budget-cost"]).budget_cost is False
+    seen, make = [], agent._make_cost
+
+    def spy(state):
+        cost = make(state)
+        seen.append(cost.steps_left)
+        return cost
+
+    agent.mpc.make_cost = spy
+    pair = protocols.P1Pair(0, 0, np.array([250.0, 250.0, 0.3, 0, 0, 0, 150.0, 150.0, 0, 0]), np.zeros((0, 2)),
+                            np.array([260.0, 250.0, 0.3, 0, 0, 0, 200.0, 150.0, 0, 0]))
+    env = protocols.pusht_sim.make_env(max_episode_steps=None)
+    env.reset(seed=0)
+    obs = protocols.start_p1_pair(env, pair, agent)
+    for _ in range(5):
+        obs = env.step(agent.act(obs, env))[0]
+    assert [int(t) for t in seen if t is not None] == [50, 48, 46]  # a replan every 2 steps
+    agent.reset()
+    assert agent.steps == 0
+
+
 def test_goal_state_cost_scores_the_paths_it_rolls_and_an_ensemble_by_its_worst_member(dream_checkpoint,
                                                                                          two_block_fits):
     from hclsm.training.checkpoint import load_model
@@ -131,6 +178,16 @@ def test_a_graphed_state_cost_with_compiled_dynamics_equals_the_eager_one(dream_
         got, want = graphed(None, costs[0], actions), costs[1](PlannedActions(actions))
     torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-3)
     assert not torch.allclose(got, before)
+    # P1's budget (--budget-cost): the steps left are a tensor too, copied in at each replay like the present
+    actions = torch.rand(64, 25, 2, generator=g, device="cuda") * 0.6 - 0.3
+    scores = []
+    for left in (25, 4, 1):
+        costs = [_state_cost(model, f, steps_left=torch.tensor(left, device="cuda")) for f in (fits, eager_fits)]
+        with torch.no_grad():
+            got, want = graphed(None, costs[0], actions), costs[1](PlannedActions(actions))
+        torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-3)
+        scores.append(got)
+    assert not torch.allclose(scores[0], scores[1]) and not torch.allclose(scores[1], scores[2])
 
 
 def test_the_search_a_graph_records_is_cems_search_on_relative_targets(dream_checkpoint, two_block_fits):

@@ -77,6 +77,23 @@ def test_masks_cover_agent_and_block_pixels():
         assert (m[white] == ps.BACKGROUND).mean() > 0.95
 
 
+def test_tee_in_view_is_the_share_of_the_tee_the_image_shows():
+    from hclsm.geometry import tee_in_view
+
+    assert tee_in_view([256.0, 256.0, 0.7]) == pytest.approx(1.0)
+    assert tee_in_view([0.0, 256.0, 0.0]) == pytest.approx(0.5)  # the T is symmetric about its stem's axis
+    assert tee_in_view([700.0, 256.0, 1.0]) == 0.0
+    # against the ground-truth masks: the block's pixels at a pose pushed partly off the table, over the same T's in
+    # full view (the agent and the goal drawn out of its way)
+    def block_pixels(pose):
+        state = np.array([*pose, 0.0, 0.0, 0.0, 60.0, 60.0, 0.0, 0.0])
+        return (ps.object_masks(state, size=192, goal_pose=np.array([-500.0, -500.0, 0.0])) == ps.BLOCK).sum()
+
+    for pose in ([530.0, 300.0, 1.6], [300.0, 500.0, 0.4], [520.0, 20.0, 2.5]):
+        shown = block_pixels(pose) / block_pixels([256.0, 256.0, pose[2]])
+        assert 0.05 < tee_in_view(pose) < 0.95 and shown == pytest.approx(tee_in_view(pose), abs=0.04)
+
+
 def test_goal_image_shows_the_goal_state_and_has_no_side_effect():
     states, _, _ = _record(steps=40)
     env = ps.make_env()

@@ -262,18 +262,28 @@ P1_POS_PX, P1_ANGLE_RAD = 20.0, math.pi / 9
 
 
 def p1_cost(agent_px: torch.Tensor, block_px: torch.Tensor, angle: torch.Tensor, margin: float = 1.0,
-            agent_weight: float = 1.0) -> torch.Tensor:
+            agent_weight: float = 1.0, steps_left: torch.Tensor | None = None) -> torch.Tensor:
     """(K, L) agent and block position errors (px) and angle error (rad, >= 0) -> (K,) cost of each trajectory.
 
     Per step: P1's distance (hclsm.eval.protocols.p1_distance: the (agent, block) 4-vector's norm / 20 px +
     angle / (pi / 9)) with the agent's error weighed by `agent_weight`, minus 10 where P1's own test passes with
     `margin` times its tolerances (a planner on a model that is not exact may ask for less than the test's 20 px
     and 20 deg). The trajectory scores its best step plus a tenth of its last, as p2_cost: P1 succeeds at the first
-    step that passes, and among plans that get there alike the one that stays wins."""
+    step that passes, and among plans that get there alike the one that stays wins.
+
+    steps_left: a 0-dim integer tensor, the env steps the episode's budget has left (step j of the plan is the
+    budget's if j < steps_left): only those steps count, and the last of them is the "last". A tensor, not an int,
+    so that a CUDA graph recorded at one replan reads the next replan's (hclsm.planners.cuda_graph)."""
     pos = torch.hypot(agent_px, block_px)
     ok = (pos < margin * P1_POS_PX) & (angle < margin * P1_ANGLE_RAD)
     step = torch.hypot(agent_weight * agent_px, block_px) / P1_POS_PX + angle / P1_ANGLE_RAD - 10.0 * ok.to(pos.dtype)
-    return step.min(1).values + 0.1 * step[:, -1]
+    if steps_left is None:
+        return step.min(1).values + 0.1 * step[:, -1]
+    length = step.shape[1]
+    left = steps_left.to(step.device).clamp(1, length)  # at least the next step counts, at most the plan's length
+    within = torch.arange(length, device=step.device) < left
+    last = step.index_select(1, (left - 1).reshape(1))[:, 0]
+    return step.masked_fill(~within, float("inf")).min(1).values + 0.1 * last
 
 
 @dataclass
@@ -302,6 +312,8 @@ class GoalStateCost:
     # agent stood at its goal 200 px from a T it had still to turn (CPU, 2026-12-18, README, session 18)
     agent_weight: float = 1.0
     ensemble: str = "worst"
+    # env steps left in the episode's budget from the plan's first step (p1_cost's steps_left), or None: all count
+    steps_left: torch.Tensor | None = None
     reads_imagination = False  # the cost reads only the trajectory's actions: the planner gives it PlannedActions
 
     def __post_init__(self):
@@ -321,5 +333,5 @@ class GoalStateCost:
         block_err = (pose[..., :2] - goal[:2]).norm(dim=-1)
         angle = wrap_angle(pose[..., 2] - goal[2]).abs()
         score = p1_cost(agent_err.flatten(0, -2), block_err.flatten(0, -2), angle.flatten(0, -2), self.success_margin,
-                        self.agent_weight).view(block_err.shape[:-1])
+                        self.agent_weight, self.steps_left).view(block_err.shape[:-1])
         return ENSEMBLE_SCORES[self.ensemble](score) if score.dim() == 2 else score

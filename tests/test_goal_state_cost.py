@@ -59,6 +59,7 @@ def test_p1_cost_with_a_budget_scores_only_the_steps_the_budget_has_left():
 def test_the_p1_agent_counts_its_steps_against_the_budget_in_its_cost(dream_checkpoint):
     """ModelAgent(budget=) hands GoalStateCost the steps left at each replan, from the episode's start."""
     from agents import plan_pusht
+    from hclsm.envs import pusht_sim
 
     args = plan_pusht.make_parser().parse_args(
         ["--protocol", "p1", "--checkpoint", str(dream_checkpoint), "--samples", "4", "--iterations", "1",
@@ -76,7 +77,7 @@ def test_the_p1_agent_counts_its_steps_against_the_budget_in_its_cost(dream_chec
     agent.mpc.make_cost = spy
     pair = protocols.P1Pair(0, 0, np.array([250.0, 250.0, 0.3, 0, 0, 0, 150.0, 150.0, 0, 0]), np.zeros((0, 2)),
                             np.array([260.0, 250.0, 0.3, 0, 0, 0, 200.0, 150.0, 0, 0]))
-    env = protocols.pusht_sim.make_env(max_episode_steps=None)
+    env = pusht_sim.make_env(max_episode_steps=None)
     env.reset(seed=0)
     obs = protocols.start_p1_pair(env, pair, agent)
     for _ in range(5):

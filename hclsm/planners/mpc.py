@@ -34,6 +34,11 @@ def normalised_step(normalizer, px: float, device=None) -> torch.Tensor:
     return torch.as_tensor(2.0 * px / span, dtype=torch.float32, device=device)
 
 
+def blocks_begun(steps: int, frameskip: int) -> int:
+    """The blocks of frameskip env steps that `steps` executed steps of a plan have begun (a part block counts)."""
+    return -(-steps // frameskip)
+
+
 class WorldModelMPC:
     def __init__(self, model, planner: CEM, make_cost: Callable, context: int = 3, execute_blocks: int = 1,
                  device: str | torch.device = "cpu", cuda_graph: bool | None = None, compile_step: bool = False,
@@ -203,7 +208,7 @@ class WorldModelMPC:
             done = self.last_run - len(self.queue) // fs
             c = float(self._scores(shift_blocks(self.last_plan, done)[None], cost, state)[0])
         else:  # anywhere in a block: the steps queued that have not run, the part block first
-            done = -(-(self.queued - len(self.queue)) // fs)  # blocks begun
+            done = blocks_begun(self.queued - len(self.queue), fs)
             rest = torch.as_tensor(np.stack(self.queue), dtype=torch.float32, device=self.device)[None]
             c = float(self._step_scores(rest, cost, state)[0])
         self.commit_checks += 1
@@ -266,7 +271,7 @@ class WorldModelMPC:
             steps = blocks[:run].repeat_interleave(fs, 0)
             if self.execute_steps is not None and not self.committed:
                 steps = steps[: self.execute_steps]
-                self.last_run = min(run, -(-self.execute_steps // fs))  # the blocks begun: the warm start drops them
+                self.last_run = min(run, blocks_begun(self.execute_steps, fs))  # the warm start drops them
             self.queue = list(steps.cpu().numpy())
             self.queued = len(self.queue)
         a_norm = self.queue.pop(0)

@@ -40,7 +40,13 @@ class HCLSMConfig:
     # that loop. The default since 2026-12-14: on the small preset (H100, same data) "masks" ended with one
     # slot alive and FG-ARI 0.000, "unbiased" kept 6 of 6 alive in 4 of 4 seeds, FG-ARI 0.18-0.26; on the
     # tiny preset, where no slot dies either way, 0.278 vs 0.263 (checkpoints/MODEL_CARD.md)
+    # "needed" (losses.slots_needed): a slot is used when a smallest set of slots that paints the frame as all of
+    # them do needs it, so of two slots painting the same table one is taught to die. Fine-tuning the shipped model
+    # 973 steps with it (H200, session 47): 3.98 slots alive against 5.95 with "unbiased", FG-ARI 0.720 against 0.699
+    # (the shipped model: 0.826, 5.06 alive); the shipped model's existence head alone is refit to it instead
+    # (hclsm.training.fit_existence)
     existence_target: str = "unbiased"
+    needed_change: float = 0.15  # "needed": a pixel counts as repainted when a colour channel moves by more than this (as foreground_weights)
     # decoder (spatial broadcast at dec_grid x dec_grid, upsampled by transposed convs to 96x96)
     dec_channels: int = 48
     dec_grid: int = 12
@@ -106,6 +112,9 @@ class HCLSMConfig:
     ema: float = 0.995
     grad_clip: float = 1.0
     rollout_steps: int = 3  # open-loop imagination steps trained in stage 2
+    # comma-separated top-level modules that train (e.g. "decoder" to fine-tune the decoder alone on frozen slots);
+    # "" = all of them
+    train_modules: str = ""
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self):
@@ -161,7 +170,7 @@ class HCLSMConfig:
 
 _CHOICES: dict[str, tuple[str, ...]] = {
     "dec_rgb": ("linear", "sigmoid"),
-    "existence_target": ("masks", "unbiased"),
+    "existence_target": ("masks", "unbiased", "needed"),
     "track_init": ("prediction", "previous"),
     "jepa_space": ("layer_norm", "raw"),
     "jepa_target": ("ema", "posterior"),

@@ -13,6 +13,10 @@
 # e.g. bash scripts/gpu_fit_dynamics.sh 600 16000 280 "--lr 3e-4" "--lr 1e-3" "--lr 3e-4 --w-features 1.0"
 # DEVICE=cpu runs it all on the CPU (a pilot at tiny sizes; the data generation's workers: WORKERS). GEN_SEED: the
 # training data's seed (default 0, the generator's: the first episodes of the pretraining data).
+# EXISTENCE=1 (session 47): before the dynamics, refit the shipped model's existence head (hclsm.training.fit_existence,
+# EX_STARTS windows, default 400) and then its heads (fit_heads, HEAD_STARTS, default 2000) on the same data, since
+# the heads and the dynamics read alive-weighted slots; the variants refit the dynamics of that checkpoint, and each
+# fit's decomposition (hclsm.eval.decomposition) is measured beside its prediction.
 set -uo pipefail
 source "$(dirname "$0")/gpu_setup.sh"
 EPISODES=$1; STARTS=$2; BUDGET=$3; shift 3
@@ -33,8 +37,19 @@ python3 -m hclsm.data.generate --out data/dyn_train.npz --episodes "$EPISODES" -
   --seed "${GEN_SEED:-0}" --overwrite 2>&1 | generation_summary 2
 wait
 stamp "data generated"
+FROM=checkpoints/hclsm_default.pt
+if [ "${EXISTENCE:-0}" = 1 ]; then
+  python3 -m hclsm.training.fit_existence --checkpoint "$FROM" --data data/dyn_train.npz --out runs/existence.pt \
+    --starts "${EX_STARTS:-400}" --device "$DEVICE" 2>&1 | tail -4
+  stamp "existence head refit"
+  python3 -m hclsm.training.fit_heads --checkpoint runs/existence.pt --data data/dyn_train.npz --out runs/existence_heads.pt \
+    --starts "${HEAD_STARTS:-2000}" --device "$DEVICE" 2>&1 | tail -3
+  stamp "heads refit"
+  FROM=runs/existence_heads.pt
+  cp "$FROM" "$OUT/existence_heads.pt"
+fi
 CACHE=runs/dyn_windows.pt
-FIT=(python3 -m hclsm.training.fit_dynamics --checkpoint checkpoints/hclsm_default.pt --data data/dyn_train.npz
+FIT=(python3 -m hclsm.training.fit_dynamics --checkpoint "$FROM" --data data/dyn_train.npz
      --starts "$STARTS" --cache "$CACHE" --device "$DEVICE")
 rm -f "$CACHE"
 "${FIT[@]}" --out "$OUT/unused.pt" --encode-only 2>&1 | tail -1
@@ -61,6 +76,10 @@ for ((j = 0; j < i; j++)); do
   for v in val20 val20b; do
     python3 -m hclsm.eval.prediction --data "data/$v.npz" --checkpoint "$OUT/fit_$j.pt" --starts 60 \
       --val-fraction 0.5 --device "$DEVICE" > "$OUT/prediction_fit_${j}_$v.json" 2> "$OUT/prediction_fit_${j}_$v.log" &
+    if [ "${EXISTENCE:-0}" = 1 ]; then
+      python3 -m hclsm.eval.decomposition --data "data/$v.npz" --checkpoint "$OUT/fit_$j.pt" --frames 200 \
+        --device "$DEVICE" > "$OUT/decomposition_fit_${j}_$v.json" 2> "$OUT/decomposition_fit_${j}_$v.log" &
+    fi
   done
 done
 wait
@@ -76,4 +95,10 @@ for f in sorted(out.glob("prediction_*.json")):
         print(f.name, "no result")
         continue
     print(f.name, {k: round(r[k], 1) for k in ("model_pos", "head_pos", "copy_pos", "agent_head_pos")})
+for f in sorted(out.glob("decomposition_*.json")):
+    try:
+        r = json.loads(f.read_text())
+        print(f.name, {k: round(r[k], 3) for k in ("fg_ari", "fg_ari_median", "mbo", "alive_slots_mean")})
+    except (ValueError, KeyError):
+        print(f.name, "no result")
 EOF

@@ -112,9 +112,11 @@ def test_patch_majority_labels_each_patch_by_its_most_common_object_label():
     assert patch_majority(gt, 2, background=0).tolist() == [[2, 2, 1, 1], [2, 2, 1, 1], [3, 3, 0, 0], [3, 3, 0, 0]]
 
 
-def test_decomposition_cli_takes_more_slot_iterations_and_refuses_none(dream_checkpoint, tiny_dataset, capsys):
+def test_decomposition_cli_takes_more_slot_iterations_and_refuses_none(dream_checkpoint, tiny_dataset, capsys,
+                                                                       tmp_path):
     """--slot-iters overrides the checkpoint's iterations (the alive slots after 6 iterations differ from those
-    after the trained count on the same frames); 0 is refused by name before anything loads."""
+    after the trained count on the same frames); 0 is refused by name before anything loads; --figure draws the
+    masks of 4 frames without changing the numbers."""
     import json
 
     from hclsm.eval import decomposition
@@ -126,6 +128,14 @@ def test_decomposition_cli_takes_more_slot_iterations_and_refuses_none(dream_che
         runs[it] = json.loads(capsys.readouterr().out)
     assert runs[None]["frames"] == runs[6]["frames"] == 6
     assert runs[None]["fg_ari"] != runs[6]["fg_ari"] or runs[None]["mbo"] != runs[6]["mbo"]
+    assert not any(tmp_path.iterdir())
+    decomposition.main(["--data", str(tiny_dataset[0]), "--checkpoint", str(dream_checkpoint), "--frames", "6",
+                        "--device", "cpu", "--figure", str(tmp_path / "masks.png")])
+    assert json.loads(capsys.readouterr().out) == runs[None]  # the figure changes nothing measured
+    from PIL import Image
+
+    w, h = Image.open(tmp_path / "masks.png").size
+    assert h > 3 * w / 8  # four rows of (2 + n_slots) panels, not one
     with pytest.raises(SystemExit):
         decomposition.main(["--data", "nowhere", "--slot-iters", "0"])
     assert "--slot-iters must be >= 1, got 0" in capsys.readouterr().err

@@ -139,17 +139,22 @@ def test_time_budget_ignores_one_off_startup_costs(tiny_dataset, tmp_path, monke
     assert tr.steps in (82, 83) and res.step == tr.steps, tr.steps  # 82: 5.3 / 0.1 rounds down in floats
 
 
+def _refit(main, tiny_run, tiny_dataset, out, *options):
+    """A refit CLI's `main` on the tiny run's model: --out equal to --checkpoint is refused, then the refit is run with
+    `options` -> (the input checkpoint dict, the written one)."""
+    src = tiny_run[1].run_dir / "model.pt"
+    with pytest.raises(SystemExit, match="must differ"):
+        main(["--checkpoint", str(src), "--data", str(tiny_dataset[0]), "--out", str(src)])
+    main(["--checkpoint", str(src), "--data", str(tiny_dataset[0]), "--out", str(out), *options, "--device", "cpu"])
+    return torch.load(src, weights_only=False), torch.load(out, weights_only=False)
+
+
 @pytest.mark.xdist_group("tiny_run")
 def test_fit_heads_lowers_head_errors_and_changes_only_the_heads(tiny_run, tiny_dataset, tmp_path):
     from hclsm.training import fit_heads
 
-    _, res, _ = tiny_run
-    src, out = res.run_dir / "model.pt", tmp_path / "heads.pt"
-    with pytest.raises(SystemExit, match="must differ"):
-        fit_heads.main(["--checkpoint", str(src), "--data", str(tiny_dataset[0]), "--out", str(src)])
-    fit_heads.main(["--checkpoint", str(src), "--data", str(tiny_dataset[0]), "--out", str(out), "--starts", "80",
-                    "--horizon", "5", "--steps", "400", "--device", "cpu"])
-    a, b = torch.load(src, weights_only=False), torch.load(out, weights_only=False)
+    a, b = _refit(fit_heads.main, tiny_run, tiny_dataset, tmp_path / "heads.pt", "--starts", "80", "--horizon", "5",
+                  "--steps", "400")
     changed = {k.split(".")[0] for k in a["model"] if not torch.equal(a["model"][k], b["model"][k])}
     assert changed == set(fit_heads.HEADS)
     fit = b["head_fit"]
@@ -159,6 +164,40 @@ def test_fit_heads_lowers_head_errors_and_changes_only_the_heads(tiny_run, tiny_
     for k in ("agent_px", "block_px"):
         assert np.mean(fit["fit_after"][k]) < 0.95 * np.mean(fit["fit_before"][k]), (k, fit)
     assert len(fit["held_out_after"]["agent_px"]) == 6
+
+
+def test_train_modules_trains_only_the_named_modules_and_names_unknown_ones(tiny_dataset, tmp_path):
+    root, _ = tiny_dataset
+    train, val = _splits(root)
+    cfg = CFG.replace(train_modules="decoder", stage1_fraction=0.5)
+    tr = Trainer(cfg, train, val, tmp_path / "run", steps=4, progress=False)
+    start = {k: v.clone() for k, v in tr.model.state_dict().items()}
+    tr.fit()
+    changed = {k.split(".")[0] for k, v in tr.model.state_dict().items() if not torch.equal(v, start[k])}
+    assert changed == {"decoder"}, changed
+    with pytest.raises(ValueError, match=r"\['decodr'\].*choose from"):
+        Trainer(CFG.replace(train_modules="decoder, decodr"), train, val, tmp_path / "bad", steps=1, progress=False)
+
+
+@pytest.mark.xdist_group("tiny_run")
+def test_fit_existence_fits_the_needed_slots_and_changes_only_the_existence_head(tiny_run, tiny_dataset, tmp_path):
+    from hclsm.training import fit_existence
+
+    bad = tmp_path / "bad.pt"
+    with pytest.raises(SystemExit, match=r"--rounds must be >= 1 .* got 3, 0 and 3"):
+        fit_existence.main(["--checkpoint", str(tiny_run[1].run_dir / "model.pt"), "--data", str(tiny_dataset[0]),
+                            "--out", str(bad), "--context", "3", "--horizon", "3", "--rounds", "0"])
+    assert not bad.exists()
+    a, b = _refit(fit_existence.main, tiny_run, tiny_dataset, tmp_path / "exist.pt", "--starts", "24", "--context", "3",
+                  "--horizon", "3", "--steps", "300")
+    changed = {k for k in a["model"] if not torch.equal(a["model"][k], b["model"][k])}
+    assert changed and all(k.startswith("slot_attention.exist.") for k in changed), changed
+    fit = b["existence_fit"]
+    # the head learns the targets of the states it was fit on (this tiny model: 75% -> 83% of slots agree, alive
+    # 4.0 -> 3.2 a state against 3.0 needed; the shipped model's held-out numbers are in checkpoints/MODEL_CARD.md)
+    before, after = fit["fit_before"], fit["fit_after"]
+    assert after["agree"] > before["agree"] + 0.04, fit
+    assert abs(after["alive_mean"] - after["needed_mean"]) < 0.5 * abs(before["alive_mean"] - before["needed_mean"])
 
 
 def test_compiled_pixel_layers_train_like_eager_ones_and_save_the_same_checkpoint(tiny_dataset, tmp_path):

@@ -6,7 +6,7 @@ import torch
 from hclsm.config import HCLSMConfig
 from hclsm.world_model.causal import notears
 from hclsm.world_model.dynamics.events import causal_event_mask
-from hclsm.world_model.losses import compute_losses, slots_owning_pixels
+from hclsm.world_model.losses import compute_losses, slots_needed, slots_owning_pixels
 from hclsm.world_model.model import HCLSM
 from hclsm.world_model.relation import RelationGraph
 
@@ -166,6 +166,33 @@ def test_a_slot_is_used_only_where_it_owns_pixels_not_a_soft_share():
     assert slots_owning_pixels(rendered, 8, alive).tolist() == [[True, True, False, False]]
 
 
+def test_needed_slots_drop_a_duplicate_painter_but_keep_every_object():
+    """Two slots paint the same white table, each the argmax at ~half its pixels: slots_owning_pixels keeps both,
+    slots_needed keeps one of them, the 9 px blue agent, the 4 px patch only when min_pixels allows it, and
+    a slot whose colour matches what would paint its pixels anyway (a white patch on the white table)."""
+    logits = torch.zeros(1, 5, 96, 96)
+    logits[0, 0] = 3.0
+    logits[0, 1] = 3.0 + 0.01 * torch.randn(96, 96)  # the duplicate: splits the table's argmax with slot 0
+    logits[0, 2, 10:13, 10:13] = 9.0  # the agent
+    logits[0, 3, 50:52, 50:52] = 9.0  # a 4 px object
+    logits[0, 4, 70:80, 70:80] = 9.0  # a 100 px patch the colour of the table
+    rgb = torch.ones(1, 5, 3, 96, 96)
+    rgb[0, 2] = torch.tensor([0.25, 0.4, 0.9])[:, None, None]
+    rgb[0, 3] = torch.tensor([0.5, 0.5, 0.6])[:, None, None]
+    masks = logits.softmax(1)
+    alive = torch.ones(1, 5)
+    assert slots_owning_pixels(masks, 8).tolist() == [[True, True, True, False, True]]
+    need = slots_needed(masks, rgb, alive, 8, 0.1)[0].tolist()
+    assert need[0] != need[1] and need[2:] == [True, False, False]
+    assert slots_needed(masks, rgb, alive, 4, 0.1)[0].tolist()[2:] == [True, True, False]
+    # judged as if alive: the agent fading (p_alive 1e-3) is still needed, as are its painted pixels' owners
+    fading = torch.tensor([[1.0, 1.0, 1e-3, 1.0, 1.0]])
+    rendered = (logits + fading.log()[..., None, None]).softmax(1)
+    assert slots_needed(rendered, rgb, fading, 8, 0.1)[0].tolist()[2] is True
+    # a lone slot is never dropped, whatever it paints
+    assert slots_needed(masks[:, :1] * 0 + 1, rgb[:, :1], alive[:, :1], 8, 0.1).tolist() == [[True]]
+
+
 def test_augmented_lagrangian_multiplier_is_updated():
     m = _model()
     c = m.dynamics.causal
@@ -218,7 +245,7 @@ def test_losses_are_finite_at_initialisation(seed):
     assert all(torch.isfinite(p.grad).all() for p in m.parameters() if p.grad is not None)
 
 
-@pytest.mark.parametrize("target", ["unbiased", "masks"])
+@pytest.mark.parametrize("target", ["unbiased", "masks", "needed"])
 def test_existence_targets_train_and_bad_targets_are_named(target):
     torch.manual_seed(0)
     cfg = CFG.replace(existence_target=target)
@@ -407,6 +434,12 @@ def test_shipped_checkpoint_is_what_its_model_card_says():
 
     path = Path(__file__).resolve().parents[1] / "checkpoints" / "hclsm_default.pt"
     assert path.stat().st_size <= 15_000_000
+    # readable without a GPU by a plain torch.load (the session-35 file held CUDA tensors); its existence head,
+    # heads and dynamics refit in session 47 (fit_existence, fit_heads, fit_dynamics, in that order)
+    ck = torch.load(path, weights_only=False)
+    assert all(t.device.type == "cpu" for t in ck["model"].values())
+    assert ck["existence_fit"]["target"] == "slots_needed"
+    assert ck["head_fit"]["from"] == "runs/existence.pt" and ck["dynamics_fit"]["from"] == "runs/existence_heads.pt"
     m = hclsm.load_pretrained()
     cfg = m.cfg
     assert (cfg.preset_name, cfg.dec_rgb, cfg.dec_pos_map, cfg.existence_target) == ("small", "linear", True,

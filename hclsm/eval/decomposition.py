@@ -1,7 +1,7 @@
 """Decomposition quality: FG-ARI and mBO of the decoder's alpha masks against the simulator's object masks.
 
     python -m hclsm.eval.decomposition --data DIR [--checkpoint PATH] [--frames 200] [--slot-iters N]
-        [--masks alpha|attention]
+        [--masks alpha|attention] [--figure PNG]
 
 Ground truth comes from `hclsm.envs.pusht_sim.object_masks` (background, goal, block, agent) of
 each frame's exact simulator state, so the dataset needs observation.environment_state. Beside the means it
@@ -141,6 +141,34 @@ def evaluate(model, clips, frames: int = 200, seed: int = 0, masks: str = "alpha
             **({"fg_ari_true_labels_by_patch": float(np.nanmean(by_patch))} if by_patch else {})}
 
 
+@torch.no_grad()
+def plot_slot_masks(model, frames: torch.Tensor, path) -> None:
+    """frames (K, 3, H, W) uint8, each encoded alone -> a PNG at `path` with one row per frame: the frame, the
+    decoder's reconstruction and every slot's alpha mask, titled with its alive probability."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    st = model.observe(frames[:, None].to(next(model.parameters()).device))
+    img, masks, _ = model.decoder(st.slots, st.alive)
+    K, N = masks.shape[:2]
+    fig, axes = plt.subplots(K, N + 2, figsize=(2 * (N + 2), 2.3 * K), squeeze=False)
+    for k in range(K):
+        axes[k, 0].imshow(frames[k].permute(1, 2, 0).cpu().numpy())
+        axes[k, 1].imshow(img[k].permute(1, 2, 0).clamp(0, 1).cpu().numpy())
+        for n in range(N):
+            axes[k, n + 2].imshow(masks[k, n].cpu().numpy(), vmin=0, vmax=1, cmap="viridis")
+            axes[k, n + 2].set_title(f"slot {n} p={float(st.alive[k, n]):.2f}", fontsize=8)
+    axes[0, 0].set_title("frame")
+    axes[0, 1].set_title("recon")
+    for ax in axes.flat:
+        ax.axis("off")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
 def main(argv=None) -> None:
     from hclsm.data.clips import PushTClips
     from hclsm.training.checkpoint import load_model
@@ -156,13 +184,20 @@ def main(argv=None) -> None:
                         "more than it was trained with tells whether a poor decomposition is unconverged attention")
     p.add_argument("--masks", choices=MASKS, default="alpha",
                    help="what is scored: the decoder's alpha masks (default) or slot attention's maps over patches")
+    p.add_argument("--figure", metavar="PNG", help="also draw 4 of the frames' alpha masks (frame, reconstruction, each "
+                                                   "slot's mask and alive probability) into this PNG")
     args = p.parse_args(argv)
     if args.slot_iters is not None and args.slot_iters < 1:
         p.error(f"--slot-iters must be >= 1, got {args.slot_iters}")
     model = load_model(args.checkpoint, args.device)
     if args.slot_iters is not None:
         model.cfg.slot_iters = args.slot_iters
-    res = evaluate(model, PushTClips.open(args.data), args.frames, args.seed, args.masks)
+    clips = PushTClips.open(args.data)
+    res = evaluate(model, clips, args.frames, args.seed, args.masks)
+    if args.figure:
+        rows = np.random.default_rng(args.seed).choice(len(clips.arrays["env_state"]), size=4, replace=False)
+        plot_slot_masks(model, torch.stack([torch.from_numpy(np.array(clips.frames[r])).permute(2, 0, 1)
+                                            for r in rows]), args.figure)
     print(json.dumps(res, indent=2))
 
 

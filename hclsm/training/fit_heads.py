@@ -108,12 +108,13 @@ def fit(model, feats, agent, pose, reward, steps: int, lr: float = 1e-3, seed: i
 
 
 def with_weights(ck: dict, model, modules: tuple[str, ...]) -> dict:
-    """A copy of checkpoint dict `ck` whose weights of the named top-level modules are the model's."""
+    """A copy of checkpoint dict `ck` whose weights of the named top-level modules are the model's, every weight on the
+    CPU (a refit on a GPU wrote CUDA tensors until session 47, which a plain torch.load cannot read without one)."""
     out = copy.copy(ck)
-    out["model"] = {k: v.clone() for k, v in ck["model"].items()}
+    out["model"] = {k: v.detach().to("cpu", copy=True) for k, v in ck["model"].items()}
     for k, v in model.state_dict().items():
         if k.split(".")[0] in modules:
-            out["model"][k] = v.detach().clone().to(ck["model"][k].dtype)
+            out["model"][k] = v.detach().to("cpu", ck["model"][k].dtype, copy=True)
     return out
 
 

@@ -103,6 +103,13 @@ class Trainer:
             self.model.to(memory_format=torch.channels_last)
         # the static scene for the foreground-weighted reconstruction: identical on every rank
         self.background = self.full_train.median_frame().to(self.device)
+        if cfg.train_modules:  # the rest stays as loaded (AdamW skips parameters that get no gradient)
+            names = [n.strip() for n in cfg.train_modules.split(",") if n.strip()]
+            known = [n for n, _ in self.model.named_children()]
+            if bad := sorted(set(names) - set(known)):
+                raise ValueError(f"train_modules names {bad}, which the model does not have; choose from {known}")
+            for n, module in self.model.named_children():
+                module.requires_grad_(n in names)
         self.target = copy.deepcopy(self.model).requires_grad_(False)
         if compile:  # after the copy: a compiled module's wrapper is not what the target should copy
             self.model.compile_pixels(compile)
@@ -231,7 +238,8 @@ class Trainer:
                 self.nonfinite += 1
             out["grad_norm"] = gnorm
         ema_update(self.target, self.model, cfg.ema)
-        if stage == 2 and "notears" in out:
+        # the multiplier belongs to the causal graph: it stays as loaded while the graph does not train
+        if stage == 2 and "notears" in out and self.model.dynamics.causal.score[0].weight.requires_grad:
             self.model.dynamics.causal.update_multiplier(float(out["notears"]))
         self.step += 1
         row = {"step": self.step, "stage": stage, "lr": lr}
@@ -368,28 +376,9 @@ class Trainer:
 
     @torch.no_grad()
     def plot_slots(self) -> None:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
+        from hclsm.eval.decomposition import plot_slot_masks
 
         ds = self.val_set if len(self.val_set) else self.train_set
-        b = to_device(ds.get_batch([0]), self.device)
         self.model.eval()
-        st = self.model.observe(b["frames"][:, :1])
-        img, masks, _ = self.model.decoder(st.slots, st.alive)
+        plot_slot_masks(self.model, ds.get_batch([0])["frames"][:, 0], self.run_dir / "slot_masks.png")
         self.model.train()
-        N = masks.shape[1]
-        fig, axes = plt.subplots(1, N + 2, figsize=(2 * (N + 2), 2.3))
-        axes[0].imshow(b["frames"][0, 0].permute(1, 2, 0).cpu().numpy())
-        axes[0].set_title("frame")
-        axes[1].imshow(img[0].permute(1, 2, 0).clamp(0, 1).cpu().numpy())
-        axes[1].set_title("recon")
-        for n in range(N):
-            axes[n + 2].imshow(masks[0, n].cpu().numpy(), vmin=0, vmax=1, cmap="viridis")
-            axes[n + 2].set_title(f"slot {n} p={float(st.alive[0, n]):.2f}", fontsize=8)
-        for ax in axes:
-            ax.axis("off")
-        fig.tight_layout()
-        fig.savefig(self.run_dir / "slot_masks.png", dpi=100)
-        plt.close(fig)

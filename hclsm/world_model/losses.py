@@ -76,6 +76,39 @@ def slots_owning_pixels(masks: torch.Tensor, min_pixels: int, alive: torch.Tenso
     return counts >= min_pixels
 
 
+def slots_needed(masks: torch.Tensor, rgb: torch.Tensor, alive: torch.Tensor, min_pixels: int,
+                 change: float) -> torch.Tensor:
+    """(B, N, H, W) alpha masks, (B, N, 3, H, W) slot colours, (B, N) alive -> (B, N) bool: the slot belongs to a
+    smallest set of slots that still paints the frame as all of them do.
+
+    Two slots that paint the same thing (the shipped model splits the white table between two) each own
+    thousands of argmax pixels, so `slots_owning_pixels` keeps both alive; leaving either out changes nothing.
+    Greedily, the slot owning the fewest pixels first, each slot is dropped when the image painted without it
+    and the slots already dropped differs from the full image by more than `change` (any channel, colours in
+    [0, 1]) at fewer than min_pixels pixels. Masks are read as if every slot were alive (as in
+    `slots_owning_pixels(..., alive)`), so a slot that starts to die is not judged by its own fading."""
+    score = masks.float().clamp_min(1e-30).log() - alive.float().clamp_min(1e-4).log()[..., None, None]
+    score = score - score.amax(1, keepdim=True)  # (B, N, H, W), exp() cannot overflow
+    weight = score.exp()
+    rgb = rgb.float()
+
+    def paint(keep: torch.Tensor) -> torch.Tensor:  # keep (B, N) float -> (B, 3, H, W)
+        w = weight * keep[..., None, None]
+        return (w[:, :, None] * rgb).sum(1) / w.sum(1, keepdim=True).clamp_min(1e-12)
+
+    keep = torch.ones(masks.shape[:2], device=masks.device)
+    full = paint(keep)
+    owned = torch.zeros_like(keep).scatter_add_(1, score.argmax(1).flatten(1), torch.ones_like(score[:, 0].flatten(1)))
+    rows = torch.arange(keep.shape[0], device=masks.device)
+    for k in owned.argsort(1).T:  # (B,) each frame's next slot, fewest owned pixels first
+        trial = keep.clone()
+        trial[rows, k] = 0.0
+        moved = ((paint(trial) - full).abs().amax(1) > change).flatten(1).sum(1)  # (B,)
+        drop = (moved < min_pixels) & (trial.sum(1) > 0)
+        keep = torch.where(drop[:, None], trial, keep)
+    return keep > 0
+
+
 def diversity(slots: torch.Tensor, alive: torch.Tensor) -> torch.Tensor:
     """Squared cosine similarity between different alive slots, averaged per frame, then over frames
     (a mean over samples, so data-parallel halves average to the full batch's value)."""
@@ -110,14 +143,19 @@ def compute_losses(model, target, batch: dict, stage: int) -> dict:
     # --- reconstruction of every observed frame, foreground pixels weighted up
     bg = batch["background"].float() / 255.0 if "background" in batch else None
     wpix = foreground_weights(frames, cfg.w_foreground, bg)
-    image, masks, _ = model.decoder(slots.flatten(0, 1), alive.flatten(0, 1))
+    image, masks, rgb = model.decoder(slots.flatten(0, 1), alive.flatten(0, 1))
     recon = weighted_mse(image, frames.flatten(0, 1), wpix.flatten(0, 1)).reshape(B, T)
     out["recon"] = masked_mean(recon, mask)
     # --- existence: a slot is "used" when it is the most visible slot (argmax of the alpha masks) at
     # >= cfg.min_owned_pixels pixels; learned death. A soft-mask share would keep every slot alive
     # (each one always holds a little of every pixel); the agent owns ~28 of the 9,216 pixels.
-    unbiased = alive.detach().flatten(0, 1) if cfg.existence_target == "unbiased" else None
-    used = slots_owning_pixels(masks.detach(), cfg.min_owned_pixels, unbiased).float().reshape(B, T, -1)
+    if cfg.existence_target == "needed":
+        used = slots_needed(masks.detach(), rgb.detach(), alive.detach().flatten(0, 1), cfg.min_owned_pixels,
+                            cfg.needed_change)
+    else:
+        unbiased = alive.detach().flatten(0, 1) if cfg.existence_target == "unbiased" else None
+        used = slots_owning_pixels(masks.detach(), cfg.min_owned_pixels, unbiased)
+    used = used.float().reshape(B, T, -1)
     out["existence"] = masked_mean(F.binary_cross_entropy_with_logits(alive_logits.float(), used, reduction="none"),
                                    mask)
     out["diversity"] = diversity(slots, alive.detach())

@@ -46,7 +46,8 @@ class HCLSMConfig:
     # (the shipped model: 0.826, 5.06 alive); the shipped model's existence head alone is refit to it instead
     # (hclsm.training.fit_existence)
     existence_target: str = "unbiased"
-    needed_change: float = 0.15  # "needed": a pixel counts as repainted when a colour channel moves by more than this (as foreground_weights)
+    # "needed": a pixel counts as repainted when a colour channel moves by more than this (as foreground_weights)
+    needed_change: float = 0.15
     # decoder (spatial broadcast at dec_grid x dec_grid, upsampled by transposed convs to 96x96)
     dec_channels: int = 48
     dec_grid: int = 12

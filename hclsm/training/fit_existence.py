@@ -55,9 +55,8 @@ def collect(model, clips, starts: int, context: int, horizon: int, seed: int, ba
         f = torch.from_numpy(np.stack([ep["frames"][s:s + context] for ep, s in eps])).permute(0, 1, 4, 2, 3).to(dev)
         a = torch.from_numpy(np.stack([ep["action"][s:s + span - 1] for ep, s in eps])).double()
         a = model.normalizer.normalize(a).float().to(dev)
-        enc = model.encode_sequence(model._frames(f), a[:, : context - 1], need_state=False)
-        st = model.observe(f, a[:, : context - 1])
-        traj = model.imagine(st, a[:, context - 1:])
+        enc = model.encode_sequence(model._frames(f), a[:, : context - 1])  # what observe(f, a[:, :context - 1]) runs
+        traj = model.imagine(model.last_state(enc), a[:, context - 1:])
         slots.append(torch.cat([enc["slots"], traj.slots], 1).flatten(0, 1).float())
     slots = torch.cat(slots)
     return slots.cpu(), needed_targets(model, slots).cpu()

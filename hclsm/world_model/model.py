@@ -170,9 +170,12 @@ class HCLSM(nn.Module):
             if actions.shape[1] not in (T - 1, T):
                 raise ValueError(f"got {actions.shape[1]} actions for {T} frames; expected {T - 1} (or {T})")
             actions = actions[:, : T - 1]
-        enc = self.encode_sequence(frames, actions)
-        s = enc["slots"][:, -1]
-        return LatentState(s, torch.sigmoid(enc["alive_logits"][:, -1].float()), enc["dyn"])
+        return self.last_state(self.encode_sequence(frames, actions))
+
+    @staticmethod
+    def last_state(enc: dict) -> LatentState:
+        """An `encode_sequence` result (with need_state) -> the LatentState at its last frame, as `observe` gives."""
+        return LatentState(enc["slots"][:, -1], torch.sigmoid(enc["alive_logits"][:, -1].float()), enc["dyn"])
 
     def step(self, state: LatentState, action: torch.Tensor) -> LatentState:
         """One imagined step: action (B, 2) in [-1, 1] -> next LatentState."""

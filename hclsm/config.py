@@ -54,6 +54,10 @@ class HCLSMConfig:
     dec_rgb: str = "linear"  # "sigmoid" only for checkpoints trained before 2026-12-13 (it saturates on white)
     dec_pos_map: bool = True  # learned (dec_channels, dec_grid, dec_grid) map added to the broadcast
     dec_norm: bool = True  # GroupNorm in the decoder's upsampling stack
+    # each slot also emits a frame (position, heading) and every pixel's coordinates in it enter each decoder stage,
+    # so that a shape drawn in the frame turns with it; refit on the shipped slots it still drew the T-shaped block as
+    # a round blob (session 48; hclsm.world_model.decoder), so the shipped model has it off
+    dec_slot_frames: bool = False
     # dynamics
     d_action: int = 2
     ssm_state: int = 16

@@ -200,6 +200,32 @@ def test_fit_existence_fits_the_needed_slots_and_changes_only_the_existence_head
     assert abs(after["alive_mean"] - after["needed_mean"]) < 0.5 * abs(before["alive_mean"] - before["needed_mean"])
 
 
+@pytest.mark.xdist_group("tiny_run")
+def test_fit_decoder_adds_slot_frames_fits_only_the_decoder_and_refuses_bad_input(tiny_run, tiny_dataset, tmp_path):
+    from hclsm.training import fit_decoder
+
+    src, bad = tiny_run[1].run_dir / "model.pt", tmp_path / "bad.pt"
+    with pytest.raises(SystemExit, match=r"--steps 0, --batch -1: must be > 0"):
+        fit_decoder.main(["--checkpoint", str(src), "--data", str(tiny_dataset[0]), "--out", str(bad),
+                          "--steps", "0", "--batch", "-1"])
+    assert not bad.exists()
+    out = tmp_path / "dec.pt"
+    a, b = _refit(fit_decoder.main, tiny_run, tiny_dataset, out, "--slot-frames", "--starts", "16", "--context", "3",
+                  "--steps", "150", "--batch", "8", "--eval-frames", "8", "--eval-every", "150")
+    new = set(b["model"]) - set(a["model"])
+    assert new and all(k.startswith(("decoder.frame.", "decoder.frame_in.")) for k in new), new
+    changed = {k for k in a["model"] if not torch.equal(a["model"][k], b["model"][k])}
+    assert changed and all(k.startswith("decoder.") for k in changed), changed
+    assert b["config"]["dec_slot_frames"] and not a["config"]["dec_slot_frames"]
+    fit = b["decoder_fit"]
+    # the held-out reconstruction error falls (this tiny model: 0.062 -> 0.044); FG-ARI is recorded both times
+    assert fit["held_out_after"]["recon"] < 0.9 * fit["held_out_before"]["recon"], fit
+    assert {"fg_ari", "alive_slots_mean"} <= set(fit["held_out_after"])
+    with pytest.raises(SystemExit, match="has slot frames already"):
+        fit_decoder.main(["--checkpoint", str(out), "--data", str(tiny_dataset[0]), "--out", str(bad), "--slot-frames"])
+    assert not bad.exists()
+
+
 def test_compiled_pixel_layers_train_like_eager_ones_and_save_the_same_checkpoint(tiny_dataset, tmp_path):
     """`pretrain --compile` (Trainer(compile=backend), HCLSM.compile_pixels): the same losses step for step as an
     eager run from the same seed, the compiler really called, and a checkpoint with the eager run's keys (in place,

@@ -1,5 +1,7 @@
 """HCLSM (tiny preset): shapes, causality in time, equivariance, graph pieces, interface, bad input."""
 
+import math
+
 import pytest
 import torch
 
@@ -398,6 +400,39 @@ def test_checkpoints_from_before_the_decoder_split_load_and_decode_the_same():
     again.load_state_dict(sd)
     z, alive = torch.randn(2, CFG.n_slots, CFG.d_slot), torch.rand(2, CFG.n_slots)
     assert torch.allclose(dec(z, alive)[0], again(z, alive)[0], atol=1e-6)
+
+
+def test_slot_frame_features_are_the_cells_coordinates_in_the_slots_frame():
+    from hclsm.world_model.decoder import FRAME_FREQS, slot_frame_features
+
+    lin = torch.linspace(-1, 1, 5)
+    ys, xs = torch.meshgrid(lin, lin, indexing="ij")
+    # a frame at (0.5, 0) (tanh'd), heading along +y (unnormalised on purpose): u = dy, v = -dx
+    f = slot_frame_features(torch.tensor([[math.atanh(0.5), 0.0, 0.0, 3.0]]), 5)
+    assert f.shape == (1, 2 + 4 * len(FRAME_FREQS), 5, 5)
+    assert torch.allclose(f[0, 0], ys, atol=1e-6) and torch.allclose(f[0, 1], -(xs - 0.5), atol=1e-6)
+    assert torch.allclose(f[0, 2], torch.sin(FRAME_FREQS[0] * math.pi * ys), atol=1e-5)  # first sine: u's
+    assert f[0, :2, 2, 3].abs().max() < 1e-6  # the frame's own cell (row 2, column 3) is its origin
+
+
+def test_a_decoder_given_slot_frames_starts_as_the_one_it_was_loaded_from_then_reads_the_frames():
+    from hclsm.world_model.decoder import BroadcastDecoder
+
+    torch.manual_seed(0)
+    plain = BroadcastDecoder(CFG).eval()
+    framed = BroadcastDecoder(CFG.replace(dec_slot_frames=True)).eval()
+    missing, unexpected = framed.load_state_dict(plain.state_dict(), strict=False)
+    assert not unexpected and missing and all(k.startswith(("frame.", "frame_in.")) for k in missing)
+    z, alive = torch.randn(2, CFG.n_slots, CFG.d_slot), torch.rand(2, CFG.n_slots)
+    with torch.no_grad():
+        for a, b in zip(plain(z, alive), framed(z, alive), strict=True):
+            assert torch.equal(a, b)
+        for conv in framed.frame_in:  # once the frame layers are not zero, the slots' frames change the image
+            conv.weight.normal_()
+        turned = framed(z, alive)[0]
+        framed.frame.bias[2:4] = framed.frame.bias[2:4].flip(0)  # every slot's heading turned
+        assert not torch.allclose(turned, plain(z, alive)[0], atol=1e-3)
+        assert not torch.allclose(turned, framed(z, alive)[0], atol=1e-3)
 
 
 @pytest.mark.parametrize("event_layers", [1, 2])

@@ -24,7 +24,7 @@ import torch
 from tqdm import tqdm
 
 from hclsm.training.checkpoint import save_atomic, slot_space_fingerprint
-from hclsm.training.fit_heads import open_refit, pick_windows, pose_errors, refit_parser, with_weights
+from hclsm.training.fit_heads import open_refit, pick_windows, pose_errors, refit_parser, save_refit
 from hclsm.world_model.losses import gather_slots, match_slots, pose_target, slot_prediction_error
 
 
@@ -262,15 +262,10 @@ def main(argv=None) -> None:
     log = fit(model, data, args.context, args.steps, args.batch_size, args.lr, args.w_heads, args.w_features,
               args.seed, time_budget_s=args.time_budget)
     after = errors(model, held, args.context)
-    out = with_weights(ck, model, ("dynamics",))
-    out["dynamics_fit"] = {"from": str(args.checkpoint), "data": str(args.data), "windows": int(data["slots"].shape[0]),
-                           "context": args.context, "horizon": args.horizon, "steps": log[-1]["step"] + 1,
-                           "time_budget_s": args.time_budget,
-                           "batch_size": args.batch_size, "lr": args.lr, "w_heads": args.w_heads, "w_features": args.w_features,
-                           "seed": args.seed,
-                           "held_out_before": before, "held_out_after": after, "log": log,
-                           "wall_s": time.time() - t0}
-    save_atomic(out, args.out)
+    save_refit(ck, model, ("dynamics",), args, "dynamics_fit", t0, windows=int(data["slots"].shape[0]),
+               horizon=args.horizon, steps=log[-1]["step"] + 1, time_budget_s=args.time_budget,
+               batch_size=args.batch_size, lr=args.lr, w_heads=args.w_heads, w_features=args.w_features,
+               seed=args.seed, held_out_before=before, held_out_after=after, log=log)
     plot_horizons(Path(args.out).with_suffix(".png"), before, after)
     shown = sorted({h for h in (1, 5, 10, args.horizon) if h <= args.horizon})
     print(f"copy-last block error (h = {', '.join(map(str, shown))}): "

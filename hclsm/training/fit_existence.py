@@ -25,8 +25,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from hclsm.training.checkpoint import save_atomic
-from hclsm.training.fit_heads import open_refit, pick_windows, refit_parser, with_weights
+from hclsm.training.fit_heads import open_refit, pick_windows, refit_parser, save_refit
 from hclsm.training.minibatch_fit import fit_minibatches
 from hclsm.world_model.losses import slots_needed
 
@@ -107,14 +106,9 @@ def main(argv=None) -> None:
     model = model.cpu()
     before, fit_before = rounds[0]["held_out_before"], rounds[0]["fit_before"]
     after, fit_after = agreement(head, hx, hy, thr), rounds[-1]["fit_after"]
-    out = with_weights(ck, model, ("slot_attention",))
-    out["existence_fit"] = {"from": str(args.checkpoint), "data": str(args.data), "windows": args.starts,
-                            "context": args.context, "horizon": args.horizon, "steps": args.steps,
-                            "rounds": rounds,
-                            "target": "slots_needed", "needed_change": model.cfg.needed_change,
-                            "held_out_before": before, "held_out_after": after, "fit_before": fit_before,
-                            "fit_after": fit_after, "wall_s": time.time() - t0}
-    save_atomic(out, args.out)
+    save_refit(ck, model, ("slot_attention",), args, "existence_fit", t0, windows=args.starts, horizon=args.horizon,
+               rounds=rounds, target="slots_needed", needed_change=model.cfg.needed_change, held_out_before=before,
+               held_out_after=after, fit_before=fit_before, fit_after=fit_after)
     for name, e in (("before", before), ("after, on states the new head tracked", after)):
         print(f"held out {name}: {e['alive_mean']:.2f} alive a state, {e['needed_mean']:.2f} needed, "
               f"{100 * e['agree']:.1f}% of slots agree")

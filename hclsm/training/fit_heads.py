@@ -109,13 +109,30 @@ def fit(model, feats, agent, pose, reward, steps: int, lr: float = 1e-3, seed: i
 
 def with_weights(ck: dict, model, modules: tuple[str, ...]) -> dict:
     """A copy of checkpoint dict `ck` whose weights of the named top-level modules are the model's, every weight on the
-    CPU (a refit on a GPU wrote CUDA tensors until session 47, which a plain torch.load cannot read without one)."""
+    CPU (a refit on a GPU wrote CUDA tensors until session 47, which a plain torch.load cannot read without one).
+    A weight the checkpoint lacks (a layer the refit added) is stored in the dtype of the checkpoint's others."""
     out = copy.copy(ck)
     out["model"] = {k: v.detach().to("cpu", copy=True) for k, v in ck["model"].items()}
+    dtype = next(v.dtype for v in ck["model"].values() if v.is_floating_point())
     for k, v in model.state_dict().items():
         if k.split(".")[0] in modules:
-            out["model"][k] = v.detach().to("cpu", ck["model"][k].dtype, copy=True)
+            out["model"][k] = v.detach().to("cpu", ck["model"][k].dtype if k in ck["model"] else dtype, copy=True)
     return out
+
+
+def save_refit(ck: dict, model, modules: tuple[str, ...], args, key: str, t0: float, **fields) -> None:
+    """Write to args.out (temp file + rename) a copy of checkpoint `ck` with the model's weights of `modules`
+    (`with_weights`), its config where the refit changed it, and under `key` the refit's record: where it came from
+    (args.checkpoint, args.data), args.context and args.steps, then `fields` (which may replace any of them), then the
+    wall time since t0."""
+    from hclsm.config import HCLSMConfig
+
+    out = with_weights(ck, model, modules)
+    if model.cfg != HCLSMConfig.from_dict(ck["config"]):
+        out["config"] = model.cfg.to_dict()
+    out[key] = {"from": str(args.checkpoint), "data": str(args.data), "context": args.context, "steps": args.steps,
+                **fields, "wall_s": time.time() - t0}
+    save_atomic(out, args.out)
 
 
 def refit_parser(doc: str, starts: int, steps: int, starts_help: str) -> argparse.ArgumentParser:
@@ -164,12 +181,8 @@ def main(argv=None) -> None:
         getattr(model, h).requires_grad_(True)
     fit(model, *data, steps=args.steps)
     after, fit_after = errors(model, *held), errors(model, *data)
-    out = with_weights(ck, model, HEADS)
-    out["head_fit"] = {"from": str(args.checkpoint), "data": str(args.data), "starts": len(data[0]),
-                       "context": args.context, "horizon": args.horizon, "steps": args.steps,
-                       "held_out_before": before, "held_out_after": after, "fit_before": fit_before,
-                       "fit_after": fit_after, "wall_s": time.time() - t0}
-    save_atomic(out, args.out)
+    save_refit(ck, model, HEADS, args, "head_fit", t0, starts=len(data[0]), horizon=args.horizon,
+               held_out_before=before, held_out_after=after, fit_before=fit_before, fit_after=fit_after)
     shown = sorted({h for h in (0, 1, 5, 10, args.horizon) if h <= args.horizon})
     for name, e in (("before", before), ("after", after)):
         cols = {k: [round(v[h], 3 if k == "reward_abs" else 1) for h in shown] for k, v in e.items()}

@@ -9,6 +9,17 @@ preset, CPU, 2026-12-13), the sigmoid decoder stayed at the all-white error (0.0
 steps; all-white 0.0080), linear colours reached 0.0045, and linear colours + a learned position map
 (`dec_pos_map`, the static scene without going through coords) + GroupNorm in the upsampling stack
 (`dec_norm`) 0.0015. That stall is why earlier models never decomposed.
+
+Slot frames (`dec_slot_frames`): the broadcast adds a slot's code to a map of *image* coordinates, so a slot can
+only turn its shape by what the convolutions make of that sum, and the shipped decoder drew the T-shaped block as a
+round blob in every frame (session 47's slot-mask figures), which kept FG-ARI at 0.83. With the option each slot
+also emits a frame, a position and a heading, and every stage (the 12 x 12 broadcast, each upsampling, the 96 x 96
+output) adds a 1x1 convolution of Fourier features of the pixels' coordinates *in that frame*: a shape drawn in the
+slot's frame turns with its heading. The new layers start at zero, so a decoder given the option starts as the
+one it was loaded from (hclsm.training.fit_decoder refits it on a trained model's frozen slots). Refit so on the
+shipped model's slots (H100, session 48) it reconstructed as well as the plain decoder refit beside it and still drew
+the block as a blob (FG-ARI 0.809 against 0.804 on val20): the heading has to be learnt from pixels, and a blob
+gives no gradient towards any heading. Not in the shipped model.
 """
 
 from __future__ import annotations
@@ -17,6 +28,23 @@ import torch
 from torch import nn
 
 from hclsm.config import HCLSMConfig
+
+FRAME_FREQS = (1.0, 2.0, 4.0, 8.0)  # x pi, over coordinates in [-1, 1] per image side: periods of 96 to 12 pixels
+
+
+def slot_frame_features(frames: torch.Tensor, side: int) -> torch.Tensor:
+    """frames (M, 4): position (2, tanh'd to the image's [-1, 1]) and heading (2, normalised) -> (M, 2 + 4F, side,
+    side): each cell's coordinates (u, v) in the frame (u along the heading), their sines and cosines at FRAME_FREQS."""
+    lin = torch.linspace(-1, 1, side, device=frames.device, dtype=torch.float32)
+    pos = torch.tanh(frames[:, :2].float())
+    head = torch.nn.functional.normalize(frames[:, 2:4].float(), dim=1, eps=1e-6)
+    dx = lin[None, None, :] - pos[:, 0, None, None]  # (M, 1, side): x varies along columns
+    dy = lin[None, :, None] - pos[:, 1, None, None]  # (M, side, 1)
+    cos, sin = head[:, 0, None, None], head[:, 1, None, None]
+    uv = torch.stack([cos * dx + sin * dy, cos * dy - sin * dx], 1)  # (M, 2, side, side)
+    f = torch.tensor(FRAME_FREQS, device=frames.device)[None, None, :, None, None] * torch.pi
+    angles = (uv[:, :, None] * f).flatten(1, 2)
+    return torch.cat([uv, angles.sin(), angles.cos()], 1)
 
 
 class BroadcastDecoder(nn.Module):
@@ -42,7 +70,18 @@ class BroadcastDecoder(nn.Module):
                 # (no placeholder module without dec_norm: older checkpoints' layer indices stay valid)
                 up += [layer, nn.GroupNorm(4, c), nn.GELU()] if cfg.dec_norm else [layer, nn.GELU()]
         self.up = nn.Sequential(*up)
+        self.stages = ups.bit_length() - 2
         self.out = nn.ConvTranspose2d(c, 4, 4, 2, 1)  # 48 -> 96: no c-channel layer at full resolution (cost)
+        self.frame = self.frame_in = None
+        if cfg.dec_slot_frames:
+            n_feat = 2 + 4 * len(FRAME_FREQS)
+            self.frame = nn.Linear(cfg.d_slot, 4)
+            # one per stage: the broadcast, each upsampling, and the output (4 channels: RGB + alpha)
+            self.frame_in = nn.ModuleList([nn.Conv2d(n_feat, c, 1) for _ in range(self.stages + 1)]
+                                          + [nn.Conv2d(n_feat, 4, 1)])
+            for conv in self.frame_in:  # zero: the decoder starts as it was without frames
+                nn.init.zeros_(conv.weight)
+                nn.init.zeros_(conv.bias)
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         # checkpoints from before the split held one 1x1 conv `inp` over [slot; coords]
@@ -59,8 +98,22 @@ class BroadcastDecoder(nn.Module):
         pos = self.coord_in(self.coords.to(slots.dtype))
         if self.pos_map is not None:
             pos = pos + self.pos_map.to(slots.dtype)
-        h = self.slot_in(slots.reshape(B * N, d))[:, :, None, None] + pos  # (B*N, c, g, g)
-        o = self.out(self.up(torch.nn.functional.gelu(h))).float()
+        s = slots.reshape(B * N, d)
+        h = self.slot_in(s)[:, :, None, None] + pos  # (B*N, c, g, g)
+        if self.frame is None:
+            o = self.out(self.up(torch.nn.functional.gelu(h))).float()
+        else:
+            frames = self.frame(s)
+
+            def framed(x, conv):  # x plus a 1x1 convolution of its cells' coordinates in each slot's frame
+                return x + conv(slot_frame_features(frames, x.shape[-1]).to(x.dtype))
+
+            h = torch.nn.functional.gelu(framed(h, self.frame_in[0]))
+            per = len(self.up) // self.stages
+            for k in range(self.stages):  # each stage: transposed conv (x2), then the frame, then the rest
+                stage = self.up[k * per:(k + 1) * per]
+                h = stage[1:](framed(stage[0](h), self.frame_in[k + 1]))
+            o = framed(self.out(h), self.frame_in[-1]).float()
         H = o.shape[-1]
         o = o.reshape(B, N, 4, H, H)
         rgb = o[:, :, :3] + 0.5 if self.linear_rgb else torch.sigmoid(o[:, :, :3])

@@ -415,12 +415,13 @@ def test_slot_frame_features_are_the_cells_coordinates_in_the_slots_frame():
     assert f[0, :2, 2, 3].abs().max() < 1e-6  # the frame's own cell (row 2, column 3) is its origin
 
 
-def test_a_decoder_given_slot_frames_starts_as_the_one_it_was_loaded_from_then_reads_the_frames():
+@pytest.mark.parametrize("dec_grid", [12, 48])  # 48: no upsampling stage, only the broadcast and the output
+def test_a_decoder_given_slot_frames_starts_as_the_one_it_was_loaded_from_then_reads_the_frames(dec_grid):
     from hclsm.world_model.decoder import BroadcastDecoder
 
     torch.manual_seed(0)
-    plain = BroadcastDecoder(CFG).eval()
-    framed = BroadcastDecoder(CFG.replace(dec_slot_frames=True)).eval()
+    plain = BroadcastDecoder(CFG.replace(dec_grid=dec_grid)).eval()
+    framed = BroadcastDecoder(CFG.replace(dec_grid=dec_grid, dec_slot_frames=True)).eval()
     missing, unexpected = framed.load_state_dict(plain.state_dict(), strict=False)
     assert not unexpected and missing and all(k.startswith(("frame.", "frame_in.")) for k in missing)
     z, alive = torch.randn(2, CFG.n_slots, CFG.d_slot), torch.rand(2, CFG.n_slots)

@@ -18,8 +18,8 @@ output) adds a 1x1 convolution of Fourier features of the pixels' coordinates *i
 slot's frame turns with its heading. The new layers start at zero, so a decoder given the option starts as the
 one it was loaded from (hclsm.training.fit_decoder refits it on a trained model's frozen slots). Refit so on the
 shipped model's slots (H100, session 48) it reconstructed as well as the plain decoder refit beside it and still drew
-the block as a blob (FG-ARI 0.809 against 0.804 on val20): the heading has to be learnt from pixels, and a blob
-gives no gradient towards any heading. Not in the shipped model.
+the block as a blob (FG-ARI 0.809 against 0.804 on val20), and still so with the frames taught the block's recorded
+pose while fitting (0.816; the shipped decoder 0.826). Not in the shipped model.
 """
 
 from __future__ import annotations
@@ -109,7 +109,7 @@ class BroadcastDecoder(nn.Module):
                 return x + conv(slot_frame_features(frames, x.shape[-1]).to(x.dtype))
 
             h = torch.nn.functional.gelu(framed(h, self.frame_in[0]))
-            per = len(self.up) // self.stages
+            per = len(self.up) // max(self.stages, 1)  # layers a stage (no stage where dec_grid is half the image)
             for k in range(self.stages):  # each stage: transposed conv (x2), then the frame, then the rest
                 stage = self.up[k * per:(k + 1) * per]
                 h = stage[1:](framed(stage[0](h), self.frame_in[k + 1]))

@@ -13,11 +13,8 @@ EPISODES=${1:-300}; shift
 t0=$(date +%s)
 stamp() { echo "$1 at $(( $(date +%s) - t0 ))s"; }
 mkdir -p data
-for set in "val20 424242" "val20b 515151"; do
-  read -r name seed <<< "$set"
-  python3 -m hclsm.data.generate --out "data/$name.npz" --episodes 20 --episode-len 120 --seed "$seed" --workers 2 \
-    --overwrite 2>&1 | generation_summary 1 &
-done
+held_out val20 424242 &
+held_out val20b 515151 &
 python3 -m hclsm.data.generate --out data/dec_train.npz --episodes "$EPISODES" --episode-len 200 --workers 12 \
   --overwrite 2>&1 | generation_summary 1
 wait

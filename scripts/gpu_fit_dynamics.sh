@@ -27,10 +27,6 @@ trap '(cd "$OUT" && tar czf results.tgz --remove-files -- *.json *.log *.png var
 export TQDM_MININTERVAL=10  # the fits' logs: a progress line every 10 s, not every step
 t0=$(date +%s)
 stamp() { echo "[$(( $(date +%s) - t0 ))s] $*"; }
-held_out() {  # NAME SEED
-  python3 -m hclsm.data.generate --out "data/$1.npz" --episodes 20 --episode-len 120 --seed "$2" --workers 2 \
-    --overwrite 2>&1 | generation_summary 1
-}
 held_out val20 424242 &
 held_out val20b 515151 &
 python3 -m hclsm.data.generate --out data/dyn_train.npz --episodes "$EPISODES" --episode-len 200 --workers "$WORKERS" \

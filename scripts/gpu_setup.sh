@@ -23,3 +23,10 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 generation_summary() {
   grep -v -E "torchcodec|FFmpeg|Traceback|File |OSError|exception|^\s*$|^ |mp4 @|Validate|Copy" | tail -"$1"
 }
+
+# `held_out NAME SEED`: a held-out set as data/NAME.npz, 20 episodes of 120 steps (val20: seed 424242, val20b: 515151,
+# the sets of scripts/evaluate_shipped.sh)
+held_out() {
+  python3 -m hclsm.data.generate --out "data/$1.npz" --episodes 20 --episode-len 120 --seed "$2" --workers 2 \
+    --overwrite 2>&1 | generation_summary 1
+}

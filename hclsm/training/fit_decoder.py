@@ -35,7 +35,7 @@ import time
 import numpy as np
 import torch
 
-from hclsm.training.fit_heads import open_refit, pick_windows, refit_parser, save_refit
+from hclsm.training.fit_heads import open_refit, pick_windows, refit_parser, save_refit, window_batches
 from hclsm.training.minibatch_fit import check_at_least_one, evaluated_progress, fit_minibatches
 from hclsm.world_model.decoder import BroadcastDecoder
 from hclsm.world_model.losses import foreground_weights, pose_target, weighted_mse
@@ -49,12 +49,8 @@ def collect(model, clips, starts: int, context: int, seed: int, batch: int = 16)
     dev = next(model.parameters()).device
     slots, alive, frames, poses = [], [], [], []
     picks = pick_windows(clips, context, starts, seed)
-    for i in range(0, len(picks), batch):
-        eps = [(clips.episode(e), s) for e, s in picks[i:i + batch]]
-        f = torch.from_numpy(np.stack([ep["frames"][s:s + context] for ep, s in eps])).permute(0, 1, 4, 2, 3)
-        a = torch.from_numpy(np.stack([ep["action"][s:s + context - 1] for ep, s in eps])).double()
-        a = model.normalizer.normalize(a).float().to(dev)
-        enc = model.encode_sequence(model._frames(f.to(dev)), a)
+    for eps, f, a in window_batches(model, clips, picks, context, context, batch):
+        enc = model.encode_sequence(model._frames(f.to(dev)), a.to(dev))
         slots.append(enc["slots"].flatten(0, 1).float().cpu())
         alive.append(torch.sigmoid(enc["alive_logits"].flatten(0, 1).float()).cpu())
         frames.append(f.flatten(0, 1))

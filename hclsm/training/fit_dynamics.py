@@ -24,7 +24,14 @@ import torch
 from tqdm import tqdm
 
 from hclsm.training.checkpoint import save_atomic, slot_space_fingerprint
-from hclsm.training.fit_heads import open_refit, pick_windows, pose_errors, refit_parser, save_refit
+from hclsm.training.fit_heads import (
+    open_refit,
+    pick_windows,
+    pose_errors,
+    refit_parser,
+    save_refit,
+    window_batches,
+)
 from hclsm.world_model.losses import gather_slots, match_slots, pose_target, slot_prediction_error
 
 
@@ -39,11 +46,8 @@ def collect(model, clips, starts: int, context: int, horizon: int, seed: int, ba
     picks = pick_windows(clips, span, starts, seed)
     out = {k: [] for k in ("slots", "alive", "actions", "pose", "agent")}
     out["window"] = [torch.tensor(picks, dtype=torch.long)]
-    for i in tqdm(range(0, len(picks), batch), desc="encoding windows", leave=False):
-        eps = [(clips.episode(e), s) for e, s in picks[i:i + batch]]
-        f = torch.from_numpy(np.stack([ep["frames"][s:s + span] for ep, s in eps])).permute(0, 1, 4, 2, 3)
-        a = torch.from_numpy(np.stack([ep["action"][s:s + span - 1] for ep, s in eps])).double()
-        a = model.normalizer.normalize(a).float()
+    for eps, f, a in tqdm(window_batches(model, clips, picks, span, span, batch), total=-(-len(picks) // batch),
+                          desc="encoding windows", leave=False):
         enc = model.encode_sequence(model._frames(f.to(dev)), a.to(dev), need_state=False)
         env = torch.from_numpy(np.stack([ep["env_state"][s:s + span] for ep, s in eps]))
         out["slots"].append(enc["slots"].float().cpu())

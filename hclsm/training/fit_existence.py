@@ -21,11 +21,10 @@ from __future__ import annotations
 
 import time
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 
-from hclsm.training.fit_heads import open_refit, pick_windows, refit_parser, save_refit
+from hclsm.training.fit_heads import open_refit, pick_windows, refit_parser, save_refit, window_batches
 from hclsm.training.minibatch_fit import fit_minibatches
 from hclsm.world_model.losses import slots_needed
 
@@ -49,11 +48,8 @@ def collect(model, clips, starts: int, context: int, horizon: int, seed: int, ba
     span = context + horizon
     slots = []
     picks = pick_windows(clips, span, starts, seed)
-    for i in range(0, len(picks), batch):
-        eps = [(clips.episode(e), s) for e, s in picks[i:i + batch]]
-        f = torch.from_numpy(np.stack([ep["frames"][s:s + context] for ep, s in eps])).permute(0, 1, 4, 2, 3).to(dev)
-        a = torch.from_numpy(np.stack([ep["action"][s:s + span - 1] for ep, s in eps])).double()
-        a = model.normalizer.normalize(a).float().to(dev)
+    for _, f, a in window_batches(model, clips, picks, context, span, batch):
+        f, a = f.to(dev), a.to(dev)
         enc = model.encode_sequence(model._frames(f), a[:, : context - 1])  # what observe(f, a[:, :context - 1]) runs
         traj = model.imagine(model.last_state(enc), a[:, context - 1:])
         slots.append(torch.cat([enc["slots"], traj.slots], 1).flatten(0, 1).float())

@@ -22,6 +22,7 @@ import time
 import numpy as np
 import torch
 
+from hclsm.config import HCLSMConfig
 from hclsm.data.clips import draw, window_starts
 from hclsm.geometry import wrap_angle
 from hclsm.training.checkpoint import CheckpointError, build_model, read, save_atomic
@@ -40,6 +41,17 @@ def pick_windows(clips, span: int, starts: int, seed: int, first: int = 0) -> li
     return draw(np.random.default_rng(seed), cands, starts)
 
 
+def window_batches(model, clips, picks: list[tuple[int, int]], frames: int, span: int, batch: int):
+    """Batches of `picks` ((episode, first frame) windows) -> (eps [(episode dict, first frame)], frames (B, frames, 3,
+    H, W) uint8, actions (B, span - 1, 2) normalised), both on the CPU: what every refit encodes of a window, its first
+    `frames` frames and its span - 1 recorded actions."""
+    for i in range(0, len(picks), batch):
+        eps = [(clips.episode(e), s) for e, s in picks[i:i + batch]]
+        f = torch.from_numpy(np.stack([ep["frames"][s:s + frames] for ep, s in eps])).permute(0, 1, 4, 2, 3)
+        a = torch.from_numpy(np.stack([ep["action"][s:s + span - 1] for ep, s in eps])).double()
+        yield eps, f, model.normalizer.normalize(a).float()
+
+
 @torch.no_grad()
 def collect(model, clips, starts: int, context: int, horizon: int, seed: int, batch: int = 32):
     """Features (M, horizon + 1, 2d) of the posterior (h = 0) and imagined states, and their targets:
@@ -48,11 +60,8 @@ def collect(model, clips, starts: int, context: int, horizon: int, seed: int, ba
     span = context + horizon
     picks = pick_windows(clips, span, starts, seed, first=1)  # the reward target reads the row before a window
     feats, agent, pose, reward = [], [], [], []
-    for i in range(0, len(picks), batch):
-        eps = [(clips.episode(e), s) for e, s in picks[i:i + batch]]
-        f = torch.from_numpy(np.stack([ep["frames"][s:s + context] for ep, s in eps])).permute(0, 1, 4, 2, 3)
-        a = torch.from_numpy(np.stack([ep["action"][s:s + span - 1] for ep, s in eps])).double()
-        a = model.normalizer.normalize(a).float().to(dev)
+    for eps, f, a in window_batches(model, clips, picks, context, span, batch):
+        a = a.to(dev)
         st = model.observe(f.to(dev), a[:, : context - 1])
         traj = model.imagine(st, a[:, context - 1:])
         slots = torch.cat([st.slots[:, None], traj.slots], 1)
@@ -125,8 +134,6 @@ def save_refit(ck: dict, model, modules: tuple[str, ...], args, key: str, t0: fl
     (`with_weights`), its config where the refit changed it, and under `key` the refit's record: where it came from
     (args.checkpoint, args.data), args.context and args.steps, then `fields` (which may replace any of them), then the
     wall time since t0."""
-    from hclsm.config import HCLSMConfig
-
     out = with_weights(ck, model, modules)
     if model.cfg != HCLSMConfig.from_dict(ck["config"]):
         out["config"] = model.cfg.to_dict()

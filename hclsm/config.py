@@ -55,9 +55,14 @@ class HCLSMConfig:
     dec_pos_map: bool = True  # learned (dec_channels, dec_grid, dec_grid) map added to the broadcast
     dec_norm: bool = True  # GroupNorm in the decoder's upsampling stack
     # each slot also emits a frame (position, heading) and every pixel's coordinates in it enter each decoder stage,
-    # so that a shape drawn in the frame turns with it; refit on the shipped slots it still drew the T-shaped block as
-    # a round blob (session 48; hclsm.world_model.decoder), so the shipped model has it off
+    # so that a shape drawn in the frame turns with it (hclsm.world_model.decoder); pretraining has it off, the
+    # shipped model's decoder was refit with it and dec_frame_mlp (session 49)
     dec_slot_frames: bool = False
+    # with dec_slot_frames: hidden width of a per-pixel MLP on each 96 x 96 pixel's coordinates in its slot's frame
+    # (conditioned on the slot's code) whose output adds to the decoder's (0: off). The frames' 1x1 convolutions are
+    # linear in the frame's Fourier features, too smooth for the T's 5.6 px arms: fit to the block's mask from its
+    # true pose they reach an IoU of 0.100, the MLP 0.898 (benchmarks/frame_shape_fit.py, session 49)
+    dec_frame_mlp: int = 0
     # dynamics
     d_action: int = 2
     ssm_state: int = 16
@@ -131,6 +136,9 @@ class HCLSMConfig:
         if self.jepa_target == "posterior" and self.dyn_grad_to_slots:
             raise ValueError("jepa_target='posterior' with dyn_grad_to_slots=True would let the prediction loss move "
                              "its own target (the slots); set dyn_grad_to_slots=False or jepa_target='ema'")
+        if self.dec_frame_mlp < 0 or (self.dec_frame_mlp and not self.dec_slot_frames):
+            raise ValueError(f"dec_frame_mlp={self.dec_frame_mlp}: must be >= 0, and > 0 only with "
+                             f"dec_slot_frames=True (its inputs are the slots' frames)")
 
     @property
     def n_tokens(self) -> int:

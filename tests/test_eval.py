@@ -103,6 +103,31 @@ def test_decomposition_scores_attention_maps_on_request_and_names_a_bad_choice(d
         evaluate(model, clips, frames=2, masks="slots")
 
 
+def test_tracked_decomposition_scores_whole_windows_whose_first_frames_are_the_single_frames(dream_checkpoint,
+                                                                                           tiny_dataset):
+    """--tracked T scores every frame of frames // T windows encoded as observe tracks them: a window's first frame has
+    no history, so its labels are the single-frame labels of that frame. A negative window length is refused by name."""
+    from hclsm.data.clips import PushTClips
+    from hclsm.eval.decomposition import evaluate, scored_frames, slot_labels
+    from hclsm.training.checkpoint import load_model
+
+    model, clips = load_model(dream_checkpoint), PushTClips.open(tiny_dataset[0])
+    with torch.no_grad():
+        rows = list(scored_frames(model, clips, 8, 0, "alpha", 4))
+    assert len(rows) == 8
+    for first in rows[0], rows[4]:  # each window's first frame
+        states = clips.arrays["env_state"]
+        row = next(r for r in range(len(states)) if np.array_equal(states[r], first[2]))
+        frame = torch.from_numpy(np.array(clips.frames[row])).permute(2, 0, 1)[None, None]
+        with torch.no_grad():
+            labels, alive = slot_labels(model, frame, "alpha")
+        assert np.array_equal(labels, first[0]) and torch.allclose(alive, first[1], atol=1e-5)
+    res = evaluate(model, clips, frames=8, tracked=4)
+    assert res["frames"] == 8 and res["tracked"] == 4 and 0 <= res["fg_ari"] <= 1
+    with pytest.raises(ValueError, match="tracked=-1"):
+        evaluate(model, clips, frames=8, tracked=-1)
+
+
 def test_patch_majority_labels_each_patch_by_its_most_common_object_label():
     """Hand-checked: a 4 x 4 labelling on a 2 x 2 patch grid, background 0: a patch with any object pixel takes its
     most common object label (top left: 2, though 0 covers three of its pixels); one without keeps the background."""

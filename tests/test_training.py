@@ -211,13 +211,21 @@ def test_fit_decoder_adds_slot_frames_fits_only_the_decoder_and_refuses_bad_inpu
     with pytest.raises(SystemExit, match=r"--frame-pose-weight 1.0: .* only with a decoder that has slot frames"):
         fit_decoder.main(["--checkpoint", str(src), "--data", str(tiny_dataset[0]), "--out", str(bad),
                           "--frame-pose-weight", "1"])
+    with pytest.raises(SystemExit, match=r"--frame-mlp 8: .* only with slot frames \(add --slot-frames\)"):
+        fit_decoder.main(["--checkpoint", str(src), "--data", str(tiny_dataset[0]), "--out", str(bad),
+                          "--frame-mlp", "8"])
+    with pytest.raises(SystemExit, match=r"--w-foreground -1.0: must be >= 0"):
+        fit_decoder.main(["--checkpoint", str(src), "--data", str(tiny_dataset[0]), "--out", str(bad),
+                          "--w-foreground", "-1"])
     assert not bad.exists()
     out = tmp_path / "dec.pt"
     a, b = _refit(fit_decoder.main, tiny_run, tiny_dataset, out, "--slot-frames", "--frame-pose-weight", "1",
+                  "--frame-mlp", "8", "--frame-pose-slots", "block",
                   "--starts", "16", "--context", "3", "--steps", "150", "--batch", "8", "--eval-frames", "8",
                   "--eval-every", "150")
     new = set(b["model"]) - set(a["model"])
-    assert new and all(k.startswith(("decoder.frame.", "decoder.frame_in.")) for k in new), new
+    assert new and all(k.startswith(("decoder.frame.", "decoder.frame_in.", "decoder.frame_mlp")) for k in new), new
+    assert any(k.startswith("decoder.frame_mlp.") for k in new) and b["config"]["dec_frame_mlp"] == 8
     changed = {k for k in a["model"] if not torch.equal(a["model"][k], b["model"][k])}
     assert changed and all(k.startswith("decoder.") for k in changed), changed
     assert b["config"]["dec_slot_frames"] and not a["config"]["dec_slot_frames"]
@@ -225,8 +233,10 @@ def test_fit_decoder_adds_slot_frames_fits_only_the_decoder_and_refuses_bad_inpu
     # the held-out reconstruction error falls (this tiny model: 0.062 -> 0.042); FG-ARI is recorded both times
     assert fit["held_out_after"]["recon"] < 0.9 * fit["held_out_before"]["recon"], fit
     assert {"fg_ari", "alive_slots_mean"} <= set(fit["held_out_after"])
-    # the frames learn the block's pose on held-out frames (this tiny model: 2.66 -> 1.97 at step 150)
-    assert fit["history"][-1]["frame_pose"] < 0.85 * fit["history"][0]["frame_pose"], fit["history"]
+    # the frames of the slots that paint the block learn its pose on held-out frames
+    first, last = fit["history"][0], fit["history"][-1]
+    assert last["block_frame_pose"] < 0.85 * first["block_frame_pose"], fit["history"]
+    assert fit["frame_pose_slots"] == "block" and fit["frame_mlp"] == 8
     with pytest.raises(SystemExit, match="has slot frames already"):
         fit_decoder.main(["--checkpoint", str(out), "--data", str(tiny_dataset[0]), "--out", str(bad), "--slot-frames"])
     assert not bad.exists()

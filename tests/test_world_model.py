@@ -415,25 +415,66 @@ def test_slot_frame_features_are_the_cells_coordinates_in_the_slots_frame():
     assert f[0, :2, 2, 3].abs().max() < 1e-6  # the frame's own cell (row 2, column 3) is its origin
 
 
-@pytest.mark.parametrize("dec_grid", [12, 48])  # 48: no upsampling stage, only the broadcast and the output
-def test_a_decoder_given_slot_frames_starts_as_the_one_it_was_loaded_from_then_reads_the_frames(dec_grid):
+# 48: no upsampling stage, only the broadcast and the output; frame_mlp 8: the per-pixel MLP too
+@pytest.mark.parametrize("dec_grid, frame_mlp", [(12, 0), (48, 0), (12, 8)])
+def test_a_decoder_given_slot_frames_starts_as_the_one_it_was_loaded_from_then_reads_the_frames(dec_grid, frame_mlp):
     from hclsm.world_model.decoder import BroadcastDecoder
 
     torch.manual_seed(0)
     plain = BroadcastDecoder(CFG.replace(dec_grid=dec_grid)).eval()
-    framed = BroadcastDecoder(CFG.replace(dec_grid=dec_grid, dec_slot_frames=True)).eval()
+    framed = BroadcastDecoder(CFG.replace(dec_grid=dec_grid, dec_slot_frames=True, dec_frame_mlp=frame_mlp)).eval()
     missing, unexpected = framed.load_state_dict(plain.state_dict(), strict=False)
-    assert not unexpected and missing and all(k.startswith(("frame.", "frame_in.")) for k in missing)
+    assert not unexpected and missing and all(k.startswith(("frame.", "frame_in.", "frame_mlp")) for k in missing)
+    assert any(k.startswith("frame_mlp") for k in missing) == bool(frame_mlp)
     z, alive = torch.randn(2, CFG.n_slots, CFG.d_slot), torch.rand(2, CFG.n_slots)
     with torch.no_grad():
         for a, b in zip(plain(z, alive), framed(z, alive), strict=True):
             assert torch.equal(a, b)
-        for conv in framed.frame_in:  # once the frame layers are not zero, the slots' frames change the image
+        # once the frame layers are not zero, the slots' frames change the image
+        for conv in framed.frame_mlp[-1:] if frame_mlp else framed.frame_in:
             conv.weight.normal_()
         turned = framed(z, alive)[0]
-        framed.frame.bias[2:4] = framed.frame.bias[2:4].flip(0)  # every slot's heading turned
+        head = framed.frame[-1] if frame_mlp else framed.frame  # with the frame MLP the frame is read by an MLP
+        head.bias[2:4] = head.bias[2:4].flip(0)  # every slot's heading turned
         assert not torch.allclose(turned, plain(z, alive)[0], atol=1e-3)
         assert not torch.allclose(turned, framed(z, alive)[0], atol=1e-3)
+
+
+def test_a_frame_mlp_draws_a_thin_tee_that_the_frames_linear_features_cannot():
+    """Why dec_frame_mlp: a 1x1 convolution of slot_frame_features is a sum of sines and cosines of u and of v at
+    FRAME_FREQS (periods of a quarter of the image or more), too smooth for the block's arms (an eighth of the image
+    wide at 96 x 96: 5.6 px). Fit both to a T with arms 0.12 wide in frames of random position and heading."""
+    from hclsm.world_model.decoder import FRAME_FREQS, slot_frame_features
+
+    torch.manual_seed(0)
+    n_feat = 2 + 4 * len(FRAME_FREQS)
+    feats = slot_frame_features(torch.cat([torch.rand(96, 2) - 0.5, torch.randn(96, 2)], 1), 32)
+    u, v = feats[:, 0], feats[:, 1]
+    bar, stem = (u.abs() < 0.4) & ((v - 0.1).abs() < 0.06), (u.abs() < 0.06) & (v > -0.3) & (v < 0.1)
+    target = (bar | stem).float()
+
+    def iou_after_fit(net) -> float:
+        opt = torch.optim.Adam(net.parameters(), 1e-2)
+        for _ in range(300):
+            loss = torch.nn.functional.binary_cross_entropy_with_logits(net(feats[:64])[:, 0], target[:64])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        with torch.no_grad():
+            pred, true = net(feats[64:])[:, 0] > 0, target[64:] > 0
+        return float((pred & true).sum() / (pred | true).sum())
+
+    linear = iou_after_fit(torch.nn.Conv2d(n_feat, 1, 1))
+    mlp = iou_after_fit(torch.nn.Sequential(torch.nn.Conv2d(n_feat, 32, 1), torch.nn.GELU(), torch.nn.Conv2d(32, 32, 1),
+                                            torch.nn.GELU(), torch.nn.Conv2d(32, 1, 1)))
+    assert linear < 0.3 and mlp > 0.85, (linear, mlp)
+
+
+def test_a_frame_mlp_without_slot_frames_is_refused():
+    with pytest.raises(ValueError, match="dec_frame_mlp=8.*dec_slot_frames=True"):
+        CFG.replace(dec_frame_mlp=8)
+    with pytest.raises(ValueError, match="dec_frame_mlp=-1"):
+        CFG.replace(dec_slot_frames=True, dec_frame_mlp=-1)
 
 
 @pytest.mark.parametrize("event_layers", [1, 2])
@@ -476,11 +517,15 @@ def test_shipped_checkpoint_is_what_its_model_card_says():
     assert all(t.device.type == "cpu" for t in ck["model"].values())
     assert ck["existence_fit"]["target"] == "slots_needed"
     assert ck["head_fit"]["from"] == "runs/existence.pt" and ck["dynamics_fit"]["from"] == "runs/existence_heads.pt"
+    # its decoder (only) refit in session 49 with slot frames and the per-pixel frame MLP, the pose taught
+    fit = ck["decoder_fit"]
+    assert (fit["frame_mlp"], fit["frame_pose_weight"], fit["frame_pose_slots"]) == (64, 1.0, "all")
     m = hclsm.load_pretrained()
     cfg = m.cfg
     assert (cfg.preset_name, cfg.dec_rgb, cfg.dec_pos_map, cfg.existence_target) == ("small", "linear", True,
                                                                                       "unbiased")
     assert (cfg.track_init, cfg.dyn_grad_to_slots) == ("previous", False)
+    assert cfg.dec_slot_frames and cfg.dec_frame_mlp == 64
     assert (cfg.jepa_space, cfg.jepa_target, cfg.w_rollout_jepa) == ("raw", "posterior", 1.0)
     frames = torch.full((1, 1, 3, 96, 96), 255, dtype=torch.uint8)
     state = m.observe(frames)

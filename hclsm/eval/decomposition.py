@@ -1,7 +1,7 @@
 """Decomposition quality: FG-ARI and mBO of the decoder's alpha masks against the simulator's object masks.
 
     python -m hclsm.eval.decomposition --data DIR [--checkpoint PATH] [--frames 200] [--slot-iters N]
-        [--masks alpha|attention] [--figure PNG]
+        [--masks alpha|attention] [--tracked T] [--figure PNG]
 
 Ground truth comes from `hclsm.envs.pusht_sim.object_masks` (background, goal, block, agent) of
 each frame's exact simulator state, so the dataset needs observation.environment_state. Beside the means it
@@ -9,7 +9,8 @@ reports the median FG-ARI, the frames below 0.5, and in how many frames two obje
 object's slot: the one most of its pixels go to), which is what pulls the mean down: a merged pair of
 objects scores near 0 on those frames. --masks attention scores slot attention's own maps over the ViT's patch
 tokens instead (each pixel labelled by the slot that attends most to its patch): whether the encoder's slots bind
-to objects, or only the decoder's masks separate them.
+to objects, or only the decoder's masks separate them. Frames are encoded one at a time by default; --tracked T
+scores every frame of windows of T frames as `observe` tracks them (the slots the planners start from).
 """
 
 from __future__ import annotations
@@ -100,24 +101,53 @@ def patch_majority(gt: np.ndarray, side: int, background: int) -> np.ndarray:
     return np.repeat(np.repeat(major, ph, 0), pw, 1)
 
 
-def evaluate(model, clips, frames: int = 200, seed: int = 0, masks: str = "alpha") -> dict:
+def scored_frames(model, clips, frames: int, seed: int, masks: str, tracked: int):
+    """-> (each pixel's slot (H*W,), alive probabilities (N,), simulator state (10,)) of `frames` frames: single
+    frames drawn at random (`tracked` 0), or every frame of frames // tracked windows of `tracked` frames, each
+    window encoded as observe tracks it (slots carried from frame to frame under the recorded actions)."""
+    dev = next(model.parameters()).device
+    states = clips.arrays["env_state"]
+    if not tracked:
+        rng = np.random.default_rng(seed)
+        for r in rng.choice(len(states), size=min(frames, len(states)), replace=False):
+            f = torch.from_numpy(np.array(clips.frames[r])).permute(2, 0, 1)[None, None].to(dev)  # a writable copy
+            yield (*slot_labels(model, f, masks), states[r])
+        return
+    from hclsm.training.fit_heads import pick_windows, window_batches
+
+    for eps, f, a in window_batches(model, clips, pick_windows(clips, tracked, max(1, frames // tracked), seed),
+                                    tracked, tracked, 8):
+        enc = model.encode_sequence(model._frames(f.to(dev)), a.to(dev))
+        for b, (ep, s) in enumerate(eps):
+            for t in range(tracked):
+                slots, alive = enc["slots"][b:b + 1, t], torch.sigmoid(enc["alive_logits"][b:b + 1, t].float())
+                if masks == "alpha":
+                    labels = model.decoder(slots, alive)[1][0].argmax(0)
+                else:
+                    side = model.cfg.image_size // model.cfg.patch
+                    attn = enc["attn"][b, t].reshape(1, -1, side, side).float()
+                    labels = F.interpolate(attn, size=tuple(f.shape[-2:]), mode="nearest")[0].argmax(0)
+                yield labels.cpu().numpy().ravel(), alive[0], ep["env_state"][s + t]
+
+
+@torch.no_grad()
+def evaluate(model, clips, frames: int = 200, seed: int = 0, masks: str = "alpha", tracked: int = 0) -> dict:
     from hclsm.envs import pusht_sim
 
     if masks not in MASKS:
         raise ValueError(f"masks={masks!r}: use one of {MASKS}")
+    if tracked < 0:
+        raise ValueError(f"tracked={tracked}: the window length must be >= 0 (0: single frames)")
     if not clips.has_env_state:
         raise ValueError("decomposition needs observation.environment_state (ground-truth masks)")
-    rng = np.random.default_rng(seed)
-    rows = rng.choice(len(clips.arrays["env_state"]), size=min(frames, len(clips.arrays["env_state"])), replace=False)
     aris, mbos, alive_counts, merged, by_patch = [], [], [], [], []
     names = {pusht_sim.GOAL: "goal", pusht_sim.BLOCK: "block", pusht_sim.AGENT: "agent"}
     shared = {f"{a}+{b}": 0 for a, b in itertools.combinations(names.values(), 2)}
-    dev = next(model.parameters()).device
     side = model.cfg.image_size // model.cfg.patch  # the patch grid, for the true labels by patch
-    for r in rows:
-        f = torch.from_numpy(np.array(clips.frames[r])).permute(2, 0, 1)[None, None].to(dev)  # a writable copy
-        pred, alive = slot_labels(model, f, masks)
-        gt_image = pusht_sim.object_masks(clips.arrays["env_state"][r])  # (H, W)
+    n = 0
+    for pred, alive, state in scored_frames(model, clips, frames, seed, masks, tracked):
+        n += 1
+        gt_image = pusht_sim.object_masks(state)  # (H, W)
         gt = gt_image.ravel()
         fg = gt != pusht_sim.BACKGROUND
         aris.append(ari(gt[fg], pred[fg]))
@@ -130,7 +160,8 @@ def evaluate(model, clips, frames: int = 200, seed: int = 0, masks: str = "alpha
         merged.append(bool(pairs))
         alive_counts.append(int((alive > model.cfg.alive_threshold).sum()))
     aris, merged = np.array(aris), np.array(merged)
-    return {"frames": len(rows), "fg_ari": float(np.nanmean(aris)), "fg_ari_median": float(np.nanmedian(aris)),
+    return {"frames": n, "tracked": tracked,
+            "fg_ari": float(np.nanmean(aris)), "fg_ari_median": float(np.nanmedian(aris)),
             "frames_fg_ari_below_0.5": int((aris < 0.5).sum()), "frames_sharing_a_slot": shared,
             "frames_not_sharing": int((~merged).sum()),
             # what the mean would be without the merges: NaN when every frame has one
@@ -184,6 +215,10 @@ def main(argv=None) -> None:
                         "more than it was trained with tells whether a poor decomposition is unconverged attention")
     p.add_argument("--masks", choices=MASKS, default="alpha",
                    help="what is scored: the decoder's alpha masks (default) or slot attention's maps over patches")
+    p.add_argument("--tracked", type=int, default=0, metavar="T",
+                   help="score every frame of windows of T frames as observe tracks them (slots carried over under "
+                        "the recorded actions, as the planners see them) instead of single frames encoded alone "
+                        "(0, the default and the number reported since session 26)")
     p.add_argument("--figure", metavar="PNG", help="also draw 4 of the frames' alpha masks (frame, reconstruction, each "
                                                    "slot's mask and alive probability) into this PNG")
     args = p.parse_args(argv)
@@ -193,7 +228,9 @@ def main(argv=None) -> None:
     if args.slot_iters is not None:
         model.cfg.slot_iters = args.slot_iters
     clips = PushTClips.open(args.data)
-    res = evaluate(model, clips, args.frames, args.seed, args.masks)
+    if args.tracked < 0:
+        p.error(f"--tracked {args.tracked}: must be >= 0")
+    res = evaluate(model, clips, args.frames, args.seed, args.masks, args.tracked)
     if args.figure:
         rows = np.random.default_rng(args.seed).choice(len(clips.arrays["env_state"]), size=4, replace=False)
         plot_slot_masks(model, torch.stack([torch.from_numpy(np.array(clips.frames[r])).permute(2, 0, 1)

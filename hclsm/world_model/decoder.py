@@ -19,7 +19,16 @@ slot's frame turns with its heading. The new layers start at zero, so a decoder 
 one it was loaded from (hclsm.training.fit_decoder refits it on a trained model's frozen slots). Refit so on the
 shipped model's slots (H100, session 48) it reconstructed as well as the plain decoder refit beside it and still drew
 the block as a blob (FG-ARI 0.809 against 0.804 on val20), and still so with the frames taught the block's recorded
-pose while fitting (0.816; the shipped decoder 0.826). Not in the shipped model.
+pose while fitting (0.816; the shipped decoder 0.826).
+
+Why (session 49): at full resolution the frames entered only through a 1x1 convolution, linear in their Fourier
+features, which are too smooth for the T's 5.6 px arms (fit to the block's true mask from its true pose: held-out
+IoU 0.100, against 0.898 for a per-pixel MLP on the same features, `benchmarks/frame_shape_fit.py`), and the frames
+were read from the slots by a linear map (taught the pose, their held-out pose loss stopped at 0.061 in session 48;
+0.046 read by an MLP). `dec_frame_mlp` adds both: a
+per-pixel MLP on [frame features; the slot's code] whose RGB + alpha add to the output, and an MLP frame readout.
+Refit so on the shipped slots with the frames taught the pose (H100, session 49), FG-ARI rose to 0.833 / 0.784 on
+val20 / val20b (0.826 / 0.759 before) and, on slots tracked along 16-frame windows, to 0.845 / 0.820 (0.771 / 0.763).
 """
 
 from __future__ import annotations
@@ -75,13 +84,25 @@ class BroadcastDecoder(nn.Module):
         self.frame = self.frame_in = None
         if cfg.dec_slot_frames:
             n_feat = 2 + 4 * len(FRAME_FREQS)
-            self.frame = nn.Linear(cfg.d_slot, 4)
+            # with the per-pixel MLP the frame is read by an MLP too: taught the block's pose, a linear readout's
+            # held-out pose loss stopped at 0.061 (session 48), an MLP's at 0.046 (session 49)
+            self.frame = (nn.Sequential(nn.Linear(cfg.d_slot, 2 * cfg.dec_frame_mlp), nn.GELU(),
+                                        nn.Linear(2 * cfg.dec_frame_mlp, 4))
+                          if cfg.dec_frame_mlp else nn.Linear(cfg.d_slot, 4))
             # one per stage: the broadcast, each upsampling, and the output (4 channels: RGB + alpha)
             self.frame_in = nn.ModuleList([nn.Conv2d(n_feat, c, 1) for _ in range(self.stages + 1)]
                                           + [nn.Conv2d(n_feat, 4, 1)])
             for conv in self.frame_in:  # zero: the decoder starts as it was without frames
                 nn.init.zeros_(conv.weight)
                 nn.init.zeros_(conv.bias)
+        self.frame_mlp = None
+        if cfg.dec_frame_mlp:
+            w = cfg.dec_frame_mlp
+            self.frame_mlp_slot = nn.Linear(cfg.d_slot, w)  # the slot's code picks its shape: a bias per slot
+            self.frame_mlp = nn.Sequential(nn.Conv2d(2 + 4 * len(FRAME_FREQS), w, 1), nn.Conv2d(w, w, 1),
+                                           nn.Conv2d(w, 4, 1))
+            nn.init.zeros_(self.frame_mlp[-1].weight)  # zero: it starts adding nothing
+            nn.init.zeros_(self.frame_mlp[-1].bias)
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         # checkpoints from before the split held one 1x1 conv `inp` over [slot; coords]
@@ -113,7 +134,13 @@ class BroadcastDecoder(nn.Module):
             for k in range(self.stages):  # each stage: transposed conv (x2), then the frame, then the rest
                 stage = self.up[k * per:(k + 1) * per]
                 h = stage[1:](framed(stage[0](h), self.frame_in[k + 1]))
-            o = framed(self.out(h), self.frame_in[-1]).float()
+            o = framed(self.out(h), self.frame_in[-1])
+            if self.frame_mlp is not None:  # per pixel: [frame features; slot code] -> GELU MLP -> RGB + alpha
+                first, mid, last = self.frame_mlp
+                x = first(slot_frame_features(frames, o.shape[-1]).to(o.dtype))
+                x = torch.nn.functional.gelu(x + self.frame_mlp_slot(s)[:, :, None, None])
+                o = o + last(torch.nn.functional.gelu(mid(x)))
+            o = o.float()
         H = o.shape[-1]
         o = o.reshape(B, N, 4, H, H)
         rgb = o[:, :, :3] + 0.5 if self.linear_rgb else torch.sigmoid(o[:, :, :3])

@@ -71,20 +71,24 @@ def shared_slots(true: np.ndarray, pred: np.ndarray, labels: dict) -> list[str]:
     return [f"{a}+{b}" for a, b in itertools.combinations(major, 2) if major[a] == major[b]]
 
 
+def labels_of(model, slots: torch.Tensor, alive: torch.Tensor, attn: torch.Tensor, size: tuple[int, int],
+              masks: str) -> torch.Tensor:
+    """One frame's slots (1, N, d), alive probabilities (1, N) and slot attention's weights (N, M) -> each pixel's
+    slot (H, W). masks="alpha": the decoder's alpha masks over the alive slots; "attention": slot attention's
+    weights over the M = side x side patch tokens, each patch's slot upsampled to its pixels."""
+    if masks == "alpha":
+        return model.decoder(slots, alive)[1][0].argmax(0)
+    side = model.cfg.image_size // model.cfg.patch
+    return F.interpolate(attn.reshape(1, -1, side, side).float(), size=size, mode="nearest")[0].argmax(0)
+
+
 @torch.no_grad()
 def slot_labels(model, frame: torch.Tensor, masks: str = "alpha") -> tuple[np.ndarray, torch.Tensor]:
-    """One frame (1, 1, 3, H, W) uint8 -> (each pixel's slot (H*W,), alive probabilities (N,)). masks="alpha": the
-    decoder's alpha masks over the alive slots; "attention": slot attention's weights over the patch tokens, each
-    patch's slot upsampled to its pixels."""
+    """One frame (1, 1, 3, H, W) uint8 -> (each pixel's slot (H*W,), alive probabilities (N,)), by `labels_of`."""
     enc = model.encode_sequence(model._frames(frame), None)
     slots, alive = enc["slots"][:, -1], torch.sigmoid(enc["alive_logits"][:, -1].float())
-    if masks == "alpha":
-        _, m, _ = model.decoder(slots, alive)
-        return m[0].argmax(0).cpu().numpy().ravel(), alive[0]
-    attn = enc["attn"][0, -1]  # (N, M): M = side x side patch tokens
-    side = model.cfg.image_size // model.cfg.patch
-    up = F.interpolate(attn.reshape(1, -1, side, side).float(), size=tuple(frame.shape[-2:]), mode="nearest")[0]
-    return up.argmax(0).cpu().numpy().ravel(), alive[0]
+    labels = labels_of(model, slots, alive, enc["attn"][0, -1], tuple(frame.shape[-2:]), masks)
+    return labels.cpu().numpy().ravel(), alive[0]
 
 
 def patch_majority(gt: np.ndarray, side: int, background: int) -> np.ndarray:
@@ -121,12 +125,7 @@ def scored_frames(model, clips, frames: int, seed: int, masks: str, tracked: int
         for b, (ep, s) in enumerate(eps):
             for t in range(tracked):
                 slots, alive = enc["slots"][b:b + 1, t], torch.sigmoid(enc["alive_logits"][b:b + 1, t].float())
-                if masks == "alpha":
-                    labels = model.decoder(slots, alive)[1][0].argmax(0)
-                else:
-                    side = model.cfg.image_size // model.cfg.patch
-                    attn = enc["attn"][b, t].reshape(1, -1, side, side).float()
-                    labels = F.interpolate(attn, size=tuple(f.shape[-2:]), mode="nearest")[0].argmax(0)
+                labels = labels_of(model, slots, alive, enc["attn"][b, t], tuple(f.shape[-2:]), masks)
                 yield labels.cpu().numpy().ravel(), alive[0], ep["env_state"][s + t]
 
 

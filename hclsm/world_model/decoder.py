@@ -134,11 +134,12 @@ class BroadcastDecoder(nn.Module):
             for k in range(self.stages):  # each stage: transposed conv (x2), then the frame, then the rest
                 stage = self.up[k * per:(k + 1) * per]
                 h = stage[1:](framed(stage[0](h), self.frame_in[k + 1]))
-            o = framed(self.out(h), self.frame_in[-1])
+            o = self.out(h)
+            feats = slot_frame_features(frames, o.shape[-1]).to(o.dtype)  # the output's, shared with the frame MLP
+            o = o + self.frame_in[-1](feats)
             if self.frame_mlp is not None:  # per pixel: [frame features; slot code] -> GELU MLP -> RGB + alpha
                 first, mid, last = self.frame_mlp
-                x = first(slot_frame_features(frames, o.shape[-1]).to(o.dtype))
-                x = torch.nn.functional.gelu(x + self.frame_mlp_slot(s)[:, :, None, None])
+                x = torch.nn.functional.gelu(first(feats) + self.frame_mlp_slot(s)[:, :, None, None])
                 o = o + last(torch.nn.functional.gelu(mid(x)))
             o = o.float()
         H = o.shape[-1]

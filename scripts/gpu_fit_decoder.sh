@@ -4,7 +4,9 @@
 # held-out sets (val20, seed 424242; val20b, seed 515151; as .npz, see gpu_setup.sh), on single frames and on
 # slots tracked along 16-frame windows (`decomposition --tracked 16`, since session 49).
 #   WHEELS=.whl_p1 [CHECKPOINT=PATH] bash scripts/gpu_fit_decoder.sh EPISODES "LABEL=FIT ARGS" ["LABEL=FIT ARGS" ...]
-# (CHECKPOINT: the model refit, default checkpoints/hclsm_default.pt; the shipped one is scored beside the refits)
+# (CHECKPOINT: the model refit, default checkpoints/hclsm_default.pt; the shipped one is scored beside the refits;
+# DATA: a training .npz to fit on, made there if missing, default data/dec_train.npz: generate it first and this
+# script and gpu_fit_dynamics.sh, started side by side with the same DATA, share it, as in session 50)
 # e.g. "frames=--slot-frames --lr 4e-4 --steps 3000". The refits come back in $OUT, their logs and decompositions
 # packed as $OUT/fits.tgz (a call returns at most 8 files: session 48's first call lost six of its logs and scores).
 set -uo pipefail
@@ -14,18 +16,21 @@ trap pack EXIT
 EPISODES=${1:-300}; shift
 t0=$(date +%s)
 stamp() { echo "$1 at $(( $(date +%s) - t0 ))s"; }
-mkdir -p data
+mkdir -p data "$OUT"
 held_out val20 424242 &
 held_out val20b 515151 &
-python3 -m hclsm.data.generate --out data/dec_train.npz --episodes "$EPISODES" --episode-len 200 --workers 12 \
-  --overwrite 2>&1 | generation_summary 1
+TRAIN=${DATA:-data/dec_train.npz}
+if [ ! -f "$TRAIN" ]; then
+  python3 -m hclsm.data.generate --out "$TRAIN" --episodes "$EPISODES" --episode-len 200 --workers 12 \
+    --overwrite 2>&1 | generation_summary 1
+fi
 wait
 stamp "data generated"
 pids=()
 for run in "$@"; do
   label=${run%%=*}; args=${run#*=}
   # shellcheck disable=SC2086  # the fit's arguments are split on purpose
-  python3 -m hclsm.training.fit_decoder --checkpoint "${CHECKPOINT:-checkpoints/hclsm_default.pt}" --data data/dec_train.npz \
+  python3 -m hclsm.training.fit_decoder --checkpoint "${CHECKPOINT:-checkpoints/hclsm_default.pt}" --data "$TRAIN" \
     --out "$OUT/decoder_$label.pt" $args > "$OUT/fit_$label.log" 2>&1 &
   pids+=($!)
 done

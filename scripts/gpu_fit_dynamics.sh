@@ -12,7 +12,8 @@
 #   WHEELS=.whl_p1 bash scripts/gpu_fit_dynamics.sh EPISODES STARTS BUDGET "VARIANT ARGS" ["VARIANT ARGS" ...]
 # e.g. bash scripts/gpu_fit_dynamics.sh 600 16000 280 "--lr 3e-4" "--lr 1e-3" "--lr 3e-4 --w-features 1.0"
 # DEVICE=cpu runs it all on the CPU (a pilot at tiny sizes; the data generation's workers: WORKERS). GEN_SEED: the
-# training data's seed (default 0, the generator's: the first episodes of the pretraining data).
+# training data's seed (default 0, the generator's: the first episodes of the pretraining data). DATA: the training
+# .npz, made there if missing (default data/dyn_train.npz; to share one with gpu_fit_decoder.sh, see there).
 # EXISTENCE=1 (session 47): before the dynamics, refit the shipped model's existence head (hclsm.training.fit_existence,
 # EX_STARTS windows, default 400) and then its heads (fit_heads, HEAD_STARTS, default 2000) on the same data, since
 # the heads and the dynamics read alive-weighted slots; the variants refit the dynamics of that checkpoint, and each
@@ -29,23 +30,26 @@ t0=$(date +%s)
 stamp() { echo "[$(( $(date +%s) - t0 ))s] $*"; }
 held_out val20 424242 &
 held_out val20b 515151 &
-python3 -m hclsm.data.generate --out data/dyn_train.npz --episodes "$EPISODES" --episode-len 200 --workers "$WORKERS" \
-  --seed "${GEN_SEED:-0}" --overwrite 2>&1 | generation_summary 2
+TRAIN=${DATA:-data/dyn_train.npz}
+if [ ! -f "$TRAIN" ]; then
+  python3 -m hclsm.data.generate --out "$TRAIN" --episodes "$EPISODES" --episode-len 200 --workers "$WORKERS" \
+    --seed "${GEN_SEED:-0}" --overwrite 2>&1 | generation_summary 2
+fi
 wait
 stamp "data generated"
 FROM=checkpoints/hclsm_default.pt
 if [ "${EXISTENCE:-0}" = 1 ]; then
-  python3 -m hclsm.training.fit_existence --checkpoint "$FROM" --data data/dyn_train.npz --out runs/existence.pt \
+  python3 -m hclsm.training.fit_existence --checkpoint "$FROM" --data "$TRAIN" --out runs/existence.pt \
     --starts "${EX_STARTS:-400}" --device "$DEVICE" 2>&1 | tail -4
   stamp "existence head refit"
-  python3 -m hclsm.training.fit_heads --checkpoint runs/existence.pt --data data/dyn_train.npz --out runs/existence_heads.pt \
+  python3 -m hclsm.training.fit_heads --checkpoint runs/existence.pt --data "$TRAIN" --out runs/existence_heads.pt \
     --starts "${HEAD_STARTS:-2000}" --device "$DEVICE" 2>&1 | tail -3
   stamp "heads refit"
   FROM=runs/existence_heads.pt
   cp "$FROM" "$OUT/existence_heads.pt"
 fi
 CACHE=runs/dyn_windows.pt
-FIT=(python3 -m hclsm.training.fit_dynamics --checkpoint "$FROM" --data data/dyn_train.npz
+FIT=(python3 -m hclsm.training.fit_dynamics --checkpoint "$FROM" --data "$TRAIN"
      --starts "$STARTS" --cache "$CACHE" --device "$DEVICE")
 rm -f "$CACHE"
 "${FIT[@]}" --out "$OUT/unused.pt" --encode-only 2>&1 | tail -1

@@ -26,7 +26,9 @@ generation_summary() {
 
 # `held_out NAME SEED`: a held-out set as data/NAME.npz, 20 episodes of 120 steps (val20: seed 424242, val20b: 515151,
 # the sets of scripts/evaluate_shipped.sh)
+# (kept where data/NAME.npz already exists: two scripts run in one call make it once)
 held_out() {
+  [ -f "data/$1.npz" ] && return 0
   python3 -m hclsm.data.generate --out "data/$1.npz" --episodes 20 --episode-len 120 --seed "$2" --workers 2 \
     --overwrite 2>&1 | generation_summary 1
 }

@@ -217,6 +217,9 @@ def test_fit_decoder_adds_slot_frames_fits_only_the_decoder_and_refuses_bad_inpu
     with pytest.raises(SystemExit, match=r"--w-foreground -1.0: must be >= 0"):
         fit_decoder.main(["--checkpoint", str(src), "--data", str(tiny_dataset[0]), "--out", str(bad),
                           "--w-foreground", "-1"])
+    with pytest.raises(SystemExit, match=r"--w-colour -0.5: must be >= 0"):
+        fit_decoder.main(["--checkpoint", str(src), "--data", str(tiny_dataset[0]), "--out", str(bad),
+                          "--w-colour", "-0.5"])
     assert not bad.exists()
     out = tmp_path / "dec.pt"
     a, b = _refit(fit_decoder.main, tiny_run, tiny_dataset, out, "--slot-frames", "--frame-pose-weight", "1",
@@ -233,10 +236,35 @@ def test_fit_decoder_adds_slot_frames_fits_only_the_decoder_and_refuses_bad_inpu
     # the held-out reconstruction error falls (this tiny model: 0.062 -> 0.042); FG-ARI is recorded both times
     assert fit["held_out_after"]["recon"] < 0.9 * fit["held_out_before"]["recon"], fit
     assert {"fg_ari", "alive_slots_mean"} <= set(fit["held_out_after"])
-    # the frames of the slots that paint the block learn its pose on held-out frames
-    first, last = fit["history"][0], fit["history"][-1]
-    assert last["block_frame_pose"] < 0.85 * first["block_frame_pose"], fit["history"]
-    assert fit["frame_pose_slots"] == "block" and fit["frame_mlp"] == 8
+    # the frames of the slots that paint the block learn its pose on the frames fit on: against the same new layers at
+    # their start (fit_decoder seeds them). Not on held-out frames: this tiny data holds out one or two episodes and
+    # its model does not decompose, so the held-out pose loss rose or fell with the layers' random start.
+    from hclsm.data.clips import PushTClips
+    from hclsm.training.checkpoint import load_model
+
+    train, _ = PushTClips.open(tiny_dataset[0]).split(0.1, seed=0)
+    start = load_model(src, "cpu")
+    torch.manual_seed(0)
+    fit_decoder.with_slot_frames(start, 8)
+
+    def block_pose_loss(model):
+        slots, alive, _, poses, cells = fit_decoder.collect(model, train, 16, 3, seed=0)
+        with torch.no_grad():
+            masks = model.decoder(slots, alive)[1]
+            return fit_decoder.frame_pose_loss(model.decoder, slots, poses,
+                                               fit_decoder.block_slot_weights(masks, cells)).item()
+
+    before_pose, after_pose = block_pose_loss(start), block_pose_loss(load_model(out, "cpu"))
+    assert after_pose < 0.85 * before_pose, (before_pose, after_pose)
+    last = fit["history"][-1]
+    assert fit["frame_pose_slots"] == "block" and fit["frame_mlp"] == 8 and fit["w_colour"] == 0.0
+    # --w-colour: in fewer steps the held-out colour spread falls below what the fit without it reached
+    _, c = _refit(fit_decoder.main, tiny_run, tiny_dataset, tmp_path / "colour.pt", "--w-colour", "1",
+                  "--starts", "16", "--context", "3", "--steps", "60", "--batch", "8", "--eval-frames", "8",
+                  "--eval-every", "60")
+    spread = [h["colour_spread"] for h in c["decoder_fit"]["history"]]
+    assert c["decoder_fit"]["w_colour"] == 1.0 and spread[-1] < 0.5 * min(spread[0], last["colour_spread"]), (
+        spread, last["colour_spread"])
     with pytest.raises(SystemExit, match="has slot frames already"):
         fit_decoder.main(["--checkpoint", str(out), "--data", str(tiny_dataset[0]), "--out", str(bad), "--slot-frames"])
     assert not bad.exists()

@@ -8,7 +8,7 @@ import torch
 from hclsm.config import HCLSMConfig
 from hclsm.world_model.causal import notears
 from hclsm.world_model.dynamics.events import causal_event_mask
-from hclsm.world_model.losses import compute_losses, slots_needed, slots_owning_pixels
+from hclsm.world_model.losses import compute_losses, mask_colour_spread, slots_needed, slots_owning_pixels
 from hclsm.world_model.model import HCLSM
 from hclsm.world_model.relation import RelationGraph
 
@@ -193,6 +193,30 @@ def test_needed_slots_drop_a_duplicate_painter_but_keep_every_object():
     assert slots_needed(rendered, rgb, fading, 8, 0.1)[0].tolist()[2] is True
     # a lone slot is never dropped, whatever it paints
     assert slots_needed(masks[:, :1] * 0 + 1, rgb[:, :1], alive[:, :1], 8, 0.1).tolist() == [[True]]
+
+
+def test_mask_colour_spread_is_zero_for_one_colour_slots_and_counts_a_slot_painting_beside_its_object():
+    """A blue agent slot on a white table: 0 while each slot paints one colour; when the agent's mask also covers
+    100 table pixels that it paints white there, the spread is their share of the frame times their squared
+    distance from the slot's mean colour, and it falls as the mask retreats to the agent."""
+    masks = torch.zeros(1, 2, 96, 96)
+    masks[0, 0] = 1.0
+    masks[0, :, 10:19, 10:19] = torch.tensor([0.0, 1.0])[:, None, None]  # 81 agent pixels
+    rgb = torch.ones(1, 2, 3, 96, 96)
+    rgb[0, 1] = torch.tensor([0.2, 0.3, 0.9])[:, None, None]
+    assert mask_colour_spread(masks, rgb).item() == pytest.approx(0.0, abs=1e-9)
+    halo = torch.zeros(96, 96, dtype=torch.bool)
+    halo[30:40, 30:40] = True  # 100 table pixels the agent slot claims, painted white as the data has them
+    fat_masks, fat_rgb = masks.clone(), rgb.clone()
+    fat_masks[0, 0][halo], fat_masks[0, 1][halo] = 0.0, 1.0
+    fat_rgb[0, 1][:, halo] = 1.0
+    blue, white = torch.tensor([0.2, 0.3, 0.9]), torch.ones(3)
+    mean = (81 * blue + 100 * white) / 181
+    expect = (81 * ((blue - mean) ** 2).sum() + 100 * ((white - mean) ** 2).sum()) / 96 ** 2
+    assert mask_colour_spread(fat_masks, fat_rgb).item() == pytest.approx(expect.item(), rel=1e-5)
+    half = fat_masks.clone()
+    half[0, :, 30:35, 30:40] = torch.tensor([1.0, 0.0])[:, None, None]
+    assert 0 < mask_colour_spread(half, fat_rgb).item() < expect.item()
 
 
 def test_augmented_lagrangian_multiplier_is_updated():
@@ -512,14 +536,18 @@ def test_shipped_checkpoint_is_what_its_model_card_says():
     path = Path(__file__).resolve().parents[1] / "checkpoints" / "hclsm_default.pt"
     assert path.stat().st_size <= 15_000_000
     # readable without a GPU by a plain torch.load (the session-35 file held CUDA tensors); its existence head,
-    # heads and dynamics refit in session 47 (fit_existence, fit_heads, fit_dynamics, in that order)
+    # heads and dynamics refit in session 47 (fit_existence, fit_heads, fit_dynamics, in that order), its dynamics
+    # refit again in session 50 from that file (each refit record keeps the one it replaced as "previous")
     ck = torch.load(path, weights_only=False)
     assert all(t.device.type == "cpu" for t in ck["model"].values())
     assert ck["existence_fit"]["target"] == "slots_needed"
-    assert ck["head_fit"]["from"] == "runs/existence.pt" and ck["dynamics_fit"]["from"] == "runs/existence_heads.pt"
-    # its decoder (only) refit in session 49 with slot frames and the per-pixel frame MLP, the pose taught
+    assert ck["head_fit"]["from"] == "runs/existence.pt"
+    assert ck["dynamics_fit"]["previous"]["from"] == "runs/existence_heads.pt" and ck["dynamics_fit"]["steps"] == 406
+    # its decoder (only) refit in session 49 with slot frames and the per-pixel frame MLP, the pose taught, and fit on
+    # for 2,000 steps at lr 3e-4 in session 50
     fit = ck["decoder_fit"]
     assert (fit["frame_mlp"], fit["frame_pose_weight"], fit["frame_pose_slots"]) == (64, 1.0, "all")
+    assert (fit["steps"], fit["lr"], fit["w_colour"], fit["previous"]["steps"]) == (2000, 3e-4, 0.0, 3000)
     m = hclsm.load_pretrained()
     cfg = m.cfg
     assert (cfg.preset_name, cfg.dec_rgb, cfg.dec_pos_map, cfg.existence_target) == ("small", "linear", True,

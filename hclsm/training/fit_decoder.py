@@ -26,7 +26,12 @@ Measured (session 48, `scripts/gpu_fit_decoder.sh`, H100): the held-out reconstr
 pose (0.0054, 4,000 steps), but FG-ARI did not rise (val20 0.826 -> 0.804 as it is, 0.809 with slot frames, 0.816
 with the pose taught), and the block stayed a blob. Session 49 (`--frame-mlp 64 --frame-pose-weight 1`, H100): with a
 per-pixel MLP on the frame coordinates and an MLP frame readout (`dec_frame_mlp`) FG-ARI rose to 0.833 / 0.784 on
-val20 / val20b (0.826 / 0.759 before), the block's mask T-like but rounded; that decoder is shipped.
+val20 / val20b (0.826 / 0.759 before), the block's mask T-like but rounded. Session 50: that fit went on for 2,000
+steps at lr 3e-4 (0.838 / 0.790 against 0.833 / 0.784 in the same call), and that decoder is shipped.
+
+`--w-colour W` also penalises each slot's colour spread over its own mask (losses.mask_colour_spread): reconstruction
+lets a slot claim pixels beside its object if it paints them their own colour, and FG-ARI counts them against it.
+Session 50 (H100): it took the spread from 0.0109 to 0.0002 and lowered FG-ARI (0.825 / 0.774 at W = 0.5).
 """
 
 from __future__ import annotations
@@ -40,7 +45,7 @@ import torch
 from hclsm.training.fit_heads import open_refit, pick_windows, refit_parser, save_refit, window_batches
 from hclsm.training.minibatch_fit import check_at_least_one, evaluated_progress, fit_minibatches
 from hclsm.world_model.decoder import BroadcastDecoder
-from hclsm.world_model.losses import foreground_weights, pose_target, weighted_mse
+from hclsm.world_model.losses import foreground_weights, mask_colour_spread, pose_target, weighted_mse
 
 BLOCK_GRID = 24  # the block's pixels, pooled to 4 x 4 cells: enough to tell which slot paints it
 
@@ -74,13 +79,13 @@ def collect(model, clips, starts: int, context: int, seed: int, batch: int = 16)
     return torch.cat(slots), torch.cat(alive), torch.cat(frames), torch.cat(poses), torch.cat(cells)
 
 
-def recon_loss(decoder, slots, alive, frames, background, w_fg: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """Pretraining's reconstruction loss of (M, N, d) slots against (M, 3, H, W) uint8 frames, a mean over M, and the
-    decoder's alpha masks (M, N, H, W)."""
+def recon_loss(decoder, slots, alive, frames, background, w_fg: float):
+    """Pretraining's reconstruction loss of (M, N, d) slots against (M, 3, H, W) uint8 frames, a mean over M, the
+    decoder's alpha masks (M, N, H, W) and its slots' colours (M, N, 3, H, W)."""
     target = frames.float() / 255.0
-    image, masks, _ = decoder(slots, alive)
+    image, masks, rgb = decoder(slots, alive)
     w = foreground_weights(target[None], w_fg, background)[0]
-    return weighted_mse(image, target, w).mean(), masks
+    return weighted_mse(image, target, w).mean(), masks, rgb
 
 
 def block_slot_weights(masks: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
@@ -135,6 +140,10 @@ def main(argv=None) -> None:
     p.add_argument("--w-foreground", type=float, default=None, metavar="W",
                    help="extra loss weight of pixels that differ from the data's median frame (default: the "
                         "checkpoint's w_foreground, pretraining's); 0 is plain squared error")
+    p.add_argument("--w-colour", type=float, default=0.0, metavar="W",
+                   help="also penalise, with this weight, each slot's colour spread over its own mask "
+                        "(losses.mask_colour_spread: a slot that claims pixels beside its object must paint them "
+                        "another colour than its own; default 0: none)")
     p.add_argument("--eval-frames", type=int, default=200, help="held-out frames FG-ARI is measured on")
     p.add_argument("--eval-every", type=int, default=500)
     args = p.parse_args(argv)
@@ -145,6 +154,8 @@ def main(argv=None) -> None:
         raise SystemExit(f"error: --lr {args.lr}: must be > 0")
     if args.w_foreground is not None and not args.w_foreground >= 0:
         raise SystemExit(f"error: --w-foreground {args.w_foreground}: must be >= 0")
+    if not args.w_colour >= 0:
+        raise SystemExit(f"error: --w-colour {args.w_colour}: must be >= 0")
     if args.slot_frames and model.cfg.dec_slot_frames:
         raise SystemExit(f"error: {args.checkpoint}'s decoder has slot frames already; leave out --slot-frames")
     if args.frame_mlp < 0 or (args.frame_mlp and (model.cfg.dec_frame_mlp or not (args.slot_frames or
@@ -164,30 +175,34 @@ def main(argv=None) -> None:
 
     def held_out() -> dict:
         model.decoder.eval()
-        recon, pose, block_pose = [], [], []
+        recon, spread, pose, block_pose = [], [], [], []
         with torch.no_grad():
             for i in range(0, len(hx[0]), 64):
                 slots, alive, frames, poses, cells = (t[i:i + 64].to(dev) for t in hx)
-                loss, masks = recon_loss(model.decoder, slots, alive, frames, background, w_fg)
+                loss, masks, rgb = recon_loss(model.decoder, slots, alive, frames, background, w_fg)
                 recon.append(loss.item())
+                spread.append(mask_colour_spread(masks, rgb).mean().item())
                 if model.decoder.frame is not None:  # how far the slots' frames sit from the block (0 = on it)
                     pose.append(frame_pose_loss(model.decoder, slots, poses).item())
                     block_pose.append(frame_pose_loss(model.decoder, slots, poses,
                                                       block_slot_weights(masks, cells)).item())
-        out = {"recon": float(np.mean(recon))}
+        out = {"recon": float(np.mean(recon)), "colour_spread": float(np.mean(spread))}
         if pose:  # every slot's frame, and the frame of the slots that paint the block
             out.update(frame_pose=float(np.mean(pose)), block_frame_pose=float(np.mean(block_pose)))
         return out
 
     before = {**held_out(), **evaluate(model, val, args.eval_frames)}
     if args.slot_frames or args.frame_mlp:
+        torch.manual_seed(0)  # the new layers' start: the same fit whatever ran before it in this process
         with_slot_frames(model, args.frame_mlp)
     model.decoder.requires_grad_(True)
 
     def loss_of(i):
         slots, alive, frames, poses, cells = (t[i].to(dev, non_blocking=True) for t in x)
         with autocast:
-            loss, masks = recon_loss(model.decoder, slots, alive, frames, background, w_fg)
+            loss, masks, rgb = recon_loss(model.decoder, slots, alive, frames, background, w_fg)
+        if args.w_colour > 0:
+            loss = loss + args.w_colour * mask_colour_spread(masks, rgb).mean()
         if args.frame_pose_weight > 0:
             weights = block_slot_weights(masks, cells) if args.frame_pose_slots == "block" else None
             loss = loss + args.frame_pose_weight * frame_pose_loss(model.decoder, slots, poses, weights)
@@ -203,7 +218,7 @@ def main(argv=None) -> None:
     save_refit(ck, model, ("decoder",), args, "decoder_fit", t0, windows=args.starts, batch=args.batch, lr=args.lr,
                slot_frames=model.cfg.dec_slot_frames, frame_mlp=model.cfg.dec_frame_mlp,
                frame_pose_weight=args.frame_pose_weight,
-               frame_pose_slots=args.frame_pose_slots, w_foreground=w_fg,
+               frame_pose_slots=args.frame_pose_slots, w_foreground=w_fg, w_colour=args.w_colour,
                held_out_before=before, held_out_after=after, history=history,
                date=time.strftime("%Y-%m-%d"))
     for name, e in (("before", before), ("after", after)):

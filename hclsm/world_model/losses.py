@@ -40,6 +40,20 @@ def weighted_mse(img: torch.Tensor, target: torch.Tensor, w: torch.Tensor) -> to
     return (w * (img - target) ** 2).sum((1, 2, 3)) / (3 * w.sum((1, 2, 3)))
 
 
+def mask_colour_spread(masks: torch.Tensor, rgb: torch.Tensor) -> torch.Tensor:
+    """Alpha masks (B, N, H, W) and the slots' colours (B, N, 3, H, W) -> (B,): how far each pixel's colour in its
+    slots is from the colour its slot paints on average, a mean over pixels weighted by alpha (sum over RGB).
+
+    PushT's objects are each one colour, but reconstruction alone lets a slot claim pixels beside its object as long
+    as it paints them the colour the table or the goal there has: the shipped decoder's block slot spreads so over
+    the goal T and the agent, which FG-ARI counts against it. Zero when every slot paints one colour."""
+    m = masks.float()[:, :, None]
+    mass = m.sum((3, 4))  # (B, N, 1)
+    mean = (m * rgb.float()).sum((3, 4)) / mass.clamp_min(1e-6)
+    spread = (m * (rgb.float() - mean[..., None, None]) ** 2).sum((1, 2, 3, 4))
+    return spread / mass.sum((1, 2))
+
+
 def match_slots(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """Permutation of target slots that best matches pred, per (B, T): (B, T, N, d) x2 -> index (B, T, N)."""
     cost = torch.cdist(pred.detach().float().flatten(0, 1), target.detach().float().flatten(0, 1)).cpu().numpy()

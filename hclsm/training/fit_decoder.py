@@ -79,7 +79,8 @@ def collect(model, clips, starts: int, context: int, seed: int, batch: int = 16)
     return torch.cat(slots), torch.cat(alive), torch.cat(frames), torch.cat(poses), torch.cat(cells)
 
 
-def recon_loss(decoder, slots, alive, frames, background, w_fg: float):
+def recon_loss(decoder, slots, alive, frames, background, w_fg: float
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Pretraining's reconstruction loss of (M, N, d) slots against (M, 3, H, W) uint8 frames, a mean over M, the
     decoder's alpha masks (M, N, H, W) and its slots' colours (M, N, 3, H, W)."""
     target = frames.float() / 255.0

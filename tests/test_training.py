@@ -205,21 +205,14 @@ def test_fit_decoder_adds_slot_frames_fits_only_the_decoder_and_refuses_bad_inpu
     from hclsm.training import fit_decoder
 
     src, bad = tiny_run[1].run_dir / "model.pt", tmp_path / "bad.pt"
-    with pytest.raises(SystemExit, match=r"--steps 0, --batch -1: must be >= 1"):
-        fit_decoder.main(["--checkpoint", str(src), "--data", str(tiny_dataset[0]), "--out", str(bad),
-                          "--steps", "0", "--batch", "-1"])
-    with pytest.raises(SystemExit, match=r"--frame-pose-weight 1.0: .* only with a decoder that has slot frames"):
-        fit_decoder.main(["--checkpoint", str(src), "--data", str(tiny_dataset[0]), "--out", str(bad),
-                          "--frame-pose-weight", "1"])
-    with pytest.raises(SystemExit, match=r"--frame-mlp 8: .* only with slot frames \(add --slot-frames\)"):
-        fit_decoder.main(["--checkpoint", str(src), "--data", str(tiny_dataset[0]), "--out", str(bad),
-                          "--frame-mlp", "8"])
-    with pytest.raises(SystemExit, match=r"--w-foreground -1.0: must be >= 0"):
-        fit_decoder.main(["--checkpoint", str(src), "--data", str(tiny_dataset[0]), "--out", str(bad),
-                          "--w-foreground", "-1"])
-    with pytest.raises(SystemExit, match=r"--w-colour -0.5: must be >= 0"):
-        fit_decoder.main(["--checkpoint", str(src), "--data", str(tiny_dataset[0]), "--out", str(bad),
-                          "--w-colour", "-0.5"])
+    for options, error in ((["--steps", "0", "--batch", "-1"], r"--steps 0, --batch -1: must be >= 1"),
+                           (["--frame-pose-weight", "1"],
+                            r"--frame-pose-weight 1.0: .* only with a decoder that has slot frames"),
+                           (["--frame-mlp", "8"], r"--frame-mlp 8: .* only with slot frames \(add --slot-frames\)"),
+                           (["--w-foreground", "-1"], r"--w-foreground -1.0: must be >= 0"),
+                           (["--w-colour", "-0.5"], r"--w-colour -0.5: must be >= 0")):
+        with pytest.raises(SystemExit, match=error):
+            fit_decoder.main(["--checkpoint", str(src), "--data", str(tiny_dataset[0]), "--out", str(bad), *options])
     assert not bad.exists()
     out = tmp_path / "dec.pt"
     a, b = _refit(fit_decoder.main, tiny_run, tiny_dataset, out, "--slot-frames", "--frame-pose-weight", "1",

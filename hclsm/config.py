@@ -102,6 +102,11 @@ class HCLSMConfig:
     w_reward: float = 1.0
     w_agent: float = 1.0
     w_pose: float = 1.0
+    # with dec_slot_frames and a dataset with observation.environment_state: every slot's frame is pulled towards
+    # the block's recorded pose (hclsm.world_model.losses.frame_pose_loss), from stage 1 on. A heading learnt from
+    # pixels alone gets no gradient while the block is drawn as a round blob (session 48); fit_decoder's
+    # --frame-pose-weight is the same term on frozen slots (sessions 48-50). 0: off (lerobot/pusht has no such column)
+    w_frame_pose: float = 0.0
     w_event: float = 0.1
     # stage 2: the agent / block-pose heads also read predicted and open-loop imagined slots. Off by default:
     # measured only as a 700-step CPU fine-tune of checkpoints/hclsm_tiny_cpu.pt together with
@@ -139,6 +144,9 @@ class HCLSMConfig:
         if self.dec_frame_mlp < 0 or (self.dec_frame_mlp and not self.dec_slot_frames):
             raise ValueError(f"dec_frame_mlp={self.dec_frame_mlp}: must be >= 0, and > 0 only with "
                              f"dec_slot_frames=True (its inputs are the slots' frames)")
+        if self.w_frame_pose < 0 or (self.w_frame_pose and not self.dec_slot_frames):
+            raise ValueError(f"w_frame_pose={self.w_frame_pose}: must be >= 0, and > 0 only with dec_slot_frames=True "
+                             f"(it teaches the slots' frames)")
 
     @property
     def n_tokens(self) -> int:

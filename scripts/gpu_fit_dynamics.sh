@@ -18,6 +18,7 @@
 # EX_STARTS windows, default 400) and then its heads (fit_heads, HEAD_STARTS, default 2000) on the same data, since
 # the heads and the dynamics read alive-weighted slots; the variants refit the dynamics of that checkpoint, and each
 # fit's decomposition (hclsm.eval.decomposition) is measured beside its prediction.
+# CHECKPOINT: the model refit (default checkpoints/hclsm_default.pt, which the evaluation's "shipped" rows stay).
 set -uo pipefail
 source "$(dirname "$0")/gpu_setup.sh"
 EPISODES=$1; STARTS=$2; BUDGET=$3; shift 3
@@ -37,7 +38,7 @@ if [ ! -f "$TRAIN" ]; then
 fi
 wait
 stamp "data generated"
-FROM=checkpoints/hclsm_default.pt
+FROM=${CHECKPOINT:-checkpoints/hclsm_default.pt}
 if [ "${EXISTENCE:-0}" = 1 ]; then
   python3 -m hclsm.training.fit_existence --checkpoint "$FROM" --data "$TRAIN" --out runs/existence.pt \
     --starts "${EX_STARTS:-400}" --device "$DEVICE" 2>&1 | tail -4

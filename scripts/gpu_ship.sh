@@ -11,6 +11,9 @@
 # call times the scan forward's launch options after generating (benchmarks/ssm_scan.py --fwd-sweep; not with
 # SWEEP_S=0), and with FULL_S=SECONDS the whole scan benchmark after that (benchmarks/ssm_scan.py --no-compile).
 # MIX=... sets the training data's --policy-mix (hclsm.data.generate; default its own).
+# CALL_S=SECONDS: the device call's own limit. Each training chunk then pauses early enough (RESERVE_S, default 45 s,
+# before it) that the model still comes back: on 2026-12-25 a `timeout 590` around a 75 s generation and a 530 s chunk
+# killed the run a few seconds before its end, and nothing came back.
 #   bash scripts/gpu_ship.sh EPISODES STEPS CHUNK_SECONDS [-- EXTRA PRETRAIN ARGS (first call only)]
 set -uo pipefail
 shopt -s nullglob  # runs/gpu_ship_? names only the extra runs that exist
@@ -62,8 +65,15 @@ train_chunk() {
   local run=$1 name=$2; shift 2
   local args=(--data data/gpu.npz --preset small --steps "$STEPS" --out "$run" "$@")
   [ -f "$run/last.pt" ] && args=(--resume "$run")
-  python3 -m hclsm.pretrain "${args[@]}" --val-every 250 --ckpt-every 100000 --pause-after-s "$CHUNK" 2>&1 \
-    | tr '\r' '\n' | grep -v "step/s" > "$run.log"
+  local chunk=$CHUNK
+  if [ -n "${CALL_S:-}" ]; then
+    local left=$(( CALL_S - ($(date +%s) - t0) - ${RESERVE_S:-45} ))
+    (( left < chunk )) && chunk=$left
+    (( chunk < 1 )) && { echo "$run: no time left for a chunk (CALL_S=$CALL_S)"; return; }
+  fi
+  # line-buffered, so that a run killed from outside still leaves its log
+  python3 -m hclsm.pretrain "${args[@]}" --val-every 250 --ckpt-every 100000 --pause-after-s "$chunk" 2>&1 \
+    | stdbuf -oL tr '\r' '\n' | grep --line-buffered -v "step/s" > "$run.log"
   grep -E "^done|^paused|error|Error" "$run.log" | tail -4 | sed "s|^|$run: |"
   # a run that died without saying so: its last lines (the first 2026-12-14 call lost one this way)
   [ -f "$run/model.pt" ] || { echo "$run: no model; log tail:"; tail -15 "$run.log"; return; }

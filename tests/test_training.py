@@ -203,6 +203,7 @@ def test_fit_existence_fits_the_needed_slots_and_changes_only_the_existence_head
 @pytest.mark.xdist_group("tiny_run")
 def test_fit_decoder_adds_slot_frames_fits_only_the_decoder_and_refuses_bad_input(tiny_run, tiny_dataset, tmp_path):
     from hclsm.training import fit_decoder
+    from hclsm.world_model.losses import frame_pose_loss
 
     src, bad = tiny_run[1].run_dir / "model.pt", tmp_path / "bad.pt"
     for options, error in ((["--steps", "0", "--batch", "-1"], r"--steps 0, --batch -1: must be >= 1"),
@@ -244,8 +245,7 @@ def test_fit_decoder_adds_slot_frames_fits_only_the_decoder_and_refuses_bad_inpu
         slots, alive, _, poses, cells = fit_decoder.collect(model, train, 16, 3, seed=0)
         with torch.no_grad():
             masks = model.decoder(slots, alive)[1]
-            return fit_decoder.frame_pose_loss(model.decoder, slots, poses,
-                                               fit_decoder.block_slot_weights(masks, cells)).item()
+            return frame_pose_loss(model.decoder, slots, poses, fit_decoder.block_slot_weights(masks, cells)).item()
 
     before_pose, after_pose = block_pose_loss(start), block_pose_loss(load_model(out, "cpu"))
     assert after_pose < 0.85 * before_pose, (before_pose, after_pose)
@@ -382,3 +382,37 @@ def test_fit_dynamics_lowers_rollout_errors_and_changes_only_the_dynamics(tiny_r
     assert last < 0.7 * first, log
     assert len(fit["held_out_after"]["slot_err"]) == 8
     assert all(np.isfinite(v).all() for v in fit["held_out_after"].values())
+
+
+def _frame_pose_error(model, batch) -> float:
+    """frame_pose_loss of a model's posteriors of one batch (all slots, all frames)."""
+    from hclsm.world_model.losses import frame_pose_loss, pose_target
+
+    model.eval()
+    with torch.no_grad():
+        enc = model.encode_sequence(model._frames(batch["frames"]), batch["actions"].float()[:, :-1], need_state=False)
+        return frame_pose_loss(model.decoder, enc["slots"].flatten(0, 1),
+                               pose_target(batch["env_state"]).flatten(0, 1)).item()
+
+
+def test_pretraining_teaches_the_slots_frames_the_blocks_pose_only_with_w_frame_pose(tiny_dataset, tmp_path):
+    """w_frame_pose pulls every slot's frame towards the block's recorded pose while pretraining (slots and decoder
+    together), measured on one fixed training batch: without the term the frames drift, with it they close in."""
+    train, val = _splits(tiny_dataset[0])
+    with pytest.raises(ValueError, match="w_frame_pose=1.0.*dec_slot_frames=True"):
+        CFG.replace(w_frame_pose=1.0)
+    with pytest.raises(ValueError, match="w_frame_pose=-0.5.*>= 0"):
+        CFG.replace(dec_slot_frames=True, w_frame_pose=-0.5)
+    after = {}
+    for w in (0.0, 1.0):
+        torch.manual_seed(0)
+        cfg = CFG.replace(dec_slot_frames=True, w_frame_pose=w, warmup=2)
+        tr = Trainer(cfg, train, val, tmp_path / f"w{w}", steps=8, progress=False, val_every=1000, ckpt_every=1000)
+        batch = tr._batch(tr.train_set, np.random.default_rng(0))
+        before = _frame_pose_error(tr.model, batch)
+        tr.fit()
+        after[w] = _frame_pose_error(tr.model, batch)
+        logged = [r for r in tr.train_log if "frame_pose" in r]
+        assert len(logged) == (len(tr.train_log) if w else 0)
+    # 1.16 -> 0.28 with the term and -> 1.63 without (8 steps, this CPU, 2026-12-25)
+    assert after[1.0] < 0.5 * before and after[1.0] < 0.5 * after[0.0], (before, after)

@@ -45,7 +45,13 @@ import torch
 from hclsm.training.fit_heads import open_refit, pick_windows, refit_parser, save_refit, window_batches
 from hclsm.training.minibatch_fit import check_at_least_one, evaluated_progress, fit_minibatches
 from hclsm.world_model.decoder import BroadcastDecoder
-from hclsm.world_model.losses import foreground_weights, mask_colour_spread, pose_target, weighted_mse
+from hclsm.world_model.losses import (
+    foreground_weights,
+    frame_pose_loss,
+    mask_colour_spread,
+    pose_target,
+    weighted_mse,
+)
 
 BLOCK_GRID = 24  # the block's pixels, pooled to 4 x 4 cells: enough to tell which slot paints it
 
@@ -95,20 +101,6 @@ def block_slot_weights(masks: torch.Tensor, cells: torch.Tensor) -> torch.Tensor
     pooled = torch.nn.functional.adaptive_avg_pool2d(masks.detach().float(), cells.shape[-1])
     c = cells.float()[:, None]
     return (pooled * c).sum((2, 3)) / c.sum((2, 3)).clamp_min(1e-6)
-
-
-def frame_pose_loss(decoder, slots, poses, weights: torch.Tensor | None = None) -> torch.Tensor:
-    """How far the frame of each slot (B, N, d) is from the block's pose (B, 4): the squared position error in the
-    image's [-1, 1] plus 1 - cos of the heading error, a mean over slots, or with `weights` (B, N) (e.g.
-    `block_slot_weights`: the slots that paint the block) their weighted mean."""
-    raw = decoder.frame(slots.flatten(0, 1)).float()
-    target = poses.repeat_interleave(slots.shape[1], 0)
-    heading = torch.nn.functional.normalize(raw[:, 2:4], dim=1, eps=1e-6)
-    per = ((torch.tanh(raw[:, :2]) - target[:, :2]) ** 2).sum(1) + 1 - (heading * target[:, 2:]).sum(1)
-    if weights is None:
-        return per.mean()
-    w = weights.flatten().float()
-    return (per * w).sum() / w.sum().clamp_min(1e-6)
 
 
 def with_slot_frames(model, frame_mlp: int = 0) -> None:

@@ -22,7 +22,7 @@ from hclsm.world_model.losses import compute_losses
 from hclsm.world_model.model import HCLSM
 
 LOG_KEYS = ("total", "recon", "pred_recon", "rollout_recon", "jepa", "rollout_jepa", "imagined_heads", "reward",
-            "agent", "pose", "existence", "diversity", "event", "causal", "notears", "alive_slots")
+            "agent", "pose", "frame_pose", "existence", "diversity", "event", "causal", "notears", "alive_slots")
 
 
 @dataclass

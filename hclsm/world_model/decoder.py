@@ -29,7 +29,8 @@ were read from the slots by a linear map (taught the pose, their held-out pose l
 per-pixel MLP on [frame features; the slot's code] whose RGB + alpha add to the output, and an MLP frame readout.
 Refit so on the shipped slots with the frames taught the pose (H100, session 49), FG-ARI rose to 0.833 / 0.784 on
 val20 / val20b (0.826 / 0.759 before) and, on slots tracked along 16-frame windows, to 0.845 / 0.820 (0.771 / 0.763);
-fit on for 2,000 more steps (session 50), to 0.838 / 0.790 and 0.861 / 0.845.
+fit on for 2,000 more steps (session 50), to 0.838 / 0.790 and 0.861 / 0.845. Pretraining can have both from the
+start, the frames taught the block's pose beside the slots (`HCLSMConfig.w_frame_pose`, session 51).
 """
 
 from __future__ import annotations

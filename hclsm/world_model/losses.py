@@ -141,6 +141,20 @@ def pose_target(env_state: torch.Tensor) -> torch.Tensor:
     return torch.cat([xy, torch.cos(a)[..., None], torch.sin(a)[..., None]], -1).float()
 
 
+def frame_pose_loss(decoder, slots, poses, weights: torch.Tensor | None = None) -> torch.Tensor:
+    """How far the frame of each slot (B, N, d) is from the block's pose (B, 4): the squared position error in the
+    image's [-1, 1] plus 1 - cos of the heading error, a mean over slots, or with `weights` (B, N) (e.g.
+    `block_slot_weights`: the slots that paint the block) their weighted mean."""
+    raw = decoder.frame(slots.flatten(0, 1)).float()
+    target = poses.repeat_interleave(slots.shape[1], 0)
+    heading = torch.nn.functional.normalize(raw[:, 2:4], dim=1, eps=1e-6)
+    per = ((torch.tanh(raw[:, :2]) - target[:, :2]) ** 2).sum(1) + 1 - (heading * target[:, 2:]).sum(1)
+    if weights is None:
+        return per.mean()
+    w = weights.flatten().float()
+    return (per * w).sum() / w.sum().clamp_min(1e-6)
+
+
 def compute_losses(model, target, batch: dict, stage: int) -> dict:
     """batch: frames (B,T,3,96,96) uint8, actions (B,T,2), mask (B,T), reward (B,T), agent_pos (B,T,2),
     optional env_state (B,T,10). Returns a dict of scalar tensors with 'total'."""
@@ -194,6 +208,11 @@ def compute_losses(model, target, batch: dict, stage: int) -> dict:
         out["pose"] = masked_mean(((model.pose_head(feats).float() - pose_target(batch["env_state"])) ** 2).mean(-1),
                                   mask)
         total = total + cfg.w_pose * out["pose"]
+        if cfg.w_frame_pose > 0:  # every slot's frame at every valid (B, T) towards that frame's block pose
+            m = mask.flatten()[:, None].expand(-1, slots.shape[2])
+            out["frame_pose"] = frame_pose_loss(model.decoder, slots.flatten(0, 1),
+                                                pose_target(batch["env_state"]).flatten(0, 1), m)
+            total = total + cfg.w_frame_pose * out["frame_pose"]
 
     if stage >= 2 and T > 1:
         # The guard against collapse: with gradients from the prediction terms, slots that all carry the

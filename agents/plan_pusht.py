@@ -352,7 +352,7 @@ def build_agent(args, device):
         raise SystemExit(f"error: unknown --agent {args.agent!r}; use hclsm, random, oracle-cem or sb3:PATH")
     from hclsm.training.checkpoint import CheckpointError, load_model
     from hclsm.world_model.pose_refiner import RefinedReader, load_pose_refiner
-    from hclsm.world_model.state_reader import load_reader
+    from hclsm.world_model.state_reader import ViewGatedReader, load_reader
 
     def chosen(value):  # "shipped" -> the default file (None), "none" -> not used (False), else the path
         return None if value == "shipped" else (False if value.lower() == "none" else value)
@@ -371,6 +371,11 @@ def build_agent(args, device):
         model = load_model(args.checkpoint, device=device)
         reader = chosen(args.reader)
         reader = load_reader(reader, device) if reader is not False else None
+        if args.off_table_reader != "none":
+            if reader is None:
+                raise ValueError("--off-table-reader reads beside the state reader; it needs --reader (or pass "
+                                 "--off-table-reader none)")
+            reader = ViewGatedReader(reader, load_reader(args.off_table_reader, device))
         refiner = needs(chosen(args.pose_refiner), reader is not None, "--pose-refiner",
                         "refines the reader's reading of the block; it needs --reader", "pose refiner off: it needs the state reader")
         if refiner is not False:
@@ -726,6 +731,11 @@ def make_parser() -> argparse.ArgumentParser:
                         "'none': the pose head (then --relative-step 20 suits it); "
                         "several comma-separated files (e.g. shipped,runs/bd1.pt): an ensemble, P2 and P1's state cost "
                         "scoring each plan by its worst member")
+    p.add_argument("--off-table-reader", default="none", metavar="PATH",
+                   help="hclsm agent with the reader: a second state reader fit with the T partly off the table "
+                        "(fit_reader --init ... on `generate --policy-mix offtable=1` data); frames where it reads less "
+                        "than 97%% of the T in view take its block pose (hclsm.world_model.state_reader.ViewGatedReader)"
+                        "; 'none' (default): the state reader alone")
     p.add_argument("--pose-refiner", default="shipped", metavar="PATH",
                    help="hclsm agent with the reader: the pose refiner (python -m hclsm.training.fit_pose_refiner) "
                         "that refines the reader's block pose on the present frame (and P1's goal image) in 3 steps; "

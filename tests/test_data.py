@@ -439,6 +439,22 @@ def test_wallpush_episodes_start_near_a_wall_and_push_toward_it(tmp_path):
     assert up["wallpush"] > 0.7 and abs(up["blocks"] - 0.5) < 0.1, up
 
 
+def test_offtable_episodes_start_with_the_tee_partly_out_of_view_and_the_agent_clear_of_it(tmp_path):
+    """`--policy-mix offtable=1` (state-reader data): each episode starts with 30-95% of the T's area in view, at
+    rest, the agent on the table 40-110 px from it and clear of it."""
+    from hclsm.data.states import StateEpisodes
+    from hclsm.geometry import tee_distance, tee_in_view, to_block_frame
+
+    gen.generate(tmp_path / "off", episodes=6, seed=3, episode_len=5, images=False, policy_mix="offtable=1",
+                 progress=False)
+    eps = StateEpisodes.open(tmp_path / "off")
+    for e in eps.episodes:
+        s0 = np.array(eps.episode(int(e))["env_state"][0])
+        assert 0.3 <= tee_in_view(s0[:3]) <= 0.95 and s0[3:6].tolist() == [0, 0, 0], s0
+        assert (s0[6:8] > 15).all() and (s0[6:8] < 497).all() and 40 <= np.linalg.norm(s0[6:8] - s0[:2]) <= 110, s0
+        assert float(tee_distance(to_block_frame(torch.as_tensor(s0[:3]), torch.as_tensor(s0[6:8])[None]))[0]) > 15
+
+
 def test_npz_episodes_match_the_dataset_folder_and_train(tiny_dataset, tmp_path):
     """`generate --out X.npz` (no lerobot): the same episodes as the dataset folder for the same seed (states and
     actions exactly; frames within the folder's video coding), read by PushTClips.open into the same clips and

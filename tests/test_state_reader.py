@@ -67,6 +67,15 @@ def test_fit_reader_cli_writes_a_loadable_file_and_refuses_bad_input(tiny_datase
     with pytest.raises(SystemExit, match="--steps 0: must be >= 1"):
         main(["--data", str(tiny_dataset[0]), "--out", str(tmp_path / "x.pt"), "--steps", "0"])
     assert not (tmp_path / "x.pt").exists()
+    # --init fine-tunes a reader file: it starts where that one ended (its held-out errors at step 0) and keeps its
+    # record; a file that is no reader is refused with nothing written
+    tuned = main(["--init", str(out), "--data", str(tiny_dataset[0]), "--out", str(tmp_path / "tuned.pt"),
+                  "--steps", "2", "--eval-every", "2"])
+    assert tuned["history"][0]["block_px"] == pytest.approx(record["held_out"]["block_px"], rel=1e-5)
+    assert tuned["previous"]["held_out"] == record["held_out"] and tuned["init"] == str(out)
+    with pytest.raises(SystemExit, match=r"--init .*tiny\.pt.*is not a state reader"):
+        main(["--init", str(dream_checkpoint), "--data", str(tiny_dataset[0]), "--out", str(tmp_path / "y.pt")])
+    assert not (tmp_path / "y.pt").exists()
     with pytest.raises(CheckpointError, match="is not a state reader"):
         load_reader(dream_checkpoint)  # an HCLSM checkpoint
     (tmp_path / "cut.pt").write_bytes(out.read_bytes()[:1000])
@@ -151,3 +160,41 @@ def test_p2_cost_shifts_imagined_agent_and_block_by_the_heads_errors_on_the_pres
         cov = SUCCESS_COVERAGE * model.reward(traj)
         expected = p2_cost(pose_distance(pose, bare.goal_pose), cov) + bare.w_approach * expected_approach
         torch.testing.assert_close(cost(traj), expected)
+
+
+def test_view_gated_reader_takes_the_off_table_readers_pose_only_where_it_reads_the_tee_partly_out(
+        dream_checkpoint, tmp_path):
+    """ViewGatedReader: frames read as the main reader, but where the off-table reader reads less than 97% of the T
+    in view, whose block pose it takes (the agent stays the main reader's); plan_pusht --off-table-reader puts it in
+    front of the pose refiner and needs the state reader."""
+    from agents import plan_pusht
+    from hclsm.world_model.pose_refiner import RefinedReader
+    from hclsm.world_model.state_reader import ViewGatedReader
+
+    class Fixed:  # a reader that reads the same for any frames
+        def __init__(self, agent, pose):
+            self.agent, self.pose = torch.tensor(agent), torch.tensor(pose)
+
+        def read(self, frames):
+            return self.agent, self.pose
+
+    main_r = Fixed([[1.0, 2.0], [3.0, 4.0]], [[256.0, 256.0, 0.0], [100.0, 100.0, 0.0]])
+    off = Fixed([[9.0, 9.0], [9.0, 9.0]], [[250.0, 250.0, 0.1], [5.0, 256.0, 0.3]])  # the second T about half out
+    agent, pose = ViewGatedReader(main_r, off).read(torch.zeros(2, 3, 96, 96))
+    assert torch.equal(agent, main_r.agent)
+    assert torch.equal(pose[0], main_r.pose[0]) and torch.equal(pose[1], off.pose[1])
+    with pytest.raises(ValueError, match="in_view must be in"):
+        ViewGatedReader(main_r, off, in_view=0.0)
+
+    out = tmp_path / "reader.pt"
+    save_reader(StateReader(StateReaderConfig(width=8, keypoints=4, hidden=16)), out, {})
+
+    def agent_with(*extra):
+        args = plan_pusht.make_parser().parse_args(["--checkpoint", str(dream_checkpoint), "--device", "cpu", *extra])
+        return plan_pusht.build_agent(args, torch.device("cpu"))[0]
+
+    gated = agent_with("--off-table-reader", str(out)).reader
+    assert isinstance(gated, RefinedReader) and isinstance(gated.reader, ViewGatedReader)
+    assert gated.reader.off_table.fit_record == {}
+    with pytest.raises(SystemExit, match="--off-table-reader reads beside the state reader; it needs --reader"):
+        agent_with("--reader", "none", "--off-table-reader", str(out))

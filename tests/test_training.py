@@ -406,7 +406,7 @@ def test_pretraining_teaches_the_slots_frames_the_blocks_pose_only_with_w_frame_
     after = {}
     for w in (0.0, 1.0):
         torch.manual_seed(0)
-        cfg = CFG.replace(dec_slot_frames=True, w_frame_pose=w, warmup=2)
+        cfg = CFG.replace(dec_slot_frames=True, w_frame_pose=w, warmup=2, batch_size=4)
         tr = Trainer(cfg, train, val, tmp_path / f"w{w}", steps=8, progress=False, val_every=1000, ckpt_every=1000)
         batch = tr._batch(tr.train_set, np.random.default_rng(0))
         before = _frame_pose_error(tr.model, batch)
@@ -414,5 +414,5 @@ def test_pretraining_teaches_the_slots_frames_the_blocks_pose_only_with_w_frame_
         after[w] = _frame_pose_error(tr.model, batch)
         logged = [r for r in tr.train_log if "frame_pose" in r]
         assert len(logged) == (len(tr.train_log) if w else 0)
-    # 1.16 -> 0.28 with the term and -> 1.63 without (8 steps, this CPU, 2026-12-25)
+    # 1.26 -> 0.32 with the term and -> 1.47 without (8 steps of 4 clips, this CPU, 2026-12-25)
     assert after[1.0] < 0.5 * before and after[1.0] < 0.5 * after[0.0], (before, after)

@@ -31,6 +31,11 @@ them with exact block motion but not with the learned one (2026-12-22, session 2
 episodes the T sits at a wall in a third of the steps but goes 30 px or more through one in only 22 episodes (the
 T tunnels when squeezed at speed, which the other policies' 40 px steps do as often), and wall-aware fits with them
 planned worse in P1, 88/100 against 93 (benchmarks/results/default_2026-12-22/session29/).
+
+"offtable" starts its episode with the T partly off the table, 30-95% of it in view (`hclsm.geometry.tee_in_view`;
+at rest, any angle) and the agent clear of it, then moves like "explore". Why: for the state reader, trained on
+frames with the whole T in view, such a T is read 18-42 px and 39-77 deg off on average (2 px and 1 deg with the
+whole T in view; session 51), and 4 of P1's 100 goal images show 48-95% of their T (session 46).
 """
 
 from __future__ import annotations
@@ -41,7 +46,7 @@ import numpy as np
 
 from hclsm.geometry import GOAL_POSE, WALL_HIGH, WALL_LOW, tee_keypoints
 
-POLICIES = ("explore", "pusher", "random", "blocks", "finepush", "wallpush")
+POLICIES = ("explore", "pusher", "random", "blocks", "finepush", "wallpush", "offtable")
 BLOCK_STEPS = 5  # the "blocks" policy holds each target this many steps: the planners' frameskip (P1: 5)
 
 
@@ -85,7 +90,7 @@ class Policy:
             return self._block_target(agent_pos, block, toward_wall=True)
         if self.kind == "random":
             desired = self._random_waypoint(agent_pos, spread=None)
-        elif self.kind == "explore":
+        elif self.kind in ("explore", "offtable"):
             desired = self._random_waypoint(agent_pos, spread=block[:2])
         else:
             desired = self._push(agent_pos, block)
@@ -100,8 +105,9 @@ class Policy:
         """The state an episode starts from, given reset's: reset's own, but for "finepush" the T near the goal
         (offsets Gaussian, their scale log-uniform in 1-25 px and 1-25 deg) at rest, and the agent 20-100 px from
         the T's centre where its disc is clear of the T; for "wallpush" the T 2-60 px from a random wall's
-        face (its nearest corner; any angle, at rest) and the agent 40-110 px from its position, away from that wall."""
-        if self.kind not in ("finepush", "wallpush"):
+        face (its nearest corner; any angle, at rest) and the agent 40-110 px from its position, away from that wall;
+        for "offtable" the T with 30-95% of its area in view (at rest, any angle) and the agent 40-110 px from it."""
+        if self.kind not in ("finepush", "wallpush", "offtable"):
             return env_state
         import torch
 
@@ -113,6 +119,14 @@ class Policy:
             s[:2] = GOAL_POSE[:2] + self.rng.normal(0.0, pos_scale, 2)
             s[2] = GOAL_POSE[2] + np.radians(self.rng.normal(0.0, ang_scale))
             radii, away = (20.0, 100.0), None
+        elif self.kind == "offtable":
+            from hclsm.geometry import tee_in_view
+
+            for _ in range(1000):  # rejection: about one draw in six lands in the band
+                s[:2], s[2] = self.rng.uniform(-60.0, 572.0, 2), self.rng.uniform(-np.pi, np.pi)
+                if 0.3 <= tee_in_view(s[:3]) <= 0.95:
+                    break
+            radii, away = (40.0, 110.0), None
         else:
             axis, side = int(self.rng.integers(2)), int(self.rng.integers(2))
             s[:2], s[2] = self.rng.uniform(150.0, 362.0, 2), self.rng.uniform(-np.pi, np.pi)

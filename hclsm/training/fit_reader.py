@@ -1,6 +1,7 @@
 """Train the state reader (hclsm.world_model.state_reader) on a dataset's frames and simulator labels.
 
     python -m hclsm.training.fit_reader --data data/sim_cpu data/sim_blocks --val-data data/val20 --out checkpoints/state_reader.pt
+    python -m hclsm.training.fit_reader --init checkpoints/state_reader.pt --data D1 D2 --out runs/reader.pt   # fine-tune
 
 Targets: the agent position (`observation.state`) and the block pose (`observation.environment_state`)
 of every frame, from one or more datasets. Without --val-data a tenth of each one's episodes is held out. The output holds the reader,
@@ -26,7 +27,13 @@ from hclsm.training.minibatch_fit import (
     plot_history,
     train_and_val,
 )
-from hclsm.world_model.state_reader import StateReader, StateReaderConfig, reader_targets, save_reader
+from hclsm.world_model.state_reader import (
+    StateReader,
+    StateReaderConfig,
+    load_reader,
+    reader_targets,
+    save_reader,
+)
 
 
 def frames_and_targets(clips) -> tuple[torch.Tensor, torch.Tensor]:
@@ -68,8 +75,11 @@ def plot_errors(path: Path, history: list[dict]) -> None:
 
 def main(argv=None) -> dict:
     from hclsm.data.clips import DatasetError
+    from hclsm.training.checkpoint import CheckpointError
 
     p = fit_parser(__doc__.split("\n\n")[0], "checkpoints/state_reader.pt", batch=64, lr=2e-3)
+    p.add_argument("--init", metavar="READER", default=None,
+                   help="fine-tune this state reader file instead of starting from random weights")
     args = p.parse_args(argv)
     check_at_least_one(args, "steps", "batch", "eval_every")
     t0 = time.time()
@@ -82,7 +92,11 @@ def main(argv=None) -> dict:
     except (DatasetError, ValueError) as e:
         raise SystemExit(f"error: {e}") from None
     torch.manual_seed(args.seed)
-    reader = StateReader(StateReaderConfig())
+    try:
+        reader = load_reader(args.init) if args.init else StateReader(StateReaderConfig())
+    except CheckpointError as e:
+        raise SystemExit(f"error: --init {args.init}: {e}") from None
+    reader.requires_grad_(True)  # a loaded reader comes frozen
     on_step, history, bar = evaluated_progress(
         reader, args.steps, args.eval_every, lambda: reader_errors(reader, xv, yv), "fit_reader",
         lambda h, loss: {"loss": f"{loss:.4f}", "agent": f"{h['agent_px']:.1f}px", "block": f"{h['block_px']:.1f}px",
@@ -91,6 +105,8 @@ def main(argv=None) -> dict:
     fit(reader, x, y, args.steps, args.batch, args.lr, args.seed, on_step)
     bar.close()
     record = fit_record(args, history, t0, train_frames=len(x), val_frames=len(xv))
+    if args.init:  # what it was fine-tuned from
+        record.update(init=str(args.init), lr=args.lr, previous=reader.fit_record)
     out = Path(args.out)
     save_reader(reader, out, record)
     plot_errors(out.with_suffix(".png"), history)

@@ -80,6 +80,30 @@ class StateReader(nn.Module):
         return xy[:, :2], torch.cat([xy[:, 2:4], torch.atan2(out[:, 5], out[:, 4])[:, None]], -1)
 
 
+class ViewGatedReader:
+    """Two state readers, one fit with the T partly off the table: `read` has StateReader.read's signature and
+    returns `main`'s reading, but for the frames where `off_table` reads a T less than `in_view` of whose area is in
+    the image, whose block pose it takes from `off_table`. Frames with the whole T in view read exactly as `main`.
+
+    Why: the shipped reader, fit on frames with the whole T in view, reads a T with 50-80% of it in view 44 px and
+    82 deg off, and one fine-tuned with such frames 12 px and 7 deg (2.0 px and 1.6 deg after the pose refiner), but
+    it reads in-view T less well (3.6 px against 2.1 before the refiner; `benchmarks/reader_in_view.py`, session 51)."""
+
+    def __init__(self, main: StateReader, off_table: StateReader, in_view: float = 0.97):
+        if not 0.0 < in_view <= 1.0:
+            raise ValueError(f"in_view must be in (0, 1], got {in_view}")
+        self.main, self.off_table, self.in_view = main, off_table, in_view
+
+    @torch.no_grad()
+    def read(self, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        from hclsm.geometry import tee_in_view
+
+        agent, pose = self.main.read(frames)
+        _, other = self.off_table.read(frames)
+        off = torch.tensor([tee_in_view(p) < self.in_view for p in other.double().cpu().numpy()], device=pose.device)
+        return agent, torch.where(off[:, None], other, pose)
+
+
 def reader_targets(agent_px: torch.Tensor, env_state: torch.Tensor) -> torch.Tensor:
     """agent (..., 2) px and env_state (..., >= 3: block x, y, angle) -> (..., 6), the reader's outputs' units."""
     return torch.cat([(agent_px / 256.0 - 1.0).float(), pose_target(env_state)], -1)

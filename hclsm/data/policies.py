@@ -33,9 +33,9 @@ T tunnels when squeezed at speed, which the other policies' 40 px steps do as of
 planned worse in P1, 88/100 against 93 (benchmarks/results/default_2026-12-22/session29/).
 
 "offtable" starts its episode with the T partly off the table, 30-95% of it in view (`hclsm.geometry.tee_in_view`;
-at rest, any angle) and the agent clear of it, then moves like "explore". Why: for the state reader, trained on
-frames with the whole T in view, such a T is read 18-42 px and 39-77 deg off on average (2 px and 1 deg with the
-whole T in view; session 51), and 4 of P1's 100 goal images show 48-95% of their T (session 46).
+at rest, any angle) and the agent clear of it, then moves like "explore". Why: the state reader, trained on frames
+with the whole T in view, reads such a T 44-50 px and 82-106 deg off on average (2 px and 1 deg with the whole T in
+view; `benchmarks/reader_in_view.py`, session 51), and 9 of P1's 100 goal images show 48-95% of their T (session 46).
 """
 
 from __future__ import annotations
@@ -122,7 +122,7 @@ class Policy:
         elif self.kind == "offtable":
             from hclsm.geometry import tee_in_view
 
-            for _ in range(1000):  # rejection: about one draw in six lands in the band
+            for _ in range(1000):  # rejection sampling
                 s[:2], s[2] = self.rng.uniform(-60.0, 572.0, 2), self.rng.uniform(-np.pi, np.pi)
                 if 0.3 <= tee_in_view(s[:3]) <= 0.95:
                     break

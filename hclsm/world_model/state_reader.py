@@ -83,7 +83,8 @@ class StateReader(nn.Module):
 class ViewGatedReader:
     """Two state readers, one fit with the T partly off the table: `read` has StateReader.read's signature and
     returns `main`'s reading, but for the frames where `off_table` reads a T less than `in_view` of whose area is in
-    the image, whose block pose it takes from `off_table`. Frames with the whole T in view read exactly as `main`.
+    the image, whose block pose it takes from `off_table`. Every other frame reads exactly as `main`: of val20's and
+    val20b's frames with the whole T in view, 3 of 2,325 and 3 of 2,207 are gated with session 51's off-table reader.
 
     Why: the shipped reader, fit on frames with the whole T in view, reads a T with 50-80% of it in view 44 px and
     82 deg off, and one fine-tuned with such frames 12 px and 7 deg (2.0 px and 1.6 deg after the pose refiner), but

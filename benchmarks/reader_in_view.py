@@ -26,16 +26,11 @@ from hclsm.data.clips import PushTClips  # noqa: E402
 from hclsm.geometry import tee_in_view  # noqa: E402
 from hclsm.training.fit_heads import pose_errors  # noqa: E402
 from hclsm.training.fit_reader import frames_and_targets  # noqa: E402
+from hclsm.world_model.losses import pose_target  # noqa: E402
 from hclsm.world_model.pose_refiner import RefinedReader, load_pose_refiner  # noqa: E402
 from hclsm.world_model.state_reader import load_reader  # noqa: E402
 
 BANDS = ((0.0, 0.5), (0.5, 0.8), (0.8, 0.95), (0.95, 0.999), (0.999, 1.01))  # share of the T in view
-
-
-def as_target(pose: torch.Tensor) -> torch.Tensor:
-    """(F, 3) px / rad -> pose_target's layout (x/256 - 1, y/256 - 1, cos, sin), which pose_errors reads."""
-    p = pose.double()
-    return torch.stack([p[:, 0] / 256 - 1, p[:, 1] / 256 - 1, p[:, 2].cos(), p[:, 2].sin()], 1).float()
 
 
 @torch.no_grad()
@@ -47,7 +42,7 @@ def by_view(reader, refiner, frames: torch.Tensor, targets: torch.Tensor, view: 
         f = frames[i:i + batch]
         reads["reader"].append(reader.read(f)[1])
         reads["reader + refiner"].append(refined.read(f)[1])
-    reads = {k: as_target(torch.cat(v)) for k, v in reads.items()}
+    reads = {k: pose_target(torch.cat(v).double()) for k, v in reads.items()}  # the layout pose_errors reads
     rows = []
     for lo, hi in BANDS:
         m = torch.from_numpy((view >= lo) & (view < hi))
